@@ -1,0 +1,633 @@
+//! The pwfcd configuration: one TOML file, every key with a documented
+//! default (see [`DEFAULT_TOML`]), unknown keys rejected, every value checked
+//! against its allowed range with a reason. Nothing starts on a bad config.
+
+mod stability;
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::Path;
+
+pub use stability::{integrator_gain_limit, integrator_is_stable};
+
+/// The complete default configuration, with a comment on every key.
+/// `pwfcd config default` prints it; a test checks it equals [`Config::default`].
+pub const DEFAULT_TOML: &str = include_str!("default.toml");
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    #[serde(rename = "loop")]
+    pub control: LoopConfig,
+    pub reconstructor: ReconstructorConfig,
+    pub realtime: RealtimeConfig,
+    pub logging: LoggingConfig,
+    pub hardware: HardwareConfig,
+    pub sim: SimConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    pub frame_rate_hz: f64,
+    pub latency_frames: f64,
+    pub gain: f64,
+    pub leak: f64,
+    pub tt_gain: f64,
+    pub tt_leak: f64,
+    pub centroid_threshold_adu: f64,
+    pub allow_unstable: bool,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            frame_rate_hz: 1000.0,
+            latency_frames: 2.0,
+            gain: 0.5,
+            leak: 0.99,
+            tt_gain: 0.4,
+            tt_leak: 0.99,
+            centroid_threshold_adu: 20.0,
+            allow_unstable: false,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReconstructorConfig {
+    pub svd_cutoff: f64,
+    pub poke_nm: f64,
+    pub frames_per_poke: u32,
+    pub dark_frames: u32,
+}
+
+impl Default for ReconstructorConfig {
+    fn default() -> Self {
+        ReconstructorConfig {
+            svd_cutoff: 0.05,
+            poke_nm: 200.0,
+            frames_per_poke: 4,
+            dark_frames: 200,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    pub cpu: i32,
+    pub sched_fifo_priority: u32,
+    pub mlockall: bool,
+    pub status_interval_s: f64,
+}
+
+impl Default for RealtimeConfig {
+    fn default() -> Self {
+        RealtimeConfig {
+            cpu: -1,
+            sched_fifo_priority: 0,
+            mlockall: false,
+            status_interval_s: 5.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoggingConfig {
+    pub level: String,
+    pub format: LogFormat,
+}
+
+impl Default for LoggingConfig {
+    fn default() -> Self {
+        LoggingConfig {
+            level: "info".into(),
+            format: LogFormat::Text,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    Sim,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HardwareConfig {
+    pub backend: Backend,
+}
+
+impl Default for HardwareConfig {
+    fn default() -> Self {
+        HardwareConfig {
+            backend: Backend::Sim,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SimMode {
+    /// Turbulence fitted onto the DM and injected as actuator shapes.
+    Bench,
+    /// The full screens through the pupil.
+    Sky,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub mode: SimMode,
+    pub seed: u64,
+    pub noise: bool,
+    pub samples_per_subaperture: u32,
+    pub pupil: PupilConfig,
+    pub turbulence: TurbulenceConfig,
+    pub star: StarConfig,
+    pub shwfs: ShwfsConfig,
+    pub camera: CameraConfig,
+    pub dm: DmConfig,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            mode: SimMode::Sky,
+            seed: 1,
+            noise: true,
+            samples_per_subaperture: 8,
+            pupil: PupilConfig::default(),
+            turbulence: TurbulenceConfig::default(),
+            star: StarConfig::default(),
+            shwfs: ShwfsConfig::default(),
+            camera: CameraConfig::default(),
+            dm: DmConfig::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PupilShape {
+    Keck,
+    Circular,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PupilConfig {
+    pub shape: PupilShape,
+    pub circular_diameter_m: f64,
+    pub circular_obscuration_m: f64,
+}
+
+impl Default for PupilConfig {
+    fn default() -> Self {
+        PupilConfig {
+            shape: PupilShape::Keck,
+            circular_diameter_m: 10.0,
+            circular_obscuration_m: 0.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    /// KAON 303, Maunakea, seven layers.
+    Kaon303,
+    /// One layer at the ground with `single_layer_wind_m_s`.
+    Single,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TurbulenceConfig {
+    pub profile: Profile,
+    pub r0_m: f64,
+    pub l0_m: f64,
+    pub single_layer_wind_m_s: f64,
+    pub wind_directions_deg: Vec<f64>,
+}
+
+impl Default for TurbulenceConfig {
+    fn default() -> Self {
+        TurbulenceConfig {
+            profile: Profile::Kaon303,
+            r0_m: 0.20,
+            l0_m: 20.0,
+            single_layer_wind_m_s: 10.0,
+            wind_directions_deg: Vec::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StarConfig {
+    pub magnitude_v: f64,
+    pub zero_point_photons_per_s_m2: f64,
+    pub throughput: f64,
+}
+
+impl Default for StarConfig {
+    fn default() -> Self {
+        StarConfig {
+            magnitude_v: 6.5,
+            zero_point_photons_per_s_m2: 4.0e10,
+            throughput: 0.25,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShwfsConfig {
+    pub pixel_scale_arcsec: f64,
+    pub spot_fwhm_arcsec: f64,
+    pub valid_fraction: f64,
+}
+
+impl Default for ShwfsConfig {
+    fn default() -> Self {
+        ShwfsConfig {
+            pixel_scale_arcsec: 0.8,
+            spot_fwhm_arcsec: 1.0,
+            valid_fraction: 0.3,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub em_gain: f64,
+    pub qe: f64,
+    pub read_noise_e: f64,
+    pub cic_e_per_px: f64,
+    pub dark_e_per_px_s: f64,
+    pub excess_noise: bool,
+    pub bias_adu: f64,
+    pub e_per_adu: f64,
+    pub bits: u32,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            em_gain: 100.0,
+            qe: 0.9,
+            read_noise_e: 0.36,
+            cic_e_per_px: 0.0049,
+            dark_e_per_px_s: 1.58,
+            excess_noise: true,
+            bias_adu: 408.0,
+            e_per_adu: 28.0,
+            bits: 14,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Influence {
+    /// Gaussian with the configured coupling to the nearest neighbour.
+    Gaussian,
+    /// Keck's measured difference of Gaussians 2G(0.54) − G(0.85), pitch units.
+    KeckDog,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DmConfig {
+    pub influence: Influence,
+    pub coupling: f64,
+    pub stroke_nm: f64,
+    pub tt_stroke_mas: f64,
+}
+
+impl Default for DmConfig {
+    fn default() -> Self {
+        DmConfig {
+            influence: Influence::Gaussian,
+            coupling: 0.15,
+            stroke_nm: 4000.0,
+            tt_stroke_mas: 3000.0,
+        }
+    }
+}
+
+/// One value outside its allowed range.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub key: String,
+    pub value: String,
+    pub allowed: String,
+    pub why: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} = {} is not allowed: allowed {}; {}",
+            self.key, self.value, self.allowed, self.why
+        )
+    }
+}
+
+/// Why a configuration could not be used.
+#[derive(Debug)]
+pub enum ConfigError {
+    Io {
+        path: String,
+        error: std::io::Error,
+    },
+    Syntax {
+        source: String,
+        line: usize,
+        column: usize,
+        message: String,
+    },
+    Override {
+        assignment: String,
+        message: String,
+    },
+    Invalid {
+        source: String,
+        problems: Vec<Problem>,
+    },
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ConfigError::Io { path, error } => {
+                write!(f, "cannot read config file {path}: {error}")
+            }
+            ConfigError::Syntax {
+                source,
+                line,
+                column,
+                message,
+            } => write!(f, "{source}:{line}:{column}: {message}"),
+            ConfigError::Override {
+                assignment,
+                message,
+            } => write!(
+                f,
+                "--set {assignment}: {message} (write it as section.key=value, e.g. loop.gain=0.3)"
+            ),
+            ConfigError::Invalid { source, problems } => {
+                write!(f, "{source}: {} invalid value(s):", problems.len())?;
+                for p in problems {
+                    write!(f, "\n  - {p}")?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+impl Config {
+    /// Read, parse and validate a config file.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Io {
+            path: path.display().to_string(),
+            error,
+        })?;
+        Self::parse(&text, &path.display().to_string(), overrides)
+    }
+
+    /// The embedded default with optional `section.key=value` overrides.
+    pub fn embedded(overrides: &[String]) -> Result<Config, ConfigError> {
+        Self::parse("", "<embedded default>", overrides)
+    }
+
+    /// Parse TOML text named `source` (for messages), apply overrides, validate.
+    pub fn parse(text: &str, source: &str, overrides: &[String]) -> Result<Config, ConfigError> {
+        let config: Config = if overrides.is_empty() {
+            toml::from_str(text).map_err(|e| syntax_error(text, source, &e))?
+        } else {
+            let mut table: toml::Table = text
+                .parse()
+                .map_err(|e: toml::de::Error| syntax_error(text, source, &e))?;
+            for assignment in overrides {
+                apply_override(&mut table, assignment)?;
+            }
+            let merged = toml::to_string(&table).expect("a TOML table serialises");
+            toml::from_str(&merged).map_err(|e| ConfigError::Override {
+                assignment: overrides.join(" "),
+                message: e.message().to_string(),
+            })?
+        };
+        let problems = config.validate();
+        if problems.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid {
+                source: source.to_string(),
+                problems,
+            })
+        }
+    }
+
+    /// Frame period in nanoseconds.
+    pub fn frame_period_ns(&self) -> u64 {
+        (1e9 / self.control.frame_rate_hz).round() as u64
+    }
+
+    /// Every value outside its allowed range, each with the reason.
+    pub fn validate(&self) -> Vec<Problem> {
+        let mut v = Validator::default();
+        let c = &self.control;
+        v.range("loop.frame_rate_hz", c.frame_rate_hz, 1.0, 3000.0,
+            "the OCAM2k reads its SHWFS region at up to about 3 kHz");
+        v.range("loop.latency_frames", c.latency_frames, 1.0, 10.0,
+            "a command cannot act on the frame it was computed from (latency ≥ 1), and beyond 10 frames the loop is useless");
+        v.range("loop.leak", c.leak, 0.5, 1.0, "the leak multiplies the previous command each frame");
+        v.range("loop.tt_leak", c.tt_leak, 0.5, 1.0, "the leak multiplies the previous tip/tilt command each frame");
+        v.range("loop.centroid_threshold_adu", c.centroid_threshold_adu, 0.0, 16383.0,
+            "the threshold is subtracted from dark-subtracted pixels before the centre of gravity");
+        if c.latency_frames.is_finite() && (1.0..=10.0).contains(&c.latency_frames) && !c.allow_unstable {
+            for (key, gain, leak) in [("loop.gain", c.gain, c.leak), ("loop.tt_gain", c.tt_gain, c.tt_leak)] {
+                if !(0.5..=1.0).contains(&leak) {
+                    continue;
+                }
+                let limit = integrator_gain_limit(c.latency_frames, leak);
+                if !(gain.is_finite() && gain > 0.0 && gain < limit) {
+                    v.push(key, gain, &format!("0 < {key} < {limit:.3}"), &format!(
+                        "a leaky integrator (leak {leak}) with a {} frame delay is unstable at gain ≥ {limit:.3} \
+                         (set loop.allow_unstable = true only to study divergence)",
+                        c.latency_frames
+                    ));
+                }
+            }
+        } else {
+            v.range("loop.gain", c.gain, 0.0, 4.0, "even with loop.allow_unstable a gain must be finite and positive");
+            v.range("loop.tt_gain", c.tt_gain, 0.0, 4.0, "even with loop.allow_unstable a gain must be finite and positive");
+        }
+        let r = &self.reconstructor;
+        v.range("reconstructor.svd_cutoff", r.svd_cutoff, 1e-6, 0.9,
+            "modes with singular value below cutoff × the largest are not controlled; 0 would invert noise");
+        v.range("reconstructor.poke_nm", r.poke_nm, 1.0, 2000.0,
+            "pokes must be large against noise yet keep the spots in their linear range");
+        v.range("reconstructor.frames_per_poke", r.frames_per_poke as f64, 1.0, 1000.0, "frames averaged per push and per pull");
+        v.range("reconstructor.dark_frames", r.dark_frames as f64, 1.0, 100000.0, "frames averaged into the dark");
+        let rt = &self.realtime;
+        let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+        if rt.cpu != -1 {
+            v.range("realtime.cpu", rt.cpu as f64, 0.0, cpus - 1.0, "the hard-real-time thread is pinned to this CPU (-1: do not pin)");
+        }
+        v.range("realtime.sched_fifo_priority", rt.sched_fifo_priority as f64, 0.0, 99.0,
+            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)");
+        v.range("realtime.status_interval_s", rt.status_interval_s, 0.1, 3600.0, "seconds between status lines");
+        if !["error", "warn", "info", "debug", "trace"].contains(&self.logging.level.as_str()) {
+            v.push_str("logging.level", &format!("{:?}", self.logging.level), "one of error, warn, info, debug, trace",
+                "the level names of tracing");
+        }
+        let s = &self.sim;
+        v.range("sim.samples_per_subaperture", s.samples_per_subaperture as f64, 2.0, 32.0,
+            "phase samples across one subaperture: fewer cannot show a slope, more is slow");
+        if s.pupil.shape == PupilShape::Circular {
+            v.range("sim.pupil.circular_diameter_m", s.pupil.circular_diameter_m, 1.0, 11.25,
+                "the 20×20 lenslet array spans 11.25 m on the primary");
+            v.range("sim.pupil.circular_obscuration_m", s.pupil.circular_obscuration_m, 0.0,
+                0.8 * s.pupil.circular_diameter_m, "the obscuration must leave light in the pupil");
+        }
+        let t = &s.turbulence;
+        v.range("sim.turbulence.r0_m", t.r0_m, 0.02, 2.0, "Fried parameter at 500 nm; Maunakea is 0.1–0.3 m");
+        v.range("sim.turbulence.l0_m", t.l0_m, 1.0, 1000.0, "outer scale of the von Kármán spectrum");
+        v.range("sim.turbulence.single_layer_wind_m_s", t.single_layer_wind_m_s, 0.0, 100.0, "wind speed of the single layer");
+        let layers = match t.profile {
+            Profile::Kaon303 => 7,
+            Profile::Single => 1,
+        };
+        if !t.wind_directions_deg.is_empty() {
+            if t.wind_directions_deg.len() != layers {
+                v.push_str("sim.turbulence.wind_directions_deg", &format!("{:?}", t.wind_directions_deg),
+                    &format!("empty (seeded random) or {layers} angles"), "one direction per layer of the profile");
+            }
+            if t.wind_directions_deg.iter().any(|d| !d.is_finite()) {
+                v.push_str("sim.turbulence.wind_directions_deg", &format!("{:?}", t.wind_directions_deg),
+                    "finite angles in degrees", "a direction must be a number");
+            }
+        }
+        let st = &s.star;
+        v.range("sim.star.magnitude_v", st.magnitude_v, -2.0, 20.0, "V magnitude of the guide star");
+        v.range("sim.star.zero_point_photons_per_s_m2", st.zero_point_photons_per_s_m2, 1e6, 1e13,
+            "photons per second per m² from a V = 0 star in the WFS band");
+        v.range("sim.star.throughput", st.throughput, 1e-4, 1.0, "telescope, AO bench and dichroic transmission");
+        let w = &s.shwfs;
+        v.range("sim.shwfs.pixel_scale_arcsec", w.pixel_scale_arcsec, 0.05, 5.0, "arcsec per OCAM2k pixel");
+        v.range("sim.shwfs.spot_fwhm_arcsec", w.spot_fwhm_arcsec, 0.05, 5.0, "spot full width at half maximum");
+        v.range("sim.shwfs.valid_fraction", w.valid_fraction, 0.01, 1.0, "illuminated fraction for a subaperture to be used");
+        let cam = &s.camera;
+        v.range("sim.camera.em_gain", cam.em_gain, 1.0, 1000.0, "OCAM2k EM gain");
+        v.range("sim.camera.qe", cam.qe, 0.01, 1.0, "quantum efficiency");
+        v.range("sim.camera.read_noise_e", cam.read_noise_e, 0.0, 200.0, "input-referred read noise");
+        v.range("sim.camera.cic_e_per_px", cam.cic_e_per_px, 0.0, 1.0, "clock-induced charge per pixel per frame");
+        v.range("sim.camera.dark_e_per_px_s", cam.dark_e_per_px_s, 0.0, 1e4, "dark current");
+        v.range("sim.camera.bias_adu", cam.bias_adu, 0.0, 8000.0, "bias level");
+        v.range("sim.camera.e_per_adu", cam.e_per_adu, 0.1, 1000.0, "output electrons per ADU");
+        v.range("sim.camera.bits", cam.bits as f64, 8.0, 16.0, "ADC depth; frames are u16");
+        let dm = &s.dm;
+        v.range("sim.dm.coupling", dm.coupling, 0.01, 0.6, "influence of an actuator at its neighbour");
+        v.range("sim.dm.stroke_nm", dm.stroke_nm, 100.0, 20000.0, "largest command in nm of wavefront (twice the surface)");
+        v.range("sim.dm.tt_stroke_mas", dm.tt_stroke_mas, 10.0, 100000.0, "tip/tilt mirror range in milliarcsec of tilt");
+        v.problems
+    }
+}
+
+#[derive(Default)]
+struct Validator {
+    problems: Vec<Problem>,
+}
+
+impl Validator {
+    fn range(&mut self, key: &str, value: f64, lo: f64, hi: f64, why: &str) {
+        if !(value.is_finite() && value >= lo && value <= hi) {
+            self.push(key, value, &format!("{lo} ≤ {key} ≤ {hi}"), why);
+        }
+    }
+    fn push(&mut self, key: &str, value: f64, allowed: &str, why: &str) {
+        self.push_str(key, &value.to_string(), allowed, why)
+    }
+    fn push_str(&mut self, key: &str, value: &str, allowed: &str, why: &str) {
+        self.problems.push(Problem {
+            key: key.into(),
+            value: value.into(),
+            allowed: allowed.into(),
+            why: why.into(),
+        });
+    }
+}
+
+fn syntax_error(text: &str, source: &str, e: &toml::de::Error) -> ConfigError {
+    let (line, column) = match e.span() {
+        Some(span) => line_column(text, span.start),
+        None => (1, 1),
+    };
+    ConfigError::Syntax {
+        source: source.to_string(),
+        line,
+        column,
+        message: e.message().trim().to_string(),
+    }
+}
+
+/// 1-based line and column (in characters) of a byte offset.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, column)
+}
+
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
+    let err = |message: &str| ConfigError::Override {
+        assignment: assignment.to_string(),
+        message: message.to_string(),
+    };
+    let (path, raw) = assignment.split_once('=').ok_or_else(|| err("no '=' in the assignment"))?;
+    let path: Vec<&str> = path.trim().split('.').collect();
+    if path.iter().any(|p| p.is_empty()) {
+        return Err(err("empty key"));
+    }
+    let raw = raw.trim();
+    // A bare word that is not TOML (sky, kaon303) is taken as a string.
+    let value = format!("v = {raw}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let (last, parents) = path.split_last().expect("non-empty path");
+    let mut cursor = table;
+    for part in parents {
+        let entry = cursor
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cursor = entry
+            .as_table_mut()
+            .ok_or_else(|| err(&format!("`{part}` is a value, not a section")))?;
+    }
+    cursor.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,92 @@
+use super::*;
+
+#[test]
+fn default_text_is_the_default_config() {
+    let parsed: Config = toml::from_str(DEFAULT_TOML).expect("default.toml parses");
+    assert_eq!(parsed, Config::default());
+    assert!(Config::default().validate().is_empty());
+}
+
+/// Every key of the schema appears (and so is documented) in default.toml.
+#[test]
+fn default_text_lists_every_key() {
+    fn walk(schema: &toml::Table, text: &toml::Table, prefix: &str) {
+        for (key, value) in schema {
+            let path = format!("{prefix}{key}");
+            let written = text.get(key).unwrap_or_else(|| panic!("{path} missing from default.toml"));
+            if let (toml::Value::Table(s), toml::Value::Table(t)) = (value, written) {
+                walk(s, t, &format!("{path}."));
+            }
+        }
+    }
+    let schema: toml::Table = toml::Table::try_from(Config::default()).unwrap();
+    let text: toml::Table = DEFAULT_TOML.parse().unwrap();
+    walk(&schema, &text, "");
+}
+
+#[test]
+fn unknown_key_is_an_error_with_position() {
+    let text = "[loop]\ngain = 0.4\ngian = 0.3\n";
+    let err = Config::parse(text, "x.toml", &[]).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.starts_with("x.toml:3:1:"), "{msg}");
+    assert!(msg.contains("gian"), "{msg}");
+}
+
+#[test]
+fn syntax_error_names_file_line_and_column() {
+    let text = "[loop]\ngain = 0.4\nleak = = 0.9\n";
+    let err = Config::parse(text, "bad.toml", &[]).unwrap_err();
+    match err {
+        ConfigError::Syntax { source, line, column, .. } => {
+            assert_eq!(source, "bad.toml");
+            assert_eq!(line, 3);
+            assert_eq!(column, 8);
+        }
+        other => panic!("expected a syntax error, got {other}"),
+    }
+}
+
+#[test]
+fn unstable_gain_names_key_value_range_and_reason() {
+    let text = "[loop]\ngain = 1.5\nlatency_frames = 2.0\n";
+    let err = Config::parse(text, "g.toml", &[]).unwrap_err().to_string();
+    assert!(err.contains("loop.gain = 1.5"), "{err}");
+    assert!(err.contains("unstable"), "{err}");
+    assert!(err.contains("0 < loop.gain < 1.0"), "{err}");
+}
+
+#[test]
+fn all_problems_are_reported_at_once() {
+    let text = "[loop]\nleak = 2.0\n[sim.turbulence]\nr0_m = -1.0\n";
+    match Config::parse(text, "p.toml", &[]).unwrap_err() {
+        ConfigError::Invalid { problems, .. } => {
+            let keys: Vec<_> = problems.iter().map(|p| p.key.as_str()).collect();
+            assert!(keys.contains(&"loop.leak") && keys.contains(&"sim.turbulence.r0_m"), "{keys:?}");
+        }
+        other => panic!("{other}"),
+    }
+}
+
+#[test]
+fn overrides_set_nested_keys_and_bare_words() {
+    let c = Config::embedded(&["loop.gain=0.3".into(), "sim.mode=bench".into(), "sim.turbulence.profile=single".into()]).unwrap();
+    assert_eq!(c.control.gain, 0.3);
+    assert_eq!(c.sim.mode, SimMode::Bench);
+    assert_eq!(c.sim.turbulence.profile, Profile::Single);
+    assert!(Config::embedded(&["loop.gian=0.3".into()]).is_err());
+    assert!(Config::embedded(&["loop.gain".into()]).is_err());
+}
+
+/// Closed forms: with leak 1, delay 1 is stable for g < 2 (root 1 − g), delay 2
+/// for g < 1 (z² − z + g: |z|² = g).
+#[test]
+fn integrator_stability_limits_match_closed_forms() {
+    assert!((integrator_gain_limit(1.0, 1.0) - 2.0).abs() < 1e-5);
+    assert!((integrator_gain_limit(2.0, 1.0) - 1.0).abs() < 1e-5);
+    // Delay 3, leak 1: z³ − z² + g = 0 has its stability limit at g = (√5 − 1)/2.
+    assert!((integrator_gain_limit(3.0, 1.0) - 0.618034).abs() < 1e-5);
+    // A fractional delay lies between its integer neighbours.
+    let g = integrator_gain_limit(1.7, 0.99);
+    assert!(g > integrator_gain_limit(2.0, 0.99) && g < integrator_gain_limit(1.0, 0.99));
+}

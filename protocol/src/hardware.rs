@@ -1,0 +1,59 @@
+//! The interface between the pipeline and the AO hardware. The embedded
+//! simulator implements it; a real OCAM2k + Xinetics driver would too.
+
+use crate::{CameraFrame, DmCommand, TruthMetrics};
+
+/// What is in front of the wavefront sensor. Calibration needs the first two.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LightSource {
+    /// Shutter closed: darks and bias.
+    Dark,
+    /// The calibration source with a flat wavefront: reference slopes and pokes.
+    Flat,
+    /// The star through the turbulence (or the bench turbulence): observing.
+    Science,
+}
+
+/// A hardware fault, reported with a sentence an operator can act on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HardwareError(pub String);
+
+impl std::fmt::Display for HardwareError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for HardwareError {}
+
+/// Geometry the pipeline needs to read the camera: where each valid
+/// subaperture's pixels are.
+#[derive(Clone, Debug)]
+pub struct WfsGeometry {
+    /// Pixels on a side of one subaperture.
+    pub pixels_per_subaperture: usize,
+    /// Top-left pixel (x, y) in the frame of each valid subaperture.
+    pub subaperture_origins: Vec<(usize, usize)>,
+    /// Actuator positions (x, y) in metres on the primary, in command order.
+    pub actuator_positions_m: Vec<(f64, f64)>,
+}
+
+/// A wavefront-sensor camera, a high-order DM and a tip/tilt mirror.
+///
+/// The real-time contract: `read_frame` and `apply_command` must not allocate.
+pub trait AoHardware {
+    /// Where the subapertures and actuators are.
+    fn geometry(&self) -> WfsGeometry;
+    /// Select what the WFS sees (calibration vs. observing).
+    fn set_light_source(&mut self, source: LightSource);
+    /// Block until the next frame is exposed and read out; fill `frame`.
+    fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError>;
+    /// Send a command; it reaches the mirrors after the loop latency.
+    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError>;
+    /// Frames between a command and its full effect on a frame (ceil of the latency + 1).
+    fn settle_frames(&self) -> usize;
+    /// The true residual of the last frame read. Only a simulator knows it.
+    fn truth(&self) -> Option<TruthMetrics> {
+        None
+    }
+}

@@ -1,0 +1,109 @@
+//! The data types every pwfc process shares: camera frames, DM commands and
+//! per-frame telemetry records, plus the hardware interface a camera and a
+//! mirror driver implement.
+//!
+//! This crate does no I/O. The payload types are `#[repr(C)]` and of fixed
+//! size so that they can later be placed in shared memory unchanged.
+
+pub mod hardware;
+
+/// OCAM2k full frame width in pixels.
+pub const FRAME_WIDTH: usize = 240;
+/// OCAM2k full frame height in pixels.
+pub const FRAME_HEIGHT: usize = 240;
+/// Pixels in one OCAM2k frame.
+pub const FRAME_PIXELS: usize = FRAME_WIDTH * FRAME_HEIGHT;
+/// Valid actuators of the Keck-II Xinetics DM: i² + j² ≤ 112 on the 21×21 grid.
+pub const N_ACTUATORS: usize = 349;
+/// Side of the Xinetics actuator grid.
+pub const DM_GRID: usize = 21;
+
+/// One camera read-out: 240×240 unsigned 16-bit pixels (14 bits used).
+#[repr(C)]
+#[derive(Clone)]
+pub struct CameraFrame {
+    /// Monotonically increasing from 0 at start; a gap means a lost frame.
+    pub frame_counter: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the frame became available.
+    pub timestamp_ns: u64,
+    /// Row-major pixels, `pixels[y * FRAME_WIDTH + x]`, in ADU.
+    pub pixels: [u16; FRAME_PIXELS],
+}
+
+impl CameraFrame {
+    /// A zeroed frame on the heap (the frame is 115 kB: never put it on a small stack).
+    pub fn new_boxed() -> Box<CameraFrame> {
+        Box::new(CameraFrame {
+            frame_counter: 0,
+            timestamp_ns: 0,
+            pixels: [0; FRAME_PIXELS],
+        })
+    }
+}
+
+/// A command for the high-order DM and the tip/tilt mirror.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DmCommand {
+    /// The camera frame this command was computed from.
+    pub frame_counter: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the command was published.
+    pub timestamp_ns: u64,
+    /// Actuator commands in nm of wavefront (OPD): the mirror surface moves half of it.
+    pub actuators_nm: [f32; N_ACTUATORS],
+    /// Tip/tilt mirror: wavefront gradient in nm of OPD per metre of pupil (x, y).
+    /// 1 nm/m is 1 nrad of tilt, 0.206 mas.
+    pub tip_tilt_nm_per_m: [f32; 2],
+}
+
+impl Default for DmCommand {
+    fn default() -> Self {
+        DmCommand {
+            frame_counter: 0,
+            timestamp_ns: 0,
+            actuators_nm: [0.0; N_ACTUATORS],
+            tip_tilt_nm_per_m: [0.0; 2],
+        }
+    }
+}
+
+/// What the hard-real-time step measured on one frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepMetrics {
+    pub frame_counter: u64,
+    /// RMS over the valid actuators of the reconstructed residual r = R·s, nm
+    /// (piston and tip/tilt removed): the paper's figure of merit.
+    pub residual_rms_nm: f32,
+    /// Actuators held at the stroke limit this frame.
+    pub clipped_actuators: u32,
+    /// Valid subapertures whose thresholded flux was zero (centroid undefined).
+    pub dark_subapertures: u32,
+    /// Time spent in the step itself, nanoseconds.
+    pub compute_ns: u32,
+}
+
+/// What only a simulator knows: the true residual wavefront over the pupil.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TruthMetrics {
+    /// Piston-removed RMS of the residual OPD over the pupil, nm.
+    pub residual_rms_nm: f32,
+    /// Piston- and tip/tilt-removed RMS of the residual OPD over the pupil, nm.
+    pub residual_rms_no_tt_nm: f32,
+    /// Piston-removed RMS of the open-loop (uncorrected) OPD over the pupil, nm.
+    pub open_loop_rms_nm: f32,
+    /// Piston- and tip/tilt-removed open-loop RMS, nm.
+    pub open_loop_rms_no_tt_nm: f32,
+    /// Strehl ratio by Maréchal, exp(-(2πσ/λ)²), at λ = 2.19 µm from `residual_rms_nm`.
+    pub strehl_k: f32,
+}
+
+/// Maréchal's approximation of the Strehl ratio for an RMS wavefront error.
+pub fn marechal_strehl(rms_nm: f64, wavelength_nm: f64) -> f64 {
+    let phase = 2.0 * std::f64::consts::PI * rms_nm / wavelength_nm;
+    (-phase * phase).exp()
+}
+
+/// Brγ, the wavelength at which pwfc reports Strehl (NIRC2's filter in the paper).
+pub const STREHL_WAVELENGTH_NM: f64 = 2190.0;
