@@ -300,19 +300,9 @@ impl Default for CameraConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Influence {
-    /// Gaussian with the configured coupling to the nearest neighbour.
-    Gaussian,
-    /// Keck's measured difference of Gaussians 2G(0.54) − G(0.85), pitch units.
-    KeckDog,
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DmConfig {
-    pub influence: Influence,
     pub coupling: f64,
     pub stroke_nm: f64,
     pub tt_stroke_mas: f64,
@@ -321,7 +311,6 @@ pub struct DmConfig {
 impl Default for DmConfig {
     fn default() -> Self {
         DmConfig {
-            influence: Influence::Gaussian,
             coupling: 0.15,
             stroke_nm: 4000.0,
             tt_stroke_mas: 3000.0,

@@ -1,0 +1,271 @@
+//! The Xinetics DM (349 actuators, Fried geometry, Gaussian influence
+//! functions, stroke limit) and the tip/tilt mirror, both acting after the
+//! configured, possibly fractional, latency.
+
+use crate::pupil::{PupilGrid, N_SUBAPERTURES, PITCH_M};
+use config::DmConfig;
+use protocol::{DmCommand, DM_GRID, N_ACTUATORS};
+
+/// Half-width of the actuator grid: indices run −10..=10.
+pub const GRID_HALF: i32 = 10;
+
+/// Grid indices (i, j) of the 349 valid actuators, i² + j² ≤ 112, in command
+/// order (row-major over j then i).
+pub fn valid_actuators() -> Vec<(i32, i32)> {
+    let mut v = Vec::with_capacity(N_ACTUATORS);
+    for j in -GRID_HALF..=GRID_HALF {
+        for i in -GRID_HALF..=GRID_HALF {
+            if i * i + j * j <= 112 {
+                v.push((i, j));
+            }
+        }
+    }
+    v
+}
+
+/// Separable influence: the surface of actuator (i, j) at grid sample (x, y)
+/// is g[x][i]·g[y][j]. Weights below 1e-4 are dropped.
+#[derive(Clone, Debug)]
+pub struct Influence {
+    pub n: usize,
+    /// `weights[s * DM_GRID + a]`: 1-D influence of actuator column a at sample s.
+    pub weights: Vec<f32>,
+    /// Non-zero actuator range [lo, hi) for each sample.
+    pub ranges: Vec<(usize, usize)>,
+    pub sigma_m: f64,
+}
+
+impl Influence {
+    pub fn gaussian(grid: &PupilGrid, coupling: f64) -> Influence {
+        // exp(−p²/(2σ²)) = coupling.
+        let sigma_m = PITCH_M / (2.0 * (1.0 / coupling).ln()).sqrt();
+        let n = grid.n;
+        let mut weights = vec![0.0f32; n * DM_GRID];
+        let mut ranges = vec![(0, 0); n];
+        for s in 0..n {
+            let x = grid.x(s);
+            let (mut lo, mut hi) = (DM_GRID, 0);
+            for a in 0..DM_GRID {
+                let xa = (a as f64 - GRID_HALF as f64) * PITCH_M;
+                let w = (-(x - xa).powi(2) / (2.0 * sigma_m * sigma_m)).exp();
+                if w > 1e-4 {
+                    weights[s * DM_GRID + a] = w as f32;
+                    lo = lo.min(a);
+                    hi = hi.max(a + 1);
+                }
+            }
+            ranges[s] = (lo, hi);
+        }
+        Influence { n, weights, ranges, sigma_m }
+    }
+}
+
+/// Turns 21×21 grid commands into a wavefront on the phase grid.
+pub struct ShapeBuilder {
+    influence: Influence,
+    /// DM_GRID × n scratch: grid commands convolved along x.
+    along_x: Vec<f32>,
+}
+
+impl ShapeBuilder {
+    pub fn new(influence: Influence) -> ShapeBuilder {
+        let n = influence.n;
+        ShapeBuilder { influence, along_x: vec![0.0; DM_GRID * n] }
+    }
+
+    pub fn influence(&self) -> &Influence {
+        &self.influence
+    }
+
+    /// `out[y * n + x] = Σ_ij grid[j * 21 + i] g[x][i] g[y][j]` (nm of OPD).
+    pub fn build(&mut self, grid_nm: &[f32; DM_GRID * DM_GRID], out: &mut [f32]) {
+        let n = self.influence.n;
+        let w = &self.influence.weights;
+        for j in 0..DM_GRID {
+            let row = &grid_nm[j * DM_GRID..(j + 1) * DM_GRID];
+            let dst = &mut self.along_x[j * n..(j + 1) * n];
+            for (x, d) in dst.iter_mut().enumerate() {
+                let (lo, hi) = self.influence.ranges[x];
+                let mut s = 0.0;
+                for a in lo..hi {
+                    s += row[a] * w[x * DM_GRID + a];
+                }
+                *d = s;
+            }
+        }
+        for y in 0..n {
+            let dst = &mut out[y * n..(y + 1) * n];
+            dst.fill(0.0);
+            let (lo, hi) = self.influence.ranges[y];
+            for j in lo..hi {
+                let wy = w[y * DM_GRID + j];
+                let src = &self.along_x[j * n..(j + 1) * n];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += wy * s;
+                }
+            }
+        }
+    }
+}
+
+/// The mirrors behind the loop latency: the command from frame k is on the
+/// mirror for exposure k + L; a fractional L blends the two commands that
+/// share the exposure: (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}.
+pub struct DelayedMirrors {
+    delay_whole: u64,
+    delay_fraction: f32,
+    slots: Vec<(u64, DmCommand)>,
+    stroke_nm: f32,
+    tt_stroke_nm_per_m: f32,
+    /// Grid positions of the valid actuators, index into 21×21.
+    grid_index: Vec<usize>,
+    /// What was on the mirror for the last exposure.
+    pub on_mirror: DmCommand,
+    pub on_mirror_grid: [f32; DM_GRID * DM_GRID],
+    pub clipped_last_command: u32,
+}
+
+impl DelayedMirrors {
+    pub fn new(cfg: &DmConfig, latency_frames: f64) -> DelayedMirrors {
+        let delay_whole = latency_frames.floor() as u64;
+        let grid_index = valid_actuators()
+            .iter()
+            .map(|&(i, j)| ((j + GRID_HALF) as usize) * DM_GRID + (i + GRID_HALF) as usize)
+            .collect();
+        // 1 mas = 4.848e-9 rad = 4.848 nm of OPD per metre.
+        let tt_stroke_nm_per_m = (cfg.tt_stroke_mas * 4.848_137) as f32;
+        DelayedMirrors {
+            delay_whole,
+            delay_fraction: (latency_frames - delay_whole as f64) as f32,
+            slots: vec![(u64::MAX, DmCommand::default()); delay_whole as usize + 2],
+            stroke_nm: cfg.stroke_nm as f32,
+            tt_stroke_nm_per_m,
+            grid_index,
+            on_mirror: DmCommand::default(),
+            on_mirror_grid: [0.0; DM_GRID * DM_GRID],
+            clipped_last_command: 0,
+        }
+    }
+
+    /// Accept a command; the hardware enforces its stroke whatever it is sent.
+    pub fn receive(&mut self, command: &DmCommand) {
+        let slot = (command.frame_counter % self.slots.len() as u64) as usize;
+        let mut c = *command;
+        let mut clipped = 0;
+        for a in c.actuators_nm.iter_mut() {
+            if !a.is_finite() {
+                *a = 0.0;
+            }
+            if a.abs() > self.stroke_nm {
+                *a = a.clamp(-self.stroke_nm, self.stroke_nm);
+                clipped += 1;
+            }
+        }
+        for t in c.tip_tilt_nm_per_m.iter_mut() {
+            *t = if t.is_finite() { t.clamp(-self.tt_stroke_nm_per_m, self.tt_stroke_nm_per_m) } else { 0.0 };
+        }
+        self.clipped_last_command = clipped;
+        self.slots[slot] = (command.frame_counter, c);
+    }
+
+    fn command_for(&self, frame: i64) -> Option<&DmCommand> {
+        if frame < 0 {
+            return None;
+        }
+        let slot = &self.slots[(frame as u64 % self.slots.len() as u64) as usize];
+        (slot.0 == frame as u64).then_some(&slot.1)
+    }
+
+    /// Set `on_mirror` for exposure `frame`. A command that never came leaves
+    /// the mirror where it was.
+    pub fn advance_to(&mut self, frame: u64) {
+        let newer = frame as i64 - self.delay_whole as i64;
+        let older = newer - 1;
+        let f = self.delay_fraction;
+        let blended = match (self.command_for(newer), self.command_for(older)) {
+            (Some(a), Some(b)) if f > 0.0 => {
+                let mut m = *a;
+                for (x, y) in m.actuators_nm.iter_mut().zip(&b.actuators_nm) {
+                    *x = (1.0 - f) * *x + f * y;
+                }
+                for (x, y) in m.tip_tilt_nm_per_m.iter_mut().zip(&b.tip_tilt_nm_per_m) {
+                    *x = (1.0 - f) * *x + f * y;
+                }
+                Some(m)
+            }
+            (Some(a), _) => Some(*a),
+            (None, Some(b)) if newer < 0 || f > 0.0 => Some(*b),
+            _ if newer < 0 => Some(DmCommand::default()),
+            _ => None,
+        };
+        if let Some(m) = blended {
+            self.on_mirror = m;
+        }
+        for (k, &g) in self.grid_index.iter().enumerate() {
+            self.on_mirror_grid[g] = self.on_mirror.actuators_nm[k];
+        }
+    }
+
+    pub fn grid_index(&self) -> &[usize] {
+        &self.grid_index
+    }
+}
+
+/// Number of subapertures across, re-exported for the DM's Fried geometry.
+pub const FRIED_SUBAPERTURES: usize = N_SUBAPERTURES;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exactly_349_valid_actuators() {
+        assert_eq!(valid_actuators().len(), 349);
+    }
+
+    #[test]
+    fn gaussian_influence_has_the_configured_coupling() {
+        let grid = PupilGrid::new(&config::PupilConfig::default(), 8);
+        let inf = Influence::gaussian(&grid, 0.15);
+        assert!((inf.sigma_m / PITCH_M - 0.513).abs() < 0.001);
+        let sigma = inf.sigma_m;
+        let mut b = ShapeBuilder::new(inf);
+        let mut cmd = [0.0f32; DM_GRID * DM_GRID];
+        cmd[10 * DM_GRID + 10] = 100.0; // the centre actuator, at (0, 0)
+        let mut out = vec![0.0; grid.n * grid.n];
+        b.build(&cmd, &mut out);
+        // Samples straddle the actuator (0,0) at ±dx/2: interpolate the peak
+        // from a 2-D Gaussian of known σ and compare one pitch away.
+        let n = grid.n;
+        let peak = out[(n / 2) * n + n / 2];
+        let neighbour = out[(n / 2) * n + n / 2 + 8];
+        let ratio = neighbour / peak;
+        let expected = (-(PITCH_M.powi(2) + PITCH_M * grid.dx) / (2.0 * sigma * sigma)).exp();
+        assert!((ratio as f64 / expected - 1.0).abs() < 0.01, "{ratio} vs {expected}");
+    }
+
+    #[test]
+    fn fractional_latency_blends_two_commands() {
+        let mut m = DelayedMirrors::new(&DmConfig::default(), 1.7);
+        for k in 0..5u64 {
+            let mut c = DmCommand { frame_counter: k, ..Default::default() };
+            c.actuators_nm[0] = 10.0 * k as f32;
+            m.receive(&c);
+        }
+        m.advance_to(4);
+        // 0.3·c_3 + 0.7·c_2
+        assert!((m.on_mirror.actuators_nm[0] - (0.3 * 30.0 + 0.7 * 20.0)).abs() < 1e-4);
+    }
+
+    #[test]
+    fn stroke_is_enforced_and_counted() {
+        let mut m = DelayedMirrors::new(&DmConfig::default(), 2.0);
+        let mut c = DmCommand::default();
+        c.actuators_nm[3] = 1e6;
+        c.actuators_nm[4] = -1e6;
+        m.receive(&c);
+        assert_eq!(m.clipped_last_command, 2);
+        m.advance_to(2);
+        assert_eq!(m.on_mirror.actuators_nm[3], 4000.0);
+    }
+}

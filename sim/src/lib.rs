@@ -1,0 +1,16 @@
+//! The simulated Keck-II AO hardware, a chain of small physical parts as in
+//! HCIPy: atmosphere → pupil → (DM, tip/tilt mirror after the loop latency)
+//! → SHWFS → OCAM2k. [`SimulatedAo`] puts them behind the
+//! [`protocol::hardware::AoHardware`] trait.
+
+pub mod atmosphere;
+pub mod camera;
+pub mod dm;
+pub mod pupil;
+pub mod screen;
+pub mod shwfs;
+pub mod system;
+pub mod theory;
+pub mod turbulence;
+
+pub use system::SimulatedAo;

@@ -1,0 +1,235 @@
+//! Infinite, never-repeating von Kármán phase screens by row extrusion
+//! (Assémat, Wilson & Gendron 2006): a new row X = A·Z + B·b from a stencil Z
+//! of existing points, A = C_xz C_zz⁻¹, B Bᵀ = C_xx − A C_zx, b white noise.
+//!
+//! The stencil is the two rows next to the new edge plus a sparse set of
+//! points from rows 4, 8, 16, … back, which carries the large scales (the
+//! outer scale is larger than the screen). Because the covariance is
+//! isotropic and the four edges are mirror images of one another, one (A, B)
+//! serves rows and columns at either end, so a layer can move in any
+//! direction. A and B do not depend on r0: a layer scales B by r0^(−5/6).
+
+use crate::turbulence::{von_karman_covariance, NM_PER_RAD};
+use faer::{Mat, Side};
+use rand::rngs::SmallRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use std::sync::Arc;
+
+/// Extrusion operators for an n×n screen of pixel `dx` and outer scale `l0`,
+/// for r0 = 1 m, producing nm of OPD.
+pub struct ExtrusionOperator {
+    pub n: usize,
+    pub dx: f64,
+    /// Stencil points: (u, v) = (distance in rows from the new edge ≥ 1, position along it).
+    stencil: Vec<(usize, usize)>,
+    /// n × stencil.len(), row-major.
+    a: Vec<f64>,
+    /// n × n, row-major.
+    b: Vec<f64>,
+}
+
+impl ExtrusionOperator {
+    pub fn new(n: usize, dx: f64, l0: f64) -> ExtrusionOperator {
+        assert!(n >= 8, "screen too small");
+        let sparse_step = 8;
+        let mut stencil: Vec<(usize, usize)> = Vec::new();
+        for u in [1, 2] {
+            for v in 0..n {
+                stencil.push((u, v));
+            }
+        }
+        let mut u = 4;
+        while u <= n {
+            let mut v = 0;
+            while v < n {
+                stencil.push((u, v));
+                v += sparse_step;
+            }
+            if (n - 1) % sparse_step != 0 {
+                stencil.push((u, n - 1));
+            }
+            u *= 2;
+        }
+        // Covariance by squared integer distance, memoised (rad² at r0 = 1 m).
+        let max_d2 = 2 * (n + 1) * (n + 1);
+        let mut memo = vec![f64::NAN; max_d2 + 1];
+        let mut cov = |du: i64, dv: i64| -> f64 {
+            let d2 = (du * du + dv * dv) as usize;
+            if memo[d2].is_nan() {
+                memo[d2] = von_karman_covariance((d2 as f64).sqrt() * dx, 1.0, l0);
+            }
+            memo[d2]
+        };
+        let nz = stencil.len();
+        // New points at (0, v); stencil points at (−u, v).
+        let czz = Mat::<f64>::from_fn(nz, nz, |i, j| {
+            let (ui, vi) = stencil[i];
+            let (uj, vj) = stencil[j];
+            cov(ui as i64 - uj as i64, vi as i64 - vj as i64)
+        });
+        let cxz = Mat::<f64>::from_fn(n, nz, |i, j| {
+            let (uj, vj) = stencil[j];
+            cov(uj as i64, i as i64 - vj as i64)
+        });
+        let cxx = Mat::<f64>::from_fn(n, n, |i, j| cov(0, i as i64 - j as i64));
+        // A = C_xz C_zz⁺ through the eigen-decomposition (C_zz is smooth and
+        // badly conditioned; drop eigenvalues below 1e-12 of the largest).
+        let evd = czz.self_adjoint_eigen(Side::Lower).expect("C_zz eigen-decomposition");
+        let s = evd.S().column_vector();
+        let smax = (0..nz).map(|i| s[i]).fold(0.0f64, f64::max);
+        let u_mat = evd.U();
+        let inv_s: Vec<f64> = (0..nz).map(|i| if s[i] > 1e-12 * smax { 1.0 / s[i] } else { 0.0 }).collect();
+        let xu = &cxz * u_mat; // n × nz
+        let xu_scaled = Mat::<f64>::from_fn(n, nz, |i, j| xu[(i, j)] * inv_s[j]);
+        let a_mat = &xu_scaled * u_mat.transpose();
+        let resid = &cxx - &a_mat * cxz.transpose();
+        let resid = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (resid[(i, j)] + resid[(j, i)]));
+        let evd2 = resid.self_adjoint_eigen(Side::Lower).expect("residual covariance eigen-decomposition");
+        let s2 = evd2.S().column_vector();
+        let u2 = evd2.U();
+        let b_mat = Mat::<f64>::from_fn(n, n, |i, j| u2[(i, j)] * s2[j].max(0.0).sqrt());
+        let a: Vec<f64> = (0..n).flat_map(|i| (0..nz).map(move |j| (i, j))).map(|(i, j)| a_mat[(i, j)]).collect();
+        let b: Vec<f64> = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| b_mat[(i, j)] * NM_PER_RAD)
+            .collect();
+        ExtrusionOperator { n, dx, stencil, a, b }
+    }
+
+    /// Covariance of two points of the screen at r0 = 1 m, for the initial fill.
+    fn initial_rows(&self, rows: usize, rng: &mut SmallRng, l0: f64) -> Vec<f64> {
+        let n = self.n;
+        let m = rows * n;
+        let c = Mat::<f64>::from_fn(m, m, |i, j| {
+            let (yi, xi) = ((i / n) as f64, (i % n) as f64);
+            let (yj, xj) = ((j / n) as f64, (j % n) as f64);
+            let r = ((yi - yj).powi(2) + (xi - xj).powi(2)).sqrt() * self.dx;
+            von_karman_covariance(r, 1.0, l0)
+        });
+        let evd = c.self_adjoint_eigen(Side::Lower).expect("initial covariance");
+        let s = evd.S().column_vector();
+        let u = evd.U();
+        let w: Vec<f64> = (0..m).map(|_| StandardNormal.sample(rng)).collect();
+        (0..m)
+            .map(|i| (0..m).map(|k| u[(i, k)] * s[k].max(0.0).sqrt() * w[k]).sum::<f64>() * NM_PER_RAD)
+            .collect()
+    }
+}
+
+/// Which edge a new row or column is added at.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Edge {
+    /// New row after the last (y = n); row 0 is dropped.
+    Bottom,
+    /// New row before the first; the last row is dropped.
+    Top,
+    /// New column after the last; column 0 is dropped.
+    Right,
+    /// New column before the first; the last column is dropped.
+    Left,
+}
+
+/// An n×n screen in nm of OPD, row-major (`data[y * n + x]`), that grows at any edge.
+pub struct InfiniteScreen {
+    pub n: usize,
+    pub data: Vec<f32>,
+    op: Arc<ExtrusionOperator>,
+    /// r0^(−5/6): scales B for this layer's r0.
+    noise_scale: f64,
+    rng: SmallRng,
+    z: Vec<f64>,
+    white: Vec<f64>,
+    new_line: Vec<f64>,
+}
+
+impl InfiniteScreen {
+    /// A screen for a layer of Fried parameter `r0` (m, at 500 nm), seeded.
+    pub fn new(op: Arc<ExtrusionOperator>, r0: f64, l0: f64, seed: u64) -> InfiniteScreen {
+        let n = op.n;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let noise_scale = r0.powf(-5.0 / 6.0);
+        // Two exact rows, then extrude across the whole screen twice so that
+        // every value is produced by the full stencil.
+        let seed_rows = op.initial_rows(2, &mut rng, l0);
+        let mut data = vec![0.0f32; n * n];
+        for (i, v) in seed_rows.iter().enumerate() {
+            // Put the two seed rows at the bottom.
+            data[(n - 2) * n + i] = (*v * noise_scale) as f32;
+        }
+        let mut screen = InfiniteScreen {
+            n,
+            data,
+            noise_scale,
+            rng,
+            z: vec![0.0; op.stencil.len()],
+            white: vec![0.0; n],
+            new_line: vec![0.0; n],
+            op,
+        };
+        // While filling, stencil rows beyond the filled part read zeros, which
+        // the second pass overwrites.
+        for _ in 0..2 * n {
+            screen.extrude(Edge::Bottom);
+        }
+        screen
+    }
+
+    /// Flat index of the stencil point (u, v) for an edge.
+    #[inline]
+    fn index(n: usize, edge: Edge, u: usize, v: usize) -> usize {
+        match edge {
+            Edge::Bottom => (n - u) * n + v,
+            Edge::Top => (u - 1) * n + v,
+            Edge::Right => v * n + (n - u),
+            Edge::Left => v * n + (u - 1),
+        }
+    }
+
+    /// Add one row or column at `edge`, dropping the opposite one.
+    pub fn extrude(&mut self, edge: Edge) {
+        let n = self.n;
+        for (k, &(u, v)) in self.op.stencil.iter().enumerate() {
+            self.z[k] = self.data[Self::index(n, edge, u, v)] as f64;
+        }
+        for w in self.white.iter_mut() {
+            *w = StandardNormal.sample(&mut self.rng);
+        }
+        let nz = self.z.len();
+        for i in 0..n {
+            let arow = &self.op.a[i * nz..(i + 1) * nz];
+            let brow = &self.op.b[i * n..(i + 1) * n];
+            let az: f64 = arow.iter().zip(&self.z).map(|(a, z)| a * z).sum();
+            let bw: f64 = brow.iter().zip(&self.white).map(|(b, w)| b * w).sum();
+            self.new_line[i] = az + self.noise_scale * bw;
+        }
+        match edge {
+            Edge::Bottom => {
+                self.data.copy_within(n.., 0);
+                for v in 0..n {
+                    self.data[(n - 1) * n + v] = self.new_line[v] as f32;
+                }
+            }
+            Edge::Top => {
+                self.data.copy_within(..(n - 1) * n, n);
+                for v in 0..n {
+                    self.data[v] = self.new_line[v] as f32;
+                }
+            }
+            Edge::Right => {
+                for y in 0..n {
+                    let row = &mut self.data[y * n..(y + 1) * n];
+                    row.copy_within(1.., 0);
+                    row[n - 1] = self.new_line[y] as f32;
+                }
+            }
+            Edge::Left => {
+                for y in 0..n {
+                    let row = &mut self.data[y * n..(y + 1) * n];
+                    row.copy_within(..n - 1, 1);
+                    row[0] = self.new_line[y] as f32;
+                }
+            }
+        }
+    }
+}

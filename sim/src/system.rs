@@ -1,0 +1,321 @@
+//! The simulated Keck-II AO system behind the [`AoHardware`] trait: the
+//! atmosphere (sky) or the injected DM turbulence (bench), the mirrors after
+//! the loop latency, the SHWFS and the OCAM2k.
+
+use crate::atmosphere::Atmosphere;
+use crate::camera::Ocam2k;
+use crate::dm::{valid_actuators, DelayedMirrors, Influence, ShapeBuilder, GRID_HALF};
+use crate::pupil::{PupilGrid, PITCH_M};
+use crate::shwfs::{Shwfs, PIXELS_PER_SUBAPERTURE, ROI, ROI_ORIGIN};
+use config::{Config, SimMode};
+use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
+use protocol::{marechal_strehl, monotonic_ns, CameraFrame, DmCommand, TruthMetrics, DM_GRID, STREHL_WAVELENGTH_NM};
+
+/// Least-squares fit of a phase on the full 21×21 grid of separable
+/// Gaussians: C = Fx Φ Fxᵀ with Fx = (GᵀG)⁻¹Gᵀ (21 × n). The bench injects the
+/// fitted shape on the 349 valid actuators.
+struct BenchFit {
+    fx: Vec<f32>,
+    tmp: Vec<f32>,
+}
+
+impl BenchFit {
+    fn new(influence: &Influence) -> BenchFit {
+        let n = influence.n;
+        let g = |s: usize, a: usize| influence.weights[s * DM_GRID + a] as f64;
+        let mut gtg = faer::Mat::<f64>::zeros(DM_GRID, DM_GRID);
+        for a in 0..DM_GRID {
+            for b in 0..DM_GRID {
+                gtg[(a, b)] = (0..n).map(|s| g(s, a) * g(s, b)).sum();
+            }
+        }
+        let gt = faer::Mat::<f64>::from_fn(DM_GRID, n, |a, s| g(s, a));
+        let llt = gtg.llt(faer::Side::Lower).expect("GᵀG is positive definite");
+        let sol = faer::linalg::solvers::Solve::solve(&llt, &gt);
+        let fx = (0..DM_GRID).flat_map(|a| (0..n).map(move |s| (a, s))).map(|(a, s)| sol[(a, s)] as f32).collect();
+        BenchFit { fx, tmp: vec![0.0; n * DM_GRID] }
+    }
+
+    /// Fit `phase` (n×n) into `grid` (21×21).
+    fn fit(&mut self, phase: &[f32], n: usize, grid: &mut [f32; DM_GRID * DM_GRID]) {
+        // tmp[y][i] = Σ_x Φ[y][x] Fx[i][x]
+        for y in 0..n {
+            let row = &phase[y * n..(y + 1) * n];
+            for i in 0..DM_GRID {
+                let f = &self.fx[i * n..(i + 1) * n];
+                self.tmp[y * DM_GRID + i] = row.iter().zip(f).map(|(a, b)| a * b).sum();
+            }
+        }
+        // grid[j][i] = Σ_y Fx[j][y] tmp[y][i]
+        for j in 0..DM_GRID {
+            for i in 0..DM_GRID {
+                let mut s = 0.0;
+                for y in 0..n {
+                    s += self.fx[j * n + y] * self.tmp[y * DM_GRID + i];
+                }
+                grid[j * DM_GRID + i] = s;
+            }
+        }
+    }
+}
+
+/// Piston and tip/tilt removal over the pupil samples.
+struct PupilStatistics {
+    samples: Vec<u32>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    inv: [[f64; 2]; 2],
+}
+
+impl PupilStatistics {
+    fn new(grid: &PupilGrid) -> PupilStatistics {
+        let samples: Vec<u32> = (0..grid.n * grid.n).filter(|&s| grid.mask[s]).map(|s| s as u32).collect();
+        let m = samples.len() as f64;
+        let (mut mx, mut my) = (0.0, 0.0);
+        for &s in &samples {
+            mx += grid.x(s as usize % grid.n) / m;
+            my += grid.x(s as usize / grid.n) / m;
+        }
+        let x: Vec<f32> = samples.iter().map(|&s| (grid.x(s as usize % grid.n) - mx) as f32).collect();
+        let y: Vec<f32> = samples.iter().map(|&s| (grid.x(s as usize / grid.n) - my) as f32).collect();
+        let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+        for (a, b) in x.iter().zip(&y) {
+            sxx += (*a as f64).powi(2);
+            syy += (*b as f64).powi(2);
+            sxy += *a as f64 * *b as f64;
+        }
+        let det = sxx * syy - sxy * sxy;
+        PupilStatistics { samples, x, y, inv: [[syy / det, -sxy / det], [-sxy / det, sxx / det]] }
+    }
+
+    /// (piston-removed RMS, piston- and tip/tilt-removed RMS), nm.
+    fn rms(&self, opd: &[f32]) -> (f64, f64) {
+        let (mut s, mut s2, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        for ((&i, &x), &y) in self.samples.iter().zip(&self.x).zip(&self.y) {
+            let v = opd[i as usize] as f64;
+            s += v;
+            s2 += v * v;
+            sx += x as f64 * v;
+            sy += y as f64 * v;
+        }
+        let m = self.samples.len() as f64;
+        let var = (s2 / m - (s / m).powi(2)).max(0.0);
+        let gx = self.inv[0][0] * sx + self.inv[0][1] * sy;
+        let gy = self.inv[1][0] * sx + self.inv[1][1] * sy;
+        let var_tt = (var - (gx * sx + gy * sy) / m).max(0.0);
+        (var.sqrt(), var_tt.sqrt())
+    }
+}
+
+pub struct SimulatedAo {
+
+    grid: PupilGrid,
+    atmosphere: Atmosphere,
+    shapes: ShapeBuilder,
+    mirrors: DelayedMirrors,
+    shwfs: Shwfs,
+    camera: Ocam2k,
+    bench: Option<BenchFit>,
+    pupil: PupilStatistics,
+    source: LightSource,
+    frame_counter: u64,
+    settle_frames: usize,
+    /// Phase-grid buffers, nm of OPD.
+    atmosphere_opd: Vec<f32>,
+    mirror_opd: Vec<f32>,
+    residual_opd: Vec<f32>,
+    photons: Vec<f32>,
+    bench_grid: [f32; DM_GRID * DM_GRID],
+    bench_command_nm: Vec<f32>,
+    diff_grid: [f32; DM_GRID * DM_GRID],
+    truth: TruthMetrics,
+    grid_x: Vec<f32>,
+}
+
+impl SimulatedAo {
+    pub fn new(cfg: &Config) -> SimulatedAo {
+        let s = &cfg.sim;
+        let sps = s.samples_per_subaperture as usize;
+        let grid = PupilGrid::new(&s.pupil, sps);
+        let rate = cfg.control.frame_rate_hz;
+        let atmosphere = Atmosphere::new(&s.turbulence, grid.n, grid.dx, rate, s.seed);
+        let influence = Influence::gaussian(&grid, s.dm.coupling);
+        let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
+        let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate);
+        let camera = Ocam2k::new(&s.camera, s.noise, rate, s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let peak_e = shwfs.photons_per_subaperture * s.camera.qe * (libm::erf(1.0 / (shwfs.sigma_px() * std::f64::consts::SQRT_2)) / 2.0).powi(2);
+        let peak_adu = s.camera.bias_adu + peak_e * camera.adu_per_input_electron();
+        if peak_adu > camera.full_scale_adu() {
+            tracing::warn!(
+                peak_adu = peak_adu.round(),
+                full_scale = camera.full_scale_adu(),
+                "the brightest SHWFS pixels will saturate: lower sim.camera.em_gain or use a fainter star"
+            );
+        }
+        let n = grid.n;
+        let grid_x = (0..n).map(|i| grid.x(i) as f32).collect();
+        SimulatedAo {
+
+            pupil: PupilStatistics::new(&grid),
+            atmosphere,
+            shapes: ShapeBuilder::new(influence),
+            mirrors: DelayedMirrors::new(&s.dm, cfg.control.latency_frames),
+            shwfs,
+            camera,
+            bench,
+            source: LightSource::Science,
+            frame_counter: 0,
+            settle_frames: cfg.control.latency_frames.ceil() as usize + 1,
+            atmosphere_opd: vec![0.0; n * n],
+            mirror_opd: vec![0.0; n * n],
+            residual_opd: vec![0.0; n * n],
+            photons: vec![0.0; ROI * ROI],
+            bench_grid: [0.0; DM_GRID * DM_GRID],
+            bench_command_nm: vec![0.0; protocol::N_ACTUATORS],
+            diff_grid: [0.0; DM_GRID * DM_GRID],
+            truth: TruthMetrics::default(),
+            grid_x,
+            grid,
+        }
+    }
+
+    pub fn grid(&self) -> &PupilGrid {
+        &self.grid
+    }
+
+    pub fn atmosphere(&self) -> &Atmosphere {
+        &self.atmosphere
+    }
+
+    /// Number of valid subapertures of the sensor.
+    pub fn valid_subapertures(&self) -> usize {
+        self.shwfs.subapertures.len()
+    }
+
+    /// The residual OPD of the last frame on the phase grid, nm.
+    pub fn residual_opd(&self) -> &[f32] {
+        &self.residual_opd
+    }
+
+    /// The turbulence OPD of the last frame on the phase grid, nm.
+    pub fn atmosphere_opd(&self) -> &[f32] {
+        &self.atmosphere_opd
+    }
+
+    /// Bench mode: the turbulence injected on the 349 actuators in the last frame, nm.
+    pub fn bench_command_nm(&self) -> &[f32] {
+        &self.bench_command_nm
+    }
+
+    /// The command that was on the mirrors during the last exposure.
+    pub fn on_mirror(&self) -> &DmCommand {
+        &self.mirrors.on_mirror
+    }
+
+    fn compute_wavefront(&mut self) {
+        let n = self.grid.n;
+        let science = self.source == LightSource::Science;
+        let grid_index = self.mirrors.grid_index();
+        match (&mut self.bench, science) {
+            (Some(fit), true) => {
+                // Bench: fit the screens onto the DM, keep the 349 valid actuators.
+                self.atmosphere.sample(&mut self.atmosphere_opd);
+                let mut full = [0.0f32; DM_GRID * DM_GRID];
+                fit.fit(&self.atmosphere_opd, n, &mut full);
+                self.bench_grid.fill(0.0);
+                for (k, &g) in grid_index.iter().enumerate() {
+                    self.bench_grid[g] = full[g];
+                    self.bench_command_nm[k] = full[g];
+                }
+                self.shapes.build(&self.bench_grid, &mut self.atmosphere_opd);
+            }
+            (None, true) => self.atmosphere.sample(&mut self.atmosphere_opd),
+            (_, false) => {
+                self.atmosphere_opd.fill(0.0);
+                self.bench_grid.fill(0.0);
+            }
+        }
+        for (d, (b, m)) in self.diff_grid.iter_mut().zip(self.bench_grid.iter().zip(&self.mirrors.on_mirror_grid)) {
+            *d = b - m;
+        }
+        let [tx, ty] = self.mirrors.on_mirror.tip_tilt_nm_per_m;
+        if self.bench.is_some() {
+            // Bench: the residual is a DM shape, built in one pass.
+            self.shapes.build(&self.diff_grid, &mut self.residual_opd);
+            for y in 0..n {
+                let yy = self.grid_x[y];
+                for x in 0..n {
+                    self.residual_opd[y * n + x] -= tx * self.grid_x[x] + ty * yy;
+                }
+            }
+        } else {
+            self.shapes.build(&self.mirrors.on_mirror_grid, &mut self.mirror_opd);
+            for y in 0..n {
+                let yy = self.grid_x[y];
+                for x in 0..n {
+                    let i = y * n + x;
+                    self.residual_opd[i] = self.atmosphere_opd[i] - self.mirror_opd[i] - (tx * self.grid_x[x] + ty * yy);
+                }
+            }
+        }
+    }
+}
+
+impl AoHardware for SimulatedAo {
+    fn geometry(&self) -> WfsGeometry {
+        WfsGeometry {
+            pixels_per_subaperture: PIXELS_PER_SUBAPERTURE,
+            subaperture_origins: self
+                .shwfs
+                .subapertures
+                .iter()
+                .map(|s| (ROI_ORIGIN.0 + s.ix * PIXELS_PER_SUBAPERTURE, ROI_ORIGIN.1 + s.iy * PIXELS_PER_SUBAPERTURE))
+                .collect(),
+            actuator_positions_m: valid_actuators().iter().map(|&(i, j)| (i as f64 * PITCH_M, j as f64 * PITCH_M)).collect(),
+        }
+    }
+
+    fn set_light_source(&mut self, source: LightSource) {
+        self.source = source;
+    }
+
+    fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError> {
+        if self.source == LightSource::Science {
+            self.atmosphere.advance();
+        }
+        self.mirrors.advance_to(self.frame_counter);
+        self.compute_wavefront();
+        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd);
+        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd);
+        self.truth = TruthMetrics {
+            residual_rms_nm: rms as f32,
+            residual_rms_no_tt_nm: rms_tt as f32,
+            open_loop_rms_nm: ol as f32,
+            open_loop_rms_no_tt_nm: ol_tt as f32,
+            strehl_k: marechal_strehl(rms, STREHL_WAVELENGTH_NM) as f32,
+        };
+        let flux = if self.source == LightSource::Dark { 0.0 } else { 1.0 };
+        self.shwfs.render(&self.residual_opd, flux, &mut self.photons);
+        self.camera.expose(&self.photons, frame);
+        frame.frame_counter = self.frame_counter;
+        frame.timestamp_ns = monotonic_ns();
+        self.frame_counter += 1;
+        Ok(())
+    }
+
+    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError> {
+        self.mirrors.receive(command);
+        Ok(())
+    }
+
+    fn settle_frames(&self) -> usize {
+        self.settle_frames
+    }
+
+    fn truth(&self) -> Option<TruthMetrics> {
+        Some(self.truth)
+    }
+}
+
+#[allow(dead_code)]
+const _: () = assert!(GRID_HALF as usize * 2 + 1 == DM_GRID);
