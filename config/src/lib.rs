@@ -58,6 +58,7 @@ impl Default for LoopConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ReconstructorConfig {
     pub svd_cutoff: f64,
+    pub slave_threshold: f64,
     pub poke_nm: f64,
     pub frames_per_poke: u32,
     pub dark_frames: u32,
@@ -67,8 +68,9 @@ impl Default for ReconstructorConfig {
     fn default() -> Self {
         ReconstructorConfig {
             svd_cutoff: 0.05,
-            poke_nm: 200.0,
-            frames_per_poke: 4,
+            slave_threshold: 0.5,
+            poke_nm: 400.0,
+            frames_per_poke: 10,
             dark_frames: 200,
         }
     }
@@ -444,16 +446,44 @@ impl Config {
     pub fn validate(&self) -> Vec<Problem> {
         let mut v = Validator::default();
         let c = &self.control;
-        v.range("loop.frame_rate_hz", c.frame_rate_hz, 1.0, 3000.0,
-            "the OCAM2k reads its SHWFS region at up to about 3 kHz");
+        v.range(
+            "loop.frame_rate_hz",
+            c.frame_rate_hz,
+            1.0,
+            3000.0,
+            "the OCAM2k reads its SHWFS region at up to about 3 kHz",
+        );
         v.range("loop.latency_frames", c.latency_frames, 1.0, 10.0,
             "a command cannot act on the frame it was computed from (latency ≥ 1), and beyond 10 frames the loop is useless");
-        v.range("loop.leak", c.leak, 0.5, 1.0, "the leak multiplies the previous command each frame");
-        v.range("loop.tt_leak", c.tt_leak, 0.5, 1.0, "the leak multiplies the previous tip/tilt command each frame");
-        v.range("loop.centroid_threshold_adu", c.centroid_threshold_adu, 0.0, 16383.0,
-            "the threshold is subtracted from dark-subtracted pixels before the centre of gravity");
-        if c.latency_frames.is_finite() && (1.0..=10.0).contains(&c.latency_frames) && !c.allow_unstable {
-            for (key, gain, leak) in [("loop.gain", c.gain, c.leak), ("loop.tt_gain", c.tt_gain, c.tt_leak)] {
+        v.range(
+            "loop.leak",
+            c.leak,
+            0.5,
+            1.0,
+            "the leak multiplies the previous command each frame",
+        );
+        v.range(
+            "loop.tt_leak",
+            c.tt_leak,
+            0.5,
+            1.0,
+            "the leak multiplies the previous tip/tilt command each frame",
+        );
+        v.range(
+            "loop.centroid_threshold_adu",
+            c.centroid_threshold_adu,
+            0.0,
+            16383.0,
+            "the threshold is subtracted from dark-subtracted pixels before the centre of gravity",
+        );
+        if c.latency_frames.is_finite()
+            && (1.0..=10.0).contains(&c.latency_frames)
+            && !c.allow_unstable
+        {
+            for (key, gain, leak) in [
+                ("loop.gain", c.gain, c.leak),
+                ("loop.tt_gain", c.tt_gain, c.tt_leak),
+            ] {
                 if !(0.5..=1.0).contains(&leak) {
                     continue;
                 }
@@ -467,77 +497,267 @@ impl Config {
                 }
             }
         } else {
-            v.range("loop.gain", c.gain, 0.0, 4.0, "even with loop.allow_unstable a gain must be finite and positive");
-            v.range("loop.tt_gain", c.tt_gain, 0.0, 4.0, "even with loop.allow_unstable a gain must be finite and positive");
+            v.range(
+                "loop.gain",
+                c.gain,
+                0.0,
+                4.0,
+                "even with loop.allow_unstable a gain must be finite and positive",
+            );
+            v.range(
+                "loop.tt_gain",
+                c.tt_gain,
+                0.0,
+                4.0,
+                "even with loop.allow_unstable a gain must be finite and positive",
+            );
         }
         let r = &self.reconstructor;
         v.range("reconstructor.svd_cutoff", r.svd_cutoff, 1e-6, 0.9,
             "modes with singular value below cutoff × the largest are not controlled; 0 would invert noise");
-        v.range("reconstructor.poke_nm", r.poke_nm, 1.0, 2000.0,
-            "pokes must be large against noise yet keep the spots in their linear range");
-        v.range("reconstructor.frames_per_poke", r.frames_per_poke as f64, 1.0, 1000.0, "frames averaged per push and per pull");
-        v.range("reconstructor.dark_frames", r.dark_frames as f64, 1.0, 100000.0, "frames averaged into the dark");
+        v.range("reconstructor.slave_threshold", r.slave_threshold, 0.0, 1.0,
+            "actuators seen more weakly than this fraction of the median are slaved to their neighbours (0: none)");
+        v.range(
+            "reconstructor.poke_nm",
+            r.poke_nm,
+            1.0,
+            2000.0,
+            "pokes must be large against noise yet keep the spots in their linear range",
+        );
+        v.range(
+            "reconstructor.frames_per_poke",
+            r.frames_per_poke as f64,
+            1.0,
+            1000.0,
+            "frames averaged per push and per pull",
+        );
+        v.range(
+            "reconstructor.dark_frames",
+            r.dark_frames as f64,
+            1.0,
+            100000.0,
+            "frames averaged into the dark",
+        );
         let rt = &self.realtime;
-        let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+        let cpus = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1) as f64;
         if rt.cpu != -1 {
-            v.range("realtime.cpu", rt.cpu as f64, 0.0, cpus - 1.0, "the hard-real-time thread is pinned to this CPU (-1: do not pin)");
+            v.range(
+                "realtime.cpu",
+                rt.cpu as f64,
+                0.0,
+                cpus - 1.0,
+                "the hard-real-time thread is pinned to this CPU (-1: do not pin)",
+            );
         }
-        v.range("realtime.sched_fifo_priority", rt.sched_fifo_priority as f64, 0.0, 99.0,
-            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)");
-        v.range("realtime.status_interval_s", rt.status_interval_s, 0.1, 3600.0, "seconds between status lines");
+        v.range(
+            "realtime.sched_fifo_priority",
+            rt.sched_fifo_priority as f64,
+            0.0,
+            99.0,
+            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",
+        );
+        v.range(
+            "realtime.status_interval_s",
+            rt.status_interval_s,
+            0.1,
+            3600.0,
+            "seconds between status lines",
+        );
         if !["error", "warn", "info", "debug", "trace"].contains(&self.logging.level.as_str()) {
-            v.push_str("logging.level", &format!("{:?}", self.logging.level), "one of error, warn, info, debug, trace",
-                "the level names of tracing");
+            v.push_str(
+                "logging.level",
+                &format!("{:?}", self.logging.level),
+                "one of error, warn, info, debug, trace",
+                "the level names of tracing",
+            );
         }
         let s = &self.sim;
-        v.range("sim.samples_per_subaperture", s.samples_per_subaperture as f64, 2.0, 32.0,
-            "phase samples across one subaperture: fewer cannot show a slope, more is slow");
+        v.range(
+            "sim.samples_per_subaperture",
+            s.samples_per_subaperture as f64,
+            2.0,
+            32.0,
+            "phase samples across one subaperture: fewer cannot show a slope, more is slow",
+        );
         if s.pupil.shape == PupilShape::Circular {
-            v.range("sim.pupil.circular_diameter_m", s.pupil.circular_diameter_m, 1.0, 11.25,
-                "the 20×20 lenslet array spans 11.25 m on the primary");
-            v.range("sim.pupil.circular_obscuration_m", s.pupil.circular_obscuration_m, 0.0,
-                0.8 * s.pupil.circular_diameter_m, "the obscuration must leave light in the pupil");
+            v.range(
+                "sim.pupil.circular_diameter_m",
+                s.pupil.circular_diameter_m,
+                1.0,
+                11.25,
+                "the 20×20 lenslet array spans 11.25 m on the primary",
+            );
+            v.range(
+                "sim.pupil.circular_obscuration_m",
+                s.pupil.circular_obscuration_m,
+                0.0,
+                0.8 * s.pupil.circular_diameter_m,
+                "the obscuration must leave light in the pupil",
+            );
         }
         let t = &s.turbulence;
-        v.range("sim.turbulence.r0_m", t.r0_m, 0.02, 2.0, "Fried parameter at 500 nm; Maunakea is 0.1–0.3 m");
-        v.range("sim.turbulence.l0_m", t.l0_m, 1.0, 1000.0, "outer scale of the von Kármán spectrum");
-        v.range("sim.turbulence.single_layer_wind_m_s", t.single_layer_wind_m_s, 0.0, 100.0, "wind speed of the single layer");
+        v.range(
+            "sim.turbulence.r0_m",
+            t.r0_m,
+            0.02,
+            2.0,
+            "Fried parameter at 500 nm; Maunakea is 0.1–0.3 m",
+        );
+        v.range(
+            "sim.turbulence.l0_m",
+            t.l0_m,
+            1.0,
+            1000.0,
+            "outer scale of the von Kármán spectrum",
+        );
+        v.range(
+            "sim.turbulence.single_layer_wind_m_s",
+            t.single_layer_wind_m_s,
+            0.0,
+            100.0,
+            "wind speed of the single layer",
+        );
         let layers = match t.profile {
             Profile::Kaon303 => 7,
             Profile::Single => 1,
         };
         if !t.wind_directions_deg.is_empty() {
             if t.wind_directions_deg.len() != layers {
-                v.push_str("sim.turbulence.wind_directions_deg", &format!("{:?}", t.wind_directions_deg),
-                    &format!("empty (seeded random) or {layers} angles"), "one direction per layer of the profile");
+                v.push_str(
+                    "sim.turbulence.wind_directions_deg",
+                    &format!("{:?}", t.wind_directions_deg),
+                    &format!("empty (seeded random) or {layers} angles"),
+                    "one direction per layer of the profile",
+                );
             }
             if t.wind_directions_deg.iter().any(|d| !d.is_finite()) {
-                v.push_str("sim.turbulence.wind_directions_deg", &format!("{:?}", t.wind_directions_deg),
-                    "finite angles in degrees", "a direction must be a number");
+                v.push_str(
+                    "sim.turbulence.wind_directions_deg",
+                    &format!("{:?}", t.wind_directions_deg),
+                    "finite angles in degrees",
+                    "a direction must be a number",
+                );
             }
         }
         let st = &s.star;
-        v.range("sim.star.magnitude_v", st.magnitude_v, -2.0, 20.0, "V magnitude of the guide star");
-        v.range("sim.star.zero_point_photons_per_s_m2", st.zero_point_photons_per_s_m2, 1e6, 1e13,
-            "photons per second per m² from a V = 0 star in the WFS band");
-        v.range("sim.star.throughput", st.throughput, 1e-4, 1.0, "telescope, AO bench and dichroic transmission");
+        v.range(
+            "sim.star.magnitude_v",
+            st.magnitude_v,
+            -2.0,
+            20.0,
+            "V magnitude of the guide star",
+        );
+        v.range(
+            "sim.star.zero_point_photons_per_s_m2",
+            st.zero_point_photons_per_s_m2,
+            1e6,
+            1e13,
+            "photons per second per m² from a V = 0 star in the WFS band",
+        );
+        v.range(
+            "sim.star.throughput",
+            st.throughput,
+            1e-4,
+            1.0,
+            "telescope, AO bench and dichroic transmission",
+        );
         let w = &s.shwfs;
-        v.range("sim.shwfs.pixel_scale_arcsec", w.pixel_scale_arcsec, 0.05, 5.0, "arcsec per OCAM2k pixel");
-        v.range("sim.shwfs.spot_fwhm_arcsec", w.spot_fwhm_arcsec, 0.05, 5.0, "spot full width at half maximum");
-        v.range("sim.shwfs.valid_fraction", w.valid_fraction, 0.01, 1.0, "illuminated fraction for a subaperture to be used");
+        v.range(
+            "sim.shwfs.pixel_scale_arcsec",
+            w.pixel_scale_arcsec,
+            0.05,
+            5.0,
+            "arcsec per OCAM2k pixel",
+        );
+        v.range(
+            "sim.shwfs.spot_fwhm_arcsec",
+            w.spot_fwhm_arcsec,
+            0.05,
+            5.0,
+            "spot full width at half maximum",
+        );
+        v.range(
+            "sim.shwfs.valid_fraction",
+            w.valid_fraction,
+            0.01,
+            1.0,
+            "illuminated fraction for a subaperture to be used",
+        );
         let cam = &s.camera;
-        v.range("sim.camera.em_gain", cam.em_gain, 1.0, 1000.0, "OCAM2k EM gain");
+        v.range(
+            "sim.camera.em_gain",
+            cam.em_gain,
+            1.0,
+            1000.0,
+            "OCAM2k EM gain",
+        );
         v.range("sim.camera.qe", cam.qe, 0.01, 1.0, "quantum efficiency");
-        v.range("sim.camera.read_noise_e", cam.read_noise_e, 0.0, 200.0, "input-referred read noise");
-        v.range("sim.camera.cic_e_per_px", cam.cic_e_per_px, 0.0, 1.0, "clock-induced charge per pixel per frame");
-        v.range("sim.camera.dark_e_per_px_s", cam.dark_e_per_px_s, 0.0, 1e4, "dark current");
-        v.range("sim.camera.bias_adu", cam.bias_adu, 0.0, 8000.0, "bias level");
-        v.range("sim.camera.e_per_adu", cam.e_per_adu, 0.1, 1000.0, "output electrons per ADU");
-        v.range("sim.camera.bits", cam.bits as f64, 8.0, 16.0, "ADC depth; frames are u16");
+        v.range(
+            "sim.camera.read_noise_e",
+            cam.read_noise_e,
+            0.0,
+            200.0,
+            "input-referred read noise",
+        );
+        v.range(
+            "sim.camera.cic_e_per_px",
+            cam.cic_e_per_px,
+            0.0,
+            1.0,
+            "clock-induced charge per pixel per frame",
+        );
+        v.range(
+            "sim.camera.dark_e_per_px_s",
+            cam.dark_e_per_px_s,
+            0.0,
+            1e4,
+            "dark current",
+        );
+        v.range(
+            "sim.camera.bias_adu",
+            cam.bias_adu,
+            0.0,
+            8000.0,
+            "bias level",
+        );
+        v.range(
+            "sim.camera.e_per_adu",
+            cam.e_per_adu,
+            0.1,
+            1000.0,
+            "output electrons per ADU",
+        );
+        v.range(
+            "sim.camera.bits",
+            cam.bits as f64,
+            8.0,
+            16.0,
+            "ADC depth; frames are u16",
+        );
         let dm = &s.dm;
-        v.range("sim.dm.coupling", dm.coupling, 0.01, 0.6, "influence of an actuator at its neighbour");
-        v.range("sim.dm.stroke_nm", dm.stroke_nm, 100.0, 20000.0, "largest command in nm of wavefront (twice the surface)");
-        v.range("sim.dm.tt_stroke_mas", dm.tt_stroke_mas, 10.0, 100000.0, "tip/tilt mirror range in milliarcsec of tilt");
+        v.range(
+            "sim.dm.coupling",
+            dm.coupling,
+            0.01,
+            0.6,
+            "influence of an actuator at its neighbour",
+        );
+        v.range(
+            "sim.dm.stroke_nm",
+            dm.stroke_nm,
+            100.0,
+            20000.0,
+            "largest command in nm of wavefront (twice the surface)",
+        );
+        v.range(
+            "sim.dm.tt_stroke_mas",
+            dm.tt_stroke_mas,
+            10.0,
+            100000.0,
+            "tip/tilt mirror range in milliarcsec of tilt",
+        );
         v.problems
     }
 }
@@ -592,7 +812,9 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), Confi
         assignment: assignment.to_string(),
         message: message.to_string(),
     };
-    let (path, raw) = assignment.split_once('=').ok_or_else(|| err("no '=' in the assignment"))?;
+    let (path, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| err("no '=' in the assignment"))?;
     let path: Vec<&str> = path.trim().split('.').collect();
     if path.iter().any(|p| p.is_empty()) {
         return Err(err("empty key"));

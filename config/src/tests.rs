@@ -13,7 +13,9 @@ fn default_text_lists_every_key() {
     fn walk(schema: &toml::Table, text: &toml::Table, prefix: &str) {
         for (key, value) in schema {
             let path = format!("{prefix}{key}");
-            let written = text.get(key).unwrap_or_else(|| panic!("{path} missing from default.toml"));
+            let written = text
+                .get(key)
+                .unwrap_or_else(|| panic!("{path} missing from default.toml"));
             if let (toml::Value::Table(s), toml::Value::Table(t)) = (value, written) {
                 walk(s, t, &format!("{path}."));
             }
@@ -38,7 +40,12 @@ fn syntax_error_names_file_line_and_column() {
     let text = "[loop]\ngain = 0.4\nleak = = 0.9\n";
     let err = Config::parse(text, "bad.toml", &[]).unwrap_err();
     match err {
-        ConfigError::Syntax { source, line, column, .. } => {
+        ConfigError::Syntax {
+            source,
+            line,
+            column,
+            ..
+        } => {
             assert_eq!(source, "bad.toml");
             assert_eq!(line, 3);
             assert_eq!(column, 8);
@@ -62,7 +69,10 @@ fn all_problems_are_reported_at_once() {
     match Config::parse(text, "p.toml", &[]).unwrap_err() {
         ConfigError::Invalid { problems, .. } => {
             let keys: Vec<_> = problems.iter().map(|p| p.key.as_str()).collect();
-            assert!(keys.contains(&"loop.leak") && keys.contains(&"sim.turbulence.r0_m"), "{keys:?}");
+            assert!(
+                keys.contains(&"loop.leak") && keys.contains(&"sim.turbulence.r0_m"),
+                "{keys:?}"
+            );
         }
         other => panic!("{other}"),
     }
@@ -70,7 +80,12 @@ fn all_problems_are_reported_at_once() {
 
 #[test]
 fn overrides_set_nested_keys_and_bare_words() {
-    let c = Config::embedded(&["loop.gain=0.3".into(), "sim.mode=bench".into(), "sim.turbulence.profile=single".into()]).unwrap();
+    let c = Config::embedded(&[
+        "loop.gain=0.3".into(),
+        "sim.mode=bench".into(),
+        "sim.turbulence.profile=single".into(),
+    ])
+    .unwrap();
     assert_eq!(c.control.gain, 0.3);
     assert_eq!(c.sim.mode, SimMode::Bench);
     assert_eq!(c.sim.turbulence.profile, Profile::Single);

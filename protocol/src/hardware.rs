@@ -36,6 +36,10 @@ pub struct WfsGeometry {
     pub subaperture_origins: Vec<(usize, usize)>,
     /// Actuator positions (x, y) in metres on the primary, in command order.
     pub actuator_positions_m: Vec<(f64, f64)>,
+    /// Largest actuator command the DM accepts, nm of wavefront.
+    pub stroke_nm: f32,
+    /// Largest tip/tilt command, nm of wavefront per metre.
+    pub tt_stroke_nm_per_m: f32,
 }
 
 /// A wavefront-sensor camera, a high-order DM and a tip/tilt mirror.

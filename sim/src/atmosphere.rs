@@ -29,7 +29,13 @@ pub struct Atmosphere {
 }
 
 impl Atmosphere {
-    pub fn new(cfg: &TurbulenceConfig, grid_n: usize, dx: f64, frame_rate_hz: f64, seed: u64) -> Atmosphere {
+    pub fn new(
+        cfg: &TurbulenceConfig,
+        grid_n: usize,
+        dx: f64,
+        frame_rate_hz: f64,
+        seed: u64,
+    ) -> Atmosphere {
         let mut rng = SmallRng::seed_from_u64(seed ^ 0x5eed_a7a0);
         let layer_list = layers(cfg, || rng.random::<f64>() * std::f64::consts::TAU);
         let op = Arc::new(ExtrusionOperator::new(grid_n + 2 * MARGIN, dx, cfg.l0_m));
@@ -38,7 +44,11 @@ impl Atmosphere {
             .into_iter()
             .enumerate()
             .map(|(i, layer)| {
-                let screen = InfiniteScreen::new(op.clone(), layer.r0(cfg.r0_m), cfg.l0_m, seed.wrapping_add(1000 * i as u64 + 17));
+                let screen = InfiniteScreen::new(
+                    op.clone(),
+                    layer.r0(cfg.r0_m),
+                    seed.wrapping_add(1000 * i as u64 + 17),
+                );
                 let v = layer.wind_speed_m_s * dt / dx;
                 MovingLayer {
                     step_x: v * layer.wind_direction_rad.cos(),
@@ -50,7 +60,11 @@ impl Atmosphere {
                 }
             })
             .collect();
-        Atmosphere { layers, grid_n, frame: 0 }
+        Atmosphere {
+            layers,
+            grid_n,
+            frame: 0,
+        }
     }
 
     pub fn layers(&self) -> impl Iterator<Item = &Layer> {
@@ -85,25 +99,29 @@ impl Atmosphere {
     /// The summed OPD (nm) on the pupil grid, `out[y * n + x]`.
     pub fn sample(&self, out: &mut [f32]) {
         let n = self.grid_n;
-        out.fill(0.0);
-        for l in &self.layers {
-            let sn = l.screen.n;
-            let (fx, fy) = (l.fx as f32, l.fy as f32);
-            let w00 = (1.0 - fx) * (1.0 - fy);
-            let w01 = fx * (1.0 - fy);
-            let w10 = (1.0 - fx) * fy;
-            let w11 = fx * fy;
-            let d = &l.screen.data;
-            for y in 0..n {
-                let r0 = (MARGIN + y) * sn + MARGIN;
-                let r1 = r0 + sn;
-                let a = &d[r0..r0 + n + 1];
-                let b = &d[r1..r1 + n + 1];
-                let dst = &mut out[y * n..(y + 1) * n];
-                for x in 0..n {
-                    dst[x] += w00 * a[x] + w01 * a[x + 1] + w10 * b[x] + w11 * b[x + 1];
+        out.chunks_mut(n * 20)
+            .enumerate()
+            .for_each(|(chunk, rows)| {
+                rows.fill(0.0);
+                for l in &self.layers {
+                    let sn = l.screen.n;
+                    let (fx, fy) = (l.fx as f32, l.fy as f32);
+                    let w00 = (1.0 - fx) * (1.0 - fy);
+                    let w01 = fx * (1.0 - fy);
+                    let w10 = (1.0 - fx) * fy;
+                    let w11 = fx * fy;
+                    let d = &l.screen.data;
+                    for (k, dst) in rows.chunks_exact_mut(n).enumerate() {
+                        let y = chunk * 20 + k;
+                        let r0 = (MARGIN + y) * sn + MARGIN;
+                        let r1 = r0 + sn;
+                        let a = &d[r0..r0 + n + 1];
+                        let b = &d[r1..r1 + n + 1];
+                        for x in 0..n {
+                            dst[x] += w00 * a[x] + w01 * a[x + 1] + w10 * b[x] + w11 * b[x + 1];
+                        }
+                    }
                 }
-            }
-        }
+            });
     }
 }

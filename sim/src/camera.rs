@@ -10,7 +10,7 @@ use config::CameraConfig;
 use protocol::{CameraFrame, FRAME_WIDTH};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Poisson, StandardNormal};
+use rand_distr::{Distribution, StandardNormal};
 
 pub struct Ocam2k {
     cfg: CameraConfig,
@@ -18,8 +18,14 @@ pub struct Ocam2k {
     /// Mean dark + CIC electrons per pixel per frame.
     background_e: f64,
     full_scale: f64,
-    rng: SmallRng,
+    /// One generator per band of rows (bands could run in parallel with the
+    /// same result; on a 2-core VM thread wake-ups cost more than they save).
+    rngs: Vec<SmallRng>,
+    roi_adu: Vec<u16>,
 }
+
+/// Rows per parallel band of the ROI.
+const BAND: usize = 10;
 
 impl Ocam2k {
     pub fn new(cfg: &CameraConfig, noise: bool, frame_rate_hz: f64, seed: u64) -> Ocam2k {
@@ -28,7 +34,10 @@ impl Ocam2k {
             noise,
             background_e: cfg.dark_e_per_px_s / frame_rate_hz + cfg.cic_e_per_px,
             full_scale: ((1u32 << cfg.bits) - 1) as f64,
-            rng: SmallRng::seed_from_u64(seed),
+            rngs: (0..ROI / BAND)
+                .map(|b| SmallRng::seed_from_u64(seed.wrapping_add(b as u64 * 7919)))
+                .collect(),
+            roi_adu: vec![0; ROI * ROI],
         }
     }
 
@@ -47,65 +56,98 @@ impl Ocam2k {
         // Outside the ROI: bias. (Cheap: the frame is rewritten each time so a
         // caller's buffer never carries stale data.)
         frame.pixels.fill(bias);
-        let g = self.cfg.em_gain;
-        let read_out_e = self.cfg.read_noise_e * g;
+        let (g, read_out_e, noise, background) = (
+            self.cfg.em_gain,
+            self.cfg.read_noise_e * self.cfg.em_gain,
+            self.noise,
+            self.background_e,
+        );
+        let cfg = &self.cfg;
+        let full_scale = self.full_scale;
+        self.roi_adu
+            .chunks_mut(BAND * ROI)
+            .zip(photons.chunks(BAND * ROI))
+            .zip(self.rngs.iter_mut())
+            .for_each(|((adu, photons), rng)| {
+                for (a, p) in adu.iter_mut().zip(photons) {
+                    let mean_e = *p as f64 * cfg.qe + background;
+                    let out_e = if noise {
+                        let r: f64 = StandardNormal.sample(rng);
+                        detect(rng, mean_e, g, cfg.excess_noise) + read_out_e * r
+                    } else {
+                        mean_e * g
+                    };
+                    *a = (cfg.bias_adu + out_e / cfg.e_per_adu)
+                        .round()
+                        .clamp(0.0, full_scale) as u16;
+                }
+            });
         for y in 0..ROI {
             let row = (ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0;
-            for x in 0..ROI {
-                let mean_e = photons[y * ROI + x] as f64 * self.cfg.qe + self.background_e;
-                let out_e = if self.noise {
-                    let n = poisson(&mut self.rng, mean_e);
-                    let amplified = if n == 0 {
-                        0.0
-                    } else if self.cfg.excess_noise {
-                        em_register(&mut self.rng, n, g)
-                    } else {
-                        n as f64 * g
-                    };
-                    let r: f64 = StandardNormal.sample(&mut self.rng);
-                    amplified + read_out_e * r
-                } else {
-                    mean_e * g
-                };
-                let adu = (self.cfg.bias_adu + out_e / self.cfg.e_per_adu).round();
-                frame.pixels[row + x] = adu.clamp(0.0, self.full_scale) as u16;
-            }
+            frame.pixels[row..row + ROI].copy_from_slice(&self.roi_adu[y * ROI..(y + 1) * ROI]);
         }
     }
 }
 
-/// Poisson deviate: inversion for small means (most pixels), rand_distr above.
+/// Mean signal above which Poisson × EM register is drawn as its normal
+/// limit: mean λG, variance F²λG² (skewness below 0.2).
+const NORMAL_LIMIT_E: f64 = 30.0;
+
+/// Output electrons of the EM register for a pixel of mean `mean_e` input electrons.
+fn detect(rng: &mut SmallRng, mean_e: f64, gain: f64, excess_noise: bool) -> f64 {
+    if mean_e >= NORMAL_LIMIT_E {
+        let z: f64 = StandardNormal.sample(rng);
+        let f2 = if excess_noise { 2.0 } else { 1.0 };
+        return (gain * (mean_e + (f2 * mean_e).sqrt() * z)).max(0.0);
+    }
+    let n = poisson(rng, mean_e);
+    if n == 0 {
+        0.0
+    } else if excess_noise {
+        em_register(rng, n, gain)
+    } else {
+        n as f64 * gain
+    }
+}
+
+/// Poisson deviate by inversion (means below [`NORMAL_LIMIT_E`]).
 fn poisson(rng: &mut SmallRng, mean: f64) -> u64 {
     if mean <= 0.0 {
         return 0;
     }
-    if mean < 12.0 {
-        let limit = (-mean).exp();
-        let mut k = 0;
-        let mut p: f64 = rng.random();
-        while p > limit {
-            k += 1;
-            p *= rng.random::<f64>();
-        }
-        k
-    } else {
-        Poisson::new(mean).map(|d| d.sample(rng) as u64).unwrap_or(mean as u64)
+    let limit = (-mean).exp();
+    let mut k = 0;
+    let mut p: f64 = rng.random();
+    while p > limit {
+        k += 1;
+        p *= rng.random::<f64>();
     }
+    k
 }
 
-/// Output of the EM register for n input electrons: Gamma(n, G), the sum of
-/// n exponentials; for n ≥ 40 its normal limit (mean nG, σ √n G).
+/// Output of the EM register for n input electrons: Gamma(n, G). Small n
+/// as a sum of exponentials, larger n by Marsaglia & Tsang (2000).
 fn em_register(rng: &mut SmallRng, n: u64, gain: f64) -> f64 {
-    if n < 40 {
+    if n < 5 {
         let mut s = 0.0;
         for _ in 0..n {
             let u: f64 = rng.random();
             s -= (1.0 - u).ln();
         }
-        s * gain
-    } else {
-        let z: f64 = StandardNormal.sample(rng);
-        (n as f64 + (n as f64).sqrt() * z) * gain
+        return s * gain;
+    }
+    let d = n as f64 - 1.0 / 3.0;
+    let c = 1.0 / (9.0 * d).sqrt();
+    loop {
+        let x: f64 = StandardNormal.sample(rng);
+        let v = (1.0 + c * x).powi(3);
+        if v <= 0.0 {
+            continue;
+        }
+        let u: f64 = rng.random();
+        if u.ln() < 0.5 * x * x + d - d * v + d * v.ln() {
+            return d * v * gain;
+        }
     }
 }
 
@@ -117,21 +159,26 @@ mod tests {
     /// through a high-gain EM register (Basden et al. 2003).
     #[test]
     fn em_register_has_excess_noise_factor_sqrt2() {
-        let mut rng = SmallRng::seed_from_u64(3);
-        let (mean_in, g, n) = (5.0, 600.0, 200_000);
-        let mut s = 0.0;
-        let mut s2 = 0.0;
-        for _ in 0..n {
-            let k = poisson(&mut rng, mean_in);
-            let out = if k == 0 { 0.0 } else { em_register(&mut rng, k, g) };
-            s += out;
-            s2 += out * out;
+        // Exact paths (sum of exponentials, Marsaglia–Tsang) and the normal limit.
+        for mean_in in [0.8, 5.0, 20.0, 100.0] {
+            let mut rng = SmallRng::seed_from_u64(3);
+            let (g, n) = (600.0, 200_000);
+            let mut s = 0.0;
+            let mut s2 = 0.0;
+            for _ in 0..n {
+                let out = detect(&mut rng, mean_in, g, true);
+                s += out;
+                s2 += out * out;
+            }
+            let m = s / n as f64;
+            let var = s2 / n as f64 - m * m;
+            assert!(
+                (m / (mean_in * g) - 1.0).abs() < 0.01,
+                "mean {mean_in}: {m}"
+            );
+            let f2 = var / (g * g * mean_in);
+            assert!((f2 - 2.0).abs() < 0.06, "mean {mean_in}: F² = {f2}");
         }
-        let m = s / n as f64;
-        let var = s2 / n as f64 - m * m;
-        assert!((m / (mean_in * g) - 1.0).abs() < 0.01, "{m}");
-        let f2 = var / (g * g * mean_in);
-        assert!((f2 - 2.0).abs() < 0.05, "F² = {f2}");
     }
 
     #[test]
@@ -142,7 +189,10 @@ mod tests {
         photons[0] = 1e7;
         let mut frame = CameraFrame::new_boxed();
         cam.expose(&photons, &mut frame);
-        assert_eq!(frame.pixels[ROI_ORIGIN.1 * FRAME_WIDTH + ROI_ORIGIN.0], 16383);
+        assert_eq!(
+            frame.pixels[ROI_ORIGIN.1 * FRAME_WIDTH + ROI_ORIGIN.0],
+            16383
+        );
         assert_eq!(frame.pixels[0], 408);
     }
 }

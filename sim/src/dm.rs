@@ -56,7 +56,12 @@ impl Influence {
             }
             ranges[s] = (lo, hi);
         }
-        Influence { n, weights, ranges, sigma_m }
+        Influence {
+            n,
+            weights,
+            ranges,
+            sigma_m,
+        }
     }
 }
 
@@ -70,7 +75,10 @@ pub struct ShapeBuilder {
 impl ShapeBuilder {
     pub fn new(influence: Influence) -> ShapeBuilder {
         let n = influence.n;
-        ShapeBuilder { influence, along_x: vec![0.0; DM_GRID * n] }
+        ShapeBuilder {
+            influence,
+            along_x: vec![0.0; DM_GRID * n],
+        }
     }
 
     pub fn influence(&self) -> &Influence {
@@ -162,7 +170,11 @@ impl DelayedMirrors {
             }
         }
         for t in c.tip_tilt_nm_per_m.iter_mut() {
-            *t = if t.is_finite() { t.clamp(-self.tt_stroke_nm_per_m, self.tt_stroke_nm_per_m) } else { 0.0 };
+            *t = if t.is_finite() {
+                t.clamp(-self.tt_stroke_nm_per_m, self.tt_stroke_nm_per_m)
+            } else {
+                0.0
+            };
         }
         self.clipped_last_command = clipped;
         self.slots[slot] = (command.frame_counter, c);
@@ -206,6 +218,14 @@ impl DelayedMirrors {
         }
     }
 
+    pub fn stroke_nm(&self) -> f32 {
+        self.stroke_nm
+    }
+
+    pub fn tt_stroke_nm_per_m(&self) -> f32 {
+        self.tt_stroke_nm_per_m
+    }
+
     pub fn grid_index(&self) -> &[usize] {
         &self.grid_index
     }
@@ -241,14 +261,20 @@ mod tests {
         let neighbour = out[(n / 2) * n + n / 2 + 8];
         let ratio = neighbour / peak;
         let expected = (-(PITCH_M.powi(2) + PITCH_M * grid.dx) / (2.0 * sigma * sigma)).exp();
-        assert!((ratio as f64 / expected - 1.0).abs() < 0.01, "{ratio} vs {expected}");
+        assert!(
+            (ratio as f64 / expected - 1.0).abs() < 0.01,
+            "{ratio} vs {expected}"
+        );
     }
 
     #[test]
     fn fractional_latency_blends_two_commands() {
         let mut m = DelayedMirrors::new(&DmConfig::default(), 1.7);
         for k in 0..5u64 {
-            let mut c = DmCommand { frame_counter: k, ..Default::default() };
+            let mut c = DmCommand {
+                frame_counter: k,
+                ..Default::default()
+            };
             c.actuators_nm[0] = 10.0 * k as f32;
             m.receive(&c);
         }

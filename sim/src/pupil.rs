@@ -103,7 +103,10 @@ mod tests {
         // 36 hexagons of 2.104 m² less the part of ring 1 under the 2.6 m obscuration.
         let hex = 3.0 * 3f64.sqrt() / 2.0 * 0.81;
         let area = grid.illuminated_area_m2();
-        assert!(area < 36.0 * hex && area > 36.0 * hex - std::f64::consts::PI * 1.3f64.powi(2), "{area}");
+        assert!(
+            area < 36.0 * hex && area > 36.0 * hex - std::f64::consts::PI * 1.3f64.powi(2),
+            "{area}"
+        );
         // Largest extent: 10.95 m across flats of the outer corner segments.
         let mut rmax: f64 = 0.0;
         for y in 0..grid.n {

@@ -21,12 +21,14 @@ use std::sync::Arc;
 pub struct ExtrusionOperator {
     pub n: usize,
     pub dx: f64,
+    l0: f64,
     /// Stencil points: (u, v) = (distance in rows from the new edge ≥ 1, position along it).
     stencil: Vec<(usize, usize)>,
-    /// n × stencil.len(), row-major.
-    a: Vec<f64>,
-    /// n × n, row-major.
-    b: Vec<f64>,
+    /// n × stencil.len(), row-major (f32: the extrusion is the simulator's
+    /// hottest loop, and single precision is far below the screen's noise).
+    a: Vec<f32>,
+    /// n × n, row-major, nm of OPD per unit white noise at r0 = 1 m.
+    b: Vec<f32>,
 }
 
 impl ExtrusionOperator {
@@ -51,16 +53,8 @@ impl ExtrusionOperator {
             }
             u *= 2;
         }
-        // Covariance by squared integer distance, memoised (rad² at r0 = 1 m).
-        let max_d2 = 2 * (n + 1) * (n + 1);
-        let mut memo = vec![f64::NAN; max_d2 + 1];
-        let mut cov = |du: i64, dv: i64| -> f64 {
-            let d2 = (du * du + dv * dv) as usize;
-            if memo[d2].is_nan() {
-                memo[d2] = von_karman_covariance((d2 as f64).sqrt() * dx, 1.0, l0);
-            }
-            memo[d2]
-        };
+        let mut table = CovarianceTable::new(n, dx, l0);
+        let mut cov = |du: i64, dv: i64| table.get(du, dv);
         let nz = stencil.len();
         // New points at (0, v); stencil points at (−u, v).
         let czz = Mat::<f64>::from_fn(nz, nz, |i, j| {
@@ -75,45 +69,94 @@ impl ExtrusionOperator {
         let cxx = Mat::<f64>::from_fn(n, n, |i, j| cov(0, i as i64 - j as i64));
         // A = C_xz C_zz⁺ through the eigen-decomposition (C_zz is smooth and
         // badly conditioned; drop eigenvalues below 1e-12 of the largest).
-        let evd = czz.self_adjoint_eigen(Side::Lower).expect("C_zz eigen-decomposition");
+        let evd = czz
+            .self_adjoint_eigen(Side::Lower)
+            .expect("C_zz eigen-decomposition");
         let s = evd.S().column_vector();
         let smax = (0..nz).map(|i| s[i]).fold(0.0f64, f64::max);
         let u_mat = evd.U();
-        let inv_s: Vec<f64> = (0..nz).map(|i| if s[i] > 1e-12 * smax { 1.0 / s[i] } else { 0.0 }).collect();
+        let inv_s: Vec<f64> = (0..nz)
+            .map(|i| if s[i] > 1e-12 * smax { 1.0 / s[i] } else { 0.0 })
+            .collect();
         let xu = &cxz * u_mat; // n × nz
         let xu_scaled = Mat::<f64>::from_fn(n, nz, |i, j| xu[(i, j)] * inv_s[j]);
         let a_mat = &xu_scaled * u_mat.transpose();
         let resid = &cxx - &a_mat * cxz.transpose();
         let resid = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (resid[(i, j)] + resid[(j, i)]));
-        let evd2 = resid.self_adjoint_eigen(Side::Lower).expect("residual covariance eigen-decomposition");
+        let evd2 = resid
+            .self_adjoint_eigen(Side::Lower)
+            .expect("residual covariance eigen-decomposition");
         let s2 = evd2.S().column_vector();
         let u2 = evd2.U();
         let b_mat = Mat::<f64>::from_fn(n, n, |i, j| u2[(i, j)] * s2[j].max(0.0).sqrt());
-        let a: Vec<f64> = (0..n).flat_map(|i| (0..nz).map(move |j| (i, j))).map(|(i, j)| a_mat[(i, j)]).collect();
-        let b: Vec<f64> = (0..n)
-            .flat_map(|i| (0..n).map(move |j| (i, j)))
-            .map(|(i, j)| b_mat[(i, j)] * NM_PER_RAD)
+        let a: Vec<f32> = (0..n)
+            .flat_map(|i| (0..nz).map(move |j| (i, j)))
+            .map(|(i, j)| a_mat[(i, j)] as f32)
             .collect();
-        ExtrusionOperator { n, dx, stencil, a, b }
+        let b: Vec<f32> = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| (b_mat[(i, j)] * NM_PER_RAD) as f32)
+            .collect();
+        ExtrusionOperator {
+            n,
+            dx,
+            l0,
+            stencil,
+            a,
+            b,
+        }
     }
 
-    /// Covariance of two points of the screen at r0 = 1 m, for the initial fill.
-    fn initial_rows(&self, rows: usize, rng: &mut SmallRng, l0: f64) -> Vec<f64> {
+    /// `rows` full rows drawn from the exact covariance, for the initial fill.
+    fn initial_rows(&self, rows: usize, rng: &mut SmallRng) -> Vec<f64> {
         let n = self.n;
         let m = rows * n;
+        let mut table = CovarianceTable::new(n, self.dx, self.l0);
         let c = Mat::<f64>::from_fn(m, m, |i, j| {
-            let (yi, xi) = ((i / n) as f64, (i % n) as f64);
-            let (yj, xj) = ((j / n) as f64, (j % n) as f64);
-            let r = ((yi - yj).powi(2) + (xi - xj).powi(2)).sqrt() * self.dx;
-            von_karman_covariance(r, 1.0, l0)
+            table.get(
+                (i / n) as i64 - (j / n) as i64,
+                (i % n) as i64 - (j % n) as i64,
+            )
         });
-        let evd = c.self_adjoint_eigen(Side::Lower).expect("initial covariance");
+        let evd = c
+            .self_adjoint_eigen(Side::Lower)
+            .expect("initial covariance");
         let s = evd.S().column_vector();
         let u = evd.U();
         let w: Vec<f64> = (0..m).map(|_| StandardNormal.sample(rng)).collect();
         (0..m)
-            .map(|i| (0..m).map(|k| u[(i, k)] * s[k].max(0.0).sqrt() * w[k]).sum::<f64>() * NM_PER_RAD)
+            .map(|i| {
+                (0..m)
+                    .map(|k| u[(i, k)] * s[k].max(0.0).sqrt() * w[k])
+                    .sum::<f64>()
+                    * NM_PER_RAD
+            })
             .collect()
+    }
+}
+
+/// Von Kármán covariance at r0 = 1 m by squared integer pixel distance, memoised.
+struct CovarianceTable {
+    dx: f64,
+    l0: f64,
+    memo: Vec<f64>,
+}
+
+impl CovarianceTable {
+    fn new(n: usize, dx: f64, l0: f64) -> CovarianceTable {
+        CovarianceTable {
+            dx,
+            l0,
+            memo: vec![f64::NAN; 2 * (n + 1) * (n + 1) + 1],
+        }
+    }
+
+    fn get(&mut self, du: i64, dv: i64) -> f64 {
+        let d2 = (du * du + dv * dv) as usize;
+        if self.memo[d2].is_nan() {
+            self.memo[d2] = von_karman_covariance((d2 as f64).sqrt() * self.dx, 1.0, self.l0);
+        }
+        self.memo[d2]
     }
 }
 
@@ -136,26 +179,26 @@ pub struct InfiniteScreen {
     pub data: Vec<f32>,
     op: Arc<ExtrusionOperator>,
     /// r0^(−5/6): scales B for this layer's r0.
-    noise_scale: f64,
+    noise_scale: f32,
     rng: SmallRng,
-    z: Vec<f64>,
-    white: Vec<f64>,
-    new_line: Vec<f64>,
+    z: Vec<f32>,
+    white: Vec<f32>,
+    new_line: Vec<f32>,
 }
 
 impl InfiniteScreen {
     /// A screen for a layer of Fried parameter `r0` (m, at 500 nm), seeded.
-    pub fn new(op: Arc<ExtrusionOperator>, r0: f64, l0: f64, seed: u64) -> InfiniteScreen {
+    pub fn new(op: Arc<ExtrusionOperator>, r0: f64, seed: u64) -> InfiniteScreen {
         let n = op.n;
         let mut rng = SmallRng::seed_from_u64(seed);
-        let noise_scale = r0.powf(-5.0 / 6.0);
+        let noise_scale = r0.powf(-5.0 / 6.0) as f32;
         // Two exact rows, then extrude across the whole screen twice so that
         // every value is produced by the full stencil.
-        let seed_rows = op.initial_rows(2, &mut rng, l0);
+        let seed_rows = op.initial_rows(2, &mut rng);
         let mut data = vec![0.0f32; n * n];
         for (i, v) in seed_rows.iter().enumerate() {
             // Put the two seed rows at the bottom.
-            data[(n - 2) * n + i] = (*v * noise_scale) as f32;
+            data[(n - 2) * n + i] = (*v * noise_scale as f64) as f32;
         }
         let mut screen = InfiniteScreen {
             n,
@@ -190,7 +233,7 @@ impl InfiniteScreen {
     pub fn extrude(&mut self, edge: Edge) {
         let n = self.n;
         for (k, &(u, v)) in self.op.stencil.iter().enumerate() {
-            self.z[k] = self.data[Self::index(n, edge, u, v)] as f64;
+            self.z[k] = self.data[Self::index(n, edge, u, v)];
         }
         for w in self.white.iter_mut() {
             *w = StandardNormal.sample(&mut self.rng);
@@ -199,35 +242,34 @@ impl InfiniteScreen {
         for i in 0..n {
             let arow = &self.op.a[i * nz..(i + 1) * nz];
             let brow = &self.op.b[i * n..(i + 1) * n];
-            let az: f64 = arow.iter().zip(&self.z).map(|(a, z)| a * z).sum();
-            let bw: f64 = brow.iter().zip(&self.white).map(|(b, w)| b * w).sum();
-            self.new_line[i] = az + self.noise_scale * bw;
+            self.new_line[i] =
+                kernels::dot(arow, &self.z) + self.noise_scale * kernels::dot(brow, &self.white);
         }
         match edge {
             Edge::Bottom => {
                 self.data.copy_within(n.., 0);
                 for v in 0..n {
-                    self.data[(n - 1) * n + v] = self.new_line[v] as f32;
+                    self.data[(n - 1) * n + v] = self.new_line[v];
                 }
             }
             Edge::Top => {
                 self.data.copy_within(..(n - 1) * n, n);
                 for v in 0..n {
-                    self.data[v] = self.new_line[v] as f32;
+                    self.data[v] = self.new_line[v];
                 }
             }
             Edge::Right => {
                 for y in 0..n {
                     let row = &mut self.data[y * n..(y + 1) * n];
                     row.copy_within(1.., 0);
-                    row[n - 1] = self.new_line[y] as f32;
+                    row[n - 1] = self.new_line[y];
                 }
             }
             Edge::Left => {
                 for y in 0..n {
                     let row = &mut self.data[y * n..(y + 1) * n];
                     row.copy_within(..n - 1, 1);
-                    row[0] = self.new_line[y] as f32;
+                    row[0] = self.new_line[y];
                 }
             }
         }

@@ -9,7 +9,10 @@ use crate::pupil::{PupilGrid, PITCH_M};
 use crate::shwfs::{Shwfs, PIXELS_PER_SUBAPERTURE, ROI, ROI_ORIGIN};
 use config::{Config, SimMode};
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
-use protocol::{marechal_strehl, monotonic_ns, CameraFrame, DmCommand, TruthMetrics, DM_GRID, STREHL_WAVELENGTH_NM};
+use protocol::{
+    marechal_strehl, monotonic_ns, CameraFrame, DmCommand, TruthMetrics, DM_GRID,
+    STREHL_WAVELENGTH_NM,
+};
 
 /// Least-squares fit of a phase on the full 21×21 grid of separable
 /// Gaussians: C = Fx Φ Fxᵀ with Fx = (GᵀG)⁻¹Gᵀ (21 × n). The bench injects the
@@ -30,10 +33,18 @@ impl BenchFit {
             }
         }
         let gt = faer::Mat::<f64>::from_fn(DM_GRID, n, |a, s| g(s, a));
-        let llt = gtg.llt(faer::Side::Lower).expect("GᵀG is positive definite");
+        let llt = gtg
+            .llt(faer::Side::Lower)
+            .expect("GᵀG is positive definite");
         let sol = faer::linalg::solvers::Solve::solve(&llt, &gt);
-        let fx = (0..DM_GRID).flat_map(|a| (0..n).map(move |s| (a, s))).map(|(a, s)| sol[(a, s)] as f32).collect();
-        BenchFit { fx, tmp: vec![0.0; n * DM_GRID] }
+        let fx = (0..DM_GRID)
+            .flat_map(|a| (0..n).map(move |s| (a, s)))
+            .map(|(a, s)| sol[(a, s)] as f32)
+            .collect();
+        BenchFit {
+            fx,
+            tmp: vec![0.0; n * DM_GRID],
+        }
     }
 
     /// Fit `phase` (n×n) into `grid` (21×21).
@@ -59,46 +70,64 @@ impl BenchFit {
     }
 }
 
-/// Piston and tip/tilt removal over the pupil samples.
+/// Piston and tip/tilt removal over the pupil: the mask and centred
+/// coordinates are laid out on the whole grid so the sums vectorise.
 struct PupilStatistics {
-    samples: Vec<u32>,
-    x: Vec<f32>,
-    y: Vec<f32>,
+    /// 1 in the pupil, 0 outside, on the full grid.
+    weight: Vec<f32>,
+    /// weight × centred x and y coordinates.
+    wx: Vec<f32>,
+    wy: Vec<f32>,
+    count: f64,
     inv: [[f64; 2]; 2],
 }
 
 impl PupilStatistics {
     fn new(grid: &PupilGrid) -> PupilStatistics {
-        let samples: Vec<u32> = (0..grid.n * grid.n).filter(|&s| grid.mask[s]).map(|s| s as u32).collect();
-        let m = samples.len() as f64;
+        let n = grid.n;
+        let weight: Vec<f32> = grid
+            .mask
+            .iter()
+            .map(|&m| if m { 1.0 } else { 0.0 })
+            .collect();
+        let count = weight.iter().map(|&w| w as f64).sum::<f64>();
         let (mut mx, mut my) = (0.0, 0.0);
-        for &s in &samples {
-            mx += grid.x(s as usize % grid.n) / m;
-            my += grid.x(s as usize / grid.n) / m;
+        for s in 0..n * n {
+            mx += weight[s] as f64 * grid.x(s % n) / count;
+            my += weight[s] as f64 * grid.x(s / n) / count;
         }
-        let x: Vec<f32> = samples.iter().map(|&s| (grid.x(s as usize % grid.n) - mx) as f32).collect();
-        let y: Vec<f32> = samples.iter().map(|&s| (grid.x(s as usize / grid.n) - my) as f32).collect();
+        let wx: Vec<f32> = (0..n * n)
+            .map(|s| weight[s] * (grid.x(s % n) - mx) as f32)
+            .collect();
+        let wy: Vec<f32> = (0..n * n)
+            .map(|s| weight[s] * (grid.x(s / n) - my) as f32)
+            .collect();
         let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-        for (a, b) in x.iter().zip(&y) {
+        for (a, b) in wx.iter().zip(&wy) {
             sxx += (*a as f64).powi(2);
             syy += (*b as f64).powi(2);
             sxy += *a as f64 * *b as f64;
         }
         let det = sxx * syy - sxy * sxy;
-        PupilStatistics { samples, x, y, inv: [[syy / det, -sxy / det], [-sxy / det, sxx / det]] }
+        PupilStatistics {
+            weight,
+            wx,
+            wy,
+            count,
+            inv: [[syy / det, -sxy / det], [-sxy / det, sxx / det]],
+        }
     }
 
     /// (piston-removed RMS, piston- and tip/tilt-removed RMS), nm.
-    fn rms(&self, opd: &[f32]) -> (f64, f64) {
-        let (mut s, mut s2, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-        for ((&i, &x), &y) in self.samples.iter().zip(&self.x).zip(&self.y) {
-            let v = opd[i as usize] as f64;
-            s += v;
-            s2 += v * v;
-            sx += x as f64 * v;
-            sy += y as f64 * v;
+    fn rms(&self, opd: &[f32], scratch: &mut [f32]) -> (f64, f64) {
+        for ((s, v), w) in scratch.iter_mut().zip(opd).zip(&self.weight) {
+            *s = v * w;
         }
-        let m = self.samples.len() as f64;
+        let s = kernels::dot(&self.weight, opd) as f64;
+        let s2 = kernels::dot(scratch, scratch) as f64;
+        let sx = kernels::dot(&self.wx, opd) as f64;
+        let sy = kernels::dot(&self.wy, opd) as f64;
+        let m = self.count;
         let var = (s2 / m - (s / m).powi(2)).max(0.0);
         let gx = self.inv[0][0] * sx + self.inv[0][1] * sy;
         let gy = self.inv[1][0] * sx + self.inv[1][1] * sy;
@@ -108,7 +137,6 @@ impl PupilStatistics {
 }
 
 pub struct SimulatedAo {
-
     grid: PupilGrid,
     atmosphere: Atmosphere,
     shapes: ShapeBuilder,
@@ -130,6 +158,9 @@ pub struct SimulatedAo {
     diff_grid: [f32; DM_GRID * DM_GRID],
     truth: TruthMetrics,
     grid_x: Vec<f32>,
+    /// Nanoseconds spent in each part over all frames: atmosphere, wavefront
+    /// (mirrors and residual), truth, SHWFS, camera.
+    pub part_ns: [u64; 5],
 }
 
 impl SimulatedAo {
@@ -142,8 +173,15 @@ impl SimulatedAo {
         let influence = Influence::gaussian(&grid, s.dm.coupling);
         let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
         let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate);
-        let camera = Ocam2k::new(&s.camera, s.noise, rate, s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let peak_e = shwfs.photons_per_subaperture * s.camera.qe * (libm::erf(1.0 / (shwfs.sigma_px() * std::f64::consts::SQRT_2)) / 2.0).powi(2);
+        let camera = Ocam2k::new(
+            &s.camera,
+            s.noise,
+            rate,
+            s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        let peak_e = shwfs.photons_per_subaperture
+            * s.camera.qe
+            * (libm::erf(1.0 / (shwfs.sigma_px() * std::f64::consts::SQRT_2)) / 2.0).powi(2);
         let peak_adu = s.camera.bias_adu + peak_e * camera.adu_per_input_electron();
         if peak_adu > camera.full_scale_adu() {
             tracing::warn!(
@@ -155,7 +193,6 @@ impl SimulatedAo {
         let n = grid.n;
         let grid_x = (0..n).map(|i| grid.x(i) as f32).collect();
         SimulatedAo {
-
             pupil: PupilStatistics::new(&grid),
             atmosphere,
             shapes: ShapeBuilder::new(influence),
@@ -176,6 +213,7 @@ impl SimulatedAo {
             truth: TruthMetrics::default(),
             grid_x,
             grid,
+            part_ns: [0; 5],
         }
     }
 
@@ -227,7 +265,8 @@ impl SimulatedAo {
                     self.bench_grid[g] = full[g];
                     self.bench_command_nm[k] = full[g];
                 }
-                self.shapes.build(&self.bench_grid, &mut self.atmosphere_opd);
+                self.shapes
+                    .build(&self.bench_grid, &mut self.atmosphere_opd);
             }
             (None, true) => self.atmosphere.sample(&mut self.atmosphere_opd),
             (_, false) => {
@@ -235,7 +274,11 @@ impl SimulatedAo {
                 self.bench_grid.fill(0.0);
             }
         }
-        for (d, (b, m)) in self.diff_grid.iter_mut().zip(self.bench_grid.iter().zip(&self.mirrors.on_mirror_grid)) {
+        for (d, (b, m)) in self
+            .diff_grid
+            .iter_mut()
+            .zip(self.bench_grid.iter().zip(&self.mirrors.on_mirror_grid))
+        {
             *d = b - m;
         }
         let [tx, ty] = self.mirrors.on_mirror.tip_tilt_nm_per_m;
@@ -249,12 +292,15 @@ impl SimulatedAo {
                 }
             }
         } else {
-            self.shapes.build(&self.mirrors.on_mirror_grid, &mut self.mirror_opd);
+            self.shapes
+                .build(&self.mirrors.on_mirror_grid, &mut self.mirror_opd);
             for y in 0..n {
                 let yy = self.grid_x[y];
                 for x in 0..n {
                     let i = y * n + x;
-                    self.residual_opd[i] = self.atmosphere_opd[i] - self.mirror_opd[i] - (tx * self.grid_x[x] + ty * yy);
+                    self.residual_opd[i] = self.atmosphere_opd[i]
+                        - self.mirror_opd[i]
+                        - (tx * self.grid_x[x] + ty * yy);
                 }
             }
         }
@@ -269,9 +315,19 @@ impl AoHardware for SimulatedAo {
                 .shwfs
                 .subapertures
                 .iter()
-                .map(|s| (ROI_ORIGIN.0 + s.ix * PIXELS_PER_SUBAPERTURE, ROI_ORIGIN.1 + s.iy * PIXELS_PER_SUBAPERTURE))
+                .map(|s| {
+                    (
+                        ROI_ORIGIN.0 + s.ix * PIXELS_PER_SUBAPERTURE,
+                        ROI_ORIGIN.1 + s.iy * PIXELS_PER_SUBAPERTURE,
+                    )
+                })
                 .collect(),
-            actuator_positions_m: valid_actuators().iter().map(|&(i, j)| (i as f64 * PITCH_M, j as f64 * PITCH_M)).collect(),
+            actuator_positions_m: valid_actuators()
+                .iter()
+                .map(|&(i, j)| (i as f64 * PITCH_M, j as f64 * PITCH_M))
+                .collect(),
+            stroke_nm: self.mirrors.stroke_nm(),
+            tt_stroke_nm_per_m: self.mirrors.tt_stroke_nm_per_m(),
         }
     }
 
@@ -280,13 +336,16 @@ impl AoHardware for SimulatedAo {
     }
 
     fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError> {
+        let t0 = monotonic_ns();
         if self.source == LightSource::Science {
             self.atmosphere.advance();
         }
+        let t1 = monotonic_ns();
         self.mirrors.advance_to(self.frame_counter);
         self.compute_wavefront();
-        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd);
-        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd);
+        let t2 = monotonic_ns();
+        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd, &mut self.mirror_opd);
+        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd, &mut self.mirror_opd);
         self.truth = TruthMetrics {
             residual_rms_nm: rms as f32,
             residual_rms_no_tt_nm: rms_tt as f32,
@@ -294,9 +353,24 @@ impl AoHardware for SimulatedAo {
             open_loop_rms_no_tt_nm: ol_tt as f32,
             strehl_k: marechal_strehl(rms, STREHL_WAVELENGTH_NM) as f32,
         };
-        let flux = if self.source == LightSource::Dark { 0.0 } else { 1.0 };
-        self.shwfs.render(&self.residual_opd, flux, &mut self.photons);
+        let t3 = monotonic_ns();
+        let flux = if self.source == LightSource::Dark {
+            0.0
+        } else {
+            1.0
+        };
+        self.shwfs
+            .render(&self.residual_opd, flux, &mut self.photons);
+        let t4 = monotonic_ns();
         self.camera.expose(&self.photons, frame);
+        let t5 = monotonic_ns();
+        for (p, d) in self
+            .part_ns
+            .iter_mut()
+            .zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4])
+        {
+            *p += d;
+        }
         frame.frame_counter = self.frame_counter;
         frame.timestamp_ns = monotonic_ns();
         self.frame_counter += 1;

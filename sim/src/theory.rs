@@ -19,13 +19,17 @@ fn radial_integral(mut g: impl FnMut(f64) -> f64) -> f64 {
 
 /// Structure function D(r) = 4π ∫ f Φ(f) (1 − J0(2πfr)) df, rad² at 500 nm.
 pub fn structure_function(r: f64, r0: f64, l0: f64) -> f64 {
-    radial_integral(|f| 4.0 * PI * f * von_karman_psd(f, r0, l0) * (1.0 - bessel_j0(2.0 * PI * f * r)))
+    radial_integral(|f| {
+        4.0 * PI * f * von_karman_psd(f, r0, l0) * (1.0 - bessel_j0(2.0 * PI * f * r))
+    })
 }
 
 /// Piston-removed phase variance over a circular aperture of diameter `d`,
 /// optionally also tip/tilt-removed (Noll's Zernike filters), rad² at 500 nm.
 pub fn aperture_variance(d: f64, r0: f64, l0: f64, remove_tip_tilt: bool) -> f64 {
-    radial_integral(|f| 2.0 * PI * f * von_karman_psd(f, r0, l0) * piston_tilt_filter(f, d, remove_tip_tilt))
+    radial_integral(|f| {
+        2.0 * PI * f * von_karman_psd(f, r0, l0) * piston_tilt_filter(f, d, remove_tip_tilt)
+    })
 }
 
 /// 1 − |Q_piston|² (− |Q_tip|² − |Q_tilt|²) for a disc of diameter d.
@@ -35,7 +39,11 @@ pub fn piston_tilt_filter(f: f64, d: f64, remove_tip_tilt: bool) -> f64 {
         return 0.0;
     }
     let piston = (2.0 * bessel_j1(x) / x).powi(2);
-    let tilt = if remove_tip_tilt { (4.0 * bessel_j2(x) / x).powi(2) } else { 0.0 };
+    let tilt = if remove_tip_tilt {
+        (4.0 * bessel_j2(x) / x).powi(2)
+    } else {
+        0.0
+    };
     (1.0 - piston - tilt).max(0.0)
 }
 

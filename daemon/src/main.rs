@@ -1,0 +1,147 @@
+//! pwfcd: the pwfc daemon. With no command it runs the loop paced at the
+//! frame rate on the embedded simulated Keck-II (the service). `simulate`
+//! runs the same step unpaced; `config` prints or checks configurations.
+
+mod paced;
+mod realtime;
+mod summary;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use config::Config;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "pwfcd",
+    version,
+    about = "pwfc predictive wavefront control daemon"
+)]
+struct Cli {
+    /// Configuration file (TOML). Without it the embedded default runs:
+    /// simulated Keck-II at 1 kHz, KAON 303, r0 = 0.20 m, a V = 6.5 star.
+    #[arg(long, short, global = true)]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. --set loop.gain=0.3 --set sim.mode=bench (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
+    overrides: Vec<String>,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the loop paced at the frame rate until SIGINT or SIGTERM (the default).
+    Run,
+    /// Run the loop unpaced, as fast as the CPU goes, and print a summary.
+    Simulate {
+        /// Frames to run after calibration.
+        #[arg(long)]
+        frames: u64,
+        /// Frames at the start left out of the statistics (the loop closing).
+        #[arg(long, default_value_t = 200)]
+        settle: u64,
+        /// Print the summary as one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+        /// Write every frame's metrics to this CSV file.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
+    /// Print or check configurations.
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigAction {
+    /// Print the complete default configuration with comments.
+    Default,
+    /// Validate a configuration file; exit status 0 when it is usable.
+    Check { file: PathBuf },
+}
+
+fn load(cli: &Cli) -> Result<Config, config::ConfigError> {
+    match &cli.config {
+        Some(path) => Config::load(path, &cli.overrides),
+        None => Config::embedded(&cli.overrides),
+    }
+}
+
+fn init_logging(cfg: &Config) {
+    use tracing_subscriber::EnvFilter;
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(&cfg.logging.level));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match cfg.logging.format {
+        config::LogFormat::Json => builder.json().init(),
+        config::LogFormat::Text => builder.init(),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("pwfcd: error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match &cli.command {
+        Some(Command::Config {
+            action: ConfigAction::Default,
+        }) => {
+            print!("{}", config::DEFAULT_TOML);
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Config {
+            action: ConfigAction::Check { file },
+        }) => match Config::load(file, &cli.overrides) {
+            Ok(cfg) => {
+                println!(
+                    "{}: ok ({} mode, {} Hz, gain {}, latency {} frames)",
+                    file.display(),
+                    match cfg.sim.mode {
+                        config::SimMode::Sky => "sky",
+                        config::SimMode::Bench => "bench",
+                    },
+                    cfg.control.frame_rate_hz,
+                    cfg.control.gain,
+                    cfg.control.latency_frames
+                );
+                Ok(ExitCode::SUCCESS)
+            }
+            Err(e) => {
+                eprintln!("{e}");
+                Ok(ExitCode::from(2))
+            }
+        },
+        Some(Command::Simulate {
+            frames,
+            settle,
+            json,
+            csv,
+        }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            summary::simulate(&cfg, *frames, *settle, *json, csv.as_deref())
+                .context("simulation failed")?;
+            Ok(ExitCode::SUCCESS)
+        }
+        None | Some(Command::Run) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            paced::run(&cfg)?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,206 @@
+//! `pwfcd simulate`: the step unpaced on the simulator, with a summary of
+//! every metric (median and standard deviation) and the speed.
+
+use anyhow::Context;
+use config::Config;
+use rtc::runner::{run_unpaced, FrameRecord};
+use rtc::{Calibration, Gains, Pipeline};
+use serde::Serialize;
+use sim::SimulatedAo;
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+/// Build the simulator and calibrate the pipeline against it.
+pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
+    let t0 = Instant::now();
+    let mut hw = SimulatedAo::new(cfg);
+    tracing::info!(
+        mode = ?cfg.sim.mode,
+        pupil = ?cfg.sim.pupil.shape,
+        valid_subapertures = hw.valid_subapertures(),
+        seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
+        "simulated Keck-II ready"
+    );
+    let t1 = Instant::now();
+    let calibration = Calibration::measure(&mut hw, cfg).context("calibration failed")?;
+    tracing::info!(
+        seconds = format!("{:.2}", t1.elapsed().as_secs_f64()),
+        "calibrated"
+    );
+    let pipeline = Pipeline::new(calibration, Gains::from(&cfg.control));
+    Ok((hw, pipeline))
+}
+
+#[derive(Serialize, Clone, Copy)]
+pub struct Stat {
+    pub median: f64,
+    pub std: f64,
+}
+
+impl Stat {
+    pub fn of(values: &mut [f64]) -> Stat {
+        if values.is_empty() {
+            return Stat {
+                median: f64::NAN,
+                std: f64::NAN,
+            };
+        }
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+        values.sort_by(|a, b| a.total_cmp(b));
+        let mid = values.len() / 2;
+        let median = if values.len() % 2 == 1 {
+            values[mid]
+        } else {
+            0.5 * (values[mid - 1] + values[mid])
+        };
+        Stat { median, std }
+    }
+}
+
+#[derive(Serialize)]
+pub struct Summary {
+    pub mode: String,
+    pub profile: String,
+    pub frames: u64,
+    pub settle_frames: u64,
+    pub frame_rate_hz: f64,
+    pub gain: f64,
+    pub latency_frames: f64,
+    /// RMS of the reconstructed residual over the 349 actuators (piston, tip/tilt removed), nm.
+    pub residual_rms_nm: Stat,
+    pub true_residual_rms_nm: Stat,
+    pub true_residual_rms_no_tt_nm: Stat,
+    pub open_loop_rms_nm: Stat,
+    pub open_loop_rms_no_tt_nm: Stat,
+    pub strehl_k: Stat,
+    pub clipped_actuators: Stat,
+    pub step_compute_us: Stat,
+    /// Whole frames (simulator + step) per second of wall time.
+    pub frames_per_second: f64,
+    /// frames_per_second / frame_rate_hz: above 1 is faster than real time.
+    pub real_time_factor: f64,
+}
+
+pub fn simulate(
+    cfg: &Config,
+    frames: u64,
+    settle: u64,
+    json: bool,
+    csv: Option<&Path>,
+) -> anyhow::Result<()> {
+    let (mut hw, mut pipeline) = build(cfg)?;
+    let mut records: Vec<FrameRecord> = Vec::with_capacity(frames as usize);
+    let t0 = Instant::now();
+    run_unpaced(&mut hw, &mut pipeline, frames, |r| records.push(*r))?;
+    let wall = t0.elapsed().as_secs_f64();
+    if let Some(path) = csv {
+        write_csv(path, &records).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    let kept = &records[(settle as usize).min(records.len())..];
+    let stat =
+        |f: &dyn Fn(&FrameRecord) -> f64| Stat::of(&mut kept.iter().map(f).collect::<Vec<_>>());
+    let truth = |f: fn(&protocol::TruthMetrics) -> f32| {
+        move |r: &FrameRecord| r.truth.map_or(f64::NAN, |t| f(&t) as f64)
+    };
+    let fps = frames as f64 / wall;
+    let summary = Summary {
+        mode: format!("{:?}", cfg.sim.mode).to_lowercase(),
+        profile: format!("{:?}", cfg.sim.turbulence.profile).to_lowercase(),
+        frames,
+        settle_frames: settle.min(frames),
+        frame_rate_hz: cfg.control.frame_rate_hz,
+        gain: cfg.control.gain,
+        latency_frames: cfg.control.latency_frames,
+        residual_rms_nm: stat(&|r| r.step.residual_rms_nm as f64),
+        true_residual_rms_nm: stat(&truth(|t| t.residual_rms_nm)),
+        true_residual_rms_no_tt_nm: stat(&truth(|t| t.residual_rms_no_tt_nm)),
+        open_loop_rms_nm: stat(&truth(|t| t.open_loop_rms_nm)),
+        open_loop_rms_no_tt_nm: stat(&truth(|t| t.open_loop_rms_no_tt_nm)),
+        strehl_k: stat(&truth(|t| t.strehl_k)),
+        clipped_actuators: stat(&|r| r.step.clipped_actuators as f64),
+        step_compute_us: stat(&|r| r.step.compute_ns as f64 / 1e3),
+        frames_per_second: fps,
+        real_time_factor: fps / cfg.control.frame_rate_hz,
+    };
+    if json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_table(&summary);
+    }
+    Ok(())
+}
+
+fn print_table(s: &Summary) {
+    println!(
+        "pwfcd simulate: {} mode, {} profile, {} frames at {} Hz (statistics over the last {}), gain {}, latency {} frames",
+        s.mode,
+        s.profile,
+        s.frames,
+        s.frame_rate_hz,
+        s.frames - s.settle_frames,
+        s.gain,
+        s.latency_frames
+    );
+    println!("  {:<44} {:>10} {:>10}", "metric", "median", "std");
+    let rows: [(&str, Stat); 9] = [
+        ("SHWFS residual RMS, actuator space (nm)", s.residual_rms_nm),
+        (
+            "true residual RMS over the pupil (nm)",
+            s.true_residual_rms_nm,
+        ),
+        (
+            "true residual RMS, tip/tilt removed (nm)",
+            s.true_residual_rms_no_tt_nm,
+        ),
+        ("open-loop RMS over the pupil (nm)", s.open_loop_rms_nm),
+        (
+            "open-loop RMS, tip/tilt removed (nm)",
+            s.open_loop_rms_no_tt_nm,
+        ),
+        ("Strehl at 2.19 µm (Maréchal)", s.strehl_k),
+        ("clipped actuators", s.clipped_actuators),
+        ("step compute time (µs)", s.step_compute_us),
+        (
+            "",
+            Stat {
+                median: f64::NAN,
+                std: f64::NAN,
+            },
+        ),
+    ];
+    for (name, st) in rows.iter().filter(|r| !r.0.is_empty()) {
+        println!("  {:<44} {:>10.3} {:>10.3}", name, st.median, st.std);
+    }
+    println!(
+        "  speed: {:.0} frames/s, {:.2}× real time at {} Hz",
+        s.frames_per_second, s.real_time_factor, s.frame_rate_hz
+    );
+}
+
+fn write_csv(path: &Path, records: &[FrameRecord]) -> std::io::Result<()> {
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(
+        w,
+        "frame,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,open_loop_rms_nm,strehl_k,clipped_actuators,dark_subapertures,compute_ns"
+    )?;
+    for r in records {
+        let t = r.truth.unwrap_or_default();
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{},{},{}",
+            r.step.frame_counter,
+            r.step.residual_rms_nm,
+            t.residual_rms_nm,
+            t.residual_rms_no_tt_nm,
+            t.open_loop_rms_nm,
+            t.strehl_k,
+            r.step.clipped_actuators,
+            r.step.dark_subapertures,
+            r.step.compute_ns
+        )?;
+    }
+    w.flush()
+}

@@ -1,0 +1,294 @@
+//! Start-up calibration: dark, reference slopes, the interaction matrix from
+//! push-pull pokes of every actuator and of the tip/tilt mirror, and the
+//! control matrix by a truncated pseudo-inverse (faer SVD, f64).
+
+use crate::centroid::Centroider;
+use config::Config;
+use faer::Mat;
+use protocol::hardware::{AoHardware, HardwareError, LightSource};
+use protocol::{CameraFrame, DmCommand, N_ACTUATORS};
+
+pub struct Calibration {
+    pub centroider: Centroider,
+    pub reference_slopes_px: Vec<f32>,
+    /// ∂slopes/∂command, pixels per nm (2N × M).
+    pub interaction: Mat<f64>,
+    /// Control matrix R: residual (nm, piston and tip/tilt removed) = R · (s − s_ref); M × 2N, row-major.
+    pub reconstructor: Vec<f32>,
+    /// Tip/tilt residual (nm/m) = T · mean slopes (px).
+    pub tt_reconstructor: [[f32; 2]; 2],
+    /// Singular values of the interaction matrix (mean slopes removed), largest first.
+    pub singular_values: Vec<f64>,
+    /// The actuator shapes the loop controls (M × k), one per kept singular value.
+    pub controlled_modes: Mat<f64>,
+    /// Actuators slaved to their neighbours.
+    pub slaved: Vec<usize>,
+    pub stroke_nm: f32,
+    pub tt_stroke_nm_per_m: f32,
+}
+
+/// Projector that removes piston and tip/tilt from actuator vectors.
+pub fn piston_tilt_projector(positions: &[(f64, f64)]) -> Mat<f64> {
+    let m = positions.len();
+    let z = Mat::<f64>::from_fn(m, 3, |i, k| match k {
+        0 => 1.0,
+        1 => positions[i].0,
+        _ => positions[i].1,
+    });
+    let ztz = z.transpose() * &z;
+    let inv = faer::linalg::solvers::DenseSolveCore::inverse(
+        &ztz.llt(faer::Side::Lower).expect("piston/tilt Gram matrix"),
+    );
+    let mut p = Mat::<f64>::identity(m, m);
+    p -= &z * &inv * z.transpose();
+    p
+}
+
+impl Calibration {
+    pub fn measure(hw: &mut dyn AoHardware, cfg: &Config) -> Result<Calibration, HardwareError> {
+        let geometry = hw.geometry();
+        let m = geometry.actuator_positions_m.len();
+        assert_eq!(
+            m, N_ACTUATORS,
+            "the protocol's DM command has {N_ACTUATORS} actuators"
+        );
+        let mut centroider = Centroider::new(
+            &geometry.subaperture_origins,
+            geometry.pixels_per_subaperture,
+            cfg.control.centroid_threshold_adu as f32,
+        );
+        let n = centroider.subapertures();
+        let mut frame = CameraFrame::new_boxed();
+        let rc = &cfg.reconstructor;
+        let mut command = DmCommand::default();
+        // Commands carry the counter of the frame they follow, as the pipeline's do,
+        // so the hardware applies them after its latency.
+        let send = |hw: &mut dyn AoHardware, c: &mut DmCommand, after: &CameraFrame| {
+            c.frame_counter = after.frame_counter;
+            hw.apply_command(c)
+        };
+
+        hw.set_light_source(LightSource::Dark);
+        for _ in 0..hw.settle_frames() {
+            hw.read_frame(&mut frame)?;
+        }
+        for _ in 0..rc.dark_frames {
+            hw.read_frame(&mut frame)?;
+            centroider.add_dark(&frame);
+        }
+        centroider.finish_dark(rc.dark_frames);
+
+        // Frames and commands must stay in step: send one command per frame read.
+        hw.set_light_source(LightSource::Flat);
+        let mut reference = vec![0.0f64; 2 * n];
+        let settle_and_average = |hw: &mut dyn AoHardware,
+                                  c: &mut DmCommand,
+                                  frame: &mut CameraFrame,
+                                  out: &mut [f64]|
+         -> Result<(), HardwareError> {
+            // Read a frame, then send the command after it, every frame: the
+            // first settle_frames frames still show the previous command.
+            let total = hw.settle_frames() as u32 + rc.frames_per_poke;
+            let mut s = vec![0.0f32; out.len()];
+            out.fill(0.0);
+            for k in 0..total {
+                hw.read_frame(frame)?;
+                if k >= hw.settle_frames() as u32 {
+                    centroider.centroids(frame, &mut s);
+                    for (o, v) in out.iter_mut().zip(&s) {
+                        *o += *v as f64 / rc.frames_per_poke as f64;
+                    }
+                }
+                send(hw, c, frame)?;
+            }
+            Ok(())
+        };
+        settle_and_average(hw, &mut command, &mut frame, &mut reference)?;
+
+        let poke = rc.poke_nm;
+        let mut interaction = Mat::<f64>::zeros(2 * n, m);
+        let (mut plus, mut minus) = (vec![0.0; 2 * n], vec![0.0; 2 * n]);
+        for a in 0..m {
+            command.actuators_nm = [0.0; N_ACTUATORS];
+            command.actuators_nm[a] = poke as f32;
+            settle_and_average(hw, &mut command, &mut frame, &mut plus)?;
+            command.actuators_nm[a] = -poke as f32;
+            settle_and_average(hw, &mut command, &mut frame, &mut minus)?;
+            for i in 0..2 * n {
+                interaction[(i, a)] = (plus[i] - minus[i]) / (2.0 * poke);
+            }
+        }
+        command.actuators_nm = [0.0; N_ACTUATORS];
+
+        // Tip/tilt mirror: response of the mean slopes.
+        let pitch = (geometry.actuator_positions_m[1].0 - geometry.actuator_positions_m[0].0)
+            .abs()
+            .max(0.1);
+        let tt_poke = poke / pitch;
+        let mut tt_im = [[0.0f64; 2]; 2];
+        for axis in 0..2 {
+            command.tip_tilt_nm_per_m = [0.0; 2];
+            command.tip_tilt_nm_per_m[axis] = tt_poke as f32;
+            settle_and_average(hw, &mut command, &mut frame, &mut plus)?;
+            command.tip_tilt_nm_per_m[axis] = -tt_poke as f32;
+            settle_and_average(hw, &mut command, &mut frame, &mut minus)?;
+            for (k, row) in tt_im.iter_mut().enumerate() {
+                let mean = |v: &[f64]| v[k * n..(k + 1) * n].iter().sum::<f64>() / n as f64;
+                row[axis] = (mean(&plus) - mean(&minus)) / (2.0 * tt_poke);
+            }
+        }
+        command.tip_tilt_nm_per_m = [0.0; 2];
+        send(hw, &mut command, &frame)?;
+        hw.set_light_source(LightSource::Science);
+
+        let det = tt_im[0][0] * tt_im[1][1] - tt_im[0][1] * tt_im[1][0];
+        if !(det.abs() > 1e-30) {
+            return Err(HardwareError("the tip/tilt mirror does not move the spots: check the tip/tilt mirror and the light source".into()));
+        }
+        // residual = −(TT IM)⁻¹ · mean slopes
+        let tt_reconstructor = [
+            [(-tt_im[1][1] / det) as f32, (tt_im[0][1] / det) as f32],
+            [(tt_im[1][0] / det) as f32, (-tt_im[0][0] / det) as f32],
+        ];
+        Self::from_interaction(
+            centroider,
+            reference.iter().map(|&v| v as f32).collect(),
+            interaction,
+            tt_reconstructor,
+            &geometry.actuator_positions_m,
+            rc.svd_cutoff,
+            rc.slave_threshold,
+            geometry.stroke_nm,
+            geometry.tt_stroke_nm_per_m,
+        )
+    }
+
+    /// Build the control matrix R = −Π_act · S · pinv_k(Π_s · IM · Π_act · S) · Π_s,
+    /// where Π_s removes the mean slope per axis (tip/tilt goes to its own
+    /// mirror), S maps the controlled actuators onto all 349 (a slaved
+    /// actuator follows the mean of its controlled neighbours), Π_act removes
+    /// piston and tip/tilt from the command, and pinv_k drops singular values
+    /// below `cutoff` × the largest.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_interaction(
+        centroider: Centroider,
+        reference_slopes_px: Vec<f32>,
+        interaction: Mat<f64>,
+        tt_reconstructor: [[f32; 2]; 2],
+        positions: &[(f64, f64)],
+        cutoff: f64,
+        slave_threshold: f64,
+        stroke_nm: f32,
+        tt_stroke_nm_per_m: f32,
+    ) -> Result<Calibration, HardwareError> {
+        let (rows, m) = (interaction.nrows(), interaction.ncols());
+        let n = rows / 2;
+        let mut pis = Mat::<f64>::identity(rows, rows);
+        for axis in 0..2 {
+            for i in 0..n {
+                for j in 0..n {
+                    pis[(axis * n + i, axis * n + j)] -= 1.0 / n as f64;
+                }
+            }
+        }
+        let pact = piston_tilt_projector(positions);
+        let (slave_map, slaved) = slave_map(&(&pis * &interaction), positions, slave_threshold);
+        let actuator_map = &pact * &slave_map;
+        let im = &pis * &interaction * &actuator_map;
+        let mm = slave_map.ncols();
+        let svd = im
+            .thin_svd()
+            .map_err(|e| HardwareError(format!("SVD of the interaction matrix failed: {e:?}")))?;
+        let s = svd.S().column_vector();
+        let k_all = s.nrows();
+        let singular_values: Vec<f64> = (0..k_all).map(|i| s[i]).collect();
+        let smax = singular_values.first().copied().unwrap_or(0.0);
+        if !(smax > 0.0) {
+            return Err(HardwareError("the DM does not move the spots: the interaction matrix is zero; check the DM and the light source".into()));
+        }
+        let k = singular_values
+            .iter()
+            .take_while(|&&v| v >= cutoff * smax)
+            .count();
+        let u = svd.U();
+        let v = svd.V();
+        let vk = Mat::<f64>::from_fn(mm, k, |i, j| v[(i, j)]);
+        let uk_scaled = Mat::<f64>::from_fn(rows, k, |i, j| u[(i, j)] / singular_values[j]);
+        let controlled_modes = &actuator_map * &vk;
+        let r = -(&controlled_modes * uk_scaled.transpose() * &pis);
+        let reconstructor = (0..m)
+            .flat_map(|i| (0..rows).map(move |j| (i, j)))
+            .map(|(i, j)| r[(i, j)] as f32)
+            .collect();
+        tracing::info!(
+            subapertures = n,
+            actuators = m,
+            controlled_modes = k,
+            slaved = slaved.len(),
+            condition = smax / singular_values[k - 1],
+            "control matrix built"
+        );
+        Ok(Calibration {
+            centroider,
+            reference_slopes_px,
+            interaction,
+            reconstructor,
+            tt_reconstructor,
+            singular_values,
+            controlled_modes,
+            slaved,
+            stroke_nm,
+            tt_stroke_nm_per_m,
+        })
+    }
+}
+
+/// S (M × masters): the identity on controlled actuators; a slaved actuator
+/// (interaction column norm below `threshold` × the median) takes the mean
+/// of its controlled neighbours within 1.5 pitch, or else within 2.9 pitch.
+fn slave_map(
+    interaction: &Mat<f64>,
+    positions: &[(f64, f64)],
+    threshold: f64,
+) -> (Mat<f64>, Vec<usize>) {
+    let m = positions.len();
+    let norms: Vec<f64> = (0..m)
+        .map(|a| {
+            (0..interaction.nrows())
+                .map(|i| interaction[(i, a)].powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    let mut sorted = norms.clone();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let median = sorted[m / 2];
+    let slaved: Vec<usize> = (0..m).filter(|&a| norms[a] < threshold * median).collect();
+    let masters: Vec<usize> = (0..m).filter(|a| !slaved.contains(a)).collect();
+    let pitch = positions
+        .iter()
+        .skip(1)
+        .map(|p| ((p.0 - positions[0].0).powi(2) + (p.1 - positions[0].1).powi(2)).sqrt())
+        .fold(f64::INFINITY, f64::min);
+    let mut s = Mat::<f64>::zeros(m, masters.len());
+    for (col, &a) in masters.iter().enumerate() {
+        s[(a, col)] = 1.0;
+    }
+    for &a in &slaved {
+        for radius in [1.5, 2.9] {
+            let near: Vec<usize> = (0..masters.len())
+                .filter(|&c| {
+                    let (p, q) = (positions[a], positions[masters[c]]);
+                    ((p.0 - q.0).powi(2) + (p.1 - q.1).powi(2)).sqrt() <= radius * pitch
+                })
+                .collect();
+            if !near.is_empty() {
+                for &c in &near {
+                    s[(a, c)] = 1.0 / near.len() as f64;
+                }
+                break;
+            }
+        }
+    }
+    (s, slaved)
+}

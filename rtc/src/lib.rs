@@ -1,0 +1,12 @@
+//! The pwfc real-time controller: start-up calibration and the
+//! hard-real-time step. The step is a pure function of its preallocated
+//! state, so the same code runs paced (the service), unpaced (batch runs)
+//! and in tests.
+
+pub mod calibration;
+pub mod centroid;
+pub mod pipeline;
+pub mod runner;
+
+pub use calibration::Calibration;
+pub use pipeline::{Gains, Pipeline};
