@@ -8,6 +8,7 @@ use faer::Mat;
 use protocol::hardware::{AoHardware, HardwareError, LightSource};
 use protocol::{CameraFrame, DmCommand, N_ACTUATORS};
 
+#[derive(Clone)]
 pub struct Calibration {
     pub centroider: Centroider,
     pub reference_slopes_px: Vec<f32>,

@@ -4,6 +4,7 @@
 use protocol::{CameraFrame, FRAME_WIDTH};
 
 /// Where the valid subapertures are and their dark frame.
+#[derive(Clone)]
 pub struct Centroider {
     pub pixels_per_subaperture: usize,
     /// Frame index of the top-left pixel of each valid subaperture.

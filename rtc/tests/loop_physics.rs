@@ -1,0 +1,184 @@
+//! The closed loop on the simulator against independent numbers: recovery of
+//! DM shapes from their slopes, the analytic servo-lag curve of a leaky
+//! integrator (bench mode), divergence above the stability limit, and the
+//! fitting-error-dominated residual on sky.
+
+use config::{Config, SimMode};
+use protocol::hardware::{AoHardware, LightSource};
+use protocol::{CameraFrame, DmCommand};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rtc::runner::run_unpaced;
+use rtc::{Calibration, Gains, Pipeline};
+use sim::SimulatedAo;
+
+fn config(overrides: &[&str]) -> Config {
+    let o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+    Config::embedded(&o).expect("test config")
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Median of (reconstructed residual, true TT-removed residual) over frames after `settle`.
+fn run(
+    hw: &mut SimulatedAo,
+    cal: &Calibration,
+    gains: Gains,
+    frames: u64,
+    settle: u64,
+) -> (f64, f64, u32) {
+    let mut p = Pipeline::new(cal.clone(), gains);
+    let (mut rec, mut truth, mut clipped) = (Vec::new(), Vec::new(), 0);
+    let mut k = 0;
+    run_unpaced(hw, &mut p, frames, |r| {
+        if k >= settle {
+            rec.push(r.step.residual_rms_nm as f64);
+            truth.push(r.truth.unwrap().residual_rms_no_tt_nm as f64);
+            clipped = clipped.max(r.step.clipped_actuators);
+        }
+        k += 1;
+    })
+    .unwrap();
+    (median(rec), median(truth), clipped)
+}
+
+/// Random shapes in the controlled space (the modes kept by the SVD cutoff,
+/// with slaved actuators following their neighbours), plus piston and
+/// tip/tilt (which the SHWFS cannot see, or which go to the tip/tilt mirror),
+/// are recovered from noiseless slopes: r = −c_controlled to better than 5%
+/// RMS. Not included: waffle, which Fried geometry hides inside the pupil but
+/// partial subapertures at its edge see, and the other modes below the cutoff.
+#[test]
+fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
+    let cfg = config(&["sim.noise=false"]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let modes = &cal.controlled_modes;
+    let (m, k) = (modes.nrows(), modes.ncols());
+    println!(
+        "controlled modes: {k} of {m}; slaved actuators: {}",
+        cal.slaved.len()
+    );
+    let positions = hw.geometry().actuator_positions_m;
+    let mut pipeline = Pipeline::new(cal.clone(), Gains::from(&cfg.control));
+    hw.set_light_source(LightSource::Flat);
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(42);
+    let mut frame = CameraFrame::new_boxed();
+    let mut scratch = DmCommand::default();
+    for trial in 0..5 {
+        let alpha: Vec<f64> = (0..k).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let mut shape: Vec<f64> = (0..m)
+            .map(|a| (0..k).map(|j| modes[(a, j)] * alpha[j]).sum())
+            .collect();
+        let rms = (shape.iter().map(|v| v * v).sum::<f64>() / m as f64).sqrt();
+        shape.iter_mut().for_each(|v| *v *= 100.0 / rms); // 100 nm RMS
+        let mut command = DmCommand::default();
+        for (a, c) in command.actuators_nm.iter_mut().enumerate() {
+            let (x, y) = positions[a];
+            *c = (shape[a] + 50.0 + 20.0 * x - 15.0 * y) as f32;
+        }
+        for _ in 0..hw.settle_frames() + 1 {
+            hw.read_frame(&mut frame).unwrap();
+            command.frame_counter = frame.frame_counter;
+            hw.apply_command(&command).unwrap();
+        }
+        hw.read_frame(&mut frame).unwrap();
+        pipeline.step(&frame, &mut scratch);
+        let r = pipeline.residual_nm();
+        let err = (0..m)
+            .map(|a| (r[a] as f64 + shape[a]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+            / shape.iter().map(|v| v * v).sum::<f64>().sqrt();
+        println!("trial {trial}: relative RMS error {err:.4}");
+        assert!(err < 0.05, "trial {trial}: {err}");
+    }
+}
+
+/// Bench mode, noise-free, KAON 303, 1 kHz, 2-frame delay: the residual at
+/// g = 0.3, 0.5, 0.7 follows the analytic servo-lag curve (sim::theory):
+/// ratios within 15%, level within 0.7–2×. A gain above 1 diverges.
+#[test]
+fn bench_servo_lag_follows_the_integrator_curve_and_gain_above_one_diverges() {
+    let cfg = config(&[
+        "sim.mode=bench",
+        "sim.noise=false",
+        "loop.allow_unstable=true",
+    ]);
+    assert_eq!(cfg.sim.mode, SimMode::Bench);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let layers: Vec<_> = hw.atmosphere().layers().cloned().collect();
+    let t = &cfg.sim.turbulence;
+    let mut measured = Vec::new();
+    let mut analytic = Vec::new();
+    for g in [0.3, 0.5, 0.7] {
+        let gains = Gains {
+            gain: g as f32,
+            ..Gains::from(&cfg.control)
+        };
+        let (rec, truth, _) = run(&mut hw, &cal, gains, 3000, 500);
+        let theory = sim::theory::servo_lag_rms_nm(
+            &layers, t.r0_m, t.l0_m, 10.0, 0.5625, 1000.0, g, 0.99, 2.0,
+        );
+        println!("g = {g}: reconstructed (actuator space) {rec:.1} nm, true {truth:.1} nm, analytic {theory:.1} nm");
+        measured.push(rec);
+        analytic.push(theory);
+    }
+    for i in 0..3 {
+        let level = measured[i] / analytic[i];
+        assert!(
+            (0.7..=2.0).contains(&level),
+            "level {level} at gain index {i}"
+        );
+    }
+    for i in 0..2 {
+        let ratio = measured[i] / measured[i + 1];
+        let expected = analytic[i] / analytic[i + 1];
+        assert!(
+            (ratio / expected - 1.0).abs() < 0.15,
+            "ratio {ratio} vs analytic {expected}"
+        );
+    }
+    let gains = Gains {
+        gain: 1.2,
+        ..Gains::from(&cfg.control)
+    };
+    let (rec, _, clipped) = run(&mut hw, &cal, gains, 1500, 1000);
+    println!("g = 1.2: {rec:.0} nm, {clipped} actuators clipped");
+    assert!(
+        rec > 20.0 * measured[1] || clipped > 0,
+        "g = 1.2 did not diverge: {rec} nm"
+    );
+}
+
+/// Sky mode, V = 6.5, noise on: the true residual is dominated by fitting
+/// error (90–160 nm, tip/tilt removed), and a gain sweep has a minimum.
+#[test]
+fn sky_residual_is_fitting_error_dominated_and_gain_sweep_has_a_minimum() {
+    let cfg = config(&["loop.allow_unstable=true"]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let mut truths = Vec::new();
+    for g in [0.1, 0.5, 0.85] {
+        let gains = Gains {
+            gain: g as f32,
+            ..Gains::from(&cfg.control)
+        };
+        let (rec, truth, clipped) = run(&mut hw, &cal, gains, 2500, 500);
+        println!("g = {g}: SHWFS {rec:.1} nm, true (tip/tilt removed) {truth:.1} nm, clipped ≤ {clipped}");
+        truths.push(truth);
+    }
+    assert!(
+        (90.0..=160.0).contains(&truths[1]),
+        "true residual at g = 0.5: {}",
+        truths[1]
+    );
+    assert!(
+        truths[1] < truths[0] && truths[1] < truths[2],
+        "no minimum: {truths:?}"
+    );
+}
