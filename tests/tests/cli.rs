@@ -1,0 +1,175 @@
+//! pwfcd as an operator runs it: config printing and checking, an unpaced
+//! simulation with a JSON summary, and the paced service stopped by SIGTERM.
+
+use pwfc_e2e_tests::pwfcd;
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+fn write_temp(text: &str) -> tempfile::NamedTempFile {
+    let mut f = tempfile::Builder::new().suffix(".toml").tempfile().unwrap();
+    f.write_all(text.as_bytes()).unwrap();
+    f
+}
+
+#[test]
+fn default_config_prints_and_checks() {
+    let out = pwfcd().args(["config", "default"]).output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("[sim.turbulence]") && text.contains("profile = \"kaon303\""));
+    let file = write_temp(&text);
+    let check = pwfcd()
+        .args(["config", "check"])
+        .arg(file.path())
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    assert!(String::from_utf8_lossy(&check.stdout).contains(": ok"));
+}
+
+#[test]
+fn config_check_names_file_line_column_and_bad_values() {
+    let file = write_temp("[loop]\ngain = 0.5\n\n[sim]\nmoode = \"sky\"\n");
+    let out = pwfcd()
+        .args(["config", "check"])
+        .arg(file.path())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{}:5:1", file.path().display())),
+        "{err}"
+    );
+    assert!(err.contains("moode"), "{err}");
+
+    let file = write_temp("[loop]\ngain = 1.5\nlatency_frames = 2.0\n");
+    let out = pwfcd()
+        .args(["config", "check"])
+        .arg(file.path())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("loop.gain = 1.5") && err.contains("unstable") && err.contains("< 1.0"),
+        "{err}"
+    );
+
+    // Nothing starts on a bad config.
+    let out = pwfcd()
+        .arg("--config")
+        .arg(file.path())
+        .args(["simulate", "--frames", "10"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
+
+#[test]
+fn simulate_prints_a_json_summary() {
+    let out = pwfcd()
+        .args([
+            "simulate",
+            "--frames",
+            "400",
+            "--settle",
+            "100",
+            "--json",
+            "--set",
+            "sim.mode=bench",
+            "--set",
+            "sim.noise=false",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+    assert_eq!(v["frames"], 400);
+    assert_eq!(v["mode"], "bench");
+    let residual = v["residual_rms_nm"]["median"].as_f64().unwrap();
+    assert!(
+        residual.is_finite() && residual > 0.0 && residual < 200.0,
+        "{residual}"
+    );
+    assert!(v["frames_per_second"].as_f64().unwrap() > 0.0);
+    let strehl = v["strehl_k"]["median"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&strehl));
+}
+
+#[test]
+fn service_reports_status_and_stops_cleanly_on_sigterm() {
+    let mut child = pwfcd()
+        .args([
+            "run",
+            "--set",
+            "realtime.status_interval_s=0.5",
+            "--set",
+            "sim.samples_per_subaperture=4",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut lines = Vec::new();
+        for line in std::io::BufReader::new(stderr).lines() {
+            lines.push(line.unwrap());
+        }
+        lines
+    });
+    // Wait past calibration until status lines appear, then stop it.
+    let start = Instant::now();
+    std::thread::sleep(Duration::from_secs(8));
+    assert!(child.try_wait().unwrap().is_none(), "pwfcd exited early");
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "pwfcd did not stop on SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let lines = reader.join().unwrap();
+    let all = lines.join("\n");
+    assert_eq!(status.code(), Some(0), "{all}");
+    assert!(all.contains(" Hz | residual "), "no status line:\n{all}");
+    assert!(
+        all.contains("SIGTERM") && all.contains("stopped cleanly"),
+        "{all}"
+    );
+}
+
+#[test]
+fn deploy_configs_are_valid() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let out = pwfcd()
+                .args(["config", "check"])
+                .arg(&path)
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "{}: {}",
+                path.display(),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
+}
