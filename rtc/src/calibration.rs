@@ -143,7 +143,7 @@ impl Calibration {
         hw.set_light_source(LightSource::Science);
 
         let det = tt_im[0][0] * tt_im[1][1] - tt_im[0][1] * tt_im[1][0];
-        if !(det.abs() > 1e-30) {
+        if det.is_nan() || det.abs() <= 1e-30 {
             return Err(HardwareError("the tip/tilt mirror does not move the spots: check the tip/tilt mirror and the light source".into()));
         }
         // residual = −(TT IM)⁻¹ · mean slopes
@@ -204,7 +204,7 @@ impl Calibration {
         let k_all = s.nrows();
         let singular_values: Vec<f64> = (0..k_all).map(|i| s[i]).collect();
         let smax = singular_values.first().copied().unwrap_or(0.0);
-        if !(smax > 0.0) {
+        if smax.is_nan() || smax <= 0.0 {
             return Err(HardwareError("the DM does not move the spots: the interaction matrix is zero; check the DM and the light source".into()));
         }
         let k = singular_values

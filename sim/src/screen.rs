@@ -48,7 +48,7 @@ impl ExtrusionOperator {
                 stencil.push((u, v));
                 v += sparse_step;
             }
-            if (n - 1) % sparse_step != 0 {
+            if !(n - 1).is_multiple_of(sparse_step) {
                 stencil.push((u, n - 1));
             }
             u *= 2;

@@ -92,9 +92,9 @@ impl PupilStatistics {
             .collect();
         let count = weight.iter().map(|&w| w as f64).sum::<f64>();
         let (mut mx, mut my) = (0.0, 0.0);
-        for s in 0..n * n {
-            mx += weight[s] as f64 * grid.x(s % n) / count;
-            my += weight[s] as f64 * grid.x(s / n) / count;
+        for (s, w) in weight.iter().enumerate() {
+            mx += *w as f64 * grid.x(s % n) / count;
+            my += *w as f64 * grid.x(s / n) / count;
         }
         let wx: Vec<f32> = (0..n * n)
             .map(|s| weight[s] * (grid.x(s % n) - mx) as f32)

@@ -33,6 +33,7 @@ pub fn bessel_k(nu: f64, x: f64) -> f64 {
     sum * h
 }
 
+#[allow(clippy::excessive_precision)]
 /// Bessel function J0, Abramowitz & Stegun 9.4.1/9.4.3 (|error| < 5e-8).
 pub fn bessel_j0(x: f64) -> f64 {
     let ax = x.abs();
@@ -48,7 +49,7 @@ pub fn bessel_j0(x: f64) -> f64 {
             + y * (-0.00000077
                 + y * (-0.00552740
                     + y * (-0.00009512 + y * (0.00137237 + y * (-0.00072805 + y * 0.00014476)))));
-        let t0 = ax - 0.78539816
+        let t0 = ax - std::f64::consts::FRAC_PI_4
             + y * (-0.04166397
                 + y * (-0.00003954
                     + y * (0.00262573 + y * (-0.00054125 + y * (-0.00029333 + y * 0.00013558)))));
@@ -56,6 +57,7 @@ pub fn bessel_j0(x: f64) -> f64 {
     }
 }
 
+#[allow(clippy::excessive_precision)]
 /// Bessel function J1, Abramowitz & Stegun 9.4.4/9.4.6 (|error| < 4e-8).
 pub fn bessel_j1(x: f64) -> f64 {
     let ax = x.abs();
