@@ -13,5 +13,8 @@ fn main() {
         std::hint::black_box(&y);
     }
     let us = t.elapsed().as_secs_f64() / n as f64 * 1e6;
-    println!("{{\"matvec_349x488_us\": {us:.2}, \"gflops\": {:.2}}}", 2.0 * (rows * cols) as f64 / us / 1e3);
+    println!(
+        "{{\"matvec_349x488_us\": {us:.2}, \"gflops\": {:.2}}}",
+        2.0 * (rows * cols) as f64 / us / 1e3
+    );
 }

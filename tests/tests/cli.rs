@@ -31,16 +31,21 @@ fn default_config_prints_and_checks() {
     assert!(String::from_utf8_lossy(&check.stdout).contains(": ok"));
 }
 
-#[test]
-fn config_check_names_file_line_column_and_bad_values() {
-    let file = write_temp("[loop]\ngain = 0.5\n\n[sim]\nmoode = \"sky\"\n");
+/// `pwfcd config check FILE` must refuse the file with exit status 2; returns stderr.
+fn check_fails(file: &tempfile::NamedTempFile) -> String {
     let out = pwfcd()
         .args(["config", "check"])
         .arg(file.path())
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn config_check_names_file_line_column_and_bad_values() {
+    let file = write_temp("[loop]\ngain = 0.5\n\n[sim]\nmoode = \"sky\"\n");
+    let err = check_fails(&file);
     assert!(
         err.contains(&format!("{}:5:1", file.path().display())),
         "{err}"
@@ -48,13 +53,7 @@ fn config_check_names_file_line_column_and_bad_values() {
     assert!(err.contains("moode"), "{err}");
 
     let file = write_temp("[loop]\ngain = 1.5\nlatency_frames = 2.0\n");
-    let out = pwfcd()
-        .args(["config", "check"])
-        .arg(file.path())
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = check_fails(&file);
     assert!(
         err.contains("loop.gain = 1.5") && err.contains("unstable") && err.contains("< 1.0"),
         "{err}"
