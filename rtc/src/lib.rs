@@ -6,6 +6,7 @@
 pub mod calibration;
 pub mod centroid;
 pub mod pipeline;
+pub mod predictor;
 pub mod runner;
 
 pub use calibration::Calibration;
