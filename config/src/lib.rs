@@ -20,6 +20,7 @@ pub struct Config {
     #[serde(rename = "loop")]
     pub control: LoopConfig,
     pub reconstructor: ReconstructorConfig,
+    pub predictor: PredictorConfig,
     pub realtime: RealtimeConfig,
     pub logging: LoggingConfig,
     pub hardware: HardwareConfig,
@@ -72,6 +73,56 @@ impl Default for ReconstructorConfig {
             poke_nm: 400.0,
             frames_per_poke: 10,
             dark_frames: 200,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RegularisationKind {
+    /// Shrink F toward the persistence predictor [I 0 … 0]: large α → integrator-like.
+    Persistence,
+    /// The paper's form: shrink F toward 0 (a flat-wavefront prediction).
+    Zero,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PredictorConfig {
+    pub mix: f64,
+    pub history: u32,
+    pub training_frames: u32,
+    pub alpha_relative: f64,
+    pub horizon_frames: f64,
+    pub regularisation: RegularisationKind,
+    pub remove_mean: bool,
+    pub validation_frames: u32,
+    pub filter_file: String,
+}
+
+impl Default for PredictorConfig {
+    fn default() -> Self {
+        PredictorConfig {
+            mix: 0.0,
+            history: 10,
+            training_frames: 60000,
+            alpha_relative: 1e-3,
+            horizon_frames: 0.0,
+            regularisation: RegularisationKind::Persistence,
+            remove_mean: false,
+            validation_frames: 5000,
+            filter_file: String::new(),
+        }
+    }
+}
+
+impl PredictorConfig {
+    /// The horizon in frames: `horizon_frames`, or the loop latency when it is 0.
+    pub fn horizon(&self, latency_frames: f64) -> f64 {
+        if self.horizon_frames > 0.0 {
+            self.horizon_frames
+        } else {
+            latency_frames
         }
     }
 }
@@ -537,6 +588,49 @@ impl Config {
             1.0,
             100000.0,
             "frames averaged into the dark",
+        );
+        let p = &self.predictor;
+        v.range(
+            "predictor.mix",
+            p.mix,
+            0.0,
+            1.0,
+            "m mixes the integrator (0) and the predictor (1)",
+        );
+        v.range(
+            "predictor.history",
+            p.history as f64,
+            1.0,
+            16.0,
+            "n, frames of POL history the filter sees",
+        );
+        v.range(
+            "predictor.training_frames",
+            p.training_frames as f64,
+            100.0,
+            1_000_000.0,
+            "l, POL frames the filter is trained on",
+        );
+        v.range(
+            "predictor.alpha_relative",
+            p.alpha_relative,
+            0.0,
+            1e6,
+            "α as a fraction of the mean diagonal of D Dᵀ",
+        );
+        v.range(
+            "predictor.horizon_frames",
+            p.horizon_frames,
+            0.0,
+            10.0,
+            "τ, frames ahead to predict (0: the loop latency)",
+        );
+        v.range(
+            "predictor.validation_frames",
+            p.validation_frames as f64,
+            0.0,
+            1_000_000.0,
+            "held-out POL frames each new filter must predict better than the pure delay",
         );
         let rt = &self.realtime;
         let cpus = std::thread::available_parallelism()

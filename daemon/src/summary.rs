@@ -28,7 +28,12 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
         seconds = format!("{:.2}", t1.elapsed().as_secs_f64()),
         "calibrated"
     );
-    let pipeline = Pipeline::new(calibration, Gains::from(&cfg.control));
+    let pipeline = Pipeline::new(
+        calibration,
+        Gains::from(cfg),
+        cfg.control.latency_frames,
+        cfg.predictor.history as usize,
+    );
     Ok((hw, pipeline))
 }
 

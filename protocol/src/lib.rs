@@ -81,6 +81,8 @@ pub struct StepMetrics {
     pub dark_subapertures: u32,
     /// Time spent in the step itself, nanoseconds.
     pub compute_ns: u32,
+    /// Id of the predictive filter mixed into this frame's command; 0: integrator.
+    pub filter_id: u64,
 }
 
 /// What only a simulator knows: the true residual wavefront over the pupil.

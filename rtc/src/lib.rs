@@ -5,6 +5,7 @@
 
 pub mod calibration;
 pub mod centroid;
+pub mod filter;
 pub mod pipeline;
 pub mod predictor;
 pub mod runner;

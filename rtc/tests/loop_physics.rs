@@ -30,7 +30,7 @@ fn run(
     frames: u64,
     settle: u64,
 ) -> (f64, f64, u32) {
-    let mut p = Pipeline::new(cal.clone(), gains);
+    let mut p = Pipeline::new(cal.clone(), gains, 2.0, 10);
     let (mut rec, mut truth, mut clipped) = (Vec::new(), Vec::new(), 0);
     let mut k = 0;
     run_unpaced(hw, &mut p, frames, |r| {
@@ -63,7 +63,12 @@ fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
         cal.slaved.len()
     );
     let positions = hw.geometry().actuator_positions_m;
-    let mut pipeline = Pipeline::new(cal.clone(), Gains::from(&cfg.control));
+    let mut pipeline = Pipeline::new(
+        cal.clone(),
+        Gains::from(&cfg),
+        cfg.control.latency_frames,
+        10,
+    );
     hw.set_light_source(LightSource::Flat);
     let mut rng = rand::rngs::SmallRng::seed_from_u64(42);
     let mut frame = CameraFrame::new_boxed();
@@ -118,7 +123,7 @@ fn bench_servo_lag_follows_the_integrator_curve_and_gain_above_one_diverges() {
     for g in [0.3, 0.5, 0.7] {
         let gains = Gains {
             gain: g as f32,
-            ..Gains::from(&cfg.control)
+            ..Gains::from(&cfg)
         };
         let (rec, truth, _) = run(&mut hw, &cal, gains, 3000, 500);
         let theory = sim::theory::servo_lag_rms_nm(
@@ -145,7 +150,7 @@ fn bench_servo_lag_follows_the_integrator_curve_and_gain_above_one_diverges() {
     }
     let gains = Gains {
         gain: 1.2,
-        ..Gains::from(&cfg.control)
+        ..Gains::from(&cfg)
     };
     let (rec, _, clipped) = run(&mut hw, &cal, gains, 1500, 1000);
     println!("g = 1.2: {rec:.0} nm, {clipped} actuators clipped");
@@ -166,7 +171,7 @@ fn sky_residual_is_fitting_error_dominated_and_gain_sweep_has_a_minimum() {
     for g in [0.1, 0.5, 0.85] {
         let gains = Gains {
             gain: g as f32,
-            ..Gains::from(&cfg.control)
+            ..Gains::from(&cfg)
         };
         let (rec, truth, clipped) = run(&mut hw, &cal, gains, 2500, 500);
         println!("g = {g}: SHWFS {rec:.1} nm, true (tip/tilt removed) {truth:.1} nm, clipped ≤ {clipped}");
