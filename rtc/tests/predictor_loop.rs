@@ -1,0 +1,134 @@
+//! The predictor in the loop: POL reconstructs the injected turbulence, m = 0
+//! is the integrator bit for bit, and on the bench the pure predictor beats
+//! the integrator by more than the paper's 1.7×.
+
+use config::Config;
+use protocol::hardware::AoHardware;
+use protocol::{CameraFrame, DmCommand};
+use rtc::filter::{train, Filter, PolRecord};
+use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::{Calibration, Gains, Pipeline};
+use sim::SimulatedAo;
+
+fn config(overrides: &[&str]) -> Config {
+    Config::embedded(&overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Run `frames` frames; returns the per-frame reconstructed residual RMS and
+/// records the POL into `record` when given.
+fn run(hw: &mut SimulatedAo, p: &mut Pipeline, frames: usize, mut record: Option<&mut PolRecord>) -> Vec<f64> {
+    let mut frame = CameraFrame::new_boxed();
+    let mut cmd = DmCommand::default();
+    let mut out = Vec::with_capacity(frames);
+    for _ in 0..frames {
+        hw.read_frame(&mut frame).unwrap();
+        let s = p.step(&frame, &mut cmd);
+        hw.apply_command(&cmd).unwrap();
+        if let Some(r) = record.as_deref_mut() {
+            r.push(p.pol_nm());
+        }
+        out.push(s.residual_rms_nm as f64);
+    }
+    out
+}
+
+/// Bench, noise-free: the DM turbulence t_k is known, and the POL must equal
+/// its controlled part Q·t_k (Q = −R·IM), with the latency bookkeeping right:
+/// a POL one frame off would err by the frame-to-frame change of c (≈ 4%).
+#[test]
+fn pol_reconstructs_the_injected_turbulence() {
+    for latency in ["2.0", "1.7"] {
+        let cfg = config(&["sim.mode=bench", "sim.noise=false", &format!("loop.latency_frames={latency}")]);
+        let mut hw = SimulatedAo::new(&cfg);
+        let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+        let m = 349;
+        let n2 = cal.reference_slopes_px.len();
+        // Q = −R·IM
+        let q: Vec<f64> = (0..m * m)
+            .map(|i| {
+                let (a, b) = (i / m, i % m);
+                -(0..n2).map(|s| cal.reconstructor[a * n2 + s] as f64 * cal.interaction[(s, b)]).sum::<f64>()
+            })
+            .collect();
+        let mut p = Pipeline::new(cal, Gains::from(&cfg), cfg.control.latency_frames, 10);
+        run(&mut hw, &mut p, 300, None);
+        let mut worst: f64 = 0.0;
+        for _ in 0..50 {
+            run(&mut hw, &mut p, 1, None);
+            let t = hw.bench_command_nm();
+            let x = p.pol_nm();
+            let (mut err, mut norm) = (0.0, 0.0);
+            for a in 0..m {
+                let qt: f64 = (0..m).map(|b| q[a * m + b] * t[b] as f64).sum();
+                err += (x[a] as f64 - qt).powi(2);
+                norm += qt * qt;
+            }
+            worst = worst.max((err / norm).sqrt());
+        }
+        println!("latency {latency}: worst relative POL error {worst:.4}");
+        assert!(worst < 0.01, "latency {latency}: POL error {worst}");
+    }
+}
+
+/// With m = 0 a loaded filter changes nothing: the commands equal the plain
+/// integrator's bit for bit.
+#[test]
+fn mix_zero_is_the_integrator_bit_for_bit() {
+    let cfg = config(&[]);
+    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
+    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
+    Calibration::measure(&mut hw_b, &cfg).unwrap();
+    let mut a = Pipeline::new(cal.clone(), Gains { mix: 0.0, ..Gains::from(&cfg) }, 2.0, 10);
+    let mut b = Pipeline::new(cal, Gains { mix: 0.0, ..Gains::from(&cfg) }, 2.0, 10);
+    b.swap_filter(Some(Box::new(Filter::persistence(349, 10)))).ok().unwrap();
+    let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
+    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    for _ in 0..500 {
+        hw_a.read_frame(&mut fa).unwrap();
+        hw_b.read_frame(&mut fb).unwrap();
+        a.step(&fa, &mut ca);
+        b.step(&fb, &mut cb);
+        assert!(ca.actuators_nm.iter().zip(&cb.actuators_nm).all(|(x, y)| x.to_bits() == y.to_bits()));
+        hw_a.apply_command(&ca).unwrap();
+        hw_b.apply_command(&cb).unwrap();
+    }
+}
+
+fn bench_ratio(profile: &str) -> f64 {
+    let cfg = config(&["sim.mode=bench", "sim.noise=false", &format!("sim.turbulence.profile={profile}")]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+    run(&mut hw, &mut p, 500, None);
+    // Train on POL gathered while the integrator (g = 0.5) runs.
+    let l = 15_000;
+    let mut rec = PolRecord::new(349, 0, l + 3000);
+    let integrator = run(&mut hw, &mut p, l + 3000, Some(&mut rec));
+    let params = TrainingParams { history: 10, horizon: 2.0, alpha_relative: 1e-4, regularisation: Regularisation::Persistence, remove_mean: false };
+    let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
+    println!("{profile}: filter built in {:.1} s, validation score {:.3}", filter.meta.build_seconds, filter.meta.validation.score);
+    p.swap_filter(Some(Box::new(filter))).ok().unwrap();
+    // The pure predictor: g = 1, m = 1, leak = 1 gives c_k = F·h_k.
+    p.gains = Gains { gain: 1.0, mix: 1.0, leak: 1.0, ..p.gains };
+    let predictor = run(&mut hw, &mut p, 2500, None);
+    let (mi, mp) = (median(integrator[l..].to_vec()), median(predictor[500..].to_vec()));
+    println!("{profile}: integrator {mi:.2} nm, pure predictor {mp:.2} nm, ratio {:.2}", mi / mp);
+    mi / mp
+}
+
+#[test]
+fn bench_pure_predictor_beats_the_integrator_kaon303() {
+    let ratio = bench_ratio("kaon303");
+    assert!(ratio >= 1.7, "ratio {ratio}");
+}
+
+#[test]
+fn bench_pure_predictor_beats_the_integrator_single_layer() {
+    let ratio = bench_ratio("single");
+    assert!(ratio > 1.0, "ratio {ratio}");
+}
