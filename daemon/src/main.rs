@@ -2,7 +2,9 @@
 //! frame rate on the embedded simulated Keck-II (the service). `simulate`
 //! runs the same step unpaced; `config` prints or checks configurations.
 
+mod experiment;
 mod paced;
+mod plots;
 mod realtime;
 mod summary;
 
@@ -49,10 +51,60 @@ enum Command {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
+    /// The paper's experiments on the simulator, unpaced: on/off blocks or parameter scans.
+    Experiment {
+        #[command(subcommand)]
+        kind: ExperimentKind,
+    },
     /// Print or check configurations.
     Config {
         #[command(subcommand)]
         action: ConfigAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExperimentKind {
+    /// Alternate predictor and integrator blocks on one continuous atmosphere,
+    /// after training the filter on POL gathered while the integrator runs.
+    Onoff {
+        /// Output directory (frames.csv, summary.md, summary.json, histogram.png, timeseries.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// The paper's on-sky m = 0.4 (with the α our scan found best for it)
+        /// instead of the best stable m and α of our scans.
+        #[arg(long)]
+        paper: bool,
+        /// Blocks, starting with the predictor.
+        #[arg(long, default_value_t = 8)]
+        blocks: u32,
+        /// Frames per block.
+        #[arg(long, default_value_t = 20000)]
+        block_frames: u64,
+        /// Frames left out of the statistics after each switch.
+        #[arg(long, default_value_t = 500)]
+        discard: u64,
+    },
+    /// Sweep m, α, n or l; each point runs the predictor and then the integrator.
+    Scan {
+        /// Output directory (frames.csv, scan.md, scan.json, scan.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// The parameter to sweep.
+        #[arg(long, value_enum)]
+        param: experiment::ScanParam,
+        /// Comma-separated values, e.g. 0,0.2,0.4,0.6,0.8,1.
+        #[arg(long, value_delimiter = ',', required = true)]
+        values: Vec<f64>,
+        /// Scan with both regularisations (toward persistence and toward zero).
+        #[arg(long)]
+        both_regularisations: bool,
+        /// Frames per point for each controller.
+        #[arg(long, default_value_t = 10000)]
+        point_frames: u64,
+        /// Frames left out of the statistics after each switch.
+        #[arg(long, default_value_t = 500)]
+        discard: u64,
     },
 }
 
@@ -135,6 +187,31 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             init_logging(&cfg);
             summary::simulate(&cfg, *frames, *settle, *json, csv.as_deref())
                 .context("simulation failed")?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Experiment { kind }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            match kind {
+                ExperimentKind::Onoff { out, paper, blocks, block_frames, discard } => {
+                    let defaults = config::PredictorConfig::default();
+                    let user_mix = cfg.predictor.mix != defaults.mix;
+                    let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
+                    let args = experiment::OnOffArgs { out: out.clone(), paper: *paper, blocks: *blocks, block_frames: *block_frames, discard: *discard };
+                    experiment::onoff(&cfg, &args, user_mix, user_alpha)?;
+                }
+                ExperimentKind::Scan { out, param, values, both_regularisations, point_frames, discard } => {
+                    let args = experiment::ScanArgs {
+                        out: out.clone(),
+                        param: *param,
+                        values: values.clone(),
+                        both_regularisations: *both_regularisations,
+                        point_frames: *point_frames,
+                        discard: *discard,
+                    };
+                    experiment::scan(&cfg, &args)?;
+                }
+            }
             Ok(ExitCode::SUCCESS)
         }
         None | Some(Command::Run) => {

@@ -1,0 +1,566 @@
+//! `pwfcd experiment`: the paper's on-sky experiments, unpaced on the
+//! simulator. `onoff` alternates predictor and integrator blocks on one
+//! continuous atmosphere; `scan` sweeps m, α, n or l, each point against the
+//! integrator on the same atmosphere. Both write a directory a person can
+//! read: per-frame CSV, a summary in the layout of the paper's Table 1
+//! (Markdown and JSON) and PNG figures.
+
+use crate::plots;
+use crate::summary::{build, Stat};
+use anyhow::{bail, Context};
+use config::{Config, RegularisationKind};
+use indicatif::{ProgressBar, ProgressStyle};
+use protocol::hardware::AoHardware;
+use protocol::{CameraFrame, DmCommand};
+use rtc::filter::{train, Filter, PolRecord};
+use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::{Gains, Pipeline};
+use serde::Serialize;
+use sim::SimulatedAo;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Best stable mixing factor and α (relative) found by the scans of this
+/// simulation (README, "Predictor scans"): what `experiment onoff` runs by default.
+pub const BEST_MIX: f64 = 0.6;
+pub const BEST_ALPHA_RELATIVE: f64 = 1e-3;
+/// The paper's on-sky m, with the α our scan found best for it.
+pub const PAPER_MIX: f64 = 0.4;
+pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
+
+#[derive(Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Controller {
+    Integrator,
+    Predictor,
+}
+
+impl Controller {
+    fn name(self) -> &'static str {
+        match self {
+            Controller::Integrator => "integrator",
+            Controller::Predictor => "predictor",
+        }
+    }
+}
+
+/// One frame as the CSV records it.
+#[derive(Clone, Copy)]
+struct Row {
+    frame: u64,
+    phase: &'static str,
+    controller: Controller,
+    mix: f64,
+    history: u32,
+    training_frames: u32,
+    alpha_relative: f64,
+    filter_id: u64,
+    residual_nm: f64,
+    true_nm: f64,
+    true_no_tt_nm: f64,
+    strehl: f64,
+    clipped: u32,
+    discarded: bool,
+}
+
+/// The filter parameters in force.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FilterParams {
+    history: u32,
+    training_frames: u32,
+    alpha_relative: f64,
+    regularisation: RegularisationKind,
+}
+
+struct Lab {
+    cfg: Config,
+    hw: SimulatedAo,
+    pipeline: Pipeline,
+    rows: Vec<Row>,
+    frame: Box<CameraFrame>,
+    command: DmCommand,
+    progress: ProgressBar,
+    next_filter_id: u64,
+}
+
+impl Lab {
+    fn new(cfg: &Config, total_frames: u64) -> anyhow::Result<Lab> {
+        let mut cfg = cfg.clone();
+        cfg.predictor.history = 16; // room for any n a scan asks for
+        let (hw, pipeline) = build(&cfg)?;
+        let progress = ProgressBar::new(total_frames);
+        progress.set_style(
+            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames ({per_sec}, ETA {eta}) {msg}")
+                .expect("progress template"),
+        );
+        Ok(Lab {
+            cfg,
+            hw,
+            pipeline,
+            rows: Vec::with_capacity(total_frames as usize),
+            frame: CameraFrame::new_boxed(),
+            command: DmCommand::default(),
+            progress,
+            next_filter_id: 1,
+        })
+    }
+
+    /// Run a block of frames; the first `discard` are flagged. Returns the kept
+    /// residuals and the largest clipping count.
+    #[allow(clippy::too_many_arguments)]
+    fn block(
+        &mut self,
+        frames: u64,
+        phase: &'static str,
+        controller: Controller,
+        gains: Gains,
+        params: FilterParams,
+        discard: u64,
+        mut record: Option<&mut PolRecord>,
+    ) -> anyhow::Result<(Vec<f64>, u32)> {
+        self.pipeline.gains = match controller {
+            Controller::Integrator => Gains { mix: 0.0, ..gains },
+            Controller::Predictor => gains,
+        };
+        let mut kept = Vec::with_capacity(frames as usize);
+        let mut clipped_max = 0;
+        self.progress.set_message(format!("{phase}: {}", controller.name()));
+        for i in 0..frames {
+            self.hw.read_frame(&mut self.frame)?;
+            let step = self.pipeline.step(&self.frame, &mut self.command);
+            self.hw.apply_command(&self.command)?;
+            if let Some(r) = record.as_deref_mut() {
+                r.push(self.pipeline.pol_nm());
+            }
+            let truth = self.hw.truth().unwrap_or_default();
+            let discarded = i < discard;
+            let row = Row {
+                frame: step.frame_counter,
+                phase,
+                controller,
+                mix: if controller == Controller::Predictor { gains.mix as f64 } else { 0.0 },
+                history: params.history,
+                training_frames: params.training_frames,
+                alpha_relative: params.alpha_relative,
+                filter_id: step.filter_id,
+                residual_nm: step.residual_rms_nm as f64,
+                true_nm: truth.residual_rms_nm as f64,
+                true_no_tt_nm: truth.residual_rms_no_tt_nm as f64,
+                strehl: truth.strehl_k as f64,
+                clipped: step.clipped_actuators,
+                discarded,
+            };
+            if !discarded {
+                kept.push(row.residual_nm);
+                clipped_max = clipped_max.max(row.clipped);
+            }
+            self.rows.push(row);
+            if i % 256 == 0 {
+                self.progress.inc(256.min(frames - i));
+            }
+        }
+        Ok((kept, clipped_max))
+    }
+
+    fn train(&mut self, record: &PolRecord, p: FilterParams) -> anyhow::Result<Filter> {
+        let validation = self.cfg.predictor.validation_frames as usize;
+        let needed = p.training_frames as usize + validation;
+        let skip = record.frames().saturating_sub(needed);
+        let window = PolRecord {
+            actuators: record.actuators,
+            first_frame: record.first_frame + skip as u64,
+            data: record.data[skip * record.actuators..].to_vec(),
+        };
+        let params = TrainingParams {
+            history: p.history as usize,
+            horizon: self.cfg.predictor.horizon(self.cfg.control.latency_frames),
+            alpha_relative: p.alpha_relative,
+            regularisation: match p.regularisation {
+                RegularisationKind::Persistence => Regularisation::Persistence,
+                RegularisationKind::Zero => Regularisation::Zero,
+            },
+            remove_mean: self.cfg.predictor.remove_mean,
+        };
+        self.progress.set_message(format!("training n = {}, l = {}, α = {:e}", p.history, p.training_frames, p.alpha_relative));
+        let id = self.next_filter_id;
+        self.next_filter_id += 1;
+        let filter = train(&window, &params, validation, id).map_err(|e| anyhow::anyhow!(e))?;
+        tracing::info!("{}", format!(
+            "filter {id}: n = {}, l = {}, α = {:e} ({:.3e} nm²), built in {:.1} s, validation score {:.3} ({:.2} nm vs {:.2} nm pure delay)",
+            p.history,
+            filter.meta.training_frames,
+            p.alpha_relative,
+            filter.meta.alpha,
+            filter.meta.build_seconds,
+            filter.meta.validation.score,
+            filter.meta.validation.filter_rms_nm,
+            filter.meta.validation.delay_rms_nm
+        ));
+        Ok(filter)
+    }
+
+    fn install(&mut self, filter: Filter) -> anyhow::Result<()> {
+        self.pipeline
+            .swap_filter(Some(Box::new(filter)))
+            .map(drop)
+            .map_err(|_| anyhow::anyhow!("the filter does not fit the pipeline"))
+    }
+
+    fn write_csv(&self, path: &Path) -> anyhow::Result<()> {
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?);
+        writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
+        for r in &self.rows {
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{:e},{},{:.4},{:.4},{:.4},{:.5},{},{}",
+                r.frame,
+                r.phase,
+                r.controller.name(),
+                r.mix,
+                r.history,
+                r.training_frames,
+                r.alpha_relative,
+                r.filter_id,
+                r.residual_nm,
+                r.true_nm,
+                r.true_no_tt_nm,
+                r.strehl,
+                r.clipped,
+                u8::from(r.discarded)
+            )?;
+        }
+        w.flush()?;
+        Ok(())
+    }
+}
+
+/// One line of the paper's Table 1.
+#[derive(Serialize)]
+pub struct TableRow {
+    pub controller: String,
+    pub frames: usize,
+    pub m: Option<f64>,
+    pub n: Option<u32>,
+    pub l: Option<u32>,
+    pub alpha_relative: Option<f64>,
+    pub median_nm: f64,
+    pub std_nm: f64,
+    pub true_median_no_tt_nm: f64,
+    pub strehl_median: f64,
+}
+
+fn table_markdown(rows: &[TableRow], discarded: usize, title: &str) -> String {
+    let opt = |v: Option<String>| v.unwrap_or_else(|| "N/A".into());
+    let mut s = format!("# {title}\n\n| Controller | Frames | m | n | l | α (rel.) | Median (nm) | STD (nm) | true, TT removed (nm) | Strehl(K) |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.3} |\n",
+            r.controller,
+            r.frames,
+            opt(r.m.map(|v| format!("{v}"))),
+            opt(r.n.map(|v| v.to_string())),
+            opt(r.l.map(|v| v.to_string())),
+            opt(r.alpha_relative.map(|v| format!("{v:e}"))),
+            r.median_nm,
+            r.std_nm,
+            r.true_median_no_tt_nm,
+            r.strehl_median
+        );
+    }
+    s += &format!("\nMedian and STD are of the per-frame RMS of the SHWFS (reconstructed) residual over the 349 actuators. {discarded} frames after each switch were discarded.\n");
+    s
+}
+
+pub struct OnOffArgs {
+    pub out: PathBuf,
+    pub paper: bool,
+    pub blocks: u32,
+    pub block_frames: u64,
+    pub discard: u64,
+}
+
+pub fn onoff(cfg: &Config, a: &OnOffArgs, user_set_mix: bool, user_set_alpha: bool) -> anyhow::Result<()> {
+    let mut cfg = cfg.clone();
+    if !user_set_mix {
+        cfg.predictor.mix = if a.paper { PAPER_MIX } else { BEST_MIX };
+    }
+    if !user_set_alpha {
+        cfg.predictor.alpha_relative = if a.paper { PAPER_ALPHA_RELATIVE } else { BEST_ALPHA_RELATIVE };
+    }
+    if cfg.predictor.mix <= 0.0 {
+        bail!("predictor.mix is 0: the predictor blocks would run the integrator; set --set predictor.mix=0.4");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let p = FilterParams {
+        history: cfg.predictor.history,
+        training_frames: cfg.predictor.training_frames,
+        alpha_relative: cfg.predictor.alpha_relative,
+        regularisation: cfg.predictor.regularisation,
+    };
+    let settle = 1000;
+    let gather = p.training_frames as u64 + cfg.predictor.validation_frames as u64;
+    let total = settle + gather + a.blocks as u64 * a.block_frames;
+    let mut lab = Lab::new(&cfg, total)?;
+    let gains = Gains::from(&cfg);
+    lab.block(settle, "settle", Controller::Integrator, gains, p, settle, None)?;
+    let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
+    lab.block(gather, "training", Controller::Integrator, gains, p, gather, Some(&mut record))?;
+    let filter = lab.train(&record, p)?;
+    let meta = filter.meta.clone();
+    lab.install(filter)?;
+    let mut populations: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    for b in 0..a.blocks {
+        let c = if b % 2 == 0 { Controller::Predictor } else { Controller::Integrator };
+        let (kept, _) = lab.block(a.block_frames, "onoff", c, gains, p, a.discard, None)?;
+        populations[(b % 2) as usize].extend(kept);
+    }
+    lab.progress.finish_with_message("done");
+    lab.write_csv(&a.out.join("frames.csv"))?;
+
+    let onoff_rows: Vec<&Row> = lab.rows.iter().filter(|r| r.phase == "onoff" && !r.discarded).collect();
+    let table: Vec<TableRow> = [Controller::Predictor, Controller::Integrator]
+        .iter()
+        .map(|&c| {
+            let sel: Vec<&&Row> = onoff_rows.iter().filter(|r| r.controller == c).collect();
+            let stat = |f: fn(&Row) -> f64| Stat::of(&mut sel.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let pred = c == Controller::Predictor;
+            TableRow {
+                controller: c.name().into(),
+                frames: sel.len(),
+                m: pred.then_some(cfg.predictor.mix),
+                n: pred.then_some(p.history),
+                l: pred.then_some(p.training_frames),
+                alpha_relative: pred.then_some(p.alpha_relative),
+                median_nm: stat(|r| r.residual_nm).median,
+                std_nm: stat(|r| r.residual_nm).std,
+                true_median_no_tt_nm: stat(|r| r.true_no_tt_nm).median,
+                strehl_median: stat(|r| r.strehl).median,
+            }
+        })
+        .collect();
+    let discarded = (a.discard * a.blocks as u64) as usize;
+    let title = format!(
+        "Predictor on/off: {} mode, {} blocks of {} frames, gain {}",
+        format!("{:?}", cfg.sim.mode).to_lowercase(),
+        a.blocks,
+        a.block_frames,
+        cfg.control.gain
+    );
+    let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
+    let mut md = table_markdown(&table, discarded, &title);
+    md += &format!(
+        "\nThe predictor's median is {:.1}% {} than the integrator's. Filter {}: validation score {:.3}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.\n",
+        improvement.abs() * 100.0,
+        if improvement >= 0.0 { "lower" } else { "higher" },
+        meta.id,
+        meta.validation.score,
+        meta.alpha,
+        meta.alpha_relative,
+        meta.build_seconds
+    );
+    std::fs::write(a.out.join("summary.md"), &md)?;
+    std::fs::write(
+        a.out.join("summary.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "title": title, "table": table, "discarded_frames": discarded,
+            "improvement": improvement, "filter": meta,
+        }))?,
+    )?;
+    plots::histograms(
+        &a.out.join("histogram.png"),
+        "Per-frame SHWFS residual RMS",
+        &[("predictor", &populations[0]), ("integrator", &populations[1])],
+    )
+    .map_err(|e| anyhow::anyhow!("histogram plot: {e}"))?;
+    let ts: Vec<&Row> = lab.rows.iter().filter(|r| r.phase == "onoff").collect();
+    plots::time_series(
+        &a.out.join("timeseries.png"),
+        "SHWFS residual: predictor (shaded) and integrator",
+        &ts.iter().map(|r| r.frame).collect::<Vec<_>>(),
+        &ts.iter().map(|r| r.residual_nm).collect::<Vec<_>>(),
+        &ts.iter().map(|r| r.controller == Controller::Predictor).collect::<Vec<_>>(),
+    )
+    .map_err(|e| anyhow::anyhow!("time-series plot: {e}"))?;
+    print!("{md}");
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
+pub enum ScanParam {
+    /// The mixing factor m.
+    M,
+    /// α relative to the mean diagonal of D Dᵀ.
+    Alpha,
+    /// The history n.
+    N,
+    /// The training length l.
+    L,
+}
+
+pub struct ScanArgs {
+    pub out: PathBuf,
+    pub param: ScanParam,
+    pub values: Vec<f64>,
+    pub both_regularisations: bool,
+    pub point_frames: u64,
+    pub discard: u64,
+}
+
+#[derive(Serialize)]
+struct ScanPoint {
+    param: String,
+    value: f64,
+    regularisation: String,
+    m: f64,
+    n: u32,
+    l: u32,
+    alpha_relative: f64,
+    validation_score: f64,
+    predictor_median_nm: f64,
+    predictor_std_nm: f64,
+    integrator_median_nm: f64,
+    integrator_std_nm: f64,
+    /// predictor median / integrator median.
+    ratio: f64,
+    stable: bool,
+    note: String,
+}
+
+pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
+    if a.values.is_empty() {
+        bail!("--values needs at least one value");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let regs: Vec<RegularisationKind> = if a.both_regularisations {
+        vec![RegularisationKind::Persistence, RegularisationKind::Zero]
+    } else {
+        vec![cfg.predictor.regularisation]
+    };
+    let base = FilterParams {
+        history: cfg.predictor.history,
+        training_frames: cfg.predictor.training_frames,
+        alpha_relative: cfg.predictor.alpha_relative,
+        regularisation: cfg.predictor.regularisation,
+    };
+    let max_l = if a.param == ScanParam::L { a.values.iter().copied().fold(0.0, f64::max) as u32 } else { base.training_frames };
+    let gather = max_l as u64 + cfg.predictor.validation_frames as u64;
+    let points = (regs.len() * a.values.len()) as u64;
+    let total = 1000 + gather + points * 2 * a.point_frames;
+    let mut lab = Lab::new(cfg, total)?;
+    let gains = Gains::from(cfg);
+    if gains.mix <= 0.0 && a.param != ScanParam::M {
+        bail!("predictor.mix is 0: set --set predictor.mix=0.4 (or scan m)");
+    }
+    lab.block(1000, "settle", Controller::Integrator, gains, base, 1000, None)?;
+    let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
+    lab.block(gather, "training", Controller::Integrator, gains, base, gather, Some(&mut record))?;
+    let mut results: Vec<ScanPoint> = Vec::new();
+    let mut trained: Option<(FilterParams, f64)> = None;
+    for &reg in &regs {
+        for &value in &a.values {
+            let mut p = FilterParams { regularisation: reg, ..base };
+            let mut g = gains;
+            match a.param {
+                ScanParam::M => g.mix = value as f32,
+                ScanParam::Alpha => p.alpha_relative = value,
+                ScanParam::N => p.history = value as u32,
+                ScanParam::L => p.training_frames = value as u32,
+            }
+            let mut note = String::new();
+            let score = match trained {
+                Some((tp, s)) if tp == p => s,
+                _ => match lab.train(&record, p) {
+                    Ok(f) => {
+                        let s = f.meta.validation.score;
+                        lab.install(f)?;
+                        trained = Some((p, s));
+                        s
+                    }
+                    Err(e) => {
+                        tracing::warn!("{:?} = {value}: {e}", a.param);
+                        note = e.to_string();
+                        trained = None;
+                        lab.pipeline.swap_filter(None).ok();
+                        f64::NAN
+                    }
+                },
+            };
+            let (pred, clipped) = lab.block(a.point_frames, "scan", Controller::Predictor, g, p, a.discard, None)?;
+            if clipped > 0 {
+                // A diverged loop: open it and start the integrator afresh.
+                lab.pipeline.reset();
+            }
+            let (integ, _) = lab.block(a.point_frames, "scan", Controller::Integrator, g, p, a.discard, None)?;
+            let (sp, si) = (Stat::of(&mut pred.clone()), Stat::of(&mut integ.clone()));
+            let stable = clipped == 0 && sp.median.is_finite() && sp.median < 2.0 * si.median;
+            if !stable && note.is_empty() {
+                note = format!("unstable: median {:.0} nm, {clipped} actuators clipped", sp.median);
+            }
+            results.push(ScanPoint {
+                param: format!("{:?}", a.param).to_lowercase(),
+                value,
+                regularisation: format!("{reg:?}").to_lowercase(),
+                m: if a.param == ScanParam::M { value } else { g.mix as f64 },
+                n: p.history,
+                l: p.training_frames,
+                alpha_relative: p.alpha_relative,
+                validation_score: score,
+                predictor_median_nm: sp.median,
+                predictor_std_nm: sp.std,
+                integrator_median_nm: si.median,
+                integrator_std_nm: si.std,
+                ratio: sp.median / si.median,
+                stable,
+                note,
+            });
+        }
+    }
+    lab.progress.finish_with_message("done");
+    lab.write_csv(&a.out.join("frames.csv"))?;
+    let mut md = format!(
+        "# Scan of {:?} ({} mode, gain {}, {} frames per point and controller, {} discarded after each switch)\n\n| {:?} | regularisation | m | n | l | α (rel.) | validation | predictor median (nm) | STD | integrator median (nm) | STD | ratio | stable |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        a.param,
+        format!("{:?}", cfg.sim.mode).to_lowercase(),
+        cfg.control.gain,
+        a.point_frames,
+        a.discard,
+        a.param
+    );
+    for r in &results {
+        md += &format!(
+            "| {} | {} | {} | {} | {} | {:e} | {:.3} | {:.1} | {:.1} | {:.1} | {:.1} | {:.3} | {} |\n",
+            r.value,
+            r.regularisation,
+            r.m,
+            r.n,
+            r.l,
+            r.alpha_relative,
+            r.validation_score,
+            r.predictor_median_nm,
+            r.predictor_std_nm,
+            r.integrator_median_nm,
+            r.integrator_std_nm,
+            r.ratio,
+            if r.stable { "yes" } else { r.note.as_str() }
+        );
+    }
+    std::fs::write(a.out.join("scan.md"), &md)?;
+    std::fs::write(a.out.join("scan.json"), serde_json::to_string_pretty(&results)?)?;
+    let mut series: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
+    for reg in &regs {
+        let name = match reg {
+            RegularisationKind::Persistence => "predictor (toward persistence)",
+            RegularisationKind::Zero => "predictor (toward zero)",
+        };
+        let key = format!("{reg:?}").to_lowercase();
+        series.push((name, results.iter().filter(|r| r.regularisation == key).map(|r| (r.value, r.predictor_median_nm)).collect()));
+    }
+    series.push(("integrator", results.iter().map(|r| (r.value, r.integrator_median_nm)).collect()));
+    let label = format!("{:?}", a.param).to_lowercase();
+    plots::scan(&a.out.join("scan.png"), &format!("Scan of {label}"), &label, a.param == ScanParam::Alpha, &series)
+        .map_err(|e| anyhow::anyhow!("scan plot: {e}"))?;
+    print!("{md}");
+    println!("wrote {}", a.out.display());
+    Ok(())
+}

@@ -1,0 +1,54 @@
+//! Filter build time at Keck size: M = 349, n = 10, l = 60 000, τ = 2, the
+//! fast lag-covariance formation against the direct D Dᵀ, plus the Cholesky
+//! solve. Prints one JSON object.
+//! `cargo run --release -p pwfc-rtc --example filter_build_bench [-- --skip-direct]`
+use faer::{Mat, Par};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rtc::predictor::{normal_direct, normal_fast, solve, Regularisation, TrainingParams};
+use std::time::Instant;
+
+fn main() {
+    let skip_direct = std::env::args().any(|a| a == "--skip-direct");
+    let (m, n, l) = (349, 10, 60_000);
+    let p = TrainingParams { history: n, horizon: 2.0, alpha_relative: 1e-3, regularisation: Regularisation::Persistence, remove_mean: false };
+    let frames = l + n - 1 + p.lookahead();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
+    // A slowly varying random walk, like POL data.
+    let mut x = Mat::<f64>::zeros(m, frames);
+    for k in 1..frames {
+        for r in 0..m {
+            let w: f64 = StandardNormal.sample(&mut rng);
+            x[(r, k)] = 0.99 * x[(r, k - 1)] + w;
+        }
+    }
+    let w = p.full_window(frames).unwrap();
+    let par = Par::rayon(0);
+    let t = Instant::now();
+    let fast = normal_fast(x.as_ref(), &p, w, par);
+    let fast_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let (f, _) = solve(&fast, &p).unwrap();
+    let solve_s = t.elapsed().as_secs_f64();
+    std::hint::black_box(&f);
+    let direct_s = if skip_direct {
+        f64::NAN
+    } else {
+        let t = Instant::now();
+        let direct = normal_direct(x.as_ref(), &p, w);
+        let s = t.elapsed().as_secs_f64();
+        std::hint::black_box(&direct);
+        s
+    };
+    println!(
+        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}}}",
+        w.count,
+        rayon_threads(),
+        fast_s + solve_s,
+        direct_s / fast_s
+    );
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
