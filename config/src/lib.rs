@@ -531,17 +531,27 @@ impl Config {
             && (1.0..=10.0).contains(&c.latency_frames)
             && !c.allow_unstable
         {
-            for (key, gain, leak) in [
-                ("loop.gain", c.gain, c.leak),
-                ("loop.tt_gain", c.tt_gain, c.tt_leak),
+            // With the predictor mixed in (m > 0) only the integrator share
+            // g·(1−m) is bound by the integrator's limit; the predictor share is
+            // checked at run time by filter validation.
+            let mix = self.predictor.mix.clamp(0.0, 1.0);
+            for (key, gain, leak, share) in [
+                ("loop.gain", c.gain, c.leak, 1.0 - mix),
+                ("loop.tt_gain", c.tt_gain, c.tt_leak, 1.0),
             ] {
                 if !(0.5..=1.0).contains(&leak) {
                     continue;
                 }
-                let limit = integrator_gain_limit(c.latency_frames, leak);
+                let limit =
+                    (integrator_gain_limit(c.latency_frames, leak) / share.max(1e-9)).min(2.0);
                 if !(gain.is_finite() && gain > 0.0 && gain < limit) {
+                    let with_mix = if key == "loop.gain" && mix > 0.0 {
+                        format!(" with predictor.mix = {mix}")
+                    } else {
+                        String::new()
+                    };
                     v.push(key, gain, &format!("0 < {key} < {limit:.3}"), &format!(
-                        "a leaky integrator (leak {leak}) with a {} frame delay is unstable at gain ≥ {limit:.3} \
+                        "a leaky integrator (leak {leak}) with a {} frame delay is unstable at gain ≥ {limit:.3}{with_mix} \
                          (set loop.allow_unstable = true only to study divergence)",
                         c.latency_frames
                     ));

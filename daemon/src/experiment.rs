@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 /// Best stable mixing factor and α (relative) found by the scans of this
 /// simulation (README, "Predictor scans"): what `experiment onoff` runs by default.
-pub const BEST_MIX: f64 = 0.6;
+pub const BEST_MIX: f64 = 1.0;
 pub const BEST_ALPHA_RELATIVE: f64 = 1e-3;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
@@ -124,7 +124,8 @@ impl Lab {
         };
         let mut kept = Vec::with_capacity(frames as usize);
         let mut clipped_max = 0;
-        self.progress.set_message(format!("{phase}: {}", controller.name()));
+        self.progress
+            .set_message(format!("{phase}: {}", controller.name()));
         for i in 0..frames {
             self.hw.read_frame(&mut self.frame)?;
             let step = self.pipeline.step(&self.frame, &mut self.command);
@@ -138,7 +139,11 @@ impl Lab {
                 frame: step.frame_counter,
                 phase,
                 controller,
-                mix: if controller == Controller::Predictor { gains.mix as f64 } else { 0.0 },
+                mix: if controller == Controller::Predictor {
+                    gains.mix as f64
+                } else {
+                    0.0
+                },
                 history: params.history,
                 training_frames: params.training_frames,
                 alpha_relative: params.alpha_relative,
@@ -181,7 +186,10 @@ impl Lab {
             },
             remove_mean: self.cfg.predictor.remove_mean,
         };
-        self.progress.set_message(format!("training n = {}, l = {}, α = {:e}", p.history, p.training_frames, p.alpha_relative));
+        self.progress.set_message(format!(
+            "training n = {}, l = {}, α = {:e}",
+            p.history, p.training_frames, p.alpha_relative
+        ));
         let id = self.next_filter_id;
         self.next_filter_id += 1;
         let filter = train(&window, &params, validation, id).map_err(|e| anyhow::anyhow!(e))?;
@@ -207,7 +215,10 @@ impl Lab {
     }
 
     fn write_csv(&self, path: &Path) -> anyhow::Result<()> {
-        let mut w = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?);
+        let mut w = std::io::BufWriter::new(
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?,
+        );
         writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
         for r in &self.rows {
             writeln!(
@@ -279,18 +290,28 @@ pub struct OnOffArgs {
     pub discard: u64,
 }
 
-pub fn onoff(cfg: &Config, a: &OnOffArgs, user_set_mix: bool, user_set_alpha: bool) -> anyhow::Result<()> {
+pub fn onoff(
+    cfg: &Config,
+    a: &OnOffArgs,
+    user_set_mix: bool,
+    user_set_alpha: bool,
+) -> anyhow::Result<()> {
     let mut cfg = cfg.clone();
     if !user_set_mix {
         cfg.predictor.mix = if a.paper { PAPER_MIX } else { BEST_MIX };
     }
     if !user_set_alpha {
-        cfg.predictor.alpha_relative = if a.paper { PAPER_ALPHA_RELATIVE } else { BEST_ALPHA_RELATIVE };
+        cfg.predictor.alpha_relative = if a.paper {
+            PAPER_ALPHA_RELATIVE
+        } else {
+            BEST_ALPHA_RELATIVE
+        };
     }
     if cfg.predictor.mix <= 0.0 {
         bail!("predictor.mix is 0: the predictor blocks would run the integrator; set --set predictor.mix=0.4");
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
     let p = FilterParams {
         history: cfg.predictor.history,
         training_frames: cfg.predictor.training_frames,
@@ -302,27 +323,52 @@ pub fn onoff(cfg: &Config, a: &OnOffArgs, user_set_mix: bool, user_set_alpha: bo
     let total = settle + gather + a.blocks as u64 * a.block_frames;
     let mut lab = Lab::new(&cfg, total)?;
     let gains = Gains::from(&cfg);
-    lab.block(settle, "settle", Controller::Integrator, gains, p, settle, None)?;
+    lab.block(
+        settle,
+        "settle",
+        Controller::Integrator,
+        gains,
+        p,
+        settle,
+        None,
+    )?;
     let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
-    lab.block(gather, "training", Controller::Integrator, gains, p, gather, Some(&mut record))?;
+    lab.block(
+        gather,
+        "training",
+        Controller::Integrator,
+        gains,
+        p,
+        gather,
+        Some(&mut record),
+    )?;
     let filter = lab.train(&record, p)?;
     let meta = filter.meta.clone();
     lab.install(filter)?;
     let mut populations: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
     for b in 0..a.blocks {
-        let c = if b % 2 == 0 { Controller::Predictor } else { Controller::Integrator };
+        let c = if b % 2 == 0 {
+            Controller::Predictor
+        } else {
+            Controller::Integrator
+        };
         let (kept, _) = lab.block(a.block_frames, "onoff", c, gains, p, a.discard, None)?;
         populations[(b % 2) as usize].extend(kept);
     }
     lab.progress.finish_with_message("done");
     lab.write_csv(&a.out.join("frames.csv"))?;
 
-    let onoff_rows: Vec<&Row> = lab.rows.iter().filter(|r| r.phase == "onoff" && !r.discarded).collect();
+    let onoff_rows: Vec<&Row> = lab
+        .rows
+        .iter()
+        .filter(|r| r.phase == "onoff" && !r.discarded)
+        .collect();
     let table: Vec<TableRow> = [Controller::Predictor, Controller::Integrator]
         .iter()
         .map(|&c| {
             let sel: Vec<&&Row> = onoff_rows.iter().filter(|r| r.controller == c).collect();
-            let stat = |f: fn(&Row) -> f64| Stat::of(&mut sel.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let stat =
+                |f: fn(&Row) -> f64| Stat::of(&mut sel.iter().map(|r| f(r)).collect::<Vec<_>>());
             let pred = c == Controller::Predictor;
             TableRow {
                 controller: c.name().into(),
@@ -369,7 +415,10 @@ pub fn onoff(cfg: &Config, a: &OnOffArgs, user_set_mix: bool, user_set_alpha: bo
     plots::histograms(
         &a.out.join("histogram.png"),
         "Per-frame SHWFS residual RMS",
-        &[("predictor", &populations[0]), ("integrator", &populations[1])],
+        &[
+            ("predictor", &populations[0]),
+            ("integrator", &populations[1]),
+        ],
     )
     .map_err(|e| anyhow::anyhow!("histogram plot: {e}"))?;
     let ts: Vec<&Row> = lab.rows.iter().filter(|r| r.phase == "onoff").collect();
@@ -378,7 +427,9 @@ pub fn onoff(cfg: &Config, a: &OnOffArgs, user_set_mix: bool, user_set_alpha: bo
         "SHWFS residual: predictor (shaded) and integrator",
         &ts.iter().map(|r| r.frame).collect::<Vec<_>>(),
         &ts.iter().map(|r| r.residual_nm).collect::<Vec<_>>(),
-        &ts.iter().map(|r| r.controller == Controller::Predictor).collect::<Vec<_>>(),
+        &ts.iter()
+            .map(|r| r.controller == Controller::Predictor)
+            .collect::<Vec<_>>(),
     )
     .map_err(|e| anyhow::anyhow!("time-series plot: {e}"))?;
     print!("{md}");
@@ -431,7 +482,8 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if a.values.is_empty() {
         bail!("--values needs at least one value");
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
     let regs: Vec<RegularisationKind> = if a.both_regularisations {
         vec![RegularisationKind::Persistence, RegularisationKind::Zero]
     } else {
@@ -443,7 +495,11 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
     };
-    let max_l = if a.param == ScanParam::L { a.values.iter().copied().fold(0.0, f64::max) as u32 } else { base.training_frames };
+    let max_l = if a.param == ScanParam::L {
+        a.values.iter().copied().fold(0.0, f64::max) as u32
+    } else {
+        base.training_frames
+    };
     let gather = max_l as u64 + cfg.predictor.validation_frames as u64;
     let points = (regs.len() * a.values.len()) as u64;
     let total = 1000 + gather + points * 2 * a.point_frames;
@@ -452,14 +508,33 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if gains.mix <= 0.0 && a.param != ScanParam::M {
         bail!("predictor.mix is 0: set --set predictor.mix=0.4 (or scan m)");
     }
-    lab.block(1000, "settle", Controller::Integrator, gains, base, 1000, None)?;
+    lab.block(
+        1000,
+        "settle",
+        Controller::Integrator,
+        gains,
+        base,
+        1000,
+        None,
+    )?;
     let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
-    lab.block(gather, "training", Controller::Integrator, gains, base, gather, Some(&mut record))?;
+    lab.block(
+        gather,
+        "training",
+        Controller::Integrator,
+        gains,
+        base,
+        gather,
+        Some(&mut record),
+    )?;
     let mut results: Vec<ScanPoint> = Vec::new();
     let mut trained: Option<(FilterParams, f64)> = None;
     for &reg in &regs {
         for &value in &a.values {
-            let mut p = FilterParams { regularisation: reg, ..base };
+            let mut p = FilterParams {
+                regularisation: reg,
+                ..base
+            };
             let mut g = gains;
             match a.param {
                 ScanParam::M => g.mix = value as f32,
@@ -486,22 +561,45 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                     }
                 },
             };
-            let (pred, clipped) = lab.block(a.point_frames, "scan", Controller::Predictor, g, p, a.discard, None)?;
+            let (pred, clipped) = lab.block(
+                a.point_frames,
+                "scan",
+                Controller::Predictor,
+                g,
+                p,
+                a.discard,
+                None,
+            )?;
             if clipped > 0 {
                 // A diverged loop: open it and start the integrator afresh.
                 lab.pipeline.reset();
             }
-            let (integ, _) = lab.block(a.point_frames, "scan", Controller::Integrator, g, p, a.discard, None)?;
+            let (integ, _) = lab.block(
+                a.point_frames,
+                "scan",
+                Controller::Integrator,
+                g,
+                p,
+                a.discard,
+                None,
+            )?;
             let (sp, si) = (Stat::of(&mut pred.clone()), Stat::of(&mut integ.clone()));
             let stable = clipped == 0 && sp.median.is_finite() && sp.median < 2.0 * si.median;
             if !stable && note.is_empty() {
-                note = format!("unstable: median {:.0} nm, {clipped} actuators clipped", sp.median);
+                note = format!(
+                    "unstable: median {:.0} nm, {clipped} actuators clipped",
+                    sp.median
+                );
             }
             results.push(ScanPoint {
                 param: format!("{:?}", a.param).to_lowercase(),
                 value,
                 regularisation: format!("{reg:?}").to_lowercase(),
-                m: if a.param == ScanParam::M { value } else { g.mix as f64 },
+                m: if a.param == ScanParam::M {
+                    value
+                } else {
+                    g.mix as f64
+                },
                 n: p.history,
                 l: p.training_frames,
                 alpha_relative: p.alpha_relative,
@@ -546,7 +644,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
         );
     }
     std::fs::write(a.out.join("scan.md"), &md)?;
-    std::fs::write(a.out.join("scan.json"), serde_json::to_string_pretty(&results)?)?;
+    std::fs::write(
+        a.out.join("scan.json"),
+        serde_json::to_string_pretty(&results)?,
+    )?;
     let mut series: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
     for reg in &regs {
         let name = match reg {
@@ -554,12 +655,31 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             RegularisationKind::Zero => "predictor (toward zero)",
         };
         let key = format!("{reg:?}").to_lowercase();
-        series.push((name, results.iter().filter(|r| r.regularisation == key).map(|r| (r.value, r.predictor_median_nm)).collect()));
+        series.push((
+            name,
+            results
+                .iter()
+                .filter(|r| r.regularisation == key)
+                .map(|r| (r.value, r.predictor_median_nm))
+                .collect(),
+        ));
     }
-    series.push(("integrator", results.iter().map(|r| (r.value, r.integrator_median_nm)).collect()));
+    series.push((
+        "integrator",
+        results
+            .iter()
+            .map(|r| (r.value, r.integrator_median_nm))
+            .collect(),
+    ));
     let label = format!("{:?}", a.param).to_lowercase();
-    plots::scan(&a.out.join("scan.png"), &format!("Scan of {label}"), &label, a.param == ScanParam::Alpha, &series)
-        .map_err(|e| anyhow::anyhow!("scan plot: {e}"))?;
+    plots::scan(
+        &a.out.join("scan.png"),
+        &format!("Scan of {label}"),
+        &label,
+        a.param == ScanParam::Alpha,
+        &series,
+    )
+    .map_err(|e| anyhow::anyhow!("scan plot: {e}"))?;
     print!("{md}");
     println!("wrote {}", a.out.display());
     Ok(())

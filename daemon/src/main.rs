@@ -3,6 +3,7 @@
 //! runs the same step unpaced; `config` prints or checks configurations.
 
 mod experiment;
+mod filter_file;
 mod paced;
 mod plots;
 mod realtime;
@@ -55,6 +56,20 @@ enum Command {
     Experiment {
         #[command(subcommand)]
         kind: ExperimentKind,
+    },
+    /// Build a filter from a recorded POL sequence (.npy, shape (frames, 349)) or,
+    /// without --pol, from POL simulated while the integrator runs; write it for
+    /// numpy/astropy and for predictor.filter_file.
+    Train {
+        /// Output prefix: writes PREFIX.npy, PREFIX.bias.npy and PREFIX.json.
+        #[arg(long)]
+        out: PathBuf,
+        /// A recorded POL sequence to train on.
+        #[arg(long)]
+        pol: Option<PathBuf>,
+        /// Also save the simulated POL sequence to this .npy file.
+        #[arg(long)]
+        save_pol: Option<PathBuf>,
     },
     /// Print or check configurations.
     Config {
@@ -189,18 +204,43 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 .context("simulation failed")?;
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Train { out, pol, save_pol }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            summary::train_command(&cfg, out, pol.as_deref(), save_pol.as_deref())?;
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Experiment { kind }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             match kind {
-                ExperimentKind::Onoff { out, paper, blocks, block_frames, discard } => {
+                ExperimentKind::Onoff {
+                    out,
+                    paper,
+                    blocks,
+                    block_frames,
+                    discard,
+                } => {
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
-                    let args = experiment::OnOffArgs { out: out.clone(), paper: *paper, blocks: *blocks, block_frames: *block_frames, discard: *discard };
+                    let args = experiment::OnOffArgs {
+                        out: out.clone(),
+                        paper: *paper,
+                        blocks: *blocks,
+                        block_frames: *block_frames,
+                        discard: *discard,
+                    };
                     experiment::onoff(&cfg, &args, user_mix, user_alpha)?;
                 }
-                ExperimentKind::Scan { out, param, values, both_regularisations, point_frames, discard } => {
+                ExperimentKind::Scan {
+                    out,
+                    param,
+                    values,
+                    both_regularisations,
+                    point_frames,
+                    discard,
+                } => {
                     let args = experiment::ScanArgs {
                         out: out.clone(),
                         param: *param,

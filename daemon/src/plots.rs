@@ -36,7 +36,11 @@ pub fn histograms(path: &Path, title: &str, populations: &[(&str, &[f64])]) -> P
     if !font_ready() {
         return Ok(());
     }
-    let all: Vec<f64> = populations.iter().flat_map(|p| p.1.iter().copied()).filter(|v| v.is_finite()).collect();
+    let all: Vec<f64> = populations
+        .iter()
+        .flat_map(|p| p.1.iter().copied())
+        .filter(|v| v.is_finite())
+        .collect();
     if all.is_empty() {
         return Ok(());
     }
@@ -66,32 +70,59 @@ pub fn histograms(path: &Path, title: &str, populations: &[(&str, &[f64])]) -> P
         .x_label_area_size(45)
         .y_label_area_size(60)
         .build_cartesian_2d(lo..hi, 0.0..ymax)?;
-    chart.configure_mesh().x_desc("per-frame SHWFS residual RMS (nm)").y_desc("fraction of frames").draw()?;
-    let colours = [RGBColor(0, 160, 190), RGBColor(110, 110, 110), RGBColor(200, 80, 30), RGBColor(60, 140, 60)];
+    chart
+        .configure_mesh()
+        .x_desc("per-frame SHWFS residual RMS (nm)")
+        .y_desc("fraction of frames")
+        .draw()?;
+    let colours = [
+        RGBColor(0, 160, 190),
+        RGBColor(110, 110, 110),
+        RGBColor(200, 80, 30),
+        RGBColor(60, 140, 60),
+    ];
     for (i, ((name, _), c)) in populations.iter().zip(&counts).enumerate() {
         let colour = colours[i % colours.len()];
         chart
             .draw_series(LineSeries::new(
-                c.iter().enumerate().flat_map(|(b, &y)| [(lo + b as f64 * width, y), (lo + (b + 1) as f64 * width, y)]),
+                c.iter().enumerate().flat_map(|(b, &y)| {
+                    [(lo + b as f64 * width, y), (lo + (b + 1) as f64 * width, y)]
+                }),
                 colour.stroke_width(2),
             ))?
             .label(*name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
     }
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
     root.present()?;
     Ok(())
 }
 
 /// Per-frame residual against frame number, predictor periods shaded.
-pub fn time_series(path: &Path, title: &str, frames: &[u64], residual: &[f64], predictor: &[bool]) -> PlotResult {
+pub fn time_series(
+    path: &Path,
+    title: &str,
+    frames: &[u64],
+    residual: &[f64],
+    predictor: &[bool],
+) -> PlotResult {
     if !font_ready() || frames.is_empty() {
         return Ok(());
     }
     let (x0, x1) = (frames[0] as f64, *frames.last().unwrap() as f64 + 1.0);
     let mut sorted: Vec<f64> = residual.iter().copied().filter(|v| v.is_finite()).collect();
     sorted.sort_by(|a, b| a.total_cmp(b));
-    let ymax = sorted.get((sorted.len() as f64 * 0.999) as usize).copied().unwrap_or(1.0) * 1.1;
+    let ymax = sorted
+        .get((sorted.len() as f64 * 0.999) as usize)
+        .copied()
+        .unwrap_or(1.0)
+        * 1.1;
     let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
@@ -100,7 +131,11 @@ pub fn time_series(path: &Path, title: &str, frames: &[u64], residual: &[f64], p
         .x_label_area_size(45)
         .y_label_area_size(60)
         .build_cartesian_2d(x0..x1, 0.0..ymax)?;
-    chart.configure_mesh().x_desc("frame").y_desc("SHWFS residual RMS (nm)").draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("frame")
+        .y_desc("SHWFS residual RMS (nm)")
+        .draw()?;
     // Shade the predictor periods (cyan), as in the paper's Figure 5.
     let mut start: Option<f64> = None;
     for (i, &p) in predictor.iter().enumerate() {
@@ -108,19 +143,29 @@ pub fn time_series(path: &Path, title: &str, frames: &[u64], residual: &[f64], p
         match (p, start) {
             (true, None) => start = Some(f),
             (false, Some(s)) => {
-                chart.draw_series(std::iter::once(Rectangle::new([(s, 0.0), (f, ymax)], RGBColor(0, 200, 220).mix(0.18).filled())))?;
+                chart.draw_series(std::iter::once(Rectangle::new(
+                    [(s, 0.0), (f, ymax)],
+                    RGBColor(0, 200, 220).mix(0.18).filled(),
+                )))?;
                 start = None;
             }
             _ => {}
         }
     }
     if let Some(s) = start {
-        chart.draw_series(std::iter::once(Rectangle::new([(s, 0.0), (x1, ymax)], RGBColor(0, 200, 220).mix(0.18).filled())))?;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(s, 0.0), (x1, ymax)],
+            RGBColor(0, 200, 220).mix(0.18).filled(),
+        )))?;
     }
     // Thin the series to about 4000 points for a readable figure.
     let step = (frames.len() / 4000).max(1);
     chart.draw_series(LineSeries::new(
-        frames.iter().zip(residual).step_by(step).map(|(&f, &r)| (f as f64, r)),
+        frames
+            .iter()
+            .zip(residual)
+            .step_by(step)
+            .map(|(&f, &r)| (f as f64, r)),
         RGBColor(40, 40, 40).stroke_width(1),
     ))?;
     root.present()?;
@@ -128,16 +173,32 @@ pub fn time_series(path: &Path, title: &str, frames: &[u64], residual: &[f64], p
 }
 
 /// Median residual against a scanned parameter, predictor and integrator.
-pub fn scan(path: &Path, title: &str, x_label: &str, log_x: bool, series: &[(&str, Vec<(f64, f64)>)]) -> PlotResult {
+pub fn scan(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    log_x: bool,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> PlotResult {
     if !font_ready() {
         return Ok(());
     }
-    let xs: Vec<f64> = series.iter().flat_map(|s| s.1.iter().map(|p| if log_x { p.0.log10() } else { p.0 })).collect();
-    let ys: Vec<f64> = series.iter().flat_map(|s| s.1.iter().map(|p| p.1)).filter(|y| y.is_finite()).collect();
+    let xs: Vec<f64> = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| if log_x { p.0.log10() } else { p.0 }))
+        .collect();
+    let ys: Vec<f64> = series
+        .iter()
+        .flat_map(|s| s.1.iter().map(|p| p.1))
+        .filter(|y| y.is_finite())
+        .collect();
     if xs.is_empty() || ys.is_empty() {
         return Ok(());
     }
-    let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    let (x0, x1) = (
+        xs.iter().copied().fold(f64::INFINITY, f64::min),
+        xs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    );
     let pad = ((x1 - x0) * 0.05).max(0.05);
     let ymax = ys.iter().copied().fold(0.0, f64::max) * 1.15;
     let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
@@ -148,19 +209,41 @@ pub fn scan(path: &Path, title: &str, x_label: &str, log_x: bool, series: &[(&st
         .x_label_area_size(45)
         .y_label_area_size(60)
         .build_cartesian_2d((x0 - pad)..(x1 + pad), 0.0..ymax)?;
-    let xdesc = if log_x { format!("log10 {x_label}") } else { x_label.to_string() };
-    chart.configure_mesh().x_desc(xdesc).y_desc("median SHWFS residual RMS (nm)").draw()?;
-    let colours = [RGBColor(0, 160, 190), RGBColor(200, 80, 30), RGBColor(110, 110, 110), RGBColor(60, 140, 60)];
+    let xdesc = if log_x {
+        format!("log10 {x_label}")
+    } else {
+        x_label.to_string()
+    };
+    chart
+        .configure_mesh()
+        .x_desc(xdesc)
+        .y_desc("median SHWFS residual RMS (nm)")
+        .draw()?;
+    let colours = [
+        RGBColor(0, 160, 190),
+        RGBColor(200, 80, 30),
+        RGBColor(110, 110, 110),
+        RGBColor(60, 140, 60),
+    ];
     for (i, (name, pts)) in series.iter().enumerate() {
         let colour = colours[i % colours.len()];
-        let pts: Vec<(f64, f64)> = pts.iter().map(|p| (if log_x { p.0.log10() } else { p.0 }, p.1.min(ymax))).collect();
+        let pts: Vec<(f64, f64)> = pts
+            .iter()
+            .map(|p| (if log_x { p.0.log10() } else { p.0 }, p.1.min(ymax)))
+            .collect();
         chart
             .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
             .label(*name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
         chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))?;
     }
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
     root.present()?;
     Ok(())
 }

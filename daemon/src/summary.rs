@@ -28,12 +28,29 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
         seconds = format!("{:.2}", t1.elapsed().as_secs_f64()),
         "calibrated"
     );
-    let pipeline = Pipeline::new(
+    let mut pipeline = Pipeline::new(
         calibration,
         Gains::from(cfg),
         cfg.control.latency_frames,
         cfg.predictor.history as usize,
     );
+    if !cfg.predictor.filter_file.is_empty() {
+        let path = std::path::Path::new(&cfg.predictor.filter_file);
+        let filter = crate::filter_file::load(path)
+            .with_context(|| format!("predictor.filter_file = {}", path.display()))?;
+        tracing::info!(
+            id = filter.meta.id,
+            history = filter.meta.history,
+            score = filter.meta.validation.score,
+            "filter loaded"
+        );
+        pipeline.swap_filter(Some(Box::new(filter))).map_err(|_| {
+            anyhow::anyhow!(
+                "the filter in {} needs predictor.history ≥ its n",
+                path.display()
+            )
+        })?;
+    }
     Ok((hw, pipeline))
 }
 
@@ -208,4 +225,71 @@ fn write_csv(path: &Path, records: &[FrameRecord]) -> std::io::Result<()> {
         )?;
     }
     w.flush()
+}
+
+/// `pwfcd train`: a filter from recorded or simulated POL, written to disk.
+pub fn train_command(
+    cfg: &Config,
+    out: &Path,
+    pol: Option<&Path>,
+    save_pol: Option<&Path>,
+) -> anyhow::Result<()> {
+    use rtc::filter::{train, PolRecord};
+    use rtc::predictor::{Regularisation, TrainingParams};
+    let p = &cfg.predictor;
+    let record = match pol {
+        Some(path) => crate::filter_file::load_pol(path, protocol::N_ACTUATORS)?,
+        None => {
+            let (mut hw, mut pipeline) = build(cfg)?;
+            pipeline.gains.mix = 0.0;
+            let frames = p.training_frames as usize + p.validation_frames as usize;
+            run_unpaced(&mut hw, &mut pipeline, 1000, |_| {})?;
+            let mut record = PolRecord::new(protocol::N_ACTUATORS, 1000, frames);
+            let mut frame = protocol::CameraFrame::new_boxed();
+            let mut command = protocol::DmCommand::default();
+            use protocol::hardware::AoHardware;
+            tracing::info!(frames, "gathering POL with the integrator");
+            for _ in 0..frames {
+                hw.read_frame(&mut frame)?;
+                pipeline.step(&frame, &mut command);
+                hw.apply_command(&command)?;
+                record.push(pipeline.pol_nm());
+            }
+            if let Some(path) = save_pol {
+                crate::filter_file::save_pol(&record, path)?;
+            }
+            record
+        }
+    };
+    let params = TrainingParams {
+        history: p.history as usize,
+        horizon: p.horizon(cfg.control.latency_frames),
+        alpha_relative: p.alpha_relative,
+        regularisation: match p.regularisation {
+            config::RegularisationKind::Persistence => Regularisation::Persistence,
+            config::RegularisationKind::Zero => Regularisation::Zero,
+        },
+        remove_mean: p.remove_mean,
+    };
+    let id = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_secs());
+    let filter = train(&record, &params, p.validation_frames as usize, id)
+        .map_err(|e| anyhow::anyhow!(e))?;
+    let prefix = crate::filter_file::prefix_of(out);
+    crate::filter_file::save(&filter, &prefix)?;
+    let v = filter.meta.validation;
+    println!(
+        "filter {} ({} × {}) trained on {} frames in {:.1} s: validation score {:.3} ({:.2} nm vs {:.2} nm pure delay); wrote {}.npy, .bias.npy, .json",
+        filter.meta.id,
+        filter.meta.actuators,
+        filter.meta.actuators * filter.meta.history,
+        filter.meta.training_frames,
+        filter.meta.build_seconds,
+        v.score,
+        v.filter_rms_nm,
+        v.delay_rms_nm,
+        prefix.display()
+    );
+    Ok(())
 }

@@ -10,7 +10,12 @@ fn main() {
     let l: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20000);
     let alpha: f64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(1e-4);
     let profile = args.get(3).cloned().unwrap_or("kaon303".into());
-    let cfg = config::Config::embedded(&["sim.mode=bench".into(), "sim.noise=false".into(), format!("sim.turbulence.profile={profile}")]).unwrap();
+    let cfg = config::Config::embedded(&[
+        "sim.mode=bench".into(),
+        "sim.noise=false".into(),
+        format!("sim.turbulence.profile={profile}"),
+    ])
+    .unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
@@ -29,17 +34,50 @@ fn main() {
         rec.push(p.pol_nm());
         integ.push(s.residual_rms_nm as f64);
     }
-    println!("gathered {} frames in {:.1} s", rec.frames(), t.elapsed().as_secs_f64());
-    let params = TrainingParams { history: 10, horizon: 2.0, alpha_relative: alpha, regularisation: Regularisation::Persistence, remove_mean: false };
+    println!(
+        "gathered {} frames in {:.1} s",
+        rec.frames(),
+        t.elapsed().as_secs_f64()
+    );
+    let params = TrainingParams {
+        history: 10,
+        horizon: 2.0,
+        alpha_relative: alpha,
+        regularisation: Regularisation::Persistence,
+        remove_mean: false,
+    };
     let f = train(&rec, &params, 5000, 1).unwrap();
-    println!("filter built in {:.2} s, validation {:?}", f.meta.build_seconds, f.meta.validation);
+    println!(
+        "filter built in {:.2} s, validation {:?}",
+        f.meta.build_seconds, f.meta.validation
+    );
     p.swap_filter(Some(Box::new(f))).ok();
-    p.gains = Gains { gain: 1.0, mix: 1.0, leak: 1.0, ..p.gains };
+    p.gains = Gains {
+        gain: 1.0,
+        mix: 1.0,
+        leak: 1.0,
+        ..p.gains
+    };
     let mut pred = Vec::new();
     let t = std::time::Instant::now();
-    run_unpaced(&mut hw, &mut p, 3000, |r| pred.push(r.step.residual_rms_nm as f64)).unwrap();
-    println!("predictor frames: {:.2} ms each", t.elapsed().as_secs_f64() / 3.0);
-    let med = |v: &mut Vec<f64>| { v.sort_by(|a, b| a.total_cmp(b)); v[v.len() / 2] };
-    let (mi, mp) = (med(&mut integ[integ.len() - 3000..].to_vec()), med(&mut pred[500..].to_vec()));
-    println!("integrator {mi:.2} nm, predictor {mp:.2} nm, ratio {:.2}", mi / mp);
+    run_unpaced(&mut hw, &mut p, 3000, |r| {
+        pred.push(r.step.residual_rms_nm as f64)
+    })
+    .unwrap();
+    println!(
+        "predictor frames: {:.2} ms each",
+        t.elapsed().as_secs_f64() / 3.0
+    );
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    let (mi, mp) = (
+        med(&mut integ[integ.len() - 3000..].to_vec()),
+        med(&mut pred[500..].to_vec()),
+    );
+    println!(
+        "integrator {mi:.2} nm, predictor {mp:.2} nm, ratio {:.2}",
+        mi / mp
+    );
 }

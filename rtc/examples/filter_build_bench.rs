@@ -11,7 +11,13 @@ use std::time::Instant;
 fn main() {
     let skip_direct = std::env::args().any(|a| a == "--skip-direct");
     let (m, n, l) = (349, 10, 60_000);
-    let p = TrainingParams { history: n, horizon: 2.0, alpha_relative: 1e-3, regularisation: Regularisation::Persistence, remove_mean: false };
+    let p = TrainingParams {
+        history: n,
+        horizon: 2.0,
+        alpha_relative: 1e-3,
+        regularisation: Regularisation::Persistence,
+        remove_mean: false,
+    };
     let frames = l + n - 1 + p.lookahead();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
     // A slowly varying random walk, like POL data.
@@ -50,5 +56,7 @@ fn main() {
 }
 
 fn rayon_threads() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
 }

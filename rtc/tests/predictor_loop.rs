@@ -21,7 +21,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Run `frames` frames; returns the per-frame reconstructed residual RMS and
 /// records the POL into `record` when given.
-fn run(hw: &mut SimulatedAo, p: &mut Pipeline, frames: usize, mut record: Option<&mut PolRecord>) -> Vec<f64> {
+fn run(
+    hw: &mut SimulatedAo,
+    p: &mut Pipeline,
+    frames: usize,
+    mut record: Option<&mut PolRecord>,
+) -> Vec<f64> {
     let mut frame = CameraFrame::new_boxed();
     let mut cmd = DmCommand::default();
     let mut out = Vec::with_capacity(frames);
@@ -43,7 +48,11 @@ fn run(hw: &mut SimulatedAo, p: &mut Pipeline, frames: usize, mut record: Option
 #[test]
 fn pol_reconstructs_the_injected_turbulence() {
     for latency in ["2.0", "1.7"] {
-        let cfg = config(&["sim.mode=bench", "sim.noise=false", &format!("loop.latency_frames={latency}")]);
+        let cfg = config(&[
+            "sim.mode=bench",
+            "sim.noise=false",
+            &format!("loop.latency_frames={latency}"),
+        ]);
         let mut hw = SimulatedAo::new(&cfg);
         let cal = Calibration::measure(&mut hw, &cfg).unwrap();
         let m = 349;
@@ -52,7 +61,9 @@ fn pol_reconstructs_the_injected_turbulence() {
         let q: Vec<f64> = (0..m * m)
             .map(|i| {
                 let (a, b) = (i / m, i % m);
-                -(0..n2).map(|s| cal.reconstructor[a * n2 + s] as f64 * cal.interaction[(s, b)]).sum::<f64>()
+                -(0..n2)
+                    .map(|s| cal.reconstructor[a * n2 + s] as f64 * cal.interaction[(s, b)])
+                    .sum::<f64>()
             })
             .collect();
         let mut p = Pipeline::new(cal, Gains::from(&cfg), cfg.control.latency_frames, 10);
@@ -83,9 +94,27 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
     let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
     let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
     Calibration::measure(&mut hw_b, &cfg).unwrap();
-    let mut a = Pipeline::new(cal.clone(), Gains { mix: 0.0, ..Gains::from(&cfg) }, 2.0, 10);
-    let mut b = Pipeline::new(cal, Gains { mix: 0.0, ..Gains::from(&cfg) }, 2.0, 10);
-    b.swap_filter(Some(Box::new(Filter::persistence(349, 10)))).ok().unwrap();
+    let mut a = Pipeline::new(
+        cal.clone(),
+        Gains {
+            mix: 0.0,
+            ..Gains::from(&cfg)
+        },
+        2.0,
+        10,
+    );
+    let mut b = Pipeline::new(
+        cal,
+        Gains {
+            mix: 0.0,
+            ..Gains::from(&cfg)
+        },
+        2.0,
+        10,
+    );
+    b.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
+        .ok()
+        .unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
     let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
     for _ in 0..500 {
@@ -93,14 +122,22 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
         hw_b.read_frame(&mut fb).unwrap();
         a.step(&fa, &mut ca);
         b.step(&fb, &mut cb);
-        assert!(ca.actuators_nm.iter().zip(&cb.actuators_nm).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(ca
+            .actuators_nm
+            .iter()
+            .zip(&cb.actuators_nm)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
         hw_a.apply_command(&ca).unwrap();
         hw_b.apply_command(&cb).unwrap();
     }
 }
 
 fn bench_ratio(profile: &str) -> f64 {
-    let cfg = config(&["sim.mode=bench", "sim.noise=false", &format!("sim.turbulence.profile={profile}")]);
+    let cfg = config(&[
+        "sim.mode=bench",
+        "sim.noise=false",
+        &format!("sim.turbulence.profile={profile}"),
+    ]);
     let mut hw = SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
@@ -109,15 +146,35 @@ fn bench_ratio(profile: &str) -> f64 {
     let l = 15_000;
     let mut rec = PolRecord::new(349, 0, l + 3000);
     let integrator = run(&mut hw, &mut p, l + 3000, Some(&mut rec));
-    let params = TrainingParams { history: 10, horizon: 2.0, alpha_relative: 1e-4, regularisation: Regularisation::Persistence, remove_mean: false };
+    let params = TrainingParams {
+        history: 10,
+        horizon: 2.0,
+        alpha_relative: 1e-4,
+        regularisation: Regularisation::Persistence,
+        remove_mean: false,
+    };
     let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
-    println!("{profile}: filter built in {:.1} s, validation score {:.3}", filter.meta.build_seconds, filter.meta.validation.score);
+    println!(
+        "{profile}: filter built in {:.1} s, validation score {:.3}",
+        filter.meta.build_seconds, filter.meta.validation.score
+    );
     p.swap_filter(Some(Box::new(filter))).ok().unwrap();
     // The pure predictor: g = 1, m = 1, leak = 1 gives c_k = F·h_k.
-    p.gains = Gains { gain: 1.0, mix: 1.0, leak: 1.0, ..p.gains };
+    p.gains = Gains {
+        gain: 1.0,
+        mix: 1.0,
+        leak: 1.0,
+        ..p.gains
+    };
     let predictor = run(&mut hw, &mut p, 2500, None);
-    let (mi, mp) = (median(integrator[l..].to_vec()), median(predictor[500..].to_vec()));
-    println!("{profile}: integrator {mi:.2} nm, pure predictor {mp:.2} nm, ratio {:.2}", mi / mp);
+    let (mi, mp) = (
+        median(integrator[l..].to_vec()),
+        median(predictor[500..].to_vec()),
+    );
+    println!(
+        "{profile}: integrator {mi:.2} nm, pure predictor {mp:.2} nm, ratio {:.2}",
+        mi / mp
+    );
     mi / mp
 }
 

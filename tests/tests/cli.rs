@@ -172,3 +172,92 @@ fn deploy_configs_are_valid() {
         }
     }
 }
+
+/// `pwfcd train` writes a filter numpy can open (.npy + .json), and the
+/// daemon runs with it; a filter that fails validation is refused.
+#[test]
+fn train_writes_a_filter_the_daemon_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = dir.path().join("filter");
+    let common = [
+        "--set",
+        "sim.mode=bench",
+        "--set",
+        "sim.noise=false",
+        "--set",
+        "predictor.history=2",
+    ];
+    let out = pwfcd()
+        .args(common)
+        .args([
+            "--set",
+            "predictor.training_frames=8000",
+            "--set",
+            "predictor.validation_frames=1000",
+            "--set",
+            "predictor.alpha_relative=1e-5",
+            "train",
+            "--out",
+        ])
+        .arg(&prefix)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let npy = std::fs::read(dir.path().join("filter.npy")).unwrap();
+    assert_eq!(&npy[..6], b"\x93NUMPY");
+    let header = String::from_utf8_lossy(&npy[10..128]);
+    assert!(
+        header.contains("'<f4'") && header.contains("(349, 698"),
+        "{header}"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("filter.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["history"], 2);
+    let score = meta["validation"]["score"].as_f64().unwrap();
+    assert!(score > 0.0 && score < 1.0, "{score}");
+
+    let file = format!(
+        "predictor.filter_file={}",
+        dir.path().join("filter.json").display()
+    );
+    let run = pwfcd()
+        .args(common)
+        .args([
+            "--set",
+            &file,
+            "--set",
+            "predictor.mix=0.5",
+            "simulate",
+            "--frames",
+            "300",
+            "--settle",
+            "100",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(String::from_utf8_lossy(&run.stderr).contains("filter loaded"));
+
+    // Tamper with the validation score: the daemon must refuse the filter.
+    let bad = meta
+        .to_string()
+        .replace(&format!("\"score\":{score}"), "\"score\":1.5");
+    std::fs::write(dir.path().join("filter.json"), bad).unwrap();
+    let run = pwfcd()
+        .args(common)
+        .args(["--set", &file, "simulate", "--frames", "10"])
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("does not beat the pure delay"));
+}
