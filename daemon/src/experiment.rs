@@ -67,6 +67,7 @@ struct Row {
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct FilterParams {
     history: u32,
+    horizon: f64,
     training_frames: u32,
     alpha_relative: f64,
     regularisation: RegularisationKind,
@@ -81,12 +82,15 @@ struct Lab {
     command: DmCommand,
     progress: ProgressBar,
     next_filter_id: u64,
+    /// Gain and leak of the integrator blocks (the comparison controller).
+    integrator: (f32, f32),
 }
 
 impl Lab {
     fn new(cfg: &Config, total_frames: u64) -> anyhow::Result<Lab> {
         let mut cfg = cfg.clone();
         cfg.predictor.history = 16; // room for any n a scan asks for
+        let integrator = (cfg.control.gain as f32, cfg.control.leak as f32);
         let (hw, pipeline) = build(&cfg)?;
         let progress = ProgressBar::new(total_frames);
         progress.set_style(
@@ -102,6 +106,7 @@ impl Lab {
             command: DmCommand::default(),
             progress,
             next_filter_id: 1,
+            integrator,
         })
     }
 
@@ -118,8 +123,9 @@ impl Lab {
         discard: u64,
         mut record: Option<&mut PolRecord>,
     ) -> anyhow::Result<(Vec<f64>, u32)> {
+        let (ig, il) = self.integrator;
         self.pipeline.gains = match controller {
-            Controller::Integrator => Gains { mix: 0.0, ..gains },
+            Controller::Integrator => Gains { mix: 0.0, gain: ig, leak: il, ..gains },
             Controller::Predictor => gains,
         };
         let mut kept = Vec::with_capacity(frames as usize);
@@ -178,7 +184,7 @@ impl Lab {
         };
         let params = TrainingParams {
             history: p.history as usize,
-            horizon: self.cfg.predictor.horizon(self.cfg.control.latency_frames),
+            horizon: p.horizon,
             alpha_relative: p.alpha_relative,
             regularisation: match p.regularisation {
                 RegularisationKind::Persistence => Regularisation::Persistence,
@@ -282,7 +288,26 @@ fn table_markdown(rows: &[TableRow], discarded: usize, title: &str) -> String {
     s
 }
 
+/// The comparison integrator of an experiment: gain and leak (default: loop.gain, loop.leak).
+#[derive(Clone, Copy, Default)]
+pub struct IntegratorArgs {
+    pub gain: Option<f64>,
+    pub leak: Option<f64>,
+}
+
+impl IntegratorArgs {
+    fn resolve(&self, cfg: &Config) -> anyhow::Result<(f32, f32)> {
+        let (g, l) = (self.gain.unwrap_or(cfg.control.gain), self.leak.unwrap_or(cfg.control.leak));
+        let limit = config::integrator_gain_limit(cfg.control.latency_frames, l);
+        if !(g > 0.0 && g < limit) || !(0.5..=1.0).contains(&l) {
+            bail!("--integrator-gain {g} with leak {l} is not a stable integrator (gain must be in (0, {limit:.3}), leak in [0.5, 1])");
+        }
+        Ok((g as f32, l as f32))
+    }
+}
+
 pub struct OnOffArgs {
+    pub integrator: IntegratorArgs,
     pub out: PathBuf,
     pub paper: bool,
     pub blocks: u32,
@@ -314,6 +339,7 @@ pub fn onoff(
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     let p = FilterParams {
         history: cfg.predictor.history,
+        horizon: cfg.predictor.horizon(cfg.control.latency_frames),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -322,6 +348,7 @@ pub fn onoff(
     let gather = p.training_frames as u64 + cfg.predictor.validation_frames as u64;
     let total = settle + gather + a.blocks as u64 * a.block_frames;
     let mut lab = Lab::new(&cfg, total)?;
+    lab.integrator = a.integrator.resolve(&cfg)?;
     let gains = Gains::from(&cfg);
     lab.block(
         settle,
@@ -386,11 +413,14 @@ pub fn onoff(
         .collect();
     let discarded = (a.discard * a.blocks as u64) as usize;
     let title = format!(
-        "Predictor on/off: {} mode, {} blocks of {} frames, gain {}",
+        "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, leak {}; integrator gain {}, leak {}",
         format!("{:?}", cfg.sim.mode).to_lowercase(),
         a.blocks,
         a.block_frames,
-        cfg.control.gain
+        cfg.control.gain,
+        cfg.control.leak,
+        lab.integrator.0,
+        lab.integrator.1
     );
     let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
     let mut md = table_markdown(&table, discarded, &title);
@@ -447,9 +477,12 @@ pub enum ScanParam {
     N,
     /// The training length l.
     L,
+    /// The prediction horizon τ in frames.
+    Tau,
 }
 
 pub struct ScanArgs {
+    pub integrator: IntegratorArgs,
     pub out: PathBuf,
     pub param: ScanParam,
     pub values: Vec<f64>,
@@ -491,6 +524,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     };
     let base = FilterParams {
         history: cfg.predictor.history,
+        horizon: cfg.predictor.horizon(cfg.control.latency_frames),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -504,6 +538,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     let points = (regs.len() * a.values.len()) as u64;
     let total = 1000 + gather + points * 2 * a.point_frames;
     let mut lab = Lab::new(cfg, total)?;
+    lab.integrator = a.integrator.resolve(cfg)?;
     let gains = Gains::from(cfg);
     if gains.mix <= 0.0 && a.param != ScanParam::M {
         bail!("predictor.mix is 0: set --set predictor.mix=0.4 (or scan m)");
@@ -541,6 +576,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 ScanParam::Alpha => p.alpha_relative = value,
                 ScanParam::N => p.history = value as u32,
                 ScanParam::L => p.training_frames = value as u32,
+                ScanParam::Tau => p.horizon = value,
             }
             let mut note = String::new();
             let score = match trained {

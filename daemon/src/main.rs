@@ -99,6 +99,12 @@ enum ExperimentKind {
         /// Frames left out of the statistics after each switch.
         #[arg(long, default_value_t = 500)]
         discard: u64,
+        /// Gain of the comparison integrator (default loop.gain).
+        #[arg(long)]
+        integrator_gain: Option<f64>,
+        /// Leak of the comparison integrator (default loop.leak).
+        #[arg(long)]
+        integrator_leak: Option<f64>,
     },
     /// Sweep m, α, n or l; each point runs the predictor and then the integrator.
     Scan {
@@ -120,6 +126,12 @@ enum ExperimentKind {
         /// Frames left out of the statistics after each switch.
         #[arg(long, default_value_t = 500)]
         discard: u64,
+        /// Gain of the comparison integrator (default loop.gain).
+        #[arg(long)]
+        integrator_gain: Option<f64>,
+        /// Leak of the comparison integrator (default loop.leak).
+        #[arg(long)]
+        integrator_leak: Option<f64>,
     },
 }
 
@@ -220,11 +232,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     blocks,
                     block_frames,
                     discard,
+                    integrator_gain,
+                    integrator_leak,
                 } => {
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
                     let args = experiment::OnOffArgs {
+                        integrator: experiment::IntegratorArgs { gain: *integrator_gain, leak: *integrator_leak },
                         out: out.clone(),
                         paper: *paper,
                         blocks: *blocks,
@@ -240,8 +255,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     both_regularisations,
                     point_frames,
                     discard,
+                    integrator_gain,
+                    integrator_leak,
                 } => {
                     let args = experiment::ScanArgs {
+                        integrator: experiment::IntegratorArgs { gain: *integrator_gain, leak: *integrator_leak },
                         out: out.clone(),
                         param: *param,
                         values: values.clone(),
