@@ -125,7 +125,12 @@ impl Lab {
     ) -> anyhow::Result<(Vec<f64>, u32)> {
         let (ig, il) = self.integrator;
         self.pipeline.gains = match controller {
-            Controller::Integrator => Gains { mix: 0.0, gain: ig, leak: il, ..gains },
+            Controller::Integrator => Gains {
+                mix: 0.0,
+                gain: ig,
+                leak: il,
+                ..gains
+            },
             Controller::Predictor => gains,
         };
         let mut kept = Vec::with_capacity(frames as usize);
@@ -297,7 +302,10 @@ pub struct IntegratorArgs {
 
 impl IntegratorArgs {
     fn resolve(&self, cfg: &Config) -> anyhow::Result<(f32, f32)> {
-        let (g, l) = (self.gain.unwrap_or(cfg.control.gain), self.leak.unwrap_or(cfg.control.leak));
+        let (g, l) = (
+            self.gain.unwrap_or(cfg.control.gain),
+            self.leak.unwrap_or(cfg.control.leak),
+        );
         let limit = config::integrator_gain_limit(cfg.control.latency_frames, l);
         if !(g > 0.0 && g < limit) || !(0.5..=1.0).contains(&l) {
             bail!("--integrator-gain {g} with leak {l} is not a stable integrator (gain must be in (0, {limit:.3}), leak in [0.5, 1])");
@@ -505,6 +513,9 @@ struct ScanPoint {
     predictor_std_nm: f64,
     integrator_median_nm: f64,
     integrator_std_nm: f64,
+    /// Median true residual over the pupil, tip/tilt removed.
+    predictor_true_nm: f64,
+    integrator_true_nm: f64,
     /// predictor median / integrator median.
     ratio: f64,
     stable: bool,
@@ -597,6 +608,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                     }
                 },
             };
+            let pred_start = lab.rows.len();
             let (pred, clipped) = lab.block(
                 a.point_frames,
                 "scan",
@@ -610,6 +622,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 // A diverged loop: open it and start the integrator afresh.
                 lab.pipeline.reset();
             }
+            let integ_start = lab.rows.len();
             let (integ, _) = lab.block(
                 a.point_frames,
                 "scan",
@@ -620,6 +633,20 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 None,
             )?;
             let (sp, si) = (Stat::of(&mut pred.clone()), Stat::of(&mut integ.clone()));
+            let true_median = |rows: &[Row]| {
+                Stat::of(
+                    &mut rows
+                        .iter()
+                        .filter(|r| !r.discarded)
+                        .map(|r| r.true_no_tt_nm)
+                        .collect::<Vec<_>>(),
+                )
+                .median
+            };
+            let (pt, it) = (
+                true_median(&lab.rows[pred_start..integ_start]),
+                true_median(&lab.rows[integ_start..]),
+            );
             let stable = clipped == 0 && sp.median.is_finite() && sp.median < 2.0 * si.median;
             if !stable && note.is_empty() {
                 note = format!(
@@ -644,6 +671,8 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 predictor_std_nm: sp.std,
                 integrator_median_nm: si.median,
                 integrator_std_nm: si.std,
+                predictor_true_nm: pt,
+                integrator_true_nm: it,
                 ratio: sp.median / si.median,
                 stable,
                 note,
@@ -653,7 +682,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     lab.progress.finish_with_message("done");
     lab.write_csv(&a.out.join("frames.csv"))?;
     let mut md = format!(
-        "# Scan of {:?} ({} mode, gain {}, {} frames per point and controller, {} discarded after each switch)\n\n| {:?} | regularisation | m | n | l | α (rel.) | validation | predictor median (nm) | STD | integrator median (nm) | STD | ratio | stable |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "# Scan of {:?} ({} mode, gain {}, {} frames per point and controller, {} discarded after each switch)\n\n| {:?} | regularisation | m | n | l | α (rel.) | validation | predictor median (nm) | STD | integrator median (nm) | STD | ratio | true pred./integ. (nm) | stable |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.param,
         format!("{:?}", cfg.sim.mode).to_lowercase(),
         cfg.control.gain,
@@ -663,7 +692,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     );
     for r in &results {
         md += &format!(
-            "| {} | {} | {} | {} | {} | {:e} | {:.3} | {:.1} | {:.1} | {:.1} | {:.1} | {:.3} | {} |\n",
+            "| {} | {} | {} | {} | {} | {:e} | {:.3} | {:.1} | {:.1} | {:.1} | {:.1} | {:.3} | {:.1} / {:.1} | {} |\n",
             r.value,
             r.regularisation,
             r.m,
@@ -676,6 +705,8 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             r.integrator_median_nm,
             r.integrator_std_nm,
             r.ratio,
+            r.predictor_true_nm,
+            r.integrator_true_nm,
             if r.stable { "yes" } else { r.note.as_str() }
         );
     }

@@ -239,7 +239,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
                     let args = experiment::OnOffArgs {
-                        integrator: experiment::IntegratorArgs { gain: *integrator_gain, leak: *integrator_leak },
+                        integrator: experiment::IntegratorArgs {
+                            gain: *integrator_gain,
+                            leak: *integrator_leak,
+                        },
                         out: out.clone(),
                         paper: *paper,
                         blocks: *blocks,
@@ -259,7 +262,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     integrator_leak,
                 } => {
                     let args = experiment::ScanArgs {
-                        integrator: experiment::IntegratorArgs { gain: *integrator_gain, leak: *integrator_leak },
+                        integrator: experiment::IntegratorArgs {
+                            gain: *integrator_gain,
+                            leak: *integrator_leak,
+                        },
                         out: out.clone(),
                         param: *param,
                         values: values.clone(),

@@ -4,7 +4,8 @@ use rtc::filter::{train, PolRecord};
 use rtc::predictor::{Regularisation, TrainingParams};
 use rtc::{Calibration, Gains, Pipeline};
 fn main() {
-    let cfg = config::Config::embedded(&["sim.mode=bench".into(), "sim.noise=false".into()]).unwrap();
+    let cfg =
+        config::Config::embedded(&["sim.mode=bench".into(), "sim.noise=false".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
@@ -20,12 +21,27 @@ fn main() {
         }
     }
     for a in [1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0] {
-        let params = TrainingParams { history: 2, horizon: 2.0, alpha_relative: a, regularisation: Regularisation::Persistence, remove_mean: false };
+        let params = TrainingParams {
+            history: 2,
+            horizon: 2.0,
+            alpha_relative: a,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+        };
         let f = match train(&rec, &params, 1000, 1) {
             Ok(f) => f,
-            Err(e) => { println!("α {a:e}: {e}"); continue; }
+            Err(e) => {
+                println!("α {a:e}: {e}");
+                continue;
+            }
         };
         let tr = f.validate(&rec, 0, 7990, 2.0);
-        println!("α {a:e}: train {:.2} nm (delay {:.2}), held out {:.2} (delay {:.2})", tr.filter_rms_nm, tr.delay_rms_nm, f.meta.validation.filter_rms_nm, f.meta.validation.delay_rms_nm);
+        println!(
+            "α {a:e}: train {:.2} nm (delay {:.2}), held out {:.2} (delay {:.2})",
+            tr.filter_rms_nm,
+            tr.delay_rms_nm,
+            f.meta.validation.filter_rms_nm,
+            f.meta.validation.delay_rms_nm
+        );
     }
 }

@@ -261,3 +261,80 @@ fn train_writes_a_filter_the_daemon_loads() {
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("does not beat the pure delay"));
 }
+
+/// `pwfcd experiment onoff` writes the per-frame CSV, the Table-1 summary in
+/// Markdown and JSON, and the figures; discarded frames are counted.
+#[test]
+fn onoff_experiment_writes_its_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = pwfcd()
+        .args([
+            "--set",
+            "sim.mode=bench",
+            "--set",
+            "sim.noise=false",
+            "--set",
+            "predictor.history=2",
+        ])
+        .args([
+            "--set",
+            "predictor.training_frames=8000",
+            "--set",
+            "predictor.validation_frames=1000",
+            "--set",
+            "predictor.alpha_relative=1e-5",
+        ])
+        .args([
+            "--set",
+            "predictor.mix=0.5",
+            "experiment",
+            "onoff",
+            "--blocks",
+            "2",
+            "--block-frames",
+            "600",
+            "--discard",
+            "100",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(dir.path().join("frames.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert!(lines[0].starts_with("frame,phase,controller,m,n,l,alpha_relative"));
+    assert_eq!(lines.len() - 1, 1000 + 9000 + 1200);
+    let onoff: Vec<&&str> = lines.iter().filter(|l| l.contains(",onoff,")).collect();
+    assert_eq!(onoff.len(), 1200);
+    assert_eq!(
+        onoff.iter().filter(|l| l.ends_with(",1")).count(),
+        200,
+        "discarded frames flagged"
+    );
+    let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
+    assert!(
+        md.contains("| Controller | Frames | m | n | l | α (rel.) | Median (nm) | STD (nm)"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| predictor | 500 | 0.5 | 2 | 8000 |")
+            && md.contains("| integrator | 500 | N/A |"),
+        "{md}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["discarded_frames"], 200);
+    assert!(json["table"][0]["median_nm"].as_f64().unwrap() > 0.0);
+    if std::path::Path::new("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf").exists() {
+        for png in ["histogram.png", "timeseries.png"] {
+            let bytes = std::fs::read(dir.path().join(png)).unwrap();
+            assert_eq!(&bytes[1..4], b"PNG", "{png}");
+        }
+    }
+}
