@@ -20,10 +20,13 @@ use sim::SimulatedAo;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Best stable mixing factor and α (relative) found by the scans of this
-/// simulation (README, "Predictor scans"): what `experiment onoff` runs by default.
+/// Best stable mixing factor, α (relative) and horizon at g = 0.5 found by the
+/// scans of this simulation (README, "Predictor scans"): what `experiment
+/// onoff` runs by default. The horizon is the 2-frame latency plus the
+/// ≈ 1-frame lag that the g = 0.5 mixed law adds to the prediction.
 pub const BEST_MIX: f64 = 1.0;
 pub const BEST_ALPHA_RELATIVE: f64 = 1e-3;
+pub const BEST_HORIZON_FRAMES: f64 = 3.0;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
@@ -307,7 +310,7 @@ impl IntegratorArgs {
             self.leak.unwrap_or(cfg.control.leak),
         );
         let limit = config::integrator_gain_limit(cfg.control.latency_frames, l);
-        if !(g > 0.0 && g < limit) || !(0.5..=1.0).contains(&l) {
+        if !(g > 0.0 && g < limit && (0.5..=1.0).contains(&l)) {
             bail!("--integrator-gain {g} with leak {l} is not a stable integrator (gain must be in (0, {limit:.3}), leak in [0.5, 1])");
         }
         Ok((g as f32, l as f32))
@@ -339,6 +342,9 @@ pub fn onoff(
         } else {
             BEST_ALPHA_RELATIVE
         };
+    }
+    if !a.paper && !user_set_mix && cfg.predictor.horizon_frames == 0.0 {
+        cfg.predictor.horizon_frames = BEST_HORIZON_FRAMES;
     }
     if cfg.predictor.mix <= 0.0 {
         bail!("predictor.mix is 0: the predictor blocks would run the integrator; set --set predictor.mix=0.4");
@@ -433,10 +439,11 @@ pub fn onoff(
     let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
     let mut md = table_markdown(&table, discarded, &title);
     md += &format!(
-        "\nThe predictor's median is {:.1}% {} than the integrator's. Filter {}: validation score {:.3}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.\n",
+        "\nThe predictor's median is {:.1}% {} than the integrator's. Filter {}: horizon τ = {} frames, validation score {:.3}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.\n",
         improvement.abs() * 100.0,
         if improvement >= 0.0 { "lower" } else { "higher" },
         meta.id,
+        meta.horizon_frames,
         meta.validation.score,
         meta.alpha,
         meta.alpha_relative,
@@ -601,7 +608,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                     }
                     Err(e) => {
                         tracing::warn!("{:?} = {value}: {e}", a.param);
-                        note = e.to_string();
+                        note = "filter rejected by validation: the loop ran the integrator".into();
                         trained = None;
                         lab.pipeline.swap_filter(None).ok();
                         f64::NAN
@@ -707,7 +714,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             r.ratio,
             r.predictor_true_nm,
             r.integrator_true_nm,
-            if r.stable { "yes" } else { r.note.as_str() }
+            if r.note.is_empty() { "yes" } else { r.note.as_str() }
         );
     }
     std::fs::write(a.out.join("scan.md"), &md)?;

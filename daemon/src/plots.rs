@@ -54,7 +54,8 @@ pub fn histograms(path: &Path, title: &str, populations: &[(&str, &[f64])]) -> P
         .iter()
         .map(|(_, v)| {
             let mut c = vec![0.0; bins];
-            for x in v.iter().filter(|x| x.is_finite()) {
+            // Frames beyond the 99.5th percentile of all populations fall off the right edge.
+            for x in v.iter().filter(|x| x.is_finite() && **x <= hi) {
                 let b = (((x - lo) / width) as usize).min(bins - 1);
                 c[b] += 1.0 / v.len() as f64;
             }
@@ -72,7 +73,9 @@ pub fn histograms(path: &Path, title: &str, populations: &[(&str, &[f64])]) -> P
         .build_cartesian_2d(lo..hi, 0.0..ymax)?;
     chart
         .configure_mesh()
-        .x_desc("per-frame SHWFS residual RMS (nm)")
+        .x_desc(
+            "per-frame SHWFS residual RMS (nm); the top 0.5% of frames lie beyond the right edge",
+        )
         .y_desc("fraction of frames")
         .draw()?;
     let colours = [
