@@ -220,7 +220,7 @@ impl Default for SimConfig {
             mode: SimMode::Sky,
             seed: 1,
             noise: true,
-            samples_per_subaperture: 8,
+            samples_per_subaperture: 6,
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),
             star: StarConfig::default(),

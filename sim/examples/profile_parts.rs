@@ -31,7 +31,7 @@ fn main() {
         atm.sample(&mut out);
     }
     let sample = t.elapsed().as_secs_f64() / frames as f64 * 1e6;
-    let mut cam = sim::camera::Ocam2k::new(&cfg.sim.camera, true, 1000.0, 3);
+    let mut cam = sim::camera::Ocam2k::new(&cfg.sim.camera, true, 1000.0, 3, vec![true; 80 * 80]);
     let photons = vec![1.0f32; 80 * 80];
     let t = Instant::now();
     for _ in 0..frames {

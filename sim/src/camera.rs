@@ -2,8 +2,9 @@
 //! current and clock-induced charge → EM register (Gamma(n, G): excess noise
 //! factor √2) → read noise → ADU with bias, quantisation and 14-bit saturation.
 //!
-//! Only the 80×80 region holding the SH spots is read out and simulated;
-//! the rest of the 240×240 frame holds the bias level.
+//! Only the pixels of the valid subapertures are simulated (the pixels the
+//! RTC reads); the rest of the 240×240 frame, including unused parts of the
+//! 80×80 spot region, holds the bias level.
 
 use crate::shwfs::{ROI, ROI_ORIGIN};
 use config::CameraConfig;
@@ -22,13 +23,23 @@ pub struct Ocam2k {
     /// same result; on a 2-core VM thread wake-ups cost more than they save).
     rngs: Vec<SmallRng>,
     roi_adu: Vec<u16>,
+    /// ROI pixels that are simulated (those of valid subapertures).
+    simulated: Vec<bool>,
 }
 
 /// Rows per parallel band of the ROI.
 const BAND: usize = 10;
 
 impl Ocam2k {
-    pub fn new(cfg: &CameraConfig, noise: bool, frame_rate_hz: f64, seed: u64) -> Ocam2k {
+    /// `simulated[y * ROI + x]`: ROI pixels to simulate; the others read the bias.
+    pub fn new(
+        cfg: &CameraConfig,
+        noise: bool,
+        frame_rate_hz: f64,
+        seed: u64,
+        simulated: Vec<bool>,
+    ) -> Ocam2k {
+        assert_eq!(simulated.len(), ROI * ROI);
         Ocam2k {
             cfg: cfg.clone(),
             noise,
@@ -38,6 +49,7 @@ impl Ocam2k {
                 .map(|b| SmallRng::seed_from_u64(seed.wrapping_add(b as u64 * 7919)))
                 .collect(),
             roi_adu: vec![0; ROI * ROI],
+            simulated,
         }
     }
 
@@ -52,10 +64,11 @@ impl Ocam2k {
 
     /// Expose: `photons` per ROI pixel (ROI × ROI) into `frame`.
     pub fn expose(&mut self, photons: &[f32], frame: &mut CameraFrame) {
-        let bias = self.cfg.bias_adu.round().clamp(0.0, self.full_scale) as u16;
         // Outside the ROI: bias. (Cheap: the frame is rewritten each time so a
         // caller's buffer never carries stale data.)
-        frame.pixels.fill(bias);
+        frame
+            .pixels
+            .fill(self.cfg.bias_adu.round().clamp(0.0, self.full_scale) as u16);
         let (g, read_out_e, noise, background) = (
             self.cfg.em_gain,
             self.cfg.read_noise_e * self.cfg.em_gain,
@@ -64,16 +77,29 @@ impl Ocam2k {
         );
         let cfg = &self.cfg;
         let full_scale = self.full_scale;
+        let background_limit = (-background).exp();
+        let bias = cfg.bias_adu.round().clamp(0.0, full_scale) as u16;
         self.roi_adu
             .chunks_mut(BAND * ROI)
             .zip(photons.chunks(BAND * ROI))
             .zip(self.rngs.iter_mut())
-            .for_each(|((adu, photons), rng)| {
-                for (a, p) in adu.iter_mut().zip(photons) {
+            .zip(self.simulated.chunks(BAND * ROI))
+            .for_each(|(((adu, photons), rng), simulated)| {
+                for ((a, p), &sim) in adu.iter_mut().zip(photons).zip(simulated) {
+                    if !sim {
+                        *a = bias;
+                        continue;
+                    }
                     let mean_e = *p as f64 * cfg.qe + background;
                     let out_e = if noise {
                         let r: f64 = StandardNormal.sample(rng);
-                        detect(rng, mean_e, g, cfg.excess_noise) + read_out_e * r
+                        // Unlit pixels (most of the ROI) share one Poisson threshold.
+                        let limit = if *p == 0.0 {
+                            background_limit
+                        } else {
+                            (-mean_e).exp()
+                        };
+                        detect(rng, mean_e, limit, g, cfg.excess_noise) + read_out_e * r
                     } else {
                         mean_e * g
                     };
@@ -93,14 +119,15 @@ impl Ocam2k {
 /// limit: mean λG, variance F²λG² (skewness below 0.2).
 const NORMAL_LIMIT_E: f64 = 30.0;
 
-/// Output electrons of the EM register for a pixel of mean `mean_e` input electrons.
-fn detect(rng: &mut SmallRng, mean_e: f64, gain: f64, excess_noise: bool) -> f64 {
+/// Output electrons of the EM register for a pixel of mean `mean_e` input
+/// electrons; `limit` = exp(−mean_e), passed in so unlit pixels share it.
+fn detect(rng: &mut SmallRng, mean_e: f64, limit: f64, gain: f64, excess_noise: bool) -> f64 {
     if mean_e >= NORMAL_LIMIT_E {
         let z: f64 = StandardNormal.sample(rng);
         let f2 = if excess_noise { 2.0 } else { 1.0 };
         return (gain * (mean_e + (f2 * mean_e).sqrt() * z)).max(0.0);
     }
-    let n = poisson(rng, mean_e);
+    let n = poisson(rng, mean_e, limit);
     if n == 0 {
         0.0
     } else if excess_noise {
@@ -110,12 +137,11 @@ fn detect(rng: &mut SmallRng, mean_e: f64, gain: f64, excess_noise: bool) -> f64
     }
 }
 
-/// Poisson deviate by inversion (means below [`NORMAL_LIMIT_E`]).
-fn poisson(rng: &mut SmallRng, mean: f64) -> u64 {
+/// Poisson deviate by inversion (means below [`NORMAL_LIMIT_E`]); `limit` = exp(−mean).
+fn poisson(rng: &mut SmallRng, mean: f64, limit: f64) -> u64 {
     if mean <= 0.0 {
         return 0;
     }
-    let limit = (-mean).exp();
     let mut k = 0;
     let mut p: f64 = rng.random();
     while p > limit {
@@ -166,7 +192,7 @@ mod tests {
             let mut s = 0.0;
             let mut s2 = 0.0;
             for _ in 0..n {
-                let out = detect(&mut rng, mean_in, g, true);
+                let out = detect(&mut rng, mean_in, (-mean_in).exp(), g, true);
                 s += out;
                 s2 += out * out;
             }
@@ -184,7 +210,7 @@ mod tests {
     #[test]
     fn saturates_at_14_bits_and_holds_bias_outside_the_roi() {
         let cfg = CameraConfig::default();
-        let mut cam = Ocam2k::new(&cfg, false, 1000.0, 1);
+        let mut cam = Ocam2k::new(&cfg, false, 1000.0, 1, vec![true; ROI * ROI]);
         let mut photons = vec![0.0f32; ROI * ROI];
         photons[0] = 1e7;
         let mut frame = CameraFrame::new_boxed();

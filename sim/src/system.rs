@@ -173,11 +173,22 @@ impl SimulatedAo {
         let influence = Influence::gaussian(&grid, s.dm.coupling);
         let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
         let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate);
+        let mut simulated = vec![false; ROI * ROI];
+        for sub in &shwfs.subapertures {
+            for y in 0..PIXELS_PER_SUBAPERTURE {
+                for x in 0..PIXELS_PER_SUBAPERTURE {
+                    simulated[(sub.iy * PIXELS_PER_SUBAPERTURE + y) * ROI
+                        + sub.ix * PIXELS_PER_SUBAPERTURE
+                        + x] = true;
+                }
+            }
+        }
         let camera = Ocam2k::new(
             &s.camera,
             s.noise,
             rate,
             s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            simulated,
         );
         let peak_e = shwfs.photons_per_subaperture
             * s.camera.qe
