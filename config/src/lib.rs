@@ -96,6 +96,7 @@ pub struct PredictorConfig {
     pub horizon_frames: f64,
     pub regularisation: RegularisationKind,
     pub remove_mean: bool,
+    pub compensate_control_law: bool,
     pub validation_frames: u32,
     pub filter_file: String,
 }
@@ -110,6 +111,7 @@ impl Default for PredictorConfig {
             horizon_frames: 0.0,
             regularisation: RegularisationKind::Persistence,
             remove_mean: false,
+            compensate_control_law: false,
             validation_frames: 5000,
             filter_file: String::new(),
         }

@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
-use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::predictor::{LawCompensation, Regularisation, TrainingParams};
 use rtc::{Gains, Pipeline};
 use serde::Serialize;
 use sim::SimulatedAo;
@@ -30,6 +30,11 @@ pub const BEST_HORIZON_FRAMES: f64 = 3.0;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
+
+/// The control-law compensation for mixing factor `mix`, when configured.
+fn law_for(cfg: &Config, mix: f64) -> Option<LawCompensation> {
+    (cfg.predictor.compensate_control_law && mix > 0.0).then(|| LawCompensation::for_law(cfg.control.gain, cfg.control.leak, mix))
+}
 
 #[derive(Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -71,6 +76,8 @@ struct Row {
 struct FilterParams {
     history: u32,
     horizon: f64,
+    /// Control-law compensation (carry, gain) when predictor.compensate_control_law.
+    law: Option<LawCompensation>,
     training_frames: u32,
     alpha_relative: f64,
     regularisation: RegularisationKind,
@@ -199,6 +206,7 @@ impl Lab {
                 RegularisationKind::Zero => Regularisation::Zero,
             },
             remove_mean: self.cfg.predictor.remove_mean,
+            law: p.law,
         };
         self.progress.set_message(format!(
             "training n = {}, l = {}, α = {:e}",
@@ -354,6 +362,7 @@ pub fn onoff(
     let p = FilterParams {
         history: cfg.predictor.history,
         horizon: cfg.predictor.horizon(cfg.control.latency_frames),
+        law: law_for(&cfg, cfg.predictor.mix),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -543,6 +552,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     let base = FilterParams {
         history: cfg.predictor.history,
         horizon: cfg.predictor.horizon(cfg.control.latency_frames),
+        law: law_for(cfg, cfg.predictor.mix),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -590,7 +600,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             };
             let mut g = gains;
             match a.param {
-                ScanParam::M => g.mix = value as f32,
+                ScanParam::M => {
+                    g.mix = value as f32;
+                    p.law = law_for(cfg, value);
+                }
                 ScanParam::Alpha => p.alpha_relative = value,
                 ScanParam::N => p.history = value as u32,
                 ScanParam::L => p.training_frames = value as u32,

@@ -27,6 +27,7 @@ fn main() {
             alpha_relative: a,
             regularisation: Regularisation::Persistence,
             remove_mean: false,
+            law: None,
         };
         let f = match train(&rec, &params, 1000, 1) {
             Ok(f) => f,

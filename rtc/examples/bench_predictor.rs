@@ -45,6 +45,7 @@ fn main() {
         alpha_relative: alpha,
         regularisation: Regularisation::Persistence,
         remove_mean: false,
+        law: None,
     };
     let f = train(&rec, &params, 5000, 1).unwrap();
     println!(

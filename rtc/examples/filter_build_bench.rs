@@ -17,6 +17,7 @@ fn main() {
         alpha_relative: 1e-3,
         regularisation: Regularisation::Persistence,
         remove_mean: false,
+        law: None,
     };
     let frames = l + n - 1 + p.lookahead();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);

@@ -65,6 +65,10 @@ pub struct FilterMeta {
     pub alpha: f64,
     pub regularisation: String,
     pub remove_mean: bool,
+    /// (carry, gain) of the control law the filter was trained for, if any
+    /// (see `predictor::LawCompensation`); validation then runs that recursion.
+    #[serde(default)]
+    pub law_compensation: Option<[f64; 2]>,
     /// Frame counters [first, last] of the frames the filter was trained on.
     pub trained_on: [u64; 2],
     pub validation: Validation,
@@ -107,6 +111,7 @@ impl Filter {
                 alpha: f64::INFINITY,
                 regularisation: "persistence".into(),
                 remove_mean: false,
+                law_compensation: None,
                 trained_on: [0, 0],
                 validation: Validation {
                     frames: 0,
@@ -120,7 +125,10 @@ impl Filter {
         }
     }
 
-    /// Prediction error on frames [from, to) of a record (needs history before and horizon after).
+    /// Prediction error on frames [from, to) of a record (needs history before
+    /// and horizon after), against the pure delay ŷ_k = x_k. A filter trained
+    /// for the control law is judged by what that law puts on the mirror,
+    /// c_k = carry·c_{k−1} + gain·ŷ_k, against x_{k+τ}.
     pub fn validate(&self, record: &PolRecord, from: usize, to: usize, horizon: f64) -> Validation {
         let (m, n) = (self.meta.actuators, self.meta.history);
         let t = horizon.floor() as usize;
@@ -128,6 +136,8 @@ impl Filter {
         let mut h = vec![0.0f32; m * n];
         let mut y_hat = vec![0.0f32; m];
         let (mut e_f, mut e_d, mut count) = (0.0f64, 0.0f64, 0usize);
+        let law = self.meta.law_compensation;
+        let mut effective: Vec<f32> = Vec::new();
         let start = from.max(n - 1);
         let end = to.min(record.frames().saturating_sub(t + usize::from(phi > 0.0)));
         for k in start..end {
@@ -135,6 +145,15 @@ impl Filter {
                 h[j * m..(j + 1) * m].copy_from_slice(record.frame(k - j));
             }
             self.predict(&h, &mut y_hat);
+            if let Some([carry, gain]) = law {
+                if effective.is_empty() {
+                    effective = h[..m].to_vec();
+                }
+                for (e, y) in effective.iter_mut().zip(y_hat.iter_mut()) {
+                    *e = carry as f32 * *e + gain as f32 * *y;
+                    *y = *e;
+                }
+            }
             let (a, b) = (
                 record.frame(k + t),
                 if phi > 0.0 {
@@ -226,6 +245,7 @@ pub fn train(
                 Regularisation::Zero => "zero".into(),
             },
             remove_mean: p.remove_mean,
+            law_compensation: p.law.map(|l| [l.carry, l.gain]),
             trained_on: [
                 record.first_frame,
                 record.first_frame + train_frames as u64 - 1,

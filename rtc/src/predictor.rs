@@ -36,6 +36,26 @@ pub struct TrainingParams {
     pub regularisation: Regularisation,
     /// Train on x − mean(x) and add the mean back (ŷ = F h + b).
     pub remove_mean: bool,
+    /// Train for the control law instead of for x_{k+τ} itself (see [`LawCompensation`]).
+    pub law: Option<LawCompensation>,
+}
+
+/// The control law with m > 0 turns the prediction into the command through
+/// c_k = carry·c_{k−1} + gain·ŷ_k (+ the integrator share), carry = leak − g·m,
+/// gain = g·m: a low-pass that lags the prediction. Training on the target
+/// y_k = (x_{k+τ} − carry·x_{k+τ−1}) / gain makes that recursion put x_{k+τ}
+/// on the mirror, so a g = 0.5 loop gets the pure predictor's correction.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LawCompensation {
+    pub carry: f64,
+    pub gain: f64,
+}
+
+impl LawCompensation {
+    /// For the law with gain g, leak and mixing factor m (m > 0).
+    pub fn for_law(gain: f64, leak: f64, mix: f64) -> LawCompensation {
+        LawCompensation { carry: leak - gain * mix, gain: gain * mix }
+    }
 }
 
 /// The sample window: training samples k ∈ [first, first + count).
@@ -46,15 +66,28 @@ pub struct Window {
 }
 
 impl TrainingParams {
-    fn shifts(&self) -> [(usize, f64); 2] {
+    /// The target as weights on future frames: y_k = Σ w·x_{k+s}.
+    pub fn shifts(&self) -> Vec<(usize, f64)> {
         let t = self.horizon.floor() as usize;
         let phi = self.horizon - t as f64;
-        [(t, 1.0 - phi), (t + 1, phi)]
+        let base: Vec<(usize, f64)> = [(t, 1.0 - phi), (t + 1, phi)].into_iter().filter(|s| s.1 != 0.0).collect();
+        let Some(law) = self.law else { return base };
+        let mut out: Vec<(usize, f64)> = Vec::new();
+        let mut add = |s: usize, w: f64| match out.iter_mut().find(|e| e.0 == s) {
+            Some(e) => e.1 += w,
+            None => out.push((s, w)),
+        };
+        for &(s, w) in &base {
+            add(s, w / law.gain);
+            add(s - 1, -law.carry * w / law.gain);
+        }
+        out.retain(|e| e.1 != 0.0);
+        out
     }
 
     /// Frames after a sample that its target needs.
     pub fn lookahead(&self) -> usize {
-        self.horizon.ceil() as usize
+        self.shifts().iter().map(|s| s.0).max().unwrap_or(0)
     }
 
     /// The largest window of samples a sequence of `frames` frames allows.
@@ -93,11 +126,10 @@ pub fn normal_direct(x: MatRef<'_, f64>, p: &TrainingParams, w: Window) -> Norma
     let d = Mat::<f64>::from_fn(m * n, w.count, |row, col| {
         x[(row % m, w.first + col - row / m)]
     });
-    let [(s0, w0), (s1, w1)] = p.shifts();
+    let shifts = p.shifts();
     let target = Mat::<f64>::from_fn(m, w.count, |row, col| {
         let k = w.first + col;
-        let hi = if w1 > 0.0 { w1 * x[(row, k + s1)] } else { 0.0 };
-        w0 * x[(row, k + s0)] + hi
+        shifts.iter().map(|&(s, wt)| wt * x[(row, k + s)]).sum::<f64>()
     });
     Normal {
         ddt: &d * d.transpose(),
@@ -110,7 +142,7 @@ pub fn normal_fast(x: MatRef<'_, f64>, p: &TrainingParams, w: Window, par: Par) 
     check(x, p, w);
     let (m, n, count) = (x.nrows(), p.history, w.count);
     let k0 = w.first;
-    let shifts: Vec<(usize, f64)> = p.shifts().into_iter().filter(|s| s.1 > 0.0).collect();
+    let shifts = p.shifts();
     let max_lag = n - 1 + shifts.iter().map(|s| s.0).max().unwrap_or(0);
     let mut ddt = Mat::<f64>::zeros(m * n, m * n);
     let mut pdt = Mat::<f64>::zeros(m, m * n);
@@ -236,6 +268,7 @@ mod tests {
             alpha_relative: 1e-6,
             regularisation: Regularisation::Persistence,
             remove_mean: false,
+            law: None,
         }
     }
 
@@ -254,16 +287,17 @@ mod tests {
     #[test]
     fn fast_formation_equals_direct_to_rounding() {
         let x = random(20, 700, 1);
+        let law = Some(LawCompensation::for_law(0.5, 0.99, 1.0));
         for n in 1..=10 {
-            for tau in [1.0, 1.7, 2.0] {
-                let p = params(n, tau);
+            for (tau, law) in [(1.0, None), (1.7, None), (2.0, None), (1.7, law), (2.0, law)] {
+                let p = TrainingParams { law, ..params(n, tau) };
                 let w = p.full_window(x.ncols()).unwrap();
                 let d = normal_direct(x.as_ref(), &p, w);
                 let f = normal_fast(x.as_ref(), &p, w, Par::Seq);
                 let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
                 assert!(
                     e1 < 1e-10 && e2 < 1e-10,
-                    "n = {n}, τ = {tau}: {e1:e} {e2:e}"
+                    "n = {n}, τ = {tau}, {law:?}: {e1:e} {e2:e}"
                 );
             }
         }

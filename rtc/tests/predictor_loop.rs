@@ -152,6 +152,7 @@ fn bench_ratio(profile: &str) -> f64 {
         alpha_relative: 1e-4,
         regularisation: Regularisation::Persistence,
         remove_mean: false,
+        law: None,
     };
     let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
     println!(
