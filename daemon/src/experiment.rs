@@ -20,13 +20,12 @@ use sim::SimulatedAo;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Best stable mixing factor, α (relative) and horizon at g = 0.5 found by the
-/// scans of this simulation (README, "Predictor scans"): what `experiment
-/// onoff` runs by default. The horizon is the 2-frame latency plus the
-/// ≈ 1-frame lag that the g = 0.5 mixed law adds to the prediction.
+/// Best stable parameters at g = 0.5 found by the scans of this simulation
+/// (README, "Predictor scans"): what `experiment onoff` runs by default —
+/// m = 1, α = 1e-3, τ = the loop latency, with the filter trained for the
+/// control law (predictor.compensate_control_law).
 pub const BEST_MIX: f64 = 1.0;
 pub const BEST_ALPHA_RELATIVE: f64 = 1e-3;
-pub const BEST_HORIZON_FRAMES: f64 = 3.0;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
@@ -351,8 +350,8 @@ pub fn onoff(
             BEST_ALPHA_RELATIVE
         };
     }
-    if !a.paper && !user_set_mix && cfg.predictor.horizon_frames == 0.0 {
-        cfg.predictor.horizon_frames = BEST_HORIZON_FRAMES;
+    if !a.paper && !user_set_mix {
+        cfg.predictor.compensate_control_law = true;
     }
     if cfg.predictor.mix <= 0.0 {
         bail!("predictor.mix is 0: the predictor blocks would run the integrator; set --set predictor.mix=0.4");
