@@ -32,7 +32,8 @@ pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
 
 /// The control-law compensation for mixing factor `mix`, when configured.
 fn law_for(cfg: &Config, mix: f64) -> Option<LawCompensation> {
-    (cfg.predictor.compensate_control_law && mix > 0.0).then(|| LawCompensation::for_law(cfg.control.gain, cfg.control.leak, mix))
+    (cfg.predictor.compensate_control_law && mix > 0.0)
+        .then(|| LawCompensation::for_law(cfg.control.gain, cfg.control.leak, mix))
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Serialize)]

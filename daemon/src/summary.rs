@@ -270,8 +270,9 @@ pub fn train_command(
             config::RegularisationKind::Zero => Regularisation::Zero,
         },
         remove_mean: p.remove_mean,
-        law: (p.compensate_control_law && p.mix > 0.0)
-            .then(|| rtc::predictor::LawCompensation::for_law(cfg.control.gain, cfg.control.leak, p.mix)),
+        law: (p.compensate_control_law && p.mix > 0.0).then(|| {
+            rtc::predictor::LawCompensation::for_law(cfg.control.gain, cfg.control.leak, p.mix)
+        }),
     };
     let id = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

@@ -272,3 +272,51 @@ pub fn train(
     }
     Ok(filter)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predictor::LawCompensation;
+
+    /// Noise-free rotations x_k = A x_{k−1}: trained for the control law, the
+    /// recursion c_k = carry·c_{k−1} + gain·ŷ_k puts x_{k+2} on the mirror
+    /// exactly, where the plain filter through the same law lags behind.
+    #[test]
+    fn control_law_compensation_puts_the_target_on_the_mirror() {
+        let m = 4;
+        let (w1, w2) = (0.05f64, 0.11f64);
+        let mut record = PolRecord::new(m, 0, 6000);
+        for k in 0..6000 {
+            let (t1, t2) = (w1 * k as f64, w2 * k as f64);
+            record.push(&[
+                t1.cos() as f32,
+                t1.sin() as f32,
+                t2.cos() as f32,
+                t2.sin() as f32,
+            ]);
+        }
+        let law = LawCompensation::for_law(0.5, 0.99, 1.0);
+        let base = TrainingParams {
+            history: 1,
+            horizon: 2.0,
+            alpha_relative: 1e-9,
+            regularisation: Regularisation::Zero,
+            remove_mean: false,
+            law: Some(law),
+        };
+        let compensated = train(&record, &base, 1000, 1).unwrap();
+        assert!(
+            compensated.meta.validation.score < 0.01,
+            "{:?}",
+            compensated.meta.validation
+        );
+        // The same law applied to a filter trained for x_{k+2} itself.
+        let mut plain = train(&record, &TrainingParams { law: None, ..base }, 1000, 2).unwrap();
+        plain.meta.law_compensation = Some([law.carry, law.gain]);
+        let through_law = plain.validate(&record, 5000, 6000, 2.0);
+        assert!(
+            through_law.score > 10.0 * compensated.meta.validation.score,
+            "{through_law:?}"
+        );
+    }
+}

@@ -54,7 +54,10 @@ pub struct LawCompensation {
 impl LawCompensation {
     /// For the law with gain g, leak and mixing factor m (m > 0).
     pub fn for_law(gain: f64, leak: f64, mix: f64) -> LawCompensation {
-        LawCompensation { carry: leak - gain * mix, gain: gain * mix }
+        LawCompensation {
+            carry: leak - gain * mix,
+            gain: gain * mix,
+        }
     }
 }
 
@@ -70,7 +73,10 @@ impl TrainingParams {
     pub fn shifts(&self) -> Vec<(usize, f64)> {
         let t = self.horizon.floor() as usize;
         let phi = self.horizon - t as f64;
-        let base: Vec<(usize, f64)> = [(t, 1.0 - phi), (t + 1, phi)].into_iter().filter(|s| s.1 != 0.0).collect();
+        let base: Vec<(usize, f64)> = [(t, 1.0 - phi), (t + 1, phi)]
+            .into_iter()
+            .filter(|s| s.1 != 0.0)
+            .collect();
         let Some(law) = self.law else { return base };
         let mut out: Vec<(usize, f64)> = Vec::new();
         let mut add = |s: usize, w: f64| match out.iter_mut().find(|e| e.0 == s) {
@@ -129,7 +135,10 @@ pub fn normal_direct(x: MatRef<'_, f64>, p: &TrainingParams, w: Window) -> Norma
     let shifts = p.shifts();
     let target = Mat::<f64>::from_fn(m, w.count, |row, col| {
         let k = w.first + col;
-        shifts.iter().map(|&(s, wt)| wt * x[(row, k + s)]).sum::<f64>()
+        shifts
+            .iter()
+            .map(|&(s, wt)| wt * x[(row, k + s)])
+            .sum::<f64>()
     });
     Normal {
         ddt: &d * d.transpose(),
@@ -289,8 +298,17 @@ mod tests {
         let x = random(20, 700, 1);
         let law = Some(LawCompensation::for_law(0.5, 0.99, 1.0));
         for n in 1..=10 {
-            for (tau, law) in [(1.0, None), (1.7, None), (2.0, None), (1.7, law), (2.0, law)] {
-                let p = TrainingParams { law, ..params(n, tau) };
+            for (tau, law) in [
+                (1.0, None),
+                (1.7, None),
+                (2.0, None),
+                (1.7, law),
+                (2.0, law),
+            ] {
+                let p = TrainingParams {
+                    law,
+                    ..params(n, tau)
+                };
                 let w = p.full_window(x.ncols()).unwrap();
                 let d = normal_direct(x.as_ref(), &p, w);
                 let f = normal_fast(x.as_ref(), &p, w, Par::Seq);
