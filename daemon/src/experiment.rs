@@ -282,7 +282,12 @@ pub struct TableRow {
     pub strehl_median: f64,
 }
 
-fn table_markdown(rows: &[TableRow], discarded: usize, title: &str) -> String {
+fn table_markdown(
+    rows: &[TableRow],
+    discard_per_switch: u64,
+    discarded: usize,
+    title: &str,
+) -> String {
     let opt = |v: Option<String>| v.unwrap_or_else(|| "N/A".into());
     let mut s = format!("# {title}\n\n| Controller | Frames | m | n | l | α (rel.) | Median (nm) | STD (nm) | true, TT removed (nm) | Strehl(K) |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
@@ -300,7 +305,7 @@ fn table_markdown(rows: &[TableRow], discarded: usize, title: &str) -> String {
             r.strehl_median
         );
     }
-    s += &format!("\nMedian and STD are of the per-frame RMS of the SHWFS (reconstructed) residual over the 349 actuators. {discarded} frames after each switch were discarded.\n");
+    s += &format!("\nMedian and STD are of the per-frame RMS of the SHWFS (reconstructed) residual over the 349 actuators. The first {discard_per_switch} frames after each switch ({discarded} in all) were discarded.\n");
     s
 }
 
@@ -446,7 +451,7 @@ pub fn onoff(
         lab.integrator.1
     );
     let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
-    let mut md = table_markdown(&table, discarded, &title);
+    let mut md = table_markdown(&table, a.discard, discarded, &title);
     md += &format!(
         "\nThe predictor's median is {:.1}% {} than the integrator's. Filter {}: horizon τ = {} frames, validation score {:.3}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.\n",
         improvement.abs() * 100.0,
