@@ -188,6 +188,41 @@ impl Lab {
         Ok((kept, clipped_max))
     }
 
+    /// Close the loop with the integrator (`settle` frames), then record
+    /// `gather` frames of POL while it runs: the training data.
+    fn close_and_gather(
+        &mut self,
+        settle: u64,
+        gather: u64,
+        gains: Gains,
+        p: FilterParams,
+    ) -> anyhow::Result<PolRecord> {
+        self.block(
+            settle,
+            "settle",
+            Controller::Integrator,
+            gains,
+            p,
+            settle,
+            None,
+        )?;
+        let mut record = PolRecord::new(
+            protocol::N_ACTUATORS,
+            self.rows.len() as u64,
+            gather as usize,
+        );
+        self.block(
+            gather,
+            "training",
+            Controller::Integrator,
+            gains,
+            p,
+            gather,
+            Some(&mut record),
+        )?;
+        Ok(record)
+    }
+
     fn train(&mut self, record: &PolRecord, p: FilterParams) -> anyhow::Result<Filter> {
         let validation = self.cfg.predictor.validation_frames as usize;
         let needed = p.training_frames as usize + validation;
@@ -378,25 +413,7 @@ pub fn onoff(
     let mut lab = Lab::new(&cfg, total)?;
     lab.integrator = a.integrator.resolve(&cfg)?;
     let gains = Gains::from(&cfg);
-    lab.block(
-        settle,
-        "settle",
-        Controller::Integrator,
-        gains,
-        p,
-        settle,
-        None,
-    )?;
-    let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
-    lab.block(
-        gather,
-        "training",
-        Controller::Integrator,
-        gains,
-        p,
-        gather,
-        Some(&mut record),
-    )?;
+    let record = lab.close_and_gather(settle, gather, gains, p)?;
     let filter = lab.train(&record, p)?;
     let meta = filter.meta.clone();
     lab.install(filter)?;
@@ -576,25 +593,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if gains.mix <= 0.0 && a.param != ScanParam::M {
         bail!("predictor.mix is 0: set --set predictor.mix=0.4 (or scan m)");
     }
-    lab.block(
-        1000,
-        "settle",
-        Controller::Integrator,
-        gains,
-        base,
-        1000,
-        None,
-    )?;
-    let mut record = PolRecord::new(349, lab.rows.len() as u64, gather as usize);
-    lab.block(
-        gather,
-        "training",
-        Controller::Integrator,
-        gains,
-        base,
-        gather,
-        Some(&mut record),
-    )?;
+    let record = lab.close_and_gather(1000, gather, gains, base)?;
     let mut results: Vec<ScanPoint> = Vec::new();
     let mut trained: Option<(FilterParams, f64)> = None;
     for &reg in &regs {
