@@ -133,6 +133,7 @@ impl PredictorConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RealtimeConfig {
     pub cpu: i32,
+    pub spin_wait: bool,
     pub sched_fifo_priority: u32,
     pub mlockall: bool,
     pub status_interval_s: f64,
@@ -142,6 +143,7 @@ impl Default for RealtimeConfig {
     fn default() -> Self {
         RealtimeConfig {
             cpu: -1,
+            spin_wait: false,
             sched_fifo_priority: 0,
             mlockall: false,
             status_interval_s: 5.0,

@@ -25,6 +25,13 @@ struct Report {
     deadline_missed: bool,
 }
 
+/// Spin on the clock until the deadline (no scheduler wake-up in the way).
+fn spin_until(deadline_ns: u64) {
+    while monotonic_ns() < deadline_ns {
+        std::hint::spin_loop();
+    }
+}
+
 fn sleep_until(deadline_ns: u64) {
     let ts = libc::timespec {
         tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
@@ -66,7 +73,11 @@ pub fn run(cfg: &Config) -> anyhow::Result<()> {
             let mut k: u64 = 0;
             while !loop_stop.load(Ordering::Relaxed) {
                 let deadline = start + k * period;
-                sleep_until(deadline);
+                if rt.spin_wait {
+                    spin_until(deadline);
+                } else {
+                    sleep_until(deadline);
+                }
                 let woke = monotonic_ns();
                 if let Err(e) = hw.read_frame(&mut frame) {
                     tracing::error!(error = %e, "camera read failed; the loop stops");
