@@ -174,6 +174,7 @@ pub fn run(cfg: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// One status line: this window's statistics; misses and frames count since the loop closed.
 fn status_line(window: &[Report], seconds: f64, total: u64, misses: u64, dropped: u64) {
     if window.is_empty() {
         tracing::warn!("no frames in the last {seconds:.1} s");
@@ -192,7 +193,7 @@ fn status_line(window: &[Report], seconds: f64, total: u64, misses: u64, dropped
         .max()
         .unwrap_or(0);
     tracing::info!(
-        "frame {} | {:.1} Hz | residual {:.1} nm | true {:.1} nm | Strehl(K) {:.3} | step {:.0} µs (median) | sim camera {:.0} µs | wake-up late ≤ {:.0} µs | deadline misses {} | dropped reports {} | clipped ≤ {}",
+        "frame {} | {:.1} Hz | residual {:.1} nm | true {:.1} nm | Strehl(K) {:.3} | step {:.0} µs (median) | sim camera {:.0} µs | wake-up late ≤ {:.0} µs | deadline misses {} of {} frames | dropped reports {} | clipped ≤ {}",
         window.last().map_or(0, |r| r.step.frame_counter),
         window.len() as f64 / seconds,
         residual.median,
@@ -202,8 +203,8 @@ fn status_line(window: &[Report], seconds: f64, total: u64, misses: u64, dropped
         camera.median,
         late_max,
         misses,
+        total,
         dropped,
         clipped,
     );
-    let _ = total;
 }
