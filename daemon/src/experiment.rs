@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
-use rtc::predictor::{LawCompensation, Regularisation, TrainingParams};
+use rtc::predictor::{LawCompensation, TrainingParams};
 use rtc::{Gains, Pipeline};
 use serde::Serialize;
 use sim::SimulatedAo;
@@ -29,12 +29,6 @@ pub const BEST_ALPHA_RELATIVE: f64 = 1e-3;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
-
-/// The control-law compensation for mixing factor `mix`, when configured.
-fn law_for(cfg: &Config, mix: f64) -> Option<LawCompensation> {
-    (cfg.predictor.compensate_control_law && mix > 0.0)
-        .then(|| LawCompensation::for_law(cfg.control.gain, cfg.control.leak, mix))
-}
 
 #[derive(Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -236,12 +230,9 @@ impl Lab {
             history: p.history as usize,
             horizon: p.horizon,
             alpha_relative: p.alpha_relative,
-            regularisation: match p.regularisation {
-                RegularisationKind::Persistence => Regularisation::Persistence,
-                RegularisationKind::Zero => Regularisation::Zero,
-            },
-            remove_mean: self.cfg.predictor.remove_mean,
+            regularisation: p.regularisation.into(),
             law: p.law,
+            ..TrainingParams::from_config(&self.cfg)
         };
         self.progress.set_message(format!(
             "training n = {}, l = {}, α = {:e}",
@@ -402,7 +393,7 @@ pub fn onoff(
     let p = FilterParams {
         history: cfg.predictor.history,
         horizon: cfg.predictor.horizon(cfg.control.latency_frames),
-        law: law_for(&cfg, cfg.predictor.mix),
+        law: LawCompensation::configured(&cfg, cfg.predictor.mix),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -574,7 +565,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     let base = FilterParams {
         history: cfg.predictor.history,
         horizon: cfg.predictor.horizon(cfg.control.latency_frames),
-        law: law_for(cfg, cfg.predictor.mix),
+        law: LawCompensation::configured(cfg, cfg.predictor.mix),
         training_frames: cfg.predictor.training_frames,
         alpha_relative: cfg.predictor.alpha_relative,
         regularisation: cfg.predictor.regularisation,
@@ -606,7 +597,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             match a.param {
                 ScanParam::M => {
                     g.mix = value as f32;
-                    p.law = law_for(cfg, value);
+                    p.law = LawCompensation::configured(cfg, value);
                 }
                 ScanParam::Alpha => p.alpha_relative = value,
                 ScanParam::N => p.history = value as u32,

@@ -235,7 +235,7 @@ pub fn train_command(
     save_pol: Option<&Path>,
 ) -> anyhow::Result<()> {
     use rtc::filter::{train, PolRecord};
-    use rtc::predictor::{Regularisation, TrainingParams};
+    use rtc::predictor::TrainingParams;
     let p = &cfg.predictor;
     let record = match pol {
         Some(path) => crate::filter_file::load_pol(path, protocol::N_ACTUATORS)?,
@@ -261,19 +261,7 @@ pub fn train_command(
             record
         }
     };
-    let params = TrainingParams {
-        history: p.history as usize,
-        horizon: p.horizon(cfg.control.latency_frames),
-        alpha_relative: p.alpha_relative,
-        regularisation: match p.regularisation {
-            config::RegularisationKind::Persistence => Regularisation::Persistence,
-            config::RegularisationKind::Zero => Regularisation::Zero,
-        },
-        remove_mean: p.remove_mean,
-        law: (p.compensate_control_law && p.mix > 0.0).then(|| {
-            rtc::predictor::LawCompensation::for_law(cfg.control.gain, cfg.control.leak, p.mix)
-        }),
-    };
+    let params = TrainingParams::from_config(cfg);
     let id = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(1, |d| d.as_secs());

@@ -59,6 +59,22 @@ impl LawCompensation {
             gain: gain * mix,
         }
     }
+
+    /// The compensation the configuration asks for at mixing factor `mix`
+    /// (predictor.compensate_control_law, with the loop's gain and leak).
+    pub fn configured(cfg: &config::Config, mix: f64) -> Option<LawCompensation> {
+        (cfg.predictor.compensate_control_law && mix > 0.0)
+            .then(|| LawCompensation::for_law(cfg.control.gain, cfg.control.leak, mix))
+    }
+}
+
+impl From<config::RegularisationKind> for Regularisation {
+    fn from(kind: config::RegularisationKind) -> Regularisation {
+        match kind {
+            config::RegularisationKind::Persistence => Regularisation::Persistence,
+            config::RegularisationKind::Zero => Regularisation::Zero,
+        }
+    }
 }
 
 /// The sample window: training samples k ∈ [first, first + count).
@@ -69,6 +85,19 @@ pub struct Window {
 }
 
 impl TrainingParams {
+    /// The `[predictor]` section of a configuration as training parameters.
+    pub fn from_config(cfg: &config::Config) -> TrainingParams {
+        let p = &cfg.predictor;
+        TrainingParams {
+            history: p.history as usize,
+            horizon: p.horizon(cfg.control.latency_frames),
+            alpha_relative: p.alpha_relative,
+            regularisation: p.regularisation.into(),
+            remove_mean: p.remove_mean,
+            law: LawCompensation::configured(cfg, p.mix),
+        }
+    }
+
     /// The target as weights on future frames: y_k = Σ w·x_{k+s}.
     pub fn shifts(&self) -> Vec<(usize, f64)> {
         let t = self.horizon.floor() as usize;
