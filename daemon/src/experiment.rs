@@ -10,10 +10,9 @@ use crate::summary::{build, Stat};
 use anyhow::{bail, Context};
 use config::{Config, RegularisationKind};
 use indicatif::{ProgressBar, ProgressStyle};
-use protocol::hardware::AoHardware;
-use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
 use rtc::predictor::{LawCompensation, TrainingParams};
+use rtc::runner::LoopStep;
 use rtc::{Gains, Pipeline};
 use serde::Serialize;
 use sim::SimulatedAo;
@@ -82,8 +81,7 @@ struct Lab {
     hw: SimulatedAo,
     pipeline: Pipeline,
     rows: Vec<Row>,
-    frame: Box<CameraFrame>,
-    command: DmCommand,
+    loop_step: LoopStep,
     progress: ProgressBar,
     next_filter_id: u64,
     /// Gain and leak of the integrator blocks (the comparison controller).
@@ -106,8 +104,7 @@ impl Lab {
             hw,
             pipeline,
             rows: Vec::with_capacity(total_frames as usize),
-            frame: CameraFrame::new_boxed(),
-            command: DmCommand::default(),
+            loop_step: LoopStep::default(),
             progress,
             next_filter_id: 1,
             integrator,
@@ -142,13 +139,12 @@ impl Lab {
         self.progress
             .set_message(format!("{phase}: {}", controller.name()));
         for i in 0..frames {
-            self.hw.read_frame(&mut self.frame)?;
-            let step = self.pipeline.step(&self.frame, &mut self.command);
-            self.hw.apply_command(&self.command)?;
+            let frame_record = self.loop_step.run(&mut self.hw, &mut self.pipeline)?;
+            let step = frame_record.step;
             if let Some(r) = record.as_deref_mut() {
                 r.push(self.pipeline.pol_nm());
             }
-            let truth = self.hw.truth().unwrap_or_default();
+            let truth = frame_record.truth.unwrap_or_default();
             let discarded = i < discard;
             let row = Row {
                 frame: step.frame_counter,

@@ -8,16 +8,15 @@
 
 use crate::summary::{build, Stat};
 use config::Config;
-use protocol::hardware::AoHardware;
-use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, TruthMetrics};
+use protocol::monotonic_ns;
+use rtc::runner::{FrameRecord, LoopStep};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 #[derive(Clone, Copy, Default)]
 struct Report {
-    step: StepMetrics,
-    truth: Option<TruthMetrics>,
+    record: FrameRecord,
     /// How late the thread woke after the frame's deadline (scheduling delay), ns.
     wake_late_ns: u64,
     /// Simulated camera: time to produce the frame, ns.
@@ -67,8 +66,7 @@ pub fn run(cfg: &Config) -> anyhow::Result<()> {
         .name("pwfc-rt".into())
         .spawn(move || {
             crate::realtime::apply(&rt);
-            let mut frame = CameraFrame::new_boxed();
-            let mut command = DmCommand::default();
+            let mut loop_step = LoopStep::default();
             let start = monotonic_ns() + period;
             let mut k: u64 = 0;
             while !loop_stop.load(Ordering::Relaxed) {
@@ -79,26 +77,19 @@ pub fn run(cfg: &Config) -> anyhow::Result<()> {
                     sleep_until(deadline);
                 }
                 let woke = monotonic_ns();
-                if let Err(e) = hw.read_frame(&mut frame) {
-                    tracing::error!(error = %e, "camera read failed; the loop stops");
-                    loop_stop.store(true, Ordering::Relaxed);
-                    break;
-                }
-                let t0 = monotonic_ns();
-                let mut step = pipeline.step(&frame, &mut command);
-                command.timestamp_ns = monotonic_ns();
-                step.compute_ns = (command.timestamp_ns - t0) as u32;
-                if let Err(e) = hw.apply_command(&command) {
-                    tracing::error!(error = %e, "DM command failed; the loop stops");
-                    loop_stop.store(true, Ordering::Relaxed);
-                    break;
-                }
+                let record = match loop_step.run(&mut hw, &mut pipeline) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        tracing::error!(error = %e, "hardware failed; the loop stops");
+                        loop_stop.store(true, Ordering::Relaxed);
+                        break;
+                    }
+                };
                 let report = Report {
-                    step,
-                    truth: hw.truth(),
+                    record,
                     wake_late_ns: woke.saturating_sub(deadline),
-                    camera_ns: t0 - woke,
-                    deadline_missed: command.timestamp_ns > deadline + period,
+                    camera_ns: record.frame_ready_ns - woke,
+                    deadline_missed: loop_step.command().timestamp_ns > deadline + period,
                 };
                 if producer.push(report).is_err() {
                     loop_dropped.fetch_add(1, Ordering::Relaxed);
@@ -181,20 +172,24 @@ fn status_line(window: &[Report], seconds: f64, total: u64, misses: u64, dropped
         return;
     }
     let stat = |f: &dyn Fn(&Report) -> f64| Stat::of(&mut window.iter().map(f).collect::<Vec<_>>());
-    let residual = stat(&|r| r.step.residual_rms_nm as f64);
-    let truth = stat(&|r| r.truth.map_or(f64::NAN, |t| t.residual_rms_nm as f64));
-    let strehl = stat(&|r| r.truth.map_or(f64::NAN, |t| t.strehl_k as f64));
-    let compute = stat(&|r| r.step.compute_ns as f64 / 1e3);
+    let residual = stat(&|r| r.record.step.residual_rms_nm as f64);
+    let truth = stat(&|r| {
+        r.record
+            .truth
+            .map_or(f64::NAN, |t| t.residual_rms_nm as f64)
+    });
+    let strehl = stat(&|r| r.record.truth.map_or(f64::NAN, |t| t.strehl_k as f64));
+    let compute = stat(&|r| r.record.step.compute_ns as f64 / 1e3);
     let camera = stat(&|r| r.camera_ns as f64 / 1e3);
     let late_max = window.iter().map(|r| r.wake_late_ns).max().unwrap_or(0) as f64 / 1e3;
     let clipped = window
         .iter()
-        .map(|r| r.step.clipped_actuators)
+        .map(|r| r.record.step.clipped_actuators)
         .max()
         .unwrap_or(0);
     tracing::info!(
         "frame {} | {:.1} Hz | residual {:.1} nm | true {:.1} nm | Strehl(K) {:.3} | step {:.0} µs (median) | sim camera {:.0} µs | wake-up late ≤ {:.0} µs | deadline misses {} of {} frames | dropped reports {} | clipped ≤ {}",
-        window.last().map_or(0, |r| r.step.frame_counter),
+        window.last().map_or(0, |r| r.record.step.frame_counter),
         window.len() as f64 / seconds,
         residual.median,
         truth.median,

@@ -116,7 +116,7 @@ pub fn simulate(
     let (mut hw, mut pipeline) = build(cfg)?;
     let mut records: Vec<FrameRecord> = Vec::with_capacity(frames as usize);
     let t0 = Instant::now();
-    run_unpaced(&mut hw, &mut pipeline, frames, |r| records.push(*r))?;
+    run_unpaced(&mut hw, &mut pipeline, frames, |r, _| records.push(*r))?;
     let wall = t0.elapsed().as_secs_f64();
     if let Some(path) = csv {
         write_csv(path, &records).with_context(|| format!("cannot write {}", path.display()))?;
@@ -243,18 +243,12 @@ pub fn train_command(
             let (mut hw, mut pipeline) = build(cfg)?;
             pipeline.gains.mix = 0.0;
             let frames = p.training_frames as usize + p.validation_frames as usize;
-            run_unpaced(&mut hw, &mut pipeline, 1000, |_| {})?;
+            run_unpaced(&mut hw, &mut pipeline, 1000, |_, _| {})?;
             let mut record = PolRecord::new(protocol::N_ACTUATORS, 1000, frames);
-            let mut frame = protocol::CameraFrame::new_boxed();
-            let mut command = protocol::DmCommand::default();
-            use protocol::hardware::AoHardware;
             tracing::info!(frames, "gathering POL with the integrator");
-            for _ in 0..frames {
-                hw.read_frame(&mut frame)?;
-                pipeline.step(&frame, &mut command);
-                hw.apply_command(&command)?;
-                record.push(pipeline.pol_nm());
-            }
+            run_unpaced(&mut hw, &mut pipeline, frames as u64, |_, p| {
+                record.push(p.pol_nm())
+            })?;
             if let Some(path) = save_pol {
                 crate::filter_file::save_pol(&record, path)?;
             }

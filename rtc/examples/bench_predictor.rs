@@ -22,18 +22,12 @@ fn main() {
     let mut rec = PolRecord::new(349, 0, l + 6000);
     let mut integ = Vec::new();
     let t = std::time::Instant::now();
-    run_unpaced(&mut hw, &mut p, 500, |_| {}).unwrap();
-    // The runner hides the pipeline; record through a second loop.
-    let mut frame = protocol::CameraFrame::new_boxed();
-    let mut cmd = protocol::DmCommand::default();
-    use protocol::hardware::AoHardware;
-    for _ in 0..(l + 5000) {
-        hw.read_frame(&mut frame).unwrap();
-        let s = p.step(&frame, &mut cmd);
-        hw.apply_command(&cmd).unwrap();
+    run_unpaced(&mut hw, &mut p, 500, |_, _| {}).unwrap();
+    run_unpaced(&mut hw, &mut p, (l + 5000) as u64, |r, p| {
         rec.push(p.pol_nm());
-        integ.push(s.residual_rms_nm as f64);
-    }
+        integ.push(r.step.residual_rms_nm as f64);
+    })
+    .unwrap();
     println!(
         "gathered {} frames in {:.1} s",
         rec.frames(),
@@ -61,7 +55,7 @@ fn main() {
     };
     let mut pred = Vec::new();
     let t = std::time::Instant::now();
-    run_unpaced(&mut hw, &mut p, 3000, |r| {
+    run_unpaced(&mut hw, &mut p, 3000, |r, _| {
         pred.push(r.step.residual_rms_nm as f64)
     })
     .unwrap();

@@ -8,7 +8,7 @@ fn main() {
     let slaved = cal.slaved.clone();
     let mut p = rtc::Pipeline::new(cal, rtc::Gains::from(&cfg), cfg.control.latency_frames, 10);
     let mut last = protocol::DmCommand::default();
-    rtc::runner::run_unpaced(&mut hw, &mut p, 3000, |_| {}).unwrap();
+    rtc::runner::run_unpaced(&mut hw, &mut p, 3000, |_, _| {}).unwrap();
     last.actuators_nm = hw.on_mirror().actuators_nm;
     let pos = hw.geometry().actuator_positions_m;
     for (a, c) in last.actuators_nm.iter().enumerate() {

@@ -1,4 +1,6 @@
-//! Running the step against hardware, unpaced: as fast as the CPU goes.
+//! Driving the step against hardware: one frame at a time ([`LoopStep`],
+//! used by the paced service and the experiments) or unpaced, as fast as the
+//! CPU goes ([`run_unpaced`]).
 
 use crate::pipeline::Pipeline;
 use protocol::hardware::{AoHardware, HardwareError};
@@ -9,28 +11,63 @@ use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, TruthMetrics};
 pub struct FrameRecord {
     pub step: StepMetrics,
     pub truth: Option<TruthMetrics>,
+    /// CLOCK_MONOTONIC when the camera frame was in hand (before the step).
+    pub frame_ready_ns: u64,
 }
 
-/// Run `frames` frames unpaced; `on_frame` sees every record.
+/// The buffers of one loop iteration: read a frame, run the step, send the command.
+pub struct LoopStep {
+    frame: Box<CameraFrame>,
+    command: DmCommand,
+}
+
+impl Default for LoopStep {
+    fn default() -> Self {
+        LoopStep {
+            frame: CameraFrame::new_boxed(),
+            command: DmCommand::default(),
+        }
+    }
+}
+
+impl LoopStep {
+    /// Read a frame, run the step (timed into `compute_ns`), apply the command.
+    pub fn run(
+        &mut self,
+        hw: &mut dyn AoHardware,
+        pipeline: &mut Pipeline,
+    ) -> Result<FrameRecord, HardwareError> {
+        hw.read_frame(&mut self.frame)?;
+        let frame_ready_ns = monotonic_ns();
+        let mut step = pipeline.step(&self.frame, &mut self.command);
+        self.command.timestamp_ns = monotonic_ns();
+        step.compute_ns = (self.command.timestamp_ns - frame_ready_ns) as u32;
+        hw.apply_command(&self.command)?;
+        Ok(FrameRecord {
+            step,
+            truth: hw.truth(),
+            frame_ready_ns,
+        })
+    }
+
+    /// The command sent by the last [`LoopStep::run`].
+    pub fn command(&self) -> &DmCommand {
+        &self.command
+    }
+}
+
+/// Run `frames` frames unpaced; `on_frame` sees every record and the pipeline
+/// after its step (for its POL, residual, slopes).
 pub fn run_unpaced(
     hw: &mut dyn AoHardware,
     pipeline: &mut Pipeline,
     frames: u64,
-    mut on_frame: impl FnMut(&FrameRecord),
+    mut on_frame: impl FnMut(&FrameRecord, &Pipeline),
 ) -> Result<(), HardwareError> {
-    let mut frame = CameraFrame::new_boxed();
-    let mut command = DmCommand::default();
+    let mut step = LoopStep::default();
     for _ in 0..frames {
-        hw.read_frame(&mut frame)?;
-        let t0 = monotonic_ns();
-        let mut step = pipeline.step(&frame, &mut command);
-        command.timestamp_ns = monotonic_ns();
-        step.compute_ns = (command.timestamp_ns - t0) as u32;
-        hw.apply_command(&command)?;
-        on_frame(&FrameRecord {
-            step,
-            truth: hw.truth(),
-        });
+        let record = step.run(hw, pipeline)?;
+        on_frame(&record, pipeline);
     }
     Ok(())
 }

@@ -33,7 +33,7 @@ fn run(
     let mut p = Pipeline::new(cal.clone(), gains, 2.0, 10);
     let (mut rec, mut truth, mut clipped) = (Vec::new(), Vec::new(), 0);
     let mut k = 0;
-    run_unpaced(hw, &mut p, frames, |r| {
+    run_unpaced(hw, &mut p, frames, |r, _| {
         if k >= settle {
             rec.push(r.step.residual_rms_nm as f64);
             truth.push(r.truth.unwrap().residual_rms_no_tt_nm as f64);

@@ -7,6 +7,7 @@ use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
 use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::runner::run_unpaced;
 use rtc::{Calibration, Gains, Pipeline};
 use sim::SimulatedAo;
 
@@ -27,18 +28,14 @@ fn run(
     frames: usize,
     mut record: Option<&mut PolRecord>,
 ) -> Vec<f64> {
-    let mut frame = CameraFrame::new_boxed();
-    let mut cmd = DmCommand::default();
     let mut out = Vec::with_capacity(frames);
-    for _ in 0..frames {
-        hw.read_frame(&mut frame).unwrap();
-        let s = p.step(&frame, &mut cmd);
-        hw.apply_command(&cmd).unwrap();
-        if let Some(r) = record.as_deref_mut() {
-            r.push(p.pol_nm());
+    run_unpaced(hw, p, frames as u64, |r, p| {
+        if let Some(rec) = record.as_deref_mut() {
+            rec.push(p.pol_nm());
         }
-        out.push(s.residual_rms_nm as f64);
-    }
+        out.push(r.step.residual_rms_nm as f64);
+    })
+    .unwrap();
     out
 }
 
