@@ -332,9 +332,13 @@ fn table_markdown(
 }
 
 /// The comparison integrator of an experiment: gain and leak (default: loop.gain, loop.leak).
-#[derive(Clone, Copy, Default)]
+#[derive(Clone, Copy, Default, Debug, clap::Args)]
 pub struct IntegratorArgs {
+    /// Gain of the comparison integrator (default loop.gain).
+    #[arg(long = "integrator-gain")]
     pub gain: Option<f64>,
+    /// Leak of the comparison integrator (default loop.leak).
+    #[arg(long = "integrator-leak")]
     pub leak: Option<f64>,
 }
 

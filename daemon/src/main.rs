@@ -99,12 +99,8 @@ enum ExperimentKind {
         /// Frames left out of the statistics after each switch.
         #[arg(long, default_value_t = 500)]
         discard: u64,
-        /// Gain of the comparison integrator (default loop.gain).
-        #[arg(long)]
-        integrator_gain: Option<f64>,
-        /// Leak of the comparison integrator (default loop.leak).
-        #[arg(long)]
-        integrator_leak: Option<f64>,
+        #[command(flatten)]
+        integrator: experiment::IntegratorArgs,
     },
     /// Sweep m, α, n or l; each point runs the predictor and then the integrator.
     Scan {
@@ -126,12 +122,8 @@ enum ExperimentKind {
         /// Frames left out of the statistics after each switch.
         #[arg(long, default_value_t = 500)]
         discard: u64,
-        /// Gain of the comparison integrator (default loop.gain).
-        #[arg(long)]
-        integrator_gain: Option<f64>,
-        /// Leak of the comparison integrator (default loop.leak).
-        #[arg(long)]
-        integrator_leak: Option<f64>,
+        #[command(flatten)]
+        integrator: experiment::IntegratorArgs,
     },
 }
 
@@ -232,17 +224,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     blocks,
                     block_frames,
                     discard,
-                    integrator_gain,
-                    integrator_leak,
+                    integrator,
                 } => {
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
                     let args = experiment::OnOffArgs {
-                        integrator: experiment::IntegratorArgs {
-                            gain: *integrator_gain,
-                            leak: *integrator_leak,
-                        },
+                        integrator: *integrator,
                         out: out.clone(),
                         paper: *paper,
                         blocks: *blocks,
@@ -258,14 +246,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     both_regularisations,
                     point_frames,
                     discard,
-                    integrator_gain,
-                    integrator_leak,
+                    integrator,
                 } => {
                     let args = experiment::ScanArgs {
-                        integrator: experiment::IntegratorArgs {
-                            gain: *integrator_gain,
-                            leak: *integrator_leak,
-                        },
+                        integrator: *integrator,
                         out: out.clone(),
                         param: *param,
                         values: values.clone(),
