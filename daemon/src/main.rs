@@ -102,7 +102,7 @@ enum ExperimentKind {
         #[command(flatten)]
         integrator: experiment::IntegratorArgs,
     },
-    /// Sweep m, α, n or l; each point runs the predictor and then the integrator.
+    /// Sweep m, α, n, l or τ; each point runs the predictor and then the integrator.
     Scan {
         /// Output directory (frames.csv, scan.md, scan.json, scan.png).
         #[arg(long)]

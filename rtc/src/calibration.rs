@@ -122,10 +122,7 @@ impl Calibration {
         command.actuators_nm = [0.0; N_ACTUATORS];
 
         // Tip/tilt mirror: response of the mean slopes.
-        let pitch = (geometry.actuator_positions_m[1].0 - geometry.actuator_positions_m[0].0)
-            .abs()
-            .max(0.1);
-        let tt_poke = poke / pitch;
+        let tt_poke = poke / actuator_pitch(&geometry.actuator_positions_m);
         let mut tt_im = [[0.0f64; 2]; 2];
         for axis in 0..2 {
             command.tip_tilt_nm_per_m = [0.0; 2];
@@ -266,11 +263,7 @@ fn slave_map(
     let median = sorted[m / 2];
     let slaved: Vec<usize> = (0..m).filter(|&a| norms[a] < threshold * median).collect();
     let masters: Vec<usize> = (0..m).filter(|a| !slaved.contains(a)).collect();
-    let pitch = positions
-        .iter()
-        .skip(1)
-        .map(|p| ((p.0 - positions[0].0).powi(2) + (p.1 - positions[0].1).powi(2)).sqrt())
-        .fold(f64::INFINITY, f64::min);
+    let pitch = actuator_pitch(positions);
     let mut s = Mat::<f64>::zeros(m, masters.len());
     for (col, &a) in masters.iter().enumerate() {
         s[(a, col)] = 1.0;
@@ -292,4 +285,13 @@ fn slave_map(
         }
     }
     (s, slaved)
+}
+
+/// The actuator pitch: the distance from the first actuator to its nearest neighbour, m.
+fn actuator_pitch(positions: &[(f64, f64)]) -> f64 {
+    positions
+        .iter()
+        .skip(1)
+        .map(|p| ((p.0 - positions[0].0).powi(2) + (p.1 - positions[0].1).powi(2)).sqrt())
+        .fold(f64::INFINITY, f64::min)
 }

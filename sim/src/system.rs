@@ -151,6 +151,8 @@ pub struct SimulatedAo {
     /// Phase-grid buffers, nm of OPD.
     atmosphere_opd: Vec<f32>,
     mirror_opd: Vec<f32>,
+    /// Scratch for the pupil statistics.
+    scratch: Vec<f32>,
     residual_opd: Vec<f32>,
     photons: Vec<f32>,
     bench_grid: [f32; DM_GRID * DM_GRID],
@@ -216,6 +218,7 @@ impl SimulatedAo {
             settle_frames: cfg.control.latency_frames.ceil() as usize + 1,
             atmosphere_opd: vec![0.0; n * n],
             mirror_opd: vec![0.0; n * n],
+            scratch: vec![0.0; n * n],
             residual_opd: vec![0.0; n * n],
             photons: vec![0.0; ROI * ROI],
             bench_grid: [0.0; DM_GRID * DM_GRID],
@@ -355,8 +358,8 @@ impl AoHardware for SimulatedAo {
         self.mirrors.advance_to(self.frame_counter);
         self.compute_wavefront();
         let t2 = monotonic_ns();
-        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd, &mut self.mirror_opd);
-        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd, &mut self.mirror_opd);
+        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd, &mut self.scratch);
+        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd, &mut self.scratch);
         self.truth = TruthMetrics {
             residual_rms_nm: rms as f32,
             residual_rms_no_tt_nm: rms_tt as f32,
