@@ -2,7 +2,7 @@
 //! functions, stroke limit) and the tip/tilt mirror, both acting after the
 //! configured, possibly fractional, latency.
 
-use crate::pupil::{PupilGrid, N_SUBAPERTURES, PITCH_M};
+use crate::pupil::{PupilGrid, PITCH_M};
 use config::DmConfig;
 use protocol::{DmCommand, DM_GRID, N_ACTUATORS};
 
@@ -230,9 +230,6 @@ impl DelayedMirrors {
         &self.grid_index
     }
 }
-
-/// Number of subapertures across, re-exported for the DM's Fried geometry.
-pub const FRIED_SUBAPERTURES: usize = N_SUBAPERTURES;
 
 #[cfg(test)]
 mod tests {

@@ -120,11 +120,6 @@ impl Shwfs {
         }
     }
 
-    /// Slope of a pure tilt in pixels of spot motion per nm/m.
-    pub fn pixels_per_slope(&self) -> f64 {
-        self.px_per_slope
-    }
-
     pub fn sigma_px(&self) -> f64 {
         self.sigma_px
     }

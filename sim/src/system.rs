@@ -244,16 +244,6 @@ impl SimulatedAo {
         self.shwfs.subapertures.len()
     }
 
-    /// The residual OPD of the last frame on the phase grid, nm.
-    pub fn residual_opd(&self) -> &[f32] {
-        &self.residual_opd
-    }
-
-    /// The turbulence OPD of the last frame on the phase grid, nm.
-    pub fn atmosphere_opd(&self) -> &[f32] {
-        &self.atmosphere_opd
-    }
-
     /// Bench mode: the turbulence injected on the 349 actuators in the last frame, nm.
     pub fn bench_command_nm(&self) -> &[f32] {
         &self.bench_command_nm
