@@ -74,24 +74,8 @@ impl Atmosphere {
     /// Move every layer on by one frame (frozen flow: φ(x, t) = φ₀(x − v t)).
     pub fn advance(&mut self) {
         for l in &mut self.layers {
-            l.fx -= l.step_x;
-            l.fy -= l.step_y;
-            while l.fx < 0.0 {
-                l.screen.extrude(Edge::Left);
-                l.fx += 1.0;
-            }
-            while l.fx >= 1.0 {
-                l.screen.extrude(Edge::Right);
-                l.fx -= 1.0;
-            }
-            while l.fy < 0.0 {
-                l.screen.extrude(Edge::Top);
-                l.fy += 1.0;
-            }
-            while l.fy >= 1.0 {
-                l.screen.extrude(Edge::Bottom);
-                l.fy -= 1.0;
-            }
+            shift(&mut l.screen, &mut l.fx, l.step_x, Edge::Left, Edge::Right);
+            shift(&mut l.screen, &mut l.fy, l.step_y, Edge::Top, Edge::Bottom);
         }
         self.frame += 1;
     }
@@ -123,5 +107,19 @@ impl Atmosphere {
                     }
                 }
             });
+    }
+}
+
+/// Move the sub-pixel position `f` by `−step` along one axis, extruding at the
+/// `low` edge (position fell below 0) or the `high` edge (reached 1) to keep it in [0, 1).
+fn shift(screen: &mut InfiniteScreen, f: &mut f64, step: f64, low: Edge, high: Edge) {
+    *f -= step;
+    while *f < 0.0 {
+        screen.extrude(low);
+        *f += 1.0;
+    }
+    while *f >= 1.0 {
+        screen.extrude(high);
+        *f -= 1.0;
     }
 }
