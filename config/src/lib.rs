@@ -22,6 +22,7 @@ pub struct Config {
     pub reconstructor: ReconstructorConfig,
     pub predictor: PredictorConfig,
     pub realtime: RealtimeConfig,
+    pub service: ServiceConfig,
     pub logging: LoggingConfig,
     pub hardware: HardwareConfig,
     pub sim: SimConfig,
@@ -99,6 +100,8 @@ pub struct PredictorConfig {
     pub compensate_control_law: bool,
     pub validation_frames: u32,
     pub filter_file: String,
+    pub rebuild_interval_s: f64,
+    pub max_validation_score: f64,
 }
 
 impl Default for PredictorConfig {
@@ -114,6 +117,8 @@ impl Default for PredictorConfig {
             compensate_control_law: false,
             validation_frames: 5000,
             filter_file: String::new(),
+            rebuild_interval_s: 120.0,
+            max_validation_score: 1.0,
         }
     }
 }
@@ -147,6 +152,43 @@ impl Default for RealtimeConfig {
             sched_fifo_priority: 0,
             mlockall: false,
             status_interval_s: 5.0,
+        }
+    }
+}
+
+/// Where the camera and the mirrors are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HardwarePlacement {
+    /// The simulated hardware runs inside pwfcd (its own thread).
+    Embedded,
+    /// A separate process (`pwfcd hardware`, or a real camera and DM driver)
+    /// publishes the camera frames and takes the DM commands.
+    External,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceConfig {
+    pub prefix: String,
+    pub hardware: HardwarePlacement,
+    pub max_subscribers: u32,
+    pub subscriber_buffer_frames: u32,
+    pub history_frames: u32,
+    pub telemetry_ring_frames: u32,
+    pub camera_buffer_frames: u32,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            prefix: "pwfc".into(),
+            hardware: HardwarePlacement::Embedded,
+            max_subscribers: 8,
+            subscriber_buffer_frames: 2000,
+            history_frames: 1000,
+            telemetry_ring_frames: 4096,
+            camera_buffer_frames: 32,
         }
     }
 }
@@ -645,6 +687,83 @@ impl Config {
             0.0,
             1_000_000.0,
             "held-out POL frames each new filter must predict better than the pure delay",
+        );
+        v.range(
+            "predictor.max_validation_score",
+            p.max_validation_score,
+            0.01,
+            10.0,
+            "a new filter is used only if its held-out error is below this fraction of the pure delay's",
+        );
+        if p.rebuild_interval_s != 0.0 {
+            v.range(
+                "predictor.rebuild_interval_s",
+                p.rebuild_interval_s,
+                0.5,
+                86400.0,
+                "seconds between filter rebuilds (0: only on request); the paper rebuilt every 1–3 minutes",
+            );
+        }
+        let s = &self.service;
+        if s.prefix.is_empty()
+            || s.prefix.len() > 64
+            || !s
+                .prefix
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
+        {
+            v.push_str(
+                "service.prefix",
+                &format!("{:?}", s.prefix),
+                "1 to 64 letters, digits, '-', '_' or '.'",
+                "iceoryx2 service names become file names under /dev/shm",
+            );
+        }
+        v.range(
+            "service.max_subscribers",
+            s.max_subscribers as f64,
+            2.0,
+            64.0,
+            "subscribers per telemetry service, the filter worker included",
+        );
+        v.range(
+            "service.subscriber_buffer_frames",
+            s.subscriber_buffer_frames as f64,
+            16.0,
+            100_000.0,
+            "frames a subscriber may fall behind before it loses its oldest",
+        );
+        v.range(
+            "service.history_frames",
+            s.history_frames as f64,
+            0.0,
+            100_000.0,
+            "recent frames a late subscriber receives on connecting",
+        );
+        if s.history_frames > s.subscriber_buffer_frames {
+            v.push(
+                "service.history_frames",
+                s.history_frames as f64,
+                &format!(
+                    "≤ service.subscriber_buffer_frames = {}",
+                    s.subscriber_buffer_frames
+                ),
+                "a late subscriber's history must fit in its buffer",
+            );
+        }
+        v.range(
+            "service.telemetry_ring_frames",
+            s.telemetry_ring_frames as f64,
+            64.0,
+            1_000_000.0,
+            "frames between the hard-real-time thread and the telemetry thread",
+        );
+        v.range(
+            "service.camera_buffer_frames",
+            s.camera_buffer_frames as f64,
+            1.0,
+            1000.0,
+            "camera frames the pipeline may fall behind before the oldest is lost",
         );
         let rt = &self.realtime;
         let cpus = std::thread::available_parallelism()

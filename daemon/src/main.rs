@@ -1,13 +1,11 @@
-//! pwfcd: the pwfc daemon. With no command it runs the loop paced at the
-//! frame rate on the embedded simulated Keck-II (the service). `simulate`
-//! runs the same step unpaced; `config` prints or checks configurations.
+//! pwfcd: the pwfc daemon. With no command it runs the service (the loop at
+//! the frame rate on the embedded simulated Keck-II, the TRS on iceoryx2,
+//! the filter worker). `hardware` runs the simulated camera and DM as their
+//! own process; `record` subscribes to the TRS and writes numpy files;
+//! `simulate`, `train` and `experiment` run the step unpaced; `config`
+//! prints or checks configurations.
 
-mod experiment;
-mod filter_file;
-mod paced;
-mod plots;
-mod realtime;
-mod summary;
+use pwfcd::{experiment, record, service, summary};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -35,8 +33,33 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the loop paced at the frame rate until SIGINT or SIGTERM (the default).
+    /// Run the service until SIGINT or SIGTERM (the default): the loop at the
+    /// frame rate, telemetry on PREFIX/trs/*, the filter worker.
     Run,
+    /// Run the simulated camera and DM as their own process on PREFIX/wfs/frames
+    /// and PREFIX/dm/commands, for a daemon with service.hardware = "external".
+    Hardware,
+    /// Record telemetry from a running daemon to numpy files (DIR/NAME.npy + recording.json).
+    Record {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// A service to record (repeatable): pol, residual, slopes, commands, metrics.
+        #[arg(long = "service", value_enum, required = true)]
+        services: Vec<record::TrsService>,
+        /// Stop after this many frames of each service.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Do not ask for the recent history when connecting (start from the next frame).
+        #[arg(long)]
+        no_history: bool,
+        /// Seconds to wait for the daemon's services to appear.
+        #[arg(long, default_value_t = 60.0)]
+        wait: f64,
+    },
     /// Run the loop unpaced, as fast as the CPU goes, and print a summary.
     Simulate {
         /// Frames to run after calibration.
@@ -146,8 +169,11 @@ fn init_logging(cfg: &Config) {
     use tracing_subscriber::EnvFilter;
     let filter =
         EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(&cfg.logging.level));
+    // Colours only on a terminal: not in the journal or a log file.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(ansi)
         .with_writer(std::io::stderr);
     match cfg.logging.format {
         config::LogFormat::Json => builder.json().init(),
@@ -265,7 +291,34 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         None | Some(Command::Run) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
-            paced::run(&cfg)?;
+            service::run(&cfg, service::Options::default())?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Hardware) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            service::run_hardware(&cfg)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Record {
+            out,
+            services,
+            frames,
+            seconds,
+            no_history,
+            wait,
+        }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            let args = record::RecordArgs {
+                services: services.clone(),
+                frames: *frames,
+                seconds: *seconds,
+                out: out.clone(),
+                history: !no_history,
+                wait_s: *wait,
+            };
+            record::record(&cfg, &args)?;
             Ok(ExitCode::SUCCESS)
         }
     }

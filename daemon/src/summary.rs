@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use config::Config;
+use protocol::hardware::AoHardware;
 use rtc::runner::{run_unpaced, FrameRecord};
 use rtc::{Calibration, Gains, Pipeline};
 use serde::Serialize;
@@ -22,8 +23,15 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
         seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
         "simulated Keck-II ready"
     );
+    let pipeline = calibrated_pipeline(&mut hw, cfg)?;
+    Ok((hw, pipeline))
+}
+
+/// Calibrate against any hardware and build the pipeline, with the
+/// configured filter file loaded.
+pub fn calibrated_pipeline(hw: &mut dyn AoHardware, cfg: &Config) -> anyhow::Result<Pipeline> {
     let t1 = Instant::now();
-    let calibration = Calibration::measure(&mut hw, cfg).context("calibration failed")?;
+    let calibration = Calibration::measure(hw, cfg).context("calibration failed")?;
     tracing::info!(
         seconds = format!("{:.2}", t1.elapsed().as_secs_f64()),
         "calibrated"
@@ -51,7 +59,7 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
             )
         })?;
     }
-    Ok((hw, pipeline))
+    Ok(pipeline)
 }
 
 #[derive(Serialize, Clone, Copy)]

@@ -2,10 +2,14 @@
 //! per-frame telemetry records, plus the hardware interface a camera and a
 //! mirror driver implement.
 //!
-//! This crate does no I/O. The payload types are `#[repr(C)]` and of fixed
-//! size so that they can later be placed in shared memory unchanged.
+//! This crate does no I/O. The payload types are `#[repr(C)]`, of fixed
+//! size and [`ZeroCopySend`]: they go into iceoryx2 shared memory unchanged
+//! (see [`services`] for the service names and the telemetry types).
 
 pub mod hardware;
+pub mod services;
+
+use iceoryx2::prelude::ZeroCopySend;
 
 /// OCAM2k full frame width in pixels.
 pub const FRAME_WIDTH: usize = 240;
@@ -20,7 +24,8 @@ pub const DM_GRID: usize = 21;
 
 /// One camera read-out: 240×240 unsigned 16-bit pixels (14 bits used).
 #[repr(C)]
-#[derive(Clone)]
+#[derive(Clone, ZeroCopySend)]
+#[type_name("pwfc::CameraFrame")]
 pub struct CameraFrame {
     /// Monotonically increasing from 0 at start; a gap means a lost frame.
     pub frame_counter: u64,
@@ -28,6 +33,16 @@ pub struct CameraFrame {
     pub timestamp_ns: u64,
     /// Row-major pixels, `pixels[y * FRAME_WIDTH + x]`, in ADU.
     pub pixels: [u16; FRAME_PIXELS],
+}
+
+impl std::fmt::Debug for CameraFrame {
+    /// The counters only: 57 600 pixels help nobody in a log.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CameraFrame")
+            .field("frame_counter", &self.frame_counter)
+            .field("timestamp_ns", &self.timestamp_ns)
+            .finish_non_exhaustive()
+    }
 }
 
 impl CameraFrame {
@@ -43,7 +58,8 @@ impl CameraFrame {
 
 /// A command for the high-order DM and the tip/tilt mirror.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::DmCommand")]
 pub struct DmCommand {
     /// The camera frame this command was computed from.
     pub frame_counter: u64,
@@ -69,7 +85,8 @@ impl Default for DmCommand {
 
 /// What the hard-real-time step measured on one frame.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::StepMetrics")]
 pub struct StepMetrics {
     pub frame_counter: u64,
     /// RMS over the valid actuators of the reconstructed residual r = R·s, nm
@@ -87,7 +104,8 @@ pub struct StepMetrics {
 
 /// What only a simulator knows: the true residual wavefront over the pupil.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::TruthMetrics")]
 pub struct TruthMetrics {
     /// Piston-removed RMS of the residual OPD over the pupil, nm.
     pub residual_rms_nm: f32,

@@ -28,6 +28,7 @@ fn main() {
             regularisation: Regularisation::Persistence,
             remove_mean: false,
             law: None,
+            max_score: 1.0,
         };
         let f = match train(&rec, &params, 1000, 1) {
             Ok(f) => f,

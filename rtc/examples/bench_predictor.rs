@@ -40,6 +40,7 @@ fn main() {
         regularisation: Regularisation::Persistence,
         remove_mean: false,
         law: None,
+        max_score: 1.0,
     };
     let f = train(&rec, &params, 5000, 1).unwrap();
     println!(

@@ -18,6 +18,7 @@ fn main() {
         regularisation: Regularisation::Persistence,
         remove_mean: false,
         law: None,
+        max_score: 1.0,
     };
     let frames = l + n - 1 + p.lookahead();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);

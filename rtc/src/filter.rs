@@ -189,6 +189,18 @@ pub fn train(
     validation_frames: usize,
     id: u64,
 ) -> Result<Filter, String> {
+    train_with(record, p, validation_frames, id, Par::rayon(0))
+}
+
+/// [`train`] with the given parallelism (the service trains on one thread,
+/// at low priority, beside the hard-real-time loop).
+pub fn train_with(
+    record: &PolRecord,
+    p: &TrainingParams,
+    validation_frames: usize,
+    id: u64,
+    par: Par,
+) -> Result<Filter, String> {
     let t0 = std::time::Instant::now();
     let m = record.actuators;
     let total = record.frames();
@@ -213,7 +225,7 @@ pub fn train(
     let window = p
         .full_window(train_frames)
         .ok_or("no complete training sample")?;
-    let normal = normal_fast(x.as_ref(), p, window, Par::rayon(0));
+    let normal = normal_fast(x.as_ref(), p, window, par);
     let (f, alpha) = solve(&normal, p)?;
     let mn = m * p.history;
     let matrix: Vec<f32> = (0..m)
@@ -264,10 +276,10 @@ pub fn train(
     filter.meta.validation = filter.validate(record, train_frames, total, p.horizon);
     filter.meta.build_seconds = t0.elapsed().as_secs_f64();
     let v = filter.meta.validation;
-    if validation_frames > 0 && !(v.score.is_finite() && v.score < 1.0) {
+    if validation_frames > 0 && !(v.score.is_finite() && v.score < p.max_score) {
         return Err(format!(
-            "filter rejected: on {} held-out frames it predicts with {:.2} nm RMS error against {:.2} nm for the pure delay",
-            v.frames, v.filter_rms_nm, v.delay_rms_nm
+            "filter rejected: on {} held-out frames it predicts with {:.2} nm RMS error against {:.2} nm for the pure delay (score {:.3}, accepted below predictor.max_validation_score = {})",
+            v.frames, v.filter_rms_nm, v.delay_rms_nm, v.score, p.max_score
         ));
     }
     Ok(filter)
@@ -303,6 +315,7 @@ mod tests {
             regularisation: Regularisation::Zero,
             remove_mean: false,
             law: Some(law),
+            max_score: 1.0,
         };
         let compensated = train(&record, &base, 1000, 1).unwrap();
         assert!(

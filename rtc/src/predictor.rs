@@ -38,6 +38,9 @@ pub struct TrainingParams {
     pub remove_mean: bool,
     /// Train for the control law instead of for x_{k+τ} itself (see [`LawCompensation`]).
     pub law: Option<LawCompensation>,
+    /// A filter is accepted only if its held-out error is below this
+    /// fraction of the pure delay's (1: it must beat the delay).
+    pub max_score: f64,
 }
 
 /// The control law with m > 0 turns the prediction into the command through
@@ -95,6 +98,7 @@ impl TrainingParams {
             regularisation: p.regularisation.into(),
             remove_mean: p.remove_mean,
             law: LawCompensation::configured(cfg, p.mix),
+            max_score: p.max_validation_score,
         }
     }
 
@@ -307,6 +311,7 @@ mod tests {
             regularisation: Regularisation::Persistence,
             remove_mean: false,
             law: None,
+            max_score: 1.0,
         }
     }
 

@@ -150,6 +150,7 @@ fn bench_ratio(profile: &str) -> f64 {
         regularisation: Regularisation::Persistence,
         remove_mean: false,
         law: None,
+        max_score: 1.0,
     };
     let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
     println!(

@@ -24,3 +24,116 @@ pub fn pwfcd() -> Command {
     c.env_remove("RUST_LOG");
     c
 }
+
+/// A pwfcd process started by a test, its stderr collected; killed if the
+/// test panics before stopping it.
+pub struct Process {
+    child: Option<std::process::Child>,
+    log: Option<std::thread::JoinHandle<String>>,
+    log_now: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl Process {
+    /// Start `pwfcd ARGS`.
+    pub fn start<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Process {
+        let mut child = pwfcd()
+            .args(args)
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("pwfcd starts");
+        let stderr = child.stderr.take().unwrap();
+        let log_now = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let sink = log_now.clone();
+        let log = std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+            sink.lock().unwrap().clone()
+        });
+        Process {
+            child: Some(child),
+            log: Some(log),
+            log_now,
+        }
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().unwrap().id() as i32
+    }
+
+    /// What it has written to stderr so far.
+    pub fn log_so_far(&self) -> String {
+        self.log_now.lock().unwrap().clone()
+    }
+
+    /// Wait until its log contains `text`; panics after `timeout` with the log.
+    pub fn wait_for_log(&mut self, text: &str, timeout: std::time::Duration) {
+        let t0 = std::time::Instant::now();
+        loop {
+            if self.log_so_far().contains(text) {
+                return;
+            }
+            if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
+                panic!(
+                    "pwfcd exited ({status}) before logging {text:?}:\n{}",
+                    self.log_so_far()
+                );
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "no {text:?} in the log after {timeout:?}:\n{}",
+                self.log_so_far()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill has no memory effects; the pid is our child's.
+        unsafe { libc::kill(self.pid(), signal) };
+    }
+
+    /// Wait for it to exit by itself (up to `timeout`); returns (exit code, log).
+    pub fn wait(mut self, timeout: std::time::Duration) -> (Option<i32>, String) {
+        let t0 = std::time::Instant::now();
+        let mut child = self.child.take().unwrap();
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if t0.elapsed() > timeout {
+                let _ = child.kill();
+                let log = self.log.take().unwrap().join().unwrap();
+                panic!("pwfcd did not exit within {timeout:?}:\n{log}");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        };
+        let log = self.log.take().unwrap().join().unwrap();
+        (status.code(), log)
+    }
+
+    /// SIGINT, then wait; returns (exit code, log).
+    pub fn stop(self) -> (Option<i32>, String) {
+        self.signal(libc::SIGINT);
+        self.wait(std::time::Duration::from_secs(30))
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// A service prefix no other test (or daemon) uses.
+pub fn unique_prefix(test: &str) -> String {
+    format!("t{}-{test}", std::process::id())
+}

@@ -111,6 +111,11 @@ fn service_reports_status_and_stops_cleanly_on_sigterm() {
         .args([
             "run",
             "--set",
+            &format!(
+                "service.prefix={}",
+                pwfc_e2e_tests::unique_prefix("sigterm")
+            ),
+            "--set",
             "realtime.status_interval_s=0.5",
             "--set",
             "sim.samples_per_subaperture=4",
@@ -145,7 +150,10 @@ fn service_reports_status_and_stops_cleanly_on_sigterm() {
     let lines = reader.join().unwrap();
     let all = lines.join("\n");
     assert_eq!(status.code(), Some(0), "{all}");
-    assert!(all.contains(" Hz | residual "), "no status line:\n{all}");
+    assert!(
+        all.contains(" Hz | integrator m=0.00 | residual "),
+        "no status line:\n{all}"
+    );
     assert!(
         all.contains("SIGTERM") && all.contains("stopped cleanly"),
         "{all}"

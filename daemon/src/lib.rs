@@ -1,0 +1,12 @@
+//! The pwfcd daemon as a library: the service and its threads, the
+//! recorder, the unpaced simulations and experiments. `main.rs` is the
+//! command line over it; the tests drive it directly.
+
+pub mod clock;
+pub mod experiment;
+pub mod filter_file;
+pub mod plots;
+pub mod realtime;
+pub mod record;
+pub mod service;
+pub mod summary;

@@ -1,0 +1,324 @@
+//! The hardware side of shared memory: a camera that publishes frames on
+//! `PREFIX/wfs/frames` at the frame rate and mirrors that take the DM
+//! commands. The simulated Keck-II runs here, either on a thread of pwfcd
+//! (embedded: commands arrive through a lock-free ring) or as its own process,
+//! `pwfcd hardware` (external: commands arrive on `PREFIX/dm/commands`, the
+//! light source on `PREFIX/hardware/control`, and the geometry is announced
+//! on `PREFIX/hardware/geometry`).
+//!
+//! [`RemoteHardware`] is the daemon's view of an external camera and DM: it
+//! implements [`AoHardware`] over the same services, for calibration.
+
+use super::iox::{self, Pub, Qos, Sub};
+use crate::clock::Pacer;
+use anyhow::anyhow;
+use config::Config;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
+use protocol::services::{
+    light_source_code, light_source_from_code, FrameInfo, HardwareControl, HardwareGeometry,
+    ServiceNames,
+};
+use protocol::{monotonic_ns, CameraFrame, DmCommand};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Where the DM commands come from.
+pub enum Commands {
+    /// From the pipeline in this process.
+    Ring(rtrb::Consumer<DmCommand>),
+    /// From `PREFIX/dm/commands` (another process).
+    Service,
+}
+
+/// Publish camera frames from `hw` at the frame rate until `stop`.
+/// Returns the frames published.
+pub fn serve(
+    hw: &mut dyn AoHardware,
+    cfg: &Config,
+    names: &ServiceNames,
+    mut commands: Commands,
+    stop: &AtomicBool,
+) -> anyhow::Result<u64> {
+    let external = matches!(commands, Commands::Service);
+    let node = iox::node(&format!("pwfc-camera:{}", names.prefix))?;
+    let camera_qos = Qos::camera(&cfg.service);
+    let frames = iox::pubsub::<CameraFrame, FrameInfo>(&node, &names.camera_frames(), camera_qos)?;
+    iox::report_footprint::<CameraFrame>(&names.camera_frames(), camera_qos);
+    let publisher = iox::publisher(&frames)?;
+    let notifier = iox::event(&node, &names.camera_frames())?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow!("cannot create the frame notifier: {e:?}"))?;
+    let dm: Option<Sub<DmCommand>> = if external {
+        let f = iox::pubsub::<DmCommand, ()>(&node, &names.dm_commands(), Qos::control())?;
+        Some(iox::subscriber(&f, 16, 0)?)
+    } else {
+        None
+    };
+    let control: Option<Sub<HardwareControl>> = if external {
+        let f =
+            iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
+        Some(iox::subscriber(&f, 16, 1)?)
+    } else {
+        None
+    };
+    let geometry: Option<(Pub<HardwareGeometry>, HardwareGeometry)> = if external {
+        let f =
+            iox::pubsub::<HardwareGeometry, ()>(&node, &names.hardware_geometry(), Qos::control())?;
+        let g = HardwareGeometry::from_geometry(&hw.geometry(), hw.settle_frames())
+            .map_err(|e| anyhow!(e))?;
+        Some((iox::publisher(&f)?, g))
+    } else {
+        None
+    };
+
+    let mut source = if external {
+        LightSource::Dark
+    } else {
+        LightSource::Science
+    };
+    hw.set_light_source(source);
+    let mut control_sequence = 0u64;
+    let mut pacer = Pacer::new(cfg.frame_period_ns(), false);
+    let mut published = 0u64;
+    let mut last_geometry = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        pacer.wait();
+        // Commands computed since the last frame reach the mirror model first.
+        match &mut commands {
+            Commands::Ring(ring) => {
+                while let Ok(c) = ring.pop() {
+                    apply(hw, &c)?;
+                }
+            }
+            Commands::Service => {
+                if let Some(dm) = &dm {
+                    while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
+                        apply(hw, s.payload())?;
+                    }
+                }
+            }
+        }
+        if let Some(control) = &control {
+            while let Some(s) = control
+                .receive()
+                .map_err(|e| anyhow!("hardware control: {e:?}"))?
+            {
+                let c = *s.payload();
+                match light_source_from_code(c.light_source) {
+                    Some(l) => {
+                        source = l;
+                        hw.set_light_source(l);
+                        control_sequence = c.sequence;
+                    }
+                    None => tracing::warn!(
+                        code = c.light_source,
+                        "ignored a hardware control request with an unknown light source"
+                    ),
+                }
+            }
+        }
+        let mut sample = publisher
+            .loan_uninit()
+            .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
+        let frame_ptr = sample.payload_mut().as_mut_ptr();
+        // SAFETY: the loaned sample is ours until sent; zeroing makes every
+        // byte of the plain-data frame initialised before a reference is made.
+        let frame = unsafe {
+            std::ptr::write_bytes(frame_ptr, 0, 1);
+            &mut *frame_ptr
+        };
+        hw.read_frame(frame)
+            .map_err(|e| anyhow!("camera read-out failed: {e}"))?;
+        frame.timestamp_ns = monotonic_ns();
+        let truth = hw.truth();
+        *sample.user_header_mut() = FrameInfo {
+            truth: truth.unwrap_or_default(),
+            has_truth: truth.is_some() as u32,
+            light_source: light_source_code(source),
+            control_sequence,
+        };
+        // SAFETY: every byte was initialised above.
+        let sample = unsafe { sample.assume_init() };
+        sample
+            .send()
+            .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
+        notify(&notifier);
+        published += 1;
+        if let Some((p, g)) = &geometry {
+            let now = monotonic_ns();
+            if now - last_geometry > 500_000_000 {
+                p.send_copy(*g)
+                    .map_err(|e| anyhow!("cannot publish the geometry: {e:?}"))?;
+                last_geometry = now;
+            }
+        }
+    }
+    Ok(published)
+}
+
+fn apply(hw: &mut dyn AoHardware, c: &DmCommand) -> anyhow::Result<()> {
+    hw.apply_command(c)
+        .map_err(|e| anyhow!("the mirrors refused a command: {e}"))
+}
+
+fn notify(n: &Notifier<ipc::Service>) {
+    // A listener that has gone away is not the camera's problem.
+    let _ = n.notify();
+}
+
+/// An external camera and DM seen through shared memory, for calibration.
+pub struct RemoteHardware {
+    _node: Node<ipc::Service>,
+    frames: Sub<CameraFrame, FrameInfo>,
+    commands: Pub<DmCommand>,
+    control: Pub<HardwareControl>,
+    geometry: WfsGeometry,
+    settle_frames: usize,
+    sequence: u64,
+    truth: Option<protocol::TruthMetrics>,
+    timeout: Duration,
+}
+
+impl RemoteHardware {
+    /// Connect to the camera and DM on `names`; waits up to `timeout` for
+    /// the hardware to announce itself.
+    pub fn connect(
+        cfg: &Config,
+        names: &ServiceNames,
+        timeout: Duration,
+    ) -> anyhow::Result<RemoteHardware> {
+        let node = iox::node(&format!("pwfcd-calibration:{}", names.prefix))?;
+        let deadline = monotonic_ns() + timeout.as_nanos() as u64;
+        let missing = || {
+            anyhow!(
+                "no camera announced itself on {} within {:.0} s: start the hardware process first (`pwfcd hardware` with the same config), or set service.hardware = \"embedded\"",
+                names.hardware_geometry(),
+                timeout.as_secs_f64()
+            )
+        };
+        // The geometry service exists once the hardware process runs.
+        let geometry_factory = loop {
+            if let Some(f) =
+                iox::open_existing::<HardwareGeometry, ()>(&node, &names.hardware_geometry())?
+            {
+                break f;
+            }
+            if monotonic_ns() > deadline {
+                return Err(missing());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let geometry_sub = iox::subscriber(&geometry_factory, 1, 1)?;
+        let announced = loop {
+            if let Some(s) = geometry_sub
+                .receive()
+                .map_err(|e| anyhow!("geometry: {e:?}"))?
+            {
+                break *s.payload();
+            }
+            if monotonic_ns() > deadline {
+                return Err(missing());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let geometry = announced
+            .to_geometry()
+            .map_err(|e| anyhow!("{}: {e}", names.hardware_geometry()))?;
+        let frames_f = iox::pubsub::<CameraFrame, FrameInfo>(
+            &node,
+            &names.camera_frames(),
+            Qos::camera(&cfg.service),
+        )?;
+        let frames = iox::subscriber(&frames_f, cfg.service.camera_buffer_frames as usize, 0)?;
+        let commands_f = iox::pubsub::<DmCommand, ()>(&node, &names.dm_commands(), Qos::control())?;
+        let control_f =
+            iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
+        tracing::info!(
+            subapertures = geometry.subaperture_origins.len(),
+            "external camera and DM found"
+        );
+        Ok(RemoteHardware {
+            frames,
+            commands: iox::publisher(&commands_f)?,
+            control: iox::publisher(&control_f)?,
+            geometry,
+            settle_frames: announced.settle_frames.max(1) as usize,
+            sequence: 0,
+            truth: None,
+            timeout,
+            _node: node,
+        })
+    }
+
+    fn next_frame(&mut self, frame: &mut CameraFrame) -> Result<FrameInfo, HardwareError> {
+        let deadline = monotonic_ns() + self.timeout.as_nanos() as u64;
+        loop {
+            match self.frames.receive() {
+                Ok(Some(s)) => {
+                    *frame = s.payload().clone();
+                    return Ok(*s.user_header());
+                }
+                Ok(None) => {}
+                Err(e) => return Err(HardwareError(format!("camera frames: {e:?}"))),
+            }
+            if monotonic_ns() > deadline {
+                return Err(HardwareError(format!(
+                    "no camera frame for {:.0} s: is the hardware process still running?",
+                    self.timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+}
+
+impl AoHardware for RemoteHardware {
+    fn geometry(&self) -> WfsGeometry {
+        self.geometry.clone()
+    }
+
+    /// Ask for the light source and wait until a frame taken with it arrives.
+    fn set_light_source(&mut self, source: LightSource) {
+        self.sequence += 1;
+        let request = HardwareControl {
+            sequence: self.sequence,
+            light_source: light_source_code(source),
+            _reserved: 0,
+        };
+        if let Err(e) = self.control.send_copy(request) {
+            tracing::error!(error = ?e, "cannot send the light-source request");
+            return;
+        }
+        let mut scratch = CameraFrame::new_boxed();
+        while let Ok(info) = self.next_frame(&mut scratch) {
+            if info.control_sequence >= self.sequence {
+                return;
+            }
+        }
+        tracing::error!("the camera never confirmed the light-source change");
+    }
+
+    fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError> {
+        let info = self.next_frame(frame)?;
+        self.truth = (info.has_truth != 0).then_some(info.truth);
+        Ok(())
+    }
+
+    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError> {
+        self.commands
+            .send_copy(*command)
+            .map(|_| ())
+            .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:?}")))
+    }
+
+    fn settle_frames(&self) -> usize {
+        self.settle_frames
+    }
+
+    fn truth(&self) -> Option<protocol::TruthMetrics> {
+        self.truth
+    }
+}

@@ -1,0 +1,237 @@
+//! iceoryx2 plumbing shared by every pwfc process: nodes, the services with
+//! the quality of service pwfc gives them, and the start-up checks (stale
+//! shared memory of a crashed run, a second daemon on the same prefix).
+
+use anyhow::{anyhow, Context};
+use config::ServiceConfig;
+use iceoryx2::node::NodeView;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::port_factory::PortFactory as _;
+use protocol::services::ServiceNames;
+use std::fmt::Debug;
+
+pub type Pub<T, H = ()> = Publisher<ipc::Service, T, H>;
+pub type Sub<T, H = ()> = Subscriber<ipc::Service, T, H>;
+pub type Factory<T, H = ()> = PortFactory<ipc::Service, T, H>;
+
+/// Quiet iceoryx2's own console logger to warnings (it prints to stderr).
+pub fn init_logging() {
+    set_log_level(LogLevel::Warn);
+}
+
+/// A node of this process; pwfc handles SIGINT/SIGTERM itself (tokio), so
+/// iceoryx2 registers no signal handlers.
+pub fn node(name: &str) -> anyhow::Result<Node<ipc::Service>> {
+    let node_name =
+        NodeName::new(name).map_err(|e| anyhow!("invalid iceoryx2 node name {name:?}: {e:?}"))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| {
+            anyhow!("cannot create the iceoryx2 node {name:?}: {e:?} (is /dev/shm writable?)")
+        })
+}
+
+pub fn service_name(name: &str) -> anyhow::Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| anyhow!("invalid iceoryx2 service name {name:?}: {e:?}"))
+}
+
+/// Quality of service of one publish-subscribe service.
+#[derive(Clone, Copy, Debug)]
+pub struct Qos {
+    pub max_subscribers: usize,
+    pub buffer: usize,
+    pub history: usize,
+}
+
+impl Qos {
+    /// The telemetry services (`PREFIX/trs/*`) as configured.
+    pub fn telemetry(s: &ServiceConfig) -> Qos {
+        Qos {
+            max_subscribers: s.max_subscribers as usize,
+            buffer: s.subscriber_buffer_frames as usize,
+            history: s.history_frames as usize,
+        }
+    }
+
+    /// The camera frames: the pipeline and a few viewers, a short buffer, no history.
+    pub fn camera(s: &ServiceConfig) -> Qos {
+        Qos {
+            max_subscribers: 4,
+            buffer: s.camera_buffer_frames as usize,
+            history: 0,
+        }
+    }
+
+    /// DM commands and hardware control: one consumer, a short buffer.
+    pub fn control() -> Qos {
+        Qos {
+            max_subscribers: 2,
+            buffer: 16,
+            history: 1,
+        }
+    }
+
+    /// Samples a publisher preallocates, as iceoryx2 sizes it:
+    /// subscribers × (buffer + borrowed) + history + loaned.
+    pub fn preallocated_samples(&self) -> usize {
+        self.max_subscribers * (self.buffer + BORROWED) + self.history + LOANED
+    }
+}
+
+/// Samples a subscriber may hold at once / a publisher may loan at once.
+const BORROWED: usize = 2;
+const LOANED: usize = 2;
+
+/// Open or create a publish-subscribe service with safe overflow: a slow
+/// subscriber loses its oldest samples, the publisher never waits.
+pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    qos: Qos,
+) -> anyhow::Result<Factory<T, H>> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .user_header::<H>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(qos.buffer.max(1))
+        .subscriber_max_borrowed_samples(BORROWED)
+        .history_size(qos.history)
+        .max_subscribers(qos.max_subscribers)
+        .max_publishers(2)
+        .max_nodes(qos.max_subscribers + 4)
+        .open_or_create()
+        .map_err(|e| anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (a service of that name with other settings exists: stop whatever uses it, or choose another service.prefix)"))
+}
+
+/// Open an existing service as a subscriber would, whatever its settings.
+pub fn open_existing<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> anyhow::Result<Option<Factory<T, H>>> {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
+    match node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .user_header::<H>()
+        .open()
+    {
+        Ok(f) => Ok(Some(f)),
+        Err(E::DoesNotExist) => Ok(None),
+        Err(e) => Err(anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")),
+    }
+}
+
+pub fn publisher<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
+    f: &Factory<T, H>,
+) -> anyhow::Result<Pub<T, H>> {
+    f.publisher_builder()
+        .max_loaned_samples(LOANED)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| anyhow!("cannot create a publisher: {e:?}"))
+}
+
+pub fn subscriber<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+    f: &Factory<T, H>,
+    buffer: usize,
+    history: usize,
+) -> anyhow::Result<Sub<T, H>> {
+    let max = f.static_config().subscriber_max_buffer_size();
+    f.subscriber_builder()
+        .buffer_size(buffer.clamp(1, max))
+        .history_request(history.min(buffer).min(max))
+        .create()
+        .map_err(|e| anyhow!("cannot subscribe: {e:?} (all {} subscriber slots in use? raise service.max_subscribers)", f.static_config().max_subscribers()))
+}
+
+/// The event service beside a data service, for waiting without spinning.
+pub fn event(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> anyhow::Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_listeners(4)
+        .max_notifiers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("cannot open the iceoryx2 event service {name:?}: {e:?}"))
+}
+
+/// What the start-up check found.
+#[derive(Debug, Default)]
+pub struct Preflight {
+    /// Stale nodes of crashed processes whose shared memory was removed.
+    pub removed_stale: usize,
+}
+
+/// Before a daemon starts: remove what crashed processes left in shared
+/// memory, and refuse if a live daemon already runs on this prefix.
+pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
+    let config = iceoryx2::config::Config::global_config();
+    let wanted = names.daemon_node();
+    let mut alive_pid = None;
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(config, |state| {
+        match state {
+            NodeState::Alive(view) => {
+                if let Some(d) = view.details() {
+                    if d.name().as_str() == wanted {
+                        alive_pid = Some(d.process_id().value());
+                    }
+                }
+            }
+            NodeState::Dead(view) => dead.push(view),
+            _ => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    if let Some(pid) = alive_pid {
+        return Err(anyhow!(
+            "another pwfcd (pid {pid}) is running with service.prefix = {:?}; stop it first (systemctl stop pwfcd) or start this one with another prefix (--set service.prefix=NAME)",
+            names.prefix
+        ));
+    }
+    let mut report = Preflight::default();
+    for view in dead {
+        let name = view
+            .details()
+            .as_ref()
+            .map(|d| d.name().as_str().to_string())
+            .unwrap_or_default();
+        match view.try_remove_stale_resources() {
+            Ok(()) => {
+                report.removed_stale += 1;
+                tracing::info!(node = %name, "removed the shared memory a crashed process left behind");
+            }
+            Err(e) => {
+                tracing::warn!(node = %name, error = ?e, "could not remove a crashed process's shared memory")
+            }
+        }
+    }
+    Ok(report)
+}
+
+/// Log the preallocated shared memory of a publisher, so that it is sized
+/// deliberately (see service.* in the config).
+pub fn report_footprint<T>(name: &str, qos: Qos) -> usize {
+    let bytes = qos.preallocated_samples() * std::mem::size_of::<T>();
+    tracing::info!(
+        service = name,
+        sample_bytes = std::mem::size_of::<T>(),
+        samples = qos.preallocated_samples(),
+        mebibytes = format!("{:.1}", bytes as f64 / (1u64 << 20) as f64),
+        "publisher shared memory"
+    );
+    bytes
+}
+
+/// Context for error messages.
+pub fn ctx<T>(r: anyhow::Result<T>, what: &str) -> anyhow::Result<T> {
+    r.with_context(|| what.to_string())
+}

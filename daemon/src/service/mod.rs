@@ -1,0 +1,229 @@
+//! The service (`pwfcd` / `pwfcd run`, DESIGN.md §1): the threads of the
+//! daemon and the iceoryx2 services between them.
+//!
+//! ```text
+//!  camera thread (embedded sim)  ──PREFIX/wfs/frames──▶  RT thread (pinned)
+//!      ▲  DM commands: SPSC ring (embedded) or PREFIX/dm/commands  │ SPSC ring
+//!      └──────────────────────────────────────────────────────────┤
+//!                                                    TRS thread ──▶ PREFIX/trs/*
+//!  filter worker ◀── PREFIX/trs/pol;  new filters ──SPSC ring──▶ RT thread
+//! ```
+
+pub mod camera;
+pub mod iox;
+pub mod rt;
+pub mod trs;
+pub mod worker;
+
+use anyhow::{anyhow, Context};
+use config::{Config, HardwarePlacement};
+use protocol::hardware::{AoHardware, LightSource};
+use protocol::services::ServiceNames;
+use rt::{CommandSink, RtContext, RtCounters};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use worker::{RebuildRequest, WorkerStatus};
+
+/// How a caller other than systemd runs the service (tests, benchmarks).
+#[derive(Default, Clone, Copy)]
+pub struct Options {
+    /// Stop after this many frames instead of waiting for a signal.
+    pub max_frames: Option<u64>,
+    /// Called on the RT thread just before and just after its loop.
+    pub rt_hooks: Option<rt::RtHooks>,
+}
+
+/// What a finished run measured.
+pub struct ServiceReport {
+    pub frames: u64,
+    pub frames_lost: u64,
+    pub deadline_misses: u64,
+    pub telemetry_dropped: u64,
+    pub filter_swaps: u64,
+    pub latencies: trs::Latencies,
+    pub worker: WorkerStatus,
+}
+
+fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
+    h.join()
+        .map_err(|_| anyhow!("the {what} thread panicked"))?
+        .with_context(|| format!("the {what} thread failed"))
+}
+
+/// Run the service until SIGINT/SIGTERM (or `opts.max_frames`).
+pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
+    iox::init_logging();
+    let names = ServiceNames::new(&cfg.service.prefix);
+    let preflight = iox::preflight(&names)?;
+    // Holding this node's name is what makes a second daemon refuse to start.
+    let _daemon_node = iox::node(&names.daemon_node())?;
+    tracing::info!(
+        prefix = %names.prefix,
+        hardware = ?cfg.service.hardware,
+        stale_removed = preflight.removed_stale,
+        "pwfcd starting"
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+
+    // The hardware, calibrated.
+    let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
+    let (pipeline, camera, sink) = match cfg.service.hardware {
+        HardwarePlacement::Embedded => {
+            let (mut hw, pipeline) = crate::summary::build(cfg)?;
+            hw.set_light_source(LightSource::Science);
+            let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
+            let camera = std::thread::Builder::new()
+                .name("pwfc-camera".into())
+                .spawn(move || {
+                    let r =
+                        camera::serve(&mut hw, &cfg, &names, camera::Commands::Ring(dm_rx), &stop);
+                    stop.store(true, Ordering::Relaxed);
+                    r.map(|_| ())
+                })?;
+            (pipeline, Some(camera), CommandSink::Ring(dm_tx))
+        }
+        HardwarePlacement::External => {
+            let mut remote = camera::RemoteHardware::connect(cfg, &names, Duration::from_secs(30))?;
+            let pipeline = crate::summary::calibrated_pipeline(&mut remote, cfg)?;
+            remote.set_light_source(LightSource::Science);
+            (pipeline, None, CommandSink::Service)
+        }
+    };
+    let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;
+
+    // The rings between the threads, preallocated here.
+    let (tel_tx, tel_rx) = rtrb::RingBuffer::new(cfg.service.telemetry_ring_frames as usize);
+    let (filters_tx, filters_rx) = rtrb::RingBuffer::new(2);
+    let (retired_tx, retired_rx) = rtrb::RingBuffer::new(4);
+    let counters = Arc::new(RtCounters::default());
+    let worker_status = Arc::new(Mutex::new(WorkerStatus::default()));
+
+    let trs = {
+        let (cfg, names, counters, ws, stop) = (
+            cfg.clone(),
+            names.clone(),
+            counters.clone(),
+            worker_status.clone(),
+            stop.clone(),
+        );
+        std::thread::Builder::new()
+            .name("pwfc-trs".into())
+            .spawn(move || {
+                let r = trs::run(&cfg, &names, tel_rx, counters, ws, stop.clone());
+                if r.is_err() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+                r
+            })?
+    };
+    let workers = worker::spawn(
+        cfg,
+        &names,
+        worker::Links {
+            filters_to_rt: filters_tx,
+            retired: retired_rx,
+            first_id: first_filter_id,
+            status: worker_status.clone(),
+            request: RebuildRequest::default(),
+            stop: stop.clone(),
+        },
+    )?;
+    let rt_thread = {
+        let ctx = RtContext {
+            pipeline,
+            telemetry: tel_tx,
+            filters_in: filters_rx,
+            filters_out: retired_tx,
+            commands: sink,
+            counters: counters.clone(),
+            stop: stop.clone(),
+            max_frames: opts.max_frames,
+            hooks: opts.rt_hooks,
+        };
+        let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("pwfc-rt".into())
+            .spawn(move || {
+                let r = rt::run(&cfg, &names, ctx);
+                stop.store(true, Ordering::Relaxed);
+                r
+            })?
+    };
+    tracing::info!(
+        frame_rate_hz = cfg.control.frame_rate_hz,
+        "loop closed; SIGINT or SIGTERM stops it"
+    );
+
+    wait_for_stop(&stop)?;
+    stop.store(true, Ordering::Relaxed);
+    let rt_result = join(rt_thread, "real-time");
+    if let Some(c) = camera {
+        join(c, "camera")?;
+    }
+    let trs_report = join(trs, "telemetry")?;
+    for w in workers {
+        w.join()
+            .map_err(|_| anyhow!("a filter worker thread panicked"))?;
+    }
+    rt_result?;
+    let report = ServiceReport {
+        frames: counters.frames.load(Ordering::Relaxed),
+        frames_lost: counters.frames_lost.load(Ordering::Relaxed),
+        deadline_misses: counters.deadline_misses.load(Ordering::Relaxed),
+        telemetry_dropped: counters.telemetry_dropped.load(Ordering::Relaxed),
+        filter_swaps: counters.filter_swaps.load(Ordering::Relaxed),
+        latencies: trs_report.latencies,
+        worker: worker_status.lock().unwrap().clone(),
+    };
+    tracing::info!(frames = report.frames, "stopped cleanly");
+    Ok(report)
+}
+
+/// Block until SIGINT, SIGTERM or another thread sets `stop`.
+pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate())?;
+        let mut int = signal(SignalKind::interrupt())?;
+        let watch = stop.clone();
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM: stopping"),
+            _ = int.recv() => tracing::info!("SIGINT: stopping"),
+            _ = async move { while !watch.load(Ordering::Relaxed) { tokio::time::sleep(Duration::from_millis(20)).await } } => {},
+        }
+        Ok::<(), std::io::Error>(())
+    })?;
+    Ok(())
+}
+
+/// `pwfcd hardware`: the simulated camera and DM as their own process.
+pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
+    iox::init_logging();
+    let names = ServiceNames::new(&cfg.service.prefix);
+    let mut hw = sim::SimulatedAo::new(cfg);
+    tracing::info!(
+        prefix = %names.prefix,
+        valid_subapertures = hw.valid_subapertures(),
+        "simulated camera and DM publishing; SIGINT or SIGTERM stops them"
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let serving = {
+        let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("pwfc-camera".into())
+            .spawn(move || {
+                let r = camera::serve(&mut hw, &cfg, &names, camera::Commands::Service, &stop);
+                stop.store(true, Ordering::Relaxed);
+                r
+            })?
+    };
+    wait_for_stop(&stop)?;
+    stop.store(true, Ordering::Relaxed);
+    let frames = join(serving, "camera")?;
+    tracing::info!(frames, "hardware stopped");
+    Ok(())
+}

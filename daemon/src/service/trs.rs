@@ -1,0 +1,295 @@
+//! The Telemetry Recording Server thread: takes every frame's telemetry from
+//! the hard-real-time thread's ring and publishes it on `PREFIX/trs/*`
+//! (POL, residual, slopes, applied command, metrics); keeps the latency
+//! histograms and writes the status line; cleans up after subscribers that
+//! died (SIGKILL) so their slots are free for new ones.
+
+use super::iox::{self, Qos};
+use super::rt::{RtCounters, Telemetry};
+use super::worker::WorkerStatus;
+use crate::summary::Stat;
+use anyhow::anyhow;
+use config::Config;
+use hdrhistogram::Histogram;
+use protocol::services::{
+    ControllerMode, FrameMetrics, PolFrame, ResidualFrame, ServiceNames, SlopesFrame,
+};
+use protocol::{monotonic_ns, DmCommand};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Latency histograms, ns, 3 significant digits up to 10 s.
+pub struct Latencies {
+    /// Frame available → command published.
+    pub compute: Histogram<u64>,
+    /// Camera published → frame in the pipeline's hands (wake-up and transport).
+    pub wake: Histogram<u64>,
+    /// Between consecutive camera frames.
+    pub interval: Histogram<u64>,
+}
+
+impl Default for Latencies {
+    fn default() -> Self {
+        let h = || Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid bounds");
+        Latencies {
+            compute: h(),
+            wake: h(),
+            interval: h(),
+        }
+    }
+}
+
+impl Latencies {
+    fn record(&mut self, m: &FrameMetrics, previous_camera_ns: Option<u64>) {
+        let clamp = |v: u64| v.clamp(1, 10_000_000_000);
+        let _ = self.compute.record(clamp(m.compute_latency_ns()));
+        let _ = self.wake.record(clamp(m.wake_delay_ns()));
+        if let Some(p) = previous_camera_ns {
+            let _ = self
+                .interval
+                .record(clamp(m.header.timestamp_ns.saturating_sub(p)));
+        }
+    }
+
+    fn clear(&mut self) {
+        self.compute.reset();
+        self.wake.reset();
+        self.interval.reset();
+    }
+
+    pub fn merge(&mut self, other: &Latencies) {
+        let _ = self.compute.add(&other.compute);
+        let _ = self.wake.add(&other.wake);
+        let _ = self.interval.add(&other.interval);
+    }
+}
+
+/// What the TRS thread returns when the service stops.
+#[derive(Default)]
+pub struct TrsReport {
+    pub frames: u64,
+    pub latencies: Latencies,
+}
+
+pub fn run(
+    cfg: &Config,
+    names: &ServiceNames,
+    mut ring: rtrb::Consumer<Telemetry>,
+    counters: Arc<RtCounters>,
+    worker: Arc<Mutex<WorkerStatus>>,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<TrsReport> {
+    let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
+    let qos = Qos::telemetry(&cfg.service);
+    let pol = iox::publisher(&iox::pubsub::<PolFrame, ()>(&node, &names.pol(), qos)?)?;
+    let residual = iox::publisher(&iox::pubsub::<ResidualFrame, ()>(
+        &node,
+        &names.residual(),
+        qos,
+    )?)?;
+    let slopes = iox::publisher(&iox::pubsub::<SlopesFrame, ()>(
+        &node,
+        &names.slopes(),
+        qos,
+    )?)?;
+    let commands = iox::publisher(&iox::pubsub::<DmCommand, ()>(
+        &node,
+        &names.commands(),
+        qos,
+    )?)?;
+    let metrics = iox::publisher(&iox::pubsub::<FrameMetrics, ()>(
+        &node,
+        &names.metrics(),
+        qos,
+    )?)?;
+    let total = iox::report_footprint::<PolFrame>(&names.pol(), qos)
+        + iox::report_footprint::<ResidualFrame>(&names.residual(), qos)
+        + iox::report_footprint::<SlopesFrame>(&names.slopes(), qos)
+        + iox::report_footprint::<DmCommand>(&names.commands(), qos)
+        + iox::report_footprint::<FrameMetrics>(&names.metrics(), qos);
+    tracing::info!(
+        mebibytes = format!("{:.1}", total as f64 / (1u64 << 20) as f64),
+        "telemetry publishers ready (size them with service.max_subscribers, subscriber_buffer_frames, history_frames)"
+    );
+
+    let interval_ns = (cfg.realtime.status_interval_s * 1e9) as u64;
+    let mut report = TrsReport::default();
+    let mut window = Latencies::default();
+    let mut residuals: Vec<f64> = Vec::new();
+    let mut truths: Vec<f64> = Vec::new();
+    let mut strehls: Vec<f64> = Vec::new();
+    let mut last_status = monotonic_ns();
+    let mut last_cleanup = last_status;
+    let mut window_frames = 0u64;
+    let mut previous_camera: Option<u64> = None;
+    let mut filter_in_service = 0u64;
+    let mut last: Option<FrameMetrics> = None;
+    loop {
+        let finished = stop.load(Ordering::Relaxed);
+        let mut any = false;
+        while let Ok(t) = ring.pop() {
+            any = true;
+            publish(&t, &pol, &residual, &slopes, &commands, &metrics)?;
+            let m = &t.metrics;
+            window.record(m, previous_camera);
+            report.latencies.record(m, previous_camera);
+            previous_camera = Some(m.header.timestamp_ns);
+            residuals.push(m.step.residual_rms_nm as f64);
+            if m.has_truth != 0 {
+                truths.push(m.truth.residual_rms_nm as f64);
+                strehls.push(m.truth.strehl_k as f64);
+            }
+            if m.header.filter_id != filter_in_service {
+                let mode =
+                    ControllerMode::from_u32(m.header.mode).unwrap_or(ControllerMode::Integrator);
+                tracing::info!(
+                    frame = m.header.frame_counter,
+                    filter = m.header.filter_id,
+                    mode = mode.name(),
+                    "controller changed"
+                );
+                filter_in_service = m.header.filter_id;
+            }
+            window_frames += 1;
+            report.frames += 1;
+            last = Some(*m);
+        }
+        let now = monotonic_ns();
+        if now - last_cleanup > 1_000_000_000 {
+            // A subscriber killed with SIGKILL leaves its port behind; free it.
+            let c = node.try_cleanup_dead_nodes();
+            if c.cleanups > 0 {
+                tracing::info!(nodes = c.cleanups, "cleaned up after subscribers that died");
+            }
+            last_cleanup = now;
+        }
+        if now - last_status >= interval_ns || (finished && window_frames > 0) {
+            status_line(
+                (now - last_status) as f64 * 1e-9,
+                window_frames,
+                &window,
+                last.as_ref(),
+                &mut residuals,
+                &mut truths,
+                &mut strehls,
+                &counters,
+                &worker.lock().unwrap(),
+            );
+            window.clear();
+            window_frames = 0;
+            residuals.clear();
+            truths.clear();
+            strehls.clear();
+            last_status = now;
+        }
+        if finished {
+            break;
+        }
+        if !any {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    Ok(report)
+}
+
+fn publish(
+    t: &Telemetry,
+    pol: &iox::Pub<PolFrame>,
+    residual: &iox::Pub<ResidualFrame>,
+    slopes: &iox::Pub<SlopesFrame>,
+    commands: &iox::Pub<DmCommand>,
+    metrics: &iox::Pub<FrameMetrics>,
+) -> anyhow::Result<()> {
+    let header = t.metrics.header;
+    let err = |what: &str, e: &dyn std::fmt::Debug| anyhow!("cannot publish {what}: {e:?}");
+    pol.send_copy(PolFrame {
+        header,
+        values_nm: t.pol_nm,
+    })
+    .map_err(|e| err("POL", &e))?;
+    residual
+        .send_copy(ResidualFrame {
+            header,
+            values_nm: t.residual_nm,
+        })
+        .map_err(|e| err("the residual", &e))?;
+    slopes
+        .send_copy(SlopesFrame {
+            header,
+            count: t.slopes,
+            _reserved: 0,
+            values_px: t.slopes_px,
+        })
+        .map_err(|e| err("the slopes", &e))?;
+    commands
+        .send_copy(t.command)
+        .map_err(|e| err("the command", &e))?;
+    metrics
+        .send_copy(t.metrics)
+        .map_err(|e| err("the metrics", &e))?;
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn status_line(
+    seconds: f64,
+    frames: u64,
+    lat: &Latencies,
+    last: Option<&FrameMetrics>,
+    residuals: &mut [f64],
+    truths: &mut [f64],
+    strehls: &mut [f64],
+    c: &RtCounters,
+    w: &WorkerStatus,
+) {
+    let Some(last) = last else {
+        tracing::warn!("no frames from the camera in the last {seconds:.1} s");
+        return;
+    };
+    if frames == 0 {
+        tracing::warn!("no frames from the camera in the last {seconds:.1} s");
+        return;
+    }
+    let us = |h: &Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
+    let mode = ControllerMode::from_u32(last.header.mode).unwrap_or(ControllerMode::Integrator);
+    let filter = match &w.last {
+        Some(m) => {
+            let age = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64())
+                - m.built_unix_s;
+            format!(
+                "filter {} ({:.0} s old, built in {:.1} s, score {:.3})",
+                m.id, age, m.build_seconds, m.validation.score
+            )
+        }
+        None => format!(
+            "no filter yet ({} of {} POL frames)",
+            w.frames_held, w.frames_needed
+        ),
+    };
+    tracing::info!(
+        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {:.1} nm | Strehl(K) {:.3} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {}",
+        last.header.frame_counter,
+        frames as f64 / seconds,
+        mode.name(),
+        last.header.mix,
+        Stat::of(residuals).median,
+        Stat::of(truths).median,
+        Stat::of(strehls).median,
+        us(&lat.compute, 0.5),
+        us(&lat.compute, 0.99),
+        us(&lat.compute, 0.999),
+        lat.compute.max() as f64 / 1e3,
+        us(&lat.wake, 0.5),
+        lat.wake.max() as f64 / 1e3,
+        lat.interval.max() as f64 / 1e6,
+        c.deadline_misses.load(Ordering::Relaxed),
+        c.frames_lost.load(Ordering::Relaxed),
+        c.telemetry_dropped.load(Ordering::Relaxed),
+        filter,
+        w.builds,
+        w.rejected,
+    );
+}

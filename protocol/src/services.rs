@@ -1,0 +1,368 @@
+//! The iceoryx2 services of one pwfc system and the payloads they carry.
+//!
+//! Every service name starts with a configurable prefix (`service.prefix`,
+//! default `pwfc`), so that several systems can share a machine:
+//!
+//! | service                    | pattern        | payload                         | who publishes          |
+//! |----------------------------|----------------|---------------------------------|------------------------|
+//! | `PREFIX/wfs/frames`        | publish-subscribe + event | [`crate::CameraFrame`], header [`FrameInfo`] | the camera (simulated or real) |
+//! | `PREFIX/dm/commands`       | publish-subscribe | [`crate::DmCommand`]                 | pwfcd, to an external DM |
+//! | `PREFIX/hardware/control`  | publish-subscribe | [`HardwareControl`]           | pwfcd, to an external camera |
+//! | `PREFIX/hardware/geometry` | publish-subscribe | [`HardwareGeometry`]          | an external camera and DM |
+//! | `PREFIX/trs/pol`           | publish-subscribe | [`PolFrame`]                  | the TRS                |
+//! | `PREFIX/trs/residual`      | publish-subscribe | [`ResidualFrame`]             | the TRS                |
+//! | `PREFIX/trs/slopes`        | publish-subscribe | [`SlopesFrame`]               | the TRS                |
+//! | `PREFIX/trs/commands`      | publish-subscribe | [`crate::DmCommand`] (as applied)    | the TRS                |
+//! | `PREFIX/trs/metrics`       | publish-subscribe | [`FrameMetrics`]              | the TRS                |
+//!
+//! Each sample carries the frame counter of the camera frame it came from, so
+//! a subscriber detects a lost sample as a gap.
+
+use crate::hardware::WfsGeometry;
+use crate::{StepMetrics, TruthMetrics, N_ACTUATORS};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Most slopes a frame can have: 2 × the 20 × 20 subapertures.
+pub const MAX_SLOPES: usize = 2 * 20 * 20;
+
+/// The default service prefix.
+pub const DEFAULT_PREFIX: &str = "pwfc";
+
+/// Which controller produced a frame's command.
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ControllerMode {
+    /// The leaky integrator alone (m = 0 or no filter).
+    Integrator = 0,
+    /// The predictor mixed in with m > 0.
+    Predictor = 1,
+}
+
+impl ControllerMode {
+    pub fn from_u32(v: u32) -> Option<ControllerMode> {
+        match v {
+            0 => Some(ControllerMode::Integrator),
+            1 => Some(ControllerMode::Predictor),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerMode::Integrator => "integrator",
+            ControllerMode::Predictor => "predictor",
+        }
+    }
+}
+
+/// The first fields of every TRS sample.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::TelemetryHeader")]
+pub struct TelemetryHeader {
+    /// The camera frame this sample belongs to.
+    pub frame_counter: u64,
+    /// CLOCK_MONOTONIC ns when the camera published that frame.
+    pub timestamp_ns: u64,
+    /// Id of the filter mixed into the command; 0 with the integrator.
+    pub filter_id: u64,
+    /// [`ControllerMode`] as u32.
+    pub mode: u32,
+    /// The mixing factor m in force for this frame.
+    pub mix: f32,
+}
+
+/// The pseudo-open-loop wavefront x_k = r_k + c̄_k of one frame: the new
+/// TRS data type, what the filter worker trains on.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::PolFrame")]
+pub struct PolFrame {
+    pub header: TelemetryHeader,
+    /// nm of wavefront at each actuator, in command order.
+    pub values_nm: [f32; N_ACTUATORS],
+}
+
+/// The reconstructed residual r_k = R·s_k of one frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::ResidualFrame")]
+pub struct ResidualFrame {
+    pub header: TelemetryHeader,
+    /// nm of wavefront at each actuator.
+    pub values_nm: [f32; N_ACTUATORS],
+}
+
+/// The slopes of one frame minus the reference: x of every valid
+/// subaperture, then y; `count` of `values_px` are used.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::SlopesFrame")]
+pub struct SlopesFrame {
+    pub header: TelemetryHeader,
+    pub count: u32,
+    pub _reserved: u32,
+    /// Pixels.
+    pub values_px: [f32; MAX_SLOPES],
+}
+
+/// Everything measured about one frame, for status, recording and tests.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::FrameMetrics")]
+pub struct FrameMetrics {
+    pub header: TelemetryHeader,
+    pub step: StepMetrics,
+    /// From a simulated camera; zeros from real hardware (`has_truth` = 0).
+    pub truth: TruthMetrics,
+    pub has_truth: u32,
+    /// 1 if the command was published later than one frame period after the
+    /// camera published the frame.
+    pub deadline_missed: u32,
+    /// CLOCK_MONOTONIC ns when the pipeline had the frame in hand.
+    pub frame_available_ns: u64,
+    /// CLOCK_MONOTONIC ns when the command was published.
+    pub command_published_ns: u64,
+    /// Camera frames lost before this one (gap in the frame counter).
+    pub frames_lost_before: u64,
+}
+
+impl FrameMetrics {
+    /// Frame available → command published, ns: the compute latency.
+    pub fn compute_latency_ns(&self) -> u64 {
+        self.command_published_ns
+            .saturating_sub(self.frame_available_ns)
+    }
+
+    /// Camera published → pipeline has the frame, ns: transport and wake-up delay.
+    pub fn wake_delay_ns(&self) -> u64 {
+        self.frame_available_ns
+            .saturating_sub(self.header.timestamp_ns)
+    }
+}
+
+/// What a camera says about a frame besides its pixels (the user header of
+/// `PREFIX/wfs/frames`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::FrameInfo")]
+pub struct FrameInfo {
+    /// A simulator's truth for this frame; real cameras leave `has_truth` 0.
+    pub truth: TruthMetrics,
+    pub has_truth: u32,
+    /// [`crate::hardware::LightSource`] as u32 ([`light_source_code`]).
+    pub light_source: u32,
+    /// Sequence number of the last [`HardwareControl`] the camera obeyed.
+    pub control_sequence: u64,
+}
+
+/// A request to an external camera: what to put in front of the WFS.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::HardwareControl")]
+pub struct HardwareControl {
+    /// Increases with every request.
+    pub sequence: u64,
+    pub light_source: u32,
+    pub _reserved: u32,
+}
+
+/// The wire code of a light source.
+pub fn light_source_code(s: crate::hardware::LightSource) -> u32 {
+    use crate::hardware::LightSource::*;
+    match s {
+        Dark => 0,
+        Flat => 1,
+        Science => 2,
+    }
+}
+
+/// The light source of a wire code.
+pub fn light_source_from_code(c: u32) -> Option<crate::hardware::LightSource> {
+    use crate::hardware::LightSource::*;
+    match c {
+        0 => Some(Dark),
+        1 => Some(Flat),
+        2 => Some(Science),
+        _ => None,
+    }
+}
+
+/// Most valid subapertures a camera can announce (the 20 × 20 grid).
+pub const MAX_SUBAPERTURES: usize = 20 * 20;
+
+/// What a camera and DM driver announce about themselves on
+/// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets it).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::HardwareGeometry")]
+pub struct HardwareGeometry {
+    pub pixels_per_subaperture: u32,
+    pub subapertures: u32,
+    /// Top-left pixel (x, y) of each valid subaperture; `subapertures` used.
+    pub origins: [[u16; 2]; MAX_SUBAPERTURES],
+    /// Actuator positions (x, y) in metres, in command order.
+    pub actuator_positions_m: [[f64; 2]; N_ACTUATORS],
+    pub stroke_nm: f32,
+    pub tt_stroke_nm_per_m: f32,
+    /// Frames between a command and its full effect.
+    pub settle_frames: u32,
+    pub _reserved: u32,
+}
+
+impl HardwareGeometry {
+    pub fn from_geometry(
+        g: &WfsGeometry,
+        settle_frames: usize,
+    ) -> Result<HardwareGeometry, String> {
+        if g.subaperture_origins.len() > MAX_SUBAPERTURES {
+            return Err(format!(
+                "{} subapertures: at most {MAX_SUBAPERTURES} fit the geometry message",
+                g.subaperture_origins.len()
+            ));
+        }
+        if g.actuator_positions_m.len() != N_ACTUATORS {
+            return Err(format!(
+                "{} actuators: pwfc drives {N_ACTUATORS}",
+                g.actuator_positions_m.len()
+            ));
+        }
+        let mut out = HardwareGeometry {
+            pixels_per_subaperture: g.pixels_per_subaperture as u32,
+            subapertures: g.subaperture_origins.len() as u32,
+            origins: [[0; 2]; MAX_SUBAPERTURES],
+            actuator_positions_m: [[0.0; 2]; N_ACTUATORS],
+            stroke_nm: g.stroke_nm,
+            tt_stroke_nm_per_m: g.tt_stroke_nm_per_m,
+            settle_frames: settle_frames as u32,
+            _reserved: 0,
+        };
+        for (o, &(x, y)) in out.origins.iter_mut().zip(&g.subaperture_origins) {
+            *o = [x as u16, y as u16];
+        }
+        for (o, &(x, y)) in out
+            .actuator_positions_m
+            .iter_mut()
+            .zip(&g.actuator_positions_m)
+        {
+            *o = [x, y];
+        }
+        Ok(out)
+    }
+
+    /// Back to the pipeline's form, checking what another process sent.
+    pub fn to_geometry(&self) -> Result<WfsGeometry, String> {
+        let n = self.subapertures as usize;
+        let p = self.pixels_per_subaperture as usize;
+        if n == 0 || n > MAX_SUBAPERTURES || p == 0 || p > 32 {
+            return Err(format!(
+                "the camera announced {n} subapertures of {p} pixels: not a usable SHWFS"
+            ));
+        }
+        let origins: Vec<(usize, usize)> = self.origins[..n]
+            .iter()
+            .map(|o| (o[0] as usize, o[1] as usize))
+            .collect();
+        if origins
+            .iter()
+            .any(|&(x, y)| x + p > crate::FRAME_WIDTH || y + p > crate::FRAME_HEIGHT)
+        {
+            return Err("the camera announced a subaperture outside the 240 × 240 frame".into());
+        }
+        let positive = |v: f32| v.is_finite() && v > 0.0;
+        if !(positive(self.stroke_nm) && positive(self.tt_stroke_nm_per_m)) {
+            return Err("the DM announced a stroke that is not a positive number".into());
+        }
+        Ok(WfsGeometry {
+            pixels_per_subaperture: p,
+            subaperture_origins: origins,
+            actuator_positions_m: self
+                .actuator_positions_m
+                .iter()
+                .map(|a| (a[0], a[1]))
+                .collect(),
+            stroke_nm: self.stroke_nm,
+            tt_stroke_nm_per_m: self.tt_stroke_nm_per_m,
+        })
+    }
+}
+
+/// The full service names under one prefix.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ServiceNames {
+    pub prefix: String,
+}
+
+impl ServiceNames {
+    pub fn new(prefix: &str) -> ServiceNames {
+        ServiceNames {
+            prefix: prefix.to_string(),
+        }
+    }
+
+    fn name(&self, tail: &str) -> String {
+        format!("{}/{tail}", self.prefix)
+    }
+
+    pub fn camera_frames(&self) -> String {
+        self.name("wfs/frames")
+    }
+    pub fn dm_commands(&self) -> String {
+        self.name("dm/commands")
+    }
+    pub fn hardware_control(&self) -> String {
+        self.name("hardware/control")
+    }
+    pub fn hardware_geometry(&self) -> String {
+        self.name("hardware/geometry")
+    }
+    pub fn pol(&self) -> String {
+        self.name("trs/pol")
+    }
+    pub fn residual(&self) -> String {
+        self.name("trs/residual")
+    }
+    pub fn slopes(&self) -> String {
+        self.name("trs/slopes")
+    }
+    pub fn commands(&self) -> String {
+        self.name("trs/commands")
+    }
+    pub fn metrics(&self) -> String {
+        self.name("trs/metrics")
+    }
+
+    /// The node name of the daemon: a second daemon with the same prefix finds it.
+    pub fn daemon_node(&self) -> String {
+        format!("pwfcd:{}", self.prefix)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_have_the_documented_sizes() {
+        // The layout is part of the interface: a subscriber in another
+        // language maps these bytes. 32-byte header, then the values.
+        // Sizes round up to the 8-byte alignment of the header.
+        assert_eq!(std::mem::size_of::<TelemetryHeader>(), 32);
+        assert_eq!(std::mem::offset_of!(PolFrame, values_nm), 32);
+        assert_eq!(
+            std::mem::size_of::<PolFrame>(),
+            (32 + 4 * N_ACTUATORS).next_multiple_of(8)
+        );
+        assert_eq!(std::mem::offset_of!(SlopesFrame, values_px), 40);
+        assert_eq!(std::mem::size_of::<SlopesFrame>(), 40 + 4 * MAX_SLOPES);
+    }
+
+    #[test]
+    fn light_source_codes_round_trip() {
+        use crate::hardware::LightSource::*;
+        for s in [Dark, Flat, Science] {
+            assert_eq!(light_source_from_code(light_source_code(s)), Some(s));
+        }
+        assert_eq!(light_source_from_code(7), None);
+    }
+}

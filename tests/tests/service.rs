@@ -1,0 +1,436 @@
+//! The service end to end, as separate processes on iceoryx2 shared memory:
+//! pwfcd on the embedded (or external) simulator, recorders subscribing to
+//! the TRS, subscribers killed with SIGKILL, a second daemon on the same
+//! prefix, a crashed daemon's leftovers.
+//!
+//! The filter worker trains on short windows here (l = 3000) so that five
+//! rebuilds fit in a test. Filters that short do not beat the pure delay on
+//! this atmosphere (see README, "Filter worker"), so these tests accept
+//! filters up to 3× the delay's error (predictor.max_validation_score = 3)
+//! and mix them in at m = 0.3: they exercise the machinery, not the optics.
+
+use pwfc_e2e_tests::{unique_prefix, Process};
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// One daemon at a time: two would share the 2 CPUs of the test machine.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn settings(prefix: &str) -> Vec<String> {
+    [
+        format!("service.prefix={prefix}"),
+        "sim.samples_per_subaperture=4".into(),
+        // The VM's wake-ups can be tens of ms late: let the pipeline catch up
+        // rather than lose camera frames.
+        "service.camera_buffer_frames=128".into(),
+        // Refused without privileges: then a warning, and the test still runs.
+        "realtime.sched_fifo_priority=20".into(),
+        "realtime.status_interval_s=1".into(),
+        "predictor.training_frames=3000".into(),
+        "predictor.validation_frames=1000".into(),
+        "predictor.history=2".into(),
+        "predictor.alpha_relative=0.1".into(),
+        "predictor.max_validation_score=3".into(),
+        "predictor.mix=0.3".into(),
+        "predictor.rebuild_interval_s=1.5".into(),
+    ]
+    .into_iter()
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect()
+}
+
+fn args(prefix: &str, tail: &[&str]) -> Vec<String> {
+    let mut a = settings(prefix);
+    a.extend(tail.iter().map(|s| s.to_string()));
+    a
+}
+
+#[derive(npyz::Deserialize, Clone, Copy)]
+#[allow(dead_code)]
+struct PolRow {
+    frame_counter: u64,
+    timestamp_ns: u64,
+    filter_id: u64,
+    mode: u32,
+    mix: f32,
+    values_nm: [f32; 349],
+}
+
+#[derive(npyz::Deserialize, Clone, Copy)]
+#[allow(dead_code)]
+struct MetricsRow {
+    frame_counter: u64,
+    timestamp_ns: u64,
+    filter_id: u64,
+    mode: u32,
+    mix: f32,
+    residual_rms_nm: f32,
+    clipped_actuators: u32,
+    dark_subapertures: u32,
+    compute_latency_ns: u64,
+    wake_delay_ns: u64,
+    deadline_missed: u32,
+    has_truth: u32,
+    true_residual_rms_nm: f32,
+    true_residual_rms_no_tt_nm: f32,
+    open_loop_rms_nm: f32,
+    open_loop_rms_no_tt_nm: f32,
+    strehl_k: f32,
+    frames_lost_before: u64,
+}
+
+fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    npyz::NpyFile::new(&bytes[..])
+        .unwrap()
+        .into_vec::<T>()
+        .unwrap()
+}
+
+fn assert_contiguous(counters: &[u64], what: &str) {
+    for w in counters.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "{what}: frame {} follows {}", w[1], w[0]);
+    }
+}
+
+fn record(prefix: &str, out: &Path, tail: &[&str]) -> Process {
+    let mut a = args(prefix, &["record", "--out", out.to_str().unwrap()]);
+    a.extend(tail.iter().map(|s| s.to_string()));
+    Process::start(&a)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[test]
+fn pol_frames_arrive_contiguous_through_five_filter_rebuilds() {
+    let _one = serial();
+    let prefix = unique_prefix("rebuilds");
+    let dir = tempfile::tempdir().unwrap();
+    let daemon = Process::start(&args(&prefix, &["run"]));
+    // The recorder waits for the services and asks for their recent history,
+    // so it sees the integrator before the first filter arrives.
+    let recorder = record(
+        &prefix,
+        dir.path(),
+        &[
+            "--service",
+            "pol",
+            "--service",
+            "metrics",
+            "--frames",
+            "14000",
+        ],
+    );
+    let (code, rec_log) = recorder.wait(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "recorder failed:\n{rec_log}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+
+    let pol: Vec<PolRow> = read(&dir.path().join("pol.npy"));
+    let metrics: Vec<MetricsRow> = read(&dir.path().join("metrics.npy"));
+    assert_eq!(pol.len(), 14000);
+    assert_contiguous(
+        &pol.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "POL",
+    );
+    assert_contiguous(
+        &metrics.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "metrics",
+    );
+    assert!(pol
+        .iter()
+        .all(|r| r.values_nm.iter().all(|v| v.is_finite())));
+
+    // The integrator first, then the predictor for good: one change of mode.
+    let modes: Vec<u32> = pol.iter().map(|r| r.mode).collect();
+    assert_eq!(
+        modes[0], 0,
+        "the recording should start with the integrator"
+    );
+    assert_eq!(
+        *modes.last().unwrap(),
+        1,
+        "the predictor never took over:\n{log}"
+    );
+    let mode_changes = modes.windows(2).filter(|w| w[0] != w[1]).count();
+    assert_eq!(mode_changes, 1);
+    for r in &pol {
+        assert_eq!(r.mode == 1, r.filter_id != 0);
+        if r.mode == 1 {
+            assert!((r.mix - 0.3).abs() < 1e-6);
+        }
+    }
+
+    // Five rebuilds or more, each filter in service in one block, ids rising.
+    let mut ids: Vec<u64> = Vec::new();
+    let mut swaps: Vec<usize> = Vec::new();
+    for (i, r) in pol.iter().enumerate() {
+        if r.filter_id != 0 && ids.last() != Some(&r.filter_id) {
+            assert!(
+                ids.iter().all(|&p| p < r.filter_id),
+                "filter ids out of order"
+            );
+            ids.push(r.filter_id);
+            swaps.push(i);
+        }
+    }
+    assert!(
+        ids.len() >= 6,
+        "{} filters in service (the first and {} rebuilds) in the recording; want 1 + 5:\n{log}",
+        ids.len(),
+        ids.len().saturating_sub(1)
+    );
+    // Every filter the worker validated within that range reached the POL.
+    for line in log.lines().filter(|l| l.contains("new filter validated")) {
+        let id: u64 = line
+            .split("id=")
+            .nth(1)
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.trim_matches(|c: char| !c.is_ascii_digit()).parse().ok())
+            .expect("an id in the worker's line");
+        if id > ids[0] && id < *ids.last().unwrap() {
+            assert!(
+                ids.contains(&id),
+                "filter {id} was validated but never used"
+            );
+        }
+    }
+
+    // A swap costs the frame nothing: no frame lost, swap frames' compute
+    // latency like any other frame's (medians: a 2-CPU VM has outliers).
+    assert!(metrics.iter().all(|m| m.frames_lost_before == 0));
+    let all = median(
+        metrics
+            .iter()
+            .map(|m| m.compute_latency_ns as f64)
+            .collect(),
+    );
+    let at_swaps = median(
+        swaps
+            .iter()
+            .map(|&i| metrics[i].compute_latency_ns as f64)
+            .collect(),
+    );
+    let misses_at_swaps = swaps
+        .iter()
+        .filter(|&&i| metrics[i].deadline_missed != 0)
+        .count();
+    assert!(
+        at_swaps <= 3.0 * all + 200_000.0,
+        "median compute latency at swaps {at_swaps} ns vs {all} ns overall"
+    );
+    assert!(
+        misses_at_swaps <= 1,
+        "{misses_at_swaps} of {} swap frames missed the deadline",
+        swaps.len()
+    );
+    println!(
+        "{} filters, compute latency median {:.0} µs overall, {:.0} µs at swaps, {misses_at_swaps} swap frames late",
+        ids.len(),
+        all / 1e3,
+        at_swaps / 1e3
+    );
+}
+
+#[test]
+fn a_subscriber_killed_with_sigkill_does_not_slow_the_pipeline() {
+    let _one = serial();
+    let prefix = unique_prefix("sigkill");
+    let dir = tempfile::tempdir().unwrap();
+    let mut daemon = Process::start(&args(&prefix, &["run"]));
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    // A watches the whole time; B is killed mid-run; C connects afterwards.
+    let watch_dir = dir.path().join("watch");
+    let mut watcher = record(
+        &prefix,
+        &watch_dir,
+        &["--service", "metrics", "--no-history", "--seconds", "9"],
+    );
+    watcher.wait_for_log("recording", Duration::from_secs(30));
+    let victim_dir = dir.path().join("victim");
+    let mut victim = record(
+        &prefix,
+        &victim_dir,
+        &[
+            "--service",
+            "pol",
+            "--service",
+            "slopes",
+            "--service",
+            "residual",
+            "--seconds",
+            "100",
+        ],
+    );
+    victim.wait_for_log("recording", Duration::from_secs(30));
+    std::thread::sleep(Duration::from_secs(3));
+    let killed_at = monotonic_ns();
+    victim.signal(libc::SIGKILL);
+    let _ = victim.wait(Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1500));
+    let late = record(
+        &prefix,
+        &dir.path().join("late"),
+        &["--service", "pol", "--frames", "2000"],
+    );
+    let (code, late_log) = late.wait(Duration::from_secs(60));
+    assert_eq!(
+        code,
+        Some(0),
+        "a new subscriber could not record:\n{late_log}"
+    );
+    let (code, watch_log) = watcher.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{watch_log}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("cleaned up after subscribers that died"),
+        "the daemon never freed the killed subscriber's port:\n{log}"
+    );
+
+    let late_pol: Vec<PolRow> = read(&dir.path().join("late/pol.npy"));
+    assert_eq!(late_pol.len(), 2000);
+    assert_contiguous(
+        &late_pol.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "late POL",
+    );
+    let watched: Vec<MetricsRow> = read(&watch_dir.join("metrics.npy"));
+    assert_contiguous(
+        &watched.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "watched metrics",
+    );
+    // The camera's frame rate as the pipeline passed it on, 2.5 s either side of the kill.
+    let rate = |from: u64, to: u64| {
+        let t: Vec<u64> = watched
+            .iter()
+            .map(|m| m.timestamp_ns)
+            .filter(|&t| t >= from && t < to)
+            .collect();
+        (t.len() - 1) as f64 / ((t[t.len() - 1] - t[0]) as f64 * 1e-9)
+    };
+    let w = 2_500_000_000;
+    let before = rate(killed_at - w, killed_at);
+    let after = rate(killed_at, killed_at + w);
+    println!("frame rate {before:.1} Hz before the SIGKILL, {after:.1} Hz after");
+    assert!(
+        after > 0.85 * before,
+        "{before:.1} Hz before, {after:.1} Hz after"
+    );
+    assert!(watched.iter().all(|m| m.frames_lost_before == 0));
+}
+
+#[test]
+fn the_simulated_hardware_runs_as_its_own_process() {
+    let _one = serial();
+    let prefix = unique_prefix("external");
+    let dir = tempfile::tempdir().unwrap();
+    let mut hardware = Process::start(&args(&prefix, &["hardware"]));
+    hardware.wait_for_log("publishing", Duration::from_secs(30));
+    let mut daemon = Process::start(&args(
+        &prefix,
+        &["--set", "service.hardware=external", "run"],
+    ));
+    daemon.wait_for_log("external camera and DM found", Duration::from_secs(60));
+    let recorder = record(
+        &prefix,
+        dir.path(),
+        &["--service", "metrics", "--no-history", "--frames", "3000"],
+    );
+    let (code, rec_log) = recorder.wait(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{rec_log}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    let (code, hw_log) = hardware.stop();
+    assert_eq!(code, Some(0), "{hw_log}");
+
+    let m: Vec<MetricsRow> = read(&dir.path().join("metrics.npy"));
+    assert_eq!(m.len(), 3000);
+    assert_contiguous(
+        &m.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "metrics",
+    );
+    assert!(
+        m.iter().all(|r| r.has_truth == 1),
+        "the simulator's truth did not cross"
+    );
+    // Calibrated through shared memory, the loop closes as it does embedded
+    // (about 125 nm true, 42 nm measured; open loop is about 600 nm).
+    let truth = median(
+        m.iter()
+            .map(|r| r.true_residual_rms_no_tt_nm as f64)
+            .collect(),
+    );
+    let open = median(m.iter().map(|r| r.open_loop_rms_no_tt_nm as f64).collect());
+    let measured = median(m.iter().map(|r| r.residual_rms_nm as f64).collect());
+    println!(
+        "external hardware: true {truth:.1} nm, open loop {open:.1} nm, measured {measured:.1} nm"
+    );
+    assert!(
+        truth < 0.4 * open,
+        "the loop did not close: {truth} nm vs {open} nm open"
+    );
+    assert!(measured > 10.0 && measured < 100.0, "{measured}");
+}
+
+#[test]
+fn one_daemon_per_prefix_and_a_crashed_daemon_is_cleaned_up() {
+    let _one = serial();
+    let prefix = unique_prefix("single");
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Process::start(&args(&prefix, &["run"]));
+    first.wait_for_log("loop closed", Duration::from_secs(60));
+    let second = Process::start(&args(&prefix, &["run"]));
+    let (code, second_log) = second.wait(Duration::from_secs(30));
+    assert_eq!(code, Some(1), "{second_log}");
+    assert!(
+        second_log.contains(&format!("another pwfcd (pid {}) is running", first.pid())),
+        "{second_log}"
+    );
+    // The first is untouched: a subscriber still gets its frames.
+    let r = record(
+        &prefix,
+        &dir.path().join("a"),
+        &["--service", "pol", "--no-history", "--frames", "500"],
+    );
+    let (code, rlog) = r.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{rlog}");
+
+    // Crash the first; the next one cleans up after it and starts.
+    first.signal(libc::SIGKILL);
+    let _ = first.wait(Duration::from_secs(10));
+    let mut third = Process::start(&args(&prefix, &["run"]));
+    third.wait_for_log("loop closed", Duration::from_secs(60));
+    let r = record(
+        &prefix,
+        &dir.path().join("b"),
+        &["--service", "pol", "--no-history", "--frames", "500"],
+    );
+    let (code, rlog) = r.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{rlog}");
+    let (code, log) = third.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("removed the shared memory a crashed process left behind"),
+        "{log}"
+    );
+    let pol: Vec<PolRow> = read(&dir.path().join("b/pol.npy"));
+    assert_eq!(pol.len(), 500);
+}
