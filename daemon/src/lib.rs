@@ -2,6 +2,7 @@
 //! recorder, the unpaced simulations and experiments. `main.rs` is the
 //! command line over it; the tests drive it directly.
 
+pub mod benchmark;
 pub mod clock;
 pub mod experiment;
 pub mod filter_file;

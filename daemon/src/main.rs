@@ -5,7 +5,7 @@
 //! `simulate`, `train` and `experiment` run the step unpaced; `config`
 //! prints or checks configurations.
 
-use pwfcd::{experiment, record, service, summary};
+use pwfcd::{benchmark, experiment, record, service, summary};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -39,6 +39,23 @@ enum Command {
     /// Run the simulated camera and DM as their own process on PREFIX/wfs/frames
     /// and PREFIX/dm/commands, for a daemon with service.hardware = "external".
     Hardware,
+    /// Benchmark the service at Keck size (M = 349, 616 slopes, n = 10) on a
+    /// replayed camera: compute latency apart from OS wake-up jitter, dropped
+    /// frames, deadline misses, unpaced throughput. Prints a table and JSON.
+    Benchmark {
+        /// Seconds to run.
+        #[arg(long, default_value_t = 600.0)]
+        seconds: f64,
+        /// Frame rate, Hz.
+        #[arg(long, default_value_t = 2000.0)]
+        rate: f64,
+        /// Also write the figures to this JSON file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Closed-loop frames rendered once and replayed.
+        #[arg(long, default_value_t = 256)]
+        replay_frames: usize,
+    },
     /// Record telemetry from a running daemon to numpy files (DIR/NAME.npy + recording.json).
     Record {
         /// Output directory.
@@ -292,6 +309,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             service::run(&cfg, service::Options::default())?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Benchmark {
+            seconds,
+            rate,
+            json,
+            replay_frames,
+        }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            let args = benchmark::BenchmarkArgs {
+                seconds: *seconds,
+                rate_hz: *rate,
+                json: json.clone(),
+                replay_frames: *replay_frames,
+            };
+            benchmark::run(&cfg, &args)?;
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Hardware) => {

@@ -91,6 +91,33 @@ impl Filter {
         }
     }
 
+    /// The part of the next frame's prediction that is known now:
+    /// Σ_{j≥1} F_j x_{k+1−j} + b, from the history h_k (newest first) after
+    /// frame k. With it, frame k+1 needs only F_0 x_{k+1} ([`Filter::predict_head`]).
+    #[inline]
+    pub fn predict_rest(&self, history: &[f32], out: &mut [f32]) {
+        let m = self.meta.actuators;
+        let n = self.meta.history;
+        if n > 1 {
+            kernels::matvec_columns(&self.matrix, n * m, m, &history[..(n - 1) * m], out);
+        } else {
+            out.fill(0.0);
+        }
+        for (o, b) in out.iter_mut().zip(&self.bias) {
+            *o += b;
+        }
+    }
+
+    /// ŷ_k = F_0 x_k + rest, with `rest` from [`Filter::predict_rest`] of the frame before.
+    #[inline]
+    pub fn predict_head(&self, newest: &[f32], rest: &[f32], out: &mut [f32]) {
+        let m = self.meta.actuators;
+        kernels::matvec_columns(&self.matrix, self.meta.history * m, 0, newest, out);
+        for (o, r) in out.iter_mut().zip(rest) {
+            *o += r;
+        }
+    }
+
     /// Persistence ŷ_k = x_k (F0 = [I 0 … 0]), for tests and as a safe start.
     pub fn persistence(actuators: usize, history: usize) -> Filter {
         let mn = actuators * history;
@@ -289,6 +316,41 @@ pub fn train_with(
 mod tests {
     use super::*;
     use crate::predictor::LawCompensation;
+
+    /// Splitting the prediction across frames (rest after frame k, head
+    /// when frame k+1 arrives) gives the whole product, for n = 1 and n > 1.
+    #[test]
+    fn split_prediction_equals_the_whole_product() {
+        for n in [1usize, 3] {
+            let m = 5;
+            let mut f = Filter::persistence(m, n);
+            for (i, v) in f.matrix.iter_mut().enumerate() {
+                *v = ((i * 7919) % 13) as f32 * 0.1 - 0.6;
+            }
+            for (i, b) in f.bias.iter_mut().enumerate() {
+                *b = i as f32 * 0.25;
+            }
+            let frames: Vec<Vec<f32>> = (0..n + 1)
+                .map(|k| (0..m).map(|a| ((k * m + a) as f32 * 0.37).sin()).collect())
+                .collect();
+            // h_k: frames n−1 … 0 newest first; h_{k+1}: frame n then n−1 … 1.
+            let h_k: Vec<f32> = (0..n).rev().flat_map(|k| frames[k].clone()).collect();
+            let h_next: Vec<f32> = (1..=n).rev().flat_map(|k| frames[k].clone()).collect();
+            let mut whole = vec![0.0; m];
+            f.predict(&h_next, &mut whole);
+            let (mut rest, mut split) = (vec![0.0; m], vec![0.0; m]);
+            f.predict_rest(&h_k, &mut rest);
+            f.predict_head(&frames[n], &rest, &mut split);
+            for a in 0..m {
+                let direct: f64 = (0..n * m)
+                    .map(|c| f.matrix[a * n * m + c] as f64 * h_next[c] as f64)
+                    .sum::<f64>()
+                    + f.bias[a] as f64;
+                assert!((split[a] as f64 - direct).abs() < 1e-5, "n = {n}");
+                assert!((split[a] - whole[a]).abs() < 1e-5, "n = {n}");
+            }
+        }
+    }
 
     /// Noise-free rotations x_k = A x_{k−1}: trained for the control law, the
     /// recursion c_k = carry·c_{k−1} + gain·ŷ_k puts x_{k+2} on the mirror

@@ -56,6 +56,14 @@ pub struct Pipeline {
     history_nm: Vec<f32>,
     /// ŷ_k = F·h_k, nm.
     prediction_nm: Vec<f32>,
+    /// Σ_{j≥1} F_j x_{k−j} + b for the coming frame, computed after the last
+    /// command went out ([`Pipeline::prepare_next`]), so that a frame needs
+    /// only F_0 x_k on its critical path.
+    rest_nm: Vec<f32>,
+    /// (steps done, filter id) that `rest_nm` was prepared for.
+    rest_for: Option<(u64, u64)>,
+    /// Frames stepped so far.
+    steps: u64,
     filter: Option<Box<Filter>>,
 }
 
@@ -87,6 +95,9 @@ impl Pipeline {
             pol_nm: vec![0.0; m],
             history_nm: vec![0.0; m * history_capacity.max(1)],
             prediction_nm: vec![0.0; m],
+            rest_nm: vec![0.0; m],
+            rest_for: None,
+            steps: 0,
             filter: None,
         }
     }
@@ -127,7 +138,29 @@ impl Pipeline {
                 return Err(filter);
             }
         }
+        self.rest_for = None;
         Ok(std::mem::replace(&mut self.filter, filter))
+    }
+
+    /// After the command is out, compute the part of the next frame's
+    /// prediction that does not depend on that frame. Optional: without it
+    /// the next step computes the whole product. Allocation-free.
+    pub fn prepare_next(&mut self) {
+        if let Some(f) = &self.filter {
+            if self.gains.mix > 0.0 {
+                f.predict_rest(&self.history_nm, &mut self.rest_nm);
+                self.rest_for = Some((self.steps, f.meta.id));
+                // That product streamed n·M² floats through the cache: bring
+                // back what the next frame's critical path reads first.
+                let m = N_ACTUATORS;
+                let stride = f.meta.history * m;
+                for row in f.matrix.chunks_exact(stride) {
+                    kernels::prefetch(&row[..m]);
+                }
+                kernels::prefetch(&self.calibration.reconstructor);
+                kernels::prefetch(&self.calibration.centroider.dark_adu);
+            }
+        }
     }
 
     /// Zero the integrators (the loop opens).
@@ -199,10 +232,14 @@ impl Pipeline {
         let g = self.gains;
         let mix = match &self.filter {
             Some(f) if g.mix > 0.0 => {
-                f.predict(
-                    &self.history_nm[..f.meta.history * m],
-                    &mut self.prediction_nm,
-                );
+                if self.rest_for == Some((self.steps, f.meta.id)) {
+                    f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
+                } else {
+                    f.predict(
+                        &self.history_nm[..f.meta.history * m],
+                        &mut self.prediction_nm,
+                    );
+                }
                 g.mix
             }
             _ => 0.0,
@@ -239,6 +276,7 @@ impl Pipeline {
         }
         out.frame_counter = k;
         self.sent[(k % ring) as usize] = (k, self.command_nm);
+        self.steps += 1;
 
         StepMetrics {
             frame_counter: k,

@@ -43,6 +43,7 @@ impl LoopStep {
         self.command.timestamp_ns = monotonic_ns();
         step.compute_ns = (self.command.timestamp_ns - frame_ready_ns) as u32;
         hw.apply_command(&self.command)?;
+        pipeline.prepare_next();
         Ok(FrameRecord {
             step,
             truth: hw.truth(),

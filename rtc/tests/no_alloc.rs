@@ -1,6 +1,7 @@
 //! The hard-real-time step allocates and frees nothing: a counting global
 //! allocator watches this thread over 10 000 frames with the predictor on and
-//! a filter swap in the middle (the old filter is handed back, not freed).
+//! a filter swap in the middle (the old filter is handed back, not freed),
+//! and the between-frames preparation of the next prediction.
 
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
@@ -89,6 +90,7 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
                 retired = Some(p.swap_filter(next.take()).ok().unwrap());
             }
             p.step(f, &mut cmd);
+            p.prepare_next();
             steps += 1;
         }
         WATCHING.with(|w| w.set(false));

@@ -32,15 +32,23 @@ pub enum Commands {
     Service,
 }
 
+/// What the camera measured about itself.
+pub struct ServeReport {
+    pub frames: u64,
+    /// How late the camera's clock wake-ups were, ns: the OS's jitter.
+    pub wake_late: hdrhistogram::Histogram<u64>,
+    /// Time to produce one frame (simulate or copy) and publish it, ns.
+    pub produce: hdrhistogram::Histogram<u64>,
+}
+
 /// Publish camera frames from `hw` at the frame rate until `stop`.
-/// Returns the frames published.
 pub fn serve(
     hw: &mut dyn AoHardware,
     cfg: &Config,
     names: &ServiceNames,
     mut commands: Commands,
     stop: &AtomicBool,
-) -> anyhow::Result<u64> {
+) -> anyhow::Result<ServeReport> {
     let external = matches!(commands, Commands::Service);
     let node = iox::node(&format!("pwfc-camera:{}", names.prefix))?;
     let camera_qos = Qos::camera(&cfg.service);
@@ -84,8 +92,13 @@ pub fn serve(
     let mut pacer = Pacer::new(cfg.frame_period_ns(), false);
     let mut published = 0u64;
     let mut last_geometry = 0u64;
+    let histogram = || hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3);
+    let mut wake_late = histogram()?;
+    let mut produce = histogram()?;
     while !stop.load(Ordering::Relaxed) {
-        pacer.wait();
+        let late = pacer.wait();
+        let woke = monotonic_ns();
+        let _ = wake_late.record(late.clamp(1, 10_000_000_000));
         // Commands computed since the last frame reach the mirror model first.
         match &mut commands {
             Commands::Ring(ring) => {
@@ -146,6 +159,7 @@ pub fn serve(
             .send()
             .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
         notify(&notifier);
+        let _ = produce.record((monotonic_ns() - woke).clamp(1, 10_000_000_000));
         published += 1;
         if let Some((p, g)) = &geometry {
             let now = monotonic_ns();
@@ -156,7 +170,11 @@ pub fn serve(
             }
         }
     }
-    Ok(published)
+    Ok(ServeReport {
+        frames: published,
+        wake_late,
+        produce,
+    })
 }
 
 fn apply(hw: &mut dyn AoHardware, c: &DmCommand) -> anyhow::Result<()> {

@@ -20,6 +20,7 @@ use config::{Config, HardwarePlacement};
 use protocol::hardware::{AoHardware, LightSource};
 use protocol::services::ServiceNames;
 use rt::{CommandSink, RtContext, RtCounters};
+use rtc::Pipeline;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -43,6 +44,8 @@ pub struct ServiceReport {
     pub filter_swaps: u64,
     pub latencies: trs::Latencies,
     pub worker: WorkerStatus,
+    /// The embedded camera's pacing (None with external hardware).
+    pub camera: Option<camera::ServeReport>,
 }
 
 fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
@@ -51,8 +54,41 @@ fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow:
         .with_context(|| format!("the {what} thread failed"))
 }
 
-/// Run the service until SIGINT/SIGTERM (or `opts.max_frames`).
+/// The camera and mirrors the service runs with.
+pub enum Hardware {
+    /// In this process, calibrated, with its pipeline: the simulator
+    /// (`service.hardware = "embedded"`) or a benchmark's replayed frames.
+    Embedded(Box<dyn AoHardware + Send>, Box<Pipeline>),
+    /// Another process on `PREFIX/wfs/frames` and `PREFIX/dm/commands`.
+    External,
+}
+
+/// Run the service until SIGINT/SIGTERM (or `opts.max_frames`) on the
+/// hardware `service.hardware` names.
 pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
+    match cfg.service.hardware {
+        HardwarePlacement::Embedded => {
+            // The single-daemon check comes before the minutes of set-up.
+            preflight_only(cfg)?;
+            let (mut hw, pipeline) = crate::summary::build(cfg)?;
+            hw.set_light_source(LightSource::Science);
+            run_with(
+                cfg,
+                opts,
+                Hardware::Embedded(Box::new(hw), Box::new(pipeline)),
+            )
+        }
+        HardwarePlacement::External => run_with(cfg, opts, Hardware::External),
+    }
+}
+
+fn preflight_only(cfg: &Config) -> anyhow::Result<()> {
+    iox::init_logging();
+    iox::preflight(&ServiceNames::new(&cfg.service.prefix)).map(|_| ())
+}
+
+/// Run the service on the given hardware.
+pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Result<ServiceReport> {
     iox::init_logging();
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
@@ -68,22 +104,25 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
 
     // The hardware, calibrated.
     let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
-    let (pipeline, camera, sink) = match cfg.service.hardware {
-        HardwarePlacement::Embedded => {
-            let (mut hw, pipeline) = crate::summary::build(cfg)?;
-            hw.set_light_source(LightSource::Science);
+    let (pipeline, camera, sink) = match hardware {
+        Hardware::Embedded(mut hw, pipeline) => {
             let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
             let camera = std::thread::Builder::new()
                 .name("pwfc-camera".into())
                 .spawn(move || {
-                    let r =
-                        camera::serve(&mut hw, &cfg, &names, camera::Commands::Ring(dm_rx), &stop);
+                    let r = camera::serve(
+                        hw.as_mut(),
+                        &cfg,
+                        &names,
+                        camera::Commands::Ring(dm_rx),
+                        &stop,
+                    );
                     stop.store(true, Ordering::Relaxed);
-                    r.map(|_| ())
+                    r
                 })?;
-            (pipeline, Some(camera), CommandSink::Ring(dm_tx))
+            (*pipeline, Some(camera), CommandSink::Ring(dm_tx))
         }
-        HardwarePlacement::External => {
+        Hardware::External => {
             let mut remote = camera::RemoteHardware::connect(cfg, &names, Duration::from_secs(30))?;
             let pipeline = crate::summary::calibrated_pipeline(&mut remote, cfg)?;
             remote.set_light_source(LightSource::Science);
@@ -158,9 +197,10 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
     wait_for_stop(&stop)?;
     stop.store(true, Ordering::Relaxed);
     let rt_result = join(rt_thread, "real-time");
-    if let Some(c) = camera {
-        join(c, "camera")?;
-    }
+    let camera_report = match camera {
+        Some(c) => Some(join(c, "camera")?),
+        None => None,
+    };
     let trs_report = join(trs, "telemetry")?;
     for w in workers {
         w.join()
@@ -175,6 +215,7 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
         filter_swaps: counters.filter_swaps.load(Ordering::Relaxed),
         latencies: trs_report.latencies,
         worker: worker_status.lock().unwrap().clone(),
+        camera: camera_report,
     };
     tracing::info!(frames = report.frames, "stopped cleanly");
     Ok(report)
@@ -223,7 +264,7 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
     };
     wait_for_stop(&stop)?;
     stop.store(true, Ordering::Relaxed);
-    let frames = join(serving, "camera")?;
-    tracing::info!(frames, "hardware stopped");
+    let report = join(serving, "camera")?;
+    tracing::info!(frames = report.frames, "hardware stopped");
     Ok(())
 }

@@ -1,7 +1,8 @@
 //! The hard-real-time thread: wait for a camera frame on shared memory, run
 //! the step on it in place, send the command, hand the telemetry to the TRS
-//! thread through a preallocated ring, and adopt a new filter at the frame
-//! boundary. Nothing here allocates, frees, locks, logs or touches a disk
+//! thread through a preallocated ring, then, before the next frame, adopt a
+//! new filter and compute the part of the next prediction that does not
+//! need the next frame (so a frame's critical path holds only F_0 x_k). Nothing here allocates, frees, locks, logs or touches a disk
 //! (the allocation test in daemon/tests/rt_no_alloc.rs watches this thread).
 
 use super::iox::{self, Pub, Qos, Sub};
@@ -174,33 +175,12 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         };
         last_counter = Some(k);
 
-        // 2. Adopt a new filter at this frame boundary, if one waits and the
-        //    old one can be handed back to be freed elsewhere.
-        if !ctx.filters_out.is_full() {
-            if let Ok(new) = ctx.filters_in.pop() {
-                match ctx.pipeline.swap_filter(Some(new)) {
-                    Ok(old) => {
-                        counters.filter_swaps.fetch_add(1, Ordering::Relaxed);
-                        if let Some(old) = old {
-                            let _ = ctx.filters_out.push(old);
-                        }
-                    }
-                    Err(refused) => {
-                        counters.filters_refused.fetch_add(1, Ordering::Relaxed);
-                        if let Some(f) = refused {
-                            let _ = ctx.filters_out.push(f);
-                        }
-                    }
-                }
-            }
-        }
-
-        // 3. The step, on the frame in shared memory.
+        // 2. The step, on the frame in shared memory.
         let step = ctx.pipeline.step(frame, &mut command);
         let camera_ns = frame.timestamp_ns;
         drop(sample);
 
-        // 4. The command out.
+        // 3. The command out.
         command.timestamp_ns = monotonic_ns();
         match &mut ctx.commands {
             CommandSink::Ring(ring) => {
@@ -222,7 +202,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
             counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
         }
 
-        // 5. Telemetry to the TRS thread, written in place in the ring.
+        // 4. Telemetry to the TRS thread, written in place in the ring.
         let mut step = step;
         step.compute_ns = (published - available) as u32;
         let g = ctx.pipeline.gains;
@@ -250,6 +230,30 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &command).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
         }
+
+        // 5. Between frames: adopt a new filter, if one waits and the old one
+        //    can be handed back to be freed elsewhere; then the part of the
+        //    next prediction that does not need the next frame.
+        if !ctx.filters_out.is_full() {
+            if let Ok(new) = ctx.filters_in.pop() {
+                match ctx.pipeline.swap_filter(Some(new)) {
+                    Ok(old) => {
+                        counters.filter_swaps.fetch_add(1, Ordering::Relaxed);
+                        if let Some(old) = old {
+                            let _ = ctx.filters_out.push(old);
+                        }
+                    }
+                    Err(refused) => {
+                        counters.filters_refused.fetch_add(1, Ordering::Relaxed);
+                        if let Some(f) = refused {
+                            let _ = ctx.filters_out.push(f);
+                        }
+                    }
+                }
+            }
+        }
+
+        ctx.pipeline.prepare_next();
     };
     if let Some(h) = ctx.hooks {
         (h.end)();

@@ -172,6 +172,8 @@ fn collect(
     let sub = iox::subscriber(&f, cfg.service.subscriber_buffer_frames as usize, 0)?;
     let mut window = PolWindow::new(capacity);
     let mut last_build: Option<Instant> = None;
+    let mut unreported_gaps = 0u64;
+    let mut last_gap_warning: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
         let mut gaps = 0;
         while let Some(s) = sub.receive().map_err(|e| anyhow!("POL: {e:?}"))? {
@@ -190,11 +192,17 @@ fn collect(
             st.frames_held = window.len;
             st.pol_gaps += gaps;
         }
-        if gaps > 0 {
+        // One warning per 10 s at most, with the count since the last.
+        unreported_gaps += gaps;
+        if unreported_gaps > 0
+            && last_gap_warning.is_none_or(|t| t.elapsed() > Duration::from_secs(10))
+        {
             tracing::warn!(
-                gaps,
-                "gap in the POL stream: the training window restarts (is the machine overloaded?)"
+                gaps = unreported_gaps,
+                "gaps in the POL stream: the training window restarts at each (frames lost: is the machine overloaded?)"
             );
+            unreported_gaps = 0;
+            last_gap_warning = Some(Instant::now());
         }
         if due && window.full() {
             // The trainer takes one record at a time; if it is still busy the build waits.
