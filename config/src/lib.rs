@@ -188,7 +188,7 @@ impl Default for ServiceConfig {
             subscriber_buffer_frames: 2000,
             history_frames: 1000,
             telemetry_ring_frames: 4096,
-            camera_buffer_frames: 32,
+            camera_buffer_frames: 128,
         }
     }
 }

@@ -124,8 +124,15 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
     Ok(Filter { meta, matrix, bias })
 }
 
-/// A POL sequence from an .npy of shape (frames, actuators).
+/// A POL sequence from an .npy of shape (frames, actuators), or a
+/// `pol.npy` that `pwfcd record` wrote.
 pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<PolRecord> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let npy = npyz::NpyFile::new(&bytes[..])
+        .with_context(|| format!("{} is not an .npy file", path.display()))?;
+    if matches!(npy.dtype(), npyz::DType::Record(_)) {
+        return crate::record::read_pol_recording(&bytes, path);
+    }
     let (shape, data) = read_npy(path)?;
     if shape.len() != 2 || shape[1] != actuators as u64 {
         bail!(

@@ -67,14 +67,59 @@ pub struct RecordArgs {
 }
 
 /// One POL or residual frame as a numpy row.
-#[derive(npyz::Serialize, npyz::AutoSerialize, Clone, Copy)]
-struct ValuesRow {
+#[derive(npyz::Serialize, npyz::Deserialize, npyz::AutoSerialize, Clone, Copy)]
+pub struct ValuesRow {
     frame_counter: u64,
     timestamp_ns: u64,
     filter_id: u64,
     mode: u32,
     mix: f32,
     values_nm: [f32; N_ACTUATORS],
+}
+
+/// A `pol.npy` this recorder wrote, as a training record: the longest
+/// stretch of contiguous frames (training needs contiguous frames).
+pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
+    let rows: Vec<ValuesRow> = npyz::NpyFile::new(bytes)?.into_vec().with_context(|| {
+        format!(
+            "{}: not a pwfcd POL recording (fields frame_counter, …, values_nm[349])",
+            path.display()
+        )
+    })?;
+    let (mut best, mut start) = ((0usize, 0usize), 0usize);
+    for i in 1..=rows.len() {
+        if i == rows.len() || rows[i].frame_counter != rows[i - 1].frame_counter + 1 {
+            if i - start > best.1 - best.0 {
+                best = (start, i);
+            }
+            start = i;
+        }
+    }
+    let stretch = &rows[best.0..best.1];
+    if stretch.len() < rows.len() {
+        tracing::warn!(
+            file = %path.display(),
+            frames = rows.len(),
+            used = stretch.len(),
+            "the recording has gaps: training on its longest contiguous stretch"
+        );
+    }
+    let mut record = rtc::filter::PolRecord::new(
+        N_ACTUATORS,
+        stretch.first().map_or(0, |r| r.frame_counter),
+        stretch.len(),
+    );
+    for r in stretch {
+        if r.values_nm.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!(
+                "{}: frame {} holds non-finite values",
+                path.display(),
+                r.frame_counter
+            );
+        }
+        record.push(&r.values_nm);
+    }
+    Ok(record)
 }
 
 #[derive(npyz::Serialize, npyz::AutoSerialize, Clone, Copy)]

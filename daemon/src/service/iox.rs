@@ -58,10 +58,10 @@ impl Qos {
         }
     }
 
-    /// The camera frames: the pipeline and a few viewers, a short buffer, no history.
+    /// The camera frames: the pipeline and one viewer, no history.
     pub fn camera(s: &ServiceConfig) -> Qos {
         Qos {
-            max_subscribers: 4,
+            max_subscribers: 2,
             buffer: s.camera_buffer_frames as usize,
             history: 0,
         }

@@ -269,15 +269,23 @@ fn status_line(
             w.frames_held, w.frames_needed
         ),
     };
+    // Real hardware has no truth: say so rather than print NaN.
+    let or_na = |v: f64, digits: usize| {
+        if v.is_finite() {
+            format!("{v:.digits$}")
+        } else {
+            "n/a".to_string()
+        }
+    };
     tracing::info!(
-        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {:.1} nm | Strehl(K) {:.3} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {}",
+        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {}",
         last.header.frame_counter,
         frames as f64 / seconds,
         mode.name(),
         last.header.mix,
         Stat::of(residuals).median,
-        Stat::of(truths).median,
-        Stat::of(strehls).median,
+        or_na(Stat::of(truths).median, 1),
+        or_na(Stat::of(strehls).median, 3),
         us(&lat.compute, 0.5),
         us(&lat.compute, 0.99),
         us(&lat.compute, 0.999),
