@@ -404,14 +404,31 @@ fn one_daemon_per_prefix_and_a_crashed_daemon_is_cleaned_up() {
         second_log.contains(&format!("another pwfcd (pid {}) is running", first.pid())),
         "{second_log}"
     );
-    // The first is untouched: a subscriber still gets its frames.
+    // The first is untouched: a subscriber still gets its frames, and as a
+    // late joiner it gets the recent history first (1 000 frames ≈ 1 s).
+    std::thread::sleep(Duration::from_secs(2));
+    let joined_at = monotonic_ns();
     let r = record(
         &prefix,
         &dir.path().join("a"),
-        &["--service", "pol", "--no-history", "--frames", "500"],
+        &["--service", "pol", "--frames", "1500"],
     );
     let (code, rlog) = r.wait(Duration::from_secs(60));
     assert_eq!(code, Some(0), "{rlog}");
+    let history: Vec<PolRow> = read(&dir.path().join("a/pol.npy"));
+    assert_contiguous(
+        &history.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "history + live POL",
+    );
+    let before = history
+        .iter()
+        .filter(|r| r.timestamp_ns < joined_at)
+        .count();
+    println!("late joiner: {before} frames from before it started");
+    assert!(
+        before >= 500,
+        "only {before} frames of history for a late subscriber"
+    );
 
     // Crash the first; the next one cleans up after it and starts.
     first.signal(libc::SIGKILL);
@@ -433,4 +450,35 @@ fn one_daemon_per_prefix_and_a_crashed_daemon_is_cleaned_up() {
     );
     let pol: Vec<PolRow> = read(&dir.path().join("b/pol.npy"));
     assert_eq!(pol.len(), 500);
+}
+
+#[test]
+fn sigusr1_asks_the_filter_worker_for_a_rebuild() {
+    let _one = serial();
+    let prefix = unique_prefix("usr1");
+    // No timed rebuilds: the first filter, then only on request.
+    let a = args(&prefix, &["--set", "predictor.rebuild_interval_s=0", "run"]);
+    let mut daemon = Process::start(&a);
+    daemon.wait_for_log("new filter validated", Duration::from_secs(90));
+    std::thread::sleep(Duration::from_secs(3));
+    let before = daemon.log_so_far().matches("new filter validated").count();
+    assert_eq!(
+        before,
+        1,
+        "rebuilt without being asked:\n{}",
+        daemon.log_so_far()
+    );
+    daemon.signal(libc::SIGUSR1);
+    let t0 = std::time::Instant::now();
+    while daemon.log_so_far().matches("new filter validated").count() < 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no rebuild after SIGUSR1:\n{}",
+            daemon.log_so_far()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("SIGUSR1: the filter worker rebuilds now"));
 }

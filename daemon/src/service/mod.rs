@@ -156,6 +156,7 @@ pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Resu
                 r
             })?
     };
+    let rebuild = RebuildRequest::default();
     let workers = worker::spawn(
         cfg,
         &names,
@@ -164,7 +165,7 @@ pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Resu
             retired: retired_rx,
             first_id: first_filter_id,
             status: worker_status.clone(),
-            request: RebuildRequest::default(),
+            request: rebuild.clone(),
             stop: stop.clone(),
         },
     )?;
@@ -194,7 +195,7 @@ pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Resu
         "loop closed; SIGINT or SIGTERM stops it"
     );
 
-    wait_for_stop(&stop)?;
+    wait_for_stop_or_rebuild(&stop, Some(&rebuild))?;
     stop.store(true, Ordering::Relaxed);
     let rt_result = join(rt_thread, "real-time");
     let camera_report = match camera {
@@ -223,6 +224,15 @@ pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Resu
 
 /// Block until SIGINT, SIGTERM or another thread sets `stop`.
 pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
+    wait_for_stop_or_rebuild(stop, None)
+}
+
+/// The same; SIGUSR1 asks the filter worker for a rebuild now
+/// (`systemctl kill -s USR1 pwfcd`), until the control socket does it.
+fn wait_for_stop_or_rebuild(
+    stop: &Arc<AtomicBool>,
+    rebuild: Option<&RebuildRequest>,
+) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -230,11 +240,29 @@ pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
         use tokio::signal::unix::{signal, SignalKind};
         let mut term = signal(SignalKind::terminate())?;
         let mut int = signal(SignalKind::interrupt())?;
+        let mut usr1 = match rebuild {
+            Some(_) => Some(signal(SignalKind::user_defined1())?),
+            None => None,
+        };
         let watch = stop.clone();
-        tokio::select! {
-            _ = term.recv() => tracing::info!("SIGTERM: stopping"),
-            _ = int.recv() => tracing::info!("SIGINT: stopping"),
-            _ = async move { while !watch.load(Ordering::Relaxed) { tokio::time::sleep(Duration::from_millis(20)).await } } => {},
+        let stopped = async move {
+            while !watch.load(Ordering::Relaxed) {
+                tokio::time::sleep(Duration::from_millis(20)).await
+            }
+        };
+        tokio::pin!(stopped);
+        loop {
+            tokio::select! {
+                _ = term.recv() => { tracing::info!("SIGTERM: stopping"); break }
+                _ = int.recv() => { tracing::info!("SIGINT: stopping"); break }
+                Some(_) = async { match usr1.as_mut() { Some(s) => s.recv().await, None => std::future::pending().await } } => {
+                    tracing::info!("SIGUSR1: the filter worker rebuilds now");
+                    if let Some(r) = rebuild {
+                        r.0.store(true, Ordering::Relaxed);
+                    }
+                }
+                _ = &mut stopped => break,
+            }
         }
         Ok::<(), std::io::Error>(())
     })?;

@@ -186,7 +186,7 @@ fn collect(
             (None, _) => true,
             (Some(t), Some(i)) => t.elapsed() >= i,
             (Some(_), None) => false,
-        } || request.0.swap(false, Ordering::Relaxed);
+        } || request.0.load(Ordering::Relaxed);
         {
             let mut st = status.lock().unwrap();
             st.frames_held = window.len;
@@ -206,8 +206,10 @@ fn collect(
         }
         if due && window.full() {
             // The trainer takes one record at a time; if it is still busy the build waits.
+            // A request stays pending until a build starts.
             if to_trainer.try_send(window.snapshot()).is_ok() {
                 last_build = Some(Instant::now());
+                request.0.store(false, Ordering::Relaxed);
             }
         }
         std::thread::sleep(Duration::from_millis(5));
