@@ -77,6 +77,19 @@ pub struct ValuesRow {
     values_nm: [f32; N_ACTUATORS],
 }
 
+impl ValuesRow {
+    fn new(h: &TelemetryHeader, values_nm: [f32; N_ACTUATORS]) -> ValuesRow {
+        ValuesRow {
+            frame_counter: h.frame_counter,
+            timestamp_ns: h.timestamp_ns,
+            filter_id: h.filter_id,
+            mode: h.mode,
+            mix: h.mix,
+            values_nm,
+        }
+    }
+}
+
 /// A `pol.npy` this recorder wrote, as a training record: the longest
 /// stretch of contiguous frames (training needs contiguous frames).
 pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
@@ -299,33 +312,13 @@ fn open_channel(
             sub!(PolFrame),
             &path,
             |p: &PolFrame| p.header.frame_counter,
-            |p: &PolFrame| {
-                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&p.header);
-                ValuesRow {
-                    frame_counter,
-                    timestamp_ns,
-                    filter_id,
-                    mode,
-                    mix,
-                    values_nm: p.values_nm,
-                }
-            },
+            |p: &PolFrame| ValuesRow::new(&p.header, p.values_nm),
         )?,
         TrsService::Residual => channel(
             sub!(ResidualFrame),
             &path,
             |p: &ResidualFrame| p.header.frame_counter,
-            |p: &ResidualFrame| {
-                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&p.header);
-                ValuesRow {
-                    frame_counter,
-                    timestamp_ns,
-                    filter_id,
-                    mode,
-                    mix,
-                    values_nm: p.values_nm,
-                }
-            },
+            |p: &ResidualFrame| ValuesRow::new(&p.header, p.values_nm),
         )?,
         TrsService::Slopes => channel(
             sub!(SlopesFrame),

@@ -149,7 +149,12 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         };
         let sample = match received {
             Ok(Some(s)) => s,
-            Ok(None) => {
+            other => {
+                // Nothing yet (or a receive error, counted): wait, do not spin hot
+                // unless spinning was asked for.
+                if other.is_err() {
+                    counters.receive_errors.fetch_add(1, Ordering::Relaxed);
+                }
                 match &ports.listener {
                     Some(l) => {
                         if l.timed_wait(|_| {}, Duration::from_millis(20)).is_err() {
@@ -158,10 +163,6 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
                     }
                     None => std::hint::spin_loop(),
                 }
-                continue;
-            }
-            Err(_) => {
-                counters.receive_errors.fetch_add(1, Ordering::Relaxed);
                 continue;
             }
         };
