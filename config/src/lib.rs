@@ -142,6 +142,7 @@ pub struct RealtimeConfig {
     pub sched_fifo_priority: u32,
     pub mlockall: bool,
     pub status_interval_s: f64,
+    pub measure_cpu_time: bool,
 }
 
 impl Default for RealtimeConfig {
@@ -152,6 +153,7 @@ impl Default for RealtimeConfig {
             sched_fifo_priority: 0,
             mlockall: false,
             status_interval_s: 5.0,
+            measure_cpu_time: false,
         }
     }
 }

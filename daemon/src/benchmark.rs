@@ -89,8 +89,10 @@ struct Report {
     history: usize,
     mix: f64,
     frames: u64,
-    /// Frame in hand → command published (µs): the pipeline's own time.
+    /// Frame in hand → command published (µs), wall clock.
     compute_latency_us: Quantiles,
+    /// The same in the RT thread's CPU time (µs): without preemption and steal.
+    compute_cpu_us: Quantiles,
     /// Camera published → frame in the RT thread's hands (µs): OS wake-up and transport.
     wake_up_us: Quantiles,
     /// How late the camera thread's clock wake-ups were (µs): the OS's jitter.
@@ -113,6 +115,8 @@ struct Report {
     unpaced_critical_path_us: f64,
     target_compute_p999_us: f64,
     target_met: bool,
+    /// The target judged on the CPU-time figure.
+    target_met_in_cpu_time: bool,
 }
 
 /// The machine's own noise floor: a thread that only reads the clock, on the
@@ -176,6 +180,7 @@ pub fn configure(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<Config> 
     cfg.sim.pupil.circular_diameter_m = 10.95;
     cfg.sim.pupil.circular_obscuration_m = 0.0;
     cfg.predictor.history = 10;
+    cfg.realtime.measure_cpu_time = true;
     if cfg.predictor.mix == 0.0 {
         cfg.predictor.mix = 0.4;
     }
@@ -279,7 +284,9 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         mix: cfg.predictor.mix,
         frames: report.frames,
         target_met: compute.p999 < target,
+        target_met_in_cpu_time: Quantiles::us(&lat.compute_cpu).p999 < target,
         compute_latency_us: compute,
+        compute_cpu_us: Quantiles::us(&lat.compute_cpu),
         wake_up_us: Quantiles::us(&lat.wake),
         camera_clock_late_us: Quantiles::us(camera.map_or(&empty, |c| &c.wake_late)),
         frame_interval_us: Quantiles::us(&lat.interval),
@@ -304,7 +311,8 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         "\npwfcd benchmark: {} frames at {} Hz ({:.0} s), M = {}, {} slopes, n = 10, m = {}",
         out.frames, out.frame_rate_hz, out.seconds, out.actuators, out.slopes, out.mix
     );
-    q("compute latency (µs)", &out.compute_latency_us);
+    q("compute latency, wall clock (µs)", &out.compute_latency_us);
+    q("compute, RT thread CPU time (µs)", &out.compute_cpu_us);
     q("wake-up: camera → RT thread (µs)", &out.wake_up_us);
     q("camera clock wake-up late (µs)", &out.camera_clock_late_us);
     q("frame interval (µs)", &out.frame_interval_us);
@@ -331,9 +339,11 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         "unpaced: {:.0} frames/s, critical path {:.1} µs per frame",
         out.unpaced_frames_per_s, out.unpaced_critical_path_us
     );
+    let verdict = |met: bool| if met { "met" } else { "NOT met" };
     println!(
-        "target: compute latency p99.9 < {target} µs: {}",
-        if out.target_met { "met" } else { "NOT met" }
+        "target: compute latency p99.9 < {target} µs: {} in wall-clock time, {} in CPU time",
+        verdict(out.target_met),
+        verdict(out.target_met_in_cpu_time)
     );
     let json = serde_json::to_string_pretty(&out)?;
     if let Some(path) = &args.json {

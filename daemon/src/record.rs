@@ -174,6 +174,7 @@ struct MetricsRow {
     open_loop_rms_no_tt_nm: f32,
     strehl_k: f32,
     frames_lost_before: u64,
+    compute_cpu_ns: u64,
 }
 
 type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
@@ -373,6 +374,7 @@ fn open_channel(
                     open_loop_rms_no_tt_nm: m.truth.open_loop_rms_no_tt_nm,
                     strehl_k: m.truth.strehl_k,
                     frames_lost_before: m.frames_lost_before,
+                    compute_cpu_ns: m.compute_cpu_ns,
                 }
             },
         )?,

@@ -125,6 +125,10 @@ pub struct FrameMetrics {
     pub command_published_ns: u64,
     /// Camera frames lost before this one (gap in the frame counter).
     pub frames_lost_before: u64,
+    /// CPU time the RT thread spent from frame in hand to command published,
+    /// ns (CLOCK_THREAD_CPUTIME_ID: without preemption or hypervisor steal);
+    /// 0 unless `realtime.measure_cpu_time` is on.
+    pub compute_cpu_ns: u64,
 }
 
 impl FrameMetrics {

@@ -82,6 +82,7 @@ struct MetricsRow {
     open_loop_rms_no_tt_nm: f32,
     strehl_k: f32,
     frames_lost_before: u64,
+    compute_cpu_ns: u64,
 }
 
 fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {

@@ -123,6 +123,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     crate::realtime::apply(&cfg.realtime);
     let ports = open_ports(cfg, names, matches!(ctx.commands, CommandSink::Service))?;
     let period = cfg.frame_period_ns();
+    let measure_cpu = cfg.realtime.measure_cpu_time;
     let mut command = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
@@ -167,6 +168,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
             }
         };
         let available = monotonic_ns();
+        let cpu_start = if measure_cpu { thread_cpu_ns() } else { 0 };
         let frame: &CameraFrame = sample.payload();
         let info = *sample.user_header();
         let k = frame.frame_counter;
@@ -194,6 +196,11 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
             }
         }
         let published = monotonic_ns();
+        let compute_cpu_ns = if measure_cpu {
+            thread_cpu_ns().saturating_sub(cpu_start)
+        } else {
+            0
+        };
         let missed = published > camera_ns + period;
         counters.frames.fetch_add(1, Ordering::Relaxed);
         if lost > 0 {
@@ -227,6 +234,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
             frame_available_ns: available,
             command_published_ns: published,
             frames_lost_before: lost,
+            compute_cpu_ns,
         };
         if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &command).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
@@ -260,6 +268,17 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         (h.end)();
     }
     result
+}
+
+/// CPU time of this thread, ns (a system call: only with `realtime.measure_cpu_time`).
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 type FrameSample = iceoryx2::sample::Sample<ipc::Service, CameraFrame, FrameInfo>;

@@ -27,6 +27,8 @@ pub struct Latencies {
     pub wake: Histogram<u64>,
     /// Between consecutive camera frames.
     pub interval: Histogram<u64>,
+    /// Compute in the RT thread's CPU time (with `realtime.measure_cpu_time`).
+    pub compute_cpu: Histogram<u64>,
 }
 
 impl Default for Latencies {
@@ -36,6 +38,7 @@ impl Default for Latencies {
             compute: h(),
             wake: h(),
             interval: h(),
+            compute_cpu: h(),
         }
     }
 }
@@ -45,6 +48,9 @@ impl Latencies {
         let clamp = |v: u64| v.clamp(1, 10_000_000_000);
         let _ = self.compute.record(clamp(m.compute_latency_ns()));
         let _ = self.wake.record(clamp(m.wake_delay_ns()));
+        if m.compute_cpu_ns > 0 {
+            let _ = self.compute_cpu.record(clamp(m.compute_cpu_ns));
+        }
         if let Some(p) = previous_camera_ns {
             let _ = self
                 .interval
@@ -56,12 +62,14 @@ impl Latencies {
         self.compute.reset();
         self.wake.reset();
         self.interval.reset();
+        self.compute_cpu.reset();
     }
 
     pub fn merge(&mut self, other: &Latencies) {
         let _ = self.compute.add(&other.compute);
         let _ = self.wake.add(&other.wake);
         let _ = self.interval.add(&other.interval);
+        let _ = self.compute_cpu.add(&other.compute_cpu);
     }
 }
 
