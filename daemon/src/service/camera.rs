@@ -325,11 +325,15 @@ impl AoHardware for RemoteHardware {
         Ok(())
     }
 
+    /// Send the command, then drop the frames already waiting: they were
+    /// exposed before it and would make calibration attribute the previous
+    /// poke's slopes to this one. (The settle frames then cover the latency.)
     fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError> {
         self.commands
             .send_copy(*command)
-            .map(|_| ())
-            .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:?}")))
+            .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:?}")))?;
+        while let Ok(Some(_)) = self.frames.receive() {}
+        Ok(())
     }
 
     fn settle_frames(&self) -> usize {
