@@ -485,3 +485,39 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     tracing::info!(out = %args.out.display(), "recording finished");
     Ok(records)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A recording with a gap trains on its longest contiguous stretch, in order.
+    #[test]
+    fn a_pol_recording_reads_back_as_its_longest_contiguous_stretch() {
+        let path = std::env::temp_dir().join(format!("pwfc-pol-{}.npy", std::process::id()));
+        let mut w = writer::<ValuesRow>(&path).unwrap();
+        let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
+        for &k in &counters {
+            let header = TelemetryHeader {
+                frame_counter: k,
+                ..Default::default()
+            };
+            w.push(&ValuesRow::new(&header, [k as f32; N_ACTUATORS]))
+                .unwrap();
+        }
+        w.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let record = read_pol_recording(&bytes, &path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(record.first_frame, 200);
+        assert_eq!(record.frames(), 30);
+        for i in 0..30 {
+            assert_eq!(record.data[i * N_ACTUATORS], (200 + i) as f32);
+        }
+        // The plain-array loader takes the same file through its dtype check.
+        let path2 = std::env::temp_dir().join(format!("pwfc-pol2-{}.npy", std::process::id()));
+        std::fs::write(&path2, &bytes).unwrap();
+        let via_loader = crate::filter_file::load_pol(&path2, N_ACTUATORS).unwrap();
+        std::fs::remove_file(&path2).unwrap();
+        assert_eq!(via_loader.frames(), 30);
+    }
+}

@@ -188,3 +188,66 @@ fn bench_pure_predictor_beats_the_integrator_single_layer() {
     let ratio = bench_ratio("single");
     assert!(ratio > 1.0, "ratio {ratio}");
 }
+
+/// The between-frames preparation (`prepare_next`: Σ_{j≥1} F_j x after a
+/// frame, F_0 x_k when the next arrives) gives the same loop as the whole
+/// product every frame, across a filter swap; only the summation order
+/// differs, so the commands agree to rounding but not bit for bit (which
+/// shows the prepared path was taken).
+#[test]
+fn prepared_prediction_is_the_whole_product() {
+    // Noise-free: photon noise draws a different number of random numbers
+    // when the commands differ by a rounding, and the two simulations would
+    // then see different noise.
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
+    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
+    Calibration::measure(&mut hw_b, &cfg).unwrap();
+    let gains = Gains {
+        mix: 0.6,
+        ..Gains::from(&cfg)
+    };
+    let filter = |id: u64, n: usize| {
+        let mut f = Filter::persistence(349, n);
+        for (i, v) in f.matrix.iter_mut().enumerate() {
+            *v += ((i * 7919) % 23) as f32 * 1e-4 - 1.1e-3;
+        }
+        f.meta.id = id;
+        Box::new(f)
+    };
+    let mut a = Pipeline::new(cal.clone(), gains, 2.0, 10);
+    let mut b = Pipeline::new(cal, gains, 2.0, 10);
+    a.swap_filter(Some(filter(1, 5))).ok().unwrap();
+    b.swap_filter(Some(filter(1, 5))).ok().unwrap();
+    let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
+    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut largest, mut differ) = (0.0f32, false);
+    for k in 0..600 {
+        if k == 300 {
+            a.swap_filter(Some(filter(2, 8))).ok().unwrap();
+            b.swap_filter(Some(filter(2, 8))).ok().unwrap();
+        }
+        hw_a.read_frame(&mut fa).unwrap();
+        hw_b.read_frame(&mut fb).unwrap();
+        a.step(&fa, &mut ca);
+        b.step(&fb, &mut cb);
+        b.prepare_next();
+        let mut this = 0.0f32;
+        for (x, y) in ca.actuators_nm.iter().zip(&cb.actuators_nm) {
+            this = this.max((x - y).abs());
+            differ |= x.to_bits() != y.to_bits();
+        }
+        largest = largest.max(this);
+
+        hw_a.apply_command(&ca).unwrap();
+        hw_b.apply_command(&cb).unwrap();
+    }
+    // Rounding differences accumulate through the integrator (≈ 0.2 nm on
+    // 300 nm commands here); a wrong history block gives tens of nm.
+    assert!(largest < 1.0, "commands differ by {largest} nm");
+    assert!(differ, "the prepared path was never taken");
+}
