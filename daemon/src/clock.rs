@@ -1,13 +1,6 @@
-//! Waiting on CLOCK_MONOTONIC: sleep to an absolute deadline, or spin.
+//! Waiting on CLOCK_MONOTONIC: sleep to an absolute deadline.
 
 use protocol::monotonic_ns;
-
-/// Spin on the clock until the deadline (no scheduler wake-up in the way).
-pub fn spin_until(deadline_ns: u64) {
-    while monotonic_ns() < deadline_ns {
-        std::hint::spin_loop();
-    }
-}
 
 /// Sleep until an absolute CLOCK_MONOTONIC time (no drift from relative sleeps).
 pub fn sleep_until(deadline_ns: u64) {
@@ -33,16 +26,14 @@ pub struct Pacer {
     start: u64,
     period: u64,
     k: u64,
-    spin: bool,
 }
 
 impl Pacer {
-    pub fn new(period_ns: u64, spin: bool) -> Pacer {
+    pub fn new(period_ns: u64) -> Pacer {
         Pacer {
             start: monotonic_ns() + period_ns,
             period: period_ns,
             k: 0,
-            spin,
         }
     }
 
@@ -53,11 +44,7 @@ impl Pacer {
             self.k = (now - self.start) / self.period;
         }
         let deadline = self.start + self.k * self.period;
-        if self.spin {
-            spin_until(deadline);
-        } else {
-            sleep_until(deadline);
-        }
+        sleep_until(deadline);
         self.k += 1;
         monotonic_ns().saturating_sub(deadline)
     }

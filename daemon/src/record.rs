@@ -226,14 +226,53 @@ struct RecordingJson<'a> {
     layout: &'a str,
 }
 
-/// Receive what is waiting (up to a frame limit) and write it.
-type Drain = Box<dyn FnMut(&mut ServiceRecord, u64) -> anyhow::Result<()>>;
-
-/// A subscriber and its writer, type-erased behind a closure per service.
+/// A subscriber and the file it writes to.
 struct Channel {
     record: ServiceRecord,
-    drain: Drain,
-    finish: Box<dyn FnOnce() -> anyhow::Result<()>>,
+    sink: Box<dyn Sink>,
+}
+
+/// One service's subscriber and writer, whatever their types.
+trait Sink {
+    /// Receive what is waiting (up to `limit` frames in all) and write it.
+    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<()>;
+    /// Complete the file (npyz writes the row count into the header).
+    fn finish(self: Box<Self>) -> anyhow::Result<()>;
+}
+
+struct Typed<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static, R: npyz::Serialize> {
+    sub: Sub<T>,
+    writer: Writer<R>,
+    path: String,
+    counter: fn(&T) -> u64,
+    row: fn(&T) -> R,
+}
+
+impl<T, R> Sink for Typed<T, R>
+where
+    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    R: npyz::AutoSerialize,
+{
+    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<()> {
+        while record.frames < limit {
+            let Some(s) = self.sub.receive().map_err(|e| anyhow!("receive: {e:?}"))? else {
+                break;
+            };
+            let p = s.payload();
+            record.note((self.counter)(p));
+            self.writer
+                .push(&(self.row)(p))
+                .with_context(|| format!("cannot write {}", self.path))?;
+        }
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> anyhow::Result<()> {
+        let path = self.path;
+        self.writer
+            .finish()
+            .with_context(|| format!("cannot finish {path}"))
+    }
 }
 
 fn header_row(h: &TelemetryHeader) -> (u64, u64, u64, u32, f32) {
@@ -250,10 +289,6 @@ where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
     R: npyz::AutoSerialize + 'static,
 {
-    let w = Arc::new(std::sync::Mutex::new(Some(writer::<R>(path)?)));
-    let w2 = w.clone();
-    let path_s = path.display().to_string();
-    let path_s2 = path_s.clone();
     Ok(Channel {
         record: ServiceRecord {
             file: path
@@ -261,26 +296,12 @@ where
                 .map_or(String::new(), |f| f.to_string_lossy().into_owned()),
             ..Default::default()
         },
-        drain: Box::new(move |rec, limit| {
-            let mut guard = w.lock().unwrap();
-            let wr = guard.as_mut().expect("writer open until finish");
-            while rec.frames < limit {
-                let Some(s) = sub.receive().map_err(|e| anyhow!("receive: {e:?}"))? else {
-                    break;
-                };
-                let p = s.payload();
-                rec.note(counter(p));
-                wr.push(&row(p))
-                    .with_context(|| format!("cannot write {path_s}"))?;
-            }
-            Ok(())
-        }),
-        finish: Box::new(move || {
-            if let Some(wr) = w2.lock().unwrap().take() {
-                wr.finish()
-                    .with_context(|| format!("cannot finish {path_s2}"))?;
-            }
-            Ok(())
+        sink: Box::new(Typed {
+            sub,
+            writer: writer::<R>(path)?,
+            path: path.display().to_string(),
+            counter,
+            row,
         }),
     })
 }
@@ -437,7 +458,7 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     let mut last_progress = Instant::now();
     loop {
         for c in channels.iter_mut() {
-            (c.drain)(&mut c.record, limit)?;
+            c.sink.drain(&mut c.record, limit)?;
         }
         let done = channels.iter().all(|c| c.record.frames >= limit)
             || args
@@ -460,7 +481,7 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     stop.store(true, Ordering::Relaxed);
     let mut records = Vec::new();
     for c in channels {
-        (c.finish)()?;
+        c.sink.finish()?;
         if c.record.gaps > 0 {
             tracing::warn!(
                 file = %c.record.file,

@@ -4,63 +4,19 @@
 //! simulator on its own thread, predictor on, the filter worker rebuilding
 //! and the pipeline swapping filters in the middle.
 
+use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use pwfcd::service::{self, rt::RtHooks};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-
-thread_local! {
-    static WATCHING: Cell<bool> = const { Cell::new(false) };
-}
-static EVENTS: AtomicU64 = AtomicU64::new(0);
-
-fn note() {
-    // try_with: thread-locals may be gone while a thread shuts down.
-    let _ = WATCHING.try_with(|w| {
-        if w.get() {
-            EVENTS.fetch_add(1, Ordering::Relaxed);
-        }
-    });
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
 
 #[global_allocator]
-static ALLOCATOR: Counting = Counting;
-
-fn start_watching() {
-    WATCHING.with(|w| w.set(true));
-}
-
-fn stop_watching() {
-    WATCHING.with(|w| w.set(false));
-}
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 #[test]
 fn the_rt_thread_allocates_nothing_over_10000_frames_with_filter_swaps() {
     // The counter itself works: one Box is one allocation and one free.
-    start_watching();
+    watch();
     drop(std::hint::black_box(Box::new(7u64)));
-    stop_watching();
-    assert_eq!(EVENTS.swap(0, Ordering::Relaxed), 2);
+    unwatch();
+    assert_eq!(take_events(), 2);
 
     let overrides: Vec<String> = [
         format!("service.prefix=noalloc-{}", std::process::id()),
@@ -83,13 +39,13 @@ fn the_rt_thread_allocates_nothing_over_10000_frames_with_filter_swaps() {
         service::Options {
             max_frames: Some(10_000),
             rt_hooks: Some(RtHooks {
-                start: start_watching,
-                end: stop_watching,
+                start: watch,
+                end: unwatch,
             }),
         },
     )
     .unwrap();
-    let events = EVENTS.load(Ordering::Relaxed);
+    let events = take_events();
     println!(
         "{} frames, {} filter swaps, {} allocations + frees on the RT thread",
         report.frames, report.filter_swaps, events

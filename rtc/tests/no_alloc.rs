@@ -5,55 +5,20 @@
 
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
+use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use rtc::filter::Filter;
 use rtc::{Calibration, Gains, Pipeline};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-struct Counting;
-
-thread_local! {
-    static WATCHING: Cell<bool> = const { Cell::new(false) };
-    static EVENTS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note() {
-    // try_with: the thread-locals may be gone while a thread shuts down.
-    let _ = WATCHING.try_with(|w| {
-        if w.get() {
-            let _ = EVENTS.try_with(|e| e.set(e.get() + 1));
-        }
-    });
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
 
 #[global_allocator]
-static ALLOCATOR: Counting = Counting;
+static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 #[test]
 fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
     // The counter itself works: one Box is one allocation and one free.
-    WATCHING.with(|w| w.set(true));
+    watch();
     drop(std::hint::black_box(Box::new(7u64)));
-    WATCHING.with(|w| w.set(false));
-    assert_eq!(EVENTS.with(|e| e.replace(0)), 2);
+    unwatch();
+    assert_eq!(take_events(), 2);
 
     let cfg = config::Config::embedded(&["sim.samples_per_subaperture=4".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
@@ -84,7 +49,7 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
             hw.apply_command(&cmd).unwrap();
             frames.push(f);
         }
-        WATCHING.with(|w| w.set(true));
+        watch();
         for f in &frames {
             if block == 10 && retired.is_none() {
                 retired = Some(p.swap_filter(next.take()).ok().unwrap());
@@ -93,8 +58,8 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
             p.prepare_next();
             steps += 1;
         }
-        WATCHING.with(|w| w.set(false));
-        total += EVENTS.with(|e| e.replace(0));
+        unwatch();
+        total += take_events();
     }
     assert_eq!(steps, 10_000);
     assert!(

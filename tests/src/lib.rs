@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: find the built `pwfcd` next to the test
 //! executable (cargo builds every workspace binary before it runs tests).
 
+pub mod alloc_count;
+
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -29,7 +31,8 @@ pub fn pwfcd() -> Command {
 /// test panics before stopping it.
 pub struct Process {
     child: Option<std::process::Child>,
-    log: Option<std::thread::JoinHandle<String>>,
+    /// Collects stderr into `log_now`; ends when the process closes it.
+    reader: Option<std::thread::JoinHandle<()>>,
     log_now: std::sync::Arc<std::sync::Mutex<String>>,
 }
 
@@ -45,7 +48,7 @@ impl Process {
         let stderr = child.stderr.take().unwrap();
         let log_now = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
         let sink = log_now.clone();
-        let log = std::thread::spawn(move || {
+        let reader = std::thread::spawn(move || {
             use std::io::BufRead;
             for line in std::io::BufReader::new(stderr).lines() {
                 let Ok(line) = line else { break };
@@ -53,11 +56,10 @@ impl Process {
                 s.push_str(&line);
                 s.push('\n');
             }
-            sink.lock().unwrap().clone()
         });
         Process {
             child: Some(child),
-            log: Some(log),
+            reader: Some(reader),
             log_now,
         }
     }
@@ -108,13 +110,16 @@ impl Process {
             }
             if t0.elapsed() > timeout {
                 let _ = child.kill();
-                let log = self.log.take().unwrap().join().unwrap();
-                panic!("pwfcd did not exit within {timeout:?}:\n{log}");
+                let _ = self.reader.take().unwrap().join();
+                panic!(
+                    "pwfcd did not exit within {timeout:?}:\n{}",
+                    self.log_so_far()
+                );
             }
             std::thread::sleep(std::time::Duration::from_millis(50));
         };
-        let log = self.log.take().unwrap().join().unwrap();
-        (status.code(), log)
+        let _ = self.reader.take().unwrap().join();
+        (status.code(), self.log_so_far())
     }
 
     /// SIGINT, then wait; returns (exit code, log).

@@ -9,6 +9,7 @@
 //! filters up to 3× the delay's error (predictor.max_validation_score = 3)
 //! and mix them in at m = 0.3: they exercise the machinery, not the optics.
 
+use protocol::monotonic_ns;
 use pwfc_e2e_tests::{unique_prefix, Process};
 use std::path::Path;
 use std::sync::Mutex;
@@ -108,16 +109,6 @@ fn record(prefix: &str, out: &Path, tail: &[&str]) -> Process {
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
-}
-
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 #[test]

@@ -37,8 +37,6 @@ pub struct ServeReport {
     pub frames: u64,
     /// How late the camera's clock wake-ups were, ns: the OS's jitter.
     pub wake_late: hdrhistogram::Histogram<u64>,
-    /// Time to produce one frame (simulate or copy) and publish it, ns.
-    pub produce: hdrhistogram::Histogram<u64>,
 }
 
 /// Publish camera frames from `hw` at the frame rate until `stop`.
@@ -89,15 +87,12 @@ pub fn serve(
     };
     hw.set_light_source(source);
     let mut control_sequence = 0u64;
-    let mut pacer = Pacer::new(cfg.frame_period_ns(), false);
+    let mut pacer = Pacer::new(cfg.frame_period_ns());
     let mut published = 0u64;
     let mut last_geometry = 0u64;
-    let histogram = || hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3);
-    let mut wake_late = histogram()?;
-    let mut produce = histogram()?;
+    let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     while !stop.load(Ordering::Relaxed) {
         let late = pacer.wait();
-        let woke = monotonic_ns();
         let _ = wake_late.record(late.clamp(1, 10_000_000_000));
         // Commands computed since the last frame reach the mirror model first.
         match &mut commands {
@@ -159,7 +154,6 @@ pub fn serve(
             .send()
             .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
         notify(&notifier);
-        let _ = produce.record((monotonic_ns() - woke).clamp(1, 10_000_000_000));
         published += 1;
         if let Some((p, g)) = &geometry {
             let now = monotonic_ns();
@@ -173,7 +167,6 @@ pub fn serve(
     Ok(ServeReport {
         frames: published,
         wake_late,
-        produce,
     })
 }
 

@@ -2,7 +2,7 @@
 //! the quality of service pwfc gives them, and the start-up checks (stale
 //! shared memory of a crashed run, a second daemon on the same prefix).
 
-use anyhow::{anyhow, Context};
+use anyhow::anyhow;
 use config::ServiceConfig;
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
@@ -229,9 +229,4 @@ pub fn report_footprint<T>(name: &str, qos: Qos) -> usize {
         "publisher shared memory"
     );
     bytes
-}
-
-/// Context for error messages.
-pub fn ctx<T>(r: anyhow::Result<T>, what: &str) -> anyhow::Result<T> {
-    r.with_context(|| what.to_string())
 }

@@ -66,29 +66,24 @@ pub enum Hardware {
 /// Run the service until SIGINT/SIGTERM (or `opts.max_frames`) on the
 /// hardware `service.hardware` names.
 pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
-    match cfg.service.hardware {
+    run_with(cfg, opts, || match cfg.service.hardware {
         HardwarePlacement::Embedded => {
-            // The single-daemon check comes before the minutes of set-up.
-            preflight_only(cfg)?;
             let (mut hw, pipeline) = crate::summary::build(cfg)?;
             hw.set_light_source(LightSource::Science);
-            run_with(
-                cfg,
-                opts,
-                Hardware::Embedded(Box::new(hw), Box::new(pipeline)),
-            )
+            Ok(Hardware::Embedded(Box::new(hw), Box::new(pipeline)))
         }
-        HardwarePlacement::External => run_with(cfg, opts, Hardware::External),
-    }
+        HardwarePlacement::External => Ok(Hardware::External),
+    })
 }
 
-fn preflight_only(cfg: &Config) -> anyhow::Result<()> {
-    iox::init_logging();
-    iox::preflight(&ServiceNames::new(&cfg.service.prefix)).map(|_| ())
-}
-
-/// Run the service on the given hardware.
-pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Result<ServiceReport> {
+/// Run the service on the hardware `make` sets up, once the single-daemon
+/// check has passed and this daemon holds its prefix (so a second daemon is
+/// refused even while this one calibrates).
+pub fn run_with(
+    cfg: &Config,
+    opts: Options,
+    make: impl FnOnce() -> anyhow::Result<Hardware>,
+) -> anyhow::Result<ServiceReport> {
     iox::init_logging();
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
@@ -103,6 +98,7 @@ pub fn run_with(cfg: &Config, opts: Options, hardware: Hardware) -> anyhow::Resu
     let stop = Arc::new(AtomicBool::new(false));
 
     // The hardware, calibrated.
+    let hardware = make()?;
     let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
     let (pipeline, camera, sink) = match hardware {
         Hardware::Embedded(mut hw, pipeline) => {

@@ -141,7 +141,6 @@ pub fn run(
             publish(&t, &pol, &residual, &slopes, &commands, &metrics)?;
             let m = &t.metrics;
             window.record(m, previous_camera);
-            report.latencies.record(m, previous_camera);
             previous_camera = Some(m.header.timestamp_ns);
             residuals.push(m.step.residual_rms_nm as f64);
             if m.has_truth != 0 {
@@ -184,6 +183,7 @@ pub fn run(
                 &counters,
                 &worker.lock().unwrap(),
             );
+            report.latencies.merge(&window);
             window.clear();
             window_frames = 0;
             residuals.clear();
@@ -286,7 +286,7 @@ fn status_line(
         }
     };
     tracing::info!(
-        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {}",
+        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {} | POL gaps {} | receive errors {} | filters refused {}",
         last.header.frame_counter,
         frames as f64 / seconds,
         mode.name(),
@@ -307,5 +307,8 @@ fn status_line(
         filter,
         w.builds,
         w.rejected,
+        w.pol_gaps,
+        c.receive_errors.load(Ordering::Relaxed),
+        c.filters_refused.load(Ordering::Relaxed),
     );
 }

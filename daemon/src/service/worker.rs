@@ -29,7 +29,6 @@ pub struct WorkerStatus {
     pub rejected: u64,
     /// The last filter handed to the pipeline.
     pub last: Option<filter::FilterMeta>,
-    pub last_rejection: Option<String>,
     /// Gaps in the POL stream that forced the buffer to restart.
     pub pol_gaps: u64,
 }
@@ -273,9 +272,7 @@ fn train_loop(
             }
             Err(e) => {
                 tracing::warn!(id, reason = %e, "new filter rejected; the filter in service stays");
-                let mut st = status.lock().unwrap();
-                st.rejected += 1;
-                st.last_rejection = Some(e);
+                status.lock().unwrap().rejected += 1;
             }
         }
     }
