@@ -373,7 +373,10 @@ impl Default for StarConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ShwfsConfig {
     pub pixel_scale_arcsec: f64,
+    pub spot: SpotModel,
     pub spot_fwhm_arcsec: f64,
+    pub band_nm: [f64; 2],
+    pub charge_diffusion_px: f64,
     pub valid_fraction: f64,
 }
 
@@ -381,10 +384,25 @@ impl Default for ShwfsConfig {
     fn default() -> Self {
         ShwfsConfig {
             pixel_scale_arcsec: 0.8,
+            spot: SpotModel::Physical,
             spot_fwhm_arcsec: 1.0,
+            band_nm: [500.0, 900.0],
+            charge_diffusion_px: 0.25,
             valid_fraction: 0.3,
         }
     }
+}
+
+/// How the simulated SHWFS forms its spots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpotModel {
+    /// The lenslet's diffraction, the short-exposure seeing within the
+    /// subaperture (from r0; none in bench mode) and charge diffusion,
+    /// averaged over the WFS band.
+    Physical,
+    /// A Gaussian of `spot_fwhm_arcsec`.
+    Gaussian,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -935,6 +953,27 @@ impl Config {
             0.05,
             5.0,
             "spot full width at half maximum",
+        );
+        v.range(
+            "sim.shwfs.band_nm[0]",
+            w.band_nm[0],
+            300.0,
+            1100.0,
+            "shortest wavelength the WFS detects, nm",
+        );
+        v.range(
+            "sim.shwfs.band_nm[1]",
+            w.band_nm[1],
+            w.band_nm[0].max(300.0),
+            1100.0,
+            "longest wavelength the WFS detects, nm (not below the shortest)",
+        );
+        v.range(
+            "sim.shwfs.charge_diffusion_px",
+            w.charge_diffusion_px,
+            0.0,
+            2.0,
+            "charge diffusion σ in the OCAM2k, pixels",
         );
         v.range(
             "sim.shwfs.valid_fraction",

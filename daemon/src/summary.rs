@@ -20,6 +20,8 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
         mode = ?cfg.sim.mode,
         pupil = ?cfg.sim.pupil.shape,
         valid_subapertures = hw.valid_subapertures(),
+        spot_fwhm_arcsec = format!("{:.2}", hw.spot_fwhm_arcsec().0),
+        spot_equivalent_gaussian_arcsec = format!("{:.2}", hw.spot_fwhm_arcsec().1),
         seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
         "simulated Keck-II ready"
     );

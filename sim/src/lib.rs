@@ -9,6 +9,7 @@ pub mod dm;
 pub mod pupil;
 pub mod screen;
 pub mod shwfs;
+pub mod spot;
 pub mod system;
 pub mod theory;
 pub mod turbulence;

@@ -3,11 +3,12 @@
 //! subaperture (least-squares tilt of the illuminated samples, so partially
 //! lit subapertures and the phase finer than a lenslet — aliasing — are
 //! seen as a real sensor sees them) and carries flux in proportion to its
-//! illuminated area. The spot is a Gaussian of the configured FWHM,
-//! integrated exactly over each pixel.
+//! illuminated area. The spot's shape ([`crate::spot`]) is the lenslet's
+//! short exposure of the star or a Gaussian, integrated over each pixel.
 
 use crate::pupil::{PupilGrid, N_SUBAPERTURES, PITCH_M};
-use config::{ShwfsConfig, StarConfig};
+use crate::spot::{Spot, SpotPhysics};
+use config::{ShwfsConfig, SpotModel, StarConfig};
 use protocol::{FRAME_HEIGHT, FRAME_WIDTH};
 
 /// Pixels across one subaperture on the OCAM2k.
@@ -33,8 +34,8 @@ pub struct Subaperture {
 
 pub struct Shwfs {
     pub subapertures: Vec<Subaperture>,
-    /// Spot σ in pixels.
-    sigma_px: f64,
+    spot: Spot,
+    pixel_scale_arcsec: f64,
     /// Pixels of spot shift per nm/m of wavefront slope.
     px_per_slope: f64,
     /// Photons into a fully lit subaperture per frame.
@@ -42,11 +43,14 @@ pub struct Shwfs {
 }
 
 impl Shwfs {
+    /// `r0_500nm_m`: the seeing the spots form through (`None`: a bench
+    /// source, no atmosphere).
     pub fn new(
         grid: &PupilGrid,
         cfg: &ShwfsConfig,
         star: &StarConfig,
         frame_rate_hz: f64,
+        r0_500nm_m: Option<f64>,
     ) -> Shwfs {
         let sps = grid.n / N_SUBAPERTURES;
         let mut subapertures = Vec::new();
@@ -83,7 +87,19 @@ impl Shwfs {
             / frame_rate_hz;
         Shwfs {
             subapertures,
-            sigma_px: cfg.spot_fwhm_arcsec / cfg.pixel_scale_arcsec / (8.0 * 2f64.ln()).sqrt(),
+            spot: match cfg.spot {
+                SpotModel::Gaussian => {
+                    Spot::gaussian(cfg.spot_fwhm_arcsec / cfg.pixel_scale_arcsec)
+                }
+                SpotModel::Physical => Spot::physical(&SpotPhysics {
+                    lenslet_m: PITCH_M,
+                    pixel_scale_arcsec: cfg.pixel_scale_arcsec,
+                    band_nm: cfg.band_nm,
+                    r0_500nm_m,
+                    charge_diffusion_px: cfg.charge_diffusion_px,
+                }),
+            },
+            pixel_scale_arcsec: cfg.pixel_scale_arcsec,
             px_per_slope: 1e-9 * ARCSEC_PER_RAD / cfg.pixel_scale_arcsec,
             photons_per_subaperture,
         }
@@ -108,8 +124,8 @@ impl Shwfs {
             }
             let cx = p as f64 / 2.0 + gx as f64 * self.px_per_slope;
             let cy = p as f64 / 2.0 + gy as f64 * self.px_per_slope;
-            pixel_fractions(cx, self.sigma_px, &mut ex);
-            pixel_fractions(cy, self.sigma_px, &mut ey);
+            self.spot.pixel_fractions(cx, &mut ex);
+            self.spot.pixel_fractions(cy, &mut ey);
             let flux = self.photons_per_subaperture * sub.illuminated_fraction * flux_scale;
             for (py, fy) in ey.iter().enumerate() {
                 let row = (sub.iy * p + py) * ROI + sub.ix * p;
@@ -120,35 +136,18 @@ impl Shwfs {
         }
     }
 
-    pub fn sigma_px(&self) -> f64 {
-        self.sigma_px
+    pub fn spot(&self) -> &Spot {
+        &self.spot
     }
-}
 
-/// Fraction of a 1-D Gaussian (centre c, σ) falling in each pixel [k, k+1).
-fn pixel_fractions(c: f64, sigma: f64, out: &mut [f64; PIXELS_PER_SUBAPERTURE]) {
-    let cdf = |x: f64| 0.5 * (1.0 + erf_fast((x - c) / (sigma * std::f64::consts::SQRT_2)));
-    let mut prev = cdf(0.0);
-    for (k, o) in out.iter_mut().enumerate() {
-        let next = cdf(k as f64 + 1.0);
-        *o = next - prev;
-        prev = next;
-    }
-}
-
-/// erf to 1.5e-7 (Abramowitz & Stegun 7.1.26): 4× faster than libm's and
-/// far below the photon noise of any pixel.
-fn erf_fast(x: f64) -> f64 {
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let y = 1.0
-        - t * (0.254_829_592
-            + t * (-0.284_496_736
-                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))))
-            * (-x * x).exp();
-    if x < 0.0 {
-        -y
-    } else {
-        y
+    /// The spots' FWHM and the FWHM of the Gaussian with the same second
+    /// moment within a subaperture, arcsec.
+    pub fn spot_fwhm_arcsec(&self) -> (f64, f64) {
+        let half = PIXELS_PER_SUBAPERTURE as f64 / 2.0;
+        (
+            self.spot.fwhm_px() * self.pixel_scale_arcsec,
+            self.spot.equivalent_gaussian_fwhm_px(half) * self.pixel_scale_arcsec,
+        )
     }
 }
 
@@ -200,6 +199,7 @@ mod tests {
                 &ShwfsConfig::default(),
                 &StarConfig::default(),
                 1000.0,
+                None,
             )
             .subapertures
             .len() as i64
@@ -217,6 +217,7 @@ mod tests {
             &ShwfsConfig::default(),
             &StarConfig::default(),
             1000.0,
+            None,
         )
         .subapertures
         .len() as f64;
@@ -232,6 +233,7 @@ mod tests {
             &ShwfsConfig::default(),
             &StarConfig::default(),
             1000.0,
+            None,
         );
         let opd: Vec<f32> = (0..grid.n * grid.n)
             .map(|s| (30.0 * grid.x(s % grid.n) - 12.0 * grid.x(s / grid.n) + 5.0) as f32)
@@ -254,24 +256,5 @@ mod tests {
                 "{gx} {gy}"
             );
         }
-    }
-
-    #[test]
-    fn fast_erf_matches_libm() {
-        for i in -400..400 {
-            let x = i as f64 / 100.0;
-            assert!((erf_fast(x) - libm::erf(x)).abs() < 2e-7, "{x}");
-        }
-    }
-
-    #[test]
-    fn centred_spot_puts_equal_flux_in_the_four_central_pixels() {
-        let mut f = [0.0; 4];
-        pixel_fractions(2.0, 0.5, &mut f);
-        assert!((f[1] - f[2]).abs() < 1e-7 && (f[0] - f[3]).abs() < 1e-7);
-        assert!(
-            (f.iter().sum::<f64>() - libm::erf(2.0 / (0.5 * std::f64::consts::SQRT_2))).abs()
-                < 1e-6
-        );
     }
 }

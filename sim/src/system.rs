@@ -176,7 +176,8 @@ impl SimulatedAo {
         let atmosphere = Atmosphere::new(&s.turbulence, grid.n, grid.dx, rate, s.seed);
         let influence = Influence::gaussian(&grid, s.dm.coupling);
         let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
-        let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate);
+        let seeing = (s.mode == SimMode::Sky).then_some(s.turbulence.r0_m);
+        let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate, seeing);
         let mut simulated = vec![false; ROI * ROI];
         for sub in &shwfs.subapertures {
             for y in 0..PIXELS_PER_SUBAPERTURE {
@@ -194,9 +195,10 @@ impl SimulatedAo {
             s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15),
             simulated,
         );
-        let peak_e = shwfs.photons_per_subaperture
-            * s.camera.qe
-            * (libm::erf(1.0 / (shwfs.sigma_px() * std::f64::consts::SQRT_2)) / 2.0).powi(2);
+        // The brightest pixel of a spot centred on a pixel.
+        let spot = shwfs.spot();
+        let peak_e =
+            shwfs.photons_per_subaperture * s.camera.qe * (spot.cdf(0.5) - spot.cdf(-0.5)).powi(2);
         let peak_adu = s.camera.bias_adu + peak_e * camera.adu_per_input_electron();
         if peak_adu > camera.full_scale_adu() {
             tracing::warn!(
@@ -243,9 +245,21 @@ impl SimulatedAo {
         &self.atmosphere
     }
 
+    /// The Shack-Hartmann sensor: its subapertures, photon count and spot.
+    pub fn shwfs(&self) -> &Shwfs {
+        &self.shwfs
+    }
+
     /// Number of valid subapertures of the sensor.
     pub fn valid_subapertures(&self) -> usize {
         self.shwfs.subapertures.len()
+    }
+
+    /// The SHWFS spots' FWHM and the FWHM of the Gaussian with the same
+    /// second moment within a subaperture (what the centroid's photon noise
+    /// scales with), arcsec.
+    pub fn spot_fwhm_arcsec(&self) -> (f64, f64) {
+        self.shwfs.spot_fwhm_arcsec()
     }
 
     /// Bench mode: the turbulence injected on the 349 actuators in the last frame, nm.
