@@ -229,3 +229,85 @@ fn sky_residual_is_fitting_error_dominated_and_gain_sweep_has_a_minimum() {
         "no minimum: {truths:?}"
     );
 }
+
+/// The centroids' photon noise on a flat wavefront follows from the spot the
+/// sensor renders and the camera's noise model, by the linearised centre of
+/// gravity: Var(x̂) = Σ_ij v_ij (x_i − x̂)² / (Σ_ij μ_ij)², with μ_ij the mean
+/// electrons in pixel (i, j) and v_ij = 2·(μ_ij + CIC) + read² (the EM
+/// register's excess noise doubles the Poisson variance). Unthresholded, on
+/// the fully lit subapertures, for the physical spot and the 1″ Gaussian.
+#[test]
+fn centroid_noise_follows_the_rendered_spot_and_the_photon_count() {
+    for spot in ["physical", "gaussian"] {
+        let cfg = config(&[
+            &format!("sim.shwfs.spot=\"{spot}\""),
+            "sim.shwfs.spot_fwhm_arcsec=1.0",
+            "loop.centroid_threshold_adu=0",
+        ]);
+        let mut hw = SimulatedAo::new(&cfg);
+        let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+        let n = cal.centroider.subapertures();
+        let full: Vec<usize> = (0..n)
+            .filter(|&s| hw.shwfs().subapertures[s].illuminated_fraction == 1.0)
+            .collect();
+        assert!(full.len() > 100, "{} fully lit subapertures", full.len());
+
+        hw.set_light_source(LightSource::Flat);
+        let mut frame = CameraFrame::new_boxed();
+        let mut command = DmCommand::default();
+        let mut slopes = vec![0.0f32; 2 * n];
+        let frames = 3000;
+        let (mut sum, mut sum_sq) = (vec![0.0f64; 2 * n], vec![0.0f64; 2 * n]);
+        for k in 0..frames + hw.settle_frames() {
+            hw.read_frame(&mut frame).unwrap();
+            command.frame_counter = frame.frame_counter;
+            hw.apply_command(&command).unwrap();
+            if k < hw.settle_frames() {
+                continue;
+            }
+            cal.centroider.centroids(&frame, &mut slopes);
+            for (i, &v) in slopes.iter().enumerate() {
+                sum[i] += v as f64;
+                sum_sq[i] += (v as f64).powi(2);
+            }
+        }
+        let measured: f64 = full
+            .iter()
+            .flat_map(|&s| [s, n + s])
+            .map(|i| sum_sq[i] / frames as f64 - (sum[i] / frames as f64).powi(2))
+            .sum::<f64>()
+            / (2 * full.len()) as f64;
+
+        // The prediction, from the spot's pixel fractions at the measured mean.
+        let c = &cfg.sim.camera;
+        let electrons = hw.shwfs().photons_per_subaperture * c.qe;
+        let mean_x = full.iter().map(|&s| sum[s]).sum::<f64>() / (full.len() * frames) as f64;
+        let centre = 2.0 + mean_x;
+        let mut fx = [0.0f64; 4];
+        hw.shwfs().spot().pixel_fractions(centre, &mut fx);
+        let mu: Vec<f64> = (0..16).map(|k| electrons * fx[k % 4] * fx[k / 4]).collect();
+        let total: f64 = mu.iter().sum();
+        let xhat = (0..16)
+            .map(|k| mu[k] * (k % 4) as f64 + 0.5 * mu[k])
+            .sum::<f64>()
+            / total;
+        let predicted = (0..16)
+            .map(|k| {
+                let v = 2.0 * (mu[k] + c.cic_e_per_px) + c.read_noise_e.powi(2);
+                v * ((k % 4) as f64 + 0.5 - xhat).powi(2)
+            })
+            .sum::<f64>()
+            / total.powi(2);
+        println!(
+            "{spot}: centroid noise {:.4} px measured, {:.4} px predicted ({} subapertures, {:.0} e⁻ each)",
+            measured.sqrt(),
+            predicted.sqrt(),
+            full.len(),
+            electrons
+        );
+        assert!(
+            (measured / predicted - 1.0).abs() < 0.06,
+            "{spot}: variance {measured:.3e} measured against {predicted:.3e} predicted"
+        );
+    }
+}
