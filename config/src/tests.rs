@@ -79,6 +79,32 @@ fn all_problems_are_reported_at_once() {
 }
 
 #[test]
+fn spot_model_and_band_are_checked() {
+    let c = Config::embedded(&["sim.shwfs.spot=gaussian".into()]).unwrap();
+    assert_eq!(c.sim.shwfs.spot, SpotModel::Gaussian);
+    assert_eq!(
+        Config::embedded(&[]).unwrap().sim.shwfs.spot,
+        SpotModel::Physical
+    );
+    let err = Config::parse("[sim.shwfs]\nspot = \"airy\"\n", "s.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("airy") && err.contains("physical"), "{err}");
+    let text = "[sim.shwfs]\nband_nm = [900.0, 500.0]\ncharge_diffusion_px = -0.1\n";
+    match Config::parse(text, "s.toml", &[]).unwrap_err() {
+        ConfigError::Invalid { problems, .. } => {
+            let keys: Vec<_> = problems.iter().map(|p| p.key.as_str()).collect();
+            assert_eq!(
+                keys,
+                ["sim.shwfs.band_nm[1]", "sim.shwfs.charge_diffusion_px"],
+                "{problems:?}"
+            );
+        }
+        other => panic!("{other}"),
+    }
+}
+
+#[test]
 fn overrides_set_nested_keys_and_bare_words() {
     let c = Config::embedded(&[
         "loop.gain=0.3".into(),
