@@ -471,8 +471,18 @@ pub fn train_with(
     if let (true, Some(integrator)) = (validation_frames > 0, v.integrator_rms_nm) {
         let beats_integrator = v.filter_rms_nm < integrator; // false for NaN too
         if !beats_integrator {
+            // From about 1e-2 of the mean diagonal the prior, not the data, sets
+            // the filter (README: the α scans); below, the data are too few.
+            let hint = if p.alpha_relative >= 1e-2 {
+                format!(
+                    "α = {:e} of the mean diagonal pulls the filter toward its prior: a smaller predictor.alpha_relative usually helps",
+                    p.alpha_relative
+                )
+            } else {
+                "more training frames (predictor.training_frames) or a larger α usually help".into()
+            };
             return Err(format!(
-                "filter rejected: on {} held-out frames the loop would measure {:.2} nm RMS residual with it against {:.2} nm with the integrator (m = 0); more training frames (predictor.training_frames) or a larger α usually help",
+                "filter rejected: on {} held-out frames the loop would measure {:.2} nm RMS residual with it against {:.2} nm with the integrator (m = 0); {hint}",
                 v.frames, v.filter_rms_nm, integrator
             ));
         }

@@ -272,7 +272,9 @@ fn train_writes_a_filter_the_daemon_loads() {
     let refused = closed_loop("8000");
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(
-        !refused.status.success() && stderr.contains("with the integrator (m = 0)"),
+        !refused.status.success()
+            && stderr.contains("with the integrator (m = 0)")
+            && stderr.contains("more training frames (predictor.training_frames)"),
         "{stderr}"
     );
     let out = closed_loop("20000");
