@@ -326,6 +326,12 @@ pub struct TableRow {
     pub strehl_median: f64,
 }
 
+/// The f64 of the decimal an f32 prints as (0.4f32 is 0.4, not
+/// 0.4000000059604645), for tables and JSON that people read.
+fn f32_decimal(v: f32) -> f64 {
+    v.to_string().parse().unwrap_or(v as f64)
+}
+
 fn table_markdown(
     rows: &[TableRow],
     discard_per_switch: u64,
@@ -695,7 +701,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 m: if a.param == ScanParam::M {
                     value
                 } else {
-                    g.mix as f64
+                    f32_decimal(g.mix)
                 },
                 n: p.history,
                 l: p.training_frames,
@@ -784,4 +790,23 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     print!("{md}");
     println!("wrote {}", a.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::f32_decimal;
+
+    #[test]
+    fn an_f32_setting_is_reported_as_the_decimal_it_was_written_as() {
+        assert_eq!(0.4f32 as f64, 0.4000000059604645);
+        for (v, d) in [
+            (0.4f32, 0.4),
+            (0.0, 0.0),
+            (1.0, 1.0),
+            (0.35, 0.35),
+            (1e-7, 1e-7),
+        ] {
+            assert_eq!(f32_decimal(v), d);
+        }
+    }
 }
