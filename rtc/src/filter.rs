@@ -60,6 +60,10 @@ impl Validation {
     /// trained for the control law, the integrator's residual beside it.
     pub fn describe(&self) -> String {
         match self.integrator_rms_nm {
+            Some(i) if !i.is_finite() => format!(
+                "score {:.3}: in the loop {:.2} nm RMS residual against {:.2} nm with the pure delay; the integrator diverges at this gain",
+                self.score, self.filter_rms_nm, self.delay_rms_nm
+            ),
             Some(i) => format!(
                 "score {:.3}: in the loop {:.2} nm RMS residual against {:.2} nm with the pure delay; the integrator {:.2} nm ({:+.1}%)",
                 self.score,
@@ -315,12 +319,18 @@ impl Filter {
             }
         }
         let rms = |e: f64| (e / count.max(1) as f64).sqrt();
+        // An integrator unstable at this g and latency grows without bound.
+        let integrator = rms(err[2]);
         Validation {
             frames: end.saturating_sub(from.max(start)),
             filter_rms_nm: rms(err[0]),
             delay_rms_nm: rms(err[1]),
             score: rms(err[0]) / rms(err[1]),
-            integrator_rms_nm: Some(rms(err[2])),
+            integrator_rms_nm: Some(if integrator.is_finite() {
+                integrator
+            } else {
+                f64::INFINITY
+            }),
         }
     }
 }
@@ -469,7 +479,8 @@ pub fn train_with(
     }
     // A filter trained for the law is also judged against the loop it would replace.
     if let (true, Some(integrator)) = (validation_frames > 0, v.integrator_rms_nm) {
-        let beats_integrator = v.filter_rms_nm < integrator; // false for NaN too
+        // False for a NaN filter; true against a diverging (infinite) integrator.
+        let beats_integrator = v.filter_rms_nm < integrator;
         if !beats_integrator {
             // From about 1e-2 of the mean diagonal the prior, not the data, sets
             // the filter (README: the α scans); below, the data are too few.
@@ -601,6 +612,56 @@ mod tests {
                 "m = {mix}: mean residual {r_mean} (command mean {c_mean})"
             );
         }
+    }
+
+    /// At g = 1.5 and a 2-frame latency the integrator diverges; the pure
+    /// predictor's law (m = 1: c_k = (leak − g)·c_{k−1} + g·ŷ_k) does not, and a
+    /// filter trained for it must be kept, not refused for "losing" to a
+    /// residual that is infinite.
+    #[test]
+    fn a_filter_beats_an_integrator_that_diverges() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let (m, frames, rho) = (2usize, 60_000usize, 0.9f64);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+        let mut record = PolRecord::new(m, 0, frames);
+        let mut state = vec![0.0f64; m];
+        for _ in 0..frames {
+            for v in state.iter_mut() {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                *v = rho * *v + e;
+            }
+            let frame: Vec<f32> = state.iter().map(|&v| v as f32).collect();
+            record.push(&frame);
+        }
+        let law = ControlLaw {
+            gain: 1.5,
+            leak: 0.99,
+            mix: 1.0,
+            latency_frames: 2.0,
+        };
+        let p = TrainingParams {
+            history: 2,
+            horizon: 2.0,
+            alpha_relative: 1e-6,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: Some(law),
+            max_score: 1.0,
+        };
+        let filter = train(&record, &p, 5_000, 1).expect("a stable law's filter is kept");
+        let v = filter.meta.validation;
+        assert_eq!(v.integrator_rms_nm, Some(f64::INFINITY), "{v:?}");
+        // The innovation e_k + ρe_{k−1} again: the law's lag is fully compensated.
+        assert!(
+            (v.filter_rms_nm / (1.0 + rho * rho).sqrt() - 1.0).abs() < 0.05,
+            "{v:?}"
+        );
+        assert!(
+            v.describe().contains("the integrator diverges"),
+            "{}",
+            v.describe()
+        );
     }
 
     /// Mean command and mean residual of the law run with `filter` over frames [from, to).
