@@ -204,7 +204,7 @@ impl SimulatedAo {
             tracing::warn!(
                 peak_adu = peak_adu.round(),
                 full_scale = camera.full_scale_adu(),
-                "the brightest SHWFS pixels will saturate: lower sim.camera.em_gain or use a fainter star"
+                "a spot centred on a pixel saturates it on average (14 bits): lower sim.camera.em_gain or use a fainter star"
             );
         }
         let n = grid.n;
