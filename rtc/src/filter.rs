@@ -548,20 +548,8 @@ mod tests {
     /// leaves no offset in the residual.
     #[test]
     fn closed_loop_training_finds_the_optimal_filter_of_an_ar_process() {
-        use rand::SeedableRng;
-        use rand_distr::{Distribution, StandardNormal};
         let (m, frames, rho, offset) = (2usize, 800_000usize, 0.9f64, 5.0f64);
-        let mut rng = rand::rngs::SmallRng::seed_from_u64(11);
-        let mut record = PolRecord::new(m, 0, frames);
-        let mut state = vec![0.0f64; m];
-        for _ in 0..frames {
-            for v in state.iter_mut() {
-                let e: f64 = StandardNormal.sample(&mut rng);
-                *v = rho * *v + e;
-            }
-            let frame: Vec<f32> = state.iter().map(|v| (v + offset) as f32).collect();
-            record.push(&frame);
-        }
+        let record = ar1_record(m, frames, rho, offset, 11);
         let (g, leak) = (0.5, 0.99);
         for (mix, n) in [(1.0, 2usize), (0.4, 3)] {
             let law = ControlLaw {
@@ -620,20 +608,8 @@ mod tests {
     /// residual that is infinite.
     #[test]
     fn a_filter_beats_an_integrator_that_diverges() {
-        use rand::SeedableRng;
-        use rand_distr::{Distribution, StandardNormal};
         let (m, frames, rho) = (2usize, 60_000usize, 0.9f64);
-        let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
-        let mut record = PolRecord::new(m, 0, frames);
-        let mut state = vec![0.0f64; m];
-        for _ in 0..frames {
-            for v in state.iter_mut() {
-                let e: f64 = StandardNormal.sample(&mut rng);
-                *v = rho * *v + e;
-            }
-            let frame: Vec<f32> = state.iter().map(|&v| v as f32).collect();
-            record.push(&frame);
-        }
+        let record = ar1_record(m, frames, rho, 0.0, 5);
         let law = ControlLaw {
             gain: 1.5,
             leak: 0.99,
@@ -662,6 +638,25 @@ mod tests {
             "{}",
             v.describe()
         );
+    }
+
+    /// `frames` frames of m independent AR(1) processes x_k = ρ·x_{k−1} + e_k
+    /// (unit innovations) plus a constant offset.
+    fn ar1_record(m: usize, frames: usize, rho: f64, offset: f64, seed: u64) -> PolRecord {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let mut record = PolRecord::new(m, 0, frames);
+        let mut state = vec![0.0f64; m];
+        for _ in 0..frames {
+            for v in state.iter_mut() {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                *v = rho * *v + e;
+            }
+            let frame: Vec<f32> = state.iter().map(|v| (v + offset) as f32).collect();
+            record.push(&frame);
+        }
+        record
     }
 
     /// Mean command and mean residual of the law run with `filter` over frames [from, to).
