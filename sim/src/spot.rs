@@ -157,8 +157,8 @@ impl Spot {
         self.fwhm_px
     }
 
-    /// Fraction of the light within `x` pixels of the centre along one axis
-    /// on the negative side: the cumulative distribution at x.
+    /// Fraction of the light less than `x` pixels from the centre along one
+    /// axis (x signed): the line-spread function's cumulative distribution.
     pub fn cdf(&self, x: f64) -> f64 {
         match &self.shape {
             Shape::Gaussian { sigma_px } => {
