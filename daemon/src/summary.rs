@@ -16,12 +16,13 @@ use std::time::Instant;
 pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
     let t0 = Instant::now();
     let mut hw = SimulatedAo::new(cfg);
+    let (spot_fwhm, spot_equivalent) = hw.shwfs().spot_fwhm_arcsec();
     tracing::info!(
         mode = ?cfg.sim.mode,
         pupil = ?cfg.sim.pupil.shape,
         valid_subapertures = hw.valid_subapertures(),
-        spot_fwhm_arcsec = format!("{:.2}", hw.spot_fwhm_arcsec().0),
-        spot_equivalent_gaussian_arcsec = format!("{:.2}", hw.spot_fwhm_arcsec().1),
+        spot_fwhm_arcsec = format!("{spot_fwhm:.2}"),
+        spot_equivalent_gaussian_arcsec = format!("{spot_equivalent:.2}"),
         seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
         "simulated Keck-II ready"
     );

@@ -30,6 +30,8 @@ const HALF_WIDTH_PX: f64 = 8.0;
 const STEP_PX: f64 = 1.0 / 128.0;
 /// Samples of the OTF from zero to its cut-off.
 const OTF_SAMPLES: usize = 4000;
+/// A Gaussian's FWHM over its σ, √(8 ln 2).
+const FWHM_PER_SIGMA: f64 = 2.354_820_045_030_949;
 
 /// What the physical spot is made of.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -68,7 +70,7 @@ impl Spot {
     pub fn gaussian(fwhm_px: f64) -> Spot {
         Spot {
             shape: Shape::Gaussian {
-                sigma_px: fwhm_px / (8.0 * 2f64.ln()).sqrt(),
+                sigma_px: fwhm_px / FWHM_PER_SIGMA,
             },
             fwhm_px,
         }
@@ -210,17 +212,17 @@ impl Spot {
     /// FWHM of the Gaussian with the same windowed second moment, pixels.
     pub fn equivalent_gaussian_fwhm_px(&self, half: f64) -> f64 {
         let target = self.windowed_variance_px2(half);
-        // Bisection on σ: the Gaussian's windowed variance grows with σ.
-        let (mut lo, mut hi) = (1e-3, 10.0);
+        // Bisection on the FWHM: the Gaussian's windowed variance grows with it.
+        let (mut lo, mut hi) = (1e-3 * FWHM_PER_SIGMA, 10.0 * FWHM_PER_SIGMA);
         for _ in 0..60 {
             let mid = 0.5 * (lo + hi);
-            if Spot::gaussian(mid * (8.0 * 2f64.ln()).sqrt()).windowed_variance_px2(half) < target {
+            if Spot::gaussian(mid).windowed_variance_px2(half) < target {
                 lo = mid;
             } else {
                 hi = mid;
             }
         }
-        0.5 * (lo + hi) * (8.0 * 2f64.ln()).sqrt()
+        0.5 * (lo + hi)
     }
 }
 
@@ -255,6 +257,11 @@ mod tests {
     }
 
     #[test]
+    fn fwhm_per_sigma_is_the_closed_form() {
+        assert!((FWHM_PER_SIGMA - (8.0 * 2f64.ln()).sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
     fn fast_erf_matches_libm() {
         for i in -400..400 {
             let x = i as f64 / 100.0;
@@ -264,7 +271,7 @@ mod tests {
 
     #[test]
     fn centred_gaussian_spot_puts_equal_flux_in_the_four_central_pixels() {
-        let spot = Spot::gaussian(0.5 * (8.0 * 2f64.ln()).sqrt());
+        let spot = Spot::gaussian(0.5 * FWHM_PER_SIGMA);
         let mut f = [0.0; 4];
         spot.pixel_fractions(2.0, &mut f);
         assert!((f[1] - f[2]).abs() < 1e-7 && (f[0] - f[3]).abs() < 1e-7);
@@ -280,7 +287,7 @@ mod tests {
         // match erf, and the FWHM 2.355σ.
         let sigma = 0.6;
         let spot = Spot::from_otf(|u| (-2.0 * PI * PI * (sigma * u).powi(2)).exp(), 6.0);
-        let gauss = Spot::gaussian(sigma * (8.0 * 2f64.ln()).sqrt());
+        let gauss = Spot::gaussian(sigma * FWHM_PER_SIGMA);
         for i in -300..=300 {
             let x = i as f64 / 100.0;
             assert!((spot.cdf(x) - gauss.cdf(x)).abs() < 2e-5, "{x}");

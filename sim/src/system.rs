@@ -255,13 +255,6 @@ impl SimulatedAo {
         self.shwfs.subapertures.len()
     }
 
-    /// The SHWFS spots' FWHM and the FWHM of the Gaussian with the same
-    /// second moment within a subaperture (what the centroid's photon noise
-    /// scales with), arcsec.
-    pub fn spot_fwhm_arcsec(&self) -> (f64, f64) {
-        self.shwfs.spot_fwhm_arcsec()
-    }
-
     /// Bench mode: the turbulence injected on the 349 actuators in the last frame, nm.
     pub fn bench_command_nm(&self) -> &[f32] {
         &self.bench_command_nm
