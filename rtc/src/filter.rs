@@ -60,17 +60,16 @@ impl Validation {
     /// trained for the control law, the integrator's residual beside it.
     pub fn describe(&self) -> String {
         match self.integrator_rms_nm {
-            Some(i) if !i.is_finite() => format!(
-                "score {:.3}: in the loop {:.2} nm RMS residual against {:.2} nm with the pure delay; the integrator diverges at this gain",
-                self.score, self.filter_rms_nm, self.delay_rms_nm
-            ),
             Some(i) => format!(
-                "score {:.3}: in the loop {:.2} nm RMS residual against {:.2} nm with the pure delay; the integrator {:.2} nm ({:+.1}%)",
+                "score {:.3}: in the loop {:.2} nm RMS residual against {:.2} nm with the pure delay; the integrator {}",
                 self.score,
                 self.filter_rms_nm,
                 self.delay_rms_nm,
-                i,
-                100.0 * (self.filter_rms_nm / i - 1.0)
+                if i.is_finite() {
+                    format!("{i:.2} nm ({:+.1}%)", 100.0 * (self.filter_rms_nm / i - 1.0))
+                } else {
+                    "diverges at this gain".into()
+                }
             ),
             None => format!(
                 "score {:.3}: {:.2} nm RMS prediction error against {:.2} nm for the pure delay",

@@ -10,6 +10,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rtc::runner::run_unpaced;
 use rtc::{Calibration, Gains, Pipeline};
+use sim::shwfs::PIXELS_PER_SUBAPERTURE;
 use sim::SimulatedAo;
 
 fn config(overrides: &[&str]) -> Config {
@@ -282,19 +283,21 @@ fn centroid_noise_follows_the_rendered_spot_and_the_photon_count() {
         let c = &cfg.sim.camera;
         let electrons = hw.shwfs().photons_per_subaperture * c.qe;
         let mean_x = full.iter().map(|&s| sum[s]).sum::<f64>() / (full.len() * frames) as f64;
-        let centre = 2.0 + mean_x;
-        let mut fx = [0.0f64; 4];
+        const P: usize = PIXELS_PER_SUBAPERTURE;
+        let centre = P as f64 / 2.0 + mean_x;
+        let mut fx = [0.0f64; P];
         hw.shwfs().spot().pixel_fractions(centre, &mut fx);
-        let mu: Vec<f64> = (0..16).map(|k| electrons * fx[k % 4] * fx[k / 4]).collect();
+        // Pixel k of the subaperture: column k % P, row k / P, centre at column + ½.
+        let mu: Vec<f64> = (0..P * P)
+            .map(|k| electrons * fx[k % P] * fx[k / P])
+            .collect();
+        let x = |k: usize| (k % P) as f64 + 0.5;
         let total: f64 = mu.iter().sum();
-        let xhat = (0..16)
-            .map(|k| mu[k] * (k % 4) as f64 + 0.5 * mu[k])
-            .sum::<f64>()
-            / total;
-        let predicted = (0..16)
+        let xhat = (0..P * P).map(|k| mu[k] * x(k)).sum::<f64>() / total;
+        let predicted = (0..P * P)
             .map(|k| {
                 let v = 2.0 * (mu[k] + c.cic_e_per_px) + c.read_noise_e.powi(2);
-                v * ((k % 4) as f64 + 0.5 - xhat).powi(2)
+                v * (x(k) - xhat).powi(2)
             })
             .sum::<f64>()
             / total.powi(2);
