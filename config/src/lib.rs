@@ -80,7 +80,7 @@ impl Default for ReconstructorConfig {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum RegularisationKind {
+pub enum Regularisation {
     /// Shrink F toward the persistence predictor [I 0 … 0]: large α → integrator-like.
     Persistence,
     /// The paper's form: shrink F toward 0 (a flat-wavefront prediction).
@@ -95,7 +95,7 @@ pub struct PredictorConfig {
     pub training_frames: u32,
     pub alpha_relative: f64,
     pub horizon_frames: f64,
-    pub regularisation: RegularisationKind,
+    pub regularisation: Regularisation,
     pub remove_mean: bool,
     pub compensate_control_law: bool,
     pub validation_frames: u32,
@@ -112,7 +112,7 @@ impl Default for PredictorConfig {
             training_frames: 60000,
             alpha_relative: 1e-3,
             horizon_frames: 0.0,
-            regularisation: RegularisationKind::Persistence,
+            regularisation: Regularisation::Persistence,
             remove_mean: false,
             compensate_control_law: false,
             validation_frames: 5000,

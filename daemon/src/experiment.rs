@@ -8,12 +8,13 @@
 use crate::plots;
 use crate::summary::{build, Stat};
 use anyhow::{bail, Context};
-use config::{Config, RegularisationKind};
+use config::{Config, Regularisation};
 use indicatif::{ProgressBar, ProgressStyle};
 use rtc::filter::{train_with, Filter, PolRecord};
-use rtc::predictor::{ControlLaw, TrainingParams};
+use protocol::services::ControllerMode as Controller;
+use rtc::predictor::TrainingParams;
 use rtc::runner::LoopStep;
-use rtc::{Gains, Pipeline};
+use rtc::{ControlLaw, Pipeline};
 use serde::Serialize;
 use sim::SimulatedAo;
 use std::io::Write;
@@ -28,22 +29,6 @@ pub const BEST_ALPHA_RELATIVE: f64 = 1e-4;
 /// The paper's on-sky m, with the α our scan found best for it.
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
-
-#[derive(Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Controller {
-    Integrator,
-    Predictor,
-}
-
-impl Controller {
-    fn name(self) -> &'static str {
-        match self {
-            Controller::Integrator => "integrator",
-            Controller::Predictor => "predictor",
-        }
-    }
-}
 
 /// One frame as the CSV records it.
 #[derive(Clone, Copy)]
@@ -64,29 +49,36 @@ struct Row {
     discarded: bool,
 }
 
-/// The filter parameters in force.
+/// What one point of an experiment runs: the law of its predictor blocks,
+/// and the filter to train for it from the last l POL frames.
 #[derive(Clone, Copy, Debug, PartialEq)]
-struct FilterParams {
-    history: u32,
-    horizon: f64,
-    /// The control law to train for (closed-loop training), when
-    /// predictor.compensate_control_law.
-    law: Option<ControlLaw>,
+struct Setting {
+    law: ControlLaw,
+    training: TrainingParams,
+    /// l: the POL frames the filter is trained on.
     training_frames: u32,
-    alpha_relative: f64,
-    regularisation: RegularisationKind,
 }
 
-impl FilterParams {
-    /// The `[predictor]` section's filter, at its mix.
-    fn from_config(cfg: &Config) -> FilterParams {
-        FilterParams {
-            history: cfg.predictor.history,
-            horizon: cfg.predictor.horizon(cfg.control.latency_frames),
-            law: ControlLaw::configured(cfg, cfg.predictor.mix),
+impl Setting {
+    /// The configuration's law and `[predictor]` section.
+    fn from_config(cfg: &Config) -> Setting {
+        Setting {
+            law: ControlLaw::from_config(cfg),
+            training: TrainingParams::from_config(cfg),
             training_frames: cfg.predictor.training_frames,
-            alpha_relative: cfg.predictor.alpha_relative,
-            regularisation: cfg.predictor.regularisation,
+        }
+    }
+
+    /// The same at another m: the closed-loop filter is trained for the new law.
+    fn with_mix(self, mix: f64, compensate: bool) -> Setting {
+        let law = self.law.with_mix(mix);
+        Setting {
+            law,
+            training: TrainingParams {
+                law: law.training_target(compensate),
+                ..self.training
+            },
+            ..self
         }
     }
 }
@@ -99,15 +91,15 @@ struct Lab {
     loop_step: LoopStep,
     progress: ProgressBar,
     next_filter_id: u64,
-    /// Gain and leak of the integrator blocks (the comparison controller).
-    integrator: (f32, f32),
+    /// The law of the integrator blocks (the comparison controller, m = 0).
+    integrator: ControlLaw,
 }
 
 impl Lab {
     fn new(cfg: &Config, total_frames: u64) -> anyhow::Result<Lab> {
         let mut cfg = cfg.clone();
         cfg.predictor.history = 16; // room for any n a scan asks for
-        let integrator = (cfg.control.gain as f32, cfg.control.leak as f32);
+        let integrator = ControlLaw::from_config(&cfg).with_mix(0.0);
         let (hw, pipeline) = build(&cfg)?;
         let progress = ProgressBar::new(total_frames);
         progress.set_style(
@@ -134,21 +126,18 @@ impl Lab {
         frames: u64,
         phase: &'static str,
         controller: Controller,
-        gains: Gains,
-        params: FilterParams,
+        setting: Setting,
         discard: u64,
         mut record: Option<&mut PolRecord>,
     ) -> anyhow::Result<(Vec<f64>, u32)> {
-        let (ig, il) = self.integrator;
-        self.pipeline.gains = match controller {
-            Controller::Integrator => Gains {
-                mix: 0.0,
-                gain: ig,
-                leak: il,
-                ..gains
-            },
-            Controller::Predictor => gains,
+        let law = match controller {
+            Controller::Predictor => setting.law,
+            _ => self.integrator,
         };
+        self.pipeline
+            .set_law(law)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        self.pipeline.set_mode(controller);
         let mut kept = Vec::with_capacity(frames as usize);
         let mut clipped_max = 0;
         self.progress
@@ -166,13 +155,13 @@ impl Lab {
                 phase,
                 controller,
                 mix: if controller == Controller::Predictor {
-                    gains.mix as f64
+                    setting.law.mix
                 } else {
                     0.0
                 },
-                history: params.history,
-                training_frames: params.training_frames,
-                alpha_relative: params.alpha_relative,
+                history: setting.training.history as u32,
+                training_frames: setting.training_frames,
+                alpha_relative: setting.training.alpha_relative,
                 filter_id: step.filter_id,
                 residual_nm: step.residual_rms_nm as f64,
                 true_nm: truth.residual_rms_nm as f64,
@@ -199,18 +188,9 @@ impl Lab {
         &mut self,
         settle: u64,
         gather: u64,
-        gains: Gains,
-        p: FilterParams,
+        p: Setting,
     ) -> anyhow::Result<PolRecord> {
-        self.block(
-            settle,
-            "settle",
-            Controller::Integrator,
-            gains,
-            p,
-            settle,
-            None,
-        )?;
+        self.block(settle, "settle", Controller::Integrator, p, settle, None)?;
         let mut record = PolRecord::new(
             protocol::N_ACTUATORS,
             self.rows.len() as u64,
@@ -220,7 +200,6 @@ impl Lab {
             gather,
             "training",
             Controller::Integrator,
-            gains,
             p,
             gather,
             Some(&mut record),
@@ -228,33 +207,26 @@ impl Lab {
         Ok(record)
     }
 
-    fn train(&mut self, record: &PolRecord, p: FilterParams) -> anyhow::Result<Filter> {
+    fn train(&mut self, record: &PolRecord, setting: Setting) -> anyhow::Result<Filter> {
+        let p = &setting.training;
         let validation = self.cfg.predictor.validation_frames as usize;
-        let needed = p.training_frames as usize + validation;
+        let needed = setting.training_frames as usize + validation;
         let skip = record.frames().saturating_sub(needed);
         let window = PolRecord {
             actuators: record.actuators,
             first_frame: record.first_frame + skip as u64,
             data: record.data[skip * record.actuators..].to_vec(),
         };
-        let params = TrainingParams {
-            history: p.history as usize,
-            horizon: p.horizon,
-            alpha_relative: p.alpha_relative,
-            regularisation: p.regularisation.into(),
-            law: p.law,
-            ..TrainingParams::from_config(&self.cfg)
-        };
         self.progress.set_message(format!(
             "training n = {}, l = {}, α = {:e}",
-            p.history, p.training_frames, p.alpha_relative
+            p.history, setting.training_frames, p.alpha_relative
         ));
         let id = self.next_filter_id;
         self.next_filter_id += 1;
         let seen = self.pipeline.calibration().controlled_modes.as_ref();
         let filter = train_with(
             &window,
-            &params,
+            p,
             validation,
             id,
             faer::Par::rayon(0),
@@ -326,12 +298,6 @@ pub struct TableRow {
     pub strehl_median: f64,
 }
 
-/// The f64 of the decimal an f32 prints as (0.4f32 is 0.4, not
-/// 0.4000000059604645), for tables and JSON that people read.
-fn f32_decimal(v: f32) -> f64 {
-    v.to_string().parse().unwrap_or(v as f64)
-}
-
 fn table_markdown(
     rows: &[TableRow],
     discard_per_switch: u64,
@@ -371,16 +337,29 @@ pub struct IntegratorArgs {
 }
 
 impl IntegratorArgs {
-    fn resolve(&self, cfg: &Config) -> anyhow::Result<(f32, f32)> {
-        let (g, l) = (
-            self.gain.unwrap_or(cfg.control.gain),
-            self.leak.unwrap_or(cfg.control.leak),
-        );
-        let limit = config::integrator_gain_limit(cfg.control.latency_frames, l);
-        if !(g > 0.0 && g < limit && (0.5..=1.0).contains(&l)) {
-            bail!("--integrator-gain {g} with leak {l} is not a stable integrator (gain must be in (0, {limit:.3}), leak in [0.5, 1])");
+    /// The comparison integrator's law, checked by the configuration's own
+    /// rules (the loop's stability limit at m = 0).
+    fn resolve(&self, cfg: &Config) -> anyhow::Result<ControlLaw> {
+        let mut c = cfg.clone();
+        c.control.gain = self.gain.unwrap_or(cfg.control.gain);
+        c.control.leak = self.leak.unwrap_or(cfg.control.leak);
+        c.control.allow_unstable = false;
+        c.predictor.mix = 0.0;
+        let problems: Vec<String> = c
+            .validate()
+            .into_iter()
+            .filter(|p| p.key == "loop.gain" || p.key == "loop.leak")
+            .map(|p| p.to_string())
+            .collect();
+        if !problems.is_empty() {
+            bail!(
+                "--integrator-gain {} with --integrator-leak {} is not a stable integrator: {}",
+                c.control.gain,
+                c.control.leak,
+                problems.join("; ")
+            );
         }
-        Ok((g as f32, l as f32))
+        Ok(ControlLaw::from_config(&c))
     }
 }
 
@@ -420,14 +399,13 @@ pub fn onoff(
     }
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let p = FilterParams::from_config(&cfg);
+    let p = Setting::from_config(&cfg);
     let settle = 1000;
     let gather = p.training_frames as u64 + cfg.predictor.validation_frames as u64;
     let total = settle + gather + a.blocks as u64 * a.block_frames;
     let mut lab = Lab::new(&cfg, total)?;
     lab.integrator = a.integrator.resolve(&cfg)?;
-    let gains = Gains::from(&cfg);
-    let record = lab.close_and_gather(settle, gather, gains, p)?;
+    let record = lab.close_and_gather(settle, gather, p)?;
     let filter = lab.train(&record, p)?;
     let meta = filter.meta.clone();
     lab.install(filter)?;
@@ -438,7 +416,7 @@ pub fn onoff(
         } else {
             Controller::Integrator
         };
-        let (kept, _) = lab.block(a.block_frames, "onoff", c, gains, p, a.discard, None)?;
+        let (kept, _) = lab.block(a.block_frames, "onoff", c, p, a.discard, None)?;
         populations[(b % 2) as usize].extend(kept);
     }
     lab.progress.finish_with_message("done");
@@ -460,9 +438,9 @@ pub fn onoff(
                 controller: c.name().into(),
                 frames: sel.len(),
                 m: pred.then_some(cfg.predictor.mix),
-                n: pred.then_some(p.history),
+                n: pred.then_some(p.training.history as u32),
                 l: pred.then_some(p.training_frames),
-                alpha_relative: pred.then_some(p.alpha_relative),
+                alpha_relative: pred.then_some(p.training.alpha_relative),
                 median_nm: stat(|r| r.residual_nm).median,
                 std_nm: stat(|r| r.residual_nm).std,
                 true_median_no_tt_nm: stat(|r| r.true_no_tt_nm).median,
@@ -478,8 +456,8 @@ pub fn onoff(
         a.block_frames,
         cfg.control.gain,
         cfg.control.leak,
-        lab.integrator.0,
-        lab.integrator.1
+        lab.integrator.gain,
+        lab.integrator.leak
     );
     let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
     let mut md = table_markdown(&table, a.discard, discarded, &title);
@@ -585,12 +563,12 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let regs: Vec<RegularisationKind> = if a.both_regularisations {
-        vec![RegularisationKind::Persistence, RegularisationKind::Zero]
+    let regs: Vec<Regularisation> = if a.both_regularisations {
+        vec![Regularisation::Persistence, Regularisation::Zero]
     } else {
         vec![cfg.predictor.regularisation]
     };
-    let base = FilterParams::from_config(cfg);
+    let base = Setting::from_config(cfg);
     let max_l = if a.param == ScanParam::L {
         a.values.iter().copied().fold(0.0, f64::max) as u32
     } else {
@@ -601,29 +579,22 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     let total = 1000 + gather + points * 2 * a.point_frames;
     let mut lab = Lab::new(cfg, total)?;
     lab.integrator = a.integrator.resolve(cfg)?;
-    let gains = Gains::from(cfg);
-    if gains.mix <= 0.0 && a.param != ScanParam::M {
+    if base.law.mix <= 0.0 && a.param != ScanParam::M {
         bail!("predictor.mix is 0: set --set predictor.mix=0.4 (or scan m)");
     }
-    let record = lab.close_and_gather(1000, gather, gains, base)?;
+    let record = lab.close_and_gather(1000, gather, base)?;
     let mut results: Vec<ScanPoint> = Vec::new();
-    let mut trained: Option<(FilterParams, f64)> = None;
+    let mut trained: Option<(Setting, f64)> = None;
     for &reg in &regs {
         for &value in &a.values {
-            let mut p = FilterParams {
-                regularisation: reg,
-                ..base
-            };
-            let mut g = gains;
+            let mut p = base;
+            p.training.regularisation = reg;
             match a.param {
-                ScanParam::M => {
-                    g.mix = value as f32;
-                    p.law = ControlLaw::configured(cfg, value);
-                }
-                ScanParam::Alpha => p.alpha_relative = value,
-                ScanParam::N => p.history = value as u32,
+                ScanParam::M => p = p.with_mix(value, cfg.predictor.compensate_control_law),
+                ScanParam::Alpha => p.training.alpha_relative = value,
+                ScanParam::N => p.training.history = value as usize,
                 ScanParam::L => p.training_frames = value as u32,
-                ScanParam::Tau => p.horizon = value,
+                ScanParam::Tau => p.training.horizon = value,
             }
             let mut note = String::new();
             let score = match trained {
@@ -649,7 +620,6 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 a.point_frames,
                 "scan",
                 Controller::Predictor,
-                g,
                 p,
                 a.discard,
                 None,
@@ -663,7 +633,6 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 a.point_frames,
                 "scan",
                 Controller::Integrator,
-                g,
                 p,
                 a.discard,
                 None,
@@ -698,14 +667,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 param: format!("{:?}", a.param).to_lowercase(),
                 value,
                 regularisation: format!("{reg:?}").to_lowercase(),
-                m: if a.param == ScanParam::M {
-                    value
-                } else {
-                    f32_decimal(g.mix)
-                },
-                n: p.history,
+                m: p.law.mix,
+                n: p.training.history as u32,
                 l: p.training_frames,
-                alpha_relative: p.alpha_relative,
+                alpha_relative: p.training.alpha_relative,
                 validation_score: score,
                 predictor_median_nm: sp.median,
                 predictor_std_nm: sp.std,
@@ -758,8 +723,8 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     let mut series: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
     for reg in &regs {
         let name = match reg {
-            RegularisationKind::Persistence => "predictor (toward persistence)",
-            RegularisationKind::Zero => "predictor (toward zero)",
+            Regularisation::Persistence => "predictor (toward persistence)",
+            Regularisation::Zero => "predictor (toward zero)",
         };
         let key = format!("{reg:?}").to_lowercase();
         series.push((
@@ -790,23 +755,4 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     print!("{md}");
     println!("wrote {}", a.out.display());
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::f32_decimal;
-
-    #[test]
-    fn an_f32_setting_is_reported_as_the_decimal_it_was_written_as() {
-        assert_eq!(0.4f32 as f64, 0.4000000059604645);
-        for (v, d) in [
-            (0.4f32, 0.4),
-            (0.0, 0.0),
-            (1.0, 1.0),
-            (0.35, 0.35),
-            (1e-7, 1e-7),
-        ] {
-            assert_eq!(f32_decimal(v), d);
-        }
-    }
 }

@@ -5,7 +5,7 @@ use anyhow::Context;
 use config::Config;
 use protocol::hardware::AoHardware;
 use rtc::runner::{run_unpaced, FrameRecord};
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 use serde::Serialize;
 use sim::SimulatedAo;
 use std::io::Write;
@@ -41,10 +41,7 @@ pub fn calibrated_pipeline(hw: &mut dyn AoHardware, cfg: &Config) -> anyhow::Res
     );
     let mut pipeline = Pipeline::new(
         calibration,
-        Gains::from(cfg),
-        cfg.control.latency_frames,
-        cfg.predictor.history as usize,
-    );
+        ControlLaw::from_config(cfg), cfg.predictor.history as usize);
     if !cfg.predictor.filter_file.is_empty() {
         let path = std::path::Path::new(&cfg.predictor.filter_file);
         let mut filter = crate::filter_file::load(path)
@@ -63,8 +60,8 @@ pub fn calibrated_pipeline(hw: &mut dyn AoHardware, cfg: &Config) -> anyhow::Res
             "filter loaded"
         );
         if let Some(law) = filter.meta.law {
-            let running = rtc::predictor::ControlLaw::running(cfg, cfg.predictor.mix);
-            if law != running {
+            let running = ControlLaw::from_config(cfg);
+            if !law.same_loop(&running) {
                 tracing::warn!(
                     trained_for = %law,
                     running = %running,
@@ -272,7 +269,7 @@ pub fn train_command(
         Some(path) => crate::filter_file::load_pol(path, protocol::N_ACTUATORS)?,
         None => {
             let (mut hw, mut pipeline) = build(cfg)?;
-            pipeline.gains.mix = 0.0;
+            pipeline.set_mode(protocol::services::ControllerMode::Integrator);
             let frames = p.training_frames as usize + p.validation_frames as usize;
             run_unpaced(&mut hw, &mut pipeline, 1000, |_, _| {})?;
             let mut record = PolRecord::new(protocol::N_ACTUATORS, 1000, frames);

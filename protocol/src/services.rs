@@ -28,14 +28,18 @@ pub const MAX_SLOPES: usize = 2 * 20 * 20;
 /// The default service prefix.
 pub const DEFAULT_PREFIX: &str = "pwfc";
 
-/// Which controller produced a frame's command.
+/// Which controller produced a frame's command (in telemetry), or which one
+/// an operator asks for (the control socket: integrator or predictor).
 #[repr(u32)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum ControllerMode {
     /// The leaky integrator alone (m = 0 or no filter).
     Integrator = 0,
     /// The predictor mixed in with m > 0.
     Predictor = 1,
+    /// The loop is open: the mirrors are held flat, nothing is integrated.
+    Open = 2,
 }
 
 impl ControllerMode {
@@ -43,6 +47,7 @@ impl ControllerMode {
         match v {
             0 => Some(ControllerMode::Integrator),
             1 => Some(ControllerMode::Predictor),
+            2 => Some(ControllerMode::Open),
             _ => None,
         }
     }
@@ -51,6 +56,7 @@ impl ControllerMode {
         match self {
             ControllerMode::Integrator => "integrator",
             ControllerMode::Predictor => "predictor",
+            ControllerMode::Open => "open loop",
         }
     }
 }

@@ -2,13 +2,13 @@
 use protocol::hardware::AoHardware;
 use rtc::filter::{train, PolRecord};
 use rtc::predictor::{Regularisation, TrainingParams};
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 fn main() {
     let cfg =
         config::Config::embedded(&["sim.mode=bench".into(), "sim.noise=false".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
-    let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     let mut rec = PolRecord::new(349, 0, 9000);
     let mut frame = protocol::CameraFrame::new_boxed();
     let mut cmd = protocol::DmCommand::default();

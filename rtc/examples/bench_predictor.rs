@@ -3,7 +3,7 @@
 use rtc::filter::{train, PolRecord};
 use rtc::predictor::{Regularisation, TrainingParams};
 use rtc::runner::run_unpaced;
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -18,7 +18,7 @@ fn main() {
     .unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
-    let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     let mut rec = PolRecord::new(349, 0, l + 6000);
     let mut integ = Vec::new();
     let t = std::time::Instant::now();
@@ -48,12 +48,13 @@ fn main() {
         f.meta.build_seconds, f.meta.validation
     );
     p.swap_filter(Some(Box::new(f))).ok();
-    p.gains = Gains {
+    p.set_law(ControlLaw {
         gain: 1.0,
         mix: 1.0,
         leak: 1.0,
-        ..p.gains
-    };
+        ..*p.law()
+    })
+    .unwrap();
     let mut pred = Vec::new();
     let t = std::time::Instant::now();
     run_unpaced(&mut hw, &mut p, 3000, |r, _| {

@@ -6,7 +6,7 @@ fn main() {
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = rtc::Calibration::measure(&mut hw, &cfg).unwrap();
     let slaved = cal.slaved.clone();
-    let mut p = rtc::Pipeline::new(cal, rtc::Gains::from(&cfg), cfg.control.latency_frames, 10);
+    let mut p = rtc::Pipeline::new(cal, rtc::ControlLaw::from_config(&cfg), 10);
     let mut last = protocol::DmCommand::default();
     rtc::runner::run_unpaced(&mut hw, &mut p, 3000, |_, _| {}).unwrap();
     last.actuators_nm = hw.on_mirror().actuators_nm;

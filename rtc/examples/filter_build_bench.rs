@@ -58,6 +58,7 @@ fn main() {
         leak: 0.99,
         mix: 1.0,
         latency_frames: 2.0,
+        tip_tilt: Default::default(),
     };
     let pl = TrainingParams {
         law: Some(law),

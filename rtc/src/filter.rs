@@ -2,7 +2,8 @@
 //! M × nM, newest history block first), its metadata, its validation on
 //! held-out frames, and training from a recorded POL sequence.
 
-use crate::predictor::{normal_fast, solve, ControlLaw, Regularisation, TrainingParams};
+use crate::law::ControlLaw;
+use crate::predictor::{normal_fast, solve, Regularisation, TrainingParams};
 use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
 
@@ -92,7 +93,7 @@ pub struct FilterMeta {
     pub alpha_relative: f64,
     /// α in nm² summed over the training frames (α_relative × mean diagonal of D Dᵀ).
     pub alpha: f64,
-    pub regularisation: String,
+    pub regularisation: Regularisation,
     pub remove_mean: bool,
     /// The control law the filter was trained for, if any (closed-loop
     /// training, `predictor::ControlLaw`): validation then runs that loop.
@@ -182,6 +183,13 @@ impl Filter {
         self.meta.outputs_restricted = true;
     }
 
+    /// Whether this filter is right for the loop running `law`: a filter
+    /// trained for x_{k+τ} fits any law; one trained in closed loop only
+    /// the loop it was trained (and validated) for.
+    pub fn fits(&self, law: &ControlLaw) -> bool {
+        self.meta.law.is_none_or(|trained| trained.same_loop(law))
+    }
+
     /// Persistence ŷ_k = x_k (F0 = [I 0 … 0]), for tests and as a safe start.
     pub fn persistence(actuators: usize, history: usize) -> Filter {
         let mn = actuators * history;
@@ -200,7 +208,7 @@ impl Filter {
                 horizon_frames: 0.0,
                 alpha_relative: f64::INFINITY,
                 alpha: f64::INFINITY,
-                regularisation: "persistence".into(),
+                regularisation: Regularisation::Persistence,
                 remove_mean: false,
                 law: None,
                 outputs_restricted: false,
@@ -288,12 +296,18 @@ impl Filter {
         let mut next = vec![0.0f64; m];
         let mut err = [0.0f64; 3];
         let mut count = 0usize;
-        let (g, leak) = (law.gain, law.leak);
+        // The loop with this filter and with the pure delay run `law`; the
+        // integrator the same law at m = 0: the pipeline's own update.
+        let laws = [
+            law.coefficients::<f64>(),
+            law.coefficients::<f64>(),
+            law.with_mix(0.0).coefficients::<f64>(),
+        ];
         for k in start..end {
             record.history(k, n, &mut h);
             self.predict(&h, &mut y_hat);
             let x = record.frame(k);
-            for (which, mix) in [(0usize, law.mix), (1, law.mix), (2, 0.0)] {
+            for (which, coefficients) in laws.iter().enumerate() {
                 let cmd = |d: usize| -> &Vec<f64> { &c[which * ring + (k + ring - d) % ring] };
                 for i in 0..m {
                     let at = |d: usize| if k >= start + d { cmd(d)[i] } else { 0.0 };
@@ -304,8 +318,7 @@ impl Filter {
                     } else {
                         x[i] as f64
                     };
-                    let prev = at(1);
-                    next[i] = leak * prev + g * ((1.0 - mix) * r + mix * (pred - prev));
+                    next[i] = coefficients.next(at(1), r, pred);
                     if k >= from {
                         err[which] += r * r;
                     }
@@ -430,10 +443,7 @@ pub fn train_with(
             horizon_frames: p.law.map_or(p.horizon, |l| l.latency_frames),
             alpha_relative: p.alpha_relative,
             alpha,
-            regularisation: match p.regularisation {
-                Regularisation::Persistence => "persistence".into(),
-                Regularisation::Zero => "zero".into(),
-            },
+            regularisation: p.regularisation,
             remove_mean: p.remove_mean,
             law: p.law,
             outputs_restricted: false,
@@ -556,6 +566,7 @@ mod tests {
                 leak,
                 mix,
                 latency_frames: 2.0,
+                tip_tilt: Default::default(),
             };
             let p = TrainingParams {
                 history: n,
@@ -614,6 +625,7 @@ mod tests {
             leak: 0.99,
             mix: 1.0,
             latency_frames: 2.0,
+            tip_tilt: Default::default(),
         };
         let p = TrainingParams {
             history: 2,
@@ -677,8 +689,7 @@ mod tests {
             for i in 0..m {
                 let r = record.frame(k)[i] as f64 - c[k - 2][i];
                 let prev = c[k - 1][i];
-                c[k][i] = law.leak * prev
-                    + law.gain * ((1.0 - law.mix) * r + law.mix * (y[i] as f64 - prev));
+                c[k][i] = law.coefficients::<f64>().next(prev, r, y[i] as f64);
                 if k >= from {
                     sum_r += r;
                     sum_c += c[k][i];

@@ -6,9 +6,11 @@
 pub mod calibration;
 pub mod centroid;
 pub mod filter;
+pub mod law;
 pub mod pipeline;
 pub mod predictor;
 pub mod runner;
 
 pub use calibration::Calibration;
-pub use pipeline::{Gains, Pipeline};
+pub use law::ControlLaw;
+pub use pipeline::Pipeline;

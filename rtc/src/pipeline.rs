@@ -6,7 +6,8 @@
 
 use crate::calibration::Calibration;
 use crate::filter::Filter;
-use config::Config;
+use crate::law::{Coefficients, ControlLaw};
+use protocol::services::ControllerMode;
 use protocol::{CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
 
 /// Commands the pipeline remembers for the POL (0.36 MB): a backlog of this
@@ -14,33 +15,39 @@ use protocol::{CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
 /// (the service's camera buffer holds 128 by default).
 pub const SENT_COMMANDS: usize = 256;
 
-/// Gains of the control law, changeable between frames.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Gains {
-    pub gain: f32,
-    pub leak: f32,
-    /// Mixing factor m: 0 integrator, 1 predictor.
-    pub mix: f32,
-    pub tt_gain: f32,
-    pub tt_leak: f32,
+/// Why the pipeline refused a new control law.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LawRefused {
+    /// The POL's mirror model is built for the latency at start.
+    LatencyChanged,
+    /// A setting is not finite.
+    NotFinite,
 }
 
-impl From<&Config> for Gains {
-    fn from(c: &Config) -> Gains {
-        let l = &c.control;
-        Gains {
-            gain: l.gain as f32,
-            leak: l.leak as f32,
-            mix: c.predictor.mix as f32,
-            tt_gain: l.tt_gain as f32,
-            tt_leak: l.tt_leak as f32,
-        }
+impl std::fmt::Display for LawRefused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            LawRefused::LatencyChanged => "loop.latency_frames is fixed at start (the POL's model of the mirror is built for it): restart pwfcd to change it",
+            LawRefused::NotFinite => "a control-law setting is not finite",
+        })
     }
 }
 
 pub struct Pipeline {
     calibration: Calibration,
-    pub gains: Gains,
+    /// The control law as configured, and its coefficients for the step:
+    /// with the prediction mixed in, and the same law at m = 0.
+    law: ControlLaw,
+    mixed: Coefficients<f32>,
+    integrator: Coefficients<f32>,
+    /// The controller the operator asked for.
+    mode: ControllerMode,
+    /// Open: the mirrors are held flat and nothing integrates.
+    closed: bool,
+    /// The prediction is mixed into the next command: mode predictor, loop
+    /// closed, m > 0 and a filter that fits the law. Kept up to date by
+    /// every change, so the step reads one flag.
+    predicting: bool,
     /// Slopes of the current frame minus the reference, pixels.
     slopes_px: Vec<f32>,
     /// Reconstructed residual r = R·s, nm of wavefront at the actuators.
@@ -79,12 +86,11 @@ pub struct Pipeline {
 
 impl Pipeline {
     /// `history_capacity`: the largest n a filter may have (config predictor.history).
-    pub fn new(
-        calibration: Calibration,
-        gains: Gains,
-        latency_frames: f64,
-        history_capacity: usize,
-    ) -> Pipeline {
+    ///
+    /// The mode starts as the predictor when the law mixes one in (m > 0):
+    /// it then runs as soon as a filter that fits arrives.
+    pub fn new(calibration: Calibration, law: ControlLaw, history_capacity: usize) -> Pipeline {
+        let latency_frames = law.latency_frames;
         let n2 = calibration.reference_slopes_px.len();
         let m = calibration.reconstructor.len() / n2;
         assert_eq!(m, N_ACTUATORS);
@@ -93,7 +99,16 @@ impl Pipeline {
         let latency_whole = latency_frames.floor() as u64;
         Pipeline {
             calibration,
-            gains,
+            law,
+            mixed: law.coefficients(),
+            integrator: law.with_mix(0.0).coefficients(),
+            mode: if law.mix > 0.0 {
+                ControllerMode::Predictor
+            } else {
+                ControllerMode::Integrator
+            },
+            closed: true,
+            predicting: false,
             slopes_px: vec![0.0; n2],
             residual_nm: vec![0.0; m],
             command_nm: [0.0; N_ACTUATORS],
@@ -139,6 +154,100 @@ impl Pipeline {
         self.filter.as_deref()
     }
 
+    /// The control law in force.
+    pub fn law(&self) -> &ControlLaw {
+        &self.law
+    }
+
+    /// A new control law from the next frame on (allocation-free). The
+    /// latency is fixed at start.
+    pub fn set_law(&mut self, law: ControlLaw) -> Result<(), LawRefused> {
+        if law.latency_frames != self.law.latency_frames {
+            return Err(LawRefused::LatencyChanged);
+        }
+        let settings = [
+            law.gain,
+            law.leak,
+            law.mix,
+            law.tip_tilt.gain,
+            law.tip_tilt.leak,
+        ];
+        if settings.iter().any(|v| !v.is_finite()) {
+            return Err(LawRefused::NotFinite);
+        }
+        self.law = law;
+        self.mixed = law.coefficients();
+        self.integrator = law.with_mix(0.0).coefficients();
+        self.update_predicting();
+        Ok(())
+    }
+
+    /// The controller the operator asked for.
+    pub fn mode(&self) -> ControllerMode {
+        self.mode
+    }
+
+    /// Switch integrator ↔ predictor from the next frame on. Bumpless: the
+    /// law's increment form starts from the command on the mirror either way.
+    /// The predictor runs only while a filter fits ([`Pipeline::predicting`]).
+    /// `Open` opens the loop ([`Pipeline::open_loop`]).
+    pub fn set_mode(&mut self, mode: ControllerMode) {
+        if mode == ControllerMode::Open {
+            self.open_loop();
+            return;
+        }
+        self.mode = mode;
+        self.update_predicting();
+    }
+
+    /// What produced the last command: the integrator, the predictor, or
+    /// nobody (open loop).
+    pub fn running(&self) -> ControllerMode {
+        if !self.closed {
+            ControllerMode::Open
+        } else if self.predicting {
+            ControllerMode::Predictor
+        } else {
+            ControllerMode::Integrator
+        }
+    }
+
+    /// Whether the next command mixes the prediction in.
+    pub fn predicting(&self) -> bool {
+        self.predicting
+    }
+
+    /// Whether the filter in service (if any) is right for the law in force.
+    pub fn filter_fits(&self) -> bool {
+        self.filter.as_ref().is_some_and(|f| f.fits(&self.law))
+    }
+
+    pub fn loop_closed(&self) -> bool {
+        self.closed
+    }
+
+    /// Open the loop: the mirrors go flat at the next frame and stay flat;
+    /// the residual and POL are still measured (the POL is then the open-loop
+    /// wavefront).
+    pub fn open_loop(&mut self) {
+        self.closed = false;
+        self.reset();
+        self.update_predicting();
+    }
+
+    /// Close the loop: integrate from the flat mirror on.
+    pub fn close_loop(&mut self) {
+        self.closed = true;
+        self.update_predicting();
+    }
+
+    fn update_predicting(&mut self) {
+        self.predicting = self.closed
+            && self.mode == ControllerMode::Predictor
+            && self.law.mix > 0.0
+            && self.filter_fits();
+    }
+
     /// Put a filter in service at the next frame; returns the one it replaces,
     /// so that the caller frees it off the real-time thread.
     pub fn swap_filter(
@@ -153,7 +262,9 @@ impl Pipeline {
             }
         }
         self.rest_for = None;
-        Ok(std::mem::replace(&mut self.filter, filter))
+        let old = std::mem::replace(&mut self.filter, filter);
+        self.update_predicting();
+        Ok(old)
     }
 
     /// After the command is out, compute the part of the next frame's
@@ -161,7 +272,7 @@ impl Pipeline {
     /// the next step computes the whole product. Allocation-free.
     pub fn prepare_next(&mut self) {
         if let Some(f) = &self.filter {
-            if self.gains.mix > 0.0 {
+            if self.predicting {
                 f.predict_rest(&self.history_nm, &mut self.rest_nm);
                 self.rest_for = Some((self.steps, f.meta.id));
                 // That product streamed n·M² floats through the cache: bring
@@ -177,7 +288,7 @@ impl Pipeline {
         }
     }
 
-    /// Zero the integrators (the loop opens).
+    /// Zero the integrators: the next command starts from a flat mirror.
     pub fn reset(&mut self) {
         self.command_nm = [0.0; N_ACTUATORS];
         self.tt_nm_per_m = [0.0; 2];
@@ -262,9 +373,8 @@ impl Pipeline {
         self.history_nm[..m].copy_from_slice(&self.pol_nm);
 
         // 5. Prediction ŷ_k = F·h_k (only when it is mixed in).
-        let g = self.gains;
-        let mix = match &self.filter {
-            Some(f) if g.mix > 0.0 => {
+        let law = if self.predicting {
+            if let Some(f) = &self.filter {
                 if self.rest_for == Some((self.steps, f.meta.id)) {
                     f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
                 } else {
@@ -273,24 +383,24 @@ impl Pipeline {
                         &mut self.prediction_nm,
                     );
                 }
-                g.mix
             }
-            _ => 0.0,
+            self.mixed
+        } else {
+            self.integrator
         };
 
-        // 6. Control law c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})],
-        //    then the stroke limit. m = 0 is the leaky integrator, bit for bit.
+        // 6. Control law c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})]
+        //    (crate::law, the one update), then the stroke limit. m = 0 is the
+        //    leaky integrator, bit for bit. An open loop holds the mirrors flat.
         let mut clipped = 0u32;
         let mut sum_sq = 0.0f32;
         for a in 0..m {
             let r = self.residual_nm[a];
-            let c = self.command_nm[a];
             sum_sq += r * r;
-            let mut next = if mix == 0.0 {
-                g.leak * c + g.gain * r
-            } else {
-                g.leak * c + g.gain * ((1.0 - mix) * r + mix * (self.prediction_nm[a] - c))
-            };
+            if !self.closed {
+                continue;
+            }
+            let mut next = law.next(self.command_nm[a], r, self.prediction_nm[a]);
             if next.abs() > cal.stroke_nm || !next.is_finite() {
                 next = if next.is_finite() {
                     next.clamp(-cal.stroke_nm, cal.stroke_nm)
@@ -303,8 +413,11 @@ impl Pipeline {
         }
         out.actuators_nm = self.command_nm;
         for (i, c) in self.tt_nm_per_m.iter_mut().enumerate() {
-            *c = (g.tt_leak * *c + g.tt_gain * tt_residual[i])
-                .clamp(-cal.tt_stroke_nm_per_m, cal.tt_stroke_nm_per_m);
+            if self.closed {
+                *c = law
+                    .next_tip_tilt(*c, tt_residual[i])
+                    .clamp(-cal.tt_stroke_nm_per_m, cal.tt_stroke_nm_per_m);
+            }
             out.tip_tilt_nm_per_m[i] = *c;
         }
         out.frame_counter = k;
@@ -317,7 +430,7 @@ impl Pipeline {
             clipped_actuators: clipped,
             dark_subapertures,
             compute_ns: 0,
-            filter_id: if mix > 0.0 {
+            filter_id: if self.predicting {
                 self.filter.as_ref().map_or(0, |f| f.meta.id)
             } else {
                 0

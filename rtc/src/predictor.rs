@@ -14,16 +14,12 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
-use serde::{Deserialize, Serialize};
+pub use crate::law::ControlLaw;
+use crate::law::fractional_offsets;
 
-/// Toward what a large α pulls the filter.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Regularisation {
-    /// F = (P Dᵀ + αF0)(D Dᵀ + αI)⁻¹, F0 = [I 0 … 0]: large α → ŷ_k = x_k.
-    Persistence,
-    /// The paper's F = P Dᵀ(D Dᵀ + αI)⁻¹: large α → ŷ_k = 0.
-    Zero,
-}
+/// Toward what a large α pulls the filter: the configuration's type, one for
+/// the whole system (config, training, filter metadata).
+pub use config::Regularisation;
 
 /// What to train.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -43,56 +39,6 @@ pub struct TrainingParams {
     /// A filter is accepted only if its held-out error is below this
     /// fraction of the pure delay's (1: it must beat the delay).
     pub max_score: f64,
-}
-
-/// The control law a filter can be trained for ("closed-loop training",
-/// `predictor.compensate_control_law`):
-///
-/// ```text
-/// c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})],   r_k = x_k − Λ(z)c,
-/// ```
-///
-/// with the latency Λ(z) = (1−f)z^−L + f·z^−(L+1) (L whole frames, f the
-/// fraction). Every coefficient is a scalar, so in the z-domain, with
-/// A(z) = 1 − a·z⁻¹ + b·Λ(z), a = leak − g·m, b = g·(1−m):
-///
-/// ```text
-/// r = u − F·h̃,   u = (1 − a·z⁻¹)/A · x,   x̃ = g·m·Λ/A · x,
-/// ```
-///
-/// where h̃_k stacks x̃_k … x̃_{k−n+1} as h_k stacks x (a scalar filter commutes
-/// with stacking and with F). The residual the loop will measure is therefore
-/// linear in F, and F = (U D̃ᵀ + αF0)(D̃ D̃ᵀ + αI)⁻¹ minimises it exactly, for
-/// any g, m and leak: the same solve, on two filtered copies of the POL.
-/// (This holds while the POL does not depend on the commands: a linear loop,
-/// no clipping, a reconstruction that matches the sensor.)
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ControlLaw {
-    pub gain: f64,
-    pub leak: f64,
-    pub mix: f64,
-    pub latency_frames: f64,
-}
-
-impl std::fmt::Display for ControlLaw {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "g = {}, leak = {}, m = {}, latency {} frames",
-            self.gain, self.leak, self.mix, self.latency_frames
-        )
-    }
-}
-
-/// A fractional number of frames t as the two whole offsets that bracket it,
-/// weighted for linear interpolation: [(⌊t⌋, 1 − f), (⌊t⌋ + 1, f)], zero weights dropped.
-fn fractional_offsets(frames: f64) -> Vec<(usize, f64)> {
-    let whole = frames.floor() as usize;
-    let f = frames - whole as f64;
-    [(whole, 1.0 - f), (whole + 1, f)]
-        .into_iter()
-        .filter(|t| t.1 != 0.0)
-        .collect()
 }
 
 /// A causal rational filter y = (num/den)·x, den[0] = 1.
@@ -132,28 +78,28 @@ impl Rational {
     }
 }
 
+/// Closed-loop training: the transfer functions of the control law a filter can be trained for ("closed-loop training",
+/// `predictor.compensate_control_law`):
+///
+/// ```text
+/// c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})],   r_k = x_k − Λ(z)c,
+/// ```
+///
+/// with the latency Λ(z) = (1−f)z^−L + f·z^−(L+1) (L whole frames, f the
+/// fraction). Every coefficient is a scalar, so in the z-domain, with
+/// A(z) = 1 − a·z⁻¹ + b·Λ(z), a = leak − g·m, b = g·(1−m):
+///
+/// ```text
+/// r = u − F·h̃,   u = (1 − a·z⁻¹)/A · x,   x̃ = g·m·Λ/A · x,
+/// ```
+///
+/// where h̃_k stacks x̃_k … x̃_{k−n+1} as h_k stacks x (a scalar filter commutes
+/// with stacking and with F). The residual the loop will measure is therefore
+/// linear in F, and F = (U D̃ᵀ + αF0)(D̃ D̃ᵀ + αI)⁻¹ minimises it exactly, for
+/// any g, m and leak: the same solve, on two filtered copies of the POL.
+/// (This holds while the POL does not depend on the commands: a linear loop,
+/// no clipping, a reconstruction that matches the sensor.)
 impl ControlLaw {
-    /// The law the configuration runs at mixing factor `mix`, if
-    /// predictor.compensate_control_law asks for closed-loop training.
-    pub fn configured(cfg: &config::Config, mix: f64) -> Option<ControlLaw> {
-        (cfg.predictor.compensate_control_law && mix > 0.0).then(|| ControlLaw::running(cfg, mix))
-    }
-
-    /// The law the configuration's loop runs at mixing factor `mix`.
-    pub fn running(cfg: &config::Config, mix: f64) -> ControlLaw {
-        ControlLaw {
-            gain: cfg.control.gain,
-            leak: cfg.control.leak,
-            mix,
-            latency_frames: cfg.control.latency_frames,
-        }
-    }
-
-    /// Λ(z) as (delay, weight) pairs: the commands on the mirror during an exposure.
-    pub fn latency(&self) -> Vec<(usize, f64)> {
-        fractional_offsets(self.latency_frames)
-    }
-
     /// A(z) = 1 − a·z⁻¹ + b·Λ(z).
     fn denominator(&self) -> Vec<f64> {
         let a = self.leak - self.gain * self.mix;
@@ -233,15 +179,6 @@ impl ControlLaw {
     }
 }
 
-impl From<config::RegularisationKind> for Regularisation {
-    fn from(kind: config::RegularisationKind) -> Regularisation {
-        match kind {
-            config::RegularisationKind::Persistence => Regularisation::Persistence,
-            config::RegularisationKind::Zero => Regularisation::Zero,
-        }
-    }
-}
-
 /// The sample window: training samples k ∈ [first, first + count).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Window {
@@ -257,9 +194,9 @@ impl TrainingParams {
             history: p.history as usize,
             horizon: p.horizon(cfg.control.latency_frames),
             alpha_relative: p.alpha_relative,
-            regularisation: p.regularisation.into(),
+            regularisation: p.regularisation,
             remove_mean: p.remove_mean,
-            law: ControlLaw::configured(cfg, p.mix),
+            law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
             max_score: p.max_validation_score,
         }
     }
@@ -552,6 +489,7 @@ mod tests {
             leak: 0.99,
             mix: 1.0,
             latency_frames: 2.0,
+            tip_tilt: Default::default(),
         });
         for n in 1..=10 {
             for (tau, law) in [(1.0, None), (1.7, None), (2.0, None), (2.0, law)] {
@@ -593,6 +531,7 @@ mod tests {
                 leak: 0.99,
                 mix,
                 latency_frames: latency,
+                tip_tilt: Default::default(),
             };
             // The law, frame by frame, from rest.
             let (whole, frac) = (latency.floor() as usize, latency.fract());
@@ -638,6 +577,7 @@ mod tests {
             leak: 1.0,
             mix: 0.2,
             latency_frames: 2.0,
+            tip_tilt: Default::default(),
         };
         assert!(unstable.settling_frames().is_err());
     }

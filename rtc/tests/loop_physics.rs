@@ -9,7 +9,7 @@ use protocol::{CameraFrame, DmCommand};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rtc::runner::run_unpaced;
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 use sim::shwfs::PIXELS_PER_SUBAPERTURE;
 use sim::SimulatedAo;
 
@@ -27,11 +27,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn run(
     hw: &mut SimulatedAo,
     cal: &Calibration,
-    gains: Gains,
+    law: ControlLaw,
     frames: u64,
     settle: u64,
 ) -> (f64, f64, u32) {
-    let mut p = Pipeline::new(cal.clone(), gains, 2.0, 10);
+    let mut p = Pipeline::new(cal.clone(), law, 10);
     let (mut rec, mut truth, mut clipped) = (Vec::new(), Vec::new(), 0);
     let mut k = 0;
     run_unpaced(hw, &mut p, frames, |r, _| {
@@ -66,10 +66,7 @@ fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
     let positions = hw.geometry().actuator_positions_m;
     let mut pipeline = Pipeline::new(
         cal.clone(),
-        Gains::from(&cfg),
-        cfg.control.latency_frames,
-        10,
-    );
+        ControlLaw::from_config(&cfg), 10);
     hw.set_light_source(LightSource::Flat);
     let mut rng = rand::rngs::SmallRng::seed_from_u64(42);
     let mut frame = CameraFrame::new_boxed();
@@ -122,11 +119,11 @@ fn bench_servo_lag_follows_the_integrator_curve_and_gain_above_one_diverges() {
     let mut measured = Vec::new();
     let mut analytic = Vec::new();
     for g in [0.3, 0.5, 0.7] {
-        let gains = Gains {
-            gain: g as f32,
-            ..Gains::from(&cfg)
+        let law = ControlLaw {
+            gain: g,
+            ..ControlLaw::from_config(&cfg)
         };
-        let (rec, truth, _) = run(&mut hw, &cal, gains, 3000, 500);
+        let (rec, truth, _) = run(&mut hw, &cal, law, 3000, 500);
         let theory = sim::theory::servo_lag_rms_nm(
             &layers, t.r0_m, t.l0_m, 10.0, 0.5625, 1000.0, g, 0.99, 2.0,
         );
@@ -149,11 +146,11 @@ fn bench_servo_lag_follows_the_integrator_curve_and_gain_above_one_diverges() {
             "ratio {ratio} vs analytic {expected}"
         );
     }
-    let gains = Gains {
+    let law = ControlLaw {
         gain: 1.2,
-        ..Gains::from(&cfg)
+        ..ControlLaw::from_config(&cfg)
     };
-    let (rec, _, clipped) = run(&mut hw, &cal, gains, 1500, 1000);
+    let (rec, _, clipped) = run(&mut hw, &cal, law, 1500, 1000);
     println!("g = 1.2: {rec:.0} nm, {clipped} actuators clipped");
     assert!(
         rec > 20.0 * measured[1] || clipped > 0,
@@ -177,7 +174,7 @@ fn an_observing_dm_gain_scales_the_integrator_gain() {
         ]);
         let mut hw = SimulatedAo::new(&cfg);
         let cal = Calibration::measure(&mut hw, &cfg).unwrap();
-        let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+        let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
         let mut out = Vec::new();
         run_unpaced(&mut hw, &mut p, 1500, |r, _| {
             out.push(r.truth.unwrap().residual_rms_no_tt_nm as f64)
@@ -212,11 +209,11 @@ fn sky_residual_is_fitting_error_dominated_and_gain_sweep_has_a_minimum() {
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let mut truths = Vec::new();
     for g in [0.1, 0.5, 0.85] {
-        let gains = Gains {
-            gain: g as f32,
-            ..Gains::from(&cfg)
+        let law = ControlLaw {
+            gain: g,
+            ..ControlLaw::from_config(&cfg)
         };
-        let (rec, truth, clipped) = run(&mut hw, &cal, gains, 2500, 500);
+        let (rec, truth, clipped) = run(&mut hw, &cal, law, 2500, 500);
         println!("g = {g}: SHWFS {rec:.1} nm, true (tip/tilt removed) {truth:.1} nm, clipped ≤ {clipped}");
         truths.push(truth);
     }

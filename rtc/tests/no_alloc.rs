@@ -7,7 +7,7 @@ use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use rtc::filter::Filter;
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
@@ -25,13 +25,10 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let mut p = Pipeline::new(
         cal,
-        Gains {
+        ControlLaw {
             mix: 0.4,
-            ..Gains::from(&cfg)
-        },
-        cfg.control.latency_frames,
-        10,
-    );
+            ..ControlLaw::from_config(&cfg)
+        }, 10);
     p.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
         .ok()
         .unwrap();

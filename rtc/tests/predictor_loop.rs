@@ -8,7 +8,7 @@ use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
 use rtc::predictor::{Regularisation, TrainingParams};
 use rtc::runner::run_unpaced;
-use rtc::{Calibration, Gains, Pipeline};
+use rtc::{Calibration, ControlLaw, Pipeline};
 use sim::SimulatedAo;
 
 fn config(overrides: &[&str]) -> Config {
@@ -80,7 +80,7 @@ fn pol_reconstructs_the_injected_turbulence() {
         let mut hw = SimulatedAo::new(&cfg);
         let cal = Calibration::measure(&mut hw, &cfg).unwrap();
         let q = controlled_part(&cal);
-        let mut p = Pipeline::new(cal, Gains::from(&cfg), cfg.control.latency_frames, 10);
+        let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
         run(&mut hw, &mut p, 300, None);
         let mut worst: f64 = 0.0;
         for _ in 0..50 {
@@ -102,22 +102,16 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
     Calibration::measure(&mut hw_b, &cfg).unwrap();
     let mut a = Pipeline::new(
         cal.clone(),
-        Gains {
+        ControlLaw {
             mix: 0.0,
-            ..Gains::from(&cfg)
-        },
-        2.0,
-        10,
-    );
+            ..ControlLaw::from_config(&cfg)
+        }, 10);
     let mut b = Pipeline::new(
         cal,
-        Gains {
+        ControlLaw {
             mix: 0.0,
-            ..Gains::from(&cfg)
-        },
-        2.0,
-        10,
-    );
+            ..ControlLaw::from_config(&cfg)
+        }, 10);
     b.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
         .ok()
         .unwrap();
@@ -146,7 +140,7 @@ fn bench_ratio(profile: &str) -> f64 {
     ]);
     let mut hw = SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
-    let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     run(&mut hw, &mut p, 500, None);
     // Train on POL gathered while the integrator (g = 0.5) runs.
     let l = 15_000;
@@ -168,12 +162,13 @@ fn bench_ratio(profile: &str) -> f64 {
     );
     p.swap_filter(Some(Box::new(filter))).ok().unwrap();
     // The pure predictor: g = 1, m = 1, leak = 1 gives c_k = F·h_k.
-    p.gains = Gains {
+    p.set_law(ControlLaw {
         gain: 1.0,
         mix: 1.0,
         leak: 1.0,
-        ..p.gains
-    };
+        ..*p.law()
+    })
+    .unwrap();
     let predictor = run(&mut hw, &mut p, 2500, None);
     let (mi, mp) = (
         median(integrator[l..].to_vec()),
@@ -216,9 +211,9 @@ fn prepared_prediction_is_the_whole_product() {
     let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
     let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
     Calibration::measure(&mut hw_b, &cfg).unwrap();
-    let gains = Gains {
+    let law = ControlLaw {
         mix: 0.6,
-        ..Gains::from(&cfg)
+        ..ControlLaw::from_config(&cfg)
     };
     let filter = |id: u64, n: usize| {
         let mut f = Filter::persistence(349, n);
@@ -228,8 +223,8 @@ fn prepared_prediction_is_the_whole_product() {
         f.meta.id = id;
         Box::new(f)
     };
-    let mut a = Pipeline::new(cal.clone(), gains, 2.0, 10);
-    let mut b = Pipeline::new(cal, gains, 2.0, 10);
+    let mut a = Pipeline::new(cal.clone(), law, 10);
+    let mut b = Pipeline::new(cal, law, 10);
     a.swap_filter(Some(filter(1, 5))).ok().unwrap();
     b.swap_filter(Some(filter(1, 5))).ok().unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
@@ -282,7 +277,7 @@ fn restricting_the_prediction_to_seen_modes_keeps_a_high_gain_loop_stable() {
         if restrict {
             filter.restrict_outputs(cal.controlled_modes.as_ref());
         }
-        let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 2);
+        let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 2);
         p.swap_filter(Some(Box::new(filter))).ok().unwrap();
         let (mut truth, mut clipped) = (Vec::new(), 0);
         run_unpaced(&mut hw, &mut p, 1500, |r, _| {
@@ -314,7 +309,7 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
         let mut hw = SimulatedAo::new(&cfg);
         let cal = Calibration::measure(&mut hw, &cfg).unwrap();
         let q = controlled_part(&cal);
-        let mut p = Pipeline::new(cal, Gains::from(&cfg), 2.0, 10);
+        let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
         let mut frame = CameraFrame::new_boxed();
         let mut command = DmCommand::default();
         // Commands held back: (iteration after whose exposure they are applied, command).

@@ -218,17 +218,17 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         // 4. Telemetry to the TRS thread, written in place in the ring.
         let mut step = step;
         step.compute_ns = (published - available) as u32;
-        let g = ctx.pipeline.gains;
+        let running = ctx.pipeline.running();
         let header = TelemetryHeader {
             frame_counter: k,
             timestamp_ns: camera_ns,
             filter_id: step.filter_id,
-            mode: if step.filter_id != 0 {
-                ControllerMode::Predictor
+            mode: running as u32,
+            mix: if running == ControllerMode::Predictor {
+                ctx.pipeline.law().mix as f32
             } else {
-                ControllerMode::Integrator
-            } as u32,
-            mix: if step.filter_id != 0 { g.mix } else { 0.0 },
+                0.0
+            },
         };
         let metrics = FrameMetrics {
             header,
