@@ -2,7 +2,10 @@
 //! default (see [`DEFAULT_TOML`]), unknown keys rejected, every value checked
 //! against its allowed range with a reason. Nothing starts on a bad config.
 
+mod control;
 mod stability;
+
+pub use control::{runtime_effect, ControlConfig, RuntimeEffect, RUNTIME_KEYS};
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -23,6 +26,8 @@ pub struct Config {
     pub predictor: PredictorConfig,
     pub realtime: RealtimeConfig,
     pub service: ServiceConfig,
+    #[serde(rename = "control")]
+    pub control_socket: ControlConfig,
     pub logging: LoggingConfig,
     pub hardware: HardwareConfig,
     pub sim: SimConfig,
@@ -574,6 +579,75 @@ impl Config {
         }
     }
 
+    /// This configuration with one key changed at run time (the control
+    /// socket's `set`): parsed and validated by the same code as the file,
+    /// so combined limits (the integrator's stability at this m) are
+    /// checked again. Only [`RUNTIME_KEYS`] may change.
+    pub fn with_setting(&self, key: &str, value: toml::Value) -> Result<Config, ConfigError> {
+        let assignment = format!("{key}={value}");
+        let refuse = |message: String| ConfigError::Override {
+            assignment: assignment.clone(),
+            message,
+        };
+        if runtime_effect(key).is_none() {
+            let keys: Vec<&str> = RUNTIME_KEYS.iter().map(|(k, _)| *k).collect();
+            let why = if self.get(key).is_some() {
+                format!("{key} is fixed at start: change it in the config file and restart pwfcd")
+            } else {
+                format!("there is no key {key}")
+            };
+            return Err(refuse(format!("{why}; keys that change while the loop runs: {}", keys.join(", "))));
+        }
+        let mut table = toml::Table::try_from(self).expect("a config serialises");
+        let (section, name) = key.split_once('.').expect("run-time keys have a section");
+        let old = table
+            .get(section)
+            .and_then(|t| t.get(name))
+            .cloned()
+            .expect("a run-time key exists");
+        // An integer for a float key is fine; anything else must match the type.
+        let value = match (&old, value) {
+            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (_, v) => v,
+        };
+        if let toml::Value::Float(f) = value {
+            if !f.is_finite() {
+                return Err(refuse(format!("{key} must be a finite number")));
+            }
+        }
+        if std::mem::discriminant(&old) != std::mem::discriminant(&value) {
+            return Err(refuse(format!(
+                "{key} takes a {}, not a {} (it is {old} now)",
+                old.type_str(),
+                value.type_str()
+            )));
+        }
+        table
+            .get_mut(section)
+            .and_then(|t| t.as_table_mut())
+            .expect("a section")
+            .insert(name.to_string(), value);
+        let config: Config = table
+            .try_into()
+            .map_err(|e: toml::de::Error| refuse(e.message().to_string()))?;
+        let problems = config.validate();
+        if problems.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid {
+                source: format!("set {key}"),
+                problems,
+            })
+        }
+    }
+
+    /// The value of `section.key`, as TOML.
+    pub fn get(&self, key: &str) -> Option<toml::Value> {
+        let table = toml::Table::try_from(self).ok()?;
+        let (section, name) = key.split_once('.')?;
+        table.get(section)?.get(name).cloned()
+    }
+
     /// Frame period in nanoseconds.
     pub fn frame_period_ns(&self) -> u64 {
         (1e9 / self.control.frame_rate_hz).round() as u64
@@ -832,6 +906,7 @@ impl Config {
             3600.0,
             "seconds between status lines",
         );
+        self.control_socket.validate(&mut v);
         if !["error", "warn", "info", "debug", "trace"].contains(&self.logging.level.as_str()) {
             v.push_str(
                 "logging.level",
@@ -1067,20 +1142,20 @@ impl Config {
 }
 
 #[derive(Default)]
-struct Validator {
+pub(crate) struct Validator {
     problems: Vec<Problem>,
 }
 
 impl Validator {
-    fn range(&mut self, key: &str, value: f64, lo: f64, hi: f64, why: &str) {
+    pub(crate) fn range(&mut self, key: &str, value: f64, lo: f64, hi: f64, why: &str) {
         if !(value.is_finite() && value >= lo && value <= hi) {
             self.push(key, value, &format!("{lo} ≤ {key} ≤ {hi}"), why);
         }
     }
-    fn push(&mut self, key: &str, value: f64, allowed: &str, why: &str) {
+    pub(crate) fn push(&mut self, key: &str, value: f64, allowed: &str, why: &str) {
         self.push_str(key, &value.to_string(), allowed, why)
     }
-    fn push_str(&mut self, key: &str, value: &str, allowed: &str, why: &str) {
+    pub(crate) fn push_str(&mut self, key: &str, value: &str, allowed: &str, why: &str) {
         self.problems.push(Problem {
             key: key.into(),
             value: value.into(),

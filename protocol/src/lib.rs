@@ -6,6 +6,7 @@
 //! size and [`ZeroCopySend`]: they go into iceoryx2 shared memory unchanged
 //! (see [`services`] for the service names and the telemetry types).
 
+pub mod control;
 pub mod hardware;
 pub mod services;
 

@@ -55,6 +55,7 @@ fn main() {
         ..*p.law()
     })
     .unwrap();
+    p.set_mode(protocol::services::ControllerMode::Predictor);
     let mut pred = Vec::new();
     let t = std::time::Instant::now();
     run_unpaced(&mut hw, &mut p, 3000, |r, _| {

@@ -169,6 +169,7 @@ fn bench_ratio(profile: &str) -> f64 {
         ..*p.law()
     })
     .unwrap();
+    p.set_mode(protocol::services::ControllerMode::Predictor);
     let predictor = run(&mut hw, &mut p, 2500, None);
     let (mi, mp) = (
         median(integrator[l..].to_vec()),

@@ -1,0 +1,111 @@
+//! `[control]`: the control socket (pwfcctl's way in) and who may change the
+//! loop through it; and the keys an operator may change while the loop runs.
+
+use crate::Validator;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// The socket's path; empty: the default for the prefix
+    /// (`protocol::control::default_socket`).
+    pub socket: String,
+    /// Permission bits of the socket, octal. 0660: the daemon's user and
+    /// `socket_group` connect; nobody else.
+    pub socket_mode: String,
+    /// Group that owns the socket (a name or a number); empty: the daemon's own.
+    pub socket_group: String,
+    /// Users (names or uids) who may change the loop; everyone who can
+    /// connect may read. The daemon's own user always may.
+    pub operators: Vec<String>,
+    /// Groups (names or gids) whose members may change the loop.
+    pub operator_groups: Vec<String>,
+    /// Connections served at once; more are told so and closed.
+    pub max_clients: u32,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            socket: String::new(),
+            socket_mode: "0660".into(),
+            socket_group: String::new(),
+            operators: Vec::new(),
+            operator_groups: Vec::new(),
+            max_clients: 128,
+        }
+    }
+}
+
+impl ControlConfig {
+    /// The socket's mode bits.
+    pub fn socket_mode_bits(&self) -> Option<u32> {
+        u32::from_str_radix(self.socket_mode.trim_start_matches("0o"), 8)
+            .ok()
+            .filter(|m| *m <= 0o777)
+    }
+
+    pub(crate) fn validate(&self, v: &mut Validator) {
+        if self.socket_mode_bits().is_none() {
+            v.push_str(
+                "control.socket_mode",
+                &self.socket_mode,
+                "octal permission bits such as \"0660\"",
+                "the socket's mode decides who may connect",
+            );
+        }
+        v.range(
+            "control.max_clients",
+            self.max_clients as f64,
+            1.0,
+            4096.0,
+            "each connection is a task in the control server",
+        );
+        for (key, list) in [
+            ("control.operators", &self.operators),
+            ("control.operator_groups", &self.operator_groups),
+        ] {
+            for name in list {
+                if name.is_empty() || name.contains(char::is_whitespace) {
+                    v.push_str(key, name, "user or group names, or numeric ids", "an empty or spaced name matches nobody");
+                }
+            }
+        }
+    }
+}
+
+/// The keys that can change while the loop runs, and what a change does.
+pub const RUNTIME_KEYS: &[(&str, RuntimeEffect)] = &[
+    ("loop.gain", RuntimeEffect::Law),
+    ("loop.leak", RuntimeEffect::Law),
+    ("loop.tt_gain", RuntimeEffect::Law),
+    ("loop.tt_leak", RuntimeEffect::Law),
+    ("predictor.mix", RuntimeEffect::Law),
+    ("predictor.history", RuntimeEffect::Filter),
+    ("predictor.training_frames", RuntimeEffect::Filter),
+    ("predictor.alpha_relative", RuntimeEffect::Filter),
+    ("predictor.horizon_frames", RuntimeEffect::Filter),
+    ("predictor.regularisation", RuntimeEffect::Filter),
+    ("predictor.remove_mean", RuntimeEffect::Filter),
+    ("predictor.compensate_control_law", RuntimeEffect::Filter),
+    ("predictor.validation_frames", RuntimeEffect::Filter),
+    ("predictor.max_validation_score", RuntimeEffect::Worker),
+    ("predictor.rebuild_interval_s", RuntimeEffect::Worker),
+    ("realtime.status_interval_s", RuntimeEffect::Worker),
+];
+
+/// What changing a run-time key sets off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RuntimeEffect {
+    /// A new control law at the next frame (and a rebuild when the filter
+    /// in service was trained in closed loop for the old one).
+    Law,
+    /// A rebuild with the new training parameters; the filter in service stays.
+    Filter,
+    /// The worker's or the status line's own settings.
+    Worker,
+}
+
+pub fn runtime_effect(key: &str) -> Option<RuntimeEffect> {
+    RUNTIME_KEYS.iter().find(|(k, _)| *k == key).map(|(_, e)| *e)
+}

@@ -1,0 +1,487 @@
+//! The control socket's messages: newline-delimited JSON over a Unix domain
+//! socket, one socket per daemon (per `service.prefix`).
+//!
+//! A request is one JSON object on one line:
+//!
+//! ```text
+//! {"v": 1, "id": 7, "cmd": "set", "key": "predictor.mix", "value": 0.4}
+//! ```
+//!
+//! and every reply carries the request's id:
+//!
+//! ```text
+//! {"v": 1, "id": 7, "ok": true, "result": {...}}
+//! {"v": 1, "id": 7, "ok": false, "error": {"code": "refused", "message": "..."}}
+//! ```
+//!
+//! `subscribe` answers with one reply and then a stream of replies with the
+//! same id and `"event": "status"` until the client disconnects. This module
+//! parses and formats only (the frame and the command, mini-redis's way); the
+//! daemon maps a command onto the loop, the server moves the bytes.
+
+use crate::services::ControllerMode;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// The version of these messages; a request with another `v` is refused.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// The longest request line the server reads; a longer one is refused and
+/// the connection closed.
+pub const MAX_LINE_BYTES: usize = 64 * 1024;
+
+/// Environment variable naming the socket, for pwfcctl and the daemon alike.
+pub const SOCKET_ENV: &str = "PWFC_SOCKET";
+
+/// What a client asks for.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "cmd", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Command {
+    /// Everything an operator looks at ([`Status`]).
+    Status,
+    /// Switch integrator ↔ predictor (refused when no validated filter fits).
+    Mode { mode: ControllerMode },
+    /// One run-time setting, or all of them without a key.
+    Get {
+        #[serde(default)]
+        key: Option<String>,
+    },
+    /// Change a run-time setting (validated as the config file is).
+    Set {
+        key: String,
+        value: serde_json::Value,
+    },
+    /// Build a new filter now.
+    Rebuild,
+    /// Stop the automatic rebuilds (a `rebuild` still builds).
+    Freeze,
+    /// Resume the automatic rebuilds.
+    Thaw,
+    /// Write the filter in service as PATH.npy, PATH.bias.npy, PATH.json.
+    SaveFilter { path: String },
+    /// Validate a filter file on live POL and put it in service if it passes.
+    LoadFilter { path: String },
+    /// Hold the mirrors flat and stop integrating.
+    OpenLoop,
+    /// Integrate again, from the flat mirror.
+    CloseLoop,
+    /// Zero the integrators once (the mirror goes flat; a closed loop re-converges).
+    Flatten,
+    /// Status replies at `rate_hz` until the client disconnects.
+    Subscribe { rate_hz: f64 },
+    /// Stop the daemon (exit status 0).
+    Shutdown,
+}
+
+impl Command {
+    /// Whether the command changes the loop (operators only) or only reads.
+    pub fn changes_the_loop(&self) -> bool {
+        !matches!(
+            self,
+            Command::Status | Command::Get { .. } | Command::Subscribe { .. }
+        )
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Command::Status => "status",
+            Command::Mode { .. } => "mode",
+            Command::Get { .. } => "get",
+            Command::Set { .. } => "set",
+            Command::Rebuild => "rebuild",
+            Command::Freeze => "freeze",
+            Command::Thaw => "thaw",
+            Command::SaveFilter { .. } => "save-filter",
+            Command::LoadFilter { .. } => "load-filter",
+            Command::OpenLoop => "open-loop",
+            Command::CloseLoop => "close-loop",
+            Command::Flatten => "flatten",
+            Command::Subscribe { .. } => "subscribe",
+            Command::Shutdown => "shutdown",
+        }
+    }
+}
+
+/// A request: the envelope and the command.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Request {
+    pub id: u64,
+    pub command: Command,
+}
+
+/// Why a reply is an error.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// Not JSON, not an object, or a line too long.
+    Malformed,
+    /// Another protocol version.
+    Version,
+    /// An unknown command, a missing or unknown field, a wrong type.
+    BadRequest,
+    /// An unknown key, a value of the wrong type or out of range.
+    InvalidValue,
+    /// The peer is not an operator.
+    PermissionDenied,
+    /// The daemon will not do it now (the reason says why).
+    Refused,
+    /// It tried and failed (a file, a validation).
+    Failed,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ErrorReply {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+/// A reply line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Reply {
+    pub v: u32,
+    /// The request's id (0 when the request could not be read far enough).
+    pub id: u64,
+    pub ok: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub event: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorReply>,
+}
+
+impl Reply {
+    pub fn ok(id: u64, result: serde_json::Value) -> Reply {
+        Reply {
+            v: PROTOCOL_VERSION,
+            id,
+            ok: true,
+            event: None,
+            result: Some(result),
+            error: None,
+        }
+    }
+
+    pub fn error(id: u64, code: ErrorCode, message: impl Into<String>) -> Reply {
+        Reply {
+            v: PROTOCOL_VERSION,
+            id,
+            ok: false,
+            event: None,
+            result: None,
+            error: Some(ErrorReply {
+                code,
+                message: message.into(),
+            }),
+        }
+    }
+
+    /// The reply as one line, newline included.
+    pub fn to_line(&self) -> String {
+        let mut s = serde_json::to_string(self).expect("a reply serialises");
+        s.push('\n');
+        s
+    }
+}
+
+/// Read one request line (without its newline). On error, the reply to send
+/// (with the id, when the line had a readable one).
+pub fn parse_request(line: &[u8]) -> Result<Request, Reply> {
+    if line.len() > MAX_LINE_BYTES {
+        return Err(Reply::error(
+            0,
+            ErrorCode::Malformed,
+            format!(
+                "request of {} bytes: the limit is {MAX_LINE_BYTES}",
+                line.len()
+            ),
+        ));
+    }
+    let value: serde_json::Value = serde_json::from_slice(line).map_err(|e| {
+        Reply::error(
+            0,
+            ErrorCode::Malformed,
+            format!("not a JSON object: {e} (one JSON object per line, e.g. {{\"v\":1,\"id\":1,\"cmd\":\"status\"}})"),
+        )
+    })?;
+    let serde_json::Value::Object(mut map) = value else {
+        return Err(Reply::error(
+            0,
+            ErrorCode::Malformed,
+            "a request is a JSON object, e.g. {\"v\":1,\"id\":1,\"cmd\":\"status\"}",
+        ));
+    };
+    let id = match map.remove("id") {
+        Some(serde_json::Value::Number(n)) if n.as_u64().is_some() => n.as_u64().unwrap_or(0),
+        Some(other) => {
+            return Err(Reply::error(
+                0,
+                ErrorCode::BadRequest,
+                format!("\"id\" must be a non-negative integer, not {other}"),
+            ))
+        }
+        None => {
+            return Err(Reply::error(
+                0,
+                ErrorCode::BadRequest,
+                "the request has no \"id\" (a non-negative integer the reply repeats)",
+            ))
+        }
+    };
+    match map.remove("v") {
+        Some(serde_json::Value::Number(n)) if n.as_u64() == Some(PROTOCOL_VERSION as u64) => {}
+        Some(other) => {
+            return Err(Reply::error(
+                id,
+                ErrorCode::Version,
+                format!("protocol version {other} is not spoken here: this daemon speaks \"v\": {PROTOCOL_VERSION}"),
+            ))
+        }
+        None => {
+            return Err(Reply::error(
+                id,
+                ErrorCode::Version,
+                format!("the request has no \"v\": this daemon speaks \"v\": {PROTOCOL_VERSION}"),
+            ))
+        }
+    }
+    let given: Vec<String> = map.keys().cloned().collect();
+    let command = Command::deserialize(serde_json::Value::Object(map))
+        .map_err(|e| Reply::error(id, ErrorCode::BadRequest, format!("{e}")))?;
+    // serde ignores extra fields beside a command without fields: every
+    // field given must be one the command has.
+    if let serde_json::Value::Object(known) = serde_json::to_value(&command).unwrap_or_default() {
+        if let Some(extra) = given.iter().find(|k| !known.contains_key(k.as_str())) {
+            return Err(Reply::error(
+                id,
+                ErrorCode::BadRequest,
+                format!("unknown field `{extra}` for command `{}`", command.name()),
+            ));
+        }
+    }
+    if let Command::Subscribe { rate_hz } = command {
+        if !(rate_hz.is_finite() && (MIN_SUBSCRIBE_HZ..=MAX_SUBSCRIBE_HZ).contains(&rate_hz)) {
+            return Err(Reply::error(
+                id,
+                ErrorCode::InvalidValue,
+                format!("rate_hz = {rate_hz}: allowed {MIN_SUBSCRIBE_HZ} to {MAX_SUBSCRIBE_HZ} status replies a second"),
+            ));
+        }
+    }
+    Ok(Request { id, command })
+}
+
+/// The request as the line a client sends, newline included.
+pub fn request_line(id: u64, command: &Command) -> String {
+    let mut v = serde_json::to_value(command).expect("a command serialises");
+    if let serde_json::Value::Object(map) = &mut v {
+        map.insert("v".into(), PROTOCOL_VERSION.into());
+        map.insert("id".into(), id.into());
+    }
+    let mut s = v.to_string();
+    s.push('\n');
+    s
+}
+
+pub const MIN_SUBSCRIBE_HZ: f64 = 0.1;
+pub const MAX_SUBSCRIBE_HZ: f64 = 50.0;
+
+/// The socket of the daemon on `prefix` when the configuration names none:
+/// `$RUNTIME_DIRECTORY/PREFIX.sock` under systemd (`RuntimeDirectory=pwfc`
+/// gives /run/pwfc), `/run/pwfc/PREFIX.sock` for root, and for anyone else
+/// `$XDG_RUNTIME_DIR/pwfc/PREFIX.sock` (or `/tmp/pwfc-UID/PREFIX.sock`
+/// without one). pwfcctl looks in the same places ([`candidate_sockets`]).
+pub fn default_socket(prefix: &str) -> PathBuf {
+    default_socket_from(prefix, &|k| std::env::var_os(k), current_uid())
+}
+
+/// Where a client looks for the daemon on `prefix`, in order: `$PWFC_SOCKET`,
+/// the default for this user, then the system daemon's /run/pwfc.
+pub fn candidate_sockets(prefix: &str) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    if let Some(p) = std::env::var_os(SOCKET_ENV) {
+        v.push(PathBuf::from(p));
+    }
+    v.push(default_socket(prefix));
+    let system = PathBuf::from("/run/pwfc").join(socket_name(prefix));
+    if !v.contains(&system) {
+        v.push(system);
+    }
+    v
+}
+
+fn socket_name(prefix: &str) -> String {
+    // A prefix may hold '/', which a file name may not.
+    format!("{}.sock", prefix.replace('/', "_"))
+}
+
+fn current_uid() -> u32 {
+    // SAFETY: getuid has no failure mode and no memory effects.
+    unsafe { libc::getuid() }
+}
+
+/// [`default_socket`] with the environment and uid given (for tests).
+pub fn default_socket_from(
+    prefix: &str,
+    env: &dyn Fn(&str) -> Option<std::ffi::OsString>,
+    uid: u32,
+) -> PathBuf {
+    let name = socket_name(prefix);
+    if let Some(dir) = env("RUNTIME_DIRECTORY") {
+        // systemd may list several, separated by ':'.
+        let first = dir.to_string_lossy().split(':').next().unwrap_or("").to_string();
+        if !first.is_empty() {
+            return PathBuf::from(first).join(name);
+        }
+    }
+    if uid == 0 {
+        return PathBuf::from("/run/pwfc").join(name);
+    }
+    match env("XDG_RUNTIME_DIR") {
+        Some(d) if !d.is_empty() => PathBuf::from(d).join("pwfc").join(name),
+        _ => PathBuf::from(format!("/tmp/pwfc-{uid}")).join(name),
+    }
+}
+
+/// The answer to `status`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    pub prefix: String,
+    pub version: String,
+    pub uptime_s: f64,
+    /// The controller the operator asked for.
+    pub mode_requested: Option<ControllerMode>,
+    /// What produced the last command (integrator, predictor or open loop).
+    pub mode_running: Option<ControllerMode>,
+    /// Why the running mode differs from the requested one, if it does.
+    pub mode_reason: Option<String>,
+    pub loop_closed: bool,
+    pub frame: u64,
+    pub nominal_rate_hz: f64,
+    pub frame_rate_hz: f64,
+    /// Over the last `window_s` seconds.
+    pub window_s: f64,
+    pub residual_median_nm: f64,
+    pub residual_std_nm: f64,
+    /// The simulator's truth (absent on real hardware).
+    pub true_residual_median_nm: Option<f64>,
+    pub strehl_k_median: Option<f64>,
+    pub compute_us: Percentiles,
+    pub wake_up_us: Percentiles,
+    pub deadline_misses: u64,
+    pub frames_lost: u64,
+    pub telemetry_dropped: u64,
+    pub filter: Option<FilterStatus>,
+    pub worker: WorkerStatus,
+    /// The running settings, key → value.
+    pub settings: serde_json::Map<String, serde_json::Value>,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FilterStatus {
+    pub id: u64,
+    pub age_s: f64,
+    pub build_seconds: f64,
+    pub score: f64,
+    pub history: usize,
+    pub training_frames: usize,
+    pub alpha_relative: f64,
+    /// The m the filter was trained for in closed loop (None: for x_{k+τ}).
+    pub trained_for_mix: Option<f64>,
+    /// Whether it is right for the law in force.
+    pub fits: bool,
+    /// Its validation as one sentence.
+    pub validation: String,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WorkerStatus {
+    pub frames_held: usize,
+    pub frames_needed: usize,
+    pub builds: u64,
+    pub rejected: u64,
+    pub frozen: bool,
+    pub building: bool,
+    pub pol_gaps: u64,
+    pub last_rejection: Option<String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_request_round_trips_through_its_line() {
+        for c in [
+            Command::Status,
+            Command::Mode {
+                mode: ControllerMode::Predictor,
+            },
+            Command::Get { key: None },
+            Command::Set {
+                key: "predictor.mix".into(),
+                value: 0.4.into(),
+            },
+            Command::SaveFilter { path: "f".into() },
+            Command::Subscribe { rate_hz: 2.0 },
+        ] {
+            let line = request_line(42, &c);
+            assert!(line.ends_with('\n') && !line[..line.len() - 1].contains('\n'));
+            let r = parse_request(line.trim_end().as_bytes()).unwrap();
+            assert_eq!(r, Request { id: 42, command: c });
+        }
+    }
+
+    #[test]
+    fn bad_requests_get_the_reason_and_the_id_when_there_is_one() {
+        let code = |line: &str| parse_request(line.as_bytes()).unwrap_err();
+        assert_eq!(code("{").error.unwrap().code, ErrorCode::Malformed);
+        assert_eq!(code("[1,2]").error.unwrap().code, ErrorCode::Malformed);
+        assert_eq!(code(r#"{"v":1,"cmd":"status"}"#).error.unwrap().code, ErrorCode::BadRequest);
+        let r = code(r#"{"v":2,"id":5,"cmd":"status"}"#);
+        assert_eq!((r.id, r.error.unwrap().code), (5, ErrorCode::Version));
+        let r = code(r#"{"v":1,"id":6,"cmd":"launch"}"#);
+        assert_eq!((r.id, r.error.unwrap().code), (6, ErrorCode::BadRequest));
+        let r = code(r#"{"v":1,"id":7,"cmd":"mode","mode":"warp"}"#);
+        assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
+        let r = code(r#"{"v":1,"id":8,"cmd":"status","extra":1}"#);
+        assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
+        let r = code(r#"{"v":1,"id":-1,"cmd":"status"}"#);
+        assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
+        let r = code(r#"{"v":1,"id":9,"cmd":"subscribe","rate_hz":1e9}"#);
+        assert_eq!(r.error.unwrap().code, ErrorCode::InvalidValue);
+        let long = format!("{{\"v\":1,\"id\":1,\"cmd\":\"status\",\"x\":\"{}\"}}", "a".repeat(MAX_LINE_BYTES));
+        assert_eq!(code(&long).error.unwrap().code, ErrorCode::Malformed);
+    }
+
+    #[test]
+    fn the_default_socket_follows_systemd_root_and_the_user() {
+        let none = |_: &str| None;
+        assert_eq!(
+            default_socket_from("pwfc", &none, 0),
+            PathBuf::from("/run/pwfc/pwfc.sock")
+        );
+        assert_eq!(
+            default_socket_from("a/b", &none, 1000),
+            PathBuf::from("/tmp/pwfc-1000/a_b.sock")
+        );
+        let xdg = |k: &str| (k == "XDG_RUNTIME_DIR").then(|| "/run/user/1000".into());
+        assert_eq!(
+            default_socket_from("pwfc", &xdg, 1000),
+            PathBuf::from("/run/user/1000/pwfc/pwfc.sock")
+        );
+        let unit = |k: &str| (k == "RUNTIME_DIRECTORY").then(|| "/run/pwfc:/run/other".into());
+        assert_eq!(
+            default_socket_from("pwfc", &unit, 998),
+            PathBuf::from("/run/pwfc/pwfc.sock")
+        );
+    }
+}
