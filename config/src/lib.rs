@@ -502,6 +502,8 @@ pub enum ConfigError {
         source: String,
         problems: Vec<Problem>,
     },
+    /// A run-time `set` that cannot be applied.
+    Setting { key: String, message: String },
 }
 
 impl fmt::Display for ConfigError {
@@ -523,6 +525,7 @@ impl fmt::Display for ConfigError {
                 f,
                 "--set {assignment}: {message} (write it as section.key=value, e.g. loop.gain=0.3)"
             ),
+            ConfigError::Setting { key, message } => write!(f, "{key}: {message}"),
             ConfigError::Invalid { source, problems } => {
                 write!(f, "{source}: {} invalid value(s):", problems.len())?;
                 for p in problems {
@@ -584,9 +587,8 @@ impl Config {
     /// so combined limits (the integrator's stability at this m) are
     /// checked again. Only [`RUNTIME_KEYS`] may change.
     pub fn with_setting(&self, key: &str, value: toml::Value) -> Result<Config, ConfigError> {
-        let assignment = format!("{key}={value}");
-        let refuse = |message: String| ConfigError::Override {
-            assignment: assignment.clone(),
+        let refuse = |message: String| ConfigError::Setting {
+            key: key.to_string(),
             message,
         };
         if runtime_effect(key).is_none() {

@@ -262,7 +262,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
             max_frames: Some(total),
             rt_hooks: None,
         },
-        || Ok(Hardware::Embedded(Box::new(replay), Box::new(pipeline))),
+        |_| Ok(Hardware::Embedded(Box::new(replay), Box::new(pipeline))),
     )?;
     let lat: &Latencies = &report.latencies;
     let camera: Option<&ServeReport> = report.camera.as_ref();

@@ -14,6 +14,14 @@ use std::time::Instant;
 
 /// Build the simulator and calibrate the pipeline against it.
 pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
+    build_until(cfg, None)
+}
+
+/// [`build`], abandoned (an error) as soon as `stop` is set.
+pub fn build_until(
+    cfg: &Config,
+    stop: Option<&std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<(SimulatedAo, Pipeline)> {
     let t0 = Instant::now();
     let mut hw = SimulatedAo::new(cfg);
     let (spot_fwhm, spot_equivalent) = hw.shwfs().spot_fwhm_arcsec();
@@ -26,22 +34,33 @@ pub fn build(cfg: &Config) -> anyhow::Result<(SimulatedAo, Pipeline)> {
         seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
         "simulated Keck-II ready"
     );
-    let pipeline = calibrated_pipeline(&mut hw, cfg)?;
+    let pipeline = calibrated_pipeline(&mut hw, cfg, stop)?;
     Ok((hw, pipeline))
 }
 
 /// Calibrate against any hardware and build the pipeline, with the
 /// configured filter file loaded.
-pub fn calibrated_pipeline(hw: &mut dyn AoHardware, cfg: &Config) -> anyhow::Result<Pipeline> {
+pub fn calibrated_pipeline(
+    hw: &mut dyn AoHardware,
+    cfg: &Config,
+    stop: Option<&std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<Pipeline> {
     let t1 = Instant::now();
-    let calibration = Calibration::measure(hw, cfg).context("calibration failed")?;
+    let calibration = match stop {
+        Some(stop) => Calibration::measure(&mut UntilStopped { hw, stop }, cfg),
+        None => Calibration::measure(hw, cfg),
+    }
+    .context("calibration failed")?;
     tracing::info!(
         seconds = format!("{:.2}", t1.elapsed().as_secs_f64()),
         "calibrated"
     );
     let mut pipeline = Pipeline::new(
         calibration,
-        ControlLaw::from_config(cfg), cfg.predictor.history as usize);
+        ControlLaw::from_config(cfg),
+        // Room for any n (predictor.history may change while the loop runs).
+        16,
+    );
     if !cfg.predictor.filter_file.is_empty() {
         let path = std::path::Path::new(&cfg.predictor.filter_file);
         let mut filter = crate::filter_file::load(path)
@@ -77,6 +96,40 @@ pub fn calibrated_pipeline(hw: &mut dyn AoHardware, cfg: &Config) -> anyhow::Res
         })?;
     }
     Ok(pipeline)
+}
+
+/// Hardware whose frames stop coming once `stop` is set: calibration then
+/// ends with an error at its next frame, so a signal interrupts it.
+struct UntilStopped<'a> {
+    hw: &'a mut dyn AoHardware,
+    stop: &'a std::sync::atomic::AtomicBool,
+}
+
+impl AoHardware for UntilStopped<'_> {
+    fn geometry(&self) -> protocol::hardware::WfsGeometry {
+        self.hw.geometry()
+    }
+    fn set_light_source(&mut self, source: protocol::hardware::LightSource) {
+        self.hw.set_light_source(source)
+    }
+    fn read_frame(
+        &mut self,
+        frame: &mut protocol::CameraFrame,
+    ) -> Result<(), protocol::hardware::HardwareError> {
+        if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(protocol::hardware::HardwareError("stopped by a signal".into()));
+        }
+        self.hw.read_frame(frame)
+    }
+    fn apply_command(
+        &mut self,
+        command: &protocol::DmCommand,
+    ) -> Result<(), protocol::hardware::HardwareError> {
+        self.hw.apply_command(command)
+    }
+    fn settle_frames(&self) -> usize {
+        self.hw.settle_frames()
+    }
 }
 
 #[derive(Serialize, Clone, Copy)]

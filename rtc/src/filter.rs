@@ -107,6 +107,7 @@ pub struct FilterMeta {
     pub validation: Validation,
 }
 
+#[derive(Clone)]
 pub struct Filter {
     pub meta: FilterMeta,
     /// M × nM, row-major: ŷ = F·h + bias.
@@ -468,9 +469,19 @@ pub fn train_with(
     }
     filter.meta.validation = filter.validate(record, train_frames, total, p.horizon);
     filter.meta.build_seconds = t0.elapsed().as_secs_f64();
-    let v = filter.meta.validation;
-    if validation_frames > 0 && !(v.score.is_finite() && v.score < p.max_score) {
-        let what = if p.law.is_some() {
+    if validation_frames > 0 {
+        accept(&filter.meta.validation, p, p.law.is_some())?;
+    }
+    Ok(filter)
+}
+
+/// The rule a filter meets before it goes live, new or loaded: finite and
+/// below predictor.max_validation_score of the pure delay's error on
+/// held-out frames; a closed-loop filter also below the integrator's
+/// residual on the same frames.
+pub fn accept(v: &Validation, p: &TrainingParams, closed_loop: bool) -> Result<(), String> {
+    if !(v.score.is_finite() && v.score < p.max_score) {
+        let what = if closed_loop {
             format!(
                 "the loop would measure {:.2} nm RMS residual against {:.2} nm with the pure delay in the same control law",
                 v.filter_rms_nm, v.delay_rms_nm
@@ -487,7 +498,7 @@ pub fn train_with(
         ));
     }
     // A filter trained for the law is also judged against the loop it would replace.
-    if let (true, Some(integrator)) = (validation_frames > 0, v.integrator_rms_nm) {
+    if let Some(integrator) = v.integrator_rms_nm {
         // False for a NaN filter; true against a diverging (infinite) integrator.
         let beats_integrator = v.filter_rms_nm < integrator;
         if !beats_integrator {
@@ -507,7 +518,7 @@ pub fn train_with(
             ));
         }
     }
-    Ok(filter)
+    Ok(())
 }
 
 #[cfg(test)]

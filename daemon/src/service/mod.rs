@@ -10,6 +10,7 @@
 //! ```
 
 pub mod camera;
+pub mod control;
 pub mod iox;
 pub mod rt;
 pub mod trs;
@@ -24,7 +25,7 @@ use rtc::Pipeline;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use worker::{RebuildRequest, WorkerStatus};
+use worker::{WorkerControl, WorkerStatus};
 
 /// How a caller other than systemd runs the service (tests, benchmarks).
 #[derive(Default, Clone, Copy)]
@@ -48,6 +49,21 @@ pub struct ServiceReport {
     pub camera: Option<camera::ServeReport>,
 }
 
+impl ServiceReport {
+    fn empty() -> ServiceReport {
+        ServiceReport {
+            frames: 0,
+            frames_lost: 0,
+            deadline_misses: 0,
+            telemetry_dropped: 0,
+            filter_swaps: 0,
+            latencies: trs::Latencies::default(),
+            worker: WorkerStatus::default(),
+            camera: None,
+        }
+    }
+}
+
 fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
     h.join()
         .map_err(|_| anyhow!("the {what} thread panicked"))?
@@ -66,9 +82,9 @@ pub enum Hardware {
 /// Run the service until SIGINT/SIGTERM (or `opts.max_frames`) on the
 /// hardware `service.hardware` names.
 pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
-    run_with(cfg, opts, || match cfg.service.hardware {
+    run_with(cfg, opts, |stop| match cfg.service.hardware {
         HardwarePlacement::Embedded => {
-            let (mut hw, pipeline) = crate::summary::build(cfg)?;
+            let (mut hw, pipeline) = crate::summary::build_until(cfg, Some(stop))?;
             hw.set_light_source(LightSource::Science);
             Ok(Hardware::Embedded(Box::new(hw), Box::new(pipeline)))
         }
@@ -82,7 +98,7 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
 pub fn run_with(
     cfg: &Config,
     opts: Options,
-    make: impl FnOnce() -> anyhow::Result<Hardware>,
+    make: impl FnOnce(&AtomicBool) -> anyhow::Result<Hardware>,
 ) -> anyhow::Result<ServiceReport> {
     iox::init_logging();
     let names = ServiceNames::new(&cfg.service.prefix);
@@ -96,9 +112,25 @@ pub fn run_with(
         "pwfcd starting"
     );
     let stop = Arc::new(AtomicBool::new(false));
+    // Signals are handled from here on: SIGTERM during calibration stops cleanly.
+    let worker_slot = control::WorkerSlot::default();
+    let (serve_tx, serve_rx) = tokio::sync::oneshot::channel();
+    let control_thread = control::spawn(stop.clone(), worker_slot.clone(), serve_rx)?;
 
     // The hardware, calibrated.
-    let hardware = make()?;
+    let hardware = match make(&stop) {
+        Ok(h) => h,
+        Err(_) if stop.load(Ordering::Relaxed) => {
+            tracing::info!("stopped during calibration");
+            let _ = control_thread.join();
+            return Ok(ServiceReport::empty());
+        }
+        Err(e) => {
+            stop.store(true, Ordering::Relaxed);
+            let _ = control_thread.join();
+            return Err(e);
+        }
+    };
     let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
     let (pipeline, camera, sink) = match hardware {
         Hardware::Embedded(mut hw, pipeline) => {
@@ -120,7 +152,7 @@ pub fn run_with(
         }
         Hardware::External => {
             let mut remote = camera::RemoteHardware::connect(cfg, &names, Duration::from_secs(30))?;
-            let pipeline = crate::summary::calibrated_pipeline(&mut remote, cfg)?;
+            let pipeline = crate::summary::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
             remote.set_light_source(LightSource::Science);
             (pipeline, None, CommandSink::Service)
         }
@@ -131,28 +163,31 @@ pub fn run_with(
     let (tel_tx, tel_rx) = rtrb::RingBuffer::new(cfg.service.telemetry_ring_frames as usize);
     let (filters_tx, filters_rx) = rtrb::RingBuffer::new(2);
     let (retired_tx, retired_rx) = rtrb::RingBuffer::new(4);
+    let (requests_tx, requests_rx) = rtrb::RingBuffer::new(64);
     let counters = Arc::new(RtCounters::default());
-    let worker_status = Arc::new(Mutex::new(WorkerStatus::default()));
+    let worker_control = Arc::new(WorkerControl::new(cfg));
+    let _ = worker_slot.set(worker_control.clone());
+    let live = Arc::new(Mutex::new(trs::Live::default()));
 
     let trs = {
-        let (cfg, names, counters, ws, stop) = (
+        let (cfg, names, counters, ws, live, stop) = (
             cfg.clone(),
             names.clone(),
             counters.clone(),
-            worker_status.clone(),
+            worker_control.clone(),
+            live.clone(),
             stop.clone(),
         );
         std::thread::Builder::new()
             .name("pwfc-trs".into())
             .spawn(move || {
-                let r = trs::run(&cfg, &names, tel_rx, counters, ws, stop.clone());
+                let r = trs::run(&cfg, &names, tel_rx, counters, ws, live, stop.clone());
                 if r.is_err() {
                     stop.store(true, Ordering::Relaxed);
                 }
                 r
             })?
     };
-    let rebuild = RebuildRequest::default();
     let workers = worker::spawn(
         cfg,
         &names,
@@ -160,8 +195,7 @@ pub fn run_with(
             filters_to_rt: filters_tx,
             retired: retired_rx,
             first_id: first_filter_id,
-            status: worker_status.clone(),
-            request: rebuild.clone(),
+            control: worker_control.clone(),
             stop: stop.clone(),
             seen_modes: pipeline.calibration().controlled_modes.clone(),
         },
@@ -172,6 +206,7 @@ pub fn run_with(
             telemetry: tel_tx,
             filters_in: filters_rx,
             filters_out: retired_tx,
+            requests: requests_rx,
             commands: sink,
             counters: counters.clone(),
             stop: stop.clone(),
@@ -187,16 +222,69 @@ pub fn run_with(
                 r
             })?
     };
+    // The control socket, now that there is a loop to control.
+    let socket = if cfg.control_socket.socket.is_empty() {
+        protocol::control::default_socket(&cfg.service.prefix)
+    } else {
+        std::path::PathBuf::from(&cfg.control_socket.socket)
+    };
+    match control::bind(&socket, &cfg.control_socket) {
+        Ok(listener) => {
+            let shared = Arc::new(control::Shared {
+                cfg: Mutex::new(cfg.clone()),
+                requests: Mutex::new(requests_tx),
+                counters: counters.clone(),
+                worker: worker_control.clone(),
+                live: live.clone(),
+                stop: stop.clone(),
+                access: control::Access::from_config(&cfg.control_socket)?,
+                started: std::time::Instant::now(),
+                clients: Default::default(),
+            });
+            let _ = serve_tx.send((shared, listener, socket.clone()));
+            tracing::info!(socket = %socket.display(), "control socket ready (pwfcctl status)");
+        }
+        Err(e) => {
+            stop.store(true, Ordering::Relaxed);
+            let _ = rt_thread.join();
+            return Err(e);
+        }
+    }
     tracing::info!(
         frame_rate_hz = cfg.control.frame_rate_hz,
         "loop closed; SIGINT or SIGTERM stops it"
     );
 
-    wait_for_stop_or_rebuild(&stop, Some(&rebuild))?;
-    stop.store(true, Ordering::Relaxed);
+    // Wait for a stop (signal, shutdown, max_frames) or a thread that ends.
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let fatal_by = Duration::from_millis(500);
+    let t_stop = std::time::Instant::now();
+    while !rt_thread.is_finished() && t_stop.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let rt_result = join(rt_thread, "real-time");
+    if let Err(e) = &rt_result {
+        // Fail fast: the mirror is flat, the filter worker may be mid-build;
+        // exit non-zero now so that systemd restarts the service.
+        tracing::error!(error = %format!("{e:#}"), "fatal: the real-time loop ended with an error");
+        let t = std::time::Instant::now();
+        while camera.as_ref().is_some_and(|c| !c.is_finished()) && t.elapsed() < fatal_by {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = control_thread.join();
+        return Err(rt_result.unwrap_err());
+    }
     let camera_report = match camera {
-        Some(c) => Some(join(c, "camera")?),
+        Some(c) => match join(c, "camera") {
+            Ok(r) => Some(r),
+            Err(e) => {
+                tracing::error!(error = %format!("{e:#}"), "fatal: the camera thread failed; the loop had no frames");
+                let _ = control_thread.join();
+                return Err(e);
+            }
+        },
         None => None,
     };
     let trs_report = join(trs, "telemetry")?;
@@ -205,6 +293,7 @@ pub fn run_with(
             .map_err(|_| anyhow!("a filter worker thread panicked"))?;
     }
     rt_result?;
+    let _ = control_thread.join();
     let report = ServiceReport {
         frames: counters.frames.load(Ordering::Relaxed),
         frames_lost: counters.frames_lost.load(Ordering::Relaxed),
@@ -212,24 +301,15 @@ pub fn run_with(
         telemetry_dropped: counters.telemetry_dropped.load(Ordering::Relaxed),
         filter_swaps: counters.filter_swaps.load(Ordering::Relaxed),
         latencies: trs_report.latencies,
-        worker: worker_status.lock().unwrap().clone(),
+        worker: worker_control.status.lock().unwrap().clone(),
         camera: camera_report,
     };
     tracing::info!(frames = report.frames, "stopped cleanly");
     Ok(report)
 }
 
-/// Block until SIGINT, SIGTERM or another thread sets `stop`.
+/// Block until SIGINT, SIGTERM or another thread sets `stop` (SIGUSR1 is ignored).
 pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
-    wait_for_stop_or_rebuild(stop, None)
-}
-
-/// The same; SIGUSR1 asks the filter worker for a rebuild now
-/// (`systemctl kill -s USR1 pwfcd`), until the control socket does it.
-fn wait_for_stop_or_rebuild(
-    stop: &Arc<AtomicBool>,
-    rebuild: Option<&RebuildRequest>,
-) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -237,10 +317,7 @@ fn wait_for_stop_or_rebuild(
         use tokio::signal::unix::{signal, SignalKind};
         let mut term = signal(SignalKind::terminate())?;
         let mut int = signal(SignalKind::interrupt())?;
-        let mut usr1 = match rebuild {
-            Some(_) => Some(signal(SignalKind::user_defined1())?),
-            None => None,
-        };
+        let mut usr1 = signal(SignalKind::user_defined1())?;
         let watch = stop.clone();
         let stopped = async move {
             while !watch.load(Ordering::Relaxed) {
@@ -252,12 +329,7 @@ fn wait_for_stop_or_rebuild(
             tokio::select! {
                 _ = term.recv() => { tracing::info!("SIGTERM: stopping"); break }
                 _ = int.recv() => { tracing::info!("SIGINT: stopping"); break }
-                Some(_) = async { match usr1.as_mut() { Some(s) => s.recv().await, None => std::future::pending().await } } => {
-                    tracing::info!("SIGUSR1: the filter worker rebuilds now");
-                    if let Some(r) = rebuild {
-                        r.0.store(true, Ordering::Relaxed);
-                    }
-                }
+                _ = usr1.recv() => tracing::info!("SIGUSR1: nothing to rebuild in this process"),
                 _ = &mut stopped => break,
             }
         }

@@ -15,8 +15,8 @@ use protocol::services::{
 };
 use protocol::{monotonic_ns, CameraFrame, DmCommand, N_ACTUATORS};
 use rtc::filter::Filter;
-use rtc::Pipeline;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use rtc::{ControlLaw, Pipeline};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -41,9 +41,52 @@ pub enum CommandSink {
     Service,
 }
 
+/// A change to the loop, from the control server, applied between frames.
+/// Plain data: nothing to allocate or free on the RT thread.
+#[derive(Clone, Copy, Debug)]
+pub enum Request {
+    Law(ControlLaw),
+    Mode(ControllerMode),
+    OpenLoop,
+    CloseLoop,
+    /// Zero the integrators once.
+    Flatten,
+}
+
+/// A fault the RT thread injects on itself, for the tests of failing safe
+/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES` or `rt-panic@FRAMES`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// Stop the loop (and its heartbeat) after this many frames, as a hung thread would.
+    Stall(u64),
+    /// Panic after this many frames.
+    Panic(u64),
+}
+
+impl Fault {
+    pub const ENV: &'static str = "PWFC_TEST_FAULT";
+
+    pub fn from_env() -> Option<Fault> {
+        let v = std::env::var(Self::ENV).ok()?;
+        let (kind, frames) = v.split_once('@')?;
+        let frames = frames.parse().ok()?;
+        match kind {
+            "rt-stall" => Some(Fault::Stall(frames)),
+            "rt-panic" => Some(Fault::Panic(frames)),
+            _ => None,
+        }
+    }
+}
+
 /// Counters the RT thread keeps and the status line reads.
 #[derive(Default)]
 pub struct RtCounters {
+    /// Advances every turn of the RT loop, frame or no frame: the watchdog's pulse.
+    pub heartbeat: AtomicU64,
+    /// Requests from the control server applied so far.
+    pub requests_applied: AtomicU64,
+    /// The pipeline's state after the last frame or request.
+    pub state: RtState,
     pub frames: AtomicU64,
     /// Camera frames that never reached the pipeline (gaps in the frame counter).
     pub frames_lost: AtomicU64,
@@ -56,6 +99,33 @@ pub struct RtCounters {
     pub receive_errors: AtomicU64,
 }
 
+/// What the pipeline is doing, as the control server reads it.
+#[derive(Default)]
+pub struct RtState {
+    /// [`ControllerMode`] the operator asked for.
+    pub mode_requested: AtomicU32,
+    /// [`ControllerMode`] that produces the commands.
+    pub mode_running: AtomicU32,
+    pub loop_closed: AtomicBool,
+    /// Id of the filter in the pipeline (0: none).
+    pub filter_id: AtomicU64,
+    /// Whether that filter fits the law in force.
+    pub filter_fits: AtomicBool,
+    /// Camera frame counter of the last frame stepped (the telemetry's).
+    pub last_frame: AtomicU64,
+}
+
+impl RtState {
+    pub fn publish(&self, p: &Pipeline) {
+        self.mode_requested.store(p.mode() as u32, Ordering::Relaxed);
+        self.mode_running.store(p.running() as u32, Ordering::Relaxed);
+        self.loop_closed.store(p.loop_closed(), Ordering::Relaxed);
+        self.filter_id
+            .store(p.filter().map_or(0, |f| f.meta.id), Ordering::Relaxed);
+        self.filter_fits.store(p.filter_fits(), Ordering::Relaxed);
+    }
+}
+
 pub struct RtContext {
     pub pipeline: Pipeline,
     pub telemetry: rtrb::Producer<Telemetry>,
@@ -63,6 +133,8 @@ pub struct RtContext {
     pub filters_in: rtrb::Consumer<Box<Filter>>,
     /// Filters taken out of service, to be freed by the worker.
     pub filters_out: rtrb::Producer<Box<Filter>>,
+    /// Changes from the control server.
+    pub requests: rtrb::Consumer<Request>,
     pub commands: CommandSink,
     pub counters: Arc<RtCounters>,
     pub stop: Arc<AtomicBool>,
@@ -119,9 +191,58 @@ fn open_ports(cfg: &Config, names: &ServiceNames, external_dm: bool) -> anyhow::
 }
 
 /// Run the hard-real-time loop on this thread until `stop` (or `max_frames`).
+///
+/// A panic in the loop is caught here: it is logged, the mirrors are
+/// flattened (a zero command: the frozen last command would keep correcting
+/// an atmosphere that has moved on, a flat mirror is the state the optics
+/// are aligned for) and an error is returned, so the daemon exits non-zero
+/// and systemd's `Restart=on-failure` acts.
 pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Result<()> {
     crate::realtime::apply(&cfg.realtime);
     let ports = open_ports(cfg, names, matches!(ctx.commands, CommandSink::Service))?;
+    let hooks = ctx.hooks;
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        run_loop(cfg, &ports, &mut ctx)
+    }));
+    if let Some(h) = hooks {
+        (h.end)();
+    }
+    match result {
+        Ok(r) => r,
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            let flat = DmCommand {
+                timestamp_ns: monotonic_ns(),
+                frame_counter: ctx.counters.frames.load(Ordering::Relaxed),
+                ..DmCommand::default()
+            };
+            send(&mut ctx.commands, &ports, flat);
+            ctx.stop.store(true, Ordering::Relaxed);
+            Err(anyhow!(
+                "the real-time thread panicked ({what}); the mirrors were flattened"
+            ))
+        }
+    }
+}
+
+fn send(sink: &mut CommandSink, ports: &Ports, command: DmCommand) {
+    match sink {
+        CommandSink::Ring(ring) => {
+            let _ = ring.push(command);
+        }
+        CommandSink::Service => {
+            if let Some(dm) = &ports.dm {
+                let _ = dm.send_copy(command);
+            }
+        }
+    }
+}
+
+fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<()> {
     let period = cfg.frame_period_ns();
     let measure_cpu = cfg.realtime.measure_cpu_time;
     let mut command = DmCommand::default();
@@ -131,17 +252,32 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     // receive after the publisher appears, and that allocates (iceoryx2
     // builds the connection): do it here, before the loop. A camera that
     // reconnects later costs those allocations once more.
-    let mut pending = first_frame(&ports, &ctx.stop);
+    let mut pending = first_frame(ports, &ctx.stop);
+    let fault = Fault::from_env();
+    counters.state.publish(&ctx.pipeline);
     if let Some(h) = ctx.hooks {
         (h.start)();
     }
-    let result = loop {
+    loop {
+        counters.heartbeat.fetch_add(1, Ordering::Relaxed);
+        match fault {
+            Some(Fault::Stall(n)) if counters.frames.load(Ordering::Relaxed) >= n => {
+                // Hung: no frames, no heartbeat, until told to stop.
+                while !ctx.stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+            Some(Fault::Panic(n)) if counters.frames.load(Ordering::Relaxed) >= n => {
+                panic!("test fault {}: rt-panic after {n} frames", Fault::ENV)
+            }
+            _ => {}
+        }
         if ctx.stop.load(Ordering::Relaxed)
             || ctx
                 .max_frames
                 .is_some_and(|m| counters.frames.load(Ordering::Relaxed) >= m)
         {
-            break Ok(());
+            return Ok(());
         }
         // 1. Wait for the next camera frame (spin, or block on the event).
         let received = match pending.take() {
@@ -156,6 +292,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
                 if other.is_err() {
                     counters.receive_errors.fetch_add(1, Ordering::Relaxed);
                 }
+                apply_requests(ctx);
                 match &ports.listener {
                     Some(l) => {
                         if l.timed_wait(|_| {}, Duration::from_millis(20)).is_err() {
@@ -172,6 +309,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
         let frame: &CameraFrame = sample.payload();
         let info = *sample.user_header();
         let k = frame.frame_counter;
+        counters.state.last_frame.store(k, Ordering::Relaxed);
         let lost = match last_counter {
             Some(prev) if k > prev + 1 => k - prev - 1,
             _ => 0,
@@ -190,16 +328,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
 
         // 3. The command out.
         command.timestamp_ns = monotonic_ns();
-        match &mut ctx.commands {
-            CommandSink::Ring(ring) => {
-                let _ = ring.push(command);
-            }
-            CommandSink::Service => {
-                if let Some(dm) = &ports.dm {
-                    let _ = dm.send_copy(command);
-                }
-            }
-        }
+        send(&mut ctx.commands, ports, command);
         let published = monotonic_ns();
         let compute_cpu_ns = if measure_cpu {
             thread_cpu_ns().saturating_sub(cpu_start)
@@ -267,12 +396,31 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
             }
         }
 
+        // 6. Changes from the control server take effect at this frame boundary.
+        apply_requests(ctx);
+        counters.state.publish(&ctx.pipeline);
+
         ctx.pipeline.prepare_next();
-    };
-    if let Some(h) = ctx.hooks {
-        (h.end)();
     }
-    result
+}
+
+/// Apply the control server's requests (allocation-free: plain values).
+fn apply_requests(ctx: &mut RtContext) {
+    while let Ok(r) = ctx.requests.pop() {
+        match r {
+            // The server checked the law against the configuration's rules;
+            // the only refusal left (a latency change) it never sends.
+            Request::Law(law) => {
+                let _ = ctx.pipeline.set_law(law);
+            }
+            Request::Mode(m) => ctx.pipeline.set_mode(m),
+            Request::OpenLoop => ctx.pipeline.open_loop(),
+            Request::CloseLoop => ctx.pipeline.close_loop(),
+            Request::Flatten => ctx.pipeline.reset(),
+        }
+        ctx.counters.requests_applied.fetch_add(1, Ordering::Relaxed);
+        ctx.counters.state.publish(&ctx.pipeline);
+    }
 }
 
 /// CPU time of this thread, ns (a system call: only with `realtime.measure_cpu_time`).

@@ -73,6 +73,84 @@ impl Latencies {
     }
 }
 
+/// The last second of the loop, for the control socket's status and
+/// systemd's STATUS= (the TRS thread rewrites it every second).
+#[derive(Clone, Debug, Default)]
+pub struct Live {
+    pub frame: u64,
+    pub frames: u64,
+    pub window_s: f64,
+    pub rate_hz: f64,
+    pub residual_median_nm: f64,
+    pub residual_std_nm: f64,
+    pub true_median_nm: Option<f64>,
+    pub strehl_median: Option<f64>,
+    pub compute_us: protocol::control::Percentiles,
+    pub wake_us: protocol::control::Percentiles,
+    pub mode: Option<ControllerMode>,
+    pub mix: f64,
+    pub filter_id: u64,
+}
+
+/// Per-frame values over a window.
+#[derive(Default)]
+struct Window {
+    lat: Latencies,
+    residuals: Vec<f64>,
+    truths: Vec<f64>,
+    strehls: Vec<f64>,
+    frames: u64,
+    previous_camera: Option<u64>,
+}
+
+impl Window {
+    fn record(&mut self, m: &FrameMetrics) {
+        self.lat.record(m, self.previous_camera);
+        self.previous_camera = Some(m.header.timestamp_ns);
+        self.residuals.push(m.step.residual_rms_nm as f64);
+        if m.has_truth != 0 {
+            self.truths.push(m.truth.residual_rms_nm as f64);
+            self.strehls.push(m.truth.strehl_k as f64);
+        }
+        self.frames += 1;
+    }
+
+    fn clear(&mut self) {
+        self.lat.clear();
+        self.residuals.clear();
+        self.truths.clear();
+        self.strehls.clear();
+        self.frames = 0;
+    }
+
+    fn live(&mut self, seconds: f64, last: &FrameMetrics) -> Live {
+        let us = |h: &Histogram<u64>| protocol::control::Percentiles {
+            p50: h.value_at_quantile(0.5) as f64 / 1e3,
+            p99: h.value_at_quantile(0.99) as f64 / 1e3,
+            p999: h.value_at_quantile(0.999) as f64 / 1e3,
+            max: h.max() as f64 / 1e3,
+        };
+        let r = Stat::of(&mut self.residuals);
+        let t = Stat::of(&mut self.truths).median;
+        let st = Stat::of(&mut self.strehls).median;
+        Live {
+            frame: last.header.frame_counter,
+            frames: self.frames,
+            window_s: seconds,
+            rate_hz: self.frames as f64 / seconds,
+            residual_median_nm: r.median,
+            residual_std_nm: r.std,
+            true_median_nm: t.is_finite().then_some(t),
+            strehl_median: st.is_finite().then_some(st),
+            compute_us: us(&self.lat.compute),
+            wake_us: us(&self.lat.wake),
+            mode: ControllerMode::from_u32(last.header.mode),
+            mix: last.header.mix as f64,
+            filter_id: last.header.filter_id,
+        }
+    }
+}
+
 /// What the TRS thread returns when the service stops.
 #[derive(Default)]
 pub struct TrsReport {
@@ -85,7 +163,8 @@ pub fn run(
     names: &ServiceNames,
     mut ring: rtrb::Consumer<Telemetry>,
     counters: Arc<RtCounters>,
-    worker: Arc<Mutex<WorkerStatus>>,
+    worker: Arc<super::worker::WorkerControl>,
+    live: Arc<Mutex<Live>>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<TrsReport> {
     let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
@@ -133,6 +212,8 @@ pub fn run(
     let mut previous_camera: Option<u64> = None;
     let mut filter_in_service = 0u64;
     let mut last: Option<FrameMetrics> = None;
+    let mut second = Window::default();
+    let mut last_live = last_status;
     loop {
         let finished = stop.load(Ordering::Relaxed);
         let mut any = false;
@@ -141,6 +222,7 @@ pub fn run(
             publish(&t, &pol, &residual, &slopes, &commands, &metrics)?;
             let m = &t.metrics;
             window.record(m, previous_camera);
+            second.record(m);
             previous_camera = Some(m.header.timestamp_ns);
             residuals.push(m.step.residual_rms_nm as f64);
             if m.has_truth != 0 {
@@ -163,6 +245,18 @@ pub fn run(
             last = Some(*m);
         }
         let now = monotonic_ns();
+        if now - last_live >= 1_000_000_000 {
+            let seconds = (now - last_live) as f64 * 1e-9;
+            *live.lock().unwrap() = match &last {
+                Some(m) if second.frames > 0 => second.live(seconds, m),
+                _ => Live {
+                    window_s: seconds,
+                    ..Live::default()
+                },
+            };
+            second.clear();
+            last_live = now;
+        }
         if now - last_cleanup > 1_000_000_000 {
             // A subscriber killed with SIGKILL leaves its port behind; free it.
             let c = node.try_cleanup_dead_nodes();
@@ -181,7 +275,7 @@ pub fn run(
                 &mut truths,
                 &mut strehls,
                 &counters,
-                &worker.lock().unwrap(),
+                &worker.status.lock().unwrap(),
             );
             report.latencies.merge(&window);
             window.clear();

@@ -15,11 +15,12 @@ use protocol::services::{PolFrame, ServiceNames};
 use protocol::N_ACTUATORS;
 use rtc::filter::{self, Filter, PolRecord};
 use rtc::predictor::TrainingParams;
+use rtc::ControlLaw;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// What the status line shows about filters.
+/// What the status line and the control socket show about filters.
 #[derive(Clone, Debug, Default)]
 pub struct WorkerStatus {
     /// POL frames held for the next build, and how many it needs.
@@ -31,11 +32,93 @@ pub struct WorkerStatus {
     pub last: Option<filter::FilterMeta>,
     /// Gaps in the POL stream that forced the buffer to restart.
     pub pol_gaps: u64,
+    /// A build is running.
+    pub building: bool,
+    /// Why the last build or load was refused.
+    pub last_rejection: Option<String>,
 }
 
-/// Asks the worker for a rebuild now (the control socket will use it).
-#[derive(Clone, Default)]
-pub struct RebuildRequest(pub Arc<AtomicBool>);
+/// What the worker trains and how often: rereads at every build, so a
+/// `set` from the control socket takes effect at the next one.
+#[derive(Clone, Debug)]
+pub struct WorkerSettings {
+    pub training: TrainingParams,
+    /// The law the loop runs (a closed-loop filter must fit it).
+    pub law: ControlLaw,
+    /// l, and the held-out frames after it.
+    pub training_frames: usize,
+    pub validation_frames: usize,
+    /// None: rebuild only when asked.
+    pub interval: Option<Duration>,
+    /// Increases with every change; a build for older settings is discarded.
+    pub generation: u64,
+}
+
+impl WorkerSettings {
+    pub fn from_config(cfg: &Config, generation: u64) -> WorkerSettings {
+        let p = &cfg.predictor;
+        WorkerSettings {
+            training: TrainingParams::from_config(cfg),
+            law: ControlLaw::from_config(cfg),
+            training_frames: p.training_frames as usize,
+            validation_frames: p.validation_frames as usize,
+            interval: (p.rebuild_interval_s > 0.0)
+                .then(|| Duration::from_secs_f64(p.rebuild_interval_s)),
+            generation,
+        }
+    }
+
+    fn capacity(&self) -> usize {
+        self.training_frames + self.validation_frames
+    }
+}
+
+/// A filter file to validate on live POL; the answer comes back on `reply`.
+pub struct LoadJob {
+    pub filter: Filter,
+    pub reply: mpsc::SyncSender<Result<String, String>>,
+}
+
+/// The worker as the rest of the daemon steers it.
+pub struct WorkerControl {
+    pub settings: Mutex<WorkerSettings>,
+    pub status: Mutex<WorkerStatus>,
+    /// Build now (SIGUSR1, `pwfcctl rebuild`, a setting that needs a new filter).
+    pub rebuild: AtomicBool,
+    /// No automatic rebuilds (a requested one still builds).
+    pub frozen: AtomicBool,
+    /// A filter file waiting for validation.
+    pub load: Mutex<Option<LoadJob>>,
+    /// A copy of the last filter handed to the pipeline (for save-filter).
+    pub in_service: Mutex<Option<Filter>>,
+}
+
+impl WorkerControl {
+    pub fn new(cfg: &Config) -> WorkerControl {
+        let settings = WorkerSettings::from_config(cfg, 0);
+        WorkerControl {
+            status: Mutex::new(WorkerStatus {
+                frames_needed: settings.capacity(),
+                ..WorkerStatus::default()
+            }),
+            settings: Mutex::new(settings),
+            rebuild: AtomicBool::new(false),
+            frozen: AtomicBool::new(false),
+            load: Mutex::new(None),
+            in_service: Mutex::new(None),
+        }
+    }
+
+    /// New settings from a changed configuration; `rebuild` asks for a build now.
+    pub fn update(&self, cfg: &Config, rebuild: bool) {
+        let mut s = self.settings.lock().unwrap();
+        *s = WorkerSettings::from_config(cfg, s.generation + 1);
+        self.status.lock().unwrap().frames_needed = s.capacity();
+        if rebuild {
+            self.rebuild.store(true, Ordering::Relaxed);
+        }
+    }
+}
 
 /// The last `capacity` frames of POL, in arrival order, without reallocating.
 struct PolWindow {
@@ -78,6 +161,38 @@ impl PolWindow {
         self.len == self.capacity
     }
 
+    /// A new capacity, keeping the newest frames that fit.
+    fn resize(&mut self, capacity: usize) {
+        if capacity == self.capacity {
+            return;
+        }
+        let kept = self.snapshot();
+        let keep = kept.frames().min(capacity);
+        let newest = self.newest;
+        *self = PolWindow::new(capacity);
+        let m = N_ACTUATORS;
+        let skip = kept.frames() - keep;
+        for k in 0..keep {
+            let i = skip + k;
+            self.data[k * m..(k + 1) * m].copy_from_slice(&kept.data[i * m..(i + 1) * m]);
+        }
+        self.len = keep;
+        self.next = keep % capacity;
+        self.newest = newest;
+    }
+
+    /// The newest `frames` frames (or all there are) as a record.
+    fn newest_frames(&self, frames: usize) -> PolRecord {
+        let all = self.snapshot();
+        let m = N_ACTUATORS;
+        let skip = all.frames().saturating_sub(frames);
+        PolRecord {
+            actuators: m,
+            first_frame: all.first_frame + skip as u64,
+            data: all.data[skip * m..].to_vec(),
+        }
+    }
+
     /// The window in time order, as a training record.
     fn snapshot(&self) -> PolRecord {
         let m = N_ACTUATORS;
@@ -100,11 +215,23 @@ pub struct Links {
     pub retired: rtrb::Consumer<Box<Filter>>,
     /// Id of the first filter this worker builds.
     pub first_id: u64,
-    pub status: Arc<Mutex<WorkerStatus>>,
-    pub request: RebuildRequest,
+    pub control: Arc<WorkerControl>,
     pub stop: Arc<AtomicBool>,
     /// The calibration's controlled modes: new filters predict only in their span.
     pub seen_modes: faer::Mat<f64>,
+}
+
+/// Work for the trainer thread.
+enum Job {
+    Train {
+        record: PolRecord,
+        settings: WorkerSettings,
+    },
+    Validate {
+        job: LoadJob,
+        record: PolRecord,
+        settings: WorkerSettings,
+    },
 }
 
 /// Start the worker's two threads: the POL collector and the trainer.
@@ -117,40 +244,32 @@ pub fn spawn(
         filters_to_rt,
         retired,
         first_id,
-        status,
-        request,
+        control,
         stop,
         seen_modes,
     } = links;
-    let p = &cfg.predictor;
-    let capacity = (p.training_frames + p.validation_frames) as usize;
-    let interval =
-        (p.rebuild_interval_s > 0.0).then(|| Duration::from_secs_f64(p.rebuild_interval_s));
-    let (to_trainer, from_collector) = mpsc::sync_channel::<PolRecord>(1);
-    status.lock().unwrap().frames_needed = capacity;
-
+    let (to_trainer, from_collector) = mpsc::sync_channel::<Job>(1);
     let collector = {
-        let (cfg, names, status, stop) = (cfg.clone(), names.clone(), status.clone(), stop.clone());
+        let (cfg, names, control, stop) = (cfg.clone(), names.clone(), control.clone(), stop.clone());
         std::thread::Builder::new()
             .name("pwfc-pol-in".into())
             .spawn(move || {
-                if let Err(e) = collect(&cfg, &names, capacity, interval, to_trainer, status, request, &stop) {
+                if let Err(e) = collect(&cfg, &names, to_trainer, &control, &stop) {
                     tracing::error!(error = %e, "the filter worker's POL subscriber stopped; no new filters will be built");
                 }
             })?
     };
     let trainer = {
-        let (cfg, status, stop) = (cfg.clone(), status.clone(), stop.clone());
+        let stop = stop.clone();
         std::thread::Builder::new()
             .name("pwfc-train".into())
             .spawn(move || {
                 train_loop(
-                    &cfg,
                     from_collector,
                     filters_to_rt,
                     retired,
                     first_id,
-                    status,
+                    &control,
                     &stop,
                     &seen_modes,
                 )
@@ -159,25 +278,23 @@ pub fn spawn(
     Ok(vec![collector, trainer])
 }
 
-#[allow(clippy::too_many_arguments)]
 fn collect(
     cfg: &Config,
     names: &ServiceNames,
-    capacity: usize,
-    interval: Option<Duration>,
-    to_trainer: mpsc::SyncSender<PolRecord>,
-    status: Arc<Mutex<WorkerStatus>>,
-    request: RebuildRequest,
+    to_trainer: mpsc::SyncSender<Job>,
+    control: &WorkerControl,
     stop: &AtomicBool,
 ) -> anyhow::Result<()> {
     let node = iox::node(&format!("pwfc-filter-worker:{}", names.prefix))?;
     let f = iox::pubsub::<PolFrame, ()>(&node, &names.pol(), Qos::telemetry(&cfg.service))?;
     let sub = iox::subscriber(&f, cfg.service.subscriber_buffer_frames as usize, 0)?;
-    let mut window = PolWindow::new(capacity);
+    let mut window = PolWindow::new(control.settings.lock().unwrap().capacity());
     let mut last_build: Option<Instant> = None;
     let mut unreported_gaps = 0u64;
     let mut last_gap_warning: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
+        let settings = control.settings.lock().unwrap().clone();
+        window.resize(settings.capacity());
         let mut gaps = 0;
         while let Some(s) = sub.receive().map_err(|e| anyhow!("POL: {e:?}"))? {
             let pol = s.payload();
@@ -185,13 +302,17 @@ fn collect(
                 gaps += 1;
             }
         }
-        let due = match (last_build, interval) {
-            (None, _) => true,
-            (Some(t), Some(i)) => t.elapsed() >= i,
-            (Some(_), None) => false,
-        } || request.0.load(Ordering::Relaxed);
+        let frozen = control.frozen.load(Ordering::Relaxed);
+        let asked = control.rebuild.load(Ordering::Relaxed);
+        let due = asked
+            || !frozen
+                && match (last_build, settings.interval) {
+                    (None, _) => true,
+                    (Some(t), Some(i)) => t.elapsed() >= i,
+                    (Some(_), None) => false,
+                };
         {
-            let mut st = status.lock().unwrap();
+            let mut st = control.status.lock().unwrap();
             st.frames_held = window.len;
             st.pol_gaps += gaps;
         }
@@ -207,12 +328,38 @@ fn collect(
             unreported_gaps = 0;
             last_gap_warning = Some(Instant::now());
         }
+        // A filter file to validate: on the newest held-out-sized stretch of POL.
+        let needed = settings.validation_frames
+            + settings.training.lead_in().unwrap_or(0)
+            + settings.training.lookahead()
+            + 1;
+        let mut load = control.load.lock().unwrap();
+        if load.is_some() && window.len >= needed {
+            let job = load.take().expect("checked");
+            let record = window.newest_frames(needed);
+            if let Err(mpsc::TrySendError::Full(Job::Validate { job, .. })) =
+                to_trainer.try_send(Job::Validate {
+                    job,
+                    record,
+                    settings: settings.clone(),
+                })
+            {
+                *load = Some(job); // the trainer is busy: next turn
+            }
+        }
+        drop(load);
         if due && window.full() {
-            // The trainer takes one record at a time; if it is still busy the build waits.
+            // The trainer takes one job at a time; if it is busy the build waits.
             // A request stays pending until a build starts.
-            if to_trainer.try_send(window.snapshot()).is_ok() {
+            if to_trainer
+                .try_send(Job::Train {
+                    record: window.snapshot(),
+                    settings,
+                })
+                .is_ok()
+            {
                 last_build = Some(Instant::now());
-                request.0.store(false, Ordering::Relaxed);
+                control.rebuild.store(false, Ordering::Relaxed);
             }
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -220,14 +367,12 @@ fn collect(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
 fn train_loop(
-    cfg: &Config,
-    records: mpsc::Receiver<PolRecord>,
+    jobs: mpsc::Receiver<Job>,
     mut to_rt: rtrb::Producer<Box<Filter>>,
     mut retired: rtrb::Consumer<Box<Filter>>,
     first_id: u64,
-    status: Arc<Mutex<WorkerStatus>>,
+    control: &WorkerControl,
     stop: &AtomicBool,
     seen_modes: &faer::Mat<f64>,
 ) {
@@ -237,56 +382,122 @@ fn train_loop(
     unsafe {
         libc::setpriority(libc::PRIO_PROCESS, 0, 19);
     }
-    let params = TrainingParams::from_config(cfg);
-    let validation = cfg.predictor.validation_frames as usize;
     let mut next_id = first_id;
+    let current = |g: u64| control.settings.lock().unwrap().generation == g;
     while !stop.load(Ordering::Relaxed) {
         while let Ok(old) = retired.pop() {
             drop(old);
         }
-        let record = match records.recv_timeout(Duration::from_millis(100)) {
-            Ok(r) => r,
+        let job = match jobs.recv_timeout(Duration::from_millis(100)) {
+            Ok(j) => j,
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         };
         let id = next_id;
         next_id += 1;
+        control.status.lock().unwrap().building = true;
         let t0 = Instant::now();
-        match filter::train_with(
-            &record,
-            &params,
-            validation,
-            id,
-            faer::Par::Seq,
-            Some(seen_modes.as_ref()),
-        ) {
-            Ok(f) => {
-                tracing::info!(
-                    id,
-                    first_frame = record.first_frame,
-                    frames = record.frames(),
-                    validation = f.meta.validation.describe(),
-                    seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
-                    "new filter validated; the pipeline adopts it at the next frame"
+        let outcome = match job {
+            Job::Train { record, settings } => filter::train_with(
+                &record,
+                &settings.training,
+                settings.validation_frames,
+                id,
+                faer::Par::Seq,
+                Some(seen_modes.as_ref()),
+            )
+            .map(|f| (f, settings.generation, None))
+            .map_err(|e| (e, None)),
+            Job::Validate {
+                job,
+                record,
+                settings,
+            } => match validate_loaded(job.filter, id, &record, &settings, seen_modes) {
+                Ok(f) => Ok((f, settings.generation, Some(job.reply))),
+                Err(e) => Err((e, Some(job.reply))),
+            },
+        };
+        control.status.lock().unwrap().building = false;
+        match outcome {
+            Ok((f, generation, reply)) if !current(generation) => {
+                let why = "the settings changed during the build; a build for the new ones follows";
+                tracing::info!(id, "filter discarded: {why}");
+                if let Some(r) = reply {
+                    let _ = r.try_send(Err(format!("filter discarded: {why}")));
+                }
+                drop(f);
+                control.rebuild.store(true, Ordering::Relaxed);
+            }
+            Ok((f, _, reply)) => {
+                let what = if reply.is_some() { "loaded filter" } else { "new filter" };
+                let message = format!(
+                    "{what} {id} validated on live POL ({}) in {:.2} s; the pipeline adopts it at the next frame",
+                    f.meta.validation.describe(),
+                    t0.elapsed().as_secs_f64()
                 );
+                tracing::info!(id, "{message}");
                 let meta = f.meta.clone();
+                let copy = f.clone();
                 if to_rt.push(Box::new(f)).is_err() {
-                    tracing::warn!(
-                        id,
-                        "the pipeline has not taken the previous filter yet; this one is dropped"
-                    );
+                    let why = "the pipeline has not taken the previous filter yet; this one is dropped";
+                    tracing::warn!(id, "{why}");
+                    if let Some(r) = reply {
+                        let _ = r.try_send(Err(why.into()));
+                    }
                 } else {
-                    let mut st = status.lock().unwrap();
+                    let mut st = control.status.lock().unwrap();
                     st.builds += 1;
                     st.last = Some(meta);
+                    *control.in_service.lock().unwrap() = Some(copy);
+                    if let Some(r) = reply {
+                        let _ = r.try_send(Ok(message));
+                    }
                 }
             }
-            Err(e) => {
-                tracing::warn!(id, reason = %e, "new filter rejected; the filter in service stays");
-                status.lock().unwrap().rejected += 1;
+            Err((e, reply)) => {
+                tracing::warn!(id, reason = %e, "filter rejected; the filter in service stays");
+                let mut st = control.status.lock().unwrap();
+                st.rejected += 1;
+                st.last_rejection = Some(e.clone());
+                if let Some(r) = reply {
+                    let _ = r.try_send(Err(e));
+                }
             }
         }
     }
+}
+
+/// A filter from a file, judged on live POL by the rule a new build meets
+/// (its file's own score is not trusted), under a new id.
+fn validate_loaded(
+    mut f: Filter,
+    id: u64,
+    record: &PolRecord,
+    settings: &WorkerSettings,
+    seen_modes: &faer::Mat<f64>,
+) -> Result<Filter, String> {
+    if let Some(trained) = f.meta.law {
+        if !trained.same_loop(&settings.law) {
+            return Err(format!(
+                "the filter was trained in closed loop for {trained}; the loop runs {}: retrain it for this law, or set the law first",
+                settings.law
+            ));
+        }
+    }
+    if !f.meta.outputs_restricted {
+        f.restrict_outputs(seen_modes.as_ref());
+    }
+    let from = record.frames().saturating_sub(settings.validation_frames);
+    let v = f.validate(record, from, record.frames(), settings.training.horizon);
+    filter::accept(&v, &settings.training, f.meta.law.is_some())?;
+    tracing::info!(
+        file_id = f.meta.id,
+        id,
+        "loaded filter renumbered for this daemon"
+    );
+    f.meta.id = id;
+    f.meta.validation = v;
+    Ok(f)
 }
 
 #[cfg(test)]

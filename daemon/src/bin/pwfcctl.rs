@@ -1,0 +1,387 @@
+//! pwfcctl: the operator's command line for a running pwfcd, over its
+//! control socket (newline-delimited JSON, protocol::control).
+//!
+//! Exit status: 0 done; 1 the daemon refused or failed (the reason is
+//! printed); 2 a usage error; 3 no daemon answers on the socket; 4 this
+//! user may read but not change the loop.
+
+use clap::{Parser, Subcommand};
+use protocol::control::{self, Command, ErrorCode, Reply, Status};
+use protocol::services::ControllerMode;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::UnixStream;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(name = "pwfcctl", version, about = "Control a running pwfcd: status, mode, settings, filters")]
+struct Cli {
+    /// The daemon's control socket (default: found from --prefix, or $PWFC_SOCKET).
+    #[arg(long, global = true)]
+    socket: Option<PathBuf>,
+    /// The daemon's service.prefix.
+    #[arg(long, global = true, default_value = protocol::services::DEFAULT_PREFIX)]
+    prefix: String,
+    /// Print the daemon's reply as JSON instead of text.
+    #[arg(long, global = true)]
+    json: bool,
+    /// Seconds to wait for a reply.
+    #[arg(long, global = true, default_value_t = 10.0)]
+    timeout: f64,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Mode, loop, rate, residual, latency, filter, worker and settings.
+    Status,
+    /// Switch the controller: integrator or predictor (bumpless, at a frame boundary).
+    Mode {
+        #[arg(value_parser = ["integrator", "predictor"])]
+        mode: String,
+    },
+    /// A run-time setting, or all of them.
+    Get { key: Option<String> },
+    /// Change a run-time setting, e.g. `set predictor.mix 0.4`.
+    Set { key: String, value: String },
+    /// Build a new filter now.
+    Rebuild,
+    /// Stop the automatic rebuilds.
+    Freeze,
+    /// Resume the automatic rebuilds.
+    Thaw,
+    /// Save the filter in service as PATH.npy, PATH.bias.npy, PATH.json.
+    SaveFilter { path: PathBuf },
+    /// Validate a filter file on live POL and put it in service if it passes.
+    LoadFilter { path: PathBuf },
+    /// Hold the mirrors flat and stop integrating.
+    OpenLoop,
+    /// Integrate again from the flat mirror.
+    CloseLoop,
+    /// Zero the integrators once.
+    Flatten,
+    /// A live view refreshed in place (Ctrl-C ends it).
+    Watch {
+        /// Refreshes per second.
+        #[arg(long, default_value_t = 2.0)]
+        rate: f64,
+    },
+    /// Stop the daemon.
+    Shutdown,
+}
+
+enum Failure {
+    Connect(String),
+    Reply(Reply),
+    Io(String),
+}
+
+struct Client {
+    reader: BufReader<UnixStream>,
+    writer: UnixStream,
+    next_id: u64,
+}
+
+impl Client {
+    fn connect(cli: &Cli) -> Result<Client, Failure> {
+        let candidates = match &cli.socket {
+            Some(p) => vec![p.clone()],
+            None => control::candidate_sockets(&cli.prefix),
+        };
+        let mut tried = Vec::new();
+        for path in &candidates {
+            match UnixStream::connect(path) {
+                Ok(s) => {
+                    let t = Some(Duration::from_secs_f64(cli.timeout.max(0.1)));
+                    s.set_read_timeout(t).ok();
+                    s.set_write_timeout(t).ok();
+                    let writer = s.try_clone().map_err(|e| Failure::Io(e.to_string()))?;
+                    return Ok(Client {
+                        reader: BufReader::new(s),
+                        writer,
+                        next_id: 1,
+                    });
+                }
+                Err(e) => tried.push(format!("{}: {e}", path.display())),
+            }
+        }
+        Err(Failure::Connect(format!(
+            "no pwfcd answers for prefix {:?} (tried {}). Is it running (systemctl status pwfcd)? Give the socket with --socket or $PWFC_SOCKET.",
+            cli.prefix,
+            tried.join("; ")
+        )))
+    }
+
+    fn send(&mut self, c: &Command) -> Result<u64, Failure> {
+        let id = self.next_id;
+        self.next_id += 1;
+        self.writer
+            .write_all(control::request_line(id, c).as_bytes())
+            .map_err(|e| Failure::Io(format!("cannot send the request: {e}")))?;
+        Ok(id)
+    }
+
+    fn receive(&mut self) -> Result<Reply, Failure> {
+        let mut line = String::new();
+        match self.reader.read_line(&mut line) {
+            Ok(0) => Err(Failure::Io("the daemon closed the connection".into())),
+            Ok(_) => serde_json::from_str(&line)
+                .map_err(|e| Failure::Io(format!("unreadable reply {line:?}: {e}"))),
+            Err(e) => Err(Failure::Io(format!("no reply: {e}"))),
+        }
+    }
+
+    fn call(&mut self, c: &Command) -> Result<serde_json::Value, Failure> {
+        let id = self.send(c)?;
+        loop {
+            let r = self.receive()?;
+            if r.id != id && r.id != 0 {
+                continue;
+            }
+            return if r.ok {
+                Ok(r.result.unwrap_or_default())
+            } else {
+                Err(Failure::Reply(r))
+            };
+        }
+    }
+}
+
+/// A value as typed: JSON if it parses (0.4, true, "text"), a string otherwise (persistence).
+fn parse_value(v: &str) -> serde_json::Value {
+    serde_json::from_str(v).unwrap_or_else(|_| serde_json::Value::String(v.to_string()))
+}
+
+fn absolute(p: &std::path::Path) -> String {
+    std::path::absolute(p)
+        .unwrap_or_else(|_| p.to_path_buf())
+        .display()
+        .to_string()
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let command = match &cli.command {
+        Cmd::Status => Command::Status,
+        Cmd::Mode { mode } => Command::Mode {
+            mode: if mode == "predictor" {
+                ControllerMode::Predictor
+            } else {
+                ControllerMode::Integrator
+            },
+        },
+        Cmd::Get { key } => Command::Get { key: key.clone() },
+        Cmd::Set { key, value } => Command::Set {
+            key: key.clone(),
+            value: parse_value(value),
+        },
+        Cmd::Rebuild => Command::Rebuild,
+        Cmd::Freeze => Command::Freeze,
+        Cmd::Thaw => Command::Thaw,
+        Cmd::SaveFilter { path } => Command::SaveFilter { path: absolute(path) },
+        Cmd::LoadFilter { path } => Command::LoadFilter { path: absolute(path) },
+        Cmd::OpenLoop => Command::OpenLoop,
+        Cmd::CloseLoop => Command::CloseLoop,
+        Cmd::Flatten => Command::Flatten,
+        Cmd::Shutdown => Command::Shutdown,
+        Cmd::Watch { rate } => {
+            if !(rate.is_finite() && (control::MIN_SUBSCRIBE_HZ..=control::MAX_SUBSCRIBE_HZ).contains(rate)) {
+                eprintln!("pwfcctl: --rate {rate}: allowed {} to {} refreshes a second", control::MIN_SUBSCRIBE_HZ, control::MAX_SUBSCRIBE_HZ);
+                return ExitCode::from(2);
+            }
+            Command::Subscribe { rate_hz: *rate }
+        }
+    };
+    let outcome = Client::connect(&cli).and_then(|mut client| {
+        if let Command::Subscribe { .. } = command {
+            watch(&mut client, &command, cli.json)
+        } else {
+            let result = client.call(&command)?;
+            print_result(&cli, &command, &result);
+            Ok(())
+        }
+    });
+    match outcome {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure::Connect(m)) => {
+            eprintln!("pwfcctl: {m}");
+            ExitCode::from(3)
+        }
+        Err(Failure::Io(m)) => {
+            eprintln!("pwfcctl: {m}");
+            ExitCode::from(1)
+        }
+        Err(Failure::Reply(r)) => {
+            let e = r.error.unwrap_or(control::ErrorReply {
+                code: ErrorCode::Failed,
+                message: "error without a reason".into(),
+            });
+            if cli.json {
+                println!("{}", serde_json::to_string(&e).unwrap_or_default());
+            }
+            eprintln!("pwfcctl: {}: {}", command.name(), e.message);
+            ExitCode::from(if e.code == ErrorCode::PermissionDenied { 4 } else { 1 })
+        }
+    }
+}
+
+fn print_result(cli: &Cli, command: &Command, result: &serde_json::Value) {
+    if cli.json {
+        println!("{}", serde_json::to_string_pretty(result).unwrap_or_default());
+        return;
+    }
+    match command {
+        Command::Status => match serde_json::from_value::<Status>(result.clone()) {
+            Ok(s) => print!("{}", status_table(&s)),
+            Err(_) => println!("{result}"),
+        },
+        Command::Get { key: None } => {
+            if let Some(map) = result.as_object() {
+                for (k, v) in map {
+                    println!("{k} = {v}");
+                }
+            }
+        }
+        Command::Get { key: Some(_) } => println!("{}", result["value"]),
+        Command::Set { key, .. } => println!(
+            "{key}: {} → {}\n{}",
+            result["old"], result["new"], result["effect"].as_str().unwrap_or("")
+        ),
+        _ => {
+            let text = ["message", "done", "rebuild"]
+                .iter()
+                .find_map(|k| result[k].as_str())
+                .map(str::to_string)
+                .unwrap_or_else(|| result.to_string());
+            println!("{}: {text}", command.name());
+        }
+    }
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("n/a".into(), |v| format!("{v:.digits$}"))
+}
+
+/// The status as a table a person reads at a glance.
+fn status_table(s: &Status) -> String {
+    let name = |m: Option<ControllerMode>| m.map_or("-", |m| m.name());
+    let mut t = String::new();
+    let mut row = |k: &str, v: String| t.push_str(&format!("{k:<16} {v}\n"));
+    row("prefix", format!("{} (pwfcd {}, up {:.0} s)", s.prefix, s.version, s.uptime_s));
+    let mode = if s.mode_requested == s.mode_running {
+        name(s.mode_running).to_string()
+    } else {
+        format!(
+            "{} (requested {}{})",
+            name(s.mode_running),
+            name(s.mode_requested),
+            s.mode_reason.as_ref().map_or(String::new(), |r| format!(": {r}"))
+        )
+    };
+    row("mode", mode);
+    row("loop", if s.loop_closed { "closed".into() } else { "open (mirrors flat)".into() });
+    row(
+        "frame rate",
+        format!("{:.1} Hz of {} (frame {})", s.frame_rate_hz, s.nominal_rate_hz, s.frame),
+    );
+    row(
+        "residual",
+        format!("{:.1} nm median, {:.1} nm std (last {:.1} s)", s.residual_median_nm, s.residual_std_nm, s.window_s),
+    );
+    row(
+        "true residual",
+        format!("{} nm, Strehl(K) {}", opt(s.true_residual_median_nm, 1), opt(s.strehl_k_median, 3)),
+    );
+    let p = |x: &control::Percentiles| format!("p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0}", x.p50, x.p99, x.p999, x.max);
+    row("compute µs", p(&s.compute_us));
+    row("wake-up µs", p(&s.wake_up_us));
+    row(
+        "counters",
+        format!("misses {} | lost frames {} | telemetry dropped {}", s.deadline_misses, s.frames_lost, s.telemetry_dropped),
+    );
+    row(
+        "filter",
+        match &s.filter {
+            Some(f) => format!(
+                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}{}{})",
+                f.id,
+                f.age_s,
+                f.build_seconds,
+                f.score,
+                f.history,
+                f.training_frames,
+                f.trained_for_mix.map_or(String::new(), |m| format!(", trained for m = {m}")),
+                if f.fits { "" } else { "; does not fit the law in force" }
+            ),
+            None => "none yet".into(),
+        },
+    );
+    let w = &s.worker;
+    row(
+        "worker",
+        format!(
+            "{} of {} POL frames | builds {} rejected {}{}{}",
+            w.frames_held,
+            w.frames_needed,
+            w.builds,
+            w.rejected,
+            if w.frozen { " | frozen" } else { "" },
+            if w.building { " | building" } else { "" }
+        ),
+    );
+    for (k, v) in &s.settings {
+        row(k, v.to_string());
+    }
+    t
+}
+
+fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failure> {
+    let id = client.send(command)?;
+    // The stream has no end of its own: no read timeout.
+    client.reader.get_ref().set_read_timeout(None).ok();
+    loop {
+        let r = client.receive()?;
+        if r.id != id {
+            continue;
+        }
+        if !r.ok {
+            return Err(Failure::Reply(r));
+        }
+        let Some(result) = r.result else { continue };
+        if json {
+            println!("{result}");
+            continue;
+        }
+        let Ok(s) = serde_json::from_value::<Status>(result) else { continue };
+        // Refresh in place, like top.
+        print!("\x1b[H\x1b[2J");
+        let f = s.filter.as_ref();
+        println!("pwfcd {} — {} (Ctrl-C quits)\n", s.prefix, control_time());
+        println!(
+            "  mode {:<11} m = {:<5} loop {}",
+            s.mode_running.map_or("-", |m| m.name()),
+            s.settings.get("predictor.mix").map_or("?".into(), |v| v.to_string()),
+            if s.loop_closed { "closed" } else { "OPEN" }
+        );
+        println!("  residual     {:>7.1} nm (std {:.1})", s.residual_median_nm, s.residual_std_nm);
+        println!("  true         {:>7} nm   Strehl(K) {}", opt(s.true_residual_median_nm, 1), opt(s.strehl_k_median, 3));
+        println!("  rate         {:>7.1} Hz of {}", s.frame_rate_hz, s.nominal_rate_hz);
+        println!("  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs", s.compute_us.p99, s.wake_up_us.p99);
+        println!("  misses       {:>7}      lost frames {}", s.deadline_misses, s.frames_lost);
+        println!(
+            "  filter       {:>7}      {}",
+            f.map_or("none".into(), |f| f.id.to_string()),
+            f.map_or(format!("{} of {} POL frames", s.worker.frames_held, s.worker.frames_needed), |f| format!("{:.0} s old, score {:.3}", f.age_s, f.score))
+        );
+        std::io::stdout().flush().ok();
+    }
+}
+
+fn control_time() -> String {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    format!("{:02}:{:02}:{:02} UTC", (t / 3600) % 24, (t / 60) % 60, t % 60)
+}
