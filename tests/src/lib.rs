@@ -21,6 +21,11 @@ pub fn pwfcd_path() -> PathBuf {
     bin
 }
 
+/// The built `pwfcctl`, beside `pwfcd`.
+pub fn pwfcctl_path() -> PathBuf {
+    pwfcd_path().with_file_name("pwfcctl")
+}
+
 pub fn pwfcd() -> Command {
     let mut c = Command::new(pwfcd_path());
     c.env_remove("RUST_LOG");
@@ -39,8 +44,14 @@ pub struct Process {
 impl Process {
     /// Start `pwfcd ARGS`.
     pub fn start<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Process {
+        Self::start_with_env(args, &[])
+    }
+
+    /// Start `pwfcd ARGS` with these environment variables set.
+    pub fn start_with_env<S: AsRef<std::ffi::OsStr>>(args: &[S], env: &[(&str, &str)]) -> Process {
         let mut child = pwfcd()
             .args(args)
+            .envs(env.iter().copied())
             .stderr(std::process::Stdio::piped())
             .stdout(std::process::Stdio::null())
             .spawn()

@@ -529,13 +529,13 @@ fn send(s: &Shared, r: Request) -> Result<u64, String> {
         q.push(r).map(|_| waiting as u64).map_err(|_| "the real-time thread is not taking requests (its queue is full: is the loop running?)".to_string())?
     };
     let t0 = Instant::now();
-    while s.counters.requests_applied.load(Ordering::Relaxed) <= before + queued {
+    while s.counters.requests_applied.load(Ordering::Acquire) <= before + queued {
         if t0.elapsed() > Duration::from_secs(2) {
             return Err("the real-time thread did not apply the change within 2 s (is the loop stalled?)".into());
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    Ok(s.counters.state.last_frame.load(Ordering::Relaxed))
+    Ok(s.counters.state.applied_after_frame.load(Ordering::Relaxed))
 }
 
 fn predictor_unavailable(s: &Shared) -> Option<String> {

@@ -113,6 +113,9 @@ pub struct RtState {
     pub filter_fits: AtomicBool,
     /// Camera frame counter of the last frame stepped (the telemetry's).
     pub last_frame: AtomicU64,
+    /// The last frame stepped before the latest request took effect: the
+    /// request holds from the frame after it.
+    pub applied_after_frame: AtomicU64,
 }
 
 impl RtState {
@@ -418,8 +421,10 @@ fn apply_requests(ctx: &mut RtContext) {
             Request::CloseLoop => ctx.pipeline.close_loop(),
             Request::Flatten => ctx.pipeline.reset(),
         }
-        ctx.counters.requests_applied.fetch_add(1, Ordering::Relaxed);
-        ctx.counters.state.publish(&ctx.pipeline);
+        let state = &ctx.counters.state;
+        state.applied_after_frame.store(state.last_frame.load(Ordering::Relaxed), Ordering::Relaxed);
+        ctx.counters.requests_applied.fetch_add(1, Ordering::Release);
+        state.publish(&ctx.pipeline);
     }
 }
 

@@ -1,0 +1,472 @@
+//! Operating the running daemon: the control socket and pwfcctl (mode
+//! switches that are bumpless and marked at one frame in the telemetry,
+//! settings, permissions, bad input), systemd's notify protocol and the
+//! watchdog, and failing safe (an RT panic, a signal during calibration).
+//!
+//! Short training windows as in tests/tests/service.rs (filters accepted up
+//! to 3× the delay's error): these tests exercise the operations, not the optics.
+
+use pwfc_e2e_tests::{pwfcctl_path, unique_prefix, Process};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::net::{UnixDatagram, UnixStream};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn daemon_args(prefix: &str, socket: &Path, extra: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = [
+        format!("service.prefix={prefix}"),
+        format!("control.socket={}", socket.display()),
+        "sim.samples_per_subaperture=4".into(),
+        "service.camera_buffer_frames=512".into(),
+        "service.subscriber_buffer_frames=3000".into(),
+        "realtime.status_interval_s=1".into(),
+        "predictor.training_frames=3000".into(),
+        "predictor.validation_frames=1000".into(),
+        "predictor.history=2".into(),
+        "predictor.alpha_relative=0.1".into(),
+        "predictor.max_validation_score=3".into(),
+        "predictor.mix=0.3".into(),
+        "predictor.rebuild_interval_s=600".into(),
+    ]
+    .into_iter()
+    .chain(extra.iter().map(|s| s.to_string()))
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect();
+    v.push("run".into());
+    v
+}
+
+fn ctl(socket: &Path, args: &[&str]) -> (i32, String, String) {
+    let out = std::process::Command::new(pwfcctl_path())
+        .arg("--socket")
+        .arg(socket)
+        .args(args)
+        .output()
+        .expect("pwfcctl runs");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn status(socket: &Path) -> serde_json::Value {
+    let (code, out, err) = ctl(socket, &["--json", "status"]);
+    assert_eq!(code, 0, "pwfcctl status: {err}");
+    serde_json::from_str(&out).unwrap()
+}
+
+/// Poll status until `ok` holds (panics with the last status after `timeout`).
+fn wait_status(socket: &Path, timeout: Duration, what: &str, ok: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+    let t0 = Instant::now();
+    loop {
+        if socket.exists() {
+            let (code, out, _) = ctl(socket, &["--json", "status"]);
+            if code == 0 {
+                let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+                if ok(&s) {
+                    return s;
+                }
+                assert!(t0.elapsed() < timeout, "{what}: not after {timeout:?}: {s:#}");
+            }
+        }
+        assert!(t0.elapsed() < timeout, "{what}: no daemon on {} after {timeout:?}", socket.display());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+#[derive(npyz::Deserialize, Clone, Copy)]
+#[allow(dead_code)]
+struct PolRow {
+    frame_counter: u64,
+    timestamp_ns: u64,
+    filter_id: u64,
+    mode: u32,
+    mix: f32,
+    values_nm: [f32; 349],
+}
+
+#[derive(npyz::Deserialize, Clone, Copy)]
+#[allow(dead_code)]
+struct CommandRow {
+    frame_counter: u64,
+    timestamp_ns: u64,
+    actuators_nm: [f32; 349],
+    tip_tilt_nm_per_m: [f32; 2],
+}
+
+fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    npyz::NpyFile::new(&bytes[..]).unwrap().into_vec::<T>().unwrap()
+}
+
+fn temp_socket(dir: &tempfile::TempDir) -> PathBuf {
+    dir.path().join("pwfcd.sock")
+}
+
+/// `pwfcctl mode integrator` and `mode predictor` while a recorder runs: the
+/// POL's mode field changes at exactly one frame each time (no flapping),
+/// and the DM command at each switch moves no more than the 99.9th
+/// percentile of its frame-to-frame change elsewhere (bumpless). Then `set
+/// predictor.mix` reaches the POL frames' m.
+#[test]
+fn mode_switches_are_bumpless_and_marked_at_one_frame() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = temp_socket(&dir);
+    let prefix = unique_prefix("ctl-mode");
+    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    // The first filter goes live by itself (predictor.mix > 0).
+    wait_status(&socket, Duration::from_secs(60), "the predictor running", |s| {
+        s["mode_running"] == "predictor"
+    });
+    let out = dir.path().join("rec");
+    let mut recorder = Process::start(&[
+        "--set".to_string(),
+        format!("service.prefix={prefix}"),
+        "record".into(),
+        "--no-history".into(),
+        "--out".into(),
+        out.display().to_string(),
+        "--service".into(),
+        "pol".into(),
+        "--service".into(),
+        "commands".into(),
+        "--seconds".into(),
+        "9".into(),
+    ]);
+    recorder.wait_for_log("recording", Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut switches = Vec::new();
+    for mode in ["integrator", "predictor", "integrator"] {
+        let (code, text, err) = ctl(&socket, &["--json", "mode", mode]);
+        assert_eq!(code, 0, "mode {mode}: {err}");
+        let reply: serde_json::Value = serde_json::from_str(&text).unwrap();
+        switches.push((mode, reply["from_frame"].as_u64().unwrap()));
+        std::thread::sleep(Duration::from_millis(1500));
+    }
+    let (code, _, err) = ctl(&socket, &["set", "predictor.mix", "0.35"]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = ctl(&socket, &["mode", "predictor"]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _) = recorder.wait(Duration::from_secs(30));
+    assert_eq!(code, Some(0));
+    let pol: Vec<PolRow> = read(&out.join("pol.npy"));
+    let commands: Vec<CommandRow> = read(&out.join("commands.npy"));
+    // Transitions of the mode field, as (frame, new mode).
+    let transitions: Vec<(u64, u32)> = pol
+        .windows(2)
+        .filter(|w| w[0].mode != w[1].mode)
+        .map(|w| (w[1].frame_counter, w[1].mode))
+        .collect();
+    println!("switches asked {switches:?}; transitions in the POL {transitions:?}");
+    let wanted: Vec<u32> = vec![0, 1, 0, 1];
+    assert_eq!(
+        transitions.iter().map(|t| t.1).collect::<Vec<_>>(),
+        wanted,
+        "one transition per switch, none else: {transitions:?}"
+    );
+    // Each at the frame after the one the daemon named.
+    for ((_, asked), (at, _)) in switches.iter().zip(&transitions) {
+        assert_eq!(*at, asked + 1, "switch after frame {asked} shows at {at}");
+    }
+    // The new m is in the POL after the set.
+    let last = pol.last().unwrap();
+    assert_eq!((last.mode, last.mix), (1, 0.35), "the POL carries the new m");
+    assert!(pol.iter().filter(|r| r.mode == 1).all(|r| r.filter_id > 0));
+    // Bumpless: the command's frame-to-frame change at the switches.
+    let step = |a: &CommandRow, b: &CommandRow| -> f64 {
+        a.actuators_nm
+            .iter()
+            .zip(&b.actuators_nm)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let at_switch: std::collections::HashSet<u64> = transitions.iter().map(|t| t.0).collect();
+    let mut elsewhere: Vec<f64> = Vec::new();
+    let mut switching: Vec<f64> = Vec::new();
+    for w in commands.windows(2) {
+        if w[1].frame_counter != w[0].frame_counter + 1 {
+            continue;
+        }
+        let d = step(&w[0], &w[1]);
+        if at_switch.contains(&w[1].frame_counter) {
+            switching.push(d);
+        } else {
+            elsewhere.push(d);
+        }
+    }
+    elsewhere.sort_by(|a, b| a.total_cmp(b));
+    let p999 = elsewhere[(elsewhere.len() as f64 * 0.999) as usize];
+    println!("command change at the switches {switching:?} nm; 99.9th percentile elsewhere {p999:.1} nm");
+    assert_eq!(switching.len(), transitions.len());
+    assert!(switching.iter().all(|&d| d <= p999), "a bump: {switching:?} against {p999}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("control socket: mode changed uid="), "changes are logged with the peer's uid");
+    assert!(log.contains("key=\"predictor.mix\" old=Some(Number(0.3)) new=Some(Number(0.35))"), "{log}");
+    assert!(!socket.exists(), "the socket is removed at exit");
+}
+
+/// A peer that is not an operator reads status and is refused `set` (exit 4),
+/// and the refusal is logged. The test runs pwfcctl as the user nobody when it
+/// runs as root (setuid); as another user it cannot, and says so.
+#[test]
+fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
+    // SAFETY: getuid has no failure mode.
+    if unsafe { libc::getuid() } != 0 {
+        println!("skipped: running pwfcctl under another uid needs root (this test runs as uid {})", unsafe { libc::getuid() });
+        return;
+    }
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let socket = temp_socket(&dir);
+    let prefix = unique_prefix("ctl-perm");
+    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &["control.socket_mode=\"0666\""]));
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let as_nobody = |args: &[&str]| {
+        use std::os::unix::process::CommandExt;
+        let out = std::process::Command::new(pwfcctl_path())
+            .arg("--socket")
+            .arg(&socket)
+            .args(args)
+            .uid(65534)
+            .gid(65534)
+            .output()
+            .expect("pwfcctl runs as nobody");
+        (out.status.code(), String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string())
+    };
+    let (code, out, err) = as_nobody(&["status"]);
+    assert_eq!(code, Some(0), "nobody reads status: {err}");
+    assert!(out.contains("mode"), "{out}");
+    let (code, _, err) = as_nobody(&["set", "loop.gain", "0.4"]);
+    assert_eq!(code, Some(4), "nobody is refused set: {err}");
+    assert!(err.contains("may read but not change"), "{err}");
+    let (code, _, _) = as_nobody(&["mode", "integrator"]);
+    assert_eq!(code, Some(4));
+    // The daemon's own user (root here) still may.
+    let (code, _, err) = ctl(&socket, &["set", "loop.gain", "0.4"]);
+    assert_eq!(code, 0, "{err}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0));
+    assert!(log.contains("refused a change from a peer that is not an operator uid=65534"), "{log}");
+}
+
+fn connect(socket: &Path) -> UnixStream {
+    let s = UnixStream::connect(socket).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s
+}
+
+fn exchange(s: &mut UnixStream, line: &[u8]) -> serde_json::Value {
+    s.write_all(line).unwrap();
+    let mut r = BufReader::new(s.try_clone().unwrap());
+    let mut reply = String::new();
+    r.read_line(&mut reply).unwrap();
+    serde_json::from_str(&reply).unwrap_or_else(|e| panic!("{reply:?}: {e}"))
+}
+
+/// Every bad input gets an error reply or a closed connection, and neither
+/// the loop nor other clients notice: malformed JSON, unknown commands and
+/// keys, wrong types, non-finite and out-of-range values, a line over
+/// 64 KiB, a half-written line, a subscriber that never reads, 100 idle
+/// connections and a connect/disconnect storm.
+#[test]
+fn bad_input_on_the_socket_never_disturbs_the_loop() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = temp_socket(&dir);
+    let prefix = unique_prefix("ctl-bad");
+    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let before = wait_status(&socket, Duration::from_secs(30), "frames", |s| s["frame"].as_u64() > Some(0));
+    let mut s = connect(&socket);
+    let cases: &[(&[u8], &str)] = &[
+        (b"{not json\n", "malformed"),
+        (b"[1,2,3]\n", "malformed"),
+        (b"{\"v\":1,\"id\":1,\"cmd\":\"launch\"}\n", "bad_request"),
+        (b"{\"v\":9,\"id\":2,\"cmd\":\"status\"}\n", "version"),
+        (b"{\"v\":1,\"id\":3,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":\"lots\"}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":4,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":7}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":5,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":NaN}\n", "malformed"),
+        (b"{\"v\":1,\"id\":6,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":1e999}\n", "malformed"),
+        (b"{\"v\":1,\"id\":7,\"cmd\":\"set\",\"key\":\"no.such\",\"value\":1}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":8,\"cmd\":\"set\",\"key\":\"sim.seed\",\"value\":1}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":9,\"cmd\":\"set\",\"key\":\"loop.gain\",\"value\":[1]}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":10,\"cmd\":\"get\",\"key\":\"no.such\"}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":11,\"cmd\":\"mode\",\"mode\":\"open\"}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":12,\"cmd\":\"subscribe\",\"rate_hz\":0}\n", "invalid_value"),
+        (b"{\"v\":1,\"id\":13,\"cmd\":\"status\",\"extra\":true}\n", "bad_request"),
+        (b"{\"v\":1,\"id\":14,\"cmd\":\"load-filter\",\"path\":\"/nonexistent/f\"}\n", "failed"),
+    ];
+    for (line, code) in cases {
+        let r = exchange(&mut s, line);
+        assert_eq!(r["ok"], false, "{}", String::from_utf8_lossy(line));
+        assert_eq!(r["error"]["code"], *code, "{}: {r}", String::from_utf8_lossy(line));
+        assert!(!r["error"]["message"].as_str().unwrap().is_empty());
+    }
+    // The same connection still serves a good request.
+    let r = exchange(&mut s, b"{\"v\":1,\"id\":99,\"cmd\":\"get\",\"key\":\"predictor.mix\"}\n");
+    assert_eq!((r["id"].as_u64(), r["result"]["value"].as_f64()), (Some(99), Some(0.3)));
+    // A line over 64 KiB: an error, then the connection closes.
+    let mut long = connect(&socket);
+    let mut big = vec![b'x'; 70 * 1024];
+    big.push(b'\n');
+    let _ = long.write_all(&big);
+    let mut text = String::new();
+    let _ = long.read_to_string(&mut text);
+    assert!(text.contains("longer than 65536 bytes"), "{text}");
+    // Half a line, then gone.
+    let mut half = connect(&socket);
+    half.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"sta").unwrap();
+    drop(half);
+    // A subscriber at 50 Hz that never reads, 100 idle connections, a storm.
+    let mut deaf = connect(&socket);
+    deaf.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"subscribe\",\"rate_hz\":50}\n").unwrap();
+    let idle: Vec<UnixStream> = (0..100).map(|_| connect(&socket)).collect();
+    for _ in 0..300 {
+        drop(UnixStream::connect(&socket).unwrap());
+    }
+    std::thread::sleep(Duration::from_secs(4));
+    // Everyone else is served, and the loop ran on without losing a frame.
+    let after = status(&socket);
+    drop(idle);
+    drop(deaf);
+    let frames = after["frame"].as_u64().unwrap() - before["frame"].as_u64().unwrap();
+    println!("{frames} frames during the abuse; lost {}", after["frames_lost"]);
+    assert!(frames > 1000, "the loop ran on");
+    assert_eq!(after["frames_lost"], 0);
+    assert_eq!(after["settings"]["predictor.mix"], 0.3, "no bad set took effect");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+}
+
+/// pwfcd under a NOTIFY_SOCKET of the test's own: READY=1, STATUS=, and
+/// WATCHDOG=1 every half watchdog period; the pings stop when the RT
+/// thread is stalled on purpose (PWFC_TEST_FAULT=rt-stall@N).
+#[test]
+fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = temp_socket(&dir);
+    let notify = dir.path().join("notify");
+    let listener = UnixDatagram::bind(&notify).unwrap();
+    listener.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+    let prefix = unique_prefix("ctl-notify");
+    let stall_after = "6000";
+    let daemon = Process::start_with_env(
+        &daemon_args(&prefix, &socket, &[]),
+        &[
+            ("NOTIFY_SOCKET", notify.to_str().unwrap()),
+            ("WATCHDOG_USEC", "400000"),
+            ("PWFC_TEST_FAULT", &format!("rt-stall@{stall_after}")),
+        ],
+    );
+    let t0 = Instant::now();
+    let mut messages: Vec<(f64, String)> = Vec::new();
+    let mut buf = [0u8; 4096];
+    while t0.elapsed() < Duration::from_secs(40) {
+        if let Ok(n) = listener.recv(&mut buf) {
+            messages.push((t0.elapsed().as_secs_f64(), String::from_utf8_lossy(&buf[..n]).into()));
+        }
+        let stalled_for = messages
+            .iter()
+            .rev()
+            .find(|m| m.1.contains("WATCHDOG=1"))
+            .map(|m| t0.elapsed().as_secs_f64() - m.0);
+        if messages.iter().any(|m| m.1.contains("READY=1")) && stalled_for.is_some_and(|s| s > 2.5) {
+            break;
+        }
+    }
+    let ready = messages.iter().find(|m| m.1.contains("READY=1")).expect("READY=1").0;
+    let pings: Vec<f64> = messages.iter().filter(|m| m.1.contains("WATCHDOG=1")).map(|m| m.0).collect();
+    let status = messages.iter().find(|m| m.1.starts_with("STATUS=")).expect("STATUS=");
+    println!("READY at {ready:.1} s; {} pings, last at {:.1} s; {}", pings.len(), pings.last().unwrap_or(&0.0), status.1);
+    assert!(status.1.contains("Hz") && status.1.contains("residual"), "{}", status.1);
+    assert!(pings.len() >= 3, "periodic pings before the stall: {pings:?}");
+    for w in pings.windows(2) {
+        assert!(w[1] - w[0] < 0.45, "pings every half period (0.2 s), at most a little late: {pings:?}");
+    }
+    let last = *pings.last().unwrap();
+    assert!(t0.elapsed().as_secs_f64() - last > 2.5, "the pings stopped with the loop");
+    let (code, log) = daemon.stop();
+    assert!(log.contains("heartbeat stopped"), "{log}");
+    assert_eq!(code, Some(0), "a stop request still ends it cleanly: {log}");
+}
+
+/// A panic on the RT thread: logged, the mirror flattened, and the daemon
+/// exits non-zero within a second (so Restart=on-failure acts).
+#[test]
+fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = temp_socket(&dir);
+    let prefix = unique_prefix("ctl-panic");
+    let mut daemon = Process::start_with_env(
+        &daemon_args(&prefix, &socket, &[]),
+        &[("PWFC_TEST_FAULT", "rt-panic@3000")],
+    );
+    daemon.wait_for_log("rt-panic after 3000 frames", Duration::from_secs(60));
+    let t0 = Instant::now();
+    let (code, log) = daemon.wait(Duration::from_secs(10));
+    let took = t0.elapsed();
+    println!("exited {code:?} {:.0} ms after the panic", took.as_secs_f64() * 1e3);
+    assert_eq!(code, Some(1), "{log}");
+    assert!(took < Duration::from_secs(1), "{took:?}");
+    assert!(log.contains("the mirrors were flattened"), "{log}");
+}
+
+/// SIGTERM during calibration ends the daemon cleanly (exit 0) at once;
+/// SIGUSR1 then never kills it.
+#[test]
+fn sigterm_during_calibration_exits_zero_and_sigusr1_never_kills() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = temp_socket(&dir);
+    let prefix = unique_prefix("ctl-calib");
+    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &["reconstructor.frames_per_poke=40"]));
+    daemon.wait_for_log("simulated Keck-II ready", Duration::from_secs(60));
+    daemon.signal(libc::SIGUSR1);
+    std::thread::sleep(Duration::from_millis(300));
+    daemon.signal(libc::SIGTERM);
+    let t0 = Instant::now();
+    let (code, log) = daemon.wait(Duration::from_secs(10));
+    assert_eq!(code, Some(0), "{log}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    assert!(log.contains("SIGUSR1: no filter worker yet"), "{log}");
+    assert!(log.contains("stopped during calibration"), "{log}");
+    assert!(!log.contains("loop closed"), "it stopped before closing the loop: {log}");
+}
+
+/// `systemd-analyze verify` accepts the unit, where the tool exists.
+#[test]
+fn the_systemd_unit_verifies() {
+    let unit = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/pwfcd.service");
+    let Ok(out) = std::process::Command::new("systemd-analyze")
+        .arg("verify")
+        .arg(&unit)
+        .env("SYSTEMD_LOG_LEVEL", "warning")
+        .output()
+    else {
+        println!("skipped: systemd-analyze is not installed here");
+        return;
+    };
+    let err = String::from_utf8_lossy(&out.stderr);
+    // The binary path and the user exist only once installed; everything else must pass.
+    let problems: Vec<&str> = err
+        .lines()
+        .filter(|l| !l.contains("/usr/local/bin/pwfcd") && !l.contains("User") && !l.trim().is_empty())
+        .collect();
+    assert!(problems.is_empty(), "{err}");
+}
