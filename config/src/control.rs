@@ -67,7 +67,12 @@ impl ControlConfig {
         ] {
             for name in list {
                 if name.is_empty() || name.contains(char::is_whitespace) {
-                    v.push_str(key, name, "user or group names, or numeric ids", "an empty or spaced name matches nobody");
+                    v.push_str(
+                        key,
+                        name,
+                        "user or group names, or numeric ids",
+                        "an empty or spaced name matches nobody",
+                    );
                 }
             }
         }
@@ -107,5 +112,8 @@ pub enum RuntimeEffect {
 }
 
 pub fn runtime_effect(key: &str) -> Option<RuntimeEffect> {
-    RUNTIME_KEYS.iter().find(|(k, _)| *k == key).map(|(_, e)| *e)
+    RUNTIME_KEYS
+        .iter()
+        .find(|(k, _)| *k == key)
+        .map(|(_, e)| *e)
 }

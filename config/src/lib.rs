@@ -503,7 +503,10 @@ pub enum ConfigError {
         problems: Vec<Problem>,
     },
     /// A run-time `set` that cannot be applied.
-    Setting { key: String, message: String },
+    Setting {
+        key: String,
+        message: String,
+    },
 }
 
 impl fmt::Display for ConfigError {
@@ -598,7 +601,10 @@ impl Config {
             } else {
                 format!("there is no key {key}")
             };
-            return Err(refuse(format!("{why}; keys that change while the loop runs: {}", keys.join(", "))));
+            return Err(refuse(format!(
+                "{why}; keys that change while the loop runs: {}",
+                keys.join(", ")
+            )));
         }
         let mut table = toml::Table::try_from(self).expect("a config serialises");
         let (section, name) = key.split_once('.').expect("run-time keys have a section");

@@ -146,11 +146,17 @@ fn run_time_settings_are_validated_like_the_file() {
     let c3 = c2.with_setting("loop.gain", f(1.5)).unwrap();
     assert_eq!((c3.control.gain, c3.predictor.mix), (1.5, 0.6));
     // … and going back to m = 0 at that gain is refused again.
-    let e = c3.with_setting("predictor.mix", f(0.0)).unwrap_err().to_string();
+    let e = c3
+        .with_setting("predictor.mix", f(0.0))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("loop.gain"), "{e}");
     // An integer for a float key is taken; a string is not.
     assert_eq!(
-        c.with_setting("predictor.mix", toml::Value::Integer(1)).unwrap().predictor.mix,
+        c.with_setting("predictor.mix", toml::Value::Integer(1))
+            .unwrap()
+            .predictor
+            .mix,
         1.0
     );
     let e = c
@@ -160,12 +166,24 @@ fn run_time_settings_are_validated_like_the_file() {
     assert!(e.contains("takes a float"), "{e}");
     assert!(c.with_setting("predictor.mix", f(f64::NAN)).is_err());
     assert!(c.with_setting("predictor.mix", f(1.5)).is_err());
-    let e = c.with_setting("loop.latency_frames", f(1.5)).unwrap_err().to_string();
-    assert!(e.contains("fixed at start") && e.contains("predictor.mix"), "{e}");
-    let e = c.with_setting("loop.bogus", f(1.0)).unwrap_err().to_string();
+    let e = c
+        .with_setting("loop.latency_frames", f(1.5))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("fixed at start") && e.contains("predictor.mix"),
+        "{e}"
+    );
+    let e = c
+        .with_setting("loop.bogus", f(1.0))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("no key loop.bogus"), "{e}");
     let e = c
-        .with_setting("predictor.regularisation", toml::Value::String("sideways".into()))
+        .with_setting(
+            "predictor.regularisation",
+            toml::Value::String("sideways".into()),
+        )
         .unwrap_err()
         .to_string();
     assert!(e.contains("sideways") || e.contains("variant"), "{e}");

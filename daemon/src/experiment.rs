@@ -10,8 +10,8 @@ use crate::summary::{build, Stat};
 use anyhow::{bail, Context};
 use config::{Config, Regularisation};
 use indicatif::{ProgressBar, ProgressStyle};
-use rtc::filter::{train_with, Filter, PolRecord};
 use protocol::services::ControllerMode as Controller;
+use rtc::filter::{train_with, Filter, PolRecord};
 use rtc::predictor::TrainingParams;
 use rtc::runner::LoopStep;
 use rtc::{ControlLaw, Pipeline};
@@ -224,15 +224,8 @@ impl Lab {
         let id = self.next_filter_id;
         self.next_filter_id += 1;
         let seen = self.pipeline.calibration().controlled_modes.as_ref();
-        let filter = train_with(
-            &window,
-            p,
-            validation,
-            id,
-            faer::Par::rayon(0),
-            Some(seen),
-        )
-        .map_err(|e| anyhow::anyhow!(e))?;
+        let filter = train_with(&window, p, validation, id, faer::Par::rayon(0), Some(seen))
+            .map_err(|e| anyhow::anyhow!(e))?;
         tracing::info!(
             "filter {id}: n = {}, l = {}, α = {:e} ({:.3e} nm²), built in {:.1} s, validation {}",
             p.history,

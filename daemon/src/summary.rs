@@ -117,7 +117,9 @@ impl AoHardware for UntilStopped<'_> {
         frame: &mut protocol::CameraFrame,
     ) -> Result<(), protocol::hardware::HardwareError> {
         if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
-            return Err(protocol::hardware::HardwareError("stopped by a signal".into()));
+            return Err(protocol::hardware::HardwareError(
+                "stopped by a signal".into(),
+            ));
         }
         self.hw.read_frame(frame)
     }

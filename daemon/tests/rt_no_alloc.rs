@@ -2,7 +2,8 @@
 //! counting global allocator watches that thread (from just before its loop
 //! to just after it) over 10 000 frames of the running service, embedded
 //! simulator on its own thread, predictor on, the filter worker rebuilding
-//! and the pipeline swapping filters in the middle.
+//! and the pipeline swapping filters in the middle, and an operator on the
+//! control socket changing the law and toggling the mode every 500 frames.
 
 use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use pwfcd::service::{self, rt::RtHooks};
@@ -33,7 +34,57 @@ fn the_rt_thread_allocates_nothing_over_10000_frames_with_filter_swaps() {
         "predictor.rebuild_interval_s=1.5".into(),
     ]
     .into();
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("pwfcd.sock");
+    let overrides = {
+        let mut o: Vec<String> = overrides;
+        o.push(format!("control.socket={}", socket.display()));
+        o
+    };
     let cfg = config::Config::embedded(&overrides).unwrap();
+    // The operator: every 0.5 s (500 frames at 1 kHz) a new gain, a new m, or
+    // a mode switch, through the socket as pwfcctl sends them.
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let operator = {
+        let (socket, done) = (socket.clone(), done.clone());
+        std::thread::spawn(move || {
+            use std::io::{BufRead, Write};
+            let t0 = std::time::Instant::now();
+            let stream = loop {
+                if let Ok(s) = std::os::unix::net::UnixStream::connect(&socket) {
+                    break s;
+                }
+                assert!(t0.elapsed().as_secs() < 60, "no control socket");
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            };
+            let mut reader = std::io::BufReader::new(stream.try_clone().unwrap());
+            let mut writer = stream;
+            let mut applied = 0u32;
+            for i in 0u64.. {
+                if done.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(500));
+                let body = match i % 4 {
+                    0 => r#""cmd":"set","key":"loop.gain","value":0.45"#.to_string(),
+                    1 => r#""cmd":"mode","mode":"integrator""#.to_string(),
+                    2 => r#""cmd":"set","key":"loop.gain","value":0.5"#.to_string(),
+                    _ => r#""cmd":"mode","mode":"predictor""#.to_string(),
+                };
+                if writeln!(writer, "{{\"v\":1,\"id\":{i},{body}}}").is_err() {
+                    break;
+                }
+                let mut reply = String::new();
+                if reader.read_line(&mut reply).unwrap_or(0) == 0 {
+                    break;
+                }
+                if reply.contains("\"ok\":true") {
+                    applied += 1;
+                }
+            }
+            applied
+        })
+    };
     let report = service::run(
         &cfg,
         service::Options {
@@ -46,10 +97,13 @@ fn the_rt_thread_allocates_nothing_over_10000_frames_with_filter_swaps() {
     )
     .unwrap();
     let events = take_events();
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let changes = operator.join().unwrap();
     println!(
-        "{} frames, {} filter swaps, {} allocations + frees on the RT thread",
+        "{} frames, {} filter swaps, {changes} settings changes and mode switches, {} allocations + frees on the RT thread",
         report.frames, report.filter_swaps, events
     );
+    assert!(changes >= 10, "only {changes} changes reached the loop");
     assert_eq!(report.frames, 10_000);
     assert!(
         report.filter_swaps >= 2,

@@ -329,7 +329,12 @@ pub fn default_socket_from(
     let name = socket_name(prefix);
     if let Some(dir) = env("RUNTIME_DIRECTORY") {
         // systemd may list several, separated by ':'.
-        let first = dir.to_string_lossy().split(':').next().unwrap_or("").to_string();
+        let first = dir
+            .to_string_lossy()
+            .split(':')
+            .next()
+            .unwrap_or("")
+            .to_string();
         if !first.is_empty() {
             return PathBuf::from(first).join(name);
         }
@@ -445,7 +450,10 @@ mod tests {
         let code = |line: &str| parse_request(line.as_bytes()).unwrap_err();
         assert_eq!(code("{").error.unwrap().code, ErrorCode::Malformed);
         assert_eq!(code("[1,2]").error.unwrap().code, ErrorCode::Malformed);
-        assert_eq!(code(r#"{"v":1,"cmd":"status"}"#).error.unwrap().code, ErrorCode::BadRequest);
+        assert_eq!(
+            code(r#"{"v":1,"cmd":"status"}"#).error.unwrap().code,
+            ErrorCode::BadRequest
+        );
         let r = code(r#"{"v":2,"id":5,"cmd":"status"}"#);
         assert_eq!((r.id, r.error.unwrap().code), (5, ErrorCode::Version));
         let r = code(r#"{"v":1,"id":6,"cmd":"launch"}"#);
@@ -458,7 +466,10 @@ mod tests {
         assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
         let r = code(r#"{"v":1,"id":9,"cmd":"subscribe","rate_hz":1e9}"#);
         assert_eq!(r.error.unwrap().code, ErrorCode::InvalidValue);
-        let long = format!("{{\"v\":1,\"id\":1,\"cmd\":\"status\",\"x\":\"{}\"}}", "a".repeat(MAX_LINE_BYTES));
+        let long = format!(
+            "{{\"v\":1,\"id\":1,\"cmd\":\"status\",\"x\":\"{}\"}}",
+            "a".repeat(MAX_LINE_BYTES)
+        );
         assert_eq!(code(&long).error.unwrap().code, ErrorCode::Malformed);
     }
 
@@ -483,5 +494,80 @@ mod tests {
             default_socket_from("pwfc", &unit, 998),
             PathBuf::from("/run/pwfc/pwfc.sock")
         );
+    }
+
+    /// A bounded fuzz of the parser: valid requests mutated byte by byte
+    /// (flips, cuts, insertions, splices). It never panics, every error
+    /// reply serialises, and whatever parses round-trips through its line.
+    /// `PWFC_FUZZ_CASES=10000000 cargo test --release -p pwfc-protocol fuzz`
+    /// runs longer (README, "Testing").
+    #[test]
+    fn fuzz_the_request_parser() {
+        let cases: u64 = std::env::var("PWFC_FUZZ_CASES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(50_000);
+        let seeds: Vec<Vec<u8>> = [
+            r#"{"v":1,"id":1,"cmd":"status"}"#,
+            r#"{"v":1,"id":2,"cmd":"set","key":"predictor.mix","value":0.4}"#,
+            r#"{"v":1,"id":3,"cmd":"mode","mode":"predictor"}"#,
+            r#"{"v":1,"id":4,"cmd":"get","key":"loop.gain"}"#,
+            r#"{"v":1,"id":5,"cmd":"subscribe","rate_hz":2}"#,
+            r#"{"v":1,"id":6,"cmd":"load-filter","path":"/tmp/f"}"#,
+        ]
+        .iter()
+        .map(|s| s.as_bytes().to_vec())
+        .collect();
+        let mut x = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let alphabet = b"{}[]\":,.-+eE0123456789 truefalsnulvidcmdkeyNaN\\\x00\xff";
+        let mut parsed = 0u64;
+        for _ in 0..cases {
+            let mut line = seeds[(next() % seeds.len() as u64) as usize].clone();
+            for _ in 0..1 + next() % 4 {
+                let at = (next() % (line.len() as u64 + 1)) as usize;
+                match next() % 4 {
+                    0 if at < line.len() => {
+                        line[at] = alphabet[(next() % alphabet.len() as u64) as usize]
+                    }
+                    1 => line.truncate(at),
+                    2 => line.insert(
+                        at.min(line.len()),
+                        alphabet[(next() % alphabet.len() as u64) as usize],
+                    ),
+                    _ => {
+                        let other = &seeds[(next() % seeds.len() as u64) as usize];
+                        let from = (next() % other.len() as u64) as usize;
+                        line.splice(
+                            at.min(line.len())..at.min(line.len()),
+                            other[from..].iter().copied(),
+                        );
+                    }
+                }
+            }
+            match parse_request(&line) {
+                Ok(r) => {
+                    parsed += 1;
+                    let again = parse_request(request_line(r.id, &r.command).trim_end().as_bytes());
+                    assert_eq!(
+                        again.as_ref().ok(),
+                        Some(&r),
+                        "{}",
+                        String::from_utf8_lossy(&line)
+                    );
+                }
+                Err(reply) => {
+                    assert!(!reply.ok && reply.error.is_some());
+                    assert!(reply.to_line().ends_with('\n'));
+                }
+            }
+        }
+        println!("{cases} mutated requests, {parsed} still parsed");
+        assert!(parsed > 0, "the mutations must leave some requests valid");
     }
 }

@@ -12,10 +12,10 @@
 //! lag, 0 … n−1+⌈τ⌉, gives every block after sliding its window with rank-one
 //! boundary updates: (n+⌈τ⌉)·2M²N flops instead of (Mn)²N.
 
+use crate::law::fractional_offsets;
+pub use crate::law::ControlLaw;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
-pub use crate::law::ControlLaw;
-use crate::law::fractional_offsets;
 
 /// Toward what a large α pulls the filter: the configuration's type, one for
 /// the whole system (config, training, filter metadata).

@@ -64,9 +64,7 @@ fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
         cal.slaved.len()
     );
     let positions = hw.geometry().actuator_positions_m;
-    let mut pipeline = Pipeline::new(
-        cal.clone(),
-        ControlLaw::from_config(&cfg), 10);
+    let mut pipeline = Pipeline::new(cal.clone(), ControlLaw::from_config(&cfg), 10);
     hw.set_light_source(LightSource::Flat);
     let mut rng = rand::rngs::SmallRng::seed_from_u64(42);
     let mut frame = CameraFrame::new_boxed();

@@ -28,7 +28,9 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
         ControlLaw {
             mix: 0.4,
             ..ControlLaw::from_config(&cfg)
-        }, 10);
+        },
+        10,
+    );
     p.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
         .ok()
         .unwrap();

@@ -105,13 +105,17 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
         ControlLaw {
             mix: 0.0,
             ..ControlLaw::from_config(&cfg)
-        }, 10);
+        },
+        10,
+    );
     let mut b = Pipeline::new(
         cal,
         ControlLaw {
             mix: 0.0,
             ..ControlLaw::from_config(&cfg)
-        }, 10);
+        },
+        10,
+    );
     b.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
         .ok()
         .unwrap();

@@ -64,7 +64,12 @@ fn status(socket: &Path) -> serde_json::Value {
 }
 
 /// Poll status until `ok` holds (panics with the last status after `timeout`).
-fn wait_status(socket: &Path, timeout: Duration, what: &str, ok: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+fn wait_status(
+    socket: &Path,
+    timeout: Duration,
+    what: &str,
+    ok: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
     let t0 = Instant::now();
     loop {
         if socket.exists() {
@@ -74,10 +79,17 @@ fn wait_status(socket: &Path, timeout: Duration, what: &str, ok: impl Fn(&serde_
                 if ok(&s) {
                     return s;
                 }
-                assert!(t0.elapsed() < timeout, "{what}: not after {timeout:?}: {s:#}");
+                assert!(
+                    t0.elapsed() < timeout,
+                    "{what}: not after {timeout:?}: {s:#}"
+                );
             }
         }
-        assert!(t0.elapsed() < timeout, "{what}: no daemon on {} after {timeout:?}", socket.display());
+        assert!(
+            t0.elapsed() < timeout,
+            "{what}: no daemon on {} after {timeout:?}",
+            socket.display()
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
 }
@@ -104,7 +116,10 @@ struct CommandRow {
 
 fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    npyz::NpyFile::new(&bytes[..]).unwrap().into_vec::<T>().unwrap()
+    npyz::NpyFile::new(&bytes[..])
+        .unwrap()
+        .into_vec::<T>()
+        .unwrap()
 }
 
 fn temp_socket(dir: &tempfile::TempDir) -> PathBuf {
@@ -125,9 +140,12 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     // The first filter goes live by itself (predictor.mix > 0).
-    wait_status(&socket, Duration::from_secs(60), "the predictor running", |s| {
-        s["mode_running"] == "predictor"
-    });
+    wait_status(
+        &socket,
+        Duration::from_secs(60),
+        "the predictor running",
+        |s| s["mode_running"] == "predictor",
+    );
     let out = dir.path().join("rec");
     let mut recorder = Process::start(&[
         "--set".to_string(),
@@ -180,7 +198,11 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     }
     // The new m is in the POL after the set.
     let last = pol.last().unwrap();
-    assert_eq!((last.mode, last.mix), (1, 0.35), "the POL carries the new m");
+    assert_eq!(
+        (last.mode, last.mix),
+        (1, 0.35),
+        "the POL carries the new m"
+    );
     assert!(pol.iter().filter(|r| r.mode == 1).all(|r| r.filter_id > 0));
     // Bumpless: the command's frame-to-frame change at the switches.
     let step = |a: &CommandRow, b: &CommandRow| -> f64 {
@@ -207,13 +229,24 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     }
     elsewhere.sort_by(|a, b| a.total_cmp(b));
     let p999 = elsewhere[(elsewhere.len() as f64 * 0.999) as usize];
-    println!("command change at the switches {switching:?} nm; 99.9th percentile elsewhere {p999:.1} nm");
+    println!(
+        "command change at the switches {switching:?} nm; 99.9th percentile elsewhere {p999:.1} nm"
+    );
     assert_eq!(switching.len(), transitions.len());
-    assert!(switching.iter().all(|&d| d <= p999), "a bump: {switching:?} against {p999}");
+    assert!(
+        switching.iter().all(|&d| d <= p999),
+        "a bump: {switching:?} against {p999}"
+    );
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
-    assert!(log.contains("control socket: mode changed uid="), "changes are logged with the peer's uid");
-    assert!(log.contains("key=\"predictor.mix\" old=Some(Number(0.3)) new=Some(Number(0.35))"), "{log}");
+    assert!(
+        log.contains("control socket: mode changed uid="),
+        "changes are logged with the peer's uid"
+    );
+    assert!(
+        log.contains("key=\"predictor.mix\" old=Some(Number(0.3)) new=Some(Number(0.35))"),
+        "{log}"
+    );
     assert!(!socket.exists(), "the socket is removed at exit");
 }
 
@@ -224,7 +257,10 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
 fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
     // SAFETY: getuid has no failure mode.
     if unsafe { libc::getuid() } != 0 {
-        println!("skipped: running pwfcctl under another uid needs root (this test runs as uid {})", unsafe { libc::getuid() });
+        println!(
+            "skipped: running pwfcctl under another uid needs root (this test runs as uid {})",
+            unsafe { libc::getuid() }
+        );
         return;
     }
     let _one = serial();
@@ -233,7 +269,11 @@ fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
     std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
     let socket = temp_socket(&dir);
     let prefix = unique_prefix("ctl-perm");
-    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &["control.socket_mode=\"0666\""]));
+    let mut daemon = Process::start(&daemon_args(
+        &prefix,
+        &socket,
+        &["control.socket_mode=\"0666\""],
+    ));
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     let as_nobody = |args: &[&str]| {
         use std::os::unix::process::CommandExt;
@@ -245,7 +285,11 @@ fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
             .gid(65534)
             .output()
             .expect("pwfcctl runs as nobody");
-        (out.status.code(), String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string())
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
     };
     let (code, out, err) = as_nobody(&["status"]);
     assert_eq!(code, Some(0), "nobody reads status: {err}");
@@ -260,7 +304,10 @@ fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
     assert_eq!(code, 0, "{err}");
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0));
-    assert!(log.contains("refused a change from a peer that is not an operator uid=65534"), "{log}");
+    assert!(
+        log.contains("refused a change from a peer that is not an operator uid=65534"),
+        "{log}"
+    );
 }
 
 fn connect(socket: &Path) -> UnixStream {
@@ -290,35 +337,84 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
     let prefix = unique_prefix("ctl-bad");
     let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
-    let before = wait_status(&socket, Duration::from_secs(30), "frames", |s| s["frame"].as_u64() > Some(0));
+    let before = wait_status(&socket, Duration::from_secs(30), "frames", |s| {
+        s["frame"].as_u64() > Some(0)
+    });
     let mut s = connect(&socket);
     let cases: &[(&[u8], &str)] = &[
         (b"{not json\n", "malformed"),
         (b"[1,2,3]\n", "malformed"),
         (b"{\"v\":1,\"id\":1,\"cmd\":\"launch\"}\n", "bad_request"),
         (b"{\"v\":9,\"id\":2,\"cmd\":\"status\"}\n", "version"),
-        (b"{\"v\":1,\"id\":3,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":\"lots\"}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":4,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":7}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":5,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":NaN}\n", "malformed"),
-        (b"{\"v\":1,\"id\":6,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":1e999}\n", "malformed"),
-        (b"{\"v\":1,\"id\":7,\"cmd\":\"set\",\"key\":\"no.such\",\"value\":1}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":8,\"cmd\":\"set\",\"key\":\"sim.seed\",\"value\":1}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":9,\"cmd\":\"set\",\"key\":\"loop.gain\",\"value\":[1]}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":10,\"cmd\":\"get\",\"key\":\"no.such\"}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":11,\"cmd\":\"mode\",\"mode\":\"open\"}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":12,\"cmd\":\"subscribe\",\"rate_hz\":0}\n", "invalid_value"),
-        (b"{\"v\":1,\"id\":13,\"cmd\":\"status\",\"extra\":true}\n", "bad_request"),
-        (b"{\"v\":1,\"id\":14,\"cmd\":\"load-filter\",\"path\":\"/nonexistent/f\"}\n", "failed"),
+        (
+            b"{\"v\":1,\"id\":3,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":\"lots\"}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":4,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":7}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":5,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":NaN}\n",
+            "malformed",
+        ),
+        (
+            b"{\"v\":1,\"id\":6,\"cmd\":\"set\",\"key\":\"predictor.mix\",\"value\":1e999}\n",
+            "malformed",
+        ),
+        (
+            b"{\"v\":1,\"id\":7,\"cmd\":\"set\",\"key\":\"no.such\",\"value\":1}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":8,\"cmd\":\"set\",\"key\":\"sim.seed\",\"value\":1}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":9,\"cmd\":\"set\",\"key\":\"loop.gain\",\"value\":[1]}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":10,\"cmd\":\"get\",\"key\":\"no.such\"}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":11,\"cmd\":\"mode\",\"mode\":\"open\"}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":12,\"cmd\":\"subscribe\",\"rate_hz\":0}\n",
+            "invalid_value",
+        ),
+        (
+            b"{\"v\":1,\"id\":13,\"cmd\":\"status\",\"extra\":true}\n",
+            "bad_request",
+        ),
+        (
+            b"{\"v\":1,\"id\":14,\"cmd\":\"load-filter\",\"path\":\"/nonexistent/f\"}\n",
+            "failed",
+        ),
     ];
     for (line, code) in cases {
         let r = exchange(&mut s, line);
         assert_eq!(r["ok"], false, "{}", String::from_utf8_lossy(line));
-        assert_eq!(r["error"]["code"], *code, "{}: {r}", String::from_utf8_lossy(line));
+        assert_eq!(
+            r["error"]["code"],
+            *code,
+            "{}: {r}",
+            String::from_utf8_lossy(line)
+        );
         assert!(!r["error"]["message"].as_str().unwrap().is_empty());
     }
     // The same connection still serves a good request.
-    let r = exchange(&mut s, b"{\"v\":1,\"id\":99,\"cmd\":\"get\",\"key\":\"predictor.mix\"}\n");
-    assert_eq!((r["id"].as_u64(), r["result"]["value"].as_f64()), (Some(99), Some(0.3)));
+    let r = exchange(
+        &mut s,
+        b"{\"v\":1,\"id\":99,\"cmd\":\"get\",\"key\":\"predictor.mix\"}\n",
+    );
+    assert_eq!(
+        (r["id"].as_u64(), r["result"]["value"].as_f64()),
+        (Some(99), Some(0.3))
+    );
     // A line over 64 KiB: an error, then the connection closes.
     let mut long = connect(&socket);
     let mut big = vec![b'x'; 70 * 1024];
@@ -333,7 +429,8 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
     drop(half);
     // A subscriber at 50 Hz that never reads, 100 idle connections, a storm.
     let mut deaf = connect(&socket);
-    deaf.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"subscribe\",\"rate_hz\":50}\n").unwrap();
+    deaf.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"subscribe\",\"rate_hz\":50}\n")
+        .unwrap();
     let idle: Vec<UnixStream> = (0..100).map(|_| connect(&socket)).collect();
     for _ in 0..300 {
         drop(UnixStream::connect(&socket).unwrap());
@@ -344,10 +441,16 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
     drop(idle);
     drop(deaf);
     let frames = after["frame"].as_u64().unwrap() - before["frame"].as_u64().unwrap();
-    println!("{frames} frames during the abuse; lost {}", after["frames_lost"]);
+    println!(
+        "{frames} frames during the abuse; lost {}",
+        after["frames_lost"]
+    );
     assert!(frames > 1000, "the loop ran on");
     assert_eq!(after["frames_lost"], 0);
-    assert_eq!(after["settings"]["predictor.mix"], 0.3, "no bad set took effect");
+    assert_eq!(
+        after["settings"]["predictor.mix"], 0.3,
+        "no bad set took effect"
+    );
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
 }
@@ -362,7 +465,9 @@ fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
     let socket = temp_socket(&dir);
     let notify = dir.path().join("notify");
     let listener = UnixDatagram::bind(&notify).unwrap();
-    listener.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+    listener
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
     let prefix = unique_prefix("ctl-notify");
     let stall_after = "6000";
     let daemon = Process::start_with_env(
@@ -378,28 +483,61 @@ fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
     let mut buf = [0u8; 4096];
     while t0.elapsed() < Duration::from_secs(40) {
         if let Ok(n) = listener.recv(&mut buf) {
-            messages.push((t0.elapsed().as_secs_f64(), String::from_utf8_lossy(&buf[..n]).into()));
+            messages.push((
+                t0.elapsed().as_secs_f64(),
+                String::from_utf8_lossy(&buf[..n]).into(),
+            ));
         }
         let stalled_for = messages
             .iter()
             .rev()
             .find(|m| m.1.contains("WATCHDOG=1"))
             .map(|m| t0.elapsed().as_secs_f64() - m.0);
-        if messages.iter().any(|m| m.1.contains("READY=1")) && stalled_for.is_some_and(|s| s > 2.5) {
+        if messages.iter().any(|m| m.1.contains("READY=1")) && stalled_for.is_some_and(|s| s > 2.5)
+        {
             break;
         }
     }
-    let ready = messages.iter().find(|m| m.1.contains("READY=1")).expect("READY=1").0;
-    let pings: Vec<f64> = messages.iter().filter(|m| m.1.contains("WATCHDOG=1")).map(|m| m.0).collect();
-    let status = messages.iter().find(|m| m.1.starts_with("STATUS=")).expect("STATUS=");
-    println!("READY at {ready:.1} s; {} pings, last at {:.1} s; {}", pings.len(), pings.last().unwrap_or(&0.0), status.1);
-    assert!(status.1.contains("Hz") && status.1.contains("residual"), "{}", status.1);
-    assert!(pings.len() >= 3, "periodic pings before the stall: {pings:?}");
+    let ready = messages
+        .iter()
+        .find(|m| m.1.contains("READY=1"))
+        .expect("READY=1")
+        .0;
+    let pings: Vec<f64> = messages
+        .iter()
+        .filter(|m| m.1.contains("WATCHDOG=1"))
+        .map(|m| m.0)
+        .collect();
+    let status = messages
+        .iter()
+        .find(|m| m.1.starts_with("STATUS="))
+        .expect("STATUS=");
+    println!(
+        "READY at {ready:.1} s; {} pings, last at {:.1} s; {}",
+        pings.len(),
+        pings.last().unwrap_or(&0.0),
+        status.1
+    );
+    assert!(
+        status.1.contains("Hz") && status.1.contains("residual"),
+        "{}",
+        status.1
+    );
+    assert!(
+        pings.len() >= 3,
+        "periodic pings before the stall: {pings:?}"
+    );
     for w in pings.windows(2) {
-        assert!(w[1] - w[0] < 0.45, "pings every half period (0.2 s), at most a little late: {pings:?}");
+        assert!(
+            w[1] - w[0] < 0.45,
+            "pings every half period (0.2 s), at most a little late: {pings:?}"
+        );
     }
     let last = *pings.last().unwrap();
-    assert!(t0.elapsed().as_secs_f64() - last > 2.5, "the pings stopped with the loop");
+    assert!(
+        t0.elapsed().as_secs_f64() - last > 2.5,
+        "the pings stopped with the loop"
+    );
     let (code, log) = daemon.stop();
     assert!(log.contains("heartbeat stopped"), "{log}");
     assert_eq!(code, Some(0), "a stop request still ends it cleanly: {log}");
@@ -421,7 +559,10 @@ fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
     let t0 = Instant::now();
     let (code, log) = daemon.wait(Duration::from_secs(10));
     let took = t0.elapsed();
-    println!("exited {code:?} {:.0} ms after the panic", took.as_secs_f64() * 1e3);
+    println!(
+        "exited {code:?} {:.0} ms after the panic",
+        took.as_secs_f64() * 1e3
+    );
     assert_eq!(code, Some(1), "{log}");
     assert!(took < Duration::from_secs(1), "{took:?}");
     assert!(log.contains("the mirrors were flattened"), "{log}");
@@ -435,7 +576,11 @@ fn sigterm_during_calibration_exits_zero_and_sigusr1_never_kills() {
     let dir = tempfile::tempdir().unwrap();
     let socket = temp_socket(&dir);
     let prefix = unique_prefix("ctl-calib");
-    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &["reconstructor.frames_per_poke=40"]));
+    let mut daemon = Process::start(&daemon_args(
+        &prefix,
+        &socket,
+        &["reconstructor.frames_per_poke=40"],
+    ));
     daemon.wait_for_log("simulated Keck-II ready", Duration::from_secs(60));
     daemon.signal(libc::SIGUSR1);
     std::thread::sleep(Duration::from_millis(300));
@@ -446,7 +591,10 @@ fn sigterm_during_calibration_exits_zero_and_sigusr1_never_kills() {
     assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
     assert!(log.contains("SIGUSR1: no filter worker yet"), "{log}");
     assert!(log.contains("stopped during calibration"), "{log}");
-    assert!(!log.contains("loop closed"), "it stopped before closing the loop: {log}");
+    assert!(
+        !log.contains("loop closed"),
+        "it stopped before closing the loop: {log}"
+    );
 }
 
 /// `systemd-analyze verify` accepts the unit, where the tool exists.
@@ -466,7 +614,9 @@ fn the_systemd_unit_verifies() {
     // The binary path and the user exist only once installed; everything else must pass.
     let problems: Vec<&str> = err
         .lines()
-        .filter(|l| !l.contains("/usr/local/bin/pwfcd") && !l.contains("User") && !l.trim().is_empty())
+        .filter(|l| {
+            !l.contains("/usr/local/bin/pwfcd") && !l.contains("User") && !l.trim().is_empty()
+        })
         .collect();
     assert!(problems.is_empty(), "{err}");
 }

@@ -15,7 +15,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 #[derive(Parser)]
-#[command(name = "pwfcctl", version, about = "Control a running pwfcd: status, mode, settings, filters")]
+#[command(
+    name = "pwfcctl",
+    version,
+    about = "Control a running pwfcd: status, mode, settings, filters"
+)]
 struct Cli {
     /// The daemon's control socket (default: found from --prefix, or $PWFC_SOCKET).
     #[arg(long, global = true)]
@@ -180,15 +184,25 @@ fn main() -> ExitCode {
         Cmd::Rebuild => Command::Rebuild,
         Cmd::Freeze => Command::Freeze,
         Cmd::Thaw => Command::Thaw,
-        Cmd::SaveFilter { path } => Command::SaveFilter { path: absolute(path) },
-        Cmd::LoadFilter { path } => Command::LoadFilter { path: absolute(path) },
+        Cmd::SaveFilter { path } => Command::SaveFilter {
+            path: absolute(path),
+        },
+        Cmd::LoadFilter { path } => Command::LoadFilter {
+            path: absolute(path),
+        },
         Cmd::OpenLoop => Command::OpenLoop,
         Cmd::CloseLoop => Command::CloseLoop,
         Cmd::Flatten => Command::Flatten,
         Cmd::Shutdown => Command::Shutdown,
         Cmd::Watch { rate } => {
-            if !(rate.is_finite() && (control::MIN_SUBSCRIBE_HZ..=control::MAX_SUBSCRIBE_HZ).contains(rate)) {
-                eprintln!("pwfcctl: --rate {rate}: allowed {} to {} refreshes a second", control::MIN_SUBSCRIBE_HZ, control::MAX_SUBSCRIBE_HZ);
+            if !(rate.is_finite()
+                && (control::MIN_SUBSCRIBE_HZ..=control::MAX_SUBSCRIBE_HZ).contains(rate))
+            {
+                eprintln!(
+                    "pwfcctl: --rate {rate}: allowed {} to {} refreshes a second",
+                    control::MIN_SUBSCRIBE_HZ,
+                    control::MAX_SUBSCRIBE_HZ
+                );
                 return ExitCode::from(2);
             }
             Command::Subscribe { rate_hz: *rate }
@@ -222,14 +236,21 @@ fn main() -> ExitCode {
                 println!("{}", serde_json::to_string(&e).unwrap_or_default());
             }
             eprintln!("pwfcctl: {}: {}", command.name(), e.message);
-            ExitCode::from(if e.code == ErrorCode::PermissionDenied { 4 } else { 1 })
+            ExitCode::from(if e.code == ErrorCode::PermissionDenied {
+                4
+            } else {
+                1
+            })
         }
     }
 }
 
 fn print_result(cli: &Cli, command: &Command, result: &serde_json::Value) {
     if cli.json {
-        println!("{}", serde_json::to_string_pretty(result).unwrap_or_default());
+        println!(
+            "{}",
+            serde_json::to_string_pretty(result).unwrap_or_default()
+        );
         return;
     }
     match command {
@@ -247,7 +268,9 @@ fn print_result(cli: &Cli, command: &Command, result: &serde_json::Value) {
         Command::Get { key: Some(_) } => println!("{}", result["value"]),
         Command::Set { key, .. } => println!(
             "{key}: {} → {}\n{}",
-            result["old"], result["new"], result["effect"].as_str().unwrap_or("")
+            result["old"],
+            result["new"],
+            result["effect"].as_str().unwrap_or("")
         ),
         _ => {
             let text = ["message", "done", "rebuild"]
@@ -269,7 +292,10 @@ fn status_table(s: &Status) -> String {
     let name = |m: Option<ControllerMode>| m.map_or("-", |m| m.name());
     let mut t = String::new();
     let mut row = |k: &str, v: String| t.push_str(&format!("{k:<16} {v}\n"));
-    row("prefix", format!("{} (pwfcd {}, up {:.0} s)", s.prefix, s.version, s.uptime_s));
+    row(
+        "prefix",
+        format!("{} (pwfcd {}, up {:.0} s)", s.prefix, s.version, s.uptime_s),
+    );
     let mode = if s.mode_requested == s.mode_running {
         name(s.mode_running).to_string()
     } else {
@@ -277,29 +303,56 @@ fn status_table(s: &Status) -> String {
             "{} (requested {}{})",
             name(s.mode_running),
             name(s.mode_requested),
-            s.mode_reason.as_ref().map_or(String::new(), |r| format!(": {r}"))
+            s.mode_reason
+                .as_ref()
+                .map_or(String::new(), |r| format!(": {r}"))
         )
     };
     row("mode", mode);
-    row("loop", if s.loop_closed { "closed".into() } else { "open (mirrors flat)".into() });
+    row(
+        "loop",
+        if s.loop_closed {
+            "closed".into()
+        } else {
+            "open (mirrors flat)".into()
+        },
+    );
     row(
         "frame rate",
-        format!("{:.1} Hz of {} (frame {})", s.frame_rate_hz, s.nominal_rate_hz, s.frame),
+        format!(
+            "{:.1} Hz of {} (frame {})",
+            s.frame_rate_hz, s.nominal_rate_hz, s.frame
+        ),
     );
     row(
         "residual",
-        format!("{:.1} nm median, {:.1} nm std (last {:.1} s)", s.residual_median_nm, s.residual_std_nm, s.window_s),
+        format!(
+            "{:.1} nm median, {:.1} nm std (last {:.1} s)",
+            s.residual_median_nm, s.residual_std_nm, s.window_s
+        ),
     );
     row(
         "true residual",
-        format!("{} nm, Strehl(K) {}", opt(s.true_residual_median_nm, 1), opt(s.strehl_k_median, 3)),
+        format!(
+            "{} nm, Strehl(K) {}",
+            opt(s.true_residual_median_nm, 1),
+            opt(s.strehl_k_median, 3)
+        ),
     );
-    let p = |x: &control::Percentiles| format!("p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0}", x.p50, x.p99, x.p999, x.max);
+    let p = |x: &control::Percentiles| {
+        format!(
+            "p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0}",
+            x.p50, x.p99, x.p999, x.max
+        )
+    };
     row("compute µs", p(&s.compute_us));
     row("wake-up µs", p(&s.wake_up_us));
     row(
         "counters",
-        format!("misses {} | lost frames {} | telemetry dropped {}", s.deadline_misses, s.frames_lost, s.telemetry_dropped),
+        format!(
+            "misses {} | lost frames {} | telemetry dropped {}",
+            s.deadline_misses, s.frames_lost, s.telemetry_dropped
+        ),
     );
     row(
         "filter",
@@ -312,8 +365,13 @@ fn status_table(s: &Status) -> String {
                 f.score,
                 f.history,
                 f.training_frames,
-                f.trained_for_mix.map_or(String::new(), |m| format!(", trained for m = {m}")),
-                if f.fits { "" } else { "; does not fit the law in force" }
+                f.trained_for_mix
+                    .map_or(String::new(), |m| format!(", trained for m = {m}")),
+                if f.fits {
+                    ""
+                } else {
+                    "; does not fit the law in force"
+                }
             ),
             None => "none yet".into(),
         },
@@ -354,7 +412,9 @@ fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failu
             println!("{result}");
             continue;
         }
-        let Ok(s) = serde_json::from_value::<Status>(result) else { continue };
+        let Ok(s) = serde_json::from_value::<Status>(result) else {
+            continue;
+        };
         // Refresh in place, like top.
         print!("\x1b[H\x1b[2J");
         let f = s.filter.as_ref();
@@ -362,18 +422,42 @@ fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failu
         println!(
             "  mode {:<11} m = {:<5} loop {}",
             s.mode_running.map_or("-", |m| m.name()),
-            s.settings.get("predictor.mix").map_or("?".into(), |v| v.to_string()),
+            s.settings
+                .get("predictor.mix")
+                .map_or("?".into(), |v| v.to_string()),
             if s.loop_closed { "closed" } else { "OPEN" }
         );
-        println!("  residual     {:>7.1} nm (std {:.1})", s.residual_median_nm, s.residual_std_nm);
-        println!("  true         {:>7} nm   Strehl(K) {}", opt(s.true_residual_median_nm, 1), opt(s.strehl_k_median, 3));
-        println!("  rate         {:>7.1} Hz of {}", s.frame_rate_hz, s.nominal_rate_hz);
-        println!("  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs", s.compute_us.p99, s.wake_up_us.p99);
-        println!("  misses       {:>7}      lost frames {}", s.deadline_misses, s.frames_lost);
+        println!(
+            "  residual     {:>7.1} nm (std {:.1})",
+            s.residual_median_nm, s.residual_std_nm
+        );
+        println!(
+            "  true         {:>7} nm   Strehl(K) {}",
+            opt(s.true_residual_median_nm, 1),
+            opt(s.strehl_k_median, 3)
+        );
+        println!(
+            "  rate         {:>7.1} Hz of {}",
+            s.frame_rate_hz, s.nominal_rate_hz
+        );
+        println!(
+            "  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs",
+            s.compute_us.p99, s.wake_up_us.p99
+        );
+        println!(
+            "  misses       {:>7}      lost frames {}",
+            s.deadline_misses, s.frames_lost
+        );
         println!(
             "  filter       {:>7}      {}",
             f.map_or("none".into(), |f| f.id.to_string()),
-            f.map_or(format!("{} of {} POL frames", s.worker.frames_held, s.worker.frames_needed), |f| format!("{:.0} s old, score {:.3}", f.age_s, f.score))
+            f.map_or(
+                format!(
+                    "{} of {} POL frames",
+                    s.worker.frames_held, s.worker.frames_needed
+                ),
+                |f| format!("{:.0} s old, score {:.3}", f.age_s, f.score)
+            )
         );
         std::io::stdout().flush().ok();
     }
@@ -383,5 +467,10 @@ fn control_time() -> String {
     let t = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    format!("{:02}:{:02}:{:02} UTC", (t / 3600) % 24, (t / 60) % 60, t % 60)
+    format!(
+        "{:02}:{:02}:{:02} UTC",
+        (t / 3600) % 24,
+        (t / 60) % 60,
+        t % 60
+    )
 }

@@ -9,9 +9,7 @@ use super::rt::{Request, RtCounters};
 use super::trs::Live;
 use super::worker::{LoadJob, WorkerControl};
 use config::{Config, RuntimeEffect};
-use protocol::control::{
-    self, Command, ErrorCode, FilterStatus, Reply, Status, MAX_LINE_BYTES,
-};
+use protocol::control::{self, Command, ErrorCode, FilterStatus, Reply, Status, MAX_LINE_BYTES};
 use protocol::services::ControllerMode;
 use rtc::ControlLaw;
 use std::collections::HashSet;
@@ -212,7 +210,10 @@ async fn run(
 /// Bind the socket at `path`: its directory made if missing (mode 0770, or
 /// 0700 for a per-user /tmp directory), a stale socket from a crashed run
 /// replaced, a live one refused; then the configured mode and group.
-pub fn bind(path: &Path, c: &config::ControlConfig) -> anyhow::Result<std::os::unix::net::UnixListener> {
+pub fn bind(
+    path: &Path,
+    c: &config::ControlConfig,
+) -> anyhow::Result<std::os::unix::net::UnixListener> {
     use std::os::unix::fs::PermissionsExt;
     if let Some(dir) = path.parent() {
         if !dir.exists() {
@@ -236,18 +237,19 @@ pub fn bind(path: &Path, c: &config::ControlConfig) -> anyhow::Result<std::os::u
                 path.display()
             );
         }
-        std::fs::remove_file(path)
-            .map_err(|e| anyhow::anyhow!("cannot remove the stale socket {}: {e}", path.display()))?;
+        std::fs::remove_file(path).map_err(|e| {
+            anyhow::anyhow!("cannot remove the stale socket {}: {e}", path.display())
+        })?;
     }
-    let std_listener = std::os::unix::net::UnixListener::bind(path).map_err(|e| {
-        anyhow::anyhow!("cannot create the control socket {}: {e}", path.display())
-    })?;
+    let std_listener = std::os::unix::net::UnixListener::bind(path)
+        .map_err(|e| anyhow::anyhow!("cannot create the control socket {}: {e}", path.display()))?;
     std_listener.set_nonblocking(true)?;
     let mode = c.socket_mode_bits().expect("validated");
     std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))?;
     if !c.socket_group.is_empty() {
-        let gid = group_id(&c.socket_group)
-            .ok_or_else(|| anyhow::anyhow!("control.socket_group: no group {:?}", c.socket_group))?;
+        let gid = group_id(&c.socket_group).ok_or_else(|| {
+            anyhow::anyhow!("control.socket_group: no group {:?}", c.socket_group)
+        })?;
         let p = std::ffi::CString::new(path.as_os_str().as_encoded_bytes())?;
         // SAFETY: chown on a path we just created; -1 keeps the owner.
         if unsafe { libc::chown(p.as_ptr(), u32::MAX, gid) } != 0 {
@@ -269,9 +271,17 @@ async fn accept_loop(listener: tokio::net::UnixListener, shared: Arc<Shared>) {
             continue;
         };
         if shared.clients.load(Ordering::Relaxed) >= max {
-            let line = Reply::error(0, ErrorCode::Refused, format!("{max} clients are connected already (control.max_clients); try again later")).to_line();
+            let line = Reply::error(
+                0,
+                ErrorCode::Refused,
+                format!(
+                    "{max} clients are connected already (control.max_clients); try again later"
+                ),
+            )
+            .to_line();
             tokio::spawn(async move {
-                let _ = tokio::time::timeout(WRITE_TIMEOUT, stream.write_all(line.as_bytes())).await;
+                let _ =
+                    tokio::time::timeout(WRITE_TIMEOUT, stream.write_all(line.as_bytes())).await;
             });
             continue;
         }
@@ -310,7 +320,9 @@ async fn read_line(
             return Err(Reply::error(
                 0,
                 ErrorCode::Malformed,
-                format!("a request line longer than {MAX_LINE_BYTES} bytes; closing the connection"),
+                format!(
+                    "a request line longer than {MAX_LINE_BYTES} bytes; closing the connection"
+                ),
             ));
         }
         if done {
@@ -431,10 +443,20 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             match key {
                 None => Reply::ok(id, serde_json::Value::Object(settings(&cfg))),
                 Some(k) => match cfg.get(&k).filter(|_| config::runtime_effect(&k).is_some()) {
-                    Some(v) => Reply::ok(id, serde_json::json!({ "key": k, "value": toml_to_json(&v) })),
+                    Some(v) => Reply::ok(
+                        id,
+                        serde_json::json!({ "key": k, "value": toml_to_json(&v) }),
+                    ),
                     None => {
-                        let keys: Vec<&str> = config::RUNTIME_KEYS.iter().map(|(k, _)| *k).collect();
-                        refuse(ErrorCode::InvalidValue, format!("{k} is not a run-time setting; those are: {}", keys.join(", ")))
+                        let keys: Vec<&str> =
+                            config::RUNTIME_KEYS.iter().map(|(k, _)| *k).collect();
+                        refuse(
+                            ErrorCode::InvalidValue,
+                            format!(
+                                "{k} is not a run-time setting; those are: {}",
+                                keys.join(", ")
+                            ),
+                        )
                     }
                 },
             }
@@ -442,14 +464,21 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
         Command::Set { key, value } => set(s, id, &key, value, uid),
         Command::Mode { mode } => {
             if mode == ControllerMode::Open {
-                return refuse(ErrorCode::InvalidValue, "mode is integrator or predictor; open the loop with open-loop".into());
+                return refuse(
+                    ErrorCode::InvalidValue,
+                    "mode is integrator or predictor; open the loop with open-loop".into(),
+                );
             }
             if mode == ControllerMode::Predictor {
                 if let Some(why) = predictor_unavailable(s) {
-                    return refuse(ErrorCode::Refused, format!("the predictor cannot run: {why}"));
+                    return refuse(
+                        ErrorCode::Refused,
+                        format!("the predictor cannot run: {why}"),
+                    );
                 }
             }
-            let old = ControllerMode::from_u32(s.counters.state.mode_requested.load(Ordering::Relaxed));
+            let old =
+                ControllerMode::from_u32(s.counters.state.mode_requested.load(Ordering::Relaxed));
             match send(s, Request::Mode(mode)) {
                 Ok(frame) => {
                     tracing::info!(uid, old = ?old.map(|m| m.name()), new = mode.name(), frame, "control socket: mode changed");
@@ -466,18 +495,29 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
         Command::Freeze | Command::Thaw => {
             let frozen = matches!(command, Command::Freeze);
             s.worker.frozen.store(frozen, Ordering::Relaxed);
-            tracing::info!(uid, frozen, "control socket: automatic rebuilds {}", if frozen { "frozen" } else { "thawed" });
+            tracing::info!(
+                uid,
+                frozen,
+                "control socket: automatic rebuilds {}",
+                if frozen { "frozen" } else { "thawed" }
+            );
             Reply::ok(id, serde_json::json!({ "frozen": frozen }))
         }
         Command::SaveFilter { path } => {
             let Some(f) = s.worker.in_service.lock().unwrap().clone() else {
-                return refuse(ErrorCode::Refused, "no filter has been put in service yet".into());
+                return refuse(
+                    ErrorCode::Refused,
+                    "no filter has been put in service yet".into(),
+                );
             };
             let prefix = crate::filter_file::prefix_of(Path::new(&path));
             match crate::filter_file::save(&f, &prefix) {
                 Ok(()) => {
                     tracing::info!(uid, id = f.meta.id, path = %prefix.display(), "control socket: filter saved");
-                    Reply::ok(id, serde_json::json!({ "filter": f.meta.id, "prefix": prefix }))
+                    Reply::ok(
+                        id,
+                        serde_json::json!({ "filter": f.meta.id, "prefix": prefix }),
+                    )
                 }
                 Err(e) => refuse(ErrorCode::Failed, format!("{e:#}")),
             }
@@ -488,12 +528,23 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
                 Err(e) => return refuse(ErrorCode::Failed, format!("{e:#}")),
             };
             let (tx, rx) = std::sync::mpsc::sync_channel(1);
-            *s.worker.load.lock().unwrap() = Some(LoadJob { filter: f, reply: tx });
-            tracing::info!(uid, path, "control socket: filter file loaded; validating it on live POL");
+            *s.worker.load.lock().unwrap() = Some(LoadJob {
+                filter: f,
+                reply: tx,
+            });
+            tracing::info!(
+                uid,
+                path,
+                "control socket: filter file loaded; validating it on live POL"
+            );
             match rx.recv_timeout(Duration::from_secs(120)) {
                 Ok(Ok(message)) => Reply::ok(id, serde_json::json!({ "message": message })),
                 Ok(Err(e)) => refuse(ErrorCode::Refused, e),
-                Err(_) => refuse(ErrorCode::Failed, "no validation within 120 s: the worker holds too few POL frames or is busy".into()),
+                Err(_) => refuse(
+                    ErrorCode::Failed,
+                    "no validation within 120 s: the worker holds too few POL frames or is busy"
+                        .into(),
+                ),
             }
         }
         Command::OpenLoop | Command::CloseLoop | Command::Flatten => {
@@ -515,7 +566,10 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             s.stop.store(true, Ordering::Relaxed);
             Reply::ok(id, serde_json::json!({ "stopping": true }))
         }
-        Command::Subscribe { .. } => refuse(ErrorCode::BadRequest, "subscribe is served by the connection".into()),
+        Command::Subscribe { .. } => refuse(
+            ErrorCode::BadRequest,
+            "subscribe is served by the connection".into(),
+        ),
     }
 }
 
@@ -531,7 +585,10 @@ fn send(s: &Shared, r: Request) -> Result<u64, String> {
     let t0 = Instant::now();
     while s.counters.requests_applied.load(Ordering::Acquire) <= before + queued {
         if t0.elapsed() > Duration::from_secs(2) {
-            return Err("the real-time thread did not apply the change within 2 s (is the loop stalled?)".into());
+            return Err(
+                "the real-time thread did not apply the change within 2 s (is the loop stalled?)"
+                    .into(),
+            );
         }
         std::thread::sleep(Duration::from_millis(1));
     }
@@ -552,7 +609,9 @@ fn predictor_unavailable(s: &Shared) -> Option<String> {
             "no validated filter yet (the worker holds {} of the {} POL frames a build needs{})",
             w.frames_held,
             w.frames_needed,
-            w.last_rejection.as_ref().map_or(String::new(), |r| format!("; the last build was rejected: {r}"))
+            w.last_rejection.as_ref().map_or(String::new(), |r| format!(
+                "; the last build was rejected: {r}"
+            ))
         ));
     }
     if !s.counters.state.filter_fits.load(Ordering::Relaxed) {
@@ -565,7 +624,11 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
     let v = match json_to_toml(&value) {
         Some(v) => v,
         None => {
-            return Reply::error(id, ErrorCode::InvalidValue, format!("{key}: {value} is not a number, string or boolean"))
+            return Reply::error(
+                id,
+                ErrorCode::InvalidValue,
+                format!("{key}: {value} is not a number, string or boolean"),
+            )
         }
     };
     let mut cfg = s.cfg.lock().unwrap();
@@ -604,7 +667,10 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
     };
     tracing::info!(uid, key, old = ?old_value, new = ?new_value, "control socket: setting changed");
     *cfg = new;
-    Reply::ok(id, serde_json::json!({ "key": key, "old": old_value, "new": new_value, "effect": note }))
+    Reply::ok(
+        id,
+        serde_json::json!({ "key": key, "old": old_value, "new": new_value, "effect": note }),
+    )
 }
 
 fn json_to_toml(v: &serde_json::Value) -> Option<toml::Value> {
@@ -657,7 +723,9 @@ pub fn status(s: &Shared) -> Status {
         validation: m.validation.describe(),
     });
     let mode_reason = match (requested, running) {
-        (Some(ControllerMode::Predictor), Some(ControllerMode::Integrator)) => predictor_unavailable(s),
+        (Some(ControllerMode::Predictor), Some(ControllerMode::Integrator)) => {
+            predictor_unavailable(s)
+        }
         _ => None,
     };
     Status {
@@ -705,7 +773,9 @@ pub fn short_status(st: &Status) -> String {
         st.frame_rate_hz,
         mode,
         st.residual_median_nm,
-        st.filter.as_ref().map_or("none".to_string(), |f| f.id.to_string()),
+        st.filter
+            .as_ref()
+            .map_or("none".to_string(), |f| f.id.to_string()),
         st.deadline_misses,
         st.frames_lost
     )
@@ -721,7 +791,9 @@ async fn notify_systemd(s: Arc<Shared>) {
     let mut ready = false;
     let mut last_status = Instant::now() - Duration::from_secs(1);
     let mut last_ping = Instant::now();
-    let tick = ping.unwrap_or(Duration::from_secs(1)).min(Duration::from_millis(250));
+    let tick = ping
+        .unwrap_or(Duration::from_secs(1))
+        .min(Duration::from_millis(250));
     loop {
         tokio::time::sleep(tick).await;
         if !ready && s.counters.frames.load(Ordering::Relaxed) > 0 {
@@ -740,7 +812,9 @@ async fn notify_systemd(s: Arc<Shared>) {
                 if beat != last_beat {
                     let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
                 } else {
-                    tracing::error!("the real-time thread's heartbeat stopped: no WATCHDOG=1 to systemd");
+                    tracing::error!(
+                        "the real-time thread's heartbeat stopped: no WATCHDOG=1 to systemd"
+                    );
                 }
                 last_beat = beat;
                 last_ping = Instant::now();

@@ -120,8 +120,10 @@ pub struct RtState {
 
 impl RtState {
     pub fn publish(&self, p: &Pipeline) {
-        self.mode_requested.store(p.mode() as u32, Ordering::Relaxed);
-        self.mode_running.store(p.running() as u32, Ordering::Relaxed);
+        self.mode_requested
+            .store(p.mode() as u32, Ordering::Relaxed);
+        self.mode_running
+            .store(p.running() as u32, Ordering::Relaxed);
         self.loop_closed.store(p.loop_closed(), Ordering::Relaxed);
         self.filter_id
             .store(p.filter().map_or(0, |f| f.meta.id), Ordering::Relaxed);
@@ -422,8 +424,12 @@ fn apply_requests(ctx: &mut RtContext) {
             Request::Flatten => ctx.pipeline.reset(),
         }
         let state = &ctx.counters.state;
-        state.applied_after_frame.store(state.last_frame.load(Ordering::Relaxed), Ordering::Relaxed);
-        ctx.counters.requests_applied.fetch_add(1, Ordering::Release);
+        state
+            .applied_after_frame
+            .store(state.last_frame.load(Ordering::Relaxed), Ordering::Relaxed);
+        ctx.counters
+            .requests_applied
+            .fetch_add(1, Ordering::Release);
         state.publish(&ctx.pipeline);
     }
 }

@@ -250,7 +250,8 @@ pub fn spawn(
     } = links;
     let (to_trainer, from_collector) = mpsc::sync_channel::<Job>(1);
     let collector = {
-        let (cfg, names, control, stop) = (cfg.clone(), names.clone(), control.clone(), stop.clone());
+        let (cfg, names, control, stop) =
+            (cfg.clone(), names.clone(), control.clone(), stop.clone());
         std::thread::Builder::new()
             .name("pwfc-pol-in".into())
             .spawn(move || {
@@ -429,7 +430,11 @@ fn train_loop(
                 control.rebuild.store(true, Ordering::Relaxed);
             }
             Ok((f, _, reply)) => {
-                let what = if reply.is_some() { "loaded filter" } else { "new filter" };
+                let what = if reply.is_some() {
+                    "loaded filter"
+                } else {
+                    "new filter"
+                };
                 let message = format!(
                     "{what} {id} validated on live POL ({}) in {:.2} s; the pipeline adopts it at the next frame",
                     f.meta.validation.describe(),
@@ -439,7 +444,8 @@ fn train_loop(
                 let meta = f.meta.clone();
                 let copy = f.clone();
                 if to_rt.push(Box::new(f)).is_err() {
-                    let why = "the pipeline has not taken the previous filter yet; this one is dropped";
+                    let why =
+                        "the pipeline has not taken the previous filter yet; this one is dropped";
                     tracing::warn!(id, "{why}");
                     if let Some(r) = reply {
                         let _ = r.try_send(Err(why.into()));
