@@ -436,7 +436,7 @@ fn train_loop(
                     "new filter"
                 };
                 let message = format!(
-                    "{what} {id} validated on live POL ({}) in {:.2} s; the pipeline adopts it at the next frame",
+                    "{what} validated: id {id}, on live POL ({}), in {:.2} s; the pipeline adopts it at the next frame",
                     f.meta.validation.describe(),
                     t0.elapsed().as_secs_f64()
                 );
