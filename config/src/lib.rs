@@ -13,6 +13,10 @@ use std::path::Path;
 
 pub use stability::{integrator_gain_limit, integrator_is_stable};
 
+/// The longest POL history n a filter may have (predictor.history); the
+/// pipeline's history buffer is sized for it, so n can change at run time.
+pub const MAX_HISTORY: u32 = 16;
+
 /// The complete default configuration, with a comment on every key.
 /// `pwfcd config default` prints it; a test checks it equals [`Config::default`].
 pub const DEFAULT_TOML: &str = include_str!("default.toml");
@@ -652,8 +656,16 @@ impl Config {
     /// The value of `section.key`, as TOML.
     pub fn get(&self, key: &str) -> Option<toml::Value> {
         let table = toml::Table::try_from(self).ok()?;
-        let (section, name) = key.split_once('.')?;
-        table.get(section)?.get(name).cloned()
+        lookup(&table, key)
+    }
+
+    /// Every run-time key ([`RUNTIME_KEYS`]) with its value, from one serialisation.
+    pub fn runtime_settings(&self) -> Vec<(&'static str, toml::Value)> {
+        let table = toml::Table::try_from(self).expect("a config serialises");
+        RUNTIME_KEYS
+            .iter()
+            .filter_map(|(k, _)| lookup(&table, k).map(|v| (*k, v)))
+            .collect()
     }
 
     /// Frame period in nanoseconds.
@@ -779,7 +791,7 @@ impl Config {
             "predictor.history",
             p.history as f64,
             1.0,
-            16.0,
+            MAX_HISTORY as f64,
             "n, frames of POL history the filter sees",
         );
         v.range(
@@ -1171,6 +1183,12 @@ impl Validator {
             why: why.into(),
         });
     }
+}
+
+/// `section.key` in a serialised configuration.
+fn lookup(table: &toml::Table, key: &str) -> Option<toml::Value> {
+    let (section, name) = key.split_once('.')?;
+    table.get(section)?.get(name).cloned()
 }
 
 fn syntax_error(text: &str, source: &str, e: &toml::de::Error) -> ConfigError {

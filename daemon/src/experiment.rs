@@ -98,7 +98,7 @@ struct Lab {
 impl Lab {
     fn new(cfg: &Config, total_frames: u64) -> anyhow::Result<Lab> {
         let mut cfg = cfg.clone();
-        cfg.predictor.history = 16; // room for any n a scan asks for
+        cfg.predictor.history = config::MAX_HISTORY; // room for any n a scan asks for
         let integrator = ControlLaw::from_config(&cfg).with_mix(0.0);
         let (hw, pipeline) = build(&cfg)?;
         let progress = ProgressBar::new(total_frames);

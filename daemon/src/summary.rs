@@ -59,7 +59,7 @@ pub fn calibrated_pipeline(
         calibration,
         ControlLaw::from_config(cfg),
         // Room for any n (predictor.history may change while the loop runs).
-        16,
+        config::MAX_HISTORY as usize,
     );
     if !cfg.predictor.filter_file.is_empty() {
         let path = std::path::Path::new(&cfg.predictor.filter_file);
@@ -78,15 +78,13 @@ pub fn calibrated_pipeline(
             score = filter.meta.validation.score,
             "filter loaded"
         );
-        if let Some(law) = filter.meta.law {
-            let running = ControlLaw::from_config(cfg);
-            if !law.same_loop(&running) {
-                tracing::warn!(
-                    trained_for = %law,
-                    running = %running,
-                    "the filter was trained in closed loop for another control law: its correction will not be the one validated; retrain it (pwfcd train) for these settings"
-                );
-            }
+        let running = ControlLaw::from_config(cfg);
+        if let (false, Some(law)) = (filter.fits(&running), filter.meta.law) {
+            tracing::warn!(
+                trained_for = %law,
+                running = %running,
+                "the filter was trained in closed loop for another control law: its correction will not be the one validated; retrain it (pwfcd train) for these settings"
+            );
         }
         pipeline.swap_filter(Some(Box::new(filter))).map_err(|_| {
             anyhow::anyhow!(

@@ -6,6 +6,7 @@
 //! control socket changing the law and toggling the mode every 500 frames.
 
 use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
+use pwfc_e2e_tests::SHORT_TRAINING;
 use pwfcd::service::{self, rt::RtHooks};
 
 #[global_allocator]
@@ -19,28 +20,19 @@ fn the_rt_thread_allocates_nothing_over_10000_frames_with_filter_swaps() {
     unwatch();
     assert_eq!(take_events(), 2);
 
-    let overrides: Vec<String> = [
-        format!("service.prefix=noalloc-{}", std::process::id()),
-        "sim.samples_per_subaperture=4".into(),
-        "service.camera_buffer_frames=128".into(),
-        "predictor.training_frames=3000".into(),
-        "predictor.validation_frames=1000".into(),
-        "predictor.history=2".into(),
-        "predictor.alpha_relative=0.1".into(),
-        // Short windows do not beat the delay on this atmosphere; the test is
-        // about the swap, so accept them (see tests/tests/service.rs).
-        "predictor.max_validation_score=3".into(),
-        "predictor.mix=0.3".into(),
-        "predictor.rebuild_interval_s=1.5".into(),
-    ]
-    .into();
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("pwfcd.sock");
-    let overrides = {
-        let mut o: Vec<String> = overrides;
-        o.push(format!("control.socket={}", socket.display()));
-        o
-    };
+    // The service tests' short training windows (filters accepted up to 3×
+    // the delay's error: the test is about the swaps, not the optics).
+    let overrides: Vec<String> = [
+        format!("service.prefix=noalloc-{}", std::process::id()),
+        "service.camera_buffer_frames=128".into(),
+        "predictor.rebuild_interval_s=1.5".into(),
+        format!("control.socket={}", socket.display()),
+    ]
+    .into_iter()
+    .chain(SHORT_TRAINING.iter().map(|s| s.to_string()))
+    .collect();
     let cfg = config::Config::embedded(&overrides).unwrap();
     // The operator: every 0.5 s (500 frames at 1 kHz) a new gain, a new m, or
     // a mode switch, through the socket as pwfcctl sends them.

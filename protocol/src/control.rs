@@ -361,8 +361,24 @@ pub struct Status {
     /// Why the running mode differs from the requested one, if it does.
     pub mode_reason: Option<String>,
     pub loop_closed: bool,
-    pub frame: u64,
     pub nominal_rate_hz: f64,
+    /// The loop over the last second (its fields appear at the top level).
+    #[serde(flatten)]
+    pub window: LoopWindow,
+    pub deadline_misses: u64,
+    pub frames_lost: u64,
+    pub telemetry_dropped: u64,
+    pub filter: Option<FilterStatus>,
+    pub worker: WorkerStatus,
+    /// The running settings, key → value.
+    pub settings: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The loop over a window of frames, as the telemetry thread measures it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LoopWindow {
+    /// Camera frame counter of the newest frame.
+    pub frame: u64,
     pub frame_rate_hz: f64,
     /// Over the last `window_s` seconds.
     pub window_s: f64,
@@ -373,13 +389,6 @@ pub struct Status {
     pub strehl_k_median: Option<f64>,
     pub compute_us: Percentiles,
     pub wake_up_us: Percentiles,
-    pub deadline_misses: u64,
-    pub frames_lost: u64,
-    pub telemetry_dropped: u64,
-    pub filter: Option<FilterStatus>,
-    pub worker: WorkerStatus,
-    /// The running settings, key → value.
-    pub settings: serde_json::Map<String, serde_json::Value>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -107,6 +107,15 @@ pub struct FilterMeta {
     pub validation: Validation,
 }
 
+impl FilterMeta {
+    /// Whether the filter is right for the loop running `law`: one trained
+    /// for x_{k+τ} fits any law; one trained in closed loop only the loop it
+    /// was trained (and validated) for.
+    pub fn fits(&self, law: &ControlLaw) -> bool {
+        self.law.is_none_or(|trained| trained.same_loop(law))
+    }
+}
+
 #[derive(Clone)]
 pub struct Filter {
     pub meta: FilterMeta,
@@ -184,11 +193,9 @@ impl Filter {
         self.meta.outputs_restricted = true;
     }
 
-    /// Whether this filter is right for the loop running `law`: a filter
-    /// trained for x_{k+τ} fits any law; one trained in closed loop only
-    /// the loop it was trained (and validated) for.
+    /// [`FilterMeta::fits`].
     pub fn fits(&self, law: &ControlLaw) -> bool {
-        self.meta.law.is_none_or(|trained| trained.same_loop(law))
+        self.meta.fits(law)
     }
 
     /// Persistence ŷ_k = x_k (F0 = [I 0 … 0]), for tests and as a safe start.

@@ -3,6 +3,80 @@
 
 pub mod alloc_count;
 
+/// The settings the service tests run with: a cheaper simulator and a filter
+/// worker that trains on short windows (l = 3000), so that several rebuilds
+/// fit in a test. Filters that short do not beat the pure delay on this
+/// atmosphere (README, "Filter worker"), so they are accepted up to 3× the
+/// delay's error and mixed in at m = 0.3: the tests exercise the machinery,
+/// not the optics.
+pub const SHORT_TRAINING: &[&str] = &[
+    "sim.samples_per_subaperture=4",
+    "predictor.training_frames=3000",
+    "predictor.validation_frames=1000",
+    "predictor.history=2",
+    "predictor.alpha_relative=0.1",
+    "predictor.max_validation_score=3",
+    "predictor.mix=0.3",
+];
+
+/// `pwfcd record`'s numpy rows, as a test reads them back.
+pub mod rows {
+    use std::path::Path;
+
+    /// pol.npy and residual.npy.
+    #[derive(npyz::Deserialize, Clone, Copy)]
+    pub struct PolRow {
+        pub frame_counter: u64,
+        pub timestamp_ns: u64,
+        pub filter_id: u64,
+        pub mode: u32,
+        pub mix: f32,
+        pub values_nm: [f32; 349],
+    }
+
+    /// commands.npy.
+    #[derive(npyz::Deserialize, Clone, Copy)]
+    pub struct CommandRow {
+        pub frame_counter: u64,
+        pub timestamp_ns: u64,
+        pub actuators_nm: [f32; 349],
+        pub tip_tilt_nm_per_m: [f32; 2],
+    }
+
+    /// metrics.npy.
+    #[derive(npyz::Deserialize, Clone, Copy)]
+    pub struct MetricsRow {
+        pub frame_counter: u64,
+        pub timestamp_ns: u64,
+        pub filter_id: u64,
+        pub mode: u32,
+        pub mix: f32,
+        pub residual_rms_nm: f32,
+        pub clipped_actuators: u32,
+        pub dark_subapertures: u32,
+        pub compute_latency_ns: u64,
+        pub wake_delay_ns: u64,
+        pub deadline_missed: u32,
+        pub has_truth: u32,
+        pub true_residual_rms_nm: f32,
+        pub true_residual_rms_no_tt_nm: f32,
+        pub open_loop_rms_nm: f32,
+        pub open_loop_rms_no_tt_nm: f32,
+        pub strehl_k: f32,
+        pub frames_lost_before: u64,
+        pub compute_cpu_ns: u64,
+    }
+
+    /// Every row of an .npy file.
+    pub fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
+        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        npyz::NpyFile::new(&bytes[..])
+            .unwrap()
+            .into_vec::<T>()
+            .unwrap()
+    }
+}
+
 use std::path::PathBuf;
 use std::process::Command;
 

@@ -6,7 +6,8 @@
 //! Short training windows as in tests/tests/service.rs (filters accepted up
 //! to 3× the delay's error): these tests exercise the operations, not the optics.
 
-use pwfc_e2e_tests::{pwfcctl_path, unique_prefix, Process};
+use pwfc_e2e_tests::rows::{read, CommandRow, PolRow};
+use pwfc_e2e_tests::{pwfcctl_path, unique_prefix, Process, SHORT_TRAINING};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixDatagram, UnixStream};
 use std::path::{Path, PathBuf};
@@ -19,28 +20,44 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn daemon_args(prefix: &str, socket: &Path, extra: &[&str]) -> Vec<String> {
-    let mut v: Vec<String> = [
-        format!("service.prefix={prefix}"),
-        format!("control.socket={}", socket.display()),
-        "sim.samples_per_subaperture=4".into(),
-        "service.camera_buffer_frames=512".into(),
-        "service.subscriber_buffer_frames=3000".into(),
-        "realtime.status_interval_s=1".into(),
-        "predictor.training_frames=3000".into(),
-        "predictor.validation_frames=1000".into(),
-        "predictor.history=2".into(),
-        "predictor.alpha_relative=0.1".into(),
-        "predictor.max_validation_score=3".into(),
-        "predictor.mix=0.3".into(),
-        "predictor.rebuild_interval_s=600".into(),
-    ]
-    .into_iter()
-    .chain(extra.iter().map(|s| s.to_string()))
-    .flat_map(|s| ["--set".to_string(), s])
-    .collect();
-    v.push("run".into());
-    v
+/// Where a test's daemon lives: a directory others may traverse (the
+/// permission test runs pwfcctl as nobody), its socket there, its prefix.
+struct Site {
+    dir: tempfile::TempDir,
+    socket: PathBuf,
+    prefix: String,
+}
+
+impl Site {
+    fn new(test: &str) -> Site {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+        Site {
+            socket: dir.path().join("pwfcd.sock"),
+            prefix: unique_prefix(test),
+            dir,
+        }
+    }
+
+    /// `pwfcd run` with the short training windows, no timed rebuilds,
+    /// `extra` settings and `env`.
+    fn start(&self, extra: &[&str], env: &[(&str, &str)]) -> Process {
+        let mut args: Vec<String> = [
+            format!("service.prefix={}", self.prefix),
+            format!("control.socket={}", self.socket.display()),
+            "service.camera_buffer_frames=512".into(),
+            "service.subscriber_buffer_frames=3000".into(),
+            "realtime.status_interval_s=1".into(),
+            "predictor.rebuild_interval_s=600".into(),
+        ]
+        .into_iter()
+        .chain(SHORT_TRAINING.iter().chain(extra).map(|s| s.to_string()))
+        .flat_map(|s| ["--set".to_string(), s])
+        .collect();
+        args.push("run".into());
+        Process::start_with_env(&args, env)
+    }
 }
 
 fn ctl(socket: &Path, args: &[&str]) -> (i32, String, String) {
@@ -94,38 +111,6 @@ fn wait_status(
     }
 }
 
-#[derive(npyz::Deserialize, Clone, Copy)]
-#[allow(dead_code)]
-struct PolRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    values_nm: [f32; 349],
-}
-
-#[derive(npyz::Deserialize, Clone, Copy)]
-#[allow(dead_code)]
-struct CommandRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    actuators_nm: [f32; 349],
-    tip_tilt_nm_per_m: [f32; 2],
-}
-
-fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    npyz::NpyFile::new(&bytes[..])
-        .unwrap()
-        .into_vec::<T>()
-        .unwrap()
-}
-
-fn temp_socket(dir: &tempfile::TempDir) -> PathBuf {
-    dir.path().join("pwfcd.sock")
-}
-
 /// `pwfcctl mode integrator` and `mode predictor` while a recorder runs: the
 /// POL's mode field changes at exactly one frame each time (no flapping),
 /// and the DM command at each switch moves no more than the 99.9th
@@ -134,14 +119,13 @@ fn temp_socket(dir: &tempfile::TempDir) -> PathBuf {
 #[test]
 fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = temp_socket(&dir);
-    let prefix = unique_prefix("ctl-mode");
-    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
+    let site = Site::new("ctl-mode");
+    let (socket, prefix, dir) = (&site.socket, &site.prefix, &site.dir);
+    let mut daemon = site.start(&[], &[]);
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     // The first filter goes live by itself (predictor.mix > 0).
     wait_status(
-        &socket,
+        socket,
         Duration::from_secs(60),
         "the predictor running",
         |s| s["mode_running"] == "predictor",
@@ -165,15 +149,15 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     std::thread::sleep(Duration::from_millis(1500));
     let mut switches = Vec::new();
     for mode in ["integrator", "predictor", "integrator"] {
-        let (code, text, err) = ctl(&socket, &["--json", "mode", mode]);
+        let (code, text, err) = ctl(socket, &["--json", "mode", mode]);
         assert_eq!(code, 0, "mode {mode}: {err}");
         let reply: serde_json::Value = serde_json::from_str(&text).unwrap();
         switches.push((mode, reply["from_frame"].as_u64().unwrap()));
         std::thread::sleep(Duration::from_millis(1500));
     }
-    let (code, _, err) = ctl(&socket, &["set", "predictor.mix", "0.35"]);
+    let (code, _, err) = ctl(socket, &["set", "predictor.mix", "0.35"]);
     assert_eq!(code, 0, "{err}");
-    let (code, _, err) = ctl(&socket, &["mode", "predictor"]);
+    let (code, _, err) = ctl(socket, &["mode", "predictor"]);
     assert_eq!(code, 0, "{err}");
     let (code, _) = recorder.wait(Duration::from_secs(30));
     assert_eq!(code, Some(0));
@@ -264,22 +248,15 @@ fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
         return;
     }
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
-    let socket = temp_socket(&dir);
-    let prefix = unique_prefix("ctl-perm");
-    let mut daemon = Process::start(&daemon_args(
-        &prefix,
-        &socket,
-        &["control.socket_mode=\"0666\""],
-    ));
+    let site = Site::new("ctl-perm");
+    let socket = &site.socket;
+    let mut daemon = site.start(&["control.socket_mode=\"0666\""], &[]);
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     let as_nobody = |args: &[&str]| {
         use std::os::unix::process::CommandExt;
         let out = std::process::Command::new(pwfcctl_path())
             .arg("--socket")
-            .arg(&socket)
+            .arg(socket)
             .args(args)
             .uid(65534)
             .gid(65534)
@@ -300,7 +277,7 @@ fn a_peer_that_is_not_an_operator_reads_but_cannot_change_the_loop() {
     let (code, _, _) = as_nobody(&["mode", "integrator"]);
     assert_eq!(code, Some(4));
     // The daemon's own user (root here) still may.
-    let (code, _, err) = ctl(&socket, &["set", "loop.gain", "0.4"]);
+    let (code, _, err) = ctl(socket, &["set", "loop.gain", "0.4"]);
     assert_eq!(code, 0, "{err}");
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0));
@@ -332,15 +309,14 @@ fn exchange(s: &mut UnixStream, line: &[u8]) -> serde_json::Value {
 #[test]
 fn bad_input_on_the_socket_never_disturbs_the_loop() {
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = temp_socket(&dir);
-    let prefix = unique_prefix("ctl-bad");
-    let mut daemon = Process::start(&daemon_args(&prefix, &socket, &[]));
+    let site = Site::new("ctl-bad");
+    let socket = &site.socket;
+    let mut daemon = site.start(&[], &[]);
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
-    let before = wait_status(&socket, Duration::from_secs(30), "frames", |s| {
+    let before = wait_status(socket, Duration::from_secs(30), "frames", |s| {
         s["frame"].as_u64() > Some(0)
     });
-    let mut s = connect(&socket);
+    let mut s = connect(socket);
     let cases: &[(&[u8], &str)] = &[
         (b"{not json\n", "malformed"),
         (b"[1,2,3]\n", "malformed"),
@@ -416,7 +392,7 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
         (Some(99), Some(0.3))
     );
     // A line over 64 KiB: an error, then the connection closes.
-    let mut long = connect(&socket);
+    let mut long = connect(socket);
     let mut big = vec![b'x'; 70 * 1024];
     big.push(b'\n');
     let _ = long.write_all(&big);
@@ -424,20 +400,20 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
     let _ = long.read_to_string(&mut text);
     assert!(text.contains("longer than 65536 bytes"), "{text}");
     // Half a line, then gone.
-    let mut half = connect(&socket);
+    let mut half = connect(socket);
     half.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"sta").unwrap();
     drop(half);
     // A subscriber at 50 Hz that never reads, 100 idle connections, a storm.
-    let mut deaf = connect(&socket);
+    let mut deaf = connect(socket);
     deaf.write_all(b"{\"v\":1,\"id\":1,\"cmd\":\"subscribe\",\"rate_hz\":50}\n")
         .unwrap();
-    let idle: Vec<UnixStream> = (0..100).map(|_| connect(&socket)).collect();
+    let idle: Vec<UnixStream> = (0..100).map(|_| connect(socket)).collect();
     for _ in 0..300 {
-        drop(UnixStream::connect(&socket).unwrap());
+        drop(UnixStream::connect(socket).unwrap());
     }
     std::thread::sleep(Duration::from_secs(4));
     // Everyone else is served, and the loop ran on without losing a frame.
-    let after = status(&socket);
+    let after = status(socket);
     drop(idle);
     drop(deaf);
     let frames = after["frame"].as_u64().unwrap() - before["frame"].as_u64().unwrap();
@@ -461,17 +437,15 @@ fn bad_input_on_the_socket_never_disturbs_the_loop() {
 #[test]
 fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = temp_socket(&dir);
-    let notify = dir.path().join("notify");
+    let site = Site::new("ctl-notify");
+    let notify = site.dir.path().join("notify");
     let listener = UnixDatagram::bind(&notify).unwrap();
     listener
         .set_read_timeout(Some(Duration::from_millis(200)))
         .unwrap();
-    let prefix = unique_prefix("ctl-notify");
     let stall_after = "6000";
-    let daemon = Process::start_with_env(
-        &daemon_args(&prefix, &socket, &[]),
+    let daemon = site.start(
+        &[],
         &[
             ("NOTIFY_SOCKET", notify.to_str().unwrap()),
             ("WATCHDOG_USEC", "400000"),
@@ -548,13 +522,8 @@ fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
 #[test]
 fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = temp_socket(&dir);
-    let prefix = unique_prefix("ctl-panic");
-    let mut daemon = Process::start_with_env(
-        &daemon_args(&prefix, &socket, &[]),
-        &[("PWFC_TEST_FAULT", "rt-panic@3000")],
-    );
+    let site = Site::new("ctl-panic");
+    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", "rt-panic@3000")]);
     daemon.wait_for_log("rt-panic after 3000 frames", Duration::from_secs(60));
     let t0 = Instant::now();
     let (code, log) = daemon.wait(Duration::from_secs(10));
@@ -573,14 +542,8 @@ fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
 #[test]
 fn sigterm_during_calibration_exits_zero_and_sigusr1_never_kills() {
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = temp_socket(&dir);
-    let prefix = unique_prefix("ctl-calib");
-    let mut daemon = Process::start(&daemon_args(
-        &prefix,
-        &socket,
-        &["reconstructor.frames_per_poke=40"],
-    ));
+    let site = Site::new("ctl-calib");
+    let mut daemon = site.start(&["reconstructor.frames_per_poke=40"], &[]);
     daemon.wait_for_log("simulated Keck-II ready", Duration::from_secs(60));
     daemon.signal(libc::SIGUSR1);
     std::thread::sleep(Duration::from_millis(300));

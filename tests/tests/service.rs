@@ -10,7 +10,8 @@
 //! and mix them in at m = 0.3: they exercise the machinery, not the optics.
 
 use protocol::monotonic_ns;
-use pwfc_e2e_tests::{unique_prefix, Process};
+use pwfc_e2e_tests::rows::{read, MetricsRow, PolRow};
+use pwfc_e2e_tests::{unique_prefix, Process, SHORT_TRAINING};
 use std::path::Path;
 use std::sync::Mutex;
 use std::time::Duration;
@@ -25,7 +26,6 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 fn settings(prefix: &str) -> Vec<String> {
     [
         format!("service.prefix={prefix}"),
-        "sim.samples_per_subaperture=4".into(),
         // This VM stalls threads for up to half a second at times: let the
         // pipeline and the recorders catch up rather than lose frames (the
         // camera's buffer then holds 0.5 s, 60 MB of shared memory; the TRS's
@@ -35,15 +35,10 @@ fn settings(prefix: &str) -> Vec<String> {
         // Refused without privileges: then a warning, and the test still runs.
         "realtime.sched_fifo_priority=20".into(),
         "realtime.status_interval_s=1".into(),
-        "predictor.training_frames=3000".into(),
-        "predictor.validation_frames=1000".into(),
-        "predictor.history=2".into(),
-        "predictor.alpha_relative=0.1".into(),
-        "predictor.max_validation_score=3".into(),
-        "predictor.mix=0.3".into(),
         "predictor.rebuild_interval_s=1.5".into(),
     ]
     .into_iter()
+    .chain(SHORT_TRAINING.iter().map(|s| s.to_string()))
     .flat_map(|s| ["--set".to_string(), s])
     .collect()
 }
@@ -52,49 +47,6 @@ fn args(prefix: &str, tail: &[&str]) -> Vec<String> {
     let mut a = settings(prefix);
     a.extend(tail.iter().map(|s| s.to_string()));
     a
-}
-
-#[derive(npyz::Deserialize, Clone, Copy)]
-#[allow(dead_code)]
-struct PolRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    values_nm: [f32; 349],
-}
-
-#[derive(npyz::Deserialize, Clone, Copy)]
-#[allow(dead_code)]
-struct MetricsRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    residual_rms_nm: f32,
-    clipped_actuators: u32,
-    dark_subapertures: u32,
-    compute_latency_ns: u64,
-    wake_delay_ns: u64,
-    deadline_missed: u32,
-    has_truth: u32,
-    true_residual_rms_nm: f32,
-    true_residual_rms_no_tt_nm: f32,
-    open_loop_rms_nm: f32,
-    open_loop_rms_no_tt_nm: f32,
-    strehl_k: f32,
-    frames_lost_before: u64,
-    compute_cpu_ns: u64,
-}
-
-fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    npyz::NpyFile::new(&bytes[..])
-        .unwrap()
-        .into_vec::<T>()
-        .unwrap()
 }
 
 fn assert_contiguous(counters: &[u64], what: &str) {

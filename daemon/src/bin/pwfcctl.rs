@@ -321,22 +321,22 @@ fn status_table(s: &Status) -> String {
         "frame rate",
         format!(
             "{:.1} Hz of {} (frame {})",
-            s.frame_rate_hz, s.nominal_rate_hz, s.frame
+            s.window.frame_rate_hz, s.nominal_rate_hz, s.window.frame
         ),
     );
     row(
         "residual",
         format!(
             "{:.1} nm median, {:.1} nm std (last {:.1} s)",
-            s.residual_median_nm, s.residual_std_nm, s.window_s
+            s.window.residual_median_nm, s.window.residual_std_nm, s.window.window_s
         ),
     );
     row(
         "true residual",
         format!(
             "{} nm, Strehl(K) {}",
-            opt(s.true_residual_median_nm, 1),
-            opt(s.strehl_k_median, 3)
+            opt(s.window.true_residual_median_nm, 1),
+            opt(s.window.strehl_k_median, 3)
         ),
     );
     let p = |x: &control::Percentiles| {
@@ -345,8 +345,8 @@ fn status_table(s: &Status) -> String {
             x.p50, x.p99, x.p999, x.max
         )
     };
-    row("compute µs", p(&s.compute_us));
-    row("wake-up µs", p(&s.wake_up_us));
+    row("compute µs", p(&s.window.compute_us));
+    row("wake-up µs", p(&s.window.wake_up_us));
     row(
         "counters",
         format!(
@@ -429,20 +429,20 @@ fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failu
         );
         println!(
             "  residual     {:>7.1} nm (std {:.1})",
-            s.residual_median_nm, s.residual_std_nm
+            s.window.residual_median_nm, s.window.residual_std_nm
         );
         println!(
             "  true         {:>7} nm   Strehl(K) {}",
-            opt(s.true_residual_median_nm, 1),
-            opt(s.strehl_k_median, 3)
+            opt(s.window.true_residual_median_nm, 1),
+            opt(s.window.strehl_k_median, 3)
         );
         println!(
             "  rate         {:>7.1} Hz of {}",
-            s.frame_rate_hz, s.nominal_rate_hz
+            s.window.frame_rate_hz, s.nominal_rate_hz
         );
         println!(
             "  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs",
-            s.compute_us.p99, s.wake_up_us.p99
+            s.window.compute_us.p99, s.window.wake_up_us.p99
         );
         println!(
             "  misses       {:>7}      lost frames {}",

@@ -6,7 +6,6 @@
 //! to systemd (READY=1, STATUS=, WATCHDOG=1 while the RT heartbeat advances).
 
 use super::rt::{Request, RtCounters};
-use super::trs::Live;
 use super::worker::{LoadJob, WorkerControl};
 use config::{Config, RuntimeEffect};
 use protocol::control::{self, Command, ErrorCode, FilterStatus, Reply, Status, MAX_LINE_BYTES};
@@ -117,7 +116,7 @@ pub struct Shared {
     pub requests: Mutex<rtrb::Producer<Request>>,
     pub counters: Arc<RtCounters>,
     pub worker: Arc<WorkerControl>,
-    pub live: Arc<Mutex<Live>>,
+    pub live: Arc<Mutex<control::LoopWindow>>,
     pub stop: Arc<AtomicBool>,
     pub access: Access,
     pub started: Instant,
@@ -529,7 +528,7 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             };
             let (tx, rx) = std::sync::mpsc::sync_channel(1);
             *s.worker.load.lock().unwrap() = Some(LoadJob {
-                filter: f,
+                filter: Box::new(f),
                 reply: tx,
             });
             tracing::info!(
@@ -691,9 +690,9 @@ fn toml_to_json(v: &toml::Value) -> serde_json::Value {
 
 /// The run-time settings, key → value.
 fn settings(cfg: &Config) -> serde_json::Map<String, serde_json::Value> {
-    config::RUNTIME_KEYS
-        .iter()
-        .filter_map(|(k, _)| cfg.get(k).map(|v| (k.to_string(), toml_to_json(&v))))
+    cfg.runtime_settings()
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), toml_to_json(&v)))
         .collect()
 }
 
@@ -719,7 +718,7 @@ pub fn status(s: &Shared) -> Status {
         training_frames: m.training_frames,
         alpha_relative: m.alpha_relative,
         trained_for_mix: m.law.map(|l| l.mix),
-        fits: m.law.is_none_or(|l| l.same_loop(&law)),
+        fits: m.fits(&law),
         validation: m.validation.describe(),
     });
     let mode_reason = match (requested, running) {
@@ -736,16 +735,8 @@ pub fn status(s: &Shared) -> Status {
         mode_running: running,
         mode_reason,
         loop_closed: st.loop_closed.load(Ordering::Relaxed),
-        frame: live.frame,
         nominal_rate_hz: cfg.control.frame_rate_hz,
-        frame_rate_hz: live.rate_hz,
-        window_s: live.window_s,
-        residual_median_nm: live.residual_median_nm,
-        residual_std_nm: live.residual_std_nm,
-        true_residual_median_nm: live.true_median_nm,
-        strehl_k_median: live.strehl_median,
-        compute_us: live.compute_us,
-        wake_up_us: live.wake_us,
+        window: live,
         deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
         frames_lost: c.frames_lost.load(Ordering::Relaxed),
         telemetry_dropped: c.telemetry_dropped.load(Ordering::Relaxed),
@@ -769,10 +760,10 @@ pub fn short_status(st: &Status) -> String {
     let mode = st.mode_running.map_or("starting", |m| m.name());
     format!(
         "frame {} | {:.0} Hz | {} | residual {:.1} nm | filter {} | misses {} | lost {}",
-        st.frame,
-        st.frame_rate_hz,
+        st.window.frame,
+        st.window.frame_rate_hz,
         mode,
-        st.residual_median_nm,
+        st.window.residual_median_nm,
         st.filter
             .as_ref()
             .map_or("none".to_string(), |f| f.id.to_string()),

@@ -37,6 +37,7 @@ pub struct Options {
 }
 
 /// What a finished run measured.
+#[derive(Default)]
 pub struct ServiceReport {
     pub frames: u64,
     pub frames_lost: u64,
@@ -47,21 +48,6 @@ pub struct ServiceReport {
     pub worker: WorkerStatus,
     /// The embedded camera's pacing (None with external hardware).
     pub camera: Option<camera::ServeReport>,
-}
-
-impl ServiceReport {
-    fn empty() -> ServiceReport {
-        ServiceReport {
-            frames: 0,
-            frames_lost: 0,
-            deadline_misses: 0,
-            telemetry_dropped: 0,
-            filter_swaps: 0,
-            latencies: trs::Latencies::default(),
-            worker: WorkerStatus::default(),
-            camera: None,
-        }
-    }
 }
 
 fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
@@ -123,7 +109,7 @@ pub fn run_with(
         Err(_) if stop.load(Ordering::Relaxed) => {
             tracing::info!("stopped during calibration");
             let _ = control_thread.join();
-            return Ok(ServiceReport::empty());
+            return Ok(ServiceReport::default());
         }
         Err(e) => {
             stop.store(true, Ordering::Relaxed);
@@ -167,7 +153,7 @@ pub fn run_with(
     let counters = Arc::new(RtCounters::default());
     let worker_control = Arc::new(WorkerControl::new(cfg));
     let _ = worker_slot.set(worker_control.clone());
-    let live = Arc::new(Mutex::new(trs::Live::default()));
+    let live = Arc::new(Mutex::new(protocol::control::LoopWindow::default()));
 
     let trs = {
         let (cfg, names, counters, ws, live, stop) = (

@@ -85,7 +85,7 @@ pub struct RtCounters {
     pub heartbeat: AtomicU64,
     /// Requests from the control server applied so far.
     pub requests_applied: AtomicU64,
-    /// The pipeline's state after the last frame or request.
+    /// The pipeline's state after the last request or filter swap.
     pub state: RtState,
     pub frames: AtomicU64,
     /// Camera frames that never reached the pipeline (gaps in the frame counter).
@@ -387,6 +387,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
                 match ctx.pipeline.swap_filter(Some(new)) {
                     Ok(old) => {
                         counters.filter_swaps.fetch_add(1, Ordering::Relaxed);
+                        counters.state.publish(&ctx.pipeline);
                         if let Some(old) = old {
                             let _ = ctx.filters_out.push(old);
                         }
@@ -403,7 +404,6 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
 
         // 6. Changes from the control server take effect at this frame boundary.
         apply_requests(ctx);
-        counters.state.publish(&ctx.pipeline);
 
         ctx.pipeline.prepare_next();
     }

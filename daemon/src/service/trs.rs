@@ -11,6 +11,7 @@ use crate::summary::Stat;
 use anyhow::anyhow;
 use config::Config;
 use hdrhistogram::Histogram;
+use protocol::control::{LoopWindow, Percentiles};
 use protocol::services::{
     ControllerMode, FrameMetrics, PolFrame, ResidualFrame, ServiceNames, SlopesFrame,
 };
@@ -73,26 +74,8 @@ impl Latencies {
     }
 }
 
-/// The last second of the loop, for the control socket's status and
-/// systemd's STATUS= (the TRS thread rewrites it every second).
-#[derive(Clone, Debug, Default)]
-pub struct Live {
-    pub frame: u64,
-    pub frames: u64,
-    pub window_s: f64,
-    pub rate_hz: f64,
-    pub residual_median_nm: f64,
-    pub residual_std_nm: f64,
-    pub true_median_nm: Option<f64>,
-    pub strehl_median: Option<f64>,
-    pub compute_us: protocol::control::Percentiles,
-    pub wake_us: protocol::control::Percentiles,
-    pub mode: Option<ControllerMode>,
-    pub mix: f64,
-    pub filter_id: u64,
-}
-
-/// Per-frame values over a window.
+/// Per-frame values over a window: the status line's, and the last second's
+/// that the control socket and systemd's STATUS= read.
 #[derive(Default)]
 struct Window {
     lat: Latencies,
@@ -100,6 +83,7 @@ struct Window {
     truths: Vec<f64>,
     strehls: Vec<f64>,
     frames: u64,
+    /// Kept across windows: the interval before a window's first frame counts.
     previous_camera: Option<u64>,
 }
 
@@ -123,30 +107,27 @@ impl Window {
         self.frames = 0;
     }
 
-    fn live(&mut self, seconds: f64, last: &FrameMetrics) -> Live {
-        let us = |h: &Histogram<u64>| protocol::control::Percentiles {
+    /// The window's figures; `last` is its newest frame.
+    fn summary(&mut self, seconds: f64, last: Option<&FrameMetrics>) -> LoopWindow {
+        let us = |h: &Histogram<u64>| Percentiles {
             p50: h.value_at_quantile(0.5) as f64 / 1e3,
             p99: h.value_at_quantile(0.99) as f64 / 1e3,
             p999: h.value_at_quantile(0.999) as f64 / 1e3,
             max: h.max() as f64 / 1e3,
         };
         let r = Stat::of(&mut self.residuals);
-        let t = Stat::of(&mut self.truths).median;
-        let st = Stat::of(&mut self.strehls).median;
-        Live {
-            frame: last.header.frame_counter,
-            frames: self.frames,
+        // Real hardware has no truth: None rather than NaN.
+        let finite = |v: f64| v.is_finite().then_some(v);
+        LoopWindow {
+            frame: last.map_or(0, |m| m.header.frame_counter),
+            frame_rate_hz: self.frames as f64 / seconds,
             window_s: seconds,
-            rate_hz: self.frames as f64 / seconds,
             residual_median_nm: r.median,
             residual_std_nm: r.std,
-            true_median_nm: t.is_finite().then_some(t),
-            strehl_median: st.is_finite().then_some(st),
+            true_residual_median_nm: finite(Stat::of(&mut self.truths).median),
+            strehl_k_median: finite(Stat::of(&mut self.strehls).median),
             compute_us: us(&self.lat.compute),
-            wake_us: us(&self.lat.wake),
-            mode: ControllerMode::from_u32(last.header.mode),
-            mix: last.header.mix as f64,
-            filter_id: last.header.filter_id,
+            wake_up_us: us(&self.lat.wake),
         }
     }
 }
@@ -164,7 +145,7 @@ pub fn run(
     mut ring: rtrb::Consumer<Telemetry>,
     counters: Arc<RtCounters>,
     worker: Arc<super::worker::WorkerControl>,
-    live: Arc<Mutex<Live>>,
+    live: Arc<Mutex<LoopWindow>>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<TrsReport> {
     let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
@@ -202,14 +183,9 @@ pub fn run(
 
     let interval_ns = (cfg.realtime.status_interval_s * 1e9) as u64;
     let mut report = TrsReport::default();
-    let mut window = Latencies::default();
-    let mut residuals: Vec<f64> = Vec::new();
-    let mut truths: Vec<f64> = Vec::new();
-    let mut strehls: Vec<f64> = Vec::new();
+    let mut window = Window::default();
     let mut last_status = monotonic_ns();
     let mut last_cleanup = last_status;
-    let mut window_frames = 0u64;
-    let mut previous_camera: Option<u64> = None;
     let mut filter_in_service = 0u64;
     let mut last: Option<FrameMetrics> = None;
     let mut second = Window::default();
@@ -221,14 +197,8 @@ pub fn run(
             any = true;
             publish(&t, &pol, &residual, &slopes, &commands, &metrics)?;
             let m = &t.metrics;
-            window.record(m, previous_camera);
+            window.record(m);
             second.record(m);
-            previous_camera = Some(m.header.timestamp_ns);
-            residuals.push(m.step.residual_rms_nm as f64);
-            if m.has_truth != 0 {
-                truths.push(m.truth.residual_rms_nm as f64);
-                strehls.push(m.truth.strehl_k as f64);
-            }
             if m.header.filter_id != filter_in_service {
                 let mode =
                     ControllerMode::from_u32(m.header.mode).unwrap_or(ControllerMode::Integrator);
@@ -240,20 +210,13 @@ pub fn run(
                 );
                 filter_in_service = m.header.filter_id;
             }
-            window_frames += 1;
             report.frames += 1;
             last = Some(*m);
         }
         let now = monotonic_ns();
         if now - last_live >= 1_000_000_000 {
             let seconds = (now - last_live) as f64 * 1e-9;
-            *live.lock().unwrap() = match &last {
-                Some(m) if second.frames > 0 => second.live(seconds, m),
-                _ => Live {
-                    window_s: seconds,
-                    ..Live::default()
-                },
-            };
+            *live.lock().unwrap() = second.summary(seconds, last.as_ref());
             second.clear();
             last_live = now;
         }
@@ -265,24 +228,16 @@ pub fn run(
             }
             last_cleanup = now;
         }
-        if now - last_status >= interval_ns || (finished && window_frames > 0) {
+        if now - last_status >= interval_ns || (finished && window.frames > 0) {
             status_line(
                 (now - last_status) as f64 * 1e-9,
-                window_frames,
-                &window,
+                &mut window,
                 last.as_ref(),
-                &mut residuals,
-                &mut truths,
-                &mut strehls,
                 &counters,
                 &worker.status.lock().unwrap(),
             );
-            report.latencies.merge(&window);
+            report.latencies.merge(&window.lat);
             window.clear();
-            window_frames = 0;
-            residuals.clear();
-            truths.clear();
-            strehls.clear();
             last_status = now;
         }
         if finished {
@@ -333,27 +288,18 @@ fn publish(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
 fn status_line(
     seconds: f64,
-    frames: u64,
-    lat: &Latencies,
+    window: &mut Window,
     last: Option<&FrameMetrics>,
-    residuals: &mut [f64],
-    truths: &mut [f64],
-    strehls: &mut [f64],
     c: &RtCounters,
     w: &WorkerStatus,
 ) {
-    let Some(last) = last else {
+    let (Some(last), true) = (last, window.frames > 0) else {
         tracing::warn!("no frames from the camera in the last {seconds:.1} s");
         return;
     };
-    if frames == 0 {
-        tracing::warn!("no frames from the camera in the last {seconds:.1} s");
-        return;
-    }
-    let us = |h: &Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
+    let s = window.summary(seconds, Some(last));
     let mode = ControllerMode::from_u32(last.header.mode).unwrap_or(ControllerMode::Integrator);
     let filter = match &w.last {
         Some(m) => {
@@ -371,30 +317,23 @@ fn status_line(
             w.frames_held, w.frames_needed
         ),
     };
-    // Real hardware has no truth: say so rather than print NaN.
-    let or_na = |v: f64, digits: usize| {
-        if v.is_finite() {
-            format!("{v:.digits$}")
-        } else {
-            "n/a".to_string()
-        }
-    };
+    let or_na = |v: Option<f64>, digits: usize| v.map_or("n/a".into(), |v| format!("{v:.digits$}"));
     tracing::info!(
         "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {} | POL gaps {} | receive errors {} | filters refused {}",
-        last.header.frame_counter,
-        frames as f64 / seconds,
+        s.frame,
+        s.frame_rate_hz,
         mode.name(),
         last.header.mix,
-        Stat::of(residuals).median,
-        or_na(Stat::of(truths).median, 1),
-        or_na(Stat::of(strehls).median, 3),
-        us(&lat.compute, 0.5),
-        us(&lat.compute, 0.99),
-        us(&lat.compute, 0.999),
-        lat.compute.max() as f64 / 1e3,
-        us(&lat.wake, 0.5),
-        lat.wake.max() as f64 / 1e3,
-        lat.interval.max() as f64 / 1e6,
+        s.residual_median_nm,
+        or_na(s.true_residual_median_nm, 1),
+        or_na(s.strehl_k_median, 3),
+        s.compute_us.p50,
+        s.compute_us.p99,
+        s.compute_us.p999,
+        s.compute_us.max,
+        s.wake_up_us.p50,
+        s.wake_up_us.max,
+        window.lat.interval.max() as f64 / 1e6,
         c.deadline_misses.load(Ordering::Relaxed),
         c.frames_lost.load(Ordering::Relaxed),
         c.telemetry_dropped.load(Ordering::Relaxed),

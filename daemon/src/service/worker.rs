@@ -75,7 +75,7 @@ impl WorkerSettings {
 
 /// A filter file to validate on live POL; the answer comes back on `reply`.
 pub struct LoadJob {
-    pub filter: Filter,
+    pub filter: Box<Filter>,
     pub reply: mpsc::SyncSender<Result<String, String>>,
 }
 
@@ -166,44 +166,33 @@ impl PolWindow {
         if capacity == self.capacity {
             return;
         }
-        let kept = self.snapshot();
-        let keep = kept.frames().min(capacity);
+        let kept = self.newest_frames(capacity);
+        let keep = kept.frames();
         let newest = self.newest;
         *self = PolWindow::new(capacity);
-        let m = N_ACTUATORS;
-        let skip = kept.frames() - keep;
-        for k in 0..keep {
-            let i = skip + k;
-            self.data[k * m..(k + 1) * m].copy_from_slice(&kept.data[i * m..(i + 1) * m]);
-        }
+        self.data[..kept.data.len()].copy_from_slice(&kept.data);
         self.len = keep;
         self.next = keep % capacity;
         self.newest = newest;
     }
 
-    /// The newest `frames` frames (or all there are) as a record.
+    /// The newest `frames` frames (or all there are), in time order, as a record.
     fn newest_frames(&self, frames: usize) -> PolRecord {
-        let all = self.snapshot();
         let m = N_ACTUATORS;
-        let skip = all.frames().saturating_sub(frames);
-        PolRecord {
-            actuators: m,
-            first_frame: all.first_frame + skip as u64,
-            data: all.data[skip * m..].to_vec(),
-        }
-    }
-
-    /// The window in time order, as a training record.
-    fn snapshot(&self) -> PolRecord {
-        let m = N_ACTUATORS;
-        let first = self.newest.unwrap_or(0) + 1 - self.len as u64;
-        let mut r = PolRecord::new(m, first, self.len);
-        let start = (self.next + self.capacity - self.len) % self.capacity;
-        for i in 0..self.len {
+        let n = frames.min(self.len);
+        let first = self.newest.unwrap_or(0) + 1 - n as u64;
+        let mut r = PolRecord::new(m, first, n);
+        let start = (self.next + self.capacity - n) % self.capacity;
+        for i in 0..n {
             let j = (start + i) % self.capacity;
             r.push(&self.data[j * m..(j + 1) * m]);
         }
         r
+    }
+
+    /// The window in time order, as a training record.
+    fn snapshot(&self) -> PolRecord {
+        self.newest_frames(self.len)
     }
 }
 
@@ -407,7 +396,7 @@ fn train_loop(
                 faer::Par::Seq,
                 Some(seen_modes.as_ref()),
             )
-            .map(|f| (f, settings.generation, None))
+            .map(|f| (Box::new(f), settings.generation, None))
             .map_err(|e| (e, None)),
             Job::Validate {
                 job,
@@ -442,8 +431,8 @@ fn train_loop(
                 );
                 tracing::info!(id, "{message}");
                 let meta = f.meta.clone();
-                let copy = f.clone();
-                if to_rt.push(Box::new(f)).is_err() {
+                let copy = (*f).clone();
+                if to_rt.push(f).is_err() {
                     let why =
                         "the pipeline has not taken the previous filter yet; this one is dropped";
                     tracing::warn!(id, "{why}");
@@ -476,19 +465,17 @@ fn train_loop(
 /// A filter from a file, judged on live POL by the rule a new build meets
 /// (its file's own score is not trusted), under a new id.
 fn validate_loaded(
-    mut f: Filter,
+    mut f: Box<Filter>,
     id: u64,
     record: &PolRecord,
     settings: &WorkerSettings,
     seen_modes: &faer::Mat<f64>,
-) -> Result<Filter, String> {
-    if let Some(trained) = f.meta.law {
-        if !trained.same_loop(&settings.law) {
-            return Err(format!(
-                "the filter was trained in closed loop for {trained}; the loop runs {}: retrain it for this law, or set the law first",
-                settings.law
-            ));
-        }
+) -> Result<Box<Filter>, String> {
+    if let (false, Some(trained)) = (f.fits(&settings.law), f.meta.law) {
+        return Err(format!(
+            "the filter was trained in closed loop for {trained}; the loop runs {}: retrain it for this law, or set the law first",
+            settings.law
+        ));
     }
     if !f.meta.outputs_restricted {
         f.restrict_outputs(seen_modes.as_ref());
@@ -525,6 +512,34 @@ mod tests {
         assert_eq!(r.frames(), 3);
         let firsts: Vec<f32> = (0..3).map(|i| r.data[i * N_ACTUATORS]).collect();
         assert_eq!(firsts, vec![2.0, 3.0, 4.0]);
+    }
+
+    /// A new l keeps the newest frames that fit, in order, and the window
+    /// goes on filling from there; newest_frames takes the tail.
+    #[test]
+    fn resizing_keeps_the_newest_frames_in_order() {
+        let firsts = |r: &PolRecord| -> Vec<f32> {
+            (0..r.frames()).map(|i| r.data[i * N_ACTUATORS]).collect()
+        };
+        let mut w = PolWindow::new(4);
+        for k in 0..6u64 {
+            w.push(k, &frame(k as f32));
+        }
+        assert_eq!(firsts(&w.newest_frames(2)), vec![4.0, 5.0]);
+        assert_eq!(w.newest_frames(2).first_frame, 4);
+        w.resize(3);
+        assert_eq!(
+            (w.snapshot().first_frame, firsts(&w.snapshot())),
+            (3, vec![3.0, 4.0, 5.0])
+        );
+        w.push(6, &frame(6.0));
+        assert_eq!(firsts(&w.snapshot()), vec![4.0, 5.0, 6.0]);
+        w.resize(5);
+        assert!(!w.full());
+        w.push(7, &frame(7.0));
+        w.push(8, &frame(8.0));
+        assert!(w.full());
+        assert_eq!(firsts(&w.snapshot()), vec![4.0, 5.0, 6.0, 7.0, 8.0]);
     }
 
     #[test]
