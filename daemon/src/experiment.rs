@@ -30,23 +30,24 @@ pub const BEST_ALPHA_RELATIVE: f64 = 1e-4;
 pub const PAPER_MIX: f64 = 0.4;
 pub const PAPER_ALPHA_RELATIVE: f64 = 1e-3;
 
-/// One frame as the CSV records it.
+/// One frame as the CSV records it (unpaced here, or from the live TRS
+/// metrics in `pwfcctl experiment onoff`).
 #[derive(Clone, Copy)]
-struct Row {
-    frame: u64,
-    phase: &'static str,
-    controller: Controller,
-    mix: f64,
-    history: u32,
-    training_frames: u32,
-    alpha_relative: f64,
-    filter_id: u64,
-    residual_nm: f64,
-    true_nm: f64,
-    true_no_tt_nm: f64,
-    strehl: f64,
-    clipped: u32,
-    discarded: bool,
+pub struct Row {
+    pub frame: u64,
+    pub phase: &'static str,
+    pub controller: Controller,
+    pub mix: f64,
+    pub history: u32,
+    pub training_frames: u32,
+    pub alpha_relative: f64,
+    pub filter_id: u64,
+    pub residual_nm: f64,
+    pub true_nm: f64,
+    pub true_no_tt_nm: f64,
+    pub strehl: f64,
+    pub clipped: u32,
+    pub discarded: bool,
 }
 
 /// What one point of an experiment runs: the law of its predictor blocks,
@@ -244,36 +245,36 @@ impl Lab {
             .map(drop)
             .map_err(|_| anyhow::anyhow!("the filter does not fit the pipeline"))
     }
+}
 
-    fn write_csv(&self, path: &Path) -> anyhow::Result<()> {
-        let mut w = std::io::BufWriter::new(
-            std::fs::File::create(path)
-                .with_context(|| format!("cannot create {}", path.display()))?,
-        );
-        writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
-        for r in &self.rows {
-            writeln!(
-                w,
-                "{},{},{},{},{},{},{:e},{},{:.4},{:.4},{:.4},{:.5},{},{}",
-                r.frame,
-                r.phase,
-                r.controller.name(),
-                r.mix,
-                r.history,
-                r.training_frames,
-                r.alpha_relative,
-                r.filter_id,
-                r.residual_nm,
-                r.true_nm,
-                r.true_no_tt_nm,
-                r.strehl,
-                r.clipped,
-                u8::from(r.discarded)
-            )?;
-        }
-        w.flush()?;
-        Ok(())
+/// Every frame as CSV (frames.csv).
+pub fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+    );
+    writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
+    for r in rows {
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{:e},{},{:.4},{:.4},{:.4},{:.5},{},{}",
+            r.frame,
+            r.phase,
+            r.controller.name(),
+            r.mix,
+            r.history,
+            r.training_frames,
+            r.alpha_relative,
+            r.filter_id,
+            r.residual_nm,
+            r.true_nm,
+            r.true_no_tt_nm,
+            r.strehl,
+            r.clipped,
+            u8::from(r.discarded)
+        )?;
     }
+    w.flush()?;
+    Ok(())
 }
 
 /// One line of the paper's Table 1.
@@ -402,46 +403,15 @@ pub fn onoff(
     let filter = lab.train(&record, p)?;
     let meta = filter.meta.clone();
     lab.install(filter)?;
-    let mut populations: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
     for b in 0..a.blocks {
         let c = if b % 2 == 0 {
             Controller::Predictor
         } else {
             Controller::Integrator
         };
-        let (kept, _) = lab.block(a.block_frames, "onoff", c, p, a.discard, None)?;
-        populations[(b % 2) as usize].extend(kept);
+        lab.block(a.block_frames, "onoff", c, p, a.discard, None)?;
     }
     lab.progress.finish_with_message("done");
-    lab.write_csv(&a.out.join("frames.csv"))?;
-
-    let onoff_rows: Vec<&Row> = lab
-        .rows
-        .iter()
-        .filter(|r| r.phase == "onoff" && !r.discarded)
-        .collect();
-    let table: Vec<TableRow> = [Controller::Predictor, Controller::Integrator]
-        .iter()
-        .map(|&c| {
-            let sel: Vec<&&Row> = onoff_rows.iter().filter(|r| r.controller == c).collect();
-            let stat =
-                |f: fn(&Row) -> f64| Stat::of(&mut sel.iter().map(|r| f(r)).collect::<Vec<_>>());
-            let pred = c == Controller::Predictor;
-            TableRow {
-                controller: c.name().into(),
-                frames: sel.len(),
-                m: pred.then_some(cfg.predictor.mix),
-                n: pred.then_some(p.training.history as u32),
-                l: pred.then_some(p.training_frames),
-                alpha_relative: pred.then_some(p.training.alpha_relative),
-                median_nm: stat(|r| r.residual_nm).median,
-                std_nm: stat(|r| r.residual_nm).std,
-                true_median_no_tt_nm: stat(|r| r.true_no_tt_nm).median,
-                strehl_median: stat(|r| r.strehl).median,
-            }
-        })
-        .collect();
-    let discarded = (a.discard * a.blocks as u64) as usize;
     let title = format!(
         "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, leak {}; integrator gain {}, leak {}",
         format!("{:?}", cfg.sim.mode).to_lowercase(),
@@ -452,12 +422,8 @@ pub fn onoff(
         lab.integrator.gain,
         lab.integrator.leak
     );
-    let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
-    let mut md = table_markdown(&table, a.discard, discarded, &title);
-    md += &format!(
-        "\nThe predictor's median is {:.1}% {} than the integrator's. Filter {}: horizon τ = {} frames, {}, validation {}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.\n",
-        improvement.abs() * 100.0,
-        if improvement >= 0.0 { "lower" } else { "higher" },
+    let filter = format!(
+        "Filter {}: horizon τ = {} frames, {}, validation {}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.",
         meta.id,
         meta.horizon_frames,
         if meta.law.is_some() {
@@ -470,37 +436,122 @@ pub fn onoff(
         meta.alpha_relative,
         meta.build_seconds
     );
-    std::fs::write(a.out.join("summary.md"), &md)?;
-    std::fs::write(
-        a.out.join("summary.json"),
-        serde_json::to_string_pretty(&serde_json::json!({
-            "title": title, "table": table, "discarded_frames": discarded,
-            "improvement": improvement, "filter": meta,
-        }))?,
+    write_onoff(
+        &OnOff {
+            out: &a.out,
+            title,
+            m: cfg.predictor.mix,
+            n: p.training.history as u32,
+            l: p.training_frames,
+            alpha_relative: p.training.alpha_relative,
+            discard_per_switch: a.discard,
+            notes: filter,
+            json: serde_json::json!({ "filter": meta }),
+        },
+        &lab.rows,
     )?;
+    Ok(())
+}
+
+/// What an on/off report says besides its frames.
+pub struct OnOff<'a> {
+    pub out: &'a Path,
+    pub title: String,
+    /// m, n, l and α of the predictor blocks.
+    pub m: f64,
+    pub n: u32,
+    pub l: u32,
+    pub alpha_relative: f64,
+    pub discard_per_switch: u64,
+    /// Sentences after the table (the filter, the frame rate).
+    pub notes: String,
+    /// Fields merged into summary.json.
+    pub json: serde_json::Value,
+}
+
+/// The on/off experiment's outputs from its frames (phase "onoff"): frames.csv,
+/// Table 1 as summary.md and summary.json, histogram.png and timeseries.png;
+/// prints the Markdown. Returns the predictor's improvement (1 − median ratio).
+pub fn write_onoff(r: &OnOff, rows: &[Row]) -> anyhow::Result<f64> {
+    write_csv(&r.out.join("frames.csv"), rows)?;
+    let onoff_rows: Vec<&Row> = rows.iter().filter(|r| r.phase == "onoff").collect();
+    let kept = |c: Controller| -> Vec<&Row> {
+        onoff_rows
+            .iter()
+            .copied()
+            .filter(|r| r.controller == c && !r.discarded)
+            .collect()
+    };
+    let table: Vec<TableRow> = [Controller::Predictor, Controller::Integrator]
+        .iter()
+        .map(|&c| {
+            let sel = kept(c);
+            let stat =
+                |f: fn(&Row) -> f64| Stat::of(&mut sel.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let pred = c == Controller::Predictor;
+            TableRow {
+                controller: c.name().into(),
+                frames: sel.len(),
+                m: pred.then_some(r.m),
+                n: pred.then_some(r.n),
+                l: pred.then_some(r.l),
+                alpha_relative: pred.then_some(r.alpha_relative),
+                median_nm: stat(|r| r.residual_nm).median,
+                std_nm: stat(|r| r.residual_nm).std,
+                true_median_no_tt_nm: stat(|r| r.true_no_tt_nm).median,
+                strehl_median: stat(|r| r.strehl).median,
+            }
+        })
+        .collect();
+    let discarded = onoff_rows.iter().filter(|r| r.discarded).count();
+    let improvement = 1.0 - table[0].median_nm / table[1].median_nm;
+    let mut md = table_markdown(&table, r.discard_per_switch, discarded, &r.title);
+    md += &format!(
+        "\nThe predictor's median is {:.1}% {} than the integrator's. {}\n",
+        improvement.abs() * 100.0,
+        if improvement >= 0.0 {
+            "lower"
+        } else {
+            "higher"
+        },
+        r.notes
+    );
+    std::fs::write(r.out.join("summary.md"), &md)?;
+    let mut json = serde_json::json!({
+        "title": r.title, "table": table, "discarded_frames": discarded,
+        "improvement": improvement,
+    });
+    if let (Some(j), serde_json::Value::Object(extra)) = (json.as_object_mut(), &r.json) {
+        j.extend(extra.clone());
+    }
+    std::fs::write(
+        r.out.join("summary.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    let residuals = |c: Controller| -> Vec<f64> { kept(c).iter().map(|r| r.residual_nm).collect() };
     plots::histograms(
-        &a.out.join("histogram.png"),
+        &r.out.join("histogram.png"),
         "Per-frame SHWFS residual RMS",
         &[
-            ("predictor", &populations[0]),
-            ("integrator", &populations[1]),
+            ("predictor", &residuals(Controller::Predictor)),
+            ("integrator", &residuals(Controller::Integrator)),
         ],
     )
     .map_err(|e| anyhow::anyhow!("histogram plot: {e}"))?;
-    let ts: Vec<&Row> = lab.rows.iter().filter(|r| r.phase == "onoff").collect();
     plots::time_series(
-        &a.out.join("timeseries.png"),
+        &r.out.join("timeseries.png"),
         "SHWFS residual: predictor (shaded) and integrator",
-        &ts.iter().map(|r| r.frame).collect::<Vec<_>>(),
-        &ts.iter().map(|r| r.residual_nm).collect::<Vec<_>>(),
-        &ts.iter()
+        &onoff_rows.iter().map(|r| r.frame).collect::<Vec<_>>(),
+        &onoff_rows.iter().map(|r| r.residual_nm).collect::<Vec<_>>(),
+        &onoff_rows
+            .iter()
             .map(|r| r.controller == Controller::Predictor)
             .collect::<Vec<_>>(),
     )
     .map_err(|e| anyhow::anyhow!("time-series plot: {e}"))?;
     print!("{md}");
-    println!("wrote {}", a.out.display());
-    Ok(())
+    println!("wrote {}", r.out.display());
+    Ok(improvement)
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
@@ -678,7 +729,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
         }
     }
     lab.progress.finish_with_message("done");
-    lab.write_csv(&a.out.join("frames.csv"))?;
+    write_csv(&a.out.join("frames.csv"), &lab.rows)?;
     let mut md = format!(
         "# Scan of {:?} ({} mode, gain {}, {} frames per point and controller, {} discarded after each switch)\n\n| {:?} | regularisation | m | n | l | α (rel.) | validation | predictor median (nm) | STD | integrator median (nm) | STD | ratio | true pred./integ. (nm) | stable |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.param,
@@ -748,4 +799,256 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     print!("{md}");
     println!("wrote {}", a.out.display());
     Ok(())
+}
+
+/// `pwfcctl experiment onoff`: the paper's on-sky experiment against the
+/// running daemon, through its control socket.
+pub struct LiveOnOffArgs {
+    pub out: PathBuf,
+    /// Blocks, starting with the predictor.
+    pub blocks: u32,
+    pub block_seconds: f64,
+    /// Frames left out of the statistics after each switch.
+    pub discard: u64,
+    /// Seconds to wait for a validated filter before the first block.
+    pub wait_filter_s: f64,
+    /// Metrics frames the subscriber may fall behind (≤ the daemon's
+    /// service.subscriber_buffer_frames).
+    pub buffer_frames: usize,
+    /// Let the worker rebuild during the experiment (default: frozen, so
+    /// every predictor block runs one filter).
+    pub keep_rebuilding: bool,
+}
+
+/// Alternate predictor and integrator blocks on the running daemon
+/// (`pwfcctl mode`), read every frame's metrics from PREFIX/trs/metrics, and
+/// write the same report as `pwfcd experiment onoff` ([`write_onoff`]), with
+/// the achieved frame rate, deadline misses and lost frames beside it. The
+/// mode and the rebuild setting the daemon had are restored at the end.
+pub fn onoff_live(
+    client: &mut crate::client::Client,
+    prefix: &str,
+    a: &LiveOnOffArgs,
+) -> anyhow::Result<f64> {
+    use crate::client::Failure;
+    use protocol::control::{Command, ErrorCode};
+    use protocol::services::{FrameMetrics, ServiceNames};
+    use std::time::{Duration, Instant};
+    if a.blocks < 2 {
+        bail!(
+            "--blocks {}: at least 2 (one predictor, one integrator block)",
+            a.blocks
+        );
+    }
+    if !(a.block_seconds.is_finite() && (1.0..=3600.0).contains(&a.block_seconds)) {
+        bail!("--block-seconds {}: allowed 1 to 3600", a.block_seconds);
+    }
+    if !(a.wait_filter_s.is_finite() && a.wait_filter_s >= 0.0) {
+        bail!("--wait-filter {}: a number of seconds ≥ 0", a.wait_filter_s);
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let before = client.status()?;
+    crate::service::iox::init_logging();
+    let names = ServiceNames::new(prefix);
+    let node = crate::service::iox::node(&format!("pwfcctl-onoff-{}", std::process::id()))?;
+    let metrics = crate::service::iox::open_existing::<FrameMetrics, ()>(&node, &names.metrics())?
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "no {} service: is pwfcd running with service.prefix = {prefix:?}?",
+                names.metrics()
+            )
+        })?;
+    let sub = crate::service::iox::subscriber(&metrics, a.buffer_frames, 0)?;
+    let drain = |into: &mut Vec<FrameMetrics>| -> anyhow::Result<()> {
+        while let Some(s) = sub
+            .receive()
+            .map_err(|e| anyhow::anyhow!("metrics: {e:?}"))?
+        {
+            into.push(*s.payload());
+        }
+        Ok(())
+    };
+    let mode = |c: &mut crate::client::Client, m: Controller| {
+        c.call(&Command::Mode { mode: m })
+            .map(|r| r["from_frame"].as_u64().unwrap_or(0))
+    };
+    // The first block needs a validated filter that fits the law.
+    let t0 = Instant::now();
+    let mut said = None::<Instant>;
+    let mut frames: Vec<FrameMetrics> = Vec::new();
+    let first_switch = loop {
+        match mode(client, Controller::Predictor) {
+            Ok(f) => break f,
+            Err(Failure::Reply(r))
+                if r.error
+                    .as_ref()
+                    .is_some_and(|e| e.code == ErrorCode::Refused)
+                    && t0.elapsed().as_secs_f64() < a.wait_filter_s =>
+            {
+                if said.is_none_or(|t| t.elapsed() > Duration::from_secs(15)) {
+                    eprintln!(
+                        "waiting for a filter ({:.0} s of {:.0}): {}",
+                        t0.elapsed().as_secs_f64(),
+                        a.wait_filter_s,
+                        Failure::Reply(r)
+                    );
+                    said = Some(Instant::now());
+                }
+                std::thread::sleep(Duration::from_secs(2));
+                frames.clear();
+                drain(&mut frames)?;
+                frames.clear();
+            }
+            Err(e) => return Err(anyhow::anyhow!("the first predictor block: {e}")),
+        }
+    };
+    let froze = !a.keep_rebuilding && !before.worker.frozen;
+    if froze {
+        client.call(&Command::Freeze)?;
+    }
+    let status = client.status()?;
+    let mut switches = vec![(first_switch, Controller::Predictor)];
+    let run = |client: &mut crate::client::Client,
+               frames: &mut Vec<FrameMetrics>,
+               switches: &mut Vec<(u64, Controller)>|
+     -> anyhow::Result<()> {
+        for b in 0..a.blocks {
+            if b > 0 {
+                let c = if b % 2 == 0 {
+                    Controller::Predictor
+                } else {
+                    Controller::Integrator
+                };
+                switches.push((mode(client, c)?, c));
+            }
+            eprintln!(
+                "block {} of {}: {} for {} s",
+                b + 1,
+                a.blocks,
+                switches.last().unwrap().1.name(),
+                a.block_seconds
+            );
+            let t = Instant::now();
+            while t.elapsed().as_secs_f64() < a.block_seconds {
+                drain(frames)?;
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        Ok(())
+    };
+    let outcome = run(client, &mut frames, &mut switches);
+    // The frame the last block ended at; then give the daemon its settings back.
+    let end = client.status().map(|s| s.window.frame).unwrap_or(u64::MAX);
+    if froze {
+        let _ = client.call(&Command::Thaw);
+    }
+    if let Some(m) = before.mode_requested {
+        let _ = mode(client, m);
+    }
+    outcome?;
+    std::thread::sleep(Duration::from_millis(300));
+    drain(&mut frames)?;
+    frames.retain(|m| m.header.frame_counter > first_switch && m.header.frame_counter <= end);
+    frames.sort_by_key(|m| m.header.frame_counter);
+    if frames.is_empty() {
+        bail!("no metrics frames arrived from {}", names.metrics());
+    }
+    // Each frame as a row; the first `discard` frames after a switch are flagged.
+    let filter = status.filter.clone().unwrap_or_default();
+    let rows: Vec<Row> = frames
+        .iter()
+        .map(|m| {
+            let k = m.header.frame_counter;
+            let since = switches
+                .iter()
+                .rev()
+                .find(|s| s.0 < k)
+                .map_or(u64::MAX, |s| k - s.0);
+            let mode = Controller::from_u32(m.header.mode).unwrap_or(Controller::Integrator);
+            Row {
+                frame: k,
+                phase: "onoff",
+                controller: mode,
+                mix: m.header.mix as f64,
+                history: filter.history as u32,
+                training_frames: filter.training_frames as u32,
+                alpha_relative: filter.alpha_relative,
+                filter_id: m.header.filter_id,
+                residual_nm: m.step.residual_rms_nm as f64,
+                true_nm: m.truth.residual_rms_nm as f64,
+                true_no_tt_nm: m.truth.residual_rms_no_tt_nm as f64,
+                strehl: m.truth.strehl_k as f64,
+                clipped: m.step.clipped_actuators,
+                discarded: since <= a.discard || mode == Controller::Open,
+            }
+        })
+        .collect();
+    let (first, last) = (frames[0], frames[frames.len() - 1]);
+    let seconds = (last.header.timestamp_ns - first.header.timestamp_ns) as f64 * 1e-9;
+    let span = last.header.frame_counter - first.header.frame_counter + 1;
+    let lost_in_daemon: u64 = frames.iter().skip(1).map(|m| m.frames_lost_before).sum();
+    let missed = frames.iter().filter(|m| m.deadline_missed != 0).count();
+    let not_received = span - frames.len() as u64;
+    let rate = (frames.len() as f64 - 1.0) / seconds.max(1e-9);
+    let filters: std::collections::BTreeSet<u64> = frames
+        .iter()
+        .map(|m| m.header.filter_id)
+        .filter(|&id| id != 0)
+        .collect();
+    let notes = format!(
+        "Live on the running daemon (prefix {prefix}): {} frames over {seconds:.1} s, {rate:.1} Hz of the nominal {} Hz; {missed} deadline misses ({:.2}%), {lost_in_daemon} camera frames lost by the pipeline, {not_received} metrics frames this client missed. Filter{} {} ({}; n = {}, l = {}, α = {:e} of the mean diagonal){}.",
+        frames.len(),
+        status.nominal_rate_hz,
+        100.0 * missed as f64 / frames.len() as f64,
+        if filters.len() == 1 { "" } else { "s" },
+        filters.iter().map(|id| id.to_string()).collect::<Vec<_>>().join(", "),
+        filter.validation,
+        filter.history,
+        filter.training_frames,
+        filter.alpha_relative,
+        if froze { "; automatic rebuilds frozen during the run" } else { "" }
+    );
+    let m = status
+        .settings
+        .get("predictor.mix")
+        .and_then(|v| v.as_f64())
+        .unwrap_or(f64::NAN);
+    let g = status
+        .settings
+        .get("loop.gain")
+        .and_then(|v| v.as_f64())
+        .unwrap_or(f64::NAN);
+    write_onoff(
+        &OnOff {
+            out: &a.out,
+            title: format!(
+                "Predictor on/off, live on pwfcd (prefix {prefix}): {} blocks of {} s; gain {g}, the integrator blocks at m = 0",
+                a.blocks, a.block_seconds
+            ),
+            m,
+            n: filter.history as u32,
+            l: filter.training_frames as u32,
+            alpha_relative: filter.alpha_relative,
+            discard_per_switch: a.discard,
+            notes,
+            json: serde_json::json!({
+                "live": {
+                    "prefix": prefix,
+                    "frames": frames.len(),
+                    "seconds": seconds,
+                    "frame_rate_hz": rate,
+                    "nominal_rate_hz": status.nominal_rate_hz,
+                    "deadline_misses": missed,
+                    "frames_lost": lost_in_daemon,
+                    "metrics_frames_missed": not_received,
+                    "filters": filters,
+                    "switch_frames": switches.iter().map(|s| s.0).collect::<Vec<_>>(),
+                },
+                "filter": filter,
+                "settings": status.settings,
+            }),
+        },
+        &rows,
+    )
 }

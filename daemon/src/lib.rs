@@ -3,6 +3,7 @@
 //! command line over it; the tests drive it directly.
 
 pub mod benchmark;
+pub mod client;
 pub mod clock;
 pub mod experiment;
 pub mod filter_file;

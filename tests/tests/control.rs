@@ -583,3 +583,101 @@ fn the_systemd_unit_verifies() {
         .collect();
     assert!(problems.is_empty(), "{err}");
 }
+
+/// `pwfcctl experiment onoff` on the running daemon: the paper's report
+/// (Table 1 as Markdown and JSON, every frame as CSV, the figures) from
+/// blocks switched through the socket, each frame filed under the
+/// controller its telemetry says ran it; the daemon's mode and its
+/// automatic rebuilds are given back afterwards.
+#[test]
+fn the_live_onoff_experiment_writes_the_papers_report() {
+    let _one = serial();
+    let site = Site::new("ctl-onoff");
+    let mut daemon = site.start(&[], &[]);
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let out = site.dir.path().join("onoff");
+    let run = std::process::Command::new(pwfcctl_path())
+        .args([
+            "--socket",
+            site.socket.to_str().unwrap(),
+            "--prefix",
+            &site.prefix,
+        ])
+        .args([
+            "experiment",
+            "onoff",
+            "--blocks",
+            "4",
+            "--block-seconds",
+            "3",
+            "--discard",
+            "100",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for f in [
+        "frames.csv",
+        "summary.md",
+        "summary.json",
+        "histogram.png",
+        "timeseries.png",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let table = summary["table"].as_array().unwrap();
+    assert_eq!(table[0]["controller"], "predictor");
+    assert_eq!(table[1]["controller"], "integrator");
+    assert_eq!(table[0]["m"], 0.3);
+    let live = &summary["live"];
+    assert_eq!(live["switch_frames"].as_array().unwrap().len(), 4);
+    // Every frame is in the CSV under the controller the telemetry names,
+    // and the first 100 after each of the 4 switches are flagged.
+    let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(lines.len() as u64, live["frames"].as_u64().unwrap());
+    let count = |what: &str| {
+        lines
+            .iter()
+            .filter(|l| l.split(',').nth(2) == Some(what))
+            .count()
+    };
+    let kept = |i: usize| table[i]["frames"].as_u64().unwrap() as usize;
+    assert_eq!(count("predictor") + count("integrator"), lines.len());
+    assert_eq!(
+        kept(0) + kept(1) + 400,
+        lines.len(),
+        "100 discarded after each switch"
+    );
+    assert!(kept(0) > 1000 && kept(1) > 1000, "{table:?}");
+    assert!(
+        lines
+            .iter()
+            .filter(|l| l.split(',').nth(2) == Some("predictor"))
+            .all(|l| l.split(',').nth(7) != Some("0")),
+        "predictor frames carry their filter id"
+    );
+    assert!(
+        stdout.contains("| predictor |") && stdout.contains("Hz of the nominal 1000 Hz"),
+        "{stdout}"
+    );
+    // Given back: the predictor requested (as before, m > 0), rebuilds thawed.
+    let s = status(&site.socket);
+    assert_eq!(s["mode_requested"], "predictor");
+    assert_eq!(s["worker"]["frozen"], false);
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("automatic rebuilds frozen") && log.contains("automatic rebuilds thawed"),
+        "{log}"
+    );
+}

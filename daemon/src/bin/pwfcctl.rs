@@ -6,13 +6,12 @@
 //! user may read but not change the loop.
 
 use clap::{Parser, Subcommand};
-use protocol::control::{self, Command, ErrorCode, Reply, Status};
+use protocol::control::{self, Command, ErrorCode, Status};
 use protocol::services::ControllerMode;
-use std::io::{BufRead, BufReader, Write};
-use std::os::unix::net::UnixStream;
+use pwfcd::client::{Client, Failure};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 #[derive(Parser)]
 #[command(
@@ -74,83 +73,41 @@ enum Cmd {
     },
     /// Stop the daemon.
     Shutdown,
+    /// The paper's experiments against the running daemon.
+    Experiment {
+        #[command(subcommand)]
+        kind: ExperimentCmd,
+    },
 }
 
-enum Failure {
-    Connect(String),
-    Reply(Reply),
-    Io(String),
-}
-
-struct Client {
-    reader: BufReader<UnixStream>,
-    writer: UnixStream,
-    next_id: u64,
-}
-
-impl Client {
-    fn connect(cli: &Cli) -> Result<Client, Failure> {
-        let candidates = match &cli.socket {
-            Some(p) => vec![p.clone()],
-            None => control::candidate_sockets(&cli.prefix),
-        };
-        let mut tried = Vec::new();
-        for path in &candidates {
-            match UnixStream::connect(path) {
-                Ok(s) => {
-                    let t = Some(Duration::from_secs_f64(cli.timeout.max(0.1)));
-                    s.set_read_timeout(t).ok();
-                    s.set_write_timeout(t).ok();
-                    let writer = s.try_clone().map_err(|e| Failure::Io(e.to_string()))?;
-                    return Ok(Client {
-                        reader: BufReader::new(s),
-                        writer,
-                        next_id: 1,
-                    });
-                }
-                Err(e) => tried.push(format!("{}: {e}", path.display())),
-            }
-        }
-        Err(Failure::Connect(format!(
-            "no pwfcd answers for prefix {:?} (tried {}). Is it running (systemctl status pwfcd)? Give the socket with --socket or $PWFC_SOCKET.",
-            cli.prefix,
-            tried.join("; ")
-        )))
-    }
-
-    fn send(&mut self, c: &Command) -> Result<u64, Failure> {
-        let id = self.next_id;
-        self.next_id += 1;
-        self.writer
-            .write_all(control::request_line(id, c).as_bytes())
-            .map_err(|e| Failure::Io(format!("cannot send the request: {e}")))?;
-        Ok(id)
-    }
-
-    fn receive(&mut self) -> Result<Reply, Failure> {
-        let mut line = String::new();
-        match self.reader.read_line(&mut line) {
-            Ok(0) => Err(Failure::Io("the daemon closed the connection".into())),
-            Ok(_) => serde_json::from_str(&line)
-                .map_err(|e| Failure::Io(format!("unreadable reply {line:?}: {e}"))),
-            Err(e) => Err(Failure::Io(format!("no reply: {e}"))),
-        }
-    }
-
-    fn call(&mut self, c: &Command) -> Result<serde_json::Value, Failure> {
-        let id = self.send(c)?;
-        loop {
-            let r = self.receive()?;
-            if r.id != id && r.id != 0 {
-                continue;
-            }
-            return if r.ok {
-                Ok(r.result.unwrap_or_default())
-            } else {
-                Err(Failure::Reply(r))
-            };
-        }
-    }
+#[derive(Subcommand)]
+enum ExperimentCmd {
+    /// Alternate predictor and integrator blocks through the socket, reading
+    /// PREFIX/trs/metrics; writes frames.csv, summary.md, summary.json,
+    /// histogram.png, timeseries.png as `pwfcd experiment onoff` does.
+    Onoff {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Blocks, starting with the predictor.
+        #[arg(long, default_value_t = 4)]
+        blocks: u32,
+        /// Seconds per block.
+        #[arg(long, default_value_t = 60.0)]
+        block_seconds: f64,
+        /// Frames left out of the statistics after each switch.
+        #[arg(long, default_value_t = 500)]
+        discard: u64,
+        /// Seconds to wait for the first validated filter.
+        #[arg(long, default_value_t = 600.0)]
+        wait_filter: f64,
+        /// Metrics frames this client may fall behind (≤ the daemon's service.subscriber_buffer_frames).
+        #[arg(long, default_value_t = 2000)]
+        buffer_frames: usize,
+        /// Let the worker rebuild filters during the run (default: frozen, thawed after).
+        #[arg(long)]
+        keep_rebuilding: bool,
+    },
 }
 
 /// A value as typed: JSON if it parses (0.4, true, "text"), a string otherwise (persistence).
@@ -194,6 +151,43 @@ fn main() -> ExitCode {
         Cmd::CloseLoop => Command::CloseLoop,
         Cmd::Flatten => Command::Flatten,
         Cmd::Shutdown => Command::Shutdown,
+        Cmd::Experiment {
+            kind:
+                ExperimentCmd::Onoff {
+                    out,
+                    blocks,
+                    block_seconds,
+                    discard,
+                    wait_filter,
+                    buffer_frames,
+                    keep_rebuilding,
+                },
+        } => {
+            let args = pwfcd::experiment::LiveOnOffArgs {
+                out: out.clone(),
+                blocks: *blocks,
+                block_seconds: *block_seconds,
+                discard: *discard,
+                wait_filter_s: *wait_filter,
+                buffer_frames: *buffer_frames,
+                keep_rebuilding: *keep_rebuilding,
+            };
+            return match Client::connect(cli.socket.as_deref(), &cli.prefix, cli.timeout) {
+                Err(e) => {
+                    eprintln!("pwfcctl: {e}");
+                    ExitCode::from(3)
+                }
+                Ok(mut client) => {
+                    match pwfcd::experiment::onoff_live(&mut client, &cli.prefix, &args) {
+                        Ok(_) => ExitCode::SUCCESS,
+                        Err(e) => {
+                            eprintln!("pwfcctl: experiment onoff: {e:#}");
+                            ExitCode::from(1)
+                        }
+                    }
+                }
+            };
+        }
         Cmd::Watch { rate } => {
             if !(rate.is_finite()
                 && (control::MIN_SUBSCRIBE_HZ..=control::MAX_SUBSCRIBE_HZ).contains(rate))
@@ -208,15 +202,16 @@ fn main() -> ExitCode {
             Command::Subscribe { rate_hz: *rate }
         }
     };
-    let outcome = Client::connect(&cli).and_then(|mut client| {
-        if let Command::Subscribe { .. } = command {
-            watch(&mut client, &command, cli.json)
-        } else {
-            let result = client.call(&command)?;
-            print_result(&cli, &command, &result);
-            Ok(())
-        }
-    });
+    let outcome =
+        Client::connect(cli.socket.as_deref(), &cli.prefix, cli.timeout).and_then(|mut client| {
+            if let Command::Subscribe { .. } = command {
+                watch(&mut client, &command, cli.json)
+            } else {
+                let result = client.call(&command)?;
+                print_result(&cli, &command, &result);
+                Ok(())
+            }
+        });
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
         Err(Failure::Connect(m)) => {
@@ -398,7 +393,7 @@ fn status_table(s: &Status) -> String {
 fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failure> {
     let id = client.send(command)?;
     // The stream has no end of its own: no read timeout.
-    client.reader.get_ref().set_read_timeout(None).ok();
+    client.wait_forever();
     loop {
         let r = client.receive()?;
         if r.id != id {
