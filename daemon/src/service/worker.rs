@@ -50,7 +50,8 @@ pub struct WorkerSettings {
     pub validation_frames: usize,
     /// None: rebuild only when asked.
     pub interval: Option<Duration>,
-    /// Increases with every change; a build for older settings is discarded.
+    /// Increases with every change that needs a new filter; a build for an
+    /// older generation is discarded (the change queued its own build).
     pub generation: u64,
 }
 
@@ -109,10 +110,12 @@ impl WorkerControl {
         }
     }
 
-    /// New settings from a changed configuration; `rebuild` asks for a build now.
+    /// New settings from a changed configuration. `rebuild`: the change
+    /// needs a new filter, so a build starts now and any build for the old
+    /// settings still running is discarded when it ends.
     pub fn update(&self, cfg: &Config, rebuild: bool) {
         let mut s = self.settings.lock().unwrap();
-        *s = WorkerSettings::from_config(cfg, s.generation + 1);
+        *s = WorkerSettings::from_config(cfg, s.generation + u64::from(rebuild));
         self.status.lock().unwrap().frames_needed = s.capacity();
         if rebuild {
             self.rebuild.store(true, Ordering::Relaxed);
@@ -416,7 +419,6 @@ fn train_loop(
                     let _ = r.try_send(Err(format!("filter discarded: {why}")));
                 }
                 drop(f);
-                control.rebuild.store(true, Ordering::Relaxed);
             }
             Ok((f, _, reply)) => {
                 let what = if reply.is_some() {
