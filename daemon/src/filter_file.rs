@@ -114,13 +114,9 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
     if matrix.iter().chain(&bias).any(|v| !v.is_finite()) {
         bail!("{}: the filter holds non-finite values", prefix.display());
     }
-    if !(meta.validation.score.is_finite() && meta.validation.score < 1.0) {
-        bail!(
-            "{}: validation score {} does not beat the pure delay; the filter is not used",
-            prefix.display(),
-            meta.validation.score
-        );
-    }
+    // Whether it may go live is the caller's to decide, by the one rule
+    // (rtc::filter::accept): on live POL in the service, on the validation
+    // recorded in the file where there is nothing else.
     Ok(Filter { meta, matrix, bias })
 }
 

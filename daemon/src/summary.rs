@@ -65,6 +65,18 @@ pub fn calibrated_pipeline(
         let path = std::path::Path::new(&cfg.predictor.filter_file);
         let mut filter = crate::filter_file::load(path)
             .with_context(|| format!("predictor.filter_file = {}", path.display()))?;
+        // No live POL yet: the file's own validation must meet the rule.
+        rtc::filter::accept(
+            &filter.meta.validation,
+            &rtc::predictor::TrainingParams::from_config(cfg),
+            filter.meta.law.is_some(),
+        )
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "predictor.filter_file = {}: the validation recorded in the file does not beat the pure delay by the rule a new filter meets ({e}); the filter is not used",
+                path.display()
+            )
+        })?;
         if !filter.meta.outputs_restricted {
             filter.restrict_outputs(pipeline.calibration().controlled_modes.as_ref());
             tracing::info!(

@@ -537,6 +537,79 @@ fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
     assert!(log.contains("the mirrors were flattened"), "{log}");
 }
 
+/// A panic on the camera thread ends the daemon too, non-zero and within a
+/// second, instead of leaving it running behind a loop with no frames.
+#[test]
+fn a_panic_on_the_camera_thread_exits_non_zero_within_a_second() {
+    let _one = serial();
+    let site = Site::new("ctl-campanic");
+    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", "camera-panic@3000")]);
+    daemon.wait_for_log("camera-panic after 3000 frames", Duration::from_secs(60));
+    let t0 = Instant::now();
+    let (code, log) = daemon.wait(Duration::from_secs(10));
+    let took = t0.elapsed();
+    println!(
+        "exited {code:?} {:.0} ms after the panic",
+        took.as_secs_f64() * 1e3
+    );
+    assert_eq!(code, Some(1), "{log}");
+    assert!(took < Duration::from_secs(1), "{took:?}");
+    assert!(log.contains("fatal: the camera thread failed"), "{log}");
+}
+
+/// save-filter writes the filter in service; load-filter validates a file
+/// on live POL (its own score is not trusted) and puts it in service under
+/// a new id; a file that is not a filter is refused with its name.
+#[test]
+fn a_saved_filter_loads_back_after_validation_on_live_pol() {
+    let _one = serial();
+    let site = Site::new("ctl-files");
+    let mut daemon = site.start(&[], &[]);
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let first = wait_status(&site.socket, Duration::from_secs(60), "a filter", |s| {
+        s["filter"]["id"].as_u64().is_some()
+    })["filter"]["id"]
+        .as_u64()
+        .unwrap();
+    let saved = site.dir.path().join("saved");
+    let (code, _, err) = ctl(&site.socket, &["save-filter", saved.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    for ext in [".npy", ".bias.npy", ".json"] {
+        assert!(
+            site.dir.path().join(format!("saved{ext}")).exists(),
+            "saved{ext}"
+        );
+    }
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(site.dir.path().join("saved.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["id"].as_u64(), Some(first));
+    let (code, out, err) = ctl(&site.socket, &["load-filter", saved.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(
+        out.contains("loaded filter validated") && out.contains("on live POL"),
+        "{out}"
+    );
+    let s = wait_status(
+        &site.socket,
+        Duration::from_secs(10),
+        "the loaded filter",
+        |s| s["filter"]["id"].as_u64() > Some(first),
+    );
+    assert_eq!(s["mode_running"], "predictor");
+    let junk = site.dir.path().join("junk.json");
+    std::fs::write(&junk, "{}").unwrap();
+    let (code, _, err) = ctl(&site.socket, &["load-filter", junk.to_str().unwrap()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("junk.json"), "{err}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("loaded filter renumbered for this daemon"),
+        "{log}"
+    );
+}
+
 /// SIGTERM during calibration ends the daemon cleanly (exit 0) at once;
 /// SIGUSR1 then never kills it.
 #[test]

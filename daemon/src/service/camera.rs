@@ -91,7 +91,11 @@ pub fn serve(
     let mut published = 0u64;
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
+    let fault = super::rt::Fault::from_env();
     while !stop.load(Ordering::Relaxed) {
+        if let Some(super::rt::Fault::CameraPanic(n)) = fault {
+            assert!(published < n, "test fault: camera-panic after {n} frames");
+        }
         let late = pacer.wait();
         let _ = wake_late.record(late.clamp(1, 10_000_000_000));
         // Commands computed since the last frame reach the mirror model first.

@@ -50,6 +50,17 @@ pub struct ServiceReport {
     pub camera: Option<camera::ServeReport>,
 }
 
+/// Sets `stop` when dropped: when the thread that holds it ends, by
+/// returning or by a panic, the daemon stops (a dead camera or telemetry
+/// thread must not leave a live daemon behind a frozen loop).
+struct StopOnExit(Arc<AtomicBool>);
+
+impl Drop for StopOnExit {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
 fn join<T>(h: std::thread::JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
     h.join()
         .map_err(|_| anyhow!("the {what} thread panicked"))?
@@ -124,15 +135,14 @@ pub fn run_with(
             let camera = std::thread::Builder::new()
                 .name("pwfc-camera".into())
                 .spawn(move || {
-                    let r = camera::serve(
+                    let _stop = StopOnExit(stop.clone());
+                    camera::serve(
                         hw.as_mut(),
                         &cfg,
                         &names,
                         camera::Commands::Ring(dm_rx),
                         &stop,
-                    );
-                    stop.store(true, Ordering::Relaxed);
-                    r
+                    )
                 })?;
             (*pipeline, Some(camera), CommandSink::Ring(dm_tx))
         }
@@ -167,11 +177,8 @@ pub fn run_with(
         std::thread::Builder::new()
             .name("pwfc-trs".into())
             .spawn(move || {
-                let r = trs::run(&cfg, &names, tel_rx, counters, ws, live, stop.clone());
-                if r.is_err() {
-                    stop.store(true, Ordering::Relaxed);
-                }
-                r
+                let _stop = StopOnExit(stop.clone());
+                trs::run(&cfg, &names, tel_rx, counters, ws, live, stop.clone())
             })?
     };
     let workers = worker::spawn(
@@ -273,7 +280,14 @@ pub fn run_with(
         },
         None => None,
     };
-    let trs_report = join(trs, "telemetry")?;
+    let trs_report = match join(trs, "telemetry") {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!(error = %format!("{e:#}"), "fatal: the telemetry thread failed");
+            let _ = control_thread.join();
+            return Err(e);
+        }
+    };
     for w in workers {
         w.join()
             .map_err(|_| anyhow!("a filter worker thread panicked"))?;
@@ -340,9 +354,8 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
         std::thread::Builder::new()
             .name("pwfc-camera".into())
             .spawn(move || {
-                let r = camera::serve(&mut hw, &cfg, &names, camera::Commands::Service, &stop);
-                stop.store(true, Ordering::Relaxed);
-                r
+                let _stop = StopOnExit(stop.clone());
+                camera::serve(&mut hw, &cfg, &names, camera::Commands::Service, &stop)
             })?
     };
     wait_for_stop(&stop)?;

@@ -53,14 +53,17 @@ pub enum Request {
     Flatten,
 }
 
-/// A fault the RT thread injects on itself, for the tests of failing safe
-/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES` or `rt-panic@FRAMES`).
+/// A fault a thread injects on itself, for the tests of failing safe
+/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES`, `rt-panic@FRAMES` or
+/// `camera-panic@FRAMES`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fault {
-    /// Stop the loop (and its heartbeat) after this many frames, as a hung thread would.
+    /// Stop the RT loop (and its heartbeat) after this many frames, as a hung thread would.
     Stall(u64),
-    /// Panic after this many frames.
+    /// Panic on the RT thread after this many frames.
     Panic(u64),
+    /// Panic on the camera thread after it published this many frames.
+    CameraPanic(u64),
 }
 
 impl Fault {
@@ -73,6 +76,7 @@ impl Fault {
         match kind {
             "rt-stall" => Some(Fault::Stall(frames)),
             "rt-panic" => Some(Fault::Panic(frames)),
+            "camera-panic" => Some(Fault::CameraPanic(frames)),
             _ => None,
         }
     }
