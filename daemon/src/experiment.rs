@@ -852,13 +852,22 @@ pub fn onoff_live(
     crate::service::iox::init_logging();
     let names = ServiceNames::new(prefix);
     let node = crate::service::iox::node(&format!("pwfcctl-onoff-{}", std::process::id()))?;
-    let metrics = crate::service::iox::open_existing::<FrameMetrics, ()>(&node, &names.metrics())?
-        .ok_or_else(|| {
-            anyhow::anyhow!(
+    // The telemetry publishers appear just after the socket: wait for them too.
+    let t_open = Instant::now();
+    let metrics = loop {
+        if let Some(f) =
+            crate::service::iox::open_existing::<FrameMetrics, ()>(&node, &names.metrics())?
+        {
+            break f;
+        }
+        if t_open.elapsed().as_secs_f64() > a.wait_filter_s.max(10.0) {
+            bail!(
                 "no {} service: is pwfcd running with service.prefix = {prefix:?}?",
                 names.metrics()
-            )
-        })?;
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
     let sub = crate::service::iox::subscriber(&metrics, a.buffer_frames, 0)?;
     let drain = |into: &mut Vec<FrameMetrics>| -> anyhow::Result<()> {
         while let Some(s) = sub

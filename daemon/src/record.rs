@@ -175,6 +175,9 @@ struct MetricsRow {
     strehl_k: f32,
     frames_lost_before: u64,
     compute_cpu_ns: u64,
+    settings_generation: u64,
+    loop_gain: f32,
+    loop_leak: f32,
 }
 
 type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
@@ -396,6 +399,9 @@ fn open_channel(
                     strehl_k: m.truth.strehl_k,
                     frames_lost_before: m.frames_lost_before,
                     compute_cpu_ns: m.compute_cpu_ns,
+                    settings_generation: m.settings_generation,
+                    loop_gain: m.loop_gain,
+                    loop_leak: m.loop_leak,
                 }
             },
         )?,

@@ -135,6 +135,13 @@ pub struct FrameMetrics {
     /// ns (CLOCK_THREAD_CPUTIME_ID: without preemption or hypervisor steal);
     /// 0 unless `realtime.measure_cpu_time` is on.
     pub compute_cpu_ns: u64,
+    /// Advances with every change made through the control socket (a
+    /// setting, the mode, the loop opened or closed, a filter loaded): a
+    /// recording shows when the settings changed; the log says what.
+    pub settings_generation: u64,
+    /// The control law's gain and leak for this frame (m is in the header).
+    pub loop_gain: f32,
+    pub loop_leak: f32,
 }
 
 impl FrameMetrics {

@@ -65,6 +65,9 @@ pub mod rows {
         pub strehl_k: f32,
         pub frames_lost_before: u64,
         pub compute_cpu_ns: u64,
+        pub settings_generation: u64,
+        pub loop_gain: f32,
+        pub loop_leak: f32,
     }
 
     /// Every row of an .npy file.

@@ -6,7 +6,7 @@
 //! Short training windows as in tests/tests/service.rs (filters accepted up
 //! to 3× the delay's error): these tests exercise the operations, not the optics.
 
-use pwfc_e2e_tests::rows::{read, CommandRow, PolRow};
+use pwfc_e2e_tests::rows::{read, CommandRow, MetricsRow, PolRow};
 use pwfc_e2e_tests::{pwfcctl_path, unique_prefix, Process, SHORT_TRAINING};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixDatagram, UnixStream};
@@ -142,6 +142,8 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
         "pol".into(),
         "--service".into(),
         "commands".into(),
+        "--service".into(),
+        "metrics".into(),
         "--seconds".into(),
         "9".into(),
     ]);
@@ -163,6 +165,19 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     assert_eq!(code, Some(0));
     let pol: Vec<PolRow> = read(&out.join("pol.npy"));
     let commands: Vec<CommandRow> = read(&out.join("commands.npy"));
+    let metrics: Vec<MetricsRow> = read(&out.join("metrics.npy"));
+    // Every change through the socket is marked in the metrics: 3 mode
+    // switches, a set and a mode switch, and the law in force per frame.
+    let generations: Vec<u64> = metrics.iter().map(|m| m.settings_generation).collect();
+    assert!(generations.windows(2).all(|w| w[1] >= w[0]));
+    assert_eq!(
+        generations.last().unwrap() - generations[0],
+        5,
+        "five changes marked"
+    );
+    assert!(metrics
+        .iter()
+        .all(|m| m.loop_gain == 0.5 && m.loop_leak == 0.99));
     // Transitions of the mode field, as (frame, new mode).
     let transitions: Vec<(u64, u32)> = pol
         .windows(2)

@@ -397,10 +397,21 @@ async fn connection(stream: UnixStream, shared: &Arc<Shared>) {
         let s = shared.clone();
         let id = request.id;
         let command = request.command;
+        // Changes the telemetry marks (settings_generation in every frame's metrics).
+        let marks = !matches!(
+            command,
+            Command::Rebuild | Command::SaveFilter { .. } | Command::Shutdown
+        ) && command.changes_the_loop();
         // Commands may wait (for the RT thread, for a validation): off the runtime's thread.
         let reply = tokio::task::spawn_blocking(move || execute(&s, id, command, uid))
             .await
             .unwrap_or_else(|_| Reply::error(id, ErrorCode::Failed, "the command panicked"));
+        if marks && reply.ok {
+            shared
+                .counters
+                .settings_generation
+                .fetch_add(1, Ordering::Relaxed);
+        }
         if !write(&mut w, &reply).await {
             return;
         }

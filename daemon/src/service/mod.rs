@@ -161,6 +161,8 @@ pub fn run_with(
     let (retired_tx, retired_rx) = rtrb::RingBuffer::new(4);
     let (requests_tx, requests_rx) = rtrb::RingBuffer::new(64);
     let counters = Arc::new(RtCounters::default());
+    // The state is readable (status, mode) from the moment the socket opens.
+    counters.state.publish(&pipeline);
     let worker_control = Arc::new(WorkerControl::new(cfg));
     let _ = worker_slot.set(worker_control.clone());
     let live = Arc::new(Mutex::new(protocol::control::LoopWindow::default()));

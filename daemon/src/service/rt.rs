@@ -89,6 +89,8 @@ pub struct RtCounters {
     pub heartbeat: AtomicU64,
     /// Requests from the control server applied so far.
     pub requests_applied: AtomicU64,
+    /// Changes made through the control socket ([`FrameMetrics::settings_generation`]).
+    pub settings_generation: AtomicU64,
     /// The pipeline's state after the last request or filter swap.
     pub state: RtState,
     pub frames: AtomicU64,
@@ -263,7 +265,6 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     // reconnects later costs those allocations once more.
     let mut pending = first_frame(ports, &ctx.stop);
     let fault = Fault::from_env();
-    counters.state.publish(&ctx.pipeline);
     if let Some(h) = ctx.hooks {
         (h.start)();
     }
@@ -378,6 +379,9 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             command_published_ns: published,
             frames_lost_before: lost,
             compute_cpu_ns,
+            settings_generation: counters.settings_generation.load(Ordering::Relaxed),
+            loop_gain: ctx.pipeline.law().gain as f32,
+            loop_leak: ctx.pipeline.law().leak as f32,
         };
         if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &command).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
