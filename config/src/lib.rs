@@ -152,6 +152,7 @@ pub struct RealtimeConfig {
     pub mlockall: bool,
     pub status_interval_s: f64,
     pub measure_cpu_time: bool,
+    pub half_precision_gain: bool,
 }
 
 impl Default for RealtimeConfig {
@@ -163,6 +164,7 @@ impl Default for RealtimeConfig {
             mlockall: false,
             status_interval_s: 5.0,
             measure_cpu_time: false,
+            half_precision_gain: false,
         }
     }
 }

@@ -111,8 +111,13 @@ struct Report {
     machine_noise: NoiseFloor,
     /// The step alone, back to back on one thread, frames per second.
     unpaced_frames_per_s: f64,
-    /// The same, the critical path only (step, without the between-frames preparation).
+    /// The same, the critical path only: frame → command (µs per frame).
     unpaced_critical_path_us: f64,
+    /// The rest of the frame after the command is out: the residual, POL,
+    /// history and the next frame's preparation (µs per frame).
+    unpaced_after_command_us: f64,
+    /// Fraction of those frames whose command was the one matrix K·s + b.
+    one_matrix_fraction: f64,
     target_compute_p999_us: f64,
     target_met: bool,
     /// The target judged on the CPU-time figure.
@@ -223,7 +228,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     let mut filter = Filter::persistence(N_ACTUATORS, 10);
     filter.meta.id = 1;
     pipeline
-        .swap_filter(Some(Box::new(filter)))
+        .adopt_filter(filter)
         .map_err(|_| anyhow::anyhow!("the benchmark filter does not fit"))?;
 
     // Unpaced: the step back to back on the replayed frames.
@@ -235,15 +240,21 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     };
     let unpaced_frames = 20_000u64;
     let mut frame = CameraFrame::new_boxed();
-    let (mut critical, t0) = (0u64, Instant::now());
+    let one_matrix_before = pipeline.one_matrix_steps();
+    let (mut critical, mut after, t0) = (0u64, 0u64, Instant::now());
     for _ in 0..unpaced_frames {
         replay.read_frame(&mut frame)?;
         let s = protocol::monotonic_ns();
-        pipeline.step(&frame, &mut command);
-        critical += protocol::monotonic_ns() - s;
+        pipeline.command(&frame, &mut command);
+        let sent = protocol::monotonic_ns();
+        pipeline.complete();
         pipeline.prepare_next();
+        critical += sent - s;
+        after += protocol::monotonic_ns() - sent;
     }
     let unpaced_fps = unpaced_frames as f64 / t0.elapsed().as_secs_f64();
+    let one_matrix_fraction =
+        (pipeline.one_matrix_steps() - one_matrix_before) as f64 / unpaced_frames as f64;
     replay.first_counter += replay.next;
     replay.next = 0;
     drop(hw);
@@ -299,6 +310,8 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         machine_noise: noise,
         unpaced_frames_per_s: unpaced_fps,
         unpaced_critical_path_us: critical as f64 / unpaced_frames as f64 / 1e3,
+        unpaced_after_command_us: after as f64 / unpaced_frames as f64 / 1e3,
+        one_matrix_fraction,
         target_compute_p999_us: target,
     };
     let q = |name: &str, q: &Quantiles| {
@@ -336,8 +349,11 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         n.gap_us.max
     );
     println!(
-        "unpaced: {:.0} frames/s, critical path {:.1} µs per frame",
-        out.unpaced_frames_per_s, out.unpaced_critical_path_us
+        "unpaced: {:.0} frames/s, critical path {:.1} µs per frame ({:.0}% by the one matrix K·s + b), then {:.1} µs after the command",
+        out.unpaced_frames_per_s,
+        out.unpaced_critical_path_us,
+        100.0 * out.one_matrix_fraction,
+        out.unpaced_after_command_us
     );
     let verdict = |met: bool| if met { "met" } else { "NOT met" };
     println!(

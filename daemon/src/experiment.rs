@@ -241,8 +241,7 @@ impl Lab {
 
     fn install(&mut self, filter: Filter) -> anyhow::Result<()> {
         self.pipeline
-            .swap_filter(Some(Box::new(filter)))
-            .map(drop)
+            .adopt_filter(filter)
             .map_err(|_| anyhow::anyhow!("the filter does not fit the pipeline"))
     }
 }

@@ -117,7 +117,12 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
     // Whether it may go live is the caller's to decide, by the one rule
     // (rtc::filter::accept): on live POL in the service, on the validation
     // recorded in the file where there is nothing else.
-    Ok(Filter { meta, matrix, bias })
+    Ok(Filter {
+        meta,
+        matrix,
+        bias,
+        head_reconstructor: Vec::new(),
+    })
 }
 
 /// A POL sequence from an .npy of shape (frames, actuators), or a

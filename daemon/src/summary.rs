@@ -61,6 +61,7 @@ pub fn calibrated_pipeline(
         // Room for any n (predictor.history may change while the loop runs).
         config::MAX_HISTORY as usize,
     );
+    pipeline.set_half_precision_gain(cfg.realtime.half_precision_gain);
     if !cfg.predictor.filter_file.is_empty() {
         let path = std::path::Path::new(&cfg.predictor.filter_file);
         let mut filter = crate::filter_file::load(path)
@@ -98,7 +99,7 @@ pub fn calibrated_pipeline(
                 "the filter was trained in closed loop for another control law: its correction will not be the one validated; retrain it (pwfcd train) for these settings"
             );
         }
-        pipeline.swap_filter(Some(Box::new(filter))).map_err(|_| {
+        pipeline.adopt_filter(filter).map_err(|_| {
             anyhow::anyhow!(
                 "the filter in {} needs predictor.history ≥ its n",
                 path.display()

@@ -8,6 +8,70 @@
 
 use std::sync::OnceLock;
 
+/// Whether this CPU runs AVX2 and FMA (the result is cached by std after
+/// the first call, which allocates nothing).
+#[inline]
+pub fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Compile a function's body twice, for the baseline target and for
+/// AVX2+FMA, and pick one at run time: plain loops over slices then
+/// vectorise eight lanes wide where the CPU has them. The body must be
+/// safe code; the arguments are passed through unchanged.
+///
+/// ```
+/// kernels::simd! {
+///     /// dst += α·src
+///     pub fn axpy_example(dst: &mut [f32], alpha: f32, src: &[f32]) {
+///         for (d, s) in dst.iter_mut().zip(src) {
+///             *d += alpha * s;
+///         }
+///     }
+/// }
+/// let mut d = [1.0f32; 3];
+/// axpy_example(&mut d, 2.0, &[1.0, 2.0, 3.0]);
+/// assert_eq!(d, [3.0, 5.0, 7.0]);
+/// ```
+#[macro_export]
+macro_rules! simd {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        #[inline]
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn generic($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
+                generic($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if $crate::has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA (checked just above).
+                return unsafe { avx2($($arg),*) };
+            }
+            generic($($arg),*)
+        }
+    };
+}
+
+simd! {
+    /// dst += α·src over the common length.
+    pub fn axpy(dst: &mut [f32], alpha: f32, src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d += alpha * s;
+        }
+    }
+}
+
 type DotF32 = fn(&[f32], &[f32]) -> f32;
 
 #[inline(always)]
@@ -40,10 +104,50 @@ fn dot_generic(a: &[f32], b: &[f32]) -> f32 {
     dot_lanes(a, b)
 }
 
+/// Four 8-lane accumulators (32 products in flight hide the FMA latency).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dot_avx2_inner(a: &[f32], b: &[f32]) -> f32 {
-    dot_lanes(a, b)
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let mut acc = [_mm256_setzero_ps(); 4];
+    let mut i = 0;
+    while i + 32 <= n {
+        for (k, acc) in acc.iter_mut().enumerate() {
+            let o = i + 8 * k;
+            *acc = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(o)), _mm256_loadu_ps(pb.add(o)), *acc);
+        }
+        i += 32;
+    }
+    while i + 8 <= n {
+        acc[0] = _mm256_fmadd_ps(
+            _mm256_loadu_ps(pa.add(i)),
+            _mm256_loadu_ps(pb.add(i)),
+            acc[0],
+        );
+        i += 8;
+    }
+    let v = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+    let mut s = hsum256(v);
+    while i < n {
+        s += *pa.add(i) * *pb.add(i);
+        i += 1;
+    }
+    s
+}
+
+/// The sum of the eight lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn hsum256(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps::<1>(v);
+    let s = _mm_add_ps(lo, hi);
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_shuffle_ps::<0b01>(s, s));
+    _mm_cvtss_f32(s)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -132,14 +236,6 @@ unsafe fn matvec_avx2_inner(m: &[f32], stride: usize, offset: usize, x: &[f32], 
     let cols = x.len();
     let rows = y.len();
     let xp = x.as_ptr();
-    let hsum = |v: __m256| -> f32 {
-        let lo = _mm256_castps256_ps128(v);
-        let hi = _mm256_extractf128_ps::<1>(v);
-        let s = _mm_add_ps(lo, hi);
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_shuffle_ps::<0b01>(s, s));
-        _mm_cvtss_f32(s)
-    };
     let mut r = 0;
     while r + 4 <= rows {
         let p: [*const f32; 4] = std::array::from_fn(|i| m.as_ptr().add((r + i) * stride + offset));
@@ -163,7 +259,7 @@ unsafe fn matvec_avx2_inner(m: &[f32], stride: usize, offset: usize, x: &[f32], 
             c += 8;
         }
         for i in 0..4 {
-            let mut s = hsum(_mm256_add_ps(a[i], b[i]));
+            let mut s = hsum256(_mm256_add_ps(a[i], b[i]));
             for j in c..cols {
                 s += *p[i].add(j) * *xp.add(j);
             }
@@ -190,6 +286,72 @@ fn select_matvec() -> MatvecF32 {
         return matvec_avx2;
     }
     matvec_generic
+}
+
+/// y = M·x for a row-major `rows × x.len()` matrix stored in half
+/// precision (IEEE binary16: 11 significant bits, relative rounding
+/// 2⁻¹¹ ≈ 4.9e-4 per element), summed in f32: half the bytes of
+/// [`matvec`], so a matrix twice as large stays in the same cache.
+#[inline]
+pub fn matvec_f16(m: &[half::f16], x: &[f32], y: &mut [f32]) {
+    let cols = x.len();
+    assert!(m.len() == cols * y.len(), "M must be y.len() × x.len()");
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() && std::is_x86_feature_detected!("f16c") {
+        // SAFETY: AVX2, FMA and F16C checked just above; the shape was checked.
+        unsafe { matvec_f16_avx2(m, x, y) };
+        return;
+    }
+    for (yi, row) in y.iter_mut().zip(m.chunks_exact(cols)) {
+        *yi = row.iter().zip(x).map(|(a, b)| a.to_f32() * b).sum();
+    }
+}
+
+/// Four rows at a time as in [`matvec`], eight halves converted per load.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn matvec_f16_avx2(m: &[half::f16], x: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let cols = x.len();
+    let rows = y.len();
+    let xp = x.as_ptr();
+    let base = m.as_ptr() as *const u16;
+    let load = |p: *const u16| _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i));
+    let mut r = 0;
+    while r + 4 <= rows {
+        let p: [*const u16; 4] = std::array::from_fn(|i| base.add((r + i) * cols));
+        let mut a = [_mm256_setzero_ps(); 4];
+        let mut b = [_mm256_setzero_ps(); 4];
+        let mut c = 0;
+        while c + 16 <= cols {
+            let x0 = _mm256_loadu_ps(xp.add(c));
+            let x1 = _mm256_loadu_ps(xp.add(c + 8));
+            for i in 0..4 {
+                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
+                b[i] = _mm256_fmadd_ps(load(p[i].add(c + 8)), x1, b[i]);
+            }
+            c += 16;
+        }
+        if c + 8 <= cols {
+            let x0 = _mm256_loadu_ps(xp.add(c));
+            for i in 0..4 {
+                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
+            }
+            c += 8;
+        }
+        for i in 0..4 {
+            let mut s = hsum256(_mm256_add_ps(a[i], b[i]));
+            for j in c..cols {
+                s += half::f16::from_bits(*p[i].add(j)).to_f32() * *xp.add(j);
+            }
+            *y.get_unchecked_mut(r + i) = s;
+        }
+        r += 4;
+    }
+    for i in r..rows {
+        let row = std::slice::from_raw_parts(m.as_ptr().add(i * cols), cols);
+        *y.get_unchecked_mut(i) = row.iter().zip(x).map(|(a, b)| a.to_f32() * b).sum();
+    }
 }
 
 #[cfg(test)]
@@ -242,6 +404,49 @@ mod tests {
                 .sum();
             assert!((a[i] + b[i] - whole[i]).abs() < 1e-4);
             assert!(((a[i] + b[i]) as f64 - direct).abs() < 1e-4);
+        }
+    }
+
+    /// The half-precision product is the f32 product of the rounded
+    /// matrix: exact to f32 summation against the rounded values, and within
+    /// binary16's rounding (2⁻¹¹ relative per element) of the f32 matrix.
+    #[test]
+    fn half_precision_matvec_is_the_product_of_the_rounded_matrix() {
+        for (rows, cols) in [(1, 1), (5, 7), (9, 33), (13, 100), (349, 616)] {
+            let m: Vec<f32> = (0..rows * cols)
+                .map(|i| ((i * 37) % 101) as f32 * 0.01 - 0.5)
+                .collect();
+            let h: Vec<half::f16> = m.iter().map(|&v| half::f16::from_f32(v)).collect();
+            let x: Vec<f32> = (0..cols).map(|i| (i as f32 * 0.29).cos()).collect();
+            let mut y = vec![0.0; rows];
+            matvec_f16(&h, &x, &mut y);
+            for r in 0..rows {
+                let rounded: f64 = (0..cols)
+                    .map(|c| h[r * cols + c].to_f64() * x[c] as f64)
+                    .sum();
+                let bound: f64 = (0..cols)
+                    .map(|c| (m[r * cols + c] as f64 * x[c] as f64).abs())
+                    .sum::<f64>();
+                let exact: f64 = (0..cols)
+                    .map(|c| m[r * cols + c] as f64 * x[c] as f64)
+                    .sum();
+                assert!(
+                    (y[r] as f64 - rounded).abs() < 1e-5 * (1.0 + bound),
+                    "{rows}x{cols} row {r}"
+                );
+                assert!((y[r] as f64 - exact).abs() <= 4.9e-4 * bound + 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn axpy_matches_a_plain_loop_for_every_length() {
+        for n in [0usize, 1, 7, 8, 9, 31, 33, 121] {
+            let src: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+            let mut dst: Vec<f32> = (0..n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let expect: Vec<f32> = dst.iter().zip(&src).map(|(d, s)| d + 0.3 * s).collect();
+            axpy(&mut dst, 0.3, &src);
+            assert_eq!(dst, expect, "n = {n}");
         }
     }
 

@@ -122,9 +122,35 @@ pub struct Filter {
     /// M × nM, row-major: ŷ = F·h + bias.
     pub matrix: Vec<f32>,
     pub bias: Vec<f32>,
+    /// F₀·R (M × 2N, row-major) for the reconstructor R of the loop it
+    /// serves, computed off the real-time thread by
+    /// [`Filter::attach_reconstructor`]: with it the pipeline puts one matrix
+    /// on the critical path. Empty until attached (the pipeline then runs
+    /// the two products r = R·s and F₀·x).
+    pub head_reconstructor: Vec<f32>,
 }
 
 impl Filter {
+    /// Compute F₀·R for the loop's reconstructor R (M × `slopes`, row-major),
+    /// in f64 and stored f32 (75 MFLOP at Keck size: never on the real-time thread).
+    pub fn attach_reconstructor(&mut self, reconstructor: &[f32]) {
+        let m = self.meta.actuators;
+        let slopes = reconstructor.len() / m.max(1);
+        assert_eq!(reconstructor.len(), m * slopes, "R must be M × 2N");
+        let mn = m * self.meta.history;
+        let f0 = Mat::<f64>::from_fn(m, m, |r, c| self.matrix[r * mn + c] as f64);
+        let r = Mat::<f64>::from_fn(m, slopes, |i, j| reconstructor[i * slopes + j] as f64);
+        let product = f0 * r;
+        self.head_reconstructor = (0..m * slopes)
+            .map(|i| product[(i / slopes, i % slopes)] as f32)
+            .collect();
+    }
+
+    /// Whether [`Filter::attach_reconstructor`] ran for a reconstructor of `len` values.
+    pub fn has_head_reconstructor(&self, len: usize) -> bool {
+        self.head_reconstructor.len() == len && len > 0
+    }
+
     /// ŷ = F·h + b. `history` is nM long, newest frame first. Allocation-free.
     #[inline]
     pub fn predict(&self, history: &[f32], out: &mut [f32]) {
@@ -175,6 +201,8 @@ impl Filter {
     pub fn restrict_outputs(&mut self, modes: faer::MatRef<'_, f64>) {
         let (m, mn) = (self.meta.actuators, self.meta.actuators * self.meta.history);
         assert_eq!(modes.nrows(), m, "modes must be M × k");
+        // F₀ changes: F₀·R must be computed again.
+        self.head_reconstructor.clear();
         let q = modes.qr().compute_thin_Q();
         let f = Mat::<f64>::from_fn(m, mn + 1, |r, c| {
             if c < mn {
@@ -231,6 +259,7 @@ impl Filter {
             },
             matrix,
             bias: vec![0.0; actuators],
+            head_reconstructor: Vec::new(),
         }
     }
 
@@ -469,6 +498,7 @@ pub fn train_with(
         },
         matrix,
         bias,
+        head_reconstructor: Vec::new(),
     };
     // Held-out frames: history may reach back into the training frames, targets may not.
     if let Some(modes) = seen {

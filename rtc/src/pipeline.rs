@@ -73,14 +73,45 @@ pub struct Pipeline {
     history_nm: Vec<f32>,
     /// ŷ_k = F·h_k, nm.
     prediction_nm: Vec<f32>,
-    /// Σ_{j≥1} F_j x_{k−j} + b for the coming frame, computed after the last
-    /// command went out ([`Pipeline::prepare_next`]), so that a frame needs
-    /// only F_0 x_k on its critical path.
+    /// Σ_{j≥1} F_j x_{k−j} + bias for the coming frame, computed after the
+    /// last command went out ([`Pipeline::prepare_next`]): part of b_k, and
+    /// what a frame that takes the two products adds to F₀x_k.
     rest_nm: Vec<f32>,
     /// (steps done, filter id) that `rest_nm` was prepared for.
     rest_for: Option<(u64, u64)>,
+    /// The one matrix of the critical path, c_k = K·s_k + b_k, for the
+    /// integrator: K = g·R (M × 2N).
+    gain_integrator: Vec<f32>,
+    /// ... and for the predictor: K = g·((1−m)·I + m·F₀)·R = g(1−m)·R + g·m·(F₀R),
+    /// valid for the filter whose id `gain_predictor_for` holds.
+    gain_predictor: Vec<f32>,
+    gain_predictor_for: Option<u64>,
+    /// The same two in half precision, when the critical path reads those
+    /// ([`Pipeline::set_half_precision_gain`]); empty otherwise.
+    gain_integrator_f16: Vec<half::f16>,
+    gain_predictor_f16: Vec<half::f16>,
+    /// b_k: everything of the next command that does not need its frame
+    /// ([`Pipeline::prepare_next`]): leak and the integrator state, and with
+    /// the predictor g·m·(F₀c̄_k + Σ_{j≥1} F_j x_{k−j} + bias) − g·m·c_{k−1}.
+    offset_nm: Vec<f32>,
+    /// The c̄_k that `offset_nm` assumed; a frame whose c̄ differs (a lost
+    /// frame, a late command) takes the two-product path.
+    assumed_on_mirror_nm: [f32; N_ACTUATORS],
+    /// Steps done when `offset_nm` was prepared (valid for the next step only).
+    prepared: Option<u64>,
+    /// The last [`Pipeline::command`] took the one-matrix path: the residual,
+    /// POL and history are still to be computed ([`Pipeline::complete`]).
+    deferred: bool,
+    /// The metrics of the last command, finished by [`Pipeline::complete`].
+    pending: StepMetrics,
+    /// Scratch for K·s.
+    gain_product_nm: Vec<f32>,
+    /// Frame counter of the last frame stepped.
+    last_frame: Option<u64>,
     /// Frames stepped so far.
     steps: u64,
+    /// Frames whose command came from the one-matrix path.
+    one_matrix_steps: u64,
     filter: Option<Box<Filter>>,
 }
 
@@ -97,7 +128,7 @@ impl Pipeline {
         assert!(latency_frames >= 1.0, "latency below one frame is acausal");
         kernels::init();
         let latency_whole = latency_frames.floor() as u64;
-        Pipeline {
+        let mut pipeline = Pipeline {
             calibration,
             law,
             mixed: law.coefficients(),
@@ -126,9 +157,74 @@ impl Pipeline {
             prediction_nm: vec![0.0; m],
             rest_nm: vec![0.0; m],
             rest_for: None,
+            gain_integrator: vec![0.0; m * n2],
+            gain_predictor: vec![0.0; m * n2],
+            gain_predictor_for: None,
+            gain_integrator_f16: Vec::new(),
+            gain_predictor_f16: Vec::new(),
+            offset_nm: vec![0.0; m],
+            assumed_on_mirror_nm: [0.0; N_ACTUATORS],
+            prepared: None,
+            deferred: false,
+            pending: StepMetrics::default(),
+            gain_product_nm: vec![0.0; m],
+            last_frame: None,
             steps: 0,
+            one_matrix_steps: 0,
             filter: None,
+        };
+        pipeline.refresh_gains();
+        pipeline
+    }
+
+    /// K for the integrator and, with a filter whose F₀R is attached, for
+    /// the predictor: 2 × M × 2N multiply-adds between frames (≈ 0.4 M at
+    /// Keck size), on every change of the law or the filter; allocation-free.
+    fn refresh_gains(&mut self) {
+        let c = self.law.coefficients::<f32>();
+        let r = &self.calibration.reconstructor;
+        for (k, r) in self.gain_integrator.iter_mut().zip(r) {
+            *k = c.gain * r;
         }
+        self.gain_predictor_for = None;
+        if let Some(f) = &self.filter {
+            if f.has_head_reconstructor(r.len()) {
+                let (direct, predicted) = (c.gain * (1.0 - c.mix), c.gain * c.mix);
+                for ((k, r), h) in self
+                    .gain_predictor
+                    .iter_mut()
+                    .zip(r)
+                    .zip(&f.head_reconstructor)
+                {
+                    *k = direct * r + predicted * h;
+                }
+                self.gain_predictor_for = Some(f.meta.id);
+            }
+        }
+        for (half, full) in [
+            (&mut self.gain_integrator_f16, &self.gain_integrator),
+            (&mut self.gain_predictor_f16, &self.gain_predictor),
+        ] {
+            for (h, v) in half.iter_mut().zip(full) {
+                *h = half::f16::from_f32(*v);
+            }
+        }
+        self.prepared = None;
+    }
+
+    /// Whether the critical path reads K in half precision (config
+    /// realtime.half_precision_gain). Allocates: call it off the real-time thread.
+    pub fn set_half_precision_gain(&mut self, on: bool) {
+        let len = if on { self.gain_integrator.len() } else { 0 };
+        self.gain_integrator_f16 = vec![half::f16::ZERO; len];
+        self.gain_predictor_f16 = vec![half::f16::ZERO; len];
+        self.refresh_gains();
+    }
+
+    /// Frames whose command came from the one matrix K (the rest, after a
+    /// change, a lost frame or without F₀R, from r = R·s and F₀·x).
+    pub fn one_matrix_steps(&self) -> u64 {
+        self.one_matrix_steps
     }
 
     pub fn calibration(&self) -> &Calibration {
@@ -178,6 +274,7 @@ impl Pipeline {
         self.law = law;
         self.mixed = law.coefficients();
         self.integrator = law.with_mix(0.0).coefficients();
+        self.refresh_gains();
         self.update_predicting();
         Ok(())
     }
@@ -242,13 +339,25 @@ impl Pipeline {
     }
 
     fn update_predicting(&mut self) {
+        self.prepared = None;
         self.predicting = self.closed
             && self.mode == ControllerMode::Predictor
             && self.law.mix > 0.0
             && self.filter_fits();
     }
 
-    /// Put a filter in service at the next frame; returns the one it replaces,
+    /// Off the real-time thread: attach F₀R for this loop's reconstructor
+    /// ([`Filter::attach_reconstructor`]) and put the filter in service now.
+    pub fn adopt_filter(&mut self, mut filter: Filter) -> Result<(), Box<Filter>> {
+        filter.attach_reconstructor(&self.calibration.reconstructor);
+        self.swap_filter(Some(Box::new(filter)))
+            .map(drop)
+            .map_err(|f| f.expect("the filter given"))
+    }
+
+    /// Put a filter in service at the next frame (allocation-free; attach
+    /// F₀R beforehand, off this thread, for the one-matrix critical path);
+    /// returns the one it replaces,
     /// so that the caller frees it off the real-time thread.
     pub fn swap_filter(
         &mut self,
@@ -263,33 +372,79 @@ impl Pipeline {
         }
         self.rest_for = None;
         let old = std::mem::replace(&mut self.filter, filter);
+        self.refresh_gains();
         self.update_predicting();
         Ok(old)
     }
 
-    /// After the command is out, compute the part of the next frame's
-    /// prediction that does not depend on that frame. Optional: without it
-    /// the next step computes the whole product. Allocation-free.
+    /// After the command is out, compute b for the next frame (everything
+    /// of its command that does not need its pixels), so that the frame
+    /// needs only c = K·s + b on its critical path. Optional: without it the
+    /// next step runs the two products. Allocation-free.
     pub fn prepare_next(&mut self) {
-        if let Some(f) = &self.filter {
-            if self.predicting {
-                f.predict_rest(&self.history_nm, &mut self.rest_nm);
-                self.rest_for = Some((self.steps, f.meta.id));
-                // That product streamed n·M² floats through the cache: bring
-                // back what the next frame's critical path reads first.
-                let m = N_ACTUATORS;
-                let stride = f.meta.history * m;
-                for row in f.matrix.chunks_exact(stride) {
-                    kernels::prefetch(&row[..m]);
-                }
-                kernels::prefetch(&self.calibration.reconstructor);
-                kernels::prefetch(&self.calibration.centroider.dark_adu);
+        self.prepared = None;
+        if !self.closed {
+            return;
+        }
+        let m = N_ACTUATORS;
+        // c̄ of the next exposure as the latency gives it (a late command or
+        // a lost frame makes that frame take the other path).
+        let next = self.last_frame.map_or(0, |k| k + 1);
+        let mut assumed = self.on_mirror_nm;
+        mirror_during(
+            &self.sent,
+            self.latency_whole,
+            self.latency_fraction,
+            next,
+            None,
+            &mut assumed,
+        );
+        self.assumed_on_mirror_nm = assumed;
+        if self.predicting {
+            let Some(f) = &self.filter else { return };
+            f.predict_rest(&self.history_nm, &mut self.rest_nm);
+            self.rest_for = Some((self.steps, f.meta.id));
+            if self.gain_predictor_for != Some(f.meta.id) {
+                return;
+            }
+            // b = (leak − g·m)·c_{k−1} + g·m·(F₀c̄ + rest).
+            let stride = f.meta.history * m;
+            kernels::matvec_columns(&f.matrix, stride, 0, &assumed, &mut self.offset_nm);
+            let c = self.mixed;
+            let (hold, predicted) = (c.leak - c.gain * c.mix, c.gain * c.mix);
+            for ((b, r), prev) in self
+                .offset_nm
+                .iter_mut()
+                .zip(&self.rest_nm)
+                .zip(&self.command_nm)
+            {
+                *b = hold * prev + predicted * (*b + r);
+            }
+            // The products streamed n·M² floats through the cache: bring
+            // back what the next frame's critical path reads.
+            if self.gain_predictor_f16.is_empty() {
+                kernels::prefetch(&self.gain_predictor);
+            } else {
+                kernels::prefetch(&self.gain_predictor_f16);
+            }
+        } else {
+            let leak = self.integrator.leak;
+            for (b, prev) in self.offset_nm.iter_mut().zip(&self.command_nm) {
+                *b = leak * prev;
+            }
+            if self.gain_integrator_f16.is_empty() {
+                kernels::prefetch(&self.gain_integrator);
+            } else {
+                kernels::prefetch(&self.gain_integrator_f16);
             }
         }
+        kernels::prefetch(&self.calibration.centroider.dark_adu);
+        self.prepared = Some(self.steps);
     }
 
     /// Zero the integrators: the next command starts from a flat mirror.
     pub fn reset(&mut self) {
+        self.prepared = None;
         self.command_nm = [0.0; N_ACTUATORS];
         self.tt_nm_per_m = [0.0; 2];
     }
@@ -301,12 +456,23 @@ impl Pipeline {
         self.mirror_report = report;
     }
 
-    /// One frame: pixels → slopes → residual → POL → prediction → control law → command.
+    /// One frame: pixels → slopes → command ([`Pipeline::command`]), then
+    /// the residual, POL and history ([`Pipeline::complete`]).
     pub fn step(&mut self, frame: &CameraFrame, out: &mut DmCommand) -> StepMetrics {
+        self.command(frame, out);
+        self.complete()
+    }
+
+    /// The critical path: pixels → slopes → the command in `out`. With b
+    /// prepared ([`Pipeline::prepare_next`]) the command is c = K·s + b, one
+    /// M × 2N product; otherwise r = R·s, the POL, the prediction and the
+    /// control law here. Call [`Pipeline::complete`] after sending it.
+    pub fn command(&mut self, frame: &CameraFrame, out: &mut DmCommand) {
         let cal = &self.calibration;
         let n2 = self.slopes_px.len();
         let n = n2 / 2;
         let k = frame.frame_counter;
+        let m = N_ACTUATORS;
 
         // 1. Dark-subtracted, thresholded centre of gravity → slopes (px).
         let dark_subapertures = cal.centroider.centroids(frame, &mut self.slopes_px);
@@ -323,42 +489,139 @@ impl Pipeline {
             t[1][0] * mean_x + t[1][1] * mean_y,
         ];
 
-        // 3. High order: r = R·s (mean slopes, piston and tip/tilt are projected out in R).
-        kernels::matvec(&cal.reconstructor, &self.slopes_px, &mut self.residual_nm);
+        // 3. c̄_k, the command on the mirror during exposure k:
+        //    (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}, as sent (after mixing and
+        //    clipping) — or, when the hardware reports that an older command
+        //    was still there (this one arrived late), that command.
+        mirror_during(
+            &self.sent,
+            self.latency_whole,
+            self.latency_fraction,
+            k,
+            self.mirror_report.take(),
+            &mut self.on_mirror_nm,
+        );
 
-        // 4. POL: x_k = r_k + c̄_k, with c̄_k the command on the mirror during
-        //    exposure k: (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}, as sent (after mixing and
-        //    clipping) — or, when the hardware reports that an older command was
-        //    still there (this one arrived late), that command.
-        let ring = self.sent.len() as u64;
-        let newer = k.checked_sub(self.latency_whole);
-        let slot = |j: Option<u64>| {
-            j.map(|j| &self.sent[(j % ring) as usize])
-                .filter(|s| Some(s.0) == j)
-        };
-        match self.mirror_report.take() {
-            // The hardware reports a different command than the latency
-            // implies (it reached the DM late): that one was on the mirror.
-            Some(Some(j)) if Some(j) != newer => {
-                if let Some(s) = slot(Some(j)) {
-                    self.on_mirror_nm = s.1;
-                }
+        // 4. The command. One matrix when b was prepared for this frame's c̄:
+        //    c_k = K·s_k + b_k. The control law (crate::law, the one update)
+        //    c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})] with
+        //    ŷ_k = F₀(R·s_k + c̄_k) + Σ_{j≥1} F_j x_{k−j} + bias is the same
+        //    sum, regrouped; m = 0 is the leaky integrator to float rounding.
+        let one_matrix = self.closed
+            && self.prepared == Some(self.steps)
+            && (!self.predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
+        let mut clipped = 0u32;
+        let stroke_nm = cal.stroke_nm;
+        let tt_stroke = cal.tt_stroke_nm_per_m;
+        if one_matrix {
+            let (gain, gain_f16) = if self.predicting {
+                (&self.gain_predictor, &self.gain_predictor_f16)
+            } else {
+                (&self.gain_integrator, &self.gain_integrator_f16)
+            };
+            if gain_f16.is_empty() {
+                kernels::matvec(gain, &self.slopes_px, &mut self.gain_product_nm);
+            } else {
+                kernels::matvec_f16(gain_f16, &self.slopes_px, &mut self.gain_product_nm);
             }
-            Some(None) => self.on_mirror_nm = [0.0; N_ACTUATORS],
-            _ => match (slot(newer), slot(newer.and_then(|j| j.checked_sub(1)))) {
-                (Some(a), Some(b)) => {
-                    let f = self.latency_fraction;
-                    for ((m, x), y) in self.on_mirror_nm.iter_mut().zip(&a.1).zip(&b.1) {
-                        *m = (1.0 - f) * x + f * y;
+            for ((c, ks), b) in self
+                .command_nm
+                .iter_mut()
+                .zip(&self.gain_product_nm)
+                .zip(&self.offset_nm)
+            {
+                let (next, was_clipped) = clip(ks + b, stroke_nm);
+                *c = next;
+                clipped += was_clipped as u32;
+            }
+            self.one_matrix_steps += 1;
+            self.deferred = true;
+        } else {
+            self.measure_pol();
+            // Prediction ŷ_k = F·h_k (only when it is mixed in).
+            let law = if self.predicting {
+                if let Some(f) = &self.filter {
+                    if self.rest_for == Some((self.steps, f.meta.id)) {
+                        f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
+                    } else {
+                        f.predict(
+                            &self.history_nm[..f.meta.history * m],
+                            &mut self.prediction_nm,
+                        );
                     }
                 }
-                (Some(a), None) => self.on_mirror_nm = a.1,
-                // Before the first command arrives the mirror is flat; a missing
-                // command leaves it where it was.
-                _ if newer.is_none() => self.on_mirror_nm = [0.0; N_ACTUATORS],
-                _ => {}
-            },
+                self.mixed
+            } else {
+                self.integrator
+            };
+            // An open loop holds the mirrors flat.
+            if self.closed {
+                for a in 0..m {
+                    let next = law.next(
+                        self.command_nm[a],
+                        self.residual_nm[a],
+                        self.prediction_nm[a],
+                    );
+                    let (next, was_clipped) = clip(next, stroke_nm);
+                    self.command_nm[a] = next;
+                    clipped += was_clipped as u32;
+                }
+            }
+            self.deferred = false;
         }
+        out.actuators_nm = self.command_nm;
+        let law = if self.predicting {
+            self.mixed
+        } else {
+            self.integrator
+        };
+        for (i, c) in self.tt_nm_per_m.iter_mut().enumerate() {
+            if self.closed {
+                *c = law
+                    .next_tip_tilt(*c, tt_residual[i])
+                    .clamp(-tt_stroke, tt_stroke);
+            }
+            out.tip_tilt_nm_per_m[i] = *c;
+        }
+        out.frame_counter = k;
+        let ring = self.sent.len() as u64;
+        self.sent[(k % ring) as usize] = (k, self.command_nm);
+        self.last_frame = Some(k);
+        self.steps += 1;
+        self.pending = StepMetrics {
+            frame_counter: k,
+            residual_rms_nm: 0.0,
+            clipped_actuators: clipped,
+            dark_subapertures,
+            compute_ns: 0,
+            filter_id: if self.predicting {
+                self.filter.as_ref().map_or(0, |f| f.meta.id)
+            } else {
+                0
+            },
+        };
+    }
+
+    /// After the command went out: the residual r_k = R·s_k, the POL
+    /// x_k = r_k + c̄_k and the history, where the command did not need
+    /// them; the frame's metrics. Allocation-free.
+    pub fn complete(&mut self) -> StepMetrics {
+        if self.deferred {
+            self.measure_pol();
+            self.deferred = false;
+        }
+        let sum_sq: f32 = self.residual_nm.iter().map(|r| r * r).sum();
+        StepMetrics {
+            residual_rms_nm: (sum_sq / N_ACTUATORS as f32).sqrt(),
+            ..self.pending
+        }
+    }
+
+    /// r = R·s (mean slopes, piston and tip/tilt are projected out in R),
+    /// x = r + c̄, and x pushed onto the history.
+    fn measure_pol(&mut self) {
+        let cal = &self.calibration;
+        kernels::matvec(&cal.reconstructor, &self.slopes_px, &mut self.residual_nm);
         for ((x, r), c) in self
             .pol_nm
             .iter_mut()
@@ -371,70 +634,63 @@ impl Pipeline {
         let cap = self.history_nm.len();
         self.history_nm.copy_within(0..cap - m, m);
         self.history_nm[..m].copy_from_slice(&self.pol_nm);
+    }
+}
 
-        // 5. Prediction ŷ_k = F·h_k (only when it is mixed in).
-        let law = if self.predicting {
-            if let Some(f) = &self.filter {
-                if self.rest_for == Some((self.steps, f.meta.id)) {
-                    f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
-                } else {
-                    f.predict(
-                        &self.history_nm[..f.meta.history * m],
-                        &mut self.prediction_nm,
-                    );
+/// The stroke limit: a command beyond it is clamped, one that is not finite
+/// zeroed; either counts as clipped.
+#[inline(always)]
+fn clip(next: f32, stroke_nm: f32) -> (f32, bool) {
+    if next.abs() > stroke_nm || !next.is_finite() {
+        let v = if next.is_finite() {
+            next.clamp(-stroke_nm, stroke_nm)
+        } else {
+            0.0
+        };
+        (v, true)
+    } else {
+        (next, false)
+    }
+}
+
+/// c̄ for exposure `k` into `out`, from the commands `sent` (by frame counter
+/// modulo the ring): (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}; `report`, what the
+/// hardware said was on the mirror, overrides the latency when it names
+/// another command (`Some(None)`: the mirror was flat). Before the first
+/// command the mirror is flat; a missing command leaves `out` as it was.
+fn mirror_during(
+    sent: &[(u64, [f32; N_ACTUATORS])],
+    latency_whole: u64,
+    latency_fraction: f32,
+    k: u64,
+    report: Option<Option<u64>>,
+    out: &mut [f32; N_ACTUATORS],
+) {
+    let ring = sent.len() as u64;
+    let newer = k.checked_sub(latency_whole);
+    let slot = |j: Option<u64>| {
+        j.map(|j| &sent[(j % ring) as usize])
+            .filter(|s| Some(s.0) == j)
+    };
+    match report {
+        // The hardware reports a different command than the latency
+        // implies (it reached the DM late): that one was on the mirror.
+        Some(Some(j)) if Some(j) != newer => {
+            if let Some(s) = slot(Some(j)) {
+                *out = s.1;
+            }
+        }
+        Some(None) => *out = [0.0; N_ACTUATORS],
+        _ => match (slot(newer), slot(newer.and_then(|j| j.checked_sub(1)))) {
+            (Some(a), Some(b)) => {
+                let f = latency_fraction;
+                for ((m, x), y) in out.iter_mut().zip(&a.1).zip(&b.1) {
+                    *m = (1.0 - f) * x + f * y;
                 }
             }
-            self.mixed
-        } else {
-            self.integrator
-        };
-
-        // 6. Control law c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})]
-        //    (crate::law, the one update), then the stroke limit. m = 0 is the
-        //    leaky integrator, bit for bit. An open loop holds the mirrors flat.
-        let mut clipped = 0u32;
-        let mut sum_sq = 0.0f32;
-        for a in 0..m {
-            let r = self.residual_nm[a];
-            sum_sq += r * r;
-            if !self.closed {
-                continue;
-            }
-            let mut next = law.next(self.command_nm[a], r, self.prediction_nm[a]);
-            if next.abs() > cal.stroke_nm || !next.is_finite() {
-                next = if next.is_finite() {
-                    next.clamp(-cal.stroke_nm, cal.stroke_nm)
-                } else {
-                    0.0
-                };
-                clipped += 1;
-            }
-            self.command_nm[a] = next;
-        }
-        out.actuators_nm = self.command_nm;
-        for (i, c) in self.tt_nm_per_m.iter_mut().enumerate() {
-            if self.closed {
-                *c = law
-                    .next_tip_tilt(*c, tt_residual[i])
-                    .clamp(-cal.tt_stroke_nm_per_m, cal.tt_stroke_nm_per_m);
-            }
-            out.tip_tilt_nm_per_m[i] = *c;
-        }
-        out.frame_counter = k;
-        self.sent[(k % ring) as usize] = (k, self.command_nm);
-        self.steps += 1;
-
-        StepMetrics {
-            frame_counter: k,
-            residual_rms_nm: (sum_sq / m as f32).sqrt(),
-            clipped_actuators: clipped,
-            dark_subapertures,
-            compute_ns: 0,
-            filter_id: if self.predicting {
-                self.filter.as_ref().map_or(0, |f| f.meta.id)
-            } else {
-                0
-            },
-        }
+            (Some(a), None) => *out = a.1,
+            _ if newer.is_none() => *out = [0.0; N_ACTUATORS],
+            _ => {}
+        },
     }
 }

@@ -31,7 +31,8 @@ impl Default for LoopStep {
 }
 
 impl LoopStep {
-    /// Read a frame, run the step (timed into `compute_ns`), apply the command.
+    /// Read a frame, compute the command (the critical path, timed into
+    /// `compute_ns`), apply it, then complete the step and prepare the next.
     pub fn run(
         &mut self,
         hw: &mut dyn AoHardware,
@@ -40,10 +41,11 @@ impl LoopStep {
         hw.read_frame(&mut self.frame)?;
         let frame_ready_ns = monotonic_ns();
         pipeline.report_mirror(hw.mirror_command_frame());
-        let mut step = pipeline.step(&self.frame, &mut self.command);
+        pipeline.command(&self.frame, &mut self.command);
         self.command.timestamp_ns = monotonic_ns();
-        step.compute_ns = (self.command.timestamp_ns - frame_ready_ns) as u32;
         hw.apply_command(&self.command)?;
+        let mut step = pipeline.complete();
+        step.compute_ns = (self.command.timestamp_ns - frame_ready_ns) as u32;
         pipeline.prepare_next();
         Ok(FrameRecord {
             step,

@@ -23,6 +23,7 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
     let cfg = config::Config::embedded(&["sim.samples_per_subaperture=4".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let p_reconstructor = cal.reconstructor.clone();
     let mut p = Pipeline::new(
         cal,
         ControlLaw {
@@ -31,10 +32,15 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
         },
         10,
     );
-    p.swap_filter(Some(Box::new(Filter::persistence(349, 10))))
-        .ok()
-        .unwrap();
-    let mut next = Some(Box::new(Filter::persistence(349, 5)));
+    // Both filters carry F₀R, so the steps take the one-matrix path, and the
+    // swap and the law change rebuild K, all while watching.
+    let attached = |n: usize| {
+        let mut f = Filter::persistence(349, n);
+        f.attach_reconstructor(&p_reconstructor);
+        Box::new(f)
+    };
+    p.swap_filter(Some(attached(10))).ok().unwrap();
+    let mut next = Some(attached(5));
     let mut retired = None;
     // Frames are produced ahead of time so that only the step runs while watching.
     let mut frames: Vec<Box<CameraFrame>> = Vec::new();
@@ -53,6 +59,13 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
             if block == 10 && retired.is_none() {
                 retired = Some(p.swap_filter(next.take()).ok().unwrap());
             }
+            if block == 15 && steps % 500 == 0 {
+                let law = ControlLaw {
+                    gain: 0.3,
+                    ..*p.law()
+                };
+                p.set_law(law).unwrap();
+            }
             p.step(f, &mut cmd);
             p.prepare_next();
             steps += 1;
@@ -61,6 +74,11 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
         total += take_events();
     }
     assert_eq!(steps, 10_000);
+    assert!(
+        p.one_matrix_steps() > 9_900,
+        "{} of 10 000 steps took the one matrix",
+        p.one_matrix_steps()
+    );
     assert!(
         retired.is_some_and(|r| r.is_some()),
         "the swap handed back the old filter"

@@ -261,6 +261,112 @@ fn prepared_prediction_is_the_whole_product() {
     assert!(differ, "the prepared path was never taken");
 }
 
+/// The one matrix on the critical path (c_k = K·s_k + b_k with
+/// K = g((1−m)I + mF₀)R, b_k prepared between frames) gives the loop of the
+/// two products (r = R·s, ŷ = F₀x + rest, the law), to float rounding: for
+/// the predictor across a filter swap and a change of g and m, and for the
+/// integrator (m = 0). Noise-free, so both simulations see the same light.
+#[test]
+fn one_matrix_on_the_critical_path_is_the_control_law() {
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
+    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
+    Calibration::measure(&mut hw_b, &cfg).unwrap();
+    let law = ControlLaw {
+        mix: 0.6,
+        ..ControlLaw::from_config(&cfg)
+    };
+    let reconstructor = cal.reconstructor.clone();
+    let filter = |id: u64, n: usize, attach: bool| {
+        let mut f = Filter::persistence(349, n);
+        for (i, v) in f.matrix.iter_mut().enumerate() {
+            *v += ((i * 7919) % 23) as f32 * 1e-4 - 1.1e-3;
+        }
+        f.meta.id = id;
+        if attach {
+            f.attach_reconstructor(&reconstructor);
+        }
+        Box::new(f)
+    };
+    // a: the two products every frame; b: one matrix where it can.
+    let mut a = Pipeline::new(cal.clone(), law, 10);
+    let mut b = Pipeline::new(cal, law, 10);
+    a.swap_filter(Some(filter(1, 5, false))).ok().unwrap();
+    b.swap_filter(Some(filter(1, 5, true))).ok().unwrap();
+    let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
+    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut largest_predictor, mut largest_integrator) = (0.0f32, 0.0f32);
+    let mut one_matrix_before_integrator = 0;
+    for k in 0..900 {
+        match k {
+            250 => {
+                a.swap_filter(Some(filter(2, 8, false))).ok().unwrap();
+                b.swap_filter(Some(filter(2, 8, true))).ok().unwrap();
+            }
+            450 => {
+                let changed = ControlLaw {
+                    gain: 0.4,
+                    mix: 0.8,
+                    ..law
+                };
+                a.set_law(changed).unwrap();
+                b.set_law(changed).unwrap();
+            }
+            600 => {
+                one_matrix_before_integrator = b.one_matrix_steps();
+                a.set_mode(protocol::services::ControllerMode::Integrator);
+                b.set_mode(protocol::services::ControllerMode::Integrator);
+            }
+            _ => {}
+        }
+        hw_a.read_frame(&mut fa).unwrap();
+        hw_b.read_frame(&mut fb).unwrap();
+        let sa = a.step(&fa, &mut ca);
+        let sb = b.step(&fb, &mut cb);
+        b.prepare_next();
+        assert_eq!(sa.filter_id, sb.filter_id, "frame {k}");
+        let mut this = 0.0f32;
+        for (x, y) in ca.actuators_nm.iter().zip(&cb.actuators_nm) {
+            this = this.max((x - y).abs());
+        }
+        // The POL and residual come out the same either way.
+        let pol = a
+            .pol_nm()
+            .iter()
+            .zip(b.pol_nm())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(pol < 1.0, "frame {k}: POL differs by {pol} nm");
+        if k < 600 {
+            largest_predictor = largest_predictor.max(this);
+        } else {
+            largest_integrator = largest_integrator.max(this);
+        }
+        hw_a.apply_command(&ca).unwrap();
+        hw_b.apply_command(&cb).unwrap();
+    }
+    // Rounding accumulates through the integrator (≈ 0.2 nm on 300 nm
+    // commands); a wrong b or K gives tens of nm.
+    assert!(
+        largest_predictor < 1.0,
+        "predictor commands differ by {largest_predictor} nm"
+    );
+    assert!(
+        largest_integrator < 1.0,
+        "integrator commands differ by {largest_integrator} nm"
+    );
+    // Every frame but the first after each change took the one matrix.
+    assert!(
+        one_matrix_before_integrator >= 595,
+        "{one_matrix_before_integrator} of 600 predictor frames"
+    );
+    assert!(b.one_matrix_steps() - one_matrix_before_integrator >= 298);
+}
+
 /// A command the sensor cannot see (a mode below the SVD cutoff) comes back
 /// in the POL as itself, x = c̄: a filter that passes it on (persistence,
 /// F = [I 0]) gives those modes c_k = (leak − g·m)·c_{k−1} + g·m·c_{k−2},

@@ -99,14 +99,27 @@ impl Atmosphere {
                         let y = chunk * 20 + k;
                         let r0 = (MARGIN + y) * sn + MARGIN;
                         let r1 = r0 + sn;
-                        let a = &d[r0..r0 + n + 1];
-                        let b = &d[r1..r1 + n + 1];
-                        for x in 0..n {
-                            dst[x] += w00 * a[x] + w01 * a[x + 1] + w10 * b[x] + w11 * b[x + 1];
-                        }
+                        bilinear_add(
+                            dst,
+                            &d[r0..r0 + n + 1],
+                            &d[r1..r1 + n + 1],
+                            [w00, w01, w10, w11],
+                        );
                     }
                 }
             });
+    }
+}
+
+kernels::simd! {
+    /// dst[x] += w₀₀·a[x] + w₀₁·a[x+1] + w₁₀·b[x] + w₁₁·b[x+1]: one row of a
+    /// screen between rows `a` and `b` (each one sample longer than `dst`).
+    fn bilinear_add(dst: &mut [f32], a: &[f32], b: &[f32], w: [f32; 4]) {
+        let n = dst.len();
+        let (a0, a1, b0, b1) = (&a[..n], &a[1..n + 1], &b[..n], &b[1..n + 1]);
+        for x in 0..n {
+            dst[x] += w[0] * a0[x] + w[1] * a1[x] + w[2] * b0[x] + w[3] * b1[x];
+        }
     }
 }
 

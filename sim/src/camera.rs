@@ -22,9 +22,10 @@ pub struct Ocam2k {
     /// One generator per band of rows (bands could run in parallel with the
     /// same result; on a 2-core VM thread wake-ups cost more than they save).
     rngs: Vec<SmallRng>,
-    roi_adu: Vec<u16>,
-    /// ROI pixels that are simulated (those of valid subapertures).
-    simulated: Vec<bool>,
+    /// ROI indices (y · ROI + x) of the simulated pixels (those of valid
+    /// subapertures), in order; `bands[b]` is the range of them in band b.
+    simulated: Vec<u32>,
+    bands: Vec<std::ops::Range<usize>>,
 }
 
 /// Rows per parallel band of the ROI.
@@ -40,6 +41,18 @@ impl Ocam2k {
         simulated: Vec<bool>,
     ) -> Ocam2k {
         assert_eq!(simulated.len(), ROI * ROI);
+        let band_of = |i: usize| i / (BAND * ROI);
+        let simulated: Vec<u32> = (0..ROI * ROI)
+            .filter(|&i| simulated[i])
+            .map(|i| i as u32)
+            .collect();
+        let bands = (0..ROI / BAND)
+            .map(|b| {
+                let start = simulated.partition_point(|&i| band_of(i as usize) < b);
+                let end = simulated.partition_point(|&i| band_of(i as usize) <= b);
+                start..end
+            })
+            .collect();
         Ocam2k {
             cfg: cfg.clone(),
             noise,
@@ -48,8 +61,8 @@ impl Ocam2k {
             rngs: (0..ROI / BAND)
                 .map(|b| SmallRng::seed_from_u64(seed.wrapping_add(b as u64 * 7919)))
                 .collect(),
-            roi_adu: vec![0; ROI * ROI],
             simulated,
+            bands,
         }
     }
 
@@ -64,53 +77,41 @@ impl Ocam2k {
 
     /// Expose: `photons` per ROI pixel (ROI × ROI) into `frame`.
     pub fn expose(&mut self, photons: &[f32], frame: &mut CameraFrame) {
-        // Outside the ROI: bias. (Cheap: the frame is rewritten each time so a
-        // caller's buffer never carries stale data.)
-        frame
-            .pixels
-            .fill(self.cfg.bias_adu.round().clamp(0.0, self.full_scale) as u16);
+        assert_eq!(photons.len(), ROI * ROI);
+        // Outside the simulated pixels: bias. (Cheap: the frame is rewritten
+        // each time so a caller's buffer never carries stale data.)
+        let full_scale = self.full_scale;
+        let bias = self.cfg.bias_adu.round().clamp(0.0, full_scale) as u16;
+        frame.pixels.fill(bias);
+        let cfg = &self.cfg;
         let (g, read_out_e, noise, background) = (
-            self.cfg.em_gain,
-            self.cfg.read_noise_e * self.cfg.em_gain,
+            cfg.em_gain,
+            cfg.read_noise_e * cfg.em_gain,
             self.noise,
             self.background_e,
         );
-        let cfg = &self.cfg;
-        let full_scale = self.full_scale;
         let background_limit = (-background).exp();
-        let bias = cfg.bias_adu.round().clamp(0.0, full_scale) as u16;
-        self.roi_adu
-            .chunks_mut(BAND * ROI)
-            .zip(photons.chunks(BAND * ROI))
-            .zip(self.rngs.iter_mut())
-            .zip(self.simulated.chunks(BAND * ROI))
-            .for_each(|(((adu, photons), rng), simulated)| {
-                for ((a, p), &sim) in adu.iter_mut().zip(photons).zip(simulated) {
-                    if !sim {
-                        *a = bias;
-                        continue;
-                    }
-                    let mean_e = *p as f64 * cfg.qe + background;
-                    let out_e = if noise {
-                        let r: f64 = StandardNormal.sample(rng);
-                        // Unlit pixels (most of the ROI) share one Poisson threshold.
-                        let limit = if *p == 0.0 {
-                            background_limit
-                        } else {
-                            (-mean_e).exp()
-                        };
-                        detect(rng, mean_e, limit, g, cfg.excess_noise) + read_out_e * r
-                    } else {
-                        mean_e * g
-                    };
-                    *a = (cfg.bias_adu + out_e / cfg.e_per_adu)
-                        .round()
-                        .clamp(0.0, full_scale) as u16;
-                }
-            });
-        for y in 0..ROI {
-            let row = (ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0;
-            frame.pixels[row..row + ROI].copy_from_slice(&self.roi_adu[y * ROI..(y + 1) * ROI]);
+        let adu_per_e = 1.0 / cfg.e_per_adu;
+        for (band, rng) in self.bands.iter().zip(self.rngs.iter_mut()) {
+            for &i in &self.simulated[band.clone()] {
+                let i = i as usize;
+                let p = photons[i];
+                let mean_e = p as f64 * cfg.qe + background;
+                let out_e = if noise {
+                    let r: f64 = StandardNormal.sample(rng);
+                    // Unlit pixels share one Poisson threshold.
+                    let limit = (p == 0.0).then_some(background_limit);
+                    detect(rng, mean_e, limit, g, cfg.excess_noise) + read_out_e * r
+                } else {
+                    mean_e * g
+                };
+                // Clamped to [0, full scale] first, so adding ½ and truncating
+                // rounds as f64::round does (without its libm call).
+                let adu = (cfg.bias_adu + out_e * adu_per_e).clamp(0.0, full_scale);
+                let (x, y) = (i % ROI, i / ROI);
+                frame.pixels[(ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0 + x] =
+                    (adu + 0.5) as u16;
+            }
         }
     }
 }
@@ -120,13 +121,21 @@ impl Ocam2k {
 const NORMAL_LIMIT_E: f64 = 30.0;
 
 /// Output electrons of the EM register for a pixel of mean `mean_e` input
-/// electrons; `limit` = exp(−mean_e), passed in so unlit pixels share it.
-fn detect(rng: &mut SmallRng, mean_e: f64, limit: f64, gain: f64, excess_noise: bool) -> f64 {
+/// electrons; `limit` = exp(−mean_e) where the caller has it (unlit pixels
+/// share one), computed here otherwise and only where the draw needs it.
+fn detect(
+    rng: &mut SmallRng,
+    mean_e: f64,
+    limit: Option<f64>,
+    gain: f64,
+    excess_noise: bool,
+) -> f64 {
     if mean_e >= NORMAL_LIMIT_E {
         let z: f64 = StandardNormal.sample(rng);
         let f2 = if excess_noise { 2.0 } else { 1.0 };
         return (gain * (mean_e + (f2 * mean_e).sqrt() * z)).max(0.0);
     }
+    let limit = limit.unwrap_or_else(|| (-mean_e).exp());
     let n = poisson(rng, mean_e, limit);
     if n == 0 {
         0.0
@@ -155,12 +164,13 @@ fn poisson(rng: &mut SmallRng, mean: f64, limit: f64) -> u64 {
 /// as a sum of exponentials, larger n by Marsaglia & Tsang (2000).
 fn em_register(rng: &mut SmallRng, n: u64, gain: f64) -> f64 {
     if n < 5 {
-        let mut s = 0.0;
+        // Σ −ln uᵢ = −ln Π uᵢ: one logarithm (uᵢ in (0, 1], so the
+        // product of at most four stays far from underflow).
+        let mut p = 1.0;
         for _ in 0..n {
-            let u: f64 = rng.random();
-            s -= (1.0 - u).ln();
+            p *= 1.0 - rng.random::<f64>();
         }
-        return s * gain;
+        return -p.ln() * gain;
     }
     let d = n as f64 - 1.0 / 3.0;
     let c = 1.0 / (9.0 * d).sqrt();
@@ -171,7 +181,9 @@ fn em_register(rng: &mut SmallRng, n: u64, gain: f64) -> f64 {
             continue;
         }
         let u: f64 = rng.random();
-        if u.ln() < 0.5 * x * x + d - d * v + d * v.ln() {
+        // Marsaglia & Tsang's squeeze accepts most draws without a logarithm.
+        let x2 = x * x;
+        if u < 1.0 - 0.0331 * x2 * x2 || u.ln() < 0.5 * x2 + d - d * v + d * v.ln() {
             return d * v * gain;
         }
     }
@@ -192,7 +204,7 @@ mod tests {
             let mut s = 0.0;
             let mut s2 = 0.0;
             for _ in 0..n {
-                let out = detect(&mut rng, mean_in, (-mean_in).exp(), g, true);
+                let out = detect(&mut rng, mean_in, None, g, true);
                 s += out;
                 s2 += out * out;
             }

@@ -89,28 +89,20 @@ impl ShapeBuilder {
     pub fn build(&mut self, grid_nm: &[f32; DM_GRID * DM_GRID], out: &mut [f32]) {
         let n = self.influence.n;
         let w = &self.influence.weights;
+        // along_x[j][x] = Σ_i grid[j][i] g[x][i]: the n × 21 weights times each row.
         for j in 0..DM_GRID {
-            let row = &grid_nm[j * DM_GRID..(j + 1) * DM_GRID];
-            let dst = &mut self.along_x[j * n..(j + 1) * n];
-            for (x, d) in dst.iter_mut().enumerate() {
-                let (lo, hi) = self.influence.ranges[x];
-                let mut s = 0.0;
-                for a in lo..hi {
-                    s += row[a] * w[x * DM_GRID + a];
-                }
-                *d = s;
-            }
+            kernels::matvec(
+                w,
+                &grid_nm[j * DM_GRID..(j + 1) * DM_GRID],
+                &mut self.along_x[j * n..(j + 1) * n],
+            );
         }
         for y in 0..n {
             let dst = &mut out[y * n..(y + 1) * n];
             dst.fill(0.0);
             let (lo, hi) = self.influence.ranges[y];
             for j in lo..hi {
-                let wy = w[y * DM_GRID + j];
-                let src = &self.along_x[j * n..(j + 1) * n];
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d += wy * s;
-                }
+                kernels::axpy(dst, w[y * DM_GRID + j], &self.along_x[j * n..(j + 1) * n]);
             }
         }
     }

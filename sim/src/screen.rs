@@ -184,6 +184,7 @@ pub struct InfiniteScreen {
     z: Vec<f32>,
     white: Vec<f32>,
     new_line: Vec<f32>,
+    scratch: Vec<f32>,
 }
 
 impl InfiniteScreen {
@@ -208,6 +209,7 @@ impl InfiniteScreen {
             z: vec![0.0; op.stencil.len()],
             white: vec![0.0; n],
             new_line: vec![0.0; n],
+            scratch: vec![0.0; n],
             op,
         };
         // While filling, stencil rows beyond the filled part read zeros, which
@@ -238,12 +240,14 @@ impl InfiniteScreen {
         for w in self.white.iter_mut() {
             *w = StandardNormal.sample(&mut self.rng);
         }
-        let nz = self.z.len();
-        for i in 0..n {
-            let arow = &self.op.a[i * nz..(i + 1) * nz];
-            let brow = &self.op.b[i * n..(i + 1) * n];
-            self.new_line[i] =
-                kernels::dot(arow, &self.z) + self.noise_scale * kernels::dot(brow, &self.white);
+        // new = A·z + s·B·w, the white noise scaled first so one product each.
+        for w in self.white.iter_mut() {
+            *w *= self.noise_scale;
+        }
+        kernels::matvec(&self.op.b, &self.white, &mut self.new_line);
+        kernels::matvec(&self.op.a, &self.z, &mut self.scratch);
+        for (l, a) in self.new_line.iter_mut().zip(&self.scratch) {
+            *l += a;
         }
         match edge {
             Edge::Bottom => {

@@ -119,12 +119,9 @@ impl PupilStatistics {
     }
 
     /// (piston-removed RMS, piston- and tip/tilt-removed RMS), nm.
-    fn rms(&self, opd: &[f32], scratch: &mut [f32]) -> (f64, f64) {
-        for ((s, v), w) in scratch.iter_mut().zip(opd).zip(&self.weight) {
-            *s = v * w;
-        }
+    fn rms(&self, opd: &[f32]) -> (f64, f64) {
         let s = kernels::dot(&self.weight, opd) as f64;
-        let s2 = kernels::dot(scratch, scratch) as f64;
+        let s2 = weighted_sum_of_squares(&self.weight, opd);
         let sx = kernels::dot(&self.wx, opd) as f64;
         let sy = kernels::dot(&self.wy, opd) as f64;
         let m = self.count;
@@ -133,6 +130,34 @@ impl PupilStatistics {
         let gy = self.inv[1][0] * sx + self.inv[1][1] * sy;
         let var_tt = (var - (gx * sx + gy * sy) / m).max(0.0);
         (var.sqrt(), var_tt.sqrt())
+    }
+}
+
+kernels::simd! {
+    /// Σ wᵢ vᵢ² (f32 lanes summed in f64 per block of 256, as precise as the dot).
+    fn weighted_sum_of_squares(w: &[f32], v: &[f32]) -> f64 {
+        let mut total = 0.0f64;
+        for (w, v) in w.chunks(256).zip(v.chunks(256)) {
+            let mut acc = [0.0f32; 8];
+            let (wc, vc) = (w.chunks_exact(8), v.chunks_exact(8));
+            let tail: f32 = wc.remainder().iter().zip(vc.remainder()).map(|(w, v)| w * v * v).sum();
+            for (w, v) in wc.zip(vc) {
+                for l in 0..8 {
+                    acc[l] += w[l] * v[l] * v[l];
+                }
+            }
+            total += acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64;
+        }
+        total
+    }
+}
+
+kernels::simd! {
+    /// One row of the residual: atmosphere − g·mirror − (tx·x + ty·y).
+    fn residual_row(out: &mut [f32], atmosphere: &[f32], mirror: &[f32], dm_gain: f32, tilt: [f32; 2], x: &[f32], y: f32) {
+        for (((o, a), m), x) in out.iter_mut().zip(atmosphere).zip(mirror).zip(x) {
+            *o = a - dm_gain * m - (tilt[0] * x + tilt[1] * y);
+        }
     }
 }
 
@@ -153,8 +178,6 @@ pub struct SimulatedAo {
     /// Phase-grid buffers, nm of OPD.
     atmosphere_opd: Vec<f32>,
     mirror_opd: Vec<f32>,
-    /// Scratch for the pupil statistics.
-    scratch: Vec<f32>,
     residual_opd: Vec<f32>,
     photons: Vec<f32>,
     bench_grid: [f32; DM_GRID * DM_GRID],
@@ -224,7 +247,6 @@ impl SimulatedAo {
             settle_frames: latency.ceil() as usize + 1,
             atmosphere_opd: vec![0.0; n * n],
             mirror_opd: vec![0.0; n * n],
-            scratch: vec![0.0; n * n],
             residual_opd: vec![0.0; n * n],
             photons: vec![0.0; ROI * ROI],
             bench_grid: [0.0; DM_GRID * DM_GRID],
@@ -312,13 +334,16 @@ impl SimulatedAo {
             self.shapes
                 .build(&self.mirrors.on_mirror_grid, &mut self.mirror_opd);
             for y in 0..n {
-                let yy = self.grid_x[y];
-                for x in 0..n {
-                    let i = y * n + x;
-                    self.residual_opd[i] = self.atmosphere_opd[i]
-                        - dm_gain * self.mirror_opd[i]
-                        - (tx * self.grid_x[x] + ty * yy);
-                }
+                let row = y * n..(y + 1) * n;
+                residual_row(
+                    &mut self.residual_opd[row.clone()],
+                    &self.atmosphere_opd[row.clone()],
+                    &self.mirror_opd[row],
+                    dm_gain,
+                    [tx, ty],
+                    &self.grid_x,
+                    self.grid_x[y],
+                );
             }
         }
     }
@@ -361,8 +386,8 @@ impl AoHardware for SimulatedAo {
         self.mirrors.advance_to(self.frame_counter);
         self.compute_wavefront();
         let t2 = monotonic_ns();
-        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd, &mut self.scratch);
-        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd, &mut self.scratch);
+        let (rms, rms_tt) = self.pupil.rms(&self.residual_opd);
+        let (ol, ol_tt) = self.pupil.rms(&self.atmosphere_opd);
         self.truth = TruthMetrics {
             residual_rms_nm: rms as f32,
             residual_rms_no_tt_nm: rms_tt as f32,

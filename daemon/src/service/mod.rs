@@ -192,7 +192,10 @@ pub fn run_with(
             first_id: first_filter_id,
             control: worker_control.clone(),
             stop: stop.clone(),
-            seen_modes: pipeline.calibration().controlled_modes.clone(),
+            model: worker::LoopModel {
+                seen_modes: pipeline.calibration().controlled_modes.clone(),
+                reconstructor: pipeline.calibration().reconstructor.clone(),
+            },
         },
     )?;
     let rt_thread = {

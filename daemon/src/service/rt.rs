@@ -332,11 +332,12 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             .report_mirror(protocol::services::decode_mirror_report(
                 info.mirror_command_frame,
             ));
-        let step = ctx.pipeline.step(frame, &mut command);
+        ctx.pipeline.command(frame, &mut command);
         let camera_ns = frame.timestamp_ns;
         drop(sample);
 
-        // 3. The command out.
+        // 3. The command out; then what it did not need (the residual, the
+        //    POL and the history).
         command.timestamp_ns = monotonic_ns();
         send(&mut ctx.commands, ports, command);
         let published = monotonic_ns();
@@ -345,6 +346,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         } else {
             0
         };
+        let step = ctx.pipeline.complete();
         let missed = published > camera_ns + period;
         counters.frames.fetch_add(1, Ordering::Relaxed);
         if lost > 0 {

@@ -209,8 +209,16 @@ pub struct Links {
     pub first_id: u64,
     pub control: Arc<WorkerControl>,
     pub stop: Arc<AtomicBool>,
-    /// The calibration's controlled modes: new filters predict only in their span.
+    pub model: LoopModel,
+}
+
+/// What the worker needs of the calibration.
+pub struct LoopModel {
+    /// The controlled modes: new filters predict only in their span.
     pub seen_modes: faer::Mat<f64>,
+    /// The reconstructor R: each filter goes to the pipeline with F₀R
+    /// attached (the one matrix of the critical path is built from it).
+    pub reconstructor: Vec<f32>,
 }
 
 /// Work for the trainer thread.
@@ -238,7 +246,7 @@ pub fn spawn(
         first_id,
         control,
         stop,
-        seen_modes,
+        model,
     } = links;
     let (to_trainer, from_collector) = mpsc::sync_channel::<Job>(1);
     let collector = {
@@ -264,7 +272,7 @@ pub fn spawn(
                     first_id,
                     &control,
                     &stop,
-                    &seen_modes,
+                    &model,
                 )
             })?
     };
@@ -367,8 +375,9 @@ fn train_loop(
     first_id: u64,
     control: &WorkerControl,
     stop: &AtomicBool,
-    seen_modes: &faer::Mat<f64>,
+    model: &LoopModel,
 ) {
+    let seen_modes = &model.seen_modes;
     // Training must not take CPU from the hard-real-time thread: lowest
     // priority, one thread.
     // SAFETY: setpriority on this thread (who = 0) has no memory effects.
@@ -420,7 +429,8 @@ fn train_loop(
                 }
                 drop(f);
             }
-            Ok((f, _, reply)) => {
+            Ok((mut f, _, reply)) => {
+                f.attach_reconstructor(&model.reconstructor);
                 let what = if reply.is_some() {
                     "loaded filter"
                 } else {

@@ -1,0 +1,89 @@
+//! The step's parts at Keck size (308 subapertures, 616 slopes, M = 349,
+//! n = 10, m = 0.4) on frames rendered once: the critical path (frame →
+//! command), what follows it, and the mat-vecs alone, best of five blocks:
+//! `cargo run --release -p pwfc-rtc --example critical_path [-- --half]`.
+use protocol::hardware::AoHardware;
+use protocol::{CameraFrame, DmCommand};
+use rtc::filter::Filter;
+use rtc::{Calibration, ControlLaw, Pipeline};
+use std::time::Instant;
+
+fn main() {
+    let cfg = config::Config::embedded(&[
+        "sim.pupil.shape=circular".into(),
+        "sim.pupil.circular_diameter_m=10.95".into(),
+        "sim.pupil.circular_obscuration_m=0".into(),
+        "predictor.mix=0.4".into(),
+    ])
+    .unwrap();
+    let mut hw = sim::SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let reconstructor = cal.reconstructor.clone();
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
+    let half = std::env::args().any(|a| a == "--half");
+    p.set_half_precision_gain(half);
+    let mut frames = Vec::new();
+    let mut cmd = DmCommand::default();
+    for _ in 0..256 {
+        let mut f = CameraFrame::new_boxed();
+        hw.read_frame(&mut f).unwrap();
+        p.step(&f, &mut cmd);
+        hw.apply_command(&cmd).unwrap();
+        frames.push(f);
+    }
+    let mut filter = Filter::persistence(349, 10);
+    filter.meta.id = 1;
+    filter.attach_reconstructor(&reconstructor);
+    p.swap_filter(Some(Box::new(filter))).ok().unwrap();
+    let slopes = p.slopes_px().len();
+    let mut frame = CameraFrame::new_boxed();
+    let (mut best_cmd, mut best_after, mut best_prep) =
+        (f64::INFINITY, f64::INFINITY, f64::INFINITY);
+    let mut counter = 1_000_000u64;
+    for _ in 0..5 {
+        let (mut c, mut a, mut q) = (0u64, 0u64, 0u64);
+        let n = 5000;
+        for i in 0..n {
+            frame
+                .pixels
+                .copy_from_slice(&frames[i % frames.len()].pixels);
+            frame.frame_counter = counter;
+            counter += 1;
+            let t0 = protocol::monotonic_ns();
+            p.command(&frame, &mut cmd);
+            let t1 = protocol::monotonic_ns();
+            p.complete();
+            let t2 = protocol::monotonic_ns();
+            p.prepare_next();
+            let t3 = protocol::monotonic_ns();
+            c += t1 - t0;
+            a += t2 - t1;
+            q += t3 - t2;
+        }
+        best_cmd = best_cmd.min(c as f64 / n as f64 / 1e3);
+        best_after = best_after.min(a as f64 / n as f64 / 1e3);
+        best_prep = best_prep.min(q as f64 / n as f64 / 1e3);
+    }
+    let k: Vec<f32> = reconstructor.clone();
+    let s = vec![0.1f32; slopes];
+    let mut y = vec![0.0f32; 349];
+    let t = Instant::now();
+    for _ in 0..5000 {
+        kernels::matvec(&k, &s, &mut y);
+        std::hint::black_box(&y);
+    }
+    let hot = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    let t = Instant::now();
+    let mut sl = vec![0.0f32; slopes];
+    for i in 0..5000 {
+        p.calibration()
+            .centroider
+            .centroids(&frames[i % 256], &mut sl);
+        std::hint::black_box(&sl);
+    }
+    let centroids = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    println!(
+        "{{\"half_precision_gain\": {half}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"centroids_us\": {centroids:.1}, \"one_matrix_steps\": {}}}",
+        p.one_matrix_steps()
+    );
+}
