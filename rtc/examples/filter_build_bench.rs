@@ -1,8 +1,11 @@
 //! Filter build time at Keck size: M = 349, n = 10, l = 60 000, τ = 2, the
 //! fast lag-covariance formation against the direct D Dᵀ, plus the Cholesky
 //! solve, and the closed-loop training for the control law g = 0.5, m = 1
-//! (filtering the POL twice, then one GEMM per lag for D̃D̃ᵀ and one for
-//! U D̃ᵀ). Prints one JSON object.
+//! (filtering the POL twice, then one product for the lag covariances of
+//! both sequences). Beside the build: its GFLOP/s against faer's own matmul on the
+//! same shapes in the same run (the limit on this machine), and the filter's
+//! relative difference from the one the direct formation gives. Prints one
+//! JSON object.
 //! `cargo run --release -p pwfc-rtc --example filter_build_bench [-- --skip-direct]`
 use faer::{Mat, Par};
 use rand::SeedableRng;
@@ -43,14 +46,35 @@ fn main() {
     let (f, _) = solve(&fast, &p).unwrap();
     let solve_s = t.elapsed().as_secs_f64();
     std::hint::black_box(&f);
-    let direct_s = if skip_direct {
-        f64::NAN
+    // The machine's limit on the same shapes: faer's matmul of the
+    // formation's products (one M × l × M per lag, 0 … n−1+⌈τ⌉), without
+    // the rank-one slides and the copies into D Dᵀ.
+    let lags = n + p.lookahead();
+    let mut c = Mat::<f64>::zeros(m, m);
+    let t = Instant::now();
+    for lag in 0..lags {
+        faer::linalg::matmul::matmul(
+            c.as_mut(),
+            faer::Accum::Replace,
+            x.subcols(lags - 1, w.count),
+            x.subcols(lags - 1 - lag, w.count).transpose(),
+            1.0,
+            par,
+        );
+        std::hint::black_box(&c);
+    }
+    let matmul_s = t.elapsed().as_secs_f64();
+    let formation_flop = 2.0 * (lags * m * m) as f64 * w.count as f64;
+    let (direct_s, filter_error) = if skip_direct {
+        (f64::NAN, f64::NAN)
     } else {
         let t = Instant::now();
         let direct = normal_direct(x.as_ref(), x.as_ref(), &p, w);
         let s = t.elapsed().as_secs_f64();
-        std::hint::black_box(&direct);
-        s
+        // The filter from the f64 direct formation is the truth.
+        let (fd, _) = solve(&direct, &p).unwrap();
+        let diff = (&f - &fd).norm_l2() / fd.norm_l2();
+        (s, diff)
     };
     // Closed-loop training: the same solve on two filtered copies of the POL.
     let law = ControlLaw {
@@ -78,11 +102,14 @@ fn main() {
     let law_formation_s = t.elapsed().as_secs_f64();
     std::hint::black_box(&normal);
     println!(
-        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_total_build_s\": {:.3}}}",
+        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_gflops\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_over_matmul\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_total_build_s\": {:.3}}}",
         w.count,
         rayon_threads(),
         fast_s + solve_s,
         direct_s / fast_s,
+        formation_flop / fast_s / 1e9,
+        formation_flop / matmul_s / 1e9,
+        fast_s / matmul_s,
         filter_s + law_formation_s + solve_s
     );
 }

@@ -378,11 +378,19 @@ fn lagged(
         for (_, u) in uses.iter().filter(|u| u.0 == a) {
             match *u {
                 Use::Gram { i, j } => {
-                    for r in 0..m {
-                        for c in 0..m {
-                            normal.ddt[(i * m + r, j * m + c)] = s[(r, c)];
-                            normal.ddt[(j * m + c, i * m + r)] = s[(r, c)];
-                        }
+                    // Block (i, j) and its transpose, each written down its
+                    // columns (faer is column-major): no strided stores.
+                    normal
+                        .ddt
+                        .as_mut()
+                        .submatrix_mut(i * m, j * m, m, m)
+                        .copy_from(s.as_ref());
+                    if i != j {
+                        normal
+                            .ddt
+                            .as_mut()
+                            .submatrix_mut(j * m, i * m, m, m)
+                            .copy_from(s.as_ref().transpose());
                     }
                 }
                 Use::Target { j, weight } => {
@@ -412,12 +420,15 @@ fn rank_one(
     b: usize,
     sign: f64,
 ) {
-    let m = x.nrows();
-    for c in 0..m {
-        let xb = sign * x[(c, b)];
-        for r in 0..m {
-            s[(r, c)] += y[(r, a)] * xb;
-        }
+    let ya = y.col(a);
+    let xb = x.col(b);
+    // S += sign·y_a x_bᵀ, column by column.
+    for (c, &v) in xb.iter().enumerate() {
+        let v = sign * v;
+        s.col_mut(c)
+            .iter_mut()
+            .zip(ya.iter())
+            .for_each(|(d, &yr)| *d += yr * v);
     }
 }
 
