@@ -177,6 +177,24 @@ fn noise_floor(cfg: &Config, seconds: f64) -> anyhow::Result<NoiseFloor> {
 
 /// The benchmark's configuration: the user's, at Keck size.
 pub fn configure(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<Config> {
+    if !(args.seconds.is_finite() && args.seconds >= 1.0 && args.seconds <= 86_400.0) {
+        anyhow::bail!(
+            "--seconds {}: give the run's length in seconds, from 1 to 86400",
+            args.seconds
+        );
+    }
+    if !(args.rate_hz.is_finite() && args.rate_hz >= 1.0 && args.rate_hz <= 10_000.0) {
+        anyhow::bail!(
+            "--rate {}: give a frame rate from 1 to 10000 Hz",
+            args.rate_hz
+        );
+    }
+    if args.replay_frames == 0 || args.replay_frames > 100_000 {
+        anyhow::bail!(
+            "--replay-frames {}: give 1 to 100000 frames to render and replay",
+            args.replay_frames
+        );
+    }
     let mut cfg = base.clone();
     cfg.control.frame_rate_hz = args.rate_hz;
     // A 10.95 m disc on the 20 × 20 grid: 308 subapertures, 616 slopes
@@ -216,7 +234,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     // Render closed-loop frames to replay.
     let mut frames = Vec::with_capacity(args.replay_frames);
     let mut command = DmCommand::default();
-    for _ in 0..args.replay_frames.max(1) {
+    for _ in 0..args.replay_frames {
         let mut f = CameraFrame::new_boxed();
         hw.read_frame(&mut f)?;
         pipeline.step(&f, &mut command);

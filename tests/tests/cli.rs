@@ -429,3 +429,26 @@ fn scan_experiment_writes_its_outputs() {
     let png = std::fs::read(dir.path().join("scan.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }
+
+/// Bad benchmark arguments are refused at once, with the range, before the
+/// noise probe and the calibration run.
+#[test]
+fn benchmark_refuses_bad_durations_and_rates() {
+    for (args, expect) in [
+        (&["--seconds", "nan"][..], "--seconds NaN"),
+        (&["--seconds", "0.5"][..], "from 1 to 86400"),
+        (&["--seconds", "inf"][..], "--seconds inf"),
+        (&["--rate", "0"][..], "--rate 0"),
+        (&["--replay-frames", "0"][..], "--replay-frames 0"),
+    ] {
+        let t = std::time::Instant::now();
+        let out = pwfcd().arg("benchmark").args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(expect), "{args:?}: {stderr}");
+        assert!(
+            t.elapsed().as_secs_f64() < 10.0,
+            "{args:?} ran before refusing"
+        );
+    }
+}

@@ -378,10 +378,20 @@ fn train_loop(
     model: &LoopModel,
 ) {
     let seen_modes = &model.seen_modes;
-    // Training must not take CPU from the hard-real-time thread: lowest
-    // priority, one thread.
-    // SAFETY: setpriority on this thread (who = 0) has no memory effects.
+    // Training must not take CPU from the camera and hard-real-time threads:
+    // one thread, SCHED_IDLE (it runs only on a CPU nothing else wants, and
+    // gives way at once; at nice 19 alone it took 31% of a CPU from them on
+    // this 2-core VM, 2026-12-16), nice 19 where SCHED_IDLE is refused.
+    // SAFETY: sched_setscheduler and setpriority on this thread (pid/who = 0)
+    // take a valid sched_param and have no memory effects.
     unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) != 0 {
+            tracing::warn!(
+                error = %std::io::Error::last_os_error(),
+                "the filter trainer could not take SCHED_IDLE; it runs at nice 19"
+            );
+        }
         libc::setpriority(libc::PRIO_PROCESS, 0, 19);
     }
     let mut next_id = first_id;
