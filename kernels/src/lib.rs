@@ -232,13 +232,46 @@ fn matvec_generic(m: &[f32], stride: usize, offset: usize, x: &[f32], y: &mut [f
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn matvec_avx2_inner(m: &[f32], stride: usize, offset: usize, x: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::_mm256_loadu_ps;
+    rows_by_four(
+        m.as_ptr(),
+        stride,
+        offset,
+        x,
+        y,
+        |p| _mm256_loadu_ps(p),
+        |v| v,
+    );
+}
+
+/// y = M[:, offset ..]·x, four rows at a time, for a matrix of elements `T`
+/// that `load` turns into eight f32 lanes (and `one` one at a time): the
+/// loop both [`matvec`] and [`matvec_f16`] run. The caller checked that
+/// every row lies inside the matrix.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rows_by_four<T: Copy>(
+    m: *const T,
+    stride: usize,
+    offset: usize,
+    x: &[f32],
+    y: &mut [f32],
+    load: impl Fn(*const T) -> std::arch::x86_64::__m256,
+    one: impl Fn(T) -> f32,
+) {
     use std::arch::x86_64::*;
     let cols = x.len();
     let rows = y.len();
     let xp = x.as_ptr();
+    let row_dot = |p: *const T, c: usize, mut s: f32| {
+        for j in c..cols {
+            s += one(*p.add(j)) * *xp.add(j);
+        }
+        s
+    };
     let mut r = 0;
     while r + 4 <= rows {
-        let p: [*const f32; 4] = std::array::from_fn(|i| m.as_ptr().add((r + i) * stride + offset));
+        let p: [*const T; 4] = std::array::from_fn(|i| m.add((r + i) * stride + offset));
         let mut a = [_mm256_setzero_ps(); 4];
         let mut b = [_mm256_setzero_ps(); 4];
         let mut c = 0;
@@ -246,30 +279,25 @@ unsafe fn matvec_avx2_inner(m: &[f32], stride: usize, offset: usize, x: &[f32], 
             let x0 = _mm256_loadu_ps(xp.add(c));
             let x1 = _mm256_loadu_ps(xp.add(c + 8));
             for i in 0..4 {
-                a[i] = _mm256_fmadd_ps(_mm256_loadu_ps(p[i].add(c)), x0, a[i]);
-                b[i] = _mm256_fmadd_ps(_mm256_loadu_ps(p[i].add(c + 8)), x1, b[i]);
+                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
+                b[i] = _mm256_fmadd_ps(load(p[i].add(c + 8)), x1, b[i]);
             }
             c += 16;
         }
         if c + 8 <= cols {
             let x0 = _mm256_loadu_ps(xp.add(c));
             for i in 0..4 {
-                a[i] = _mm256_fmadd_ps(_mm256_loadu_ps(p[i].add(c)), x0, a[i]);
+                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
             }
             c += 8;
         }
         for i in 0..4 {
-            let mut s = hsum256(_mm256_add_ps(a[i], b[i]));
-            for j in c..cols {
-                s += *p[i].add(j) * *xp.add(j);
-            }
-            *y.get_unchecked_mut(r + i) = s;
+            *y.get_unchecked_mut(r + i) = row_dot(p[i], c, hsum256(_mm256_add_ps(a[i], b[i])));
         }
         r += 4;
     }
-    for (i, yi) in y.iter_mut().enumerate().skip(r) {
-        let row = std::slice::from_raw_parts(m.as_ptr().add(i * stride + offset), cols);
-        *yi = dot(row, x);
+    for i in r..rows {
+        *y.get_unchecked_mut(i) = row_dot(m.add(i * stride + offset), 0, 0.0);
     }
 }
 
@@ -312,46 +340,15 @@ pub fn matvec_f16(m: &[half::f16], x: &[f32], y: &mut [f32]) {
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn matvec_f16_avx2(m: &[half::f16], x: &[f32], y: &mut [f32]) {
     use std::arch::x86_64::*;
-    let cols = x.len();
-    let rows = y.len();
-    let xp = x.as_ptr();
-    let base = m.as_ptr() as *const u16;
-    let load = |p: *const u16| _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i));
-    let mut r = 0;
-    while r + 4 <= rows {
-        let p: [*const u16; 4] = std::array::from_fn(|i| base.add((r + i) * cols));
-        let mut a = [_mm256_setzero_ps(); 4];
-        let mut b = [_mm256_setzero_ps(); 4];
-        let mut c = 0;
-        while c + 16 <= cols {
-            let x0 = _mm256_loadu_ps(xp.add(c));
-            let x1 = _mm256_loadu_ps(xp.add(c + 8));
-            for i in 0..4 {
-                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
-                b[i] = _mm256_fmadd_ps(load(p[i].add(c + 8)), x1, b[i]);
-            }
-            c += 16;
-        }
-        if c + 8 <= cols {
-            let x0 = _mm256_loadu_ps(xp.add(c));
-            for i in 0..4 {
-                a[i] = _mm256_fmadd_ps(load(p[i].add(c)), x0, a[i]);
-            }
-            c += 8;
-        }
-        for i in 0..4 {
-            let mut s = hsum256(_mm256_add_ps(a[i], b[i]));
-            for j in c..cols {
-                s += half::f16::from_bits(*p[i].add(j)).to_f32() * *xp.add(j);
-            }
-            *y.get_unchecked_mut(r + i) = s;
-        }
-        r += 4;
-    }
-    for i in r..rows {
-        let row = std::slice::from_raw_parts(m.as_ptr().add(i * cols), cols);
-        *y.get_unchecked_mut(i) = row.iter().zip(x).map(|(a, b)| a.to_f32() * b).sum();
-    }
+    rows_by_four(
+        m.as_ptr() as *const u16,
+        x.len(),
+        0,
+        x,
+        y,
+        |p| _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+        |h| half::f16::from_bits(h).to_f32(),
+    );
 }
 
 #[cfg(test)]

@@ -198,6 +198,17 @@ fn bench_pure_predictor_beats_the_integrator_single_layer() {
     assert!(ratio > 1.0, "ratio {ratio}");
 }
 
+/// Persistence (F = [I 0 …]) with a small fixed perturbation on every
+/// entry, so that every history block contributes and a wrong block shows.
+fn perturbed_persistence(id: u64, n: usize) -> Filter {
+    let mut f = Filter::persistence(349, n);
+    for (i, v) in f.matrix.iter_mut().enumerate() {
+        *v += ((i * 7919) % 23) as f32 * 1e-4 - 1.1e-3;
+    }
+    f.meta.id = id;
+    f
+}
+
 /// The between-frames preparation (`prepare_next`: Σ_{j≥1} F_j x after a
 /// frame, F_0 x_k when the next arrives) gives the same loop as the whole
 /// product every frame, across a filter swap; only the summation order
@@ -220,14 +231,7 @@ fn prepared_prediction_is_the_whole_product() {
         mix: 0.6,
         ..ControlLaw::from_config(&cfg)
     };
-    let filter = |id: u64, n: usize| {
-        let mut f = Filter::persistence(349, n);
-        for (i, v) in f.matrix.iter_mut().enumerate() {
-            *v += ((i * 7919) % 23) as f32 * 1e-4 - 1.1e-3;
-        }
-        f.meta.id = id;
-        Box::new(f)
-    };
+    let filter = |id: u64, n: usize| Box::new(perturbed_persistence(id, n));
     let mut a = Pipeline::new(cal.clone(), law, 10);
     let mut b = Pipeline::new(cal, law, 10);
     a.swap_filter(Some(filter(1, 5))).ok().unwrap();
@@ -282,11 +286,7 @@ fn one_matrix_on_the_critical_path_is_the_control_law() {
     };
     let reconstructor = cal.reconstructor.clone();
     let filter = |id: u64, n: usize, attach: bool| {
-        let mut f = Filter::persistence(349, n);
-        for (i, v) in f.matrix.iter_mut().enumerate() {
-            *v += ((i * 7919) % 23) as f32 * 1e-4 - 1.1e-3;
-        }
-        f.meta.id = id;
+        let mut f = perturbed_persistence(id, n);
         if attach {
             f.attach_reconstructor(&reconstructor);
         }

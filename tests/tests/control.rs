@@ -532,14 +532,18 @@ fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
     assert_eq!(code, Some(0), "a stop request still ends it cleanly: {log}");
 }
 
-/// A panic on the RT thread: logged, the mirror flattened, and the daemon
-/// exits non-zero within a second (so Restart=on-failure acts).
-#[test]
-fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
+/// Start a daemon with `fault` injected, wait for `injected` in its log and
+/// assert that it exits 1 within a second of it, saying `says`.
+fn assert_fault_exits_non_zero_within_a_second(
+    name: &str,
+    fault: &str,
+    injected: &str,
+    says: &str,
+) {
     let _one = serial();
-    let site = Site::new("ctl-panic");
-    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", "rt-panic@3000")]);
-    daemon.wait_for_log("rt-panic after 3000 frames", Duration::from_secs(60));
+    let site = Site::new(name);
+    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", fault)]);
+    daemon.wait_for_log(injected, Duration::from_secs(60));
     let t0 = Instant::now();
     let (code, log) = daemon.wait(Duration::from_secs(10));
     let took = t0.elapsed();
@@ -549,27 +553,31 @@ fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
     );
     assert_eq!(code, Some(1), "{log}");
     assert!(took < Duration::from_secs(1), "{took:?}");
-    assert!(log.contains("the mirrors were flattened"), "{log}");
+    assert!(log.contains(says), "{log}");
+}
+
+/// A panic on the RT thread: logged, the mirror flattened, and the daemon
+/// exits non-zero within a second (so Restart=on-failure acts).
+#[test]
+fn a_panic_on_the_rt_thread_exits_non_zero_within_a_second() {
+    assert_fault_exits_non_zero_within_a_second(
+        "ctl-panic",
+        "rt-panic@3000",
+        "rt-panic after 3000 frames",
+        "the mirrors were flattened",
+    );
 }
 
 /// A panic on the camera thread ends the daemon too, non-zero and within a
 /// second, instead of leaving it running behind a loop with no frames.
 #[test]
 fn a_panic_on_the_camera_thread_exits_non_zero_within_a_second() {
-    let _one = serial();
-    let site = Site::new("ctl-campanic");
-    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", "camera-panic@3000")]);
-    daemon.wait_for_log("camera-panic after 3000 frames", Duration::from_secs(60));
-    let t0 = Instant::now();
-    let (code, log) = daemon.wait(Duration::from_secs(10));
-    let took = t0.elapsed();
-    println!(
-        "exited {code:?} {:.0} ms after the panic",
-        took.as_secs_f64() * 1e3
+    assert_fault_exits_non_zero_within_a_second(
+        "ctl-campanic",
+        "camera-panic@3000",
+        "camera-panic after 3000 frames",
+        "fatal: the camera thread failed",
     );
-    assert_eq!(code, Some(1), "{log}");
-    assert!(took < Duration::from_secs(1), "{took:?}");
-    assert!(log.contains("fatal: the camera thread failed"), "{log}");
 }
 
 /// save-filter writes the filter in service; load-filter validates a file

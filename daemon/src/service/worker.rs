@@ -440,7 +440,6 @@ fn train_loop(
                 drop(f);
             }
             Ok((mut f, _, reply)) => {
-                f.attach_reconstructor(&model.reconstructor);
                 let what = if reply.is_some() {
                     "loaded filter"
                 } else {
@@ -453,7 +452,9 @@ fn train_loop(
                 );
                 tracing::info!(id, "{message}");
                 let meta = f.meta.clone();
+                // The copy kept for save-filter and status does not need F₀R.
                 let copy = (*f).clone();
+                f.attach_reconstructor(&model.reconstructor);
                 if to_rt.push(f).is_err() {
                     let why =
                         "the pipeline has not taken the previous filter yet; this one is dropped";
