@@ -11,6 +11,7 @@
 use anyhow::{bail, Context};
 use npyz::WriterBuilder;
 use rtc::filter::{Filter, FilterMeta, PolRecord};
+use std::fs::File;
 use std::path::{Path, PathBuf};
 
 fn with_suffix(prefix: &Path, suffix: &str) -> PathBuf {
@@ -128,6 +129,16 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
 /// A POL sequence from an .npy of shape (frames, actuators), or a
 /// `pol.npy` that `pwfcd record` wrote.
 pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<PolRecord> {
+    let mut magic = [0u8; 9];
+    let fits = std::io::Read::read_exact(
+        &mut File::open(path).with_context(|| format!("cannot read {}", path.display()))?,
+        &mut magic,
+    )
+    .is_ok()
+        && &magic == b"SIMPLE  =";
+    if fits {
+        return crate::record::read_pol_fits(path);
+    }
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .with_context(|| format!("{} is not an .npy file", path.display()))?;

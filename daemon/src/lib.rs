@@ -7,6 +7,7 @@ pub mod client;
 pub mod clock;
 pub mod experiment;
 pub mod filter_file;
+pub mod fits;
 pub mod plots;
 pub mod realtime;
 pub mod record;

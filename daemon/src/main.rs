@@ -56,7 +56,7 @@ enum Command {
         #[arg(long, default_value_t = 256)]
         replay_frames: usize,
     },
-    /// Record telemetry from a running daemon to numpy files (DIR/NAME.npy + recording.json).
+    /// Record telemetry from a running daemon to FITS tables or numpy files (DIR/NAME.fits + recording.json).
     Record {
         /// Output directory.
         #[arg(long)]
@@ -64,6 +64,18 @@ enum Command {
         /// A service to record (repeatable): pol, residual, slopes, commands, metrics.
         #[arg(long = "service", value_enum, required = true)]
         services: Vec<record::TrsService>,
+        /// File format: fits (flushed every second, readable after a crash) or npy.
+        #[arg(long, value_enum, default_value_t = record::Format::Fits)]
+        format: record::Format,
+        /// Start a new file (NAME.0001.fits, ...) after this many frames of a service.
+        #[arg(long)]
+        rotate_frames: Option<u64>,
+        /// Start a new file after this many seconds.
+        #[arg(long)]
+        rotate_seconds: Option<f64>,
+        /// Stop with an error when a service sends no frame for this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        idle_timeout: f64,
         /// Stop after this many frames of each service.
         #[arg(long)]
         frames: Option<u64>,
@@ -97,14 +109,14 @@ enum Command {
         #[command(subcommand)]
         kind: ExperimentKind,
     },
-    /// Build a filter from a recorded POL sequence (.npy, shape (frames, 349)) or,
+    /// Build a filter from a recorded POL sequence (pwfcd record's pol.fits or pol.npy, or an .npy of shape (frames, 349)) or,
     /// without --pol, from POL simulated while the integrator runs; write it for
     /// numpy/astropy and for predictor.filter_file.
     Train {
         /// Output prefix: writes PREFIX.npy, PREFIX.bias.npy and PREFIX.json.
         #[arg(long)]
         out: PathBuf,
-        /// A recorded POL sequence to train on.
+        /// A recorded POL sequence to train on (pol.fits, pol.npy or a (frames, 349) .npy).
         #[arg(long)]
         pol: Option<PathBuf>,
         /// Also save the simulated POL sequence to this .npy file.
@@ -337,6 +349,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Some(Command::Record {
             out,
             services,
+            format,
+            rotate_frames,
+            rotate_seconds,
+            idle_timeout,
             frames,
             seconds,
             no_history,
@@ -346,6 +362,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             init_logging(&cfg);
             let args = record::RecordArgs {
                 services: services.clone(),
+                format: *format,
+                rotate_frames: *rotate_frames,
+                rotate_seconds: *rotate_seconds,
+                idle_timeout_s: *idle_timeout,
                 frames: *frames,
                 seconds: *seconds,
                 out: out.clone(),

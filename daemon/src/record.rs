@@ -1,12 +1,21 @@
-//! `pwfcd record`: a TRS subscriber that writes telemetry to numpy files.
+//! `pwfcd record`: a TRS subscriber that writes telemetry to FITS tables
+//! (the default) or numpy files.
 //!
-//! Each service goes to `DIR/NAME.npy`, a 1-D structured array with one row
-//! per frame (`np.load("pol.npy")["values_nm"]` is frames × 349), and
-//! `DIR/recording.json` says what was recorded: frame ranges, gaps (frames
-//! the recorder lost because it fell a whole subscriber buffer behind), the
-//! prefix and the time. A file is complete when the recorder stops (frame or
-//! time limit reached, SIGINT or SIGTERM).
+//! Each service goes to `DIR/NAME.fits` (or `DIR/NAME.NNNN.fits` when the
+//! files rotate), one BINTABLE row per frame with the same columns as the
+//! numpy layout (`fits.getdata("pol.fits", "POL")["values_nm"]` is
+//! frames × 349), headers with the loop's settings, and, once the file is
+//! complete, FILTERS and GAPS tables. A FITS file is flushed at least once a
+//! second (rows, NAXIS2, DATE-END and the frame range), so a recorder killed
+//! with SIGKILL, or one whose disk filled, leaves every row up to its last
+//! flush readable; COMPLETE = T says the recorder closed the file itself.
+//! `--format npy` writes `DIR/NAME.npy` structured arrays instead
+//! (`np.load("pol.npy")["values_nm"]`), complete only when the recorder
+//! stops cleanly. `DIR/recording.json` says what was recorded: the files,
+//! frame ranges, gaps (frames the recorder lost because it fell a whole
+//! subscriber buffer behind), the prefix and the time.
 
+use crate::fits::{self, Card};
 use crate::service::iox::{self, Sub};
 use anyhow::{anyhow, Context};
 use clap::ValueEnum;
@@ -55,8 +64,24 @@ impl TrsService {
     }
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    /// FITS binary tables (crash-safe: flushed every second).
+    Fits,
+    /// numpy structured arrays (complete only on a clean stop).
+    Npy,
+}
+
 pub struct RecordArgs {
     pub services: Vec<TrsService>,
+    pub format: Format,
+    /// Start a new file after this many frames of a service.
+    pub rotate_frames: Option<u64>,
+    /// Start a new file after this many seconds.
+    pub rotate_seconds: Option<f64>,
+    /// Stop when no frame arrived for this many seconds.
+    pub idle_timeout_s: f64,
     pub frames: Option<u64>,
     pub seconds: Option<f64>,
     pub out: PathBuf,
@@ -66,15 +91,98 @@ pub struct RecordArgs {
     pub wait_s: f64,
 }
 
-/// One POL or residual frame as a numpy row.
-#[derive(npyz::Serialize, npyz::Deserialize, npyz::AutoSerialize, Clone, Copy)]
-pub struct ValuesRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    values_nm: [f32; N_ACTUATORS],
+impl RecordArgs {
+    /// Every argument that cannot work, with what to give instead.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let mut problems = Vec::new();
+        let mut positive = |name: &str, v: Option<f64>| {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0) {
+                    problems.push(format!(
+                        "{name} {v}: give a finite number of seconds above 0"
+                    ));
+                }
+            }
+        };
+        positive("--seconds", self.seconds);
+        positive("--rotate-seconds", self.rotate_seconds);
+        positive("--idle-timeout", Some(self.idle_timeout_s));
+        if !(self.wait_s.is_finite() && self.wait_s >= 0.0) {
+            problems.push(format!(
+                "--wait {}: give a finite number of seconds, 0 or more",
+                self.wait_s
+            ));
+        }
+        if self.frames == Some(0) {
+            problems.push(
+                "--frames 0: give at least 1 frame (or leave it out to record until stopped)"
+                    .into(),
+            );
+        }
+        if self.rotate_frames == Some(0) {
+            problems.push("--rotate-frames 0: give at least 1 frame per file".into());
+        }
+        if self.services.is_empty() {
+            problems.push("name at least one service to record (--service pol, ...)".into());
+        }
+        let mut seen = std::collections::HashSet::new();
+        for s in &self.services {
+            if !seen.insert(s.name()) {
+                problems.push(format!("--service {} is given twice", s.name()));
+            }
+        }
+        if self.format == Format::Npy
+            && (self.rotate_frames.is_some() || self.rotate_seconds.is_some())
+        {
+            problems.push("--rotate-frames and --rotate-seconds need --format fits".into());
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(anyhow!("cannot record: {}", problems.join("; ")))
+        }
+    }
+}
+
+/// Defines a row type once for both formats: the numpy structured array
+/// (npyz) and the FITS table (columns named as the fields, units from the
+/// names: [`crate::fits::unit_of`]).
+macro_rules! telemetry_row {
+    ($(#[$m:meta])* $v:vis struct $name:ident { $($fv:vis $field:ident : $ty:ty,)* }) => {
+        $(#[$m])*
+        #[derive(npyz::Serialize, npyz::Deserialize, npyz::AutoSerialize, Clone, Copy)]
+        $v struct $name { $($fv $field: $ty,)* }
+
+        impl crate::fits::Row for $name {
+            fn columns() -> Vec<crate::fits::Column> {
+                use crate::fits::Field;
+                vec![$(crate::fits::Column {
+                    name: stringify!($field),
+                    kind: <$ty as Field>::KIND,
+                    repeat: <$ty as Field>::REPEAT,
+                    unit: crate::fits::unit_of(stringify!($field)),
+                },)*]
+            }
+            fn push(&self, to: &mut crate::fits::Columns) {
+                use crate::fits::Field;
+                let mut _column = 0;
+                $(self.$field.push_to(to, _column); _column += 1;)*
+                to.end_row();
+            }
+        }
+    };
+}
+
+telemetry_row! {
+    /// One POL or residual frame as a row.
+    pub struct ValuesRow {
+        frame_counter: u64,
+        timestamp_ns: u64,
+        filter_id: u64,
+        mode: u32,
+        mix: f32,
+        values_nm: [f32; N_ACTUATORS],
+    }
 }
 
 impl ValuesRow {
@@ -99,85 +207,119 @@ pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filt
             path.display()
         )
     })?;
+    let counters: Vec<u64> = rows.iter().map(|r| r.frame_counter).collect();
+    let values: Vec<f32> = rows.iter().flat_map(|r| r.values_nm).collect();
+    pol_record(&counters, &values, path)
+}
+
+/// A `pol.fits` this recorder wrote (table POL), as a training record.
+pub fn read_pol_fits(path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
+    let counters = fits::read_i64_column(path, "POL", "frame_counter")?;
+    let (values, repeat) = fits::read_f32_column(path, "POL", "values_nm")?;
+    if repeat != N_ACTUATORS {
+        anyhow::bail!(
+            "{}: values_nm holds {repeat} values a frame, not {N_ACTUATORS}",
+            path.display()
+        );
+    }
+    if let Some(c) = counters.iter().find(|&&c| c < 0) {
+        anyhow::bail!("{}: frame counter {c} is negative", path.display());
+    }
+    let counters: Vec<u64> = counters.iter().map(|&c| c as u64).collect();
+    pol_record(&counters, &values, path)
+}
+
+/// The longest stretch of contiguous frames of a recording (one row of
+/// `values` per counter, in order).
+fn pol_record(
+    counters: &[u64],
+    values: &[f32],
+    path: &Path,
+) -> anyhow::Result<rtc::filter::PolRecord> {
     let (mut best, mut start) = ((0usize, 0usize), 0usize);
-    for i in 1..=rows.len() {
-        if i == rows.len() || rows[i].frame_counter != rows[i - 1].frame_counter + 1 {
+    for i in 1..=counters.len() {
+        if i == counters.len() || counters[i] != counters[i - 1] + 1 {
             if i - start > best.1 - best.0 {
                 best = (start, i);
             }
             start = i;
         }
     }
-    let stretch = &rows[best.0..best.1];
-    if stretch.len() < rows.len() {
+    if best.1 - best.0 < counters.len() {
         tracing::warn!(
             file = %path.display(),
-            frames = rows.len(),
-            used = stretch.len(),
+            frames = counters.len(),
+            used = best.1 - best.0,
             "the recording has gaps: training on its longest contiguous stretch"
         );
     }
     let mut record = rtc::filter::PolRecord::new(
         N_ACTUATORS,
-        stretch.first().map_or(0, |r| r.frame_counter),
-        stretch.len(),
+        counters.get(best.0).copied().unwrap_or(0),
+        best.1 - best.0,
     );
-    for r in stretch {
-        if r.values_nm.iter().any(|v| !v.is_finite()) {
+    for (i, row) in values[best.0 * N_ACTUATORS..best.1 * N_ACTUATORS]
+        .chunks_exact(N_ACTUATORS)
+        .enumerate()
+    {
+        if row.iter().any(|v| !v.is_finite()) {
             anyhow::bail!(
                 "{}: frame {} holds non-finite values",
                 path.display(),
-                r.frame_counter
+                counters[best.0 + i]
             );
         }
-        record.push(&r.values_nm);
+        record.push(row);
     }
     Ok(record)
 }
 
-#[derive(npyz::Serialize, npyz::AutoSerialize, Clone, Copy)]
-struct SlopesRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    count: u32,
-    values_px: [f32; MAX_SLOPES],
+telemetry_row! {
+    struct SlopesRow {
+        frame_counter: u64,
+        timestamp_ns: u64,
+        filter_id: u64,
+        mode: u32,
+        mix: f32,
+        count: u32,
+        values_px: [f32; MAX_SLOPES],
+    }
 }
 
-#[derive(npyz::Serialize, npyz::AutoSerialize, Clone, Copy)]
-struct CommandRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    actuators_nm: [f32; N_ACTUATORS],
-    tip_tilt_nm_per_m: [f32; 2],
+telemetry_row! {
+    struct CommandRow {
+        frame_counter: u64,
+        timestamp_ns: u64,
+        actuators_nm: [f32; N_ACTUATORS],
+        tip_tilt_nm_per_m: [f32; 2],
+    }
 }
 
-#[derive(npyz::Serialize, npyz::AutoSerialize, Clone, Copy)]
-struct MetricsRow {
-    frame_counter: u64,
-    timestamp_ns: u64,
-    filter_id: u64,
-    mode: u32,
-    mix: f32,
-    residual_rms_nm: f32,
-    clipped_actuators: u32,
-    dark_subapertures: u32,
-    compute_latency_ns: u64,
-    wake_delay_ns: u64,
-    deadline_missed: u32,
-    has_truth: u32,
-    true_residual_rms_nm: f32,
-    true_residual_rms_no_tt_nm: f32,
-    open_loop_rms_nm: f32,
-    open_loop_rms_no_tt_nm: f32,
-    strehl_k: f32,
-    frames_lost_before: u64,
-    compute_cpu_ns: u64,
-    settings_generation: u64,
-    loop_gain: f32,
-    loop_leak: f32,
+telemetry_row! {
+    struct MetricsRow {
+        frame_counter: u64,
+        timestamp_ns: u64,
+        filter_id: u64,
+        mode: u32,
+        mix: f32,
+        residual_rms_nm: f32,
+        clipped_actuators: u32,
+        dark_subapertures: u32,
+        compute_latency_ns: u64,
+        wake_delay_ns: u64,
+        deadline_missed: u32,
+        has_truth: u32,
+        true_residual_rms_nm: f32,
+        true_residual_rms_no_tt_nm: f32,
+        open_loop_rms_nm: f32,
+        open_loop_rms_no_tt_nm: f32,
+        strehl_k: f32,
+        frames_lost_before: u64,
+        compute_cpu_ns: u64,
+        settings_generation: u64,
+        loop_gain: f32,
+        loop_leak: f32,
+    }
 }
 
 type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
@@ -192,17 +334,67 @@ fn writer<R: npyz::AutoSerialize>(path: &Path) -> anyhow::Result<Writer<R>> {
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// What was recorded from one service.
-#[derive(Serialize, Default, Clone)]
-pub struct ServiceRecord {
+telemetry_row! {
+    /// Where a filter came into service in a file: FITS table FILTERS.
+    struct FilterChange {
+        frame_counter: u64,
+        filter_id: u64,
+    }
+}
+
+telemetry_row! {
+    /// Frames missing from a file after a frame: FITS table GAPS.
+    struct Gap {
+        after_frame: u64,
+        missing_frames: u64,
+    }
+}
+
+/// One file of a recording.
+#[derive(Serialize, Default, Clone, Debug)]
+pub struct FileRecord {
     pub file: String,
-    pub service: String,
     pub frames: u64,
     pub first_frame: Option<u64>,
     pub last_frame: Option<u64>,
     /// Places where the frame counter jumped, and the frames missing there.
     pub gaps: u64,
     pub missing_frames: u64,
+    /// The recorder closed the file itself (false: it stopped on an error).
+    pub complete: bool,
+}
+
+impl FileRecord {
+    /// Count frame `counter`; the gap before it, if there is one.
+    fn note(&mut self, counter: u64) -> Option<Gap> {
+        let gap = self.last_frame.and_then(|last| {
+            (counter > last + 1).then(|| Gap {
+                after_frame: last,
+                missing_frames: counter - last - 1,
+            })
+        });
+        if let Some(g) = &gap {
+            self.gaps += 1;
+            self.missing_frames += g.missing_frames;
+        }
+        self.first_frame.get_or_insert(counter);
+        self.last_frame = Some(counter);
+        self.frames += 1;
+        gap
+    }
+}
+
+/// What was recorded from one service.
+#[derive(Serialize, Default, Clone, Debug)]
+pub struct ServiceRecord {
+    pub service: String,
+    pub frames: u64,
+    pub first_frame: Option<u64>,
+    pub last_frame: Option<u64>,
+    /// Gaps inside files and between rotated files.
+    pub gaps: u64,
+    pub missing_frames: u64,
+    pub files: Vec<FileRecord>,
 }
 
 impl ServiceRecord {
@@ -219,62 +411,441 @@ impl ServiceRecord {
     }
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, Clone, Copy)]
 struct RecordingJson<'a> {
     pwfc_version: &'a str,
     prefix: &'a str,
+    format: Format,
     started_unix_s: f64,
     seconds: f64,
-    services: Vec<ServiceRecord>,
+    /// Why the recording ended.
+    ended: &'a str,
+    services: &'a [ServiceRecord],
     layout: &'a str,
 }
 
-/// A subscriber and the file it writes to.
+/// Write DIR/recording.json whole or not at all (a temporary file renamed).
+fn write_json(dir: &Path, json: &RecordingJson) -> anyhow::Result<()> {
+    let path = dir.join("recording.json");
+    let tmp = dir.join(".recording.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(json)? + "\n")
+        .and_then(|_| std::fs::rename(&tmp, &path))
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The UTC time of a monotonic timestamp, as FITS writes dates.
+#[derive(Clone, Copy)]
+struct Clock {
+    unix_minus_monotonic_ns: i128,
+}
+
+impl Clock {
+    fn now() -> Clock {
+        let unix = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as i128);
+        Clock {
+            unix_minus_monotonic_ns: unix - protocol::monotonic_ns() as i128,
+        }
+    }
+
+    fn fits_date(&self, monotonic_ns: u64) -> String {
+        let unix = (monotonic_ns as i128 + self.unix_minus_monotonic_ns).max(0) as u64;
+        let t = std::time::UNIX_EPOCH + Duration::from_nanos(unix);
+        humantime::format_rfc3339_millis(t)
+            .to_string()
+            .trim_end_matches('Z')
+            .to_string()
+    }
+}
+
+/// The loop's settings for the headers: from the daemon's control socket
+/// when it answers, from this process's configuration otherwise.
+fn loop_cards(cfg: &Config, prefix: &str) -> Vec<Card> {
+    let status = crate::client::Client::connect(None, prefix, 0.5)
+        .ok()
+        .and_then(|mut c| c.status().ok());
+    let (settings, source, rate, mode) = match &status {
+        Some(s) => (
+            s.settings.clone(),
+            "daemon",
+            s.nominal_rate_hz,
+            s.mode_running
+                .map_or("unknown".to_string(), |m| format!("{m:?}").to_lowercase()),
+        ),
+        None => (
+            cfg.runtime_settings()
+                .into_iter()
+                .filter_map(|(k, v)| Some((k.to_string(), serde_json::to_value(v).ok()?)))
+                .collect(),
+            "config",
+            cfg.control.frame_rate_hz,
+            "unknown".to_string(),
+        ),
+    };
+    let mut cards = vec![
+        Card::new("FRAMERAT", rate, "[Hz] nominal loop frame rate"),
+        Card::new(
+            "LATENCY",
+            cfg.control.latency_frames,
+            "[frame] loop latency (recorder's configuration)",
+        ),
+        Card::new("CTRLMODE", mode, "controller running when the file opened"),
+        Card::new("SETSRC", source, "settings from the daemon or the config"),
+    ];
+    for (key, setting, comment) in [
+        ("GAIN", "loop.gain", "integrator gain g"),
+        ("LEAK", "loop.leak", "integrator leak"),
+        ("TTGAIN", "loop.tt_gain", "tip/tilt gain"),
+        ("TTLEAK", "loop.tt_leak", "tip/tilt leak"),
+        ("MIX", "predictor.mix", "predictor mixing factor m"),
+        ("NHIST", "predictor.history", "[frame] EOF history n"),
+        (
+            "TRAINLEN",
+            "predictor.training_frames",
+            "[frame] training length l",
+        ),
+        (
+            "ALPHA",
+            "predictor.alpha_relative",
+            "EOF regularisation alpha (relative)",
+        ),
+        (
+            "HORIZON",
+            "predictor.horizon_frames",
+            "[frame] prediction horizon tau",
+        ),
+    ] {
+        let value = match settings.get(setting) {
+            Some(serde_json::Value::Bool(b)) => fits::Value::Bool(*b),
+            Some(v) if v.is_i64() || v.is_u64() => fits::Value::Int(v.as_i64().unwrap_or(i64::MAX)),
+            Some(v) if v.is_f64() => fits::Value::Float(v.as_f64().unwrap_or(f64::NAN)),
+            _ => continue,
+        };
+        cards.push(Card::new(key, value, comment));
+    }
+    cards
+}
+
+/// What every file of one service is made from.
+struct FileSpec {
+    dir: PathBuf,
+    /// pol, residual, …
+    stem: &'static str,
+    /// The iceoryx2 service name.
+    service: String,
+    prefix: String,
+    format: Format,
+    rotate_frames: Option<u64>,
+    rotate_seconds: Option<f64>,
+    /// The unit of the values column, if the rows have one.
+    values_unit: &'static str,
+    clock: Clock,
+}
+
+impl FileSpec {
+    fn rotating(&self) -> bool {
+        self.rotate_frames.is_some() || self.rotate_seconds.is_some()
+    }
+
+    fn file_name(&self, segment: u32) -> String {
+        let ext = match self.format {
+            Format::Fits => "fits",
+            Format::Npy => "npy",
+        };
+        if self.rotating() {
+            format!("{}.{segment:04}.{ext}", self.stem)
+        } else {
+            format!("{}.{ext}", self.stem)
+        }
+    }
+
+    fn header(&self, cfg: &Config, segment: u32) -> (Vec<Card>, Vec<Card>) {
+        let now = self.clock.fits_date(protocol::monotonic_ns());
+        let primary = vec![
+            Card::new("ORIGIN", "pwfc", "predictive wavefront control"),
+            Card::new("PWFCVERS", env!("CARGO_PKG_VERSION"), "pwfc version"),
+            Card::new("DATE", now.as_str(), "file created (UTC)"),
+        ];
+        let mut table = vec![
+            Card::new(
+                "SERVICE",
+                self.service.as_str(),
+                "iceoryx2 service recorded",
+            ),
+            Card::new("PREFIX", self.prefix.as_str(), "pwfcd service.prefix"),
+            Card::new("PWFCVERS", env!("CARGO_PKG_VERSION"), "pwfc version"),
+            Card::new("TIMESYS", "UTC", "time scale of DATE-BEG, DATE-END"),
+            Card::new("DATE-BEG", now.as_str(), "first frame of this file (UTC)"),
+            Card::new("DATE-END", now.as_str(), "last frame of this file (UTC)"),
+            Card::new(
+                "SEGMENT",
+                segment as i64,
+                "file number in a rotating recording",
+            ),
+            Card::new("NFRAMES", 0i64, "frames in this file"),
+            Card::new(
+                "FIRSTFRM",
+                -1i64,
+                "frame counter of the first row (-1: none)",
+            ),
+            Card::new("LASTFRM", -1i64, "frame counter of the last row (-1: none)"),
+            Card::new("NGAPS", 0i64, "jumps of the frame counter (table GAPS)"),
+            Card::new("NMISSING", 0i64, "frames missing at those jumps"),
+            Card::new("NFILTCHG", 0i64, "filter changes (table FILTERS)"),
+            Card::new("COMPLETE", false, "T: closed by the recorder; F: cut short"),
+        ];
+        if !self.values_unit.is_empty() {
+            table.push(Card::new(
+                "BUNIT",
+                self.values_unit,
+                "unit of the values column",
+            ));
+        }
+        table.extend(loop_cards(cfg, &self.prefix));
+        (primary, table)
+    }
+}
+
+/// Where one service's rows go now.
+enum Output<R: npyz::Serialize> {
+    Npy(Writer<R>),
+    Fits(fits::TableFile),
+}
+
+/// One service: its subscriber, its files, and what they hold.
 struct Channel {
     record: ServiceRecord,
     sink: Box<dyn Sink>,
+    last_frame_at: Instant,
 }
 
 /// One service's subscriber and writer, whatever their types.
 trait Sink {
-    /// Receive what is waiting (up to `limit` frames in all) and write it.
-    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<()>;
-    /// Complete the file (npyz writes the row count into the header).
-    fn finish(self: Box<Self>) -> anyhow::Result<()>;
+    /// Receive what is waiting (until the service holds `limit` frames) and
+    /// write it; the number of frames received.
+    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<u64>;
+    /// Once a second: write what waits to the file and its header.
+    fn flush(&mut self) -> anyhow::Result<()>;
+    /// Publishers on the service (0: the daemon is gone).
+    fn publishers(&self) -> usize;
+    /// Complete the current file.
+    fn finish(&mut self, record: &mut ServiceRecord) -> anyhow::Result<()>;
 }
 
 struct Typed<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static, R: npyz::Serialize> {
     sub: Sub<T>,
-    writer: Writer<R>,
-    path: String,
+    factory: iox::Factory<T>,
     counter: fn(&T) -> u64,
     row: fn(&T) -> R,
+    filter_of: fn(&T) -> Option<u64>,
+    spec: FileSpec,
+    cfg: Config,
+    output: Option<Output<R>>,
+    file: FileRecord,
+    opened: Instant,
+    segment: u32,
+    first_timestamp_ns: Option<u64>,
+    last_timestamp_ns: u64,
+    timestamp: fn(&T) -> u64,
+    filters: Vec<FilterChange>,
+    gaps: Vec<Gap>,
+    last_filter: Option<u64>,
+}
+
+impl<T, R> Typed<T, R>
+where
+    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    R: npyz::AutoSerialize + fits::Row,
+{
+    fn open_file(&mut self) -> anyhow::Result<()> {
+        let name = self.spec.file_name(self.segment);
+        let path = self.spec.dir.join(&name);
+        self.output = Some(match self.spec.format {
+            Format::Npy => Output::Npy(writer::<R>(&path)?),
+            Format::Fits => {
+                let (primary, table) = self.spec.header(&self.cfg, self.segment);
+                Output::Fits(fits::TableFile::create::<R>(
+                    &path,
+                    &self.spec.stem.to_uppercase(),
+                    &primary,
+                    &table,
+                )?)
+            }
+        });
+        self.file = FileRecord {
+            file: name,
+            ..Default::default()
+        };
+        self.opened = Instant::now();
+        self.first_timestamp_ns = None;
+        self.filters.clear();
+        self.gaps.clear();
+        self.last_filter = None;
+        Ok(())
+    }
+
+    /// The header keywords that follow the rows.
+    fn progress_cards(&self) -> Vec<Card> {
+        let frame = |f: Option<u64>| f.map_or(-1, |f| f as i64);
+        let mut cards = vec![
+            Card::new("NFRAMES", self.file.frames, "frames in this file"),
+            Card::new(
+                "FIRSTFRM",
+                frame(self.file.first_frame),
+                "frame counter of the first row (-1: none)",
+            ),
+            Card::new(
+                "LASTFRM",
+                frame(self.file.last_frame),
+                "frame counter of the last row (-1: none)",
+            ),
+            Card::new(
+                "NGAPS",
+                self.file.gaps,
+                "jumps of the frame counter (table GAPS)",
+            ),
+            Card::new(
+                "NMISSING",
+                self.file.missing_frames,
+                "frames missing at those jumps",
+            ),
+            Card::new(
+                "NFILTCHG",
+                self.filters.len() as u64,
+                "filter changes (table FILTERS)",
+            ),
+        ];
+        if let Some(first) = self.first_timestamp_ns {
+            cards.push(Card::new(
+                "DATE-BEG",
+                self.spec.clock.fits_date(first),
+                "first frame of this file (UTC)",
+            ));
+            cards.push(Card::new(
+                "DATE-END",
+                self.spec.clock.fits_date(self.last_timestamp_ns),
+                "last frame of this file (UTC)",
+            ));
+        }
+        cards
+    }
+
+    fn rotation_due(&self) -> bool {
+        self.file.frames > 0
+            && (self
+                .spec
+                .rotate_frames
+                .is_some_and(|n| self.file.frames >= n)
+                || self
+                    .spec
+                    .rotate_seconds
+                    .is_some_and(|s| self.opened.elapsed().as_secs_f64() >= s))
+    }
 }
 
 impl<T, R> Sink for Typed<T, R>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::AutoSerialize,
+    R: npyz::AutoSerialize + fits::Row,
 {
-    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<()> {
+    fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<u64> {
+        let mut received = 0;
         while record.frames < limit {
             let Some(s) = self.sub.receive().map_err(|e| anyhow!("receive: {e:?}"))? else {
                 break;
             };
+            if self.rotation_due() {
+                self.finish(record)?;
+                self.segment += 1;
+                self.open_file()?;
+            }
             let p = s.payload();
-            record.note((self.counter)(p));
-            self.writer
-                .push(&(self.row)(p))
-                .with_context(|| format!("cannot write {}", self.path))?;
+            let counter = (self.counter)(p);
+            record.note(counter);
+            if let Some(gap) = self.file.note(counter) {
+                self.gaps.push(gap);
+            }
+            let ts = (self.timestamp)(p);
+            self.first_timestamp_ns.get_or_insert(ts);
+            self.last_timestamp_ns = ts;
+            if let Some(id) = (self.filter_of)(p) {
+                if self.last_filter != Some(id) {
+                    self.filters.push(FilterChange {
+                        frame_counter: counter,
+                        filter_id: id,
+                    });
+                    self.last_filter = Some(id);
+                }
+            }
+            let row = (self.row)(p);
+            match self.output.as_mut().expect("a file is open") {
+                Output::Npy(w) => w.push(&row).with_context(|| {
+                    format!(
+                        "cannot write {}",
+                        self.spec.dir.join(&self.file.file).display()
+                    )
+                })?,
+                Output::Fits(t) => t.push(&row),
+            }
+            received += 1;
+        }
+        Ok(received)
+    }
+
+    fn flush(&mut self) -> anyhow::Result<()> {
+        let cards = self.progress_cards();
+        if let Some(Output::Fits(t)) = self.output.as_mut() {
+            t.flush()?;
+            t.set(&cards)?;
+            t.flush()?;
         }
         Ok(())
     }
 
-    fn finish(self: Box<Self>) -> anyhow::Result<()> {
-        let path = self.path;
-        self.writer
-            .finish()
-            .with_context(|| format!("cannot finish {path}"))
+    fn publishers(&self) -> usize {
+        use iceoryx2::prelude::PortFactory;
+        self.factory.dynamic_config().number_of_publishers()
+    }
+
+    fn finish(&mut self, record: &mut ServiceRecord) -> anyhow::Result<()> {
+        let cards = self.progress_cards();
+        let path = self.spec.dir.join(&self.file.file);
+        let result = match self.output.take() {
+            None => return Ok(()),
+            Some(Output::Npy(w)) => w
+                .finish()
+                .with_context(|| format!("cannot finish {}", path.display())),
+            // The write that failed was reported; the file stays as the
+            // last good flush left it.
+            Some(Output::Fits(t)) if t.failed() => {
+                record.files.push(self.file.clone());
+                return Ok(());
+            }
+            Some(Output::Fits(mut t)) => (|| {
+                t.flush()?;
+                t.set(&cards)?;
+                t.set(&[Card::new(
+                    "COMPLETE",
+                    true,
+                    "T: closed by the recorder; F: cut short",
+                )])?;
+                let t = t.append_table(
+                    "FILTERS",
+                    &self.filters,
+                    &[Card::new(
+                        "COMMENT",
+                        "frame_counter: first frame with filter_id (0: no filter)",
+                        "",
+                    )],
+                )?;
+                let t = t.append_table("GAPS", &self.gaps, &[])?;
+                t.finish()
+            })(),
+        };
+        self.file.complete = result.is_ok();
+        record.files.push(self.file.clone());
+        result
     }
 }
 
@@ -282,30 +853,49 @@ fn header_row(h: &TelemetryHeader) -> (u64, u64, u64, u32, f32) {
     (h.frame_counter, h.timestamp_ns, h.filter_id, h.mode, h.mix)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn channel<T, R>(
+    factory: iox::Factory<T>,
     sub: Sub<T>,
-    path: &Path,
+    spec: FileSpec,
+    cfg: &Config,
     counter: fn(&T) -> u64,
+    timestamp: fn(&T) -> u64,
+    filter_of: fn(&T) -> Option<u64>,
     row: fn(&T) -> R,
 ) -> anyhow::Result<Channel>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::AutoSerialize + 'static,
+    R: npyz::AutoSerialize + fits::Row + 'static,
 {
+    let service = spec.service.clone();
+    let mut typed = Typed {
+        sub,
+        factory,
+        counter,
+        row,
+        filter_of,
+        timestamp,
+        spec,
+        cfg: cfg.clone(),
+        output: None,
+        file: FileRecord::default(),
+        opened: Instant::now(),
+        segment: 0,
+        first_timestamp_ns: None,
+        last_timestamp_ns: 0,
+        filters: Vec::new(),
+        gaps: Vec::new(),
+        last_filter: None,
+    };
+    typed.open_file()?;
     Ok(Channel {
         record: ServiceRecord {
-            file: path
-                .file_name()
-                .map_or(String::new(), |f| f.to_string_lossy().into_owned()),
+            service,
             ..Default::default()
         },
-        sink: Box::new(Typed {
-            sub,
-            writer: writer::<R>(path)?,
-            path: path.display().to_string(),
-            counter,
-            row,
-        }),
+        sink: Box::new(typed),
+        last_frame_at: Instant::now(),
     })
 }
 
@@ -315,107 +905,154 @@ fn open_channel(
     names: &ServiceNames,
     cfg: &Config,
     args: &RecordArgs,
+    clock: Clock,
 ) -> anyhow::Result<Option<Channel>> {
     let name = s.service_name(names);
-    let path = args.out.join(format!("{}.npy", s.name()));
     let buffer = cfg.service.subscriber_buffer_frames as usize;
     let history = if args.history {
         cfg.service.history_frames as usize
     } else {
         0
     };
-    macro_rules! sub {
+    let spec = |values_unit: &'static str| FileSpec {
+        dir: args.out.clone(),
+        stem: s.name(),
+        service: name.clone(),
+        prefix: names.prefix.clone(),
+        format: args.format,
+        rotate_frames: args.rotate_frames,
+        rotate_seconds: args.rotate_seconds,
+        values_unit,
+        clock,
+    };
+    macro_rules! open {
         ($t:ty) => {
             match iox::open_existing::<$t, ()>(node, &name)? {
-                Some(f) => iox::subscriber(&f, buffer, history)?,
+                Some(f) => {
+                    let sub = iox::subscriber(&f, buffer, history)?;
+                    (f, sub)
+                }
                 None => return Ok(None),
             }
         };
     }
-    let mut ch = match s {
-        TrsService::Pol => channel(
-            sub!(PolFrame),
-            &path,
-            |p: &PolFrame| p.header.frame_counter,
-            |p: &PolFrame| ValuesRow::new(&p.header, p.values_nm),
-        )?,
-        TrsService::Residual => channel(
-            sub!(ResidualFrame),
-            &path,
-            |p: &ResidualFrame| p.header.frame_counter,
-            |p: &ResidualFrame| ValuesRow::new(&p.header, p.values_nm),
-        )?,
-        TrsService::Slopes => channel(
-            sub!(SlopesFrame),
-            &path,
-            |p: &SlopesFrame| p.header.frame_counter,
-            |p: &SlopesFrame| {
-                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&p.header);
-                SlopesRow {
-                    frame_counter,
-                    timestamp_ns,
-                    filter_id,
-                    mode,
-                    mix,
-                    count: p.count,
-                    values_px: p.values_px,
-                }
-            },
-        )?,
-        TrsService::Commands => channel(
-            sub!(DmCommand),
-            &path,
-            |p: &DmCommand| p.frame_counter,
-            |p: &DmCommand| CommandRow {
-                frame_counter: p.frame_counter,
-                timestamp_ns: p.timestamp_ns,
-                actuators_nm: p.actuators_nm,
-                tip_tilt_nm_per_m: p.tip_tilt_nm_per_m,
-            },
-        )?,
-        TrsService::Metrics => channel(
-            sub!(FrameMetrics),
-            &path,
-            |p: &FrameMetrics| p.header.frame_counter,
-            |m: &FrameMetrics| {
-                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&m.header);
-                MetricsRow {
-                    frame_counter,
-                    timestamp_ns,
-                    filter_id,
-                    mode,
-                    mix,
-                    residual_rms_nm: m.step.residual_rms_nm,
-                    clipped_actuators: m.step.clipped_actuators,
-                    dark_subapertures: m.step.dark_subapertures,
-                    compute_latency_ns: m.compute_latency_ns(),
-                    wake_delay_ns: m.wake_delay_ns(),
-                    deadline_missed: m.deadline_missed,
-                    has_truth: m.has_truth,
-                    true_residual_rms_nm: m.truth.residual_rms_nm,
-                    true_residual_rms_no_tt_nm: m.truth.residual_rms_no_tt_nm,
-                    open_loop_rms_nm: m.truth.open_loop_rms_nm,
-                    open_loop_rms_no_tt_nm: m.truth.open_loop_rms_no_tt_nm,
-                    strehl_k: m.truth.strehl_k,
-                    frames_lost_before: m.frames_lost_before,
-                    compute_cpu_ns: m.compute_cpu_ns,
-                    settings_generation: m.settings_generation,
-                    loop_gain: m.loop_gain,
-                    loop_leak: m.loop_leak,
-                }
-            },
-        )?,
+    let ch = match s {
+        TrsService::Pol => {
+            let (f, sub) = open!(PolFrame);
+            channel(
+                f,
+                sub,
+                spec("nm"),
+                cfg,
+                |p: &PolFrame| p.header.frame_counter,
+                |p: &PolFrame| p.header.timestamp_ns,
+                |p: &PolFrame| Some(p.header.filter_id),
+                |p: &PolFrame| ValuesRow::new(&p.header, p.values_nm),
+            )?
+        }
+        TrsService::Residual => {
+            let (f, sub) = open!(ResidualFrame);
+            channel(
+                f,
+                sub,
+                spec("nm"),
+                cfg,
+                |p: &ResidualFrame| p.header.frame_counter,
+                |p: &ResidualFrame| p.header.timestamp_ns,
+                |p: &ResidualFrame| Some(p.header.filter_id),
+                |p: &ResidualFrame| ValuesRow::new(&p.header, p.values_nm),
+            )?
+        }
+        TrsService::Slopes => {
+            let (f, sub) = open!(SlopesFrame);
+            channel(
+                f,
+                sub,
+                spec("pixel"),
+                cfg,
+                |p: &SlopesFrame| p.header.frame_counter,
+                |p: &SlopesFrame| p.header.timestamp_ns,
+                |p: &SlopesFrame| Some(p.header.filter_id),
+                |p: &SlopesFrame| {
+                    let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&p.header);
+                    SlopesRow {
+                        frame_counter,
+                        timestamp_ns,
+                        filter_id,
+                        mode,
+                        mix,
+                        count: p.count,
+                        values_px: p.values_px,
+                    }
+                },
+            )?
+        }
+        TrsService::Commands => {
+            let (f, sub) = open!(DmCommand);
+            channel(
+                f,
+                sub,
+                spec("nm"),
+                cfg,
+                |p: &DmCommand| p.frame_counter,
+                |p: &DmCommand| p.timestamp_ns,
+                |_: &DmCommand| None,
+                |p: &DmCommand| CommandRow {
+                    frame_counter: p.frame_counter,
+                    timestamp_ns: p.timestamp_ns,
+                    actuators_nm: p.actuators_nm,
+                    tip_tilt_nm_per_m: p.tip_tilt_nm_per_m,
+                },
+            )?
+        }
+        TrsService::Metrics => {
+            let (f, sub) = open!(FrameMetrics);
+            channel(
+                f,
+                sub,
+                spec(""),
+                cfg,
+                |p: &FrameMetrics| p.header.frame_counter,
+                |p: &FrameMetrics| p.header.timestamp_ns,
+                |p: &FrameMetrics| Some(p.header.filter_id),
+                |m: &FrameMetrics| {
+                    let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&m.header);
+                    MetricsRow {
+                        frame_counter,
+                        timestamp_ns,
+                        filter_id,
+                        mode,
+                        mix,
+                        residual_rms_nm: m.step.residual_rms_nm,
+                        clipped_actuators: m.step.clipped_actuators,
+                        dark_subapertures: m.step.dark_subapertures,
+                        compute_latency_ns: m.compute_latency_ns(),
+                        wake_delay_ns: m.wake_delay_ns(),
+                        deadline_missed: m.deadline_missed,
+                        has_truth: m.has_truth,
+                        true_residual_rms_nm: m.truth.residual_rms_nm,
+                        true_residual_rms_no_tt_nm: m.truth.residual_rms_no_tt_nm,
+                        open_loop_rms_nm: m.truth.open_loop_rms_nm,
+                        open_loop_rms_no_tt_nm: m.truth.open_loop_rms_no_tt_nm,
+                        strehl_k: m.truth.strehl_k,
+                        frames_lost_before: m.frames_lost_before,
+                        compute_cpu_ns: m.compute_cpu_ns,
+                        settings_generation: m.settings_generation,
+                        loop_gain: m.loop_gain,
+                        loop_leak: m.loop_leak,
+                    }
+                },
+            )?
+        }
     };
-    ch.record.service = name;
     Ok(Some(ch))
 }
 
+/// Record until the frame or time limit, a signal, the daemon's going, or
+/// an error. Every file is completed whatever ends the recording, and
+/// recording.json written; an error is returned after that.
 pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceRecord>> {
-    if args.services.is_empty() {
-        return Err(anyhow!(
-            "name at least one service to record (--service pol, ...)"
-        ));
-    }
+    args.validate()?;
     iox::init_logging();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -429,13 +1066,28 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64());
 
+    // Signals stop the recorder while it waits for the services, too.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("pwfc-signals".into())
+            .spawn(move || crate::service::wait_for_stop(&stop))?;
+    }
+    let clock = Clock::now();
     let wait_until = Instant::now() + Duration::from_secs_f64(args.wait_s);
     let mut channels = Vec::new();
     for &s in &args.services {
         loop {
-            if let Some(c) = open_channel(s, &node, &names, cfg, args)? {
+            if let Some(c) = open_channel(s, &node, &names, cfg, args, clock)? {
                 channels.push(c);
                 break;
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Err(anyhow!(
+                    "stopped while waiting for the {} service",
+                    s.name()
+                ));
             }
             if Instant::now() > wait_until {
                 return Err(anyhow!(
@@ -448,49 +1100,105 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     }
     tracing::info!(
         out = %args.out.display(),
+        format = ?args.format,
         services = ?args.services.iter().map(|s| s.name()).collect::<Vec<_>>(),
         "recording"
     );
 
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        std::thread::Builder::new()
-            .name("pwfc-signals".into())
-            .spawn(move || crate::service::wait_for_stop(&stop))?;
-    }
+    // recording.json from the start, so a killed recorder leaves one.
+    let json_base = RecordingJson {
+        pwfc_version: env!("CARGO_PKG_VERSION"),
+        prefix: &names.prefix,
+        format: args.format,
+        started_unix_s,
+        seconds: 0.0,
+        ended: "not yet: still recording, or killed (the files' COMPLETE keyword says which)",
+        services: &[],
+        layout: match args.format {
+            Format::Fits => "each NAME.fits holds one BINTABLE extension, one row per frame (columns as the npy layout), then FILTERS and GAPS; see README.md, 'Recording telemetry'",
+            Format::Npy => "each NAME.npy is a 1-D numpy structured array, one row per frame; see README.md, 'Recording telemetry'",
+        },
+    };
+    let started: Vec<ServiceRecord> = channels.iter().map(|c| c.record.clone()).collect();
+    write_json(
+        &args.out,
+        &RecordingJson {
+            services: &started,
+            ..json_base
+        },
+    )?;
     let limit = args.frames.unwrap_or(u64::MAX);
     let t0 = Instant::now();
     let mut last_progress = Instant::now();
-    loop {
-        for c in channels.iter_mut() {
-            c.sink.drain(&mut c.record, limit)?;
+    let mut last_flush = Instant::now();
+    let mut failure: Option<anyhow::Error> = None;
+    let ended: String = loop {
+        let mut step = || -> anyhow::Result<()> {
+            for c in channels.iter_mut() {
+                if c.sink.drain(&mut c.record, limit)? > 0 {
+                    c.last_frame_at = Instant::now();
+                }
+            }
+            if last_flush.elapsed() >= Duration::from_millis(500) {
+                for c in channels.iter_mut() {
+                    c.sink.flush()?;
+                }
+                last_flush = Instant::now();
+            }
+            Ok(())
+        };
+        if let Err(e) = step() {
+            failure = Some(e);
+            break "an error".into();
         }
-        let done = channels.iter().all(|c| c.record.frames >= limit)
-            || args
-                .seconds
-                .is_some_and(|s| t0.elapsed().as_secs_f64() >= s)
-            || stop.load(Ordering::Relaxed);
-        if done {
-            break;
+        if channels.iter().all(|c| c.record.frames >= limit) {
+            break format!("{limit} frames recorded");
+        }
+        if args
+            .seconds
+            .is_some_and(|s| t0.elapsed().as_secs_f64() >= s)
+        {
+            break "the time limit".into();
+        }
+        if stop.load(Ordering::Relaxed) {
+            break "a signal".into();
+        }
+        if let Some(c) = channels.iter().find(|c| {
+            c.last_frame_at.elapsed() > Duration::from_millis(500) && c.sink.publishers() == 0
+        }) {
+            tracing::warn!(service = %c.record.service, "the daemon stopped publishing: the recording ends here");
+            break "the daemon stopped".into();
+        }
+        if let Some(c) = channels
+            .iter()
+            .find(|c| c.last_frame_at.elapsed().as_secs_f64() > args.idle_timeout_s)
+        {
+            failure = Some(anyhow!(
+                "no frame from {} for {:.0} s although a publisher is registered: is pwfcd stalled, or did it die (systemctl status pwfcd)?",
+                c.record.service, args.idle_timeout_s
+            ));
+            break "no frames".into();
         }
         if last_progress.elapsed() > Duration::from_secs(5) {
             let f: Vec<String> = channels
                 .iter()
-                .map(|c| format!("{} {}", c.record.file, c.record.frames))
+                .map(|c| format!("{} {}", c.record.files.len().max(1), c.record.frames))
                 .collect();
-            tracing::info!("recorded frames: {}", f.join(", "));
+            tracing::info!("recorded frames (files, frames): {}", f.join(", "));
             last_progress = Instant::now();
         }
         std::thread::sleep(Duration::from_millis(2));
-    }
+    };
     stop.store(true, Ordering::Relaxed);
     let mut records = Vec::new();
-    for c in channels {
-        c.sink.finish()?;
+    for mut c in channels {
+        if let Err(e) = c.sink.finish(&mut c.record) {
+            tracing::error!("{e:#}");
+            failure.get_or_insert(e);
+        }
         if c.record.gaps > 0 {
             tracing::warn!(
-                file = %c.record.file,
+                service = %c.record.service,
                 gaps = c.record.gaps,
                 missing = c.record.missing_frames,
                 "frames missing: the recorder fell a whole buffer behind (raise service.subscriber_buffer_frames or give the recorder a CPU)"
@@ -499,17 +1207,21 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
         records.push(c.record);
     }
     let json = RecordingJson {
-        pwfc_version: env!("CARGO_PKG_VERSION"),
-        prefix: &names.prefix,
-        started_unix_s,
+        ended: &ended,
         seconds: t0.elapsed().as_secs_f64(),
-        services: records.clone(),
-        layout: "each NAME.npy is a 1-D numpy structured array, one row per frame; see README.md, 'Recording telemetry'",
+        services: &records,
+        ..json_base
     };
-    let path = args.out.join("recording.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    tracing::info!(out = %args.out.display(), "recording finished");
+    if let Err(e) = write_json(&args.out, &json) {
+        failure.get_or_insert(e);
+    }
+    if let Some(e) = failure {
+        return Err(e.context(format!(
+            "recording in {} ended early; the files hold every frame up to the error",
+            args.out.display()
+        )));
+    }
+    tracing::info!(out = %args.out.display(), ended = %ended, "recording finished");
     Ok(records)
 }
 
@@ -546,5 +1258,59 @@ mod tests {
         let via_loader = crate::filter_file::load_pol(&path2, N_ACTUATORS).unwrap();
         std::fs::remove_file(&path2).unwrap();
         assert_eq!(via_loader.frames(), 30);
+    }
+
+    /// The FITS table reads back as the numpy file does: the same longest
+    /// contiguous stretch, the same values, the header keywords in place.
+    #[test]
+    fn a_fits_pol_recording_reads_back_as_the_numpy_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let (fits_path, npy_path) = (dir.path().join("pol.fits"), dir.path().join("pol.npy"));
+        let mut t = fits::TableFile::create::<ValuesRow>(
+            &fits_path,
+            "POL",
+            &[Card::new("ORIGIN", "pwfc", "")],
+            &[Card::new("NFRAMES", 0i64, "frames")],
+        )
+        .unwrap();
+        let mut w = writer::<ValuesRow>(&npy_path).unwrap();
+        let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
+        for (n, &k) in counters.iter().enumerate() {
+            let header = TelemetryHeader {
+                frame_counter: k,
+                ..Default::default()
+            };
+            let mut v = [0.0f32; N_ACTUATORS];
+            for (a, x) in v.iter_mut().enumerate() {
+                *x = (k as f32) * 0.5 + a as f32 * 1e-3;
+            }
+            let row = ValuesRow::new(&header, v);
+            t.push(&row);
+            w.push(&row).unwrap();
+            // Flushes between rows: the rows must continue where they stopped.
+            if n % 7 == 0 {
+                t.flush().unwrap();
+            }
+        }
+        t.set(&[Card::new("NFRAMES", counters.len() as u64, "frames")])
+            .unwrap();
+        t.finish().unwrap();
+        w.finish().unwrap();
+        let from_fits = read_pol_fits(&fits_path).unwrap();
+        let from_npy = read_pol_recording(&std::fs::read(&npy_path).unwrap(), &npy_path).unwrap();
+        assert_eq!(from_fits.first_frame, 200);
+        assert_eq!(from_fits.frames(), 30);
+        assert_eq!(from_fits.first_frame, from_npy.first_frame);
+        assert_eq!(from_fits.data, from_npy.data);
+        assert_eq!(from_fits.data[N_ACTUATORS + 2], 201.0 * 0.5 + 2e-3);
+        let all = fits::read_i64_column(&fits_path, "POL", "frame_counter").unwrap();
+        assert_eq!(all, counters.iter().map(|&c| c as i64).collect::<Vec<_>>());
+        // Keyword rewritten in place, not appended.
+        let text = String::from_utf8_lossy(&std::fs::read(&fits_path).unwrap()).into_owned();
+        assert_eq!(text.matches("NFRAMES =").count(), 1);
+        assert!(text.contains(&format!("NFRAMES = {:>20}", counters.len())));
+        // Not a POL table: a clear error.
+        let e = fits::read_i64_column(&fits_path, "GAPS", "frame_counter").unwrap_err();
+        assert!(format!("{e:#}").contains("no table GAPS"), "{e:#}");
     }
 }

@@ -452,3 +452,43 @@ fn benchmark_refuses_bad_durations_and_rates() {
         );
     }
 }
+
+/// `pwfcd record` refuses arguments that cannot work, at once, with what
+/// to give instead (never a panic, never a recorder that cannot stop).
+#[test]
+fn record_refuses_bad_durations_and_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rec");
+    for (args, expect) in [
+        (&["--seconds", "nan"][..], "--seconds NaN"),
+        (&["--seconds", "inf"][..], "--seconds inf"),
+        (&["--seconds=-1"][..], "--seconds -1"),
+        (&["--wait", "inf"][..], "--wait inf"),
+        (&["--wait=-2"][..], "--wait -2"),
+        (&["--frames", "0"][..], "--frames 0"),
+        (&["--rotate-seconds", "0"][..], "--rotate-seconds 0"),
+        (&["--rotate-frames", "0"][..], "--rotate-frames 0"),
+        (&["--idle-timeout", "nan"][..], "--idle-timeout NaN"),
+        (&["--service", "pol"][..], "--service pol is given twice"),
+        (
+            &["--format", "npy", "--rotate-frames", "10"][..],
+            "need --format fits",
+        ),
+    ] {
+        let t = std::time::Instant::now();
+        let o = pwfcd()
+            .args(["record", "--out", out.to_str().unwrap(), "--service", "pol"])
+            .args(args)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(expect), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(
+            t.elapsed().as_secs_f64() < 10.0,
+            "{args:?} ran before refusing"
+        );
+    }
+    assert!(!out.exists(), "a refused recording created its directory");
+}

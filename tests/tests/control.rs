@@ -135,6 +135,8 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
         "--set".to_string(),
         format!("service.prefix={prefix}"),
         "record".into(),
+        "--format".into(),
+        "npy".into(),
         "--no-history".into(),
         "--out".into(),
         out.display().to_string(),

@@ -56,7 +56,10 @@ fn assert_contiguous(counters: &[u64], what: &str) {
 }
 
 fn record(prefix: &str, out: &Path, tail: &[&str]) -> Process {
-    let mut a = args(prefix, &["record", "--out", out.to_str().unwrap()]);
+    let mut a = args(
+        prefix,
+        &["record", "--format", "npy", "--out", out.to_str().unwrap()],
+    );
     a.extend(tail.iter().map(|s| s.to_string()));
     Process::start(&a)
 }

@@ -313,7 +313,8 @@ pub fn run_with(
     Ok(report)
 }
 
-/// Block until SIGINT, SIGTERM or another thread sets `stop` (SIGUSR1 is ignored).
+/// Block until SIGINT, SIGTERM or another thread sets `stop` (SIGUSR1 is
+/// ignored); `stop` is set when this returns.
 pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -340,6 +341,9 @@ pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
         }
         Ok::<(), std::io::Error>(())
     })?;
+    // Whoever waits on the flag (the recorder's loop, the hardware
+    // process) stops now.
+    stop.store(true, Ordering::Relaxed);
     Ok(())
 }
 
