@@ -184,6 +184,9 @@ pub enum HardwarePlacement {
 #[serde(deny_unknown_fields, default)]
 pub struct ServiceConfig {
     pub prefix: String,
+    /// iceoryx2's root directory (node and service records), set by pwfc
+    /// itself: never from iceoryx2's config files or the current directory.
+    pub iceoryx2_root: String,
     pub hardware: HardwarePlacement,
     pub max_subscribers: u32,
     pub subscriber_buffer_frames: u32,
@@ -196,6 +199,7 @@ impl Default for ServiceConfig {
     fn default() -> Self {
         ServiceConfig {
             prefix: "pwfc".into(),
+            iceoryx2_root: "/tmp/iceoryx2/".into(),
             hardware: HardwarePlacement::Embedded,
             max_subscribers: 8,
             subscriber_buffer_frames: 2000,
@@ -853,6 +857,23 @@ impl Config {
                 &format!("{:?}", s.prefix),
                 "1 to 64 letters, digits, '-', '_' or '.'",
                 "iceoryx2 service names become file names under /dev/shm",
+            );
+        }
+        let root = &s.iceoryx2_root;
+        if !root.starts_with('/')
+            || !root.ends_with('/')
+            || root.len() > 200
+            || root.contains("//")
+            || root.split('/').any(|part| part == "..")
+            || !root
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "/-_.".contains(c))
+        {
+            v.push_str(
+                "service.iceoryx2_root",
+                &format!("{root:?}"),
+                "an absolute directory ending in '/', of letters, digits, '-', '_', '.' (default \"/tmp/iceoryx2/\")",
+                "every pwfc process and subscriber on this system must use the same directory",
             );
         }
         v.range(

@@ -848,7 +848,16 @@ pub fn onoff_live(
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     let before = client.status()?;
-    crate::service::iox::init_logging();
+    // The daemon's iceoryx2 root, as its status gives it.
+    let service = config::ServiceConfig {
+        iceoryx2_root: if before.iceoryx2_root.is_empty() {
+            config::ServiceConfig::default().iceoryx2_root
+        } else {
+            before.iceoryx2_root.clone()
+        },
+        ..Default::default()
+    };
+    crate::service::iox::init(&service, crate::service::iox::Role::Reader)?;
     let names = ServiceNames::new(prefix);
     let node = crate::service::iox::node(&format!("pwfcctl-onoff-{}", std::process::id()))?;
     // The telemetry publishers appear just after the socket: wait for them too.

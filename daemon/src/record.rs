@@ -1053,7 +1053,7 @@ fn open_channel(
 /// recording.json written; an error is returned after that.
 pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceRecord>> {
     args.validate()?;
-    iox::init_logging();
+    iox::init(&cfg.service, iox::Role::Reader)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let names = ServiceNames::new(&cfg.service.prefix);

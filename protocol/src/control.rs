@@ -352,6 +352,10 @@ pub fn default_socket_from(
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Status {
     pub prefix: String,
+    /// The daemon's iceoryx2 root directory (service.iceoryx2_root), which
+    /// a subscriber must use too.
+    #[serde(default)]
+    pub iceoryx2_root: String,
     pub version: String,
     pub uptime_s: f64,
     /// The controller the operator asked for.

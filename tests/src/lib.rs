@@ -126,9 +126,16 @@ impl Process {
 
     /// Start `pwfcd ARGS` with these environment variables set.
     pub fn start_with_env<S: AsRef<std::ffi::OsStr>>(args: &[S], env: &[(&str, &str)]) -> Process {
-        let mut child = pwfcd()
-            .args(args)
-            .envs(env.iter().copied())
+        Self::spawn(pwfcd().args(args).envs(env.iter().copied()))
+    }
+
+    /// Start `pwfcd ARGS` in directory `dir`.
+    pub fn start_in<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path) -> Process {
+        Self::spawn(pwfcd().args(args).current_dir(dir))
+    }
+
+    fn spawn(command: &mut Command) -> Process {
+        let mut child = command
             .stderr(std::process::Stdio::piped())
             .stdout(std::process::Stdio::null())
             .spawn()

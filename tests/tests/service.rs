@@ -443,3 +443,110 @@ fn sigusr1_asks_the_filter_worker_for_a_rebuild() {
     assert_eq!(code, Some(0), "{log}");
     assert!(log.contains("SIGUSR1: the filter worker rebuilds now"));
 }
+
+/// Each service has one publisher: a second camera (`pwfcd hardware` on
+/// the live prefix) is refused before it sends a frame, and the loop runs on
+/// as if nothing happened.
+#[test]
+fn a_second_camera_on_a_live_prefix_is_refused_and_the_loop_never_sees_it() {
+    let _one = serial();
+    let prefix = unique_prefix("rogue");
+    let dir = tempfile::tempdir().unwrap();
+    let mut daemon = Process::start(&args(&prefix, &["run"]));
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    let mut watcher = record(
+        &prefix,
+        dir.path(),
+        &["--service", "metrics", "--no-history", "--seconds", "6"],
+    );
+    watcher.wait_for_log("recording", Duration::from_secs(30));
+    std::thread::sleep(Duration::from_secs(1));
+    let rogue = Process::start(&args(&prefix, &["hardware"]));
+    let (code, rogue_log) = rogue.wait(Duration::from_secs(30));
+    assert_ne!(code, Some(0), "a second camera was accepted:\n{rogue_log}");
+    assert!(
+        rogue_log.contains("refused") && rogue_log.contains("already has its publisher"),
+        "the refusal does not say why:\n{rogue_log}"
+    );
+    let (code, wlog) = watcher.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{wlog}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    let m: Vec<MetricsRow> = read(&dir.path().join("metrics.npy"));
+    assert!(m.len() > 3000, "{} frames", m.len());
+    assert_contiguous(
+        &m.iter().map(|r| r.frame_counter).collect::<Vec<_>>(),
+        "metrics",
+    );
+    assert!(m.iter().all(|r| r.frames_lost_before == 0));
+    // One camera's atmosphere: the true residual stays where the loop holds it.
+    let worst = m
+        .iter()
+        .filter(|r| r.has_truth != 0)
+        .map(|r| r.true_residual_rms_nm)
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst > 0.0 && worst < 1000.0,
+        "true residual up to {worst} nm"
+    );
+}
+
+/// pwfc sets iceoryx2's root itself: a config/iceoryx2.toml in the current
+/// directory changes nothing, and a root others could write to is refused.
+#[test]
+fn the_iceoryx2_root_is_pwfcs_own_and_a_shared_one_is_refused() {
+    use std::os::unix::fs::PermissionsExt;
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // A directory with an iceoryx2 config that points elsewhere.
+    let elsewhere = dir.path().join("elsewhere");
+    let cwd = dir.path().join("cwd");
+    std::fs::create_dir_all(cwd.join("config")).unwrap();
+    std::fs::write(
+        cwd.join("config/iceoryx2.toml"),
+        format!("[global]\nroot-path = \"{}/\"\n", elsewhere.display()),
+    )
+    .unwrap();
+    let prefix = unique_prefix("root");
+    let mut daemon = Process::start_in(&args(&prefix, &["run"]), &cwd);
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    // A recorder started elsewhere finds it at pwfc's root.
+    let r = record(
+        &prefix,
+        &dir.path().join("rec"),
+        &["--service", "pol", "--frames", "300"],
+    );
+    let (code, rlog) = r.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{rlog}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        !elsewhere.exists(),
+        "the daemon followed the iceoryx2 config of its working directory"
+    );
+
+    // A root every user can write to.
+    let shared = dir.path().join("shared");
+    std::fs::create_dir(&shared).unwrap();
+    std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let root = format!("service.iceoryx2_root={}/", shared.display());
+    let p = Process::start(&args(&prefix, &["--set", &root, "run"]));
+    let (code, log) = p.wait(Duration::from_secs(30));
+    assert_ne!(code, Some(0), "{log}");
+    assert!(log.contains("writable by every user"), "{log}");
+
+    // A root another user owns (only root can make one).
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } == 0 {
+        let theirs = dir.path().join("theirs");
+        std::fs::create_dir(&theirs).unwrap();
+        std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+        let root = format!("service.iceoryx2_root={}/", theirs.display());
+        let p = Process::start(&args(&prefix, &["--set", &root, "run"]));
+        let (code, log) = p.wait(Duration::from_secs(30));
+        assert_ne!(code, Some(0), "{log}");
+        assert!(log.contains("belongs to uid 65534"), "{log}");
+    } else {
+        println!("not root: the other user's root directory is not tried");
+    }
+}

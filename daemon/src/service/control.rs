@@ -740,6 +740,7 @@ pub fn status(s: &Shared) -> Status {
     };
     Status {
         prefix: cfg.service.prefix.clone(),
+        iceoryx2_root: cfg.service.iceoryx2_root.clone(),
         version: env!("CARGO_PKG_VERSION").into(),
         uptime_s: s.started.elapsed().as_secs_f64(),
         mode_requested: requested,

@@ -17,9 +17,94 @@ pub type Pub<T, H = ()> = Publisher<ipc::Service, T, H>;
 pub type Sub<T, H = ()> = Subscriber<ipc::Service, T, H>;
 pub type Factory<T, H = ()> = PortFactory<ipc::Service, T, H>;
 
-/// Quiet iceoryx2's own console logger to warnings (it prints to stderr).
-pub fn init_logging() {
+/// iceoryx2's configuration for this process, as pwfc sets it (never
+/// from iceoryx2's config files, nor one in the current directory).
+static CONFIG: std::sync::OnceLock<iceoryx2::config::Config> = std::sync::OnceLock::new();
+
+/// Whether this process owns the data plane (the daemon, the hardware
+/// process) or only reads it (recorders, viewers).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    Owner,
+    Reader,
+}
+
+/// Set up iceoryx2 for this process: its console logger quieted to
+/// warnings, its root directory `service.iceoryx2_root`, checked first: a
+/// directory writable by every user is refused (any of them could replace
+/// the services' records), and an owner refuses one another user owns.
+pub fn init(s: &ServiceConfig, role: Role) -> anyhow::Result<()> {
     set_log_level(LogLevel::Warn);
+    check_root(std::path::Path::new(&s.iceoryx2_root), role)?;
+    let config = config_with_root(&s.iceoryx2_root)?;
+    if let Some(existing) = CONFIG.get() {
+        if existing.global.root_path() != config.global.root_path() {
+            return Err(anyhow!(
+                "iceoryx2 was set up with another root in this process"
+            ));
+        }
+        return Ok(());
+    }
+    let _ = CONFIG.set(config);
+    Ok(())
+}
+
+fn config_with_root(root: &str) -> anyhow::Result<iceoryx2::config::Config> {
+    let mut config = iceoryx2::config::Config::default();
+    let path = iceoryx2::prelude::Path::new(root.as_bytes())
+        .map_err(|e| anyhow!("service.iceoryx2_root {root:?} is not a usable path: {e:?}"))?;
+    config.global.set_root_path(&path);
+    Ok(config)
+}
+
+/// The configuration [`init`] set (iceoryx2's defaults with pwfc's default
+/// root where a test or tool did not call it).
+pub fn config() -> &'static iceoryx2::config::Config {
+    CONFIG.get_or_init(|| {
+        config_with_root(&ServiceConfig::default().iceoryx2_root)
+            .expect("the default root is valid")
+    })
+}
+
+/// Refuse a root directory that others could tamper with.
+pub fn check_root(root: &std::path::Path, role: Role) -> anyhow::Result<()> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let meta = match std::fs::symlink_metadata(root) {
+        Ok(m) => m,
+        // iceoryx2 creates it, owned by this user.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => {
+            return Err(anyhow!(
+                "cannot inspect service.iceoryx2_root {}: {e}",
+                root.display()
+            ))
+        }
+    };
+    if !meta.is_dir() {
+        return Err(anyhow!(
+            "service.iceoryx2_root {} is not a directory (a symbolic link or a file): remove it or choose another root",
+            root.display()
+        ));
+    }
+    let mode = meta.permissions().mode();
+    if mode & 0o002 != 0 {
+        return Err(anyhow!(
+            "service.iceoryx2_root {} is writable by every user (mode {:o}): any of them could replace pwfc's services. `chmod o-w {}` or choose another root",
+            root.display(),
+            mode & 0o7777,
+            root.display()
+        ));
+    }
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    if role == Role::Owner && meta.uid() != me {
+        return Err(anyhow!(
+            "service.iceoryx2_root {} belongs to uid {}, not to this user (uid {me}): the daemon must own its data plane. Run pwfcd as that user, remove the directory, or choose another root",
+            root.display(),
+            meta.uid()
+        ));
+    }
+    Ok(())
 }
 
 /// A node of this process; pwfc handles SIGINT/SIGTERM itself (tokio), so
@@ -29,6 +114,7 @@ pub fn node(name: &str) -> anyhow::Result<Node<ipc::Service>> {
         NodeName::new(name).map_err(|e| anyhow!("invalid iceoryx2 node name {name:?}: {e:?}"))?;
     NodeBuilder::new()
         .name(&node_name)
+        .config(config())
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| {
@@ -102,7 +188,9 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .subscriber_max_borrowed_samples(BORROWED)
         .history_size(qos.history)
         .max_subscribers(qos.max_subscribers)
-        .max_publishers(2)
+        // One publisher per service: the TRS, the RT thread's commands, one
+        // camera. A second one (a rogue or a second camera) is refused.
+        .max_publishers(1)
         .max_nodes(qos.max_subscribers + 4)
         .open_or_create()
         .map_err(|e| anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (a service of that name with other settings exists: stop whatever uses it, or choose another service.prefix)"))
@@ -133,7 +221,13 @@ pub fn publisher<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .max_loaned_samples(LOANED)
         .backpressure_strategy(BackpressureStrategy::DiscardData)
         .create()
-        .map_err(|e| anyhow!("cannot create a publisher: {e:?}"))
+        .map_err(|e| match e {
+            iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => anyhow!(
+                "refused: the iceoryx2 service {:?} already has its publisher (each pwfc service has one: the daemon's, or one camera); is another pwfcd or camera process running on this prefix?",
+                f.name().as_str()
+            ),
+            e => anyhow!("cannot create a publisher on {:?}: {e:?}", f.name().as_str()),
+        })
 }
 
 pub fn subscriber<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
@@ -172,7 +266,7 @@ pub struct Preflight {
 /// Before a daemon starts: remove what crashed processes left in shared
 /// memory, and refuse if a live daemon already runs on this prefix.
 pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
-    let config = iceoryx2::config::Config::global_config();
+    let config = config();
     let wanted = names.daemon_node();
     let mut alive_pid = None;
     let mut dead = Vec::new();
@@ -197,7 +291,26 @@ pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
             names.prefix
         ));
     }
-    let mut report = Preflight::default();
+    Ok(Preflight {
+        removed_stale: remove_dead(dead),
+    })
+}
+
+/// Remove what crashed processes left in shared memory; how many there were.
+pub fn remove_stale_nodes() -> anyhow::Result<usize> {
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    Ok(remove_dead(dead))
+}
+
+fn remove_dead(dead: Vec<iceoryx2::node::DeadNodeView<ipc::Service>>) -> usize {
+    let mut removed = 0;
     for view in dead {
         let name = view
             .details()
@@ -206,7 +319,7 @@ pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
             .unwrap_or_default();
         match view.try_remove_stale_resources() {
             Ok(()) => {
-                report.removed_stale += 1;
+                removed += 1;
                 tracing::info!(node = %name, "removed the shared memory a crashed process left behind");
             }
             Err(e) => {
@@ -214,7 +327,7 @@ pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
             }
         }
     }
-    Ok(report)
+    removed
 }
 
 /// Log the preallocated shared memory of a publisher, so that it is sized

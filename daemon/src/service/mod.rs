@@ -97,7 +97,7 @@ pub fn run_with(
     opts: Options,
     make: impl FnOnce(&AtomicBool) -> anyhow::Result<Hardware>,
 ) -> anyhow::Result<ServiceReport> {
-    iox::init_logging();
+    iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
     // Holding this node's name is what makes a second daemon refuse to start.
@@ -349,8 +349,10 @@ pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
 
 /// `pwfcd hardware`: the simulated camera and DM as their own process.
 pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
-    iox::init_logging();
+    iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
+    // A crashed camera's publisher would hold the camera service's one slot.
+    iox::remove_stale_nodes()?;
     let mut hw = sim::SimulatedAo::new(cfg);
     tracing::info!(
         prefix = %names.prefix,
