@@ -394,3 +394,66 @@ fn a_full_disk_stops_the_recorder_with_the_file_named_and_the_rows_readable() {
         "the daemon lost frames while the recorder's disk filled"
     );
 }
+
+/// The Python example subscribes to the live POL through the iceoryx2
+/// Python package: contiguous frames, and each frame's RMS as the FITS
+/// recording of the same frames gives it.
+#[test]
+fn the_python_subscriber_receives_contiguous_pol_frames_as_recorded() {
+    let _one = serial();
+    let prefix = unique_prefix("python");
+    let dir = tempfile::tempdir().unwrap();
+    let mut daemon = Process::start(&args(&prefix, &["run"]));
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    let mut recorder = record(&prefix, dir.path(), &["--service", "pol"]);
+    recorder.wait_for_log("recording", Duration::from_secs(30));
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/python/subscribe_pol.py"
+    );
+    let out = Command::new("python3")
+        .args([script, "--prefix", &prefix, "--frames", "3000", "--json"])
+        .output()
+        .expect("python3 runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "the Python subscriber failed:\n{stderr}"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let (code, log) = recorder.stop();
+    assert_eq!(code, Some(0), "{log}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    let frames: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(frames.len(), 3000);
+    let counters: Vec<u64> = frames
+        .iter()
+        .map(|f| f["frame_counter"].as_u64().unwrap())
+        .collect();
+    for w in counters.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "Python: frame {} follows {}", w[1], w[0]);
+    }
+    let received = dir.path().join("python.json");
+    std::fs::write(&received, serde_json::to_string(&frames).unwrap()).unwrap();
+    let report = python(
+        r#"
+import sys, json, numpy as np
+from astropy.io import fits
+rec = fits.getdata(sys.argv[1] + "/pol.fits", "POL")
+by_frame = {int(r["frame_counter"]): np.asarray(r["values_nm"], dtype=np.float64) for r in rec}
+got = json.load(open(sys.argv[2]))
+both = [f for f in got if f["frame_counter"] in by_frame]
+assert len(both) > 2500, len(both)
+for f in both:
+    rms = float(np.sqrt(np.mean(by_frame[f["frame_counter"]] ** 2)))
+    assert abs(rms - f["pol_rms_nm"]) <= 1e-9 * max(rms, 1.0), (f, rms)
+print(f"{len(both)} frames: the Python subscriber's POL RMS equals the recording's")
+"#,
+        &[dir.path().to_str().unwrap(), received.to_str().unwrap()],
+    );
+    println!("{report}");
+}
