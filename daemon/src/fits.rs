@@ -229,7 +229,7 @@ pub struct TableFile {
     written: usize,
 }
 
-fn fits_error(path: &Path, what: &str, status: i32) -> anyhow::Error {
+pub(crate) fn cfitsio_error(path: &Path, what: &str, status: i32) -> anyhow::Error {
     let mut text = [0 as std::os::raw::c_char; 31];
     // SAFETY: ffgerr writes at most 30 characters and a NUL into `text`.
     unsafe { fitsio::sys::ffgerr(status, text.as_mut_ptr()) };
@@ -372,7 +372,7 @@ impl TableFile {
             // SAFETY: the fitsfile pointer is the open file this struct owns.
             unsafe { fitsio::sys::ffflus(file.as_raw(), &mut status) };
             if status != 0 {
-                return Err(fits_error(path, "cannot flush", status));
+                return Err(cfitsio_error(path, "cannot flush", status));
             }
             Ok(())
         });
@@ -463,7 +463,7 @@ fn set_card(file: &mut FitsFile, path: &Path, card: &Card) -> anyhow::Result<()>
         }
     }
     if status != 0 {
-        return Err(fits_error(
+        return Err(cfitsio_error(
             path,
             &format!("cannot write keyword {}", card.key),
             status,
@@ -523,10 +523,24 @@ pub fn read_f32_column(
     extname: &str,
     name: &str,
 ) -> anyhow::Result<(Vec<f32>, usize)> {
+    read_f32_rows(path, extname, name, None)
+}
+
+/// Rows `rows` (all: None) of a float column, and its repeat.
+pub fn read_f32_rows(
+    path: &Path,
+    extname: &str,
+    name: &str,
+    rows: Option<std::ops::Range<usize>>,
+) -> anyhow::Result<(Vec<f32>, usize)> {
     let (mut f, hdu) = open_table(path, extname)?;
-    let (rows, repeat) = column_repeat(&hdu, path, name)?;
+    let (n, repeat) = column_repeat(&hdu, path, name)?;
+    let range = rows.unwrap_or(0..n);
+    if range.end > n {
+        return Err(anyhow!("{}: rows {range:?} of {n}", path.display()));
+    }
     let v: Vec<f32> = hdu
-        .read_col_range(&mut f, name, &(0..rows))
+        .read_col_range(&mut f, name, &range)
         .map_err(|e| anyhow!("{}: cannot read column {name}: {e}", path.display()))?;
     Ok((v, repeat))
 }

@@ -2,6 +2,7 @@
 //! recorder, the unpaced simulations and experiments. `main.rs` is the
 //! command line over it; the tests drive it directly.
 
+pub mod aot;
 pub mod benchmark;
 pub mod client;
 pub mod clock;

@@ -76,6 +76,9 @@ enum Command {
         /// Stop with an error when a service sends no frame for this many seconds.
         #[arg(long, default_value_t = 10.0)]
         idle_timeout: f64,
+        /// Frames in DIR/aot.fits (AOT 2.0.0: the slopes and commands both hold); 0: no AOT file.
+        #[arg(long, default_value_t = 60_000)]
+        aot_frames: u64,
         /// Stop after this many frames of each service.
         #[arg(long)]
         frames: Option<u64>,
@@ -353,6 +356,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             rotate_frames,
             rotate_seconds,
             idle_timeout,
+            aot_frames,
             frames,
             seconds,
             no_history,
@@ -366,6 +370,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 rotate_frames: *rotate_frames,
                 rotate_seconds: *rotate_seconds,
                 idle_timeout_s: *idle_timeout,
+                aot_frames: *aot_frames,
                 frames: *frames,
                 seconds: *seconds,
                 out: out.clone(),

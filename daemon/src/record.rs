@@ -82,6 +82,8 @@ pub struct RecordArgs {
     pub rotate_seconds: Option<f64>,
     /// Stop when no frame arrived for this many seconds.
     pub idle_timeout_s: f64,
+    /// Frames (slopes and commands) in the AOT file; 0: none written.
+    pub aot_frames: u64,
     pub frames: Option<u64>,
     pub seconds: Option<f64>,
     pub out: PathBuf,
@@ -424,6 +426,131 @@ struct RecordingJson<'a> {
     layout: &'a str,
 }
 
+/// One service's rows from its files in order: frame counters, UNIX
+/// seconds, `column` values (`width` a row), up to `max` rows.
+fn read_service(
+    dir: &Path,
+    record: Option<&ServiceRecord>,
+    extname: &str,
+    column: &str,
+    width: usize,
+    max: usize,
+    clock: Clock,
+) -> anyhow::Result<(Vec<u64>, Vec<f64>, Vec<f32>)> {
+    let (mut frames, mut times, mut values) = (Vec::new(), Vec::new(), Vec::new());
+    for file in record.map_or(&[][..], |r| &r.files[..]) {
+        if frames.len() >= max {
+            break;
+        }
+        let path = dir.join(&file.file);
+        let counters = fits::read_i64_column(&path, extname, "frame_counter")?;
+        let stamps = fits::read_i64_column(&path, extname, "timestamp_ns")?;
+        let take = counters.len().min(max - frames.len());
+        let (v, repeat) = fits::read_f32_rows(&path, extname, column, Some(0..take))?;
+        if repeat < width {
+            anyhow::bail!(
+                "{}: {column} holds {repeat} values a row, fewer than {width}",
+                path.display()
+            );
+        }
+        frames.extend(counters[..take].iter().map(|&c| c as u64));
+        times.extend(
+            stamps[..take]
+                .iter()
+                .map(|&t| (t as i128 + clock.unix_minus_monotonic_ns) as f64 / 1e9),
+        );
+        for row in v.chunks_exact(repeat) {
+            values.extend_from_slice(&row[..width]);
+        }
+    }
+    Ok((frames, times, values))
+}
+
+/// DIR/aot.fits: the system and the first `max` frames that both the
+/// slopes and the commands recordings hold (none where either is missing).
+fn write_aot(
+    cfg: &Config,
+    dir: &Path,
+    records: &[ServiceRecord],
+    max: usize,
+    clock: Clock,
+) -> anyhow::Result<usize> {
+    let names = ServiceNames::new(&cfg.service.prefix);
+    let find = |s: TrsService| {
+        let name = s.service_name(&names);
+        records.iter().find(|r| r.service == name)
+    };
+    let (slopes, commands) = (find(TrsService::Slopes), find(TrsService::Commands));
+    // Slopes: x of every valid subaperture, then y (the count of the first row).
+    let width = match slopes.and_then(|r| r.files.first()) {
+        Some(f) => {
+            let counts = fits::read_i64_column(&dir.join(&f.file), "SLOPES", "count")?;
+            counts.first().map_or(0, |&c| c as usize)
+        }
+        None => 0,
+    };
+    let mut sys = crate::aot::AotSystem {
+        date_beg: String::new(),
+        date_end: String::new(),
+        frame_rate_hz: cfg.control.frame_rate_hz,
+        latency_frames: cfg.control.latency_frames,
+        telescope_diameter_m: match cfg.sim.pupil.shape {
+            config::PupilShape::Keck => 10.95,
+            config::PupilShape::Circular => cfg.sim.pupil.circular_diameter_m,
+        },
+        obstruction_m: match cfg.sim.pupil.shape {
+            config::PupilShape::Keck => 2.6,
+            config::PupilShape::Circular => cfg.sim.pupil.circular_obscuration_m,
+        },
+        dm_stroke_m: cfg.sim.dm.stroke_nm * 1e-9,
+        actuators: N_ACTUATORS,
+        subapertures: width / 2,
+        frame_numbers: Vec::new(),
+        timestamps_s: Vec::new(),
+        slopes_px: Vec::new(),
+        commands_nm: Vec::new(),
+    };
+    if width > 0 && commands.is_some() {
+        // Frames missing from either are left out: read a margin beyond `max`.
+        let (sf, st, sv) = read_service(dir, slopes, "SLOPES", "values_px", width, 2 * max, clock)?;
+        let (cf, _, cv) = read_service(
+            dir,
+            commands,
+            "COMMANDS",
+            "actuators_nm",
+            N_ACTUATORS,
+            2 * max,
+            clock,
+        )?;
+        // Both in frame order: walk them together.
+        let (mut i, mut j) = (0, 0);
+        while i < sf.len() && j < cf.len() && sys.frame_numbers.len() < max {
+            match sf[i].cmp(&cf[j]) {
+                std::cmp::Ordering::Less => i += 1,
+                std::cmp::Ordering::Greater => j += 1,
+                std::cmp::Ordering::Equal => {
+                    sys.frame_numbers.push(sf[i]);
+                    sys.timestamps_s.push(st[i]);
+                    sys.slopes_px
+                        .extend_from_slice(&sv[i * width..(i + 1) * width]);
+                    sys.commands_nm
+                        .extend_from_slice(&cv[j * N_ACTUATORS..(j + 1) * N_ACTUATORS]);
+                    i += 1;
+                    j += 1;
+                }
+            }
+        }
+    }
+    let date = |t: Option<&f64>| match t {
+        Some(&t) => fits_date(std::time::UNIX_EPOCH + Duration::from_secs_f64(t.max(0.0))),
+        None => clock.fits_date(protocol::monotonic_ns()),
+    };
+    sys.date_beg = date(sys.timestamps_s.first());
+    sys.date_end = date(sys.timestamps_s.last());
+    crate::aot::write(&dir.join("aot.fits"), &sys)?;
+    Ok(sys.frame_numbers.len())
+}
+
 /// Write DIR/recording.json whole or not at all (a temporary file renamed).
 fn write_json(dir: &Path, json: &RecordingJson) -> anyhow::Result<()> {
     let path = dir.join("recording.json");
@@ -451,13 +578,19 @@ impl Clock {
 
     fn fits_date(&self, monotonic_ns: u64) -> String {
         let unix = (monotonic_ns as i128 + self.unix_minus_monotonic_ns).max(0) as u64;
-        let t = std::time::UNIX_EPOCH + Duration::from_nanos(unix);
-        humantime::format_rfc3339_millis(t)
-            .to_string()
-            .trim_end_matches('Z')
-            .to_string()
+        fits_date(std::time::UNIX_EPOCH + Duration::from_nanos(unix))
     }
 }
+
+/// A UTC time as FITS writes dates (YYYY-MM-DDThh:mm:ss.sss).
+fn fits_date(t: std::time::SystemTime) -> String {
+    humantime::format_rfc3339_millis(t)
+        .to_string()
+        .trim_end_matches('Z')
+        .to_string()
+}
+
+impl Clock {}
 
 /// The loop's settings for the headers: from the daemon's control socket
 /// when it answers, from this process's configuration otherwise.
@@ -1214,6 +1347,19 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     };
     if let Err(e) = write_json(&args.out, &json) {
         failure.get_or_insert(e);
+    }
+    if args.format == Format::Fits && args.aot_frames > 0 && failure.is_none() {
+        match write_aot(cfg, &args.out, &records, args.aot_frames as usize, clock) {
+            Ok(frames) => tracing::info!(
+                file = %args.out.join("aot.fits").display(),
+                frames,
+                "AOT file written (frames that both slopes and commands hold)"
+            ),
+            Err(e) => {
+                tracing::error!("{e:#}");
+                failure = Some(e);
+            }
+        }
     }
     if let Some(e) = failure {
         return Err(e.context(format!(

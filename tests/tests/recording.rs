@@ -64,6 +64,8 @@ import numpy as np
 from astropy.io import fits
 out = {}
 for path in sorted(glob.glob(os.path.join(sys.argv[1], "*.fits"))):
+    if os.path.basename(path) == "aot.fits":
+        continue  # checked with aotpy
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a cut-short file may end mid-block
         with fits.open(path) as h:
@@ -134,7 +136,11 @@ fn fits_recordings_survive_sigterm_sigkill_rotation_and_their_daemon_stopping() 
     let mut ra = record(
         &prefix,
         &a,
-        &[&services[..], &["--service", "commands"]].concat(),
+        &[
+            &services[..],
+            &["--service", "commands", "--service", "slopes"],
+        ]
+        .concat(),
     );
     let mut rb = record(
         &prefix,
@@ -189,6 +195,40 @@ fn fits_recordings_survive_sigterm_sigkill_rotation_and_their_daemon_stopping() 
     assert_eq!(json["ended"], "a signal");
     assert_eq!(json["services"][0]["files"][0]["complete"], true);
     assert!(d.join("metrics.fits").exists() && files(&d)["metrics.fits"]["complete"] == true);
+
+    // A's AOT file: aotpy finds nothing SERIOUS or CRITICAL, reads the
+    // system, and its measurements and commands are the recorded ones.
+    let aot = python(
+        r#"
+import sys, numpy as np, aotpy
+from astropy.io import fits
+from aotpy.io.fits._file import AOTFITSFile, AOTFITSErrorLevel
+from aotpy.io.fits import verify_file
+d = sys.argv[1]
+verify_file(d + "/aot.fits")
+f = AOTFITSFile.from_file(d + "/aot.fits", exception_level=AOTFITSErrorLevel.SERIOUS)
+s = aotpy.AOSystem.read_from_file(d + "/aot.fits")
+assert s.ao_mode == "SCAO"
+wfs, dm, loop = s.wavefront_sensors[0], s.wavefront_correctors[0], s.loops[0]
+assert isinstance(wfs, aotpy.ShackHartmann) and isinstance(dm, aotpy.DeformableMirror)
+assert dm.n_valid_actuators == 349 and loop.framerate == 1000.0 and loop.delay == 2.0
+m, c = wfs.measurements.data, loop.commands.data
+frames = np.asarray(loop.time.frame_numbers, dtype=np.int64)
+n = wfs.n_valid_subapertures
+assert m.shape == (len(frames), 2, n) and c.shape == (len(frames), 349), (m.shape, c.shape)
+assert len(frames) > 3000 and np.all(np.diff(frames) == 1)
+sl = fits.getdata(d + "/slopes.fits", "SLOPES")
+cm = fits.getdata(d + "/commands.fits", "COMMANDS")
+srow = {int(k): i for i, k in enumerate(sl["frame_counter"])}
+crow = {int(k): i for i, k in enumerate(cm["frame_counter"])}
+for t, k in enumerate(frames):
+    assert np.array_equal(m[t].reshape(-1), sl["values_px"][srow[k]][: 2 * n])
+    assert np.array_equal(c[t], cm["actuators_nm"][crow[k]])
+print(f"aot.fits: {len(frames)} frames, {n} subapertures, equal to slopes.fits and commands.fits")
+"#,
+        &[a.to_str().unwrap()],
+    );
+    println!("{aot}");
 
     // B: 1500 frames a file, complete but for the one it was killed in;
     // the frames run on across files; nothing older than a second lost.
