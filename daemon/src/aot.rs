@@ -321,12 +321,7 @@ impl Raw<'_> {
         self.check(status, &format!("keyword {key}"))
     }
 
-    fn table(
-        &self,
-        extname: &str,
-        columns: &[Column],
-        rows: &[Vec<Cell>],
-    ) -> anyhow::Result<()> {
+    fn table(&self, extname: &str, columns: &[Column], rows: &[Vec<Cell>]) -> anyhow::Result<()> {
         let width = |c: usize| {
             rows.iter()
                 .map(|r| match &r[c] {

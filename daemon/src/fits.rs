@@ -503,6 +503,13 @@ fn column_repeat(hdu: &FitsHdu, path: &Path, name: &str) -> anyhow::Result<(usiz
     Ok((*num_rows, c.data_type.repeat))
 }
 
+/// An integer keyword of table `extname`.
+pub fn read_i64_key(path: &Path, extname: &str, key: &str) -> anyhow::Result<i64> {
+    let (mut f, hdu) = open_table(path, extname)?;
+    hdu.read_key::<i64>(&mut f, key)
+        .map_err(|e| anyhow!("{}: no keyword {key} in {extname}: {e}", path.display()))
+}
+
 /// A 64-bit integer column, one value per row.
 pub fn read_i64_column(path: &Path, extname: &str, name: &str) -> anyhow::Result<Vec<i64>> {
     let (mut f, hdu) = open_table(path, extname)?;

@@ -92,6 +92,14 @@ enum Command {
         #[arg(long, default_value_t = 60.0)]
         wait: f64,
     },
+    /// Write DIR/aot.fits (AOT 2.0.0) from a FITS recording in DIR, complete or cut short.
+    Aot {
+        /// The recording's directory (slopes and commands files in it).
+        dir: PathBuf,
+        /// The first frames both slopes and commands hold.
+        #[arg(long, default_value_t = 60_000)]
+        frames: u64,
+    },
     /// Run the loop unpaced, as fast as the CPU goes, and print a summary.
     Simulate {
         /// Frames to run after calibration.
@@ -264,6 +272,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             init_logging(&cfg);
             summary::simulate(&cfg, *frames, *settle, *json, csv.as_deref())
                 .context("simulation failed")?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Aot { dir, frames }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            if *frames == 0 {
+                anyhow::bail!("--frames 0: give at least 1 frame");
+            }
+            let n = record::write_aot(&cfg, dir, *frames as usize)?;
+            eprintln!(
+                "{}: {n} frames of slopes and commands",
+                dir.join("aot.fits").display()
+            );
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Train { out, pol, save_pol }) => {

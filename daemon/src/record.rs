@@ -427,26 +427,25 @@ struct RecordingJson<'a> {
 }
 
 /// One service's rows from its files in order: frame counters, UNIX
-/// seconds, `column` values (`width` a row), up to `max` rows.
+/// seconds (timestamp_ns + the file's MONOUNIX), `column` values (`width`
+/// a row), up to `max` rows.
 fn read_service(
-    dir: &Path,
-    record: Option<&ServiceRecord>,
+    files: &[PathBuf],
     extname: &str,
     column: &str,
     width: usize,
     max: usize,
-    clock: Clock,
 ) -> anyhow::Result<(Vec<u64>, Vec<f64>, Vec<f32>)> {
     let (mut frames, mut times, mut values) = (Vec::new(), Vec::new(), Vec::new());
-    for file in record.map_or(&[][..], |r| &r.files[..]) {
+    for path in files {
         if frames.len() >= max {
             break;
         }
-        let path = dir.join(&file.file);
-        let counters = fits::read_i64_column(&path, extname, "frame_counter")?;
-        let stamps = fits::read_i64_column(&path, extname, "timestamp_ns")?;
+        let offset = fits::read_i64_key(path, extname, "MONOUNIX")?;
+        let counters = fits::read_i64_column(path, extname, "frame_counter")?;
+        let stamps = fits::read_i64_column(path, extname, "timestamp_ns")?;
         let take = counters.len().min(max - frames.len());
-        let (v, repeat) = fits::read_f32_rows(&path, extname, column, Some(0..take))?;
+        let (v, repeat) = fits::read_f32_rows(path, extname, column, Some(0..take))?;
         if repeat < width {
             anyhow::bail!(
                 "{}: {column} holds {repeat} values a row, fewer than {width}",
@@ -457,7 +456,7 @@ fn read_service(
         times.extend(
             stamps[..take]
                 .iter()
-                .map(|&t| (t as i128 + clock.unix_minus_monotonic_ns) as f64 / 1e9),
+                .map(|&t| (t as i128 + offset as i128) as f64 / 1e9),
         );
         for row in v.chunks_exact(repeat) {
             values.extend_from_slice(&row[..width]);
@@ -466,25 +465,38 @@ fn read_service(
     Ok((frames, times, values))
 }
 
-/// DIR/aot.fits: the system and the first `max` frames that both the
-/// slopes and the commands recordings hold (none where either is missing).
-fn write_aot(
-    cfg: &Config,
-    dir: &Path,
-    records: &[ServiceRecord],
-    max: usize,
-    clock: Clock,
-) -> anyhow::Result<usize> {
-    let names = ServiceNames::new(&cfg.service.prefix);
-    let find = |s: TrsService| {
-        let name = s.service_name(&names);
-        records.iter().find(|r| r.service == name)
-    };
-    let (slopes, commands) = (find(TrsService::Slopes), find(TrsService::Commands));
+/// A service's FITS files in DIR, in order: NAME.fits, or NAME.0000.fits, NAME.0001.fits, …
+fn service_files(dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
+    let single = dir.join(format!("{stem}.fits"));
+    if single.exists() {
+        return Ok(vec![single]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                n.strip_prefix(stem)
+                    .and_then(|r| r.strip_prefix('.'))
+                    .and_then(|r| r.strip_suffix(".fits"))
+                    .is_some_and(|d| d.len() == 4 && d.bytes().all(|b| b.is_ascii_digit()))
+            })
+        })
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+/// DIR/aot.fits from the recording in DIR (complete, or cut short): the
+/// system and the first `max` frames that both the slopes and the commands
+/// files hold (none where either is missing); the frames written.
+pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> {
+    let slopes = service_files(dir, TrsService::Slopes.name())?;
+    let commands = service_files(dir, TrsService::Commands.name())?;
     // Slopes: x of every valid subaperture, then y (the count of the first row).
-    let width = match slopes.and_then(|r| r.files.first()) {
-        Some(f) => {
-            let counts = fits::read_i64_column(&dir.join(&f.file), "SLOPES", "count")?;
+    let width = match slopes.first() {
+        Some(path) => {
+            let counts = fits::read_i64_column(path, "SLOPES", "count")?;
             counts.first().map_or(0, |&c| c as usize)
         }
         None => 0,
@@ -510,18 +522,11 @@ fn write_aot(
         slopes_px: Vec::new(),
         commands_nm: Vec::new(),
     };
-    if width > 0 && commands.is_some() {
+    if width > 0 && !commands.is_empty() {
         // Frames missing from either are left out: read a margin beyond `max`.
-        let (sf, st, sv) = read_service(dir, slopes, "SLOPES", "values_px", width, 2 * max, clock)?;
-        let (cf, _, cv) = read_service(
-            dir,
-            commands,
-            "COMMANDS",
-            "actuators_nm",
-            N_ACTUATORS,
-            2 * max,
-            clock,
-        )?;
+        let (sf, st, sv) = read_service(&slopes, "SLOPES", "values_px", width, 2 * max)?;
+        let (cf, _, cv) =
+            read_service(&commands, "COMMANDS", "actuators_nm", N_ACTUATORS, 2 * max)?;
         // Both in frame order: walk them together.
         let (mut i, mut j) = (0, 0);
         while i < sf.len() && j < cf.len() && sys.frame_numbers.len() < max {
@@ -543,7 +548,7 @@ fn write_aot(
     }
     let date = |t: Option<&f64>| match t {
         Some(&t) => fits_date(std::time::UNIX_EPOCH + Duration::from_secs_f64(t.max(0.0))),
-        None => clock.fits_date(protocol::monotonic_ns()),
+        None => fits_date(std::time::SystemTime::now()),
     };
     sys.date_beg = date(sys.timestamps_s.first());
     sys.date_end = date(sys.timestamps_s.last());
@@ -727,6 +732,11 @@ impl FileSpec {
             Card::new("NMISSING", 0i64, "frames missing at those jumps"),
             Card::new("NFILTCHG", 0i64, "filter changes (table FILTERS)"),
             Card::new("COMPLETE", false, "T: closed by the recorder; F: cut short"),
+            Card::new(
+                "MONOUNIX",
+                self.clock.unix_minus_monotonic_ns as i64,
+                "[ns] UNIX time = timestamp_ns + MONOUNIX",
+            ),
         ];
         if !self.values_unit.is_empty() {
             table.push(Card::new(
@@ -1348,8 +1358,16 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     if let Err(e) = write_json(&args.out, &json) {
         failure.get_or_insert(e);
     }
-    if args.format == Format::Fits && args.aot_frames > 0 && failure.is_none() {
-        match write_aot(cfg, &args.out, &records, args.aot_frames as usize, clock) {
+    // After a signal the recorder stops at once: `pwfcd aot DIR` writes it.
+    let signalled = ended == "a signal";
+    if args.format == Format::Fits && args.aot_frames > 0 && signalled {
+        tracing::info!(
+            "stopped by a signal: aot.fits not written (`pwfcd aot {}` writes it)",
+            args.out.display()
+        );
+    }
+    if args.format == Format::Fits && args.aot_frames > 0 && failure.is_none() && !signalled {
+        match write_aot(cfg, &args.out, args.aot_frames as usize) {
             Ok(frames) => tracing::info!(
                 file = %args.out.join("aot.fits").display(),
                 frames,

@@ -196,8 +196,16 @@ fn fits_recordings_survive_sigterm_sigkill_rotation_and_their_daemon_stopping() 
     assert_eq!(json["services"][0]["files"][0]["complete"], true);
     assert!(d.join("metrics.fits").exists() && files(&d)["metrics.fits"]["complete"] == true);
 
-    // A's AOT file: aotpy finds nothing SERIOUS or CRITICAL, reads the
-    // system, and its measurements and commands are the recorded ones.
+    // A's AOT file: not written after the signal (the recorder stops at
+    // once); `pwfcd aot` writes it. aotpy finds nothing SERIOUS or
+    // CRITICAL, reads the system, and its measurements and commands are
+    // the recorded ones.
+    assert!(!a.join("aot.fits").exists());
+    let o = pwfc_e2e_tests::pwfcd()
+        .args(["aot", a.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let aot = python(
         r#"
 import sys, numpy as np, aotpy
@@ -318,6 +326,13 @@ fn a_fits_pol_recording_trains_the_same_filter_as_the_numpy_one() {
     let json = |d: &Path| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(d.join("recording.json")).unwrap()).unwrap()
     };
+    // A recording that ends at its frame limit writes its AOT file itself
+    // (the system only here: no slopes or commands were recorded).
+    assert!(f.join("aot.fits").exists());
+    assert!(
+        !n.join("aot.fits").exists(),
+        "a numpy recording wrote an AOT file"
+    );
     let (jf, jn) = (json(&f), json(&n));
     assert_eq!(
         jf["services"][0]["first_frame"], jn["services"][0]["first_frame"],
