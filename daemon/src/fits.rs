@@ -87,6 +87,8 @@ pub enum Kind {
     I32,
     /// 32-bit float (TFORM E).
     F32,
+    /// Unsigned 16-bit integer (TFORM I with TZERO = 32768): camera pixels.
+    U16,
 }
 
 /// One column: name (TTYPE), storage, values per row, unit (TUNIT, "" for none).
@@ -111,6 +113,8 @@ pub fn unit_of(name: &str) -> &'static str {
         "pixel"
     } else if name.ends_with("_s") {
         "s"
+    } else if name.ends_with("_adu") {
+        "adu"
     } else {
         ""
     }
@@ -127,6 +131,7 @@ enum Buf {
     I64(Vec<i64>),
     I32(Vec<i32>),
     F32(Vec<f32>),
+    U16(Vec<u16>),
 }
 
 /// A value that fills one column of a row.
@@ -145,6 +150,7 @@ impl Columns {
                     Kind::I64 => Buf::I64(Vec::new()),
                     Kind::I32 => Buf::I32(Vec::new()),
                     Kind::F32 => Buf::F32(Vec::new()),
+                    Kind::U16 => Buf::U16(Vec::new()),
                 })
                 .collect(),
             rows: 0,
@@ -170,6 +176,26 @@ impl Columns {
             Buf::F32(b) => b.extend_from_slice(v),
             _ => unreachable!("column {column} is not float"),
         }
+    }
+
+    pub fn push_u16(&mut self, column: usize, v: &[u16]) {
+        match &mut self.bufs[column] {
+            Buf::U16(b) => b.extend_from_slice(v),
+            _ => unreachable!("column {column} is not unsigned 16-bit"),
+        }
+    }
+
+    /// Forget the rows, keep the memory.
+    fn clear(&mut self) {
+        for b in &mut self.bufs {
+            match b {
+                Buf::I64(v) => v.clear(),
+                Buf::I32(v) => v.clear(),
+                Buf::F32(v) => v.clear(),
+                Buf::U16(v) => v.clear(),
+            }
+        }
+        self.rows = 0;
     }
 
     /// The row is complete (every column was pushed once).
@@ -201,6 +227,13 @@ impl Field for f32 {
         b.push_f32(c, std::slice::from_ref(self))
     }
 }
+impl<const N: usize> Field for [u16; N] {
+    const KIND: Kind = Kind::U16;
+    const REPEAT: usize = N;
+    fn push_to(&self, b: &mut Columns, c: usize) {
+        b.push_u16(c, self)
+    }
+}
 impl<const N: usize> Field for [f32; N] {
     const KIND: Kind = Kind::F32;
     const REPEAT: usize = N;
@@ -227,6 +260,8 @@ pub struct TableFile {
     pending: Columns,
     columns: Vec<Column>,
     written: usize,
+    /// Scratch for the encoded rows.
+    bytes: Vec<u8>,
 }
 
 pub(crate) fn cfitsio_error(path: &Path, what: &str, status: i32) -> anyhow::Error {
@@ -281,6 +316,7 @@ impl TableFile {
             path: path.to_path_buf(),
             columns,
             written: 0,
+            bytes: Vec::new(),
         };
         for (i, c) in t.columns.clone().iter().enumerate() {
             if !c.unit.is_empty() {
@@ -344,40 +380,39 @@ impl TableFile {
     /// Write the waiting rows and have cfitsio write everything to the file.
     pub fn flush(&mut self) -> anyhow::Result<()> {
         let (start, rows) = (self.written, self.pending.rows);
-        let columns = std::mem::take(&mut self.columns);
-        let pending = std::mem::take(&mut self.pending);
-        let result = self.guarded(|file, hdu, path| {
-            for (c, buf) in columns.iter().zip(&pending.bufs) {
-                if rows == 0 {
-                    break;
-                }
-                // fitsio's write_col_range writes `range.len()` elements from
-                // row `range.start` on, continuing across rows: for a column
-                // of `repeat` values that is rows × repeat elements.
-                let range = start..start + rows * c.repeat;
-                let result = match buf {
-                    Buf::I64(b) => hdu.write_col_range(file, c.name, b, &range),
-                    Buf::I32(b) => hdu.write_col_range(file, c.name, b, &range),
-                    Buf::F32(b) => hdu.write_col_range(file, c.name, b, &range),
-                };
-                result.map_err(|e| {
-                    anyhow!(
-                        "cannot write {} (column {}): {e}: is the disk full or the directory unwritable?",
-                        path.display(),
-                        c.name
-                    )
-                })?;
-            }
+        // The rows as FITS stores them (big-endian, columns in TFORM order),
+        // written in one piece: column by column, cfitsio would read back
+        // and rewrite every block of the batch once per column.
+        let mut bytes = std::mem::take(&mut self.bytes);
+        bytes.clear();
+        encode_rows(&self.columns, &self.pending, &mut bytes);
+        let result = self.guarded(|file, _, path| {
             let mut status = 0;
-            // SAFETY: the fitsfile pointer is the open file this struct owns.
-            unsafe { fitsio::sys::ffflus(file.as_raw(), &mut status) };
+            // SAFETY: the fitsfile pointer is the open file this struct
+            // owns; `bytes` holds `bytes.len()` bytes.
+            unsafe {
+                if !bytes.is_empty() {
+                    fitsio::sys::ffptbb(
+                        file.as_raw(),
+                        start as i64 + 1,
+                        1,
+                        bytes.len() as i64,
+                        bytes.as_mut_ptr(),
+                        &mut status,
+                    );
+                    if status != 0 {
+                        return Err(cfitsio_error(path, "cannot write rows", status));
+                    }
+                }
+                fitsio::sys::ffflus(file.as_raw(), &mut status)
+            };
             if status != 0 {
                 return Err(cfitsio_error(path, "cannot flush", status));
             }
             Ok(())
         });
-        self.pending = Columns::new(&columns);
-        self.columns = columns;
+        self.bytes = bytes;
+        self.pending.clear();
         if result.is_ok() {
             self.written += rows;
         }
@@ -418,6 +453,31 @@ impl TableFile {
     }
 }
 
+/// `pending`'s rows as a FITS binary table stores them: each row its
+/// columns in order, big-endian; unsigned 16-bit as signed minus 32768
+/// (the TZERO cfitsio gives such a column).
+fn encode_rows(columns: &[Column], pending: &Columns, out: &mut Vec<u8>) {
+    for r in 0..pending.rows {
+        for (c, buf) in columns.iter().zip(&pending.bufs) {
+            let span = r * c.repeat..(r + 1) * c.repeat;
+            match buf {
+                Buf::I64(v) => v[span]
+                    .iter()
+                    .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
+                Buf::I32(v) => v[span]
+                    .iter()
+                    .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
+                Buf::F32(v) => v[span]
+                    .iter()
+                    .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
+                Buf::U16(v) => v[span].iter().for_each(|&x| {
+                    out.extend_from_slice(&((x as i32 - 32768) as i16).to_be_bytes())
+                }),
+            }
+        }
+    }
+}
+
 fn descriptions(
     columns: &[Column],
 ) -> anyhow::Result<Vec<fitsio::tables::ConcreteColumnDescription>> {
@@ -429,6 +489,7 @@ fn descriptions(
                     Kind::I64 => ColumnDataType::LongLong,
                     Kind::I32 => ColumnDataType::Int,
                     Kind::F32 => ColumnDataType::Float,
+                    Kind::U16 => ColumnDataType::UnsignedShort,
                 })
                 .that_repeats(c.repeat)
                 .create()
@@ -550,4 +611,62 @@ pub fn read_f32_rows(
         .read_col_range(&mut f, name, &range)
         .map_err(|e| anyhow!("{}: cannot read column {name}: {e}", path.display()))?;
     Ok((v, repeat))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Pixels {
+        frame_counter: u64,
+        pixels_adu: [u16; 4],
+    }
+
+    impl Row for Pixels {
+        fn columns() -> Vec<Column> {
+            vec![
+                Column {
+                    name: "frame_counter",
+                    kind: u64::KIND,
+                    repeat: 1,
+                    unit: "",
+                },
+                Column {
+                    name: "pixels_adu",
+                    kind: <[u16; 4]>::KIND,
+                    repeat: 4,
+                    unit: unit_of("pixels_adu"),
+                },
+            ]
+        }
+        fn push(&self, to: &mut Columns) {
+            self.frame_counter.push_to(to, 0);
+            self.pixels_adu.push_to(to, 1);
+            to.end_row();
+        }
+    }
+
+    /// Unsigned 16-bit pixels survive the trip through TFORM I and TZERO
+    /// (the whole 0..65535 range), across flushes.
+    #[test]
+    fn camera_pixels_round_trip_as_unsigned_16_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("camera.fits");
+        let mut t = TableFile::create::<Pixels>(&path, "CAMERA", &[], &[]).unwrap();
+        let rows = [[0u16, 1, 32767, 32768], [65535, 16383, 408, 2]];
+        for (k, p) in rows.iter().enumerate() {
+            t.push(&Pixels {
+                frame_counter: k as u64,
+                pixels_adu: *p,
+            });
+            t.flush().unwrap();
+        }
+        t.finish().unwrap();
+        let mut f = FitsFile::open(&path).unwrap();
+        let hdu = f.hdu("CAMERA").unwrap();
+        let back: Vec<u16> = hdu.read_col_range(&mut f, "pixels_adu", &(0..2)).unwrap();
+        assert_eq!(back, rows.concat());
+        let text = String::from_utf8_lossy(&std::fs::read(&path).unwrap()).into_owned();
+        assert!(text.contains("TUNIT2  = 'adu"));
+    }
 }

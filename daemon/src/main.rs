@@ -61,7 +61,7 @@ enum Command {
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
-        /// A service to record (repeatable): pol, residual, slopes, commands, metrics.
+        /// A service to record (repeatable): pol, residual, slopes, commands, metrics, camera (raw frames).
         #[arg(long = "service", value_enum, required = true)]
         services: Vec<record::TrsService>,
         /// File format: fits (flushed every second, readable after a crash) or npy.

@@ -20,10 +20,11 @@ use crate::service::iox::{self, Sub};
 use anyhow::{anyhow, Context};
 use clap::ValueEnum;
 use config::Config;
+use protocol::services::FrameInfo;
 use protocol::services::{
     FrameMetrics, PolFrame, ResidualFrame, ServiceNames, SlopesFrame, TelemetryHeader, MAX_SLOPES,
 };
-use protocol::{DmCommand, N_ACTUATORS};
+use protocol::{CameraFrame, DmCommand, FRAME_PIXELS, N_ACTUATORS};
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufWriter;
@@ -40,6 +41,8 @@ pub enum TrsService {
     Slopes,
     Commands,
     Metrics,
+    /// Raw 240×240 camera frames (PREFIX/wfs/frames: 115 kB a frame).
+    Camera,
 }
 
 impl TrsService {
@@ -50,6 +53,7 @@ impl TrsService {
             TrsService::Slopes => "slopes",
             TrsService::Commands => "commands",
             TrsService::Metrics => "metrics",
+            TrsService::Camera => "camera",
         }
     }
 
@@ -60,6 +64,7 @@ impl TrsService {
             TrsService::Slopes => n.slopes(),
             TrsService::Commands => n.commands(),
             TrsService::Metrics => n.metrics(),
+            TrsService::Camera => n.camera_frames(),
         }
     }
 }
@@ -285,6 +290,15 @@ telemetry_row! {
         mix: f32,
         count: u32,
         values_px: [f32; MAX_SLOPES],
+    }
+}
+
+telemetry_row! {
+    /// One raw camera frame, row-major 240 × 240 (`pixels_adu.reshape(240, 240)`).
+    struct CameraRow {
+        frame_counter: u64,
+        timestamp_ns: u64,
+        pixels_adu: [u16; FRAME_PIXELS],
     }
 }
 
@@ -776,9 +790,13 @@ trait Sink {
     fn finish(&mut self, record: &mut ServiceRecord) -> anyhow::Result<()>;
 }
 
-struct Typed<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static, R: npyz::Serialize> {
-    sub: Sub<T>,
-    factory: iox::Factory<T>,
+struct Typed<
+    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    R: npyz::Serialize,
+> {
+    sub: Sub<T, H>,
+    factory: iox::Factory<T, H>,
     counter: fn(&T) -> u64,
     row: fn(&T) -> R,
     filter_of: fn(&T) -> Option<u64>,
@@ -796,9 +814,10 @@ struct Typed<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static, R: 
     last_filter: Option<u64>,
 }
 
-impl<T, R> Typed<T, R>
+impl<T, H, R> Typed<T, H, R>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
     R: npyz::AutoSerialize + fits::Row,
 {
     fn open_file(&mut self) -> anyhow::Result<()> {
@@ -887,9 +906,10 @@ where
     }
 }
 
-impl<T, R> Sink for Typed<T, R>
+impl<T, H, R> Sink for Typed<T, H, R>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
     R: npyz::AutoSerialize + fits::Row,
 {
     fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<u64> {
@@ -997,9 +1017,9 @@ fn header_row(h: &TelemetryHeader) -> (u64, u64, u64, u32, f32) {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn channel<T, R>(
-    factory: iox::Factory<T>,
-    sub: Sub<T>,
+fn channel<T, H, R>(
+    factory: iox::Factory<T, H>,
+    sub: Sub<T, H>,
     spec: FileSpec,
     cfg: &Config,
     counter: fn(&T) -> u64,
@@ -1009,6 +1029,7 @@ fn channel<T, R>(
 ) -> anyhow::Result<Channel>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
     R: npyz::AutoSerialize + fits::Row + 'static,
 {
     let service = spec.service.clone();
@@ -1070,7 +1091,10 @@ fn open_channel(
     };
     macro_rules! open {
         ($t:ty) => {
-            match iox::open_existing::<$t, ()>(node, &name)? {
+            open!($t, ())
+        };
+        ($t:ty, $h:ty) => {
+            match iox::open_existing::<$t, $h>(node, &name)? {
                 Some(f) => {
                     let sub = iox::subscriber(&f, buffer, history)?;
                     (f, sub)
@@ -1145,6 +1169,23 @@ fn open_channel(
                     timestamp_ns: p.timestamp_ns,
                     actuators_nm: p.actuators_nm,
                     tip_tilt_nm_per_m: p.tip_tilt_nm_per_m,
+                },
+            )?
+        }
+        TrsService::Camera => {
+            let (f, sub) = open!(CameraFrame, FrameInfo);
+            channel(
+                f,
+                sub,
+                spec("adu"),
+                cfg,
+                |p: &CameraFrame| p.frame_counter,
+                |p: &CameraFrame| p.timestamp_ns,
+                |_: &CameraFrame| None,
+                |p: &CameraFrame| CameraRow {
+                    frame_counter: p.frame_counter,
+                    timestamp_ns: p.timestamp_ns,
+                    pixels_adu: p.pixels,
                 },
             )?
         }
