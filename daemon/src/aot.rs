@@ -58,7 +58,11 @@ fn empty() -> Cell {
 
 /// A reference to a row of another table.
 fn row_ref(uid: &str) -> Cell {
-    Cell::Str(format!("ROWREF<{uid}>"))
+    Cell::Str(row_ref_text(uid))
+}
+
+fn row_ref_text(uid: &str) -> String {
+    format!("ROWREF<{uid}>")
 }
 
 /// A reference to an image extension of this file.
@@ -634,7 +638,7 @@ pub fn write(path: &Path, sys: &AotSystem) -> anyhow::Result<()> {
             raw.table(name, columns, &rows)?;
         }
         if has_time {
-            let time = format!("ROWREF<{LOOP_TIME}>");
+            let time = row_ref_text(LOOP_TIME);
             raw.image(
                 MEASUREMENTS,
                 &[sys.subapertures, 2, frames],

@@ -333,15 +333,6 @@ impl TableFile {
         self.file.is_none()
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// Rows in the file and waiting.
-    pub fn rows(&self) -> usize {
-        self.written + self.pending.rows
-    }
-
     pub fn push<R: Row>(&mut self, row: &R) {
         row.push(&mut self.pending);
     }
