@@ -6,12 +6,10 @@
 //! RTC reads); the rest of the 240×240 frame, including unused parts of the
 //! 80×80 spot region, holds the bias level.
 
+use crate::random::{exp_nonpositive, ln_unit, normals, Draws};
 use crate::shwfs::{ROI, ROI_ORIGIN};
 use config::CameraConfig;
 use protocol::{CameraFrame, FRAME_WIDTH};
-use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 
 pub struct Ocam2k {
     cfg: CameraConfig,
@@ -21,15 +19,46 @@ pub struct Ocam2k {
     full_scale: f64,
     /// One generator per band of rows (bands could run in parallel with the
     /// same result; on a 2-core VM thread wake-ups cost more than they save).
-    rngs: Vec<SmallRng>,
+    draws: Vec<Draws>,
     /// ROI indices (y · ROI + x) of the simulated pixels (those of valid
     /// subapertures), in order; `bands[b]` is the range of them in band b.
     simulated: Vec<u32>,
+    /// Index into the camera frame of each simulated pixel.
+    frame_index: Vec<u32>,
     bands: Vec<std::ops::Range<usize>>,
+    chunk: Box<Chunk>,
 }
 
 /// Rows per parallel band of the ROI.
 const BAND: usize = 10;
+
+/// Pixels drawn together: their random bits, normals and signals in arrays
+/// the vector units fill.
+const CHUNK: usize = 64;
+
+/// 32-bit words of randomness per pixel beside its two normals: one for the
+/// Poisson draw, four for a small Gamma.
+const WORDS: usize = 5;
+
+/// Steps of the Poisson inversion done for every pixel in the vector pass;
+/// a draw beyond them (means near the normal limit) finishes one by one.
+const POISSON_STEPS: usize = 8;
+
+struct Chunk {
+    /// Random bits: the first CHUNK for the normals, the rest as
+    /// WORDS × CHUNK 32-bit words (word j of pixel k at j·CHUNK + k).
+    bits: [u64; CHUNK + WORDS * CHUNK / 2],
+    /// Two normals per pixel: the signal's (normal limit) in the first
+    /// half, the read noise in the second.
+    z: [f32; 2 * CHUNK],
+    mean_e: [f32; CHUNK],
+    adu: [f32; CHUNK],
+    /// What the vector pass left to the scalar one: 0 nothing, 1 a Gamma of
+    /// `electrons[k]` ≥ 5, 2 the Poisson draw from its uniform `u[k]` on.
+    rest: [u32; CHUNK],
+    electrons: [u32; CHUNK],
+    u: [f32; CHUNK],
+}
 
 impl Ocam2k {
     /// `simulated[y * ROI + x]`: ROI pixels to simulate; the others read the bias.
@@ -58,11 +87,27 @@ impl Ocam2k {
             noise,
             background_e: cfg.dark_e_per_px_s / frame_rate_hz + cfg.cic_e_per_px,
             full_scale: ((1u32 << cfg.bits) - 1) as f64,
-            rngs: (0..ROI / BAND)
-                .map(|b| SmallRng::seed_from_u64(seed.wrapping_add(b as u64 * 7919)))
+            draws: (0..ROI / BAND)
+                .map(|b| Draws::new(seed.wrapping_add(b as u64 * 7919)))
+                .collect(),
+            frame_index: simulated
+                .iter()
+                .map(|&i| {
+                    let (x, y) = (i as usize % ROI, i as usize / ROI);
+                    ((ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0 + x) as u32
+                })
                 .collect(),
             simulated,
             bands,
+            chunk: Box::new(Chunk {
+                bits: [0; CHUNK + WORDS * CHUNK / 2],
+                z: [0.0; 2 * CHUNK],
+                mean_e: [0.0; CHUNK],
+                adu: [0.0; CHUNK],
+                rest: [0; CHUNK],
+                electrons: [0; CHUNK],
+                u: [0.0; CHUNK],
+            }),
         }
     }
 
@@ -76,6 +121,13 @@ impl Ocam2k {
     }
 
     /// Expose: `photons` per ROI pixel (ROI × ROI) into `frame`.
+    ///
+    /// A chunk of pixels at a time, in arrays the vector units fill
+    /// ([`vector_pass`]): above [`NORMAL_LIMIT_E`] the normal limit of
+    /// Poisson × EM register, below it the Poisson count by inversion and the
+    /// EM register's Gamma as a sum of exponentials; the few draws that need
+    /// more (a larger Gamma, a count beyond [`POISSON_STEPS`]) are finished
+    /// one by one.
     pub fn expose(&mut self, photons: &[f32], frame: &mut CameraFrame) {
         assert_eq!(photons.len(), ROI * ROI);
         // Outside the simulated pixels: bias. (Cheap: the frame is rewritten
@@ -84,103 +136,212 @@ impl Ocam2k {
         let bias = self.cfg.bias_adu.round().clamp(0.0, full_scale) as u16;
         frame.pixels.fill(bias);
         let cfg = &self.cfg;
-        let (g, read_out_e, noise, background) = (
-            cfg.em_gain,
-            cfg.read_noise_e * cfg.em_gain,
-            self.noise,
-            self.background_e,
-        );
-        let background_limit = (-background).exp();
-        let adu_per_e = 1.0 / cfg.e_per_adu;
-        for (band, rng) in self.bands.iter().zip(self.rngs.iter_mut()) {
-            for &i in &self.simulated[band.clone()] {
-                let i = i as usize;
-                let p = photons[i];
-                let mean_e = p as f64 * cfg.qe + background;
-                let out_e = if noise {
-                    let r: f64 = StandardNormal.sample(rng);
-                    // Unlit pixels share one Poisson threshold.
-                    let limit = (p == 0.0).then_some(background_limit);
-                    detect(rng, mean_e, limit, g, cfg.excess_noise) + read_out_e * r
+        let law = Response {
+            gain: cfg.em_gain as f32,
+            read_out_e: (cfg.read_noise_e * cfg.em_gain) as f32,
+            excess_f2: if cfg.excess_noise { 2.0 } else { 1.0 },
+            excess_noise: cfg.excess_noise,
+            adu_per_e: (1.0 / cfg.e_per_adu) as f32,
+            bias_adu: cfg.bias_adu as f32,
+            full_scale: full_scale as f32,
+        };
+        let (qe, background) = (cfg.qe as f32, self.background_e as f32);
+        let chunk = &mut *self.chunk;
+        for (band, draws) in self.bands.iter().zip(self.draws.iter_mut()) {
+            let pixels = &self.simulated[band.clone()];
+            let indices = &self.frame_index[band.clone()];
+            for (pixels, indices) in pixels.chunks(CHUNK).zip(indices.chunks(CHUNK)) {
+                let n = pixels.len();
+                for (m, &i) in chunk.mean_e.iter_mut().zip(pixels) {
+                    *m = photons[i as usize] * qe + background;
+                }
+                if self.noise {
+                    // Whole chunks of bits; a short last chunk leaves some unused.
+                    draws.lanes().fill(&mut chunk.bits);
+                    normals(&chunk.bits[..CHUNK], &mut chunk.z);
+                    let bits = &chunk.bits[CHUNK..];
+                    // SAFETY: u64s are at least as aligned as u32s and hold
+                    // two each; any bits are a valid u32.
+                    let words: &[u32] =
+                        unsafe { std::slice::from_raw_parts(bits.as_ptr().cast(), 2 * bits.len()) };
+                    vector_pass(&law, chunk, words, n);
+                    for k in 0..n {
+                        if chunk.rest[k] == 0 {
+                            continue;
+                        }
+                        let m = chunk.mean_e[k] as f64;
+                        let electrons = if chunk.rest[k] == 2 {
+                            poisson_above_zero(chunk.u[k] as f64, m, (-m).exp())
+                        } else {
+                            chunk.electrons[k] as u64
+                        };
+                        let out_e = if !cfg.excess_noise {
+                            electrons as f64 * cfg.em_gain
+                        } else if electrons < 5 {
+                            let mut p = 1.0;
+                            for _ in 0..electrons {
+                                p *= 1.0 - draws.uniform();
+                            }
+                            -p.ln() * cfg.em_gain
+                        } else {
+                            gamma_large(draws, electrons, cfg.em_gain)
+                        };
+                        let read_e = law.read_out_e * chunk.z[CHUNK + k];
+                        chunk.adu[k] = law.adu(out_e as f32 + read_e);
+                    }
                 } else {
-                    mean_e * g
-                };
-                // Clamped to [0, full scale] first, so adding ½ and truncating
-                // rounds as f64::round does (without its libm call).
-                let adu = (cfg.bias_adu + out_e * adu_per_e).clamp(0.0, full_scale);
-                let (x, y) = (i % ROI, i / ROI);
-                frame.pixels[(ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0 + x] =
-                    (adu + 0.5) as u16;
+                    for (a, &m) in chunk.adu.iter_mut().zip(&chunk.mean_e[..n]) {
+                        *a = law.adu(m * law.gain);
+                    }
+                }
+                for (&i, &adu) in indices.iter().zip(&chunk.adu) {
+                    // Clamped to [0, full scale], so adding ½ and truncating
+                    // rounds as f32::round does (without its libm call).
+                    frame.pixels[i as usize] = (adu + 0.5) as u16;
+                }
             }
         }
     }
 }
 
+/// From electrons out of the EM register to ADU before rounding.
+struct Response {
+    gain: f32,
+    read_out_e: f32,
+    excess_f2: f32,
+    excess_noise: bool,
+    adu_per_e: f32,
+    bias_adu: f32,
+    full_scale: f32,
+}
+
+impl Response {
+    /// ADU of `out_e` output electrons, clamped to [0, full scale].
+    #[inline(always)]
+    fn adu(&self, out_e: f32) -> f32 {
+        // max/min, not clamp: clamp's check of its bounds would stop the
+        // loops that call this from vectorising.
+        (self.bias_adu + out_e * self.adu_per_e)
+            .max(0.0)
+            .min(self.full_scale)
+    }
+}
+
+kernels::simd! {
+    /// Every pixel of a chunk (`n` of them) in one branch-free pass: the
+    /// normal limit, the Poisson count by inversion of its CDF for
+    /// [`POISSON_STEPS`] steps, Gamma(n, G) for n < 5 as −G·ln Π uᵢ, the
+    /// output in ADU with read noise; `rest` marks what the scalar pass
+    /// finishes.
+    fn vector_pass(law: &Response, chunk: &mut Chunk, words: &[u32], n: usize) {
+        const TWO_POW_M24: f32 = 1.0 / 16_777_216.0;
+        const TWO_POW_M31: f32 = 1.0 / 2_147_483_648.0;
+        let mean_e = &chunk.mean_e[..n];
+        let (z_signal, z_read) = chunk.z.split_at(CHUNK);
+        let (z_signal, z_read) = (&z_signal[..n], &z_read[..n]);
+        let word = |j: usize| &words[j * CHUNK..j * CHUNK + n];
+        let (w_poisson, w0, w1, w2, w3) = (word(0), word(1), word(2), word(3), word(4));
+        let (adu, rest, electrons, u) = (
+            &mut chunk.adu[..n],
+            &mut chunk.rest[..n],
+            &mut chunk.electrons[..n],
+            &mut chunk.u[..n],
+        );
+        // In (0, 1) from 24 bits, centred in its step; in (0, 1] from 31.
+        let open = |w: u32| ((w >> 8) as i32 as f32 + 0.5) * TWO_POW_M24;
+        let half_open = |w: u32| (((w >> 1) as i32 as f32 + 0.5) * TWO_POW_M31).min(1.0);
+        for k in 0..n {
+            let m = mean_e[k];
+            let uk = open(w_poisson[k]);
+            // The count: the smallest c with u < P(N ≤ c), by recurrence.
+            let mut p = exp_nonpositive(-m);
+            let mut cdf = p;
+            let mut count = (uk >= cdf) as u32;
+            for &reciprocal in &RECIPROCALS_F32[1..] {
+                // Held above 1e-30: a subnormal product would cost a
+                // hundred cycles (the CDF moves by less than 2e-29 for it).
+                p = (p * (m * reciprocal)).max(1e-30);
+                cdf += p;
+                count += (uk >= cdf) as u32;
+            }
+            let resolved = uk < cdf;
+            // Gamma(count, G) for count < 5: the first `count` factors.
+            let factor = |w: u32, i: u32| if count > i { half_open(w) } else { 1.0 };
+            let product = factor(w0[k], 0) * factor(w1[k], 1) * factor(w2[k], 2) * factor(w3[k], 3);
+            let small = -law.gain * ln_unit(product);
+            let counted = if law.excess_noise { small } else { count as i32 as f32 * law.gain };
+            let normal = (law.gain * (m + (law.excess_f2 * m).sqrt() * z_signal[k])).max(0.0);
+            let limit = m >= NORMAL_LIMIT_E as f32;
+            let signal = if limit { normal } else { counted };
+            adu[k] = law.adu(signal + law.read_out_e * z_read[k]);
+            let large_gamma = law.excess_noise && count >= 5;
+            rest[k] = if limit {
+                0
+            } else if !resolved {
+                2
+            } else {
+                large_gamma as u32
+            };
+            electrons[k] = count;
+            u[k] = uk;
+        }
+    }
+}
+
+/// 1/k in single precision for the vector pass's Poisson recurrence.
+const RECIPROCALS_F32: [f32; POISSON_STEPS + 1] = {
+    let mut r = [0.0; POISSON_STEPS + 1];
+    let mut k = 1;
+    while k <= POISSON_STEPS {
+        r[k] = 1.0 / k as f32;
+        k += 1;
+    }
+    r
+};
+
 /// Mean signal above which Poisson × EM register is drawn as its normal
 /// limit: mean λG, variance F²λG² (skewness below 0.2).
 const NORMAL_LIMIT_E: f64 = 30.0;
 
-/// Output electrons of the EM register for a pixel of mean `mean_e` input
-/// electrons; `limit` = exp(−mean_e) where the caller has it (unlit pixels
-/// share one), computed here otherwise and only where the draw needs it.
-fn detect(
-    rng: &mut SmallRng,
-    mean_e: f64,
-    limit: Option<f64>,
-    gain: f64,
-    excess_noise: bool,
-) -> f64 {
-    if mean_e >= NORMAL_LIMIT_E {
-        let z: f64 = StandardNormal.sample(rng);
-        let f2 = if excess_noise { 2.0 } else { 1.0 };
-        return (gain * (mean_e + (f2 * mean_e).sqrt() * z)).max(0.0);
-    }
-    let limit = limit.unwrap_or_else(|| (-mean_e).exp());
-    let n = poisson(rng, mean_e, limit);
-    if n == 0 {
-        0.0
-    } else if excess_noise {
-        em_register(rng, n, gain)
-    } else {
-        n as f64 * gain
-    }
-}
-
-/// Poisson deviate by inversion (means below [`NORMAL_LIMIT_E`]); `limit` = exp(−mean).
-fn poisson(rng: &mut SmallRng, mean: f64, limit: f64) -> u64 {
-    if mean <= 0.0 {
-        return 0;
-    }
-    let mut k = 0;
-    let mut p: f64 = rng.random();
-    while p > limit {
+/// The Poisson deviate of mean `mean` (below [`NORMAL_LIMIT_E`]) by
+/// inversion of its CDF at `u`, given u ≥ e^−mean = `none`: the smallest
+/// k ≥ 1 with u < P(N ≤ k).
+fn poisson_above_zero(u: f64, mean: f64, none: f64) -> u64 {
+    let (mut k, mut p, mut cdf) = (0usize, none, none);
+    // The CDF reaches 1 − 1e-16 long before k = 200 for means below 30;
+    // the bound only guards against rounding that leaves u above it.
+    while u >= cdf && k < RECIPROCALS.len() - 1 {
         k += 1;
-        p *= rng.random::<f64>();
+        p *= mean * RECIPROCALS[k];
+        cdf += p;
     }
-    k
+    k.max(1) as u64
 }
 
-/// Output of the EM register for n input electrons: Gamma(n, G). Small n
-/// as a sum of exponentials, larger n by Marsaglia & Tsang (2000).
-fn em_register(rng: &mut SmallRng, n: u64, gain: f64) -> f64 {
-    if n < 5 {
-        // Σ −ln uᵢ = −ln Π uᵢ: one logarithm (uᵢ in (0, 1], so the
-        // product of at most four stays far from underflow).
-        let mut p = 1.0;
-        for _ in 0..n {
-            p *= 1.0 - rng.random::<f64>();
-        }
-        return -p.ln() * gain;
+/// 1/k for the Poisson recurrence p_k = p_{k−1}·λ/k (a multiply instead of
+/// a division in its loop).
+const RECIPROCALS: [f64; 201] = {
+    let mut r = [0.0; 201];
+    let mut k = 1;
+    while k < 201 {
+        r[k] = 1.0 / k as f64;
+        k += 1;
     }
+    r
+};
+
+/// Output of the EM register for n ≥ 5 input electrons: Gamma(n, G) by
+/// Marsaglia & Tsang (2000).
+fn gamma_large(draws: &mut Draws, n: u64, gain: f64) -> f64 {
     let d = n as f64 - 1.0 / 3.0;
     let c = 1.0 / (9.0 * d).sqrt();
     loop {
-        let x: f64 = StandardNormal.sample(rng);
+        let x = draws.normal();
         let v = (1.0 + c * x).powi(3);
         if v <= 0.0 {
             continue;
         }
-        let u: f64 = rng.random();
+        let u = draws.uniform();
         // Marsaglia & Tsang's squeeze accepts most draws without a logarithm.
         let x2 = x * x;
         if u < 1.0 - 0.0331 * x2 * x2 || u.ln() < 0.5 * x2 + d - d * v + d * v.ln() {
@@ -193,29 +354,98 @@ fn em_register(rng: &mut SmallRng, n: u64, gain: f64) -> f64 {
 mod tests {
     use super::*;
 
+    /// A camera simulating every ROI pixel, without read noise or
+    /// background, `em_gain` and excess noise as given.
+    fn bare_camera(em_gain: f64, excess_noise: bool) -> (Ocam2k, CameraConfig) {
+        let cfg = CameraConfig {
+            em_gain,
+            excess_noise,
+            read_noise_e: 0.0,
+            cic_e_per_px: 0.0,
+            dark_e_per_px_s: 0.0,
+            ..CameraConfig::default()
+        };
+        (
+            Ocam2k::new(&cfg, true, 1000.0, 3, vec![true; ROI * ROI]),
+            cfg,
+        )
+    }
+
+    /// Input electrons as the camera reads them, every ROI pixel of `frames`
+    /// frames lit to a mean of `mean_e` electrons (output in electrons
+    /// referred to the EM register's input).
+    fn exposures(cam: &mut Ocam2k, cfg: &CameraConfig, mean_e: f64, frames: usize) -> Vec<f64> {
+        let photons = vec![(mean_e / cfg.qe) as f32; ROI * ROI];
+        let mut frame = CameraFrame::new_boxed();
+        let mut out = Vec::with_capacity(frames * ROI * ROI);
+        for _ in 0..frames {
+            cam.expose(&photons, &mut frame);
+            for y in 0..ROI {
+                let row = (ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0;
+                for &adu in &frame.pixels[row..row + ROI] {
+                    out.push((adu as f64 - cfg.bias_adu) * cfg.e_per_adu / cfg.em_gain);
+                }
+            }
+        }
+        out
+    }
+
     /// Excess noise factor: Var(output) / (G² · mean) → 2 for Poisson input
-    /// through a high-gain EM register (Basden et al. 2003).
+    /// through a high-gain EM register (Basden et al. 2003), on the exact
+    /// paths (Poisson inversion with a sum of exponentials or
+    /// Marsaglia–Tsang) and the normal limit, through expose.
     #[test]
     fn em_register_has_excess_noise_factor_sqrt2() {
-        // Exact paths (sum of exponentials, Marsaglia–Tsang) and the normal limit.
+        let (mut cam, cfg) = bare_camera(600.0, true);
         for mean_in in [0.8, 5.0, 20.0, 100.0] {
-            let mut rng = SmallRng::seed_from_u64(3);
-            let (g, n) = (600.0, 200_000);
-            let mut s = 0.0;
-            let mut s2 = 0.0;
-            for _ in 0..n {
-                let out = detect(&mut rng, mean_in, None, g, true);
-                s += out;
-                s2 += out * out;
-            }
-            let m = s / n as f64;
-            let var = s2 / n as f64 - m * m;
-            assert!(
-                (m / (mean_in * g) - 1.0).abs() < 0.01,
-                "mean {mean_in}: {m}"
-            );
-            let f2 = var / (g * g * mean_in);
+            let e = exposures(&mut cam, &cfg, mean_in, 40);
+            let n = e.len() as f64;
+            let m = e.iter().sum::<f64>() / n;
+            let var = e.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+            assert!((m / mean_in - 1.0).abs() < 0.01, "mean {mean_in}: {m}");
+            let f2 = var / mean_in;
             assert!((f2 - 2.0).abs() < 0.06, "mean {mean_in}: F² = {f2}");
+        }
+    }
+
+    /// Without excess noise each electron is exactly G/e_per_adu = 10 ADU,
+    /// so the frames show the Poisson counts themselves: their histogram
+    /// against the Poisson pmf by chi-square (the vector step n = 0 and the
+    /// scalar inversion together), for means on both sides of e^−λ's use.
+    #[test]
+    fn counts_below_the_normal_limit_are_poisson() {
+        let (mut cam, cfg) = bare_camera(280.0, false);
+        for mean in [0.3, 3.0, 12.0, 25.0] {
+            let e = exposures(&mut cam, &cfg, mean, 30);
+            let n = e.len() as f64;
+            let mut counts = vec![0f64; 80];
+            for x in &e {
+                assert!((x - x.round()).abs() < 1e-9, "not a whole electron: {x}");
+                counts[(x.round() as usize).min(79)] += 1.0;
+            }
+            // Poisson pmf by recurrence; bins with < 5 expected pooled.
+            let mut pmf = vec![(-mean).exp()];
+            for k in 1..80 {
+                pmf.push(pmf[k - 1] * mean / k as f64);
+            }
+            let (mut chi2, mut dof, mut pool_obs, mut pool_exp) = (0.0, 0usize, 0.0, 0.0);
+            for (k, &p) in pmf.iter().enumerate() {
+                pool_obs += counts[k];
+                pool_exp += p * n;
+                if pool_exp >= 5.0 || k == 79 {
+                    chi2 += (pool_obs - pool_exp).powi(2) / pool_exp.max(1e-300);
+                    dof += 1;
+                    (pool_obs, pool_exp) = (0.0, 0.0);
+                }
+            }
+            // chi-square's 99.9th percentile for bins − 1 degrees of
+            // freedom (Wilson–Hilferty, z = 3.09).
+            let k = (dof - 1) as f64;
+            let bound = k * (1.0 - 2.0 / (9.0 * k) + 3.09 * (2.0 / (9.0 * k)).sqrt()).powi(3);
+            assert!(
+                chi2 < bound,
+                "mean {mean}: chi-square {chi2:.1} over {dof} bins"
+            );
         }
     }
 

@@ -7,6 +7,7 @@ pub mod atmosphere;
 pub mod camera;
 pub mod dm;
 pub mod pupil;
+pub mod random;
 pub mod screen;
 pub mod shwfs;
 pub mod spot;
