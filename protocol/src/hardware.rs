@@ -67,4 +67,13 @@ pub trait AoHardware {
     fn mirror_command_frame(&self) -> Option<Option<u64>> {
         None
     }
+    /// How many frames this hardware can expose after frame k before it
+    /// needs the command computed from frame k: 0 (the default) for a
+    /// strict one-frame-one-command order. A simulator with a loop latency
+    /// of L frames uses that command first in exposure k + ⌊L⌋, so it can
+    /// render ⌊L⌋ − 1 frames ahead with the same result
+    /// (the unpaced runner uses this to overlap the two on two threads).
+    fn frames_ahead(&self) -> usize {
+        0
+    }
 }

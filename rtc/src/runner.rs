@@ -5,6 +5,7 @@
 use crate::pipeline::Pipeline;
 use protocol::hardware::{AoHardware, HardwareError};
 use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, TruthMetrics};
+use std::sync::mpsc;
 
 /// One frame's record: what the pipeline measured and, from a simulator, the truth.
 #[derive(Clone, Copy, Debug, Default)]
@@ -33,9 +34,9 @@ impl Default for LoopStep {
 impl LoopStep {
     /// Read a frame, compute the command (the critical path, timed into
     /// `compute_ns`), apply it, then complete the step and prepare the next.
-    pub fn run(
+    pub fn run<H: AoHardware + ?Sized>(
         &mut self,
-        hw: &mut dyn AoHardware,
+        hw: &mut H,
         pipeline: &mut Pipeline,
     ) -> Result<FrameRecord, HardwareError> {
         hw.read_frame(&mut self.frame)?;
@@ -62,8 +63,110 @@ impl LoopStep {
 
 /// Run `frames` frames unpaced; `on_frame` sees every record and the pipeline
 /// after its step (for its POL, residual, slopes).
-pub fn run_unpaced(
-    hw: &mut dyn AoHardware,
+///
+/// Where the hardware can expose a frame before it needs the last command
+/// ([`AoHardware::frames_ahead`], a simulator with a latency of two frames
+/// or more), the hardware runs on a second thread one frame ahead of the
+/// pipeline: the same frames, commands and records as one frame at a time
+/// (tested), in about the time of the slower of the two.
+pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
+    hw: &mut H,
+    pipeline: &mut Pipeline,
+    frames: u64,
+    mut on_frame: impl FnMut(&FrameRecord, &Pipeline),
+) -> Result<(), HardwareError> {
+    if hw.frames_ahead() == 0 || frames < 2 {
+        return run_in_turn(hw, pipeline, frames, on_frame);
+    }
+    let ahead = hw.frames_ahead() as u64;
+    // Frames in flight: the one the pipeline has, `ahead` more, one spare.
+    let buffers = ahead as usize + 2;
+    let (frame_tx, frame_rx) = mpsc::sync_channel::<Exposed>(buffers);
+    let (empty_tx, empty_rx) = mpsc::sync_channel::<Box<CameraFrame>>(buffers);
+    let (command_tx, command_rx) = mpsc::sync_channel::<DmCommand>(buffers);
+    for _ in 0..buffers {
+        empty_tx
+            .send(CameraFrame::new_boxed())
+            .expect("receiver held here");
+    }
+    std::thread::scope(|scope| {
+        let camera = std::thread::Builder::new()
+            .name("pwfc-sim-hardware".into())
+            .spawn_scoped(scope, move || -> Result<(), HardwareError> {
+                for k in 0..frames {
+                    // Before exposure k the hardware needs command k − 1 − ahead.
+                    if k > ahead {
+                        let Ok(command) = command_rx.recv() else {
+                            return Ok(()); // the pipeline stopped (its error is returned)
+                        };
+                        hw.apply_command(&command)?;
+                    }
+                    let Ok(mut frame) = empty_rx.recv() else {
+                        return Ok(());
+                    };
+                    hw.read_frame(&mut frame)?;
+                    let exposed = Exposed {
+                        frame,
+                        truth: hw.truth(),
+                        mirror: hw.mirror_command_frame(),
+                    };
+                    if frame_tx.send(exposed).is_err() {
+                        return Ok(());
+                    }
+                }
+                // The commands of the last frames, as the sequential loop
+                // leaves them applied.
+                for command in command_rx.iter() {
+                    hw.apply_command(&command)?;
+                }
+                Ok(())
+            })
+            .expect("spawn the simulated hardware's thread");
+        let mut command = DmCommand::default();
+        for _ in 0..frames {
+            let Ok(exposed) = frame_rx.recv() else {
+                break; // the hardware's thread ended: its error below
+            };
+            let frame_ready_ns = monotonic_ns();
+            pipeline.report_mirror(exposed.mirror);
+            pipeline.command(&exposed.frame, &mut command);
+            command.timestamp_ns = monotonic_ns();
+            if command_tx.send(command).is_err() {
+                break;
+            }
+            let mut step = pipeline.complete();
+            step.compute_ns = (command.timestamp_ns - frame_ready_ns) as u32;
+            pipeline.prepare_next();
+            let _ = empty_tx.send(exposed.frame);
+            on_frame(
+                &FrameRecord {
+                    step,
+                    truth: exposed.truth,
+                    frame_ready_ns,
+                },
+                pipeline,
+            );
+        }
+        drop(command_tx);
+        drop(frame_rx);
+        drop(empty_tx);
+        match camera.join() {
+            Ok(result) => result,
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    })
+}
+
+/// A frame from the hardware's thread with what the hardware knew of it.
+struct Exposed {
+    frame: Box<CameraFrame>,
+    truth: Option<TruthMetrics>,
+    mirror: Option<Option<u64>>,
+}
+
+/// [`run_unpaced`] one frame at a time on this thread.
+pub fn run_in_turn<H: AoHardware + ?Sized>(
+    hw: &mut H,
     pipeline: &mut Pipeline,
     frames: u64,
     mut on_frame: impl FnMut(&FrameRecord, &Pipeline),

@@ -309,3 +309,56 @@ fn centroid_noise_follows_the_rendered_spot_and_the_photon_count() {
         );
     }
 }
+
+/// The unpaced runner overlaps the simulator (one frame ahead, on its own
+/// thread) with the pipeline where the latency allows it (⌊L⌋ ≥ 2): the
+/// records, POL and truth are those of one frame at a time, bit for bit, for
+/// a whole and a fractional latency; below two frames it runs in turn.
+#[test]
+fn the_overlapped_runner_gives_the_frames_of_one_at_a_time() {
+    use rtc::runner::{run_in_turn, FrameRecord};
+    for (latency, ahead) in [("2", 1), ("2.6", 1), ("1.5", 0)] {
+        let cfg = config(&[&format!("loop.latency_frames={latency}")]);
+        let cal = Calibration::measure(&mut SimulatedAo::new(&cfg), &cfg).unwrap();
+        let record = |overlapped: bool| {
+            let mut hw = SimulatedAo::new(&cfg);
+            assert_eq!(hw.frames_ahead(), ahead, "latency {latency}");
+            let mut p = Pipeline::new(cal.clone(), ControlLaw::from_config(&cfg), 10);
+            let mut out: Vec<(FrameRecord, Vec<f32>)> = Vec::new();
+            let keep = |r: &FrameRecord, p: &Pipeline| {
+                let mut r = *r;
+                (r.step.compute_ns, r.frame_ready_ns) = (0, 0);
+                (r, p.pol_nm().to_vec())
+            };
+            if overlapped {
+                run_unpaced(&mut hw, &mut p, 400, |r, p| out.push(keep(r, p))).unwrap();
+            } else {
+                run_in_turn(&mut hw, &mut p, 400, |r, p| out.push(keep(r, p))).unwrap();
+            }
+            // And the hardware ends in the same state: one more frame each.
+            let mut frame = CameraFrame::new_boxed();
+            hw.read_frame(&mut frame).unwrap();
+            (out, hw.truth(), frame.pixels.to_vec())
+        };
+        let (in_turn, overlapped) = (record(false), record(true));
+        assert_eq!(in_turn.0.len(), 400);
+        for (k, (a, b)) in in_turn.0.iter().zip(&overlapped.0).enumerate() {
+            assert_eq!(a.0.step, b.0.step, "latency {latency}, frame {k}");
+            assert_eq!(a.0.truth, b.0.truth, "latency {latency}, frame {k}");
+            assert!(a.1 == b.1, "latency {latency}, frame {k}: POL differs");
+        }
+        assert_eq!(
+            in_turn.1, overlapped.1,
+            "latency {latency}: the next frame's truth"
+        );
+        assert!(
+            in_turn.2 == overlapped.2,
+            "latency {latency}: the next frame's pixels"
+        );
+        let residual = in_turn.0.last().unwrap().0.step.residual_rms_nm;
+        assert!(
+            residual > 10.0 && residual < 100.0,
+            "a closed loop: {residual} nm"
+        );
+    }
+}

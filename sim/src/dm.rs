@@ -150,6 +150,13 @@ impl DelayedMirrors {
         }
     }
 
+    /// Frames that can be exposed after frame k before the command from
+    /// frame k is needed: exposure j uses the commands of j − ⌊L⌋ and
+    /// j − ⌊L⌋ − 1, so ⌊L⌋ − 1 (at most one: more would only need buffers).
+    pub fn frames_ahead(&self) -> usize {
+        (self.delay_whole as usize).saturating_sub(1).min(1)
+    }
+
     /// Accept a command; the hardware enforces its stroke whatever it is sent.
     pub fn receive(&mut self, command: &DmCommand) {
         let slot = (command.frame_counter % self.slots.len() as u64) as usize;

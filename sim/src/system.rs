@@ -435,6 +435,10 @@ impl AoHardware for SimulatedAo {
     fn mirror_command_frame(&self) -> Option<Option<u64>> {
         Some(self.mirrors.on_mirror_frame)
     }
+
+    fn frames_ahead(&self) -> usize {
+        self.mirrors.frames_ahead()
+    }
 }
 
 #[allow(dead_code)]
