@@ -57,7 +57,11 @@ struct Chunk {
     /// `electrons[k]` ≥ 5, 2 the Poisson draw from its uniform `u[k]` on.
     rest: [u32; CHUNK],
     electrons: [u32; CHUNK],
+    /// The Poisson draw's uniform, and its last term and CDF after the
+    /// vector pass's steps, for the scalar pass to go on from.
     u: [f32; CHUNK],
+    term: [f32; CHUNK],
+    cdf: [f32; CHUNK],
 }
 
 impl Ocam2k {
@@ -107,6 +111,8 @@ impl Ocam2k {
                 rest: [0; CHUNK],
                 electrons: [0; CHUNK],
                 u: [0.0; CHUNK],
+                term: [0.0; CHUNK],
+                cdf: [0.0; CHUNK],
             }),
         }
     }
@@ -171,7 +177,12 @@ impl Ocam2k {
                         }
                         let m = chunk.mean_e[k] as f64;
                         let electrons = if chunk.rest[k] == 2 {
-                            poisson_above_zero(chunk.u[k] as f64, m, (-m).exp())
+                            poisson_beyond_steps(
+                                chunk.u[k] as f64,
+                                m,
+                                chunk.term[k] as f64,
+                                chunk.cdf[k] as f64,
+                            )
                         } else {
                             chunk.electrons[k] as u64
                         };
@@ -241,12 +252,12 @@ kernels::simd! {
         let (z_signal, z_read) = (&z_signal[..n], &z_read[..n]);
         let word = |j: usize| &words[j * CHUNK..j * CHUNK + n];
         let (w_poisson, w0, w1, w2, w3) = (word(0), word(1), word(2), word(3), word(4));
-        let (adu, rest, electrons, u) = (
+        let (adu, rest, electrons) = (
             &mut chunk.adu[..n],
             &mut chunk.rest[..n],
             &mut chunk.electrons[..n],
-            &mut chunk.u[..n],
         );
+        let (u, term, cdf_out) = (&mut chunk.u[..n], &mut chunk.term[..n], &mut chunk.cdf[..n]);
         // In (0, 1) from 24 bits, centred in its step; in (0, 1] from 31.
         let open = |w: u32| ((w >> 8) as i32 as f32 + 0.5) * TWO_POW_M24;
         let half_open = |w: u32| (((w >> 1) as i32 as f32 + 0.5) * TWO_POW_M31).min(1.0);
@@ -284,6 +295,8 @@ kernels::simd! {
             };
             electrons[k] = count;
             u[k] = uk;
+            term[k] = p;
+            cdf_out[k] = cdf;
         }
     }
 }
@@ -303,19 +316,19 @@ const RECIPROCALS_F32: [f32; POISSON_STEPS + 1] = {
 /// limit: mean λG, variance F²λG² (skewness below 0.2).
 const NORMAL_LIMIT_E: f64 = 30.0;
 
-/// The Poisson deviate of mean `mean` (below [`NORMAL_LIMIT_E`]) by
-/// inversion of its CDF at `u`, given u ≥ e^−mean = `none`: the smallest
-/// k ≥ 1 with u < P(N ≤ k).
-fn poisson_above_zero(u: f64, mean: f64, none: f64) -> u64 {
-    let (mut k, mut p, mut cdf) = (0usize, none, none);
+/// The Poisson deviate of mean `mean` by inversion of its CDF at `u`,
+/// going on from the vector pass: u ≥ `cdf` = P(N ≤ POISSON_STEPS), whose
+/// last term is `term`; the smallest k with u < P(N ≤ k).
+fn poisson_beyond_steps(u: f64, mean: f64, mut term: f64, mut cdf: f64) -> u64 {
+    let mut k = POISSON_STEPS;
     // The CDF reaches 1 − 1e-16 long before k = 200 for means below 30;
     // the bound only guards against rounding that leaves u above it.
     while u >= cdf && k < RECIPROCALS.len() - 1 {
         k += 1;
-        p *= mean * RECIPROCALS[k];
-        cdf += p;
+        term *= mean * RECIPROCALS[k];
+        cdf += term;
     }
-    k.max(1) as u64
+    k as u64
 }
 
 /// 1/k for the Poisson recurrence p_k = p_{k−1}·λ/k (a multiply instead of
