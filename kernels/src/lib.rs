@@ -215,7 +215,16 @@ static MATVEC: OnceLock<MatvecF32> = OnceLock::new();
 #[inline]
 pub fn matvec_columns(m: &[f32], stride: usize, offset: usize, x: &[f32], y: &mut [f32]) {
     let cols = x.len();
-    assert!(offset + cols <= stride && m.len() == stride * y.len());
+    // Checked arithmetic: a wrapped sum or product must not pass the check
+    // the unsafe kernels rely on.
+    let columns_fit = offset.checked_add(cols).is_some_and(|end| end <= stride);
+    let rows_fit = stride.checked_mul(y.len()) == Some(m.len());
+    assert!(
+        columns_fit && rows_fit,
+        "matvec_columns: columns {offset}..+{cols} of a {}-long matrix of {} rows by {stride}",
+        m.len(),
+        y.len()
+    );
     (MATVEC.get_or_init(select_matvec))(m, stride, offset, x, y)
 }
 
@@ -354,6 +363,33 @@ unsafe fn matvec_f16_avx2(m: &[half::f16], x: &[f32], y: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Bounds whose sum or product wraps around are refused, not passed to
+    /// the unsafe kernel: an offset near usize::MAX, and a stride whose
+    /// product with the row count wraps to the matrix's length.
+    #[test]
+    fn matvec_columns_refuses_bounds_that_wrap() {
+        let m = vec![1.0f32; 8];
+        let x = vec![1.0f32; 4];
+        let mut y = vec![0.0f32; 2];
+        let wrapped_offset = std::panic::catch_unwind(|| {
+            let mut y = [0.0f32; 2];
+            matvec_columns(&m, 4, usize::MAX - 1, &x, &mut y);
+        });
+        assert!(
+            wrapped_offset.is_err(),
+            "offset + columns wrapped and passed"
+        );
+        // 2 rows × (2⁶³ + 4) wraps to 8 = m.len().
+        let stride = (1usize << 63) + 4;
+        let wrapped_rows = std::panic::catch_unwind(|| {
+            let mut y = [0.0f32; 2];
+            matvec_columns(&m, stride, 0, &x, &mut y);
+        });
+        assert!(wrapped_rows.is_err(), "stride × rows wrapped and passed");
+        matvec_columns(&m, 4, 0, &x, &mut y);
+        assert_eq!(y, [4.0, 4.0]);
+    }
 
     #[test]
     fn matvec_matches_a_plain_sum_for_odd_shapes() {
