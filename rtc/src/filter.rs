@@ -44,16 +44,27 @@ impl PolRecord {
 pub struct Validation {
     pub frames: usize,
     /// RMS of y_k − F h_k over the held-out frames and actuators, nm.
+    /// (NaN, written as JSON null, where nothing was held out.)
+    #[serde(deserialize_with = "nan_from_null")]
     pub filter_rms_nm: f64,
     /// RMS of y_k − x_k (pure delay), nm.
+    #[serde(deserialize_with = "nan_from_null")]
     pub delay_rms_nm: f64,
     /// filter_rms / delay_rms: below 1 the filter beats the pure delay.
+    #[serde(deserialize_with = "nan_from_null")]
     pub score: f64,
     /// For a filter trained for a control law, whose errors above are the
     /// residuals that law would measure: the residual of the integrator
     /// (m = 0, same g and leak) on the same frames, for comparison.
     #[serde(default)]
     pub integrator_rms_nm: Option<f64>,
+}
+
+/// serde_json writes NaN as null: read null back as NaN, so metadata with
+/// a figure that does not apply (a persistence filter's α, an unvalidated
+/// score) stays readable.
+fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 impl Validation {
@@ -84,14 +95,19 @@ impl Validation {
 pub struct FilterMeta {
     pub id: u64,
     /// Seconds since the Unix epoch when the build finished.
+    #[serde(deserialize_with = "nan_from_null")]
     pub built_unix_s: f64,
+    #[serde(deserialize_with = "nan_from_null")]
     pub build_seconds: f64,
     pub actuators: usize,
     pub history: usize,
     pub training_frames: usize,
+    #[serde(deserialize_with = "nan_from_null")]
     pub horizon_frames: f64,
+    #[serde(deserialize_with = "nan_from_null")]
     pub alpha_relative: f64,
     /// α in nm² summed over the training frames (α_relative × mean diagonal of D Dᵀ).
+    #[serde(deserialize_with = "nan_from_null")]
     pub alpha: f64,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
