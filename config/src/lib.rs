@@ -17,6 +17,9 @@ pub use stability::{integrator_gain_limit, integrator_is_stable};
 /// pipeline's history buffer is sized for it, so n can change at run time.
 pub const MAX_HISTORY: u32 = 16;
 
+/// The fewest held-out frames a filter is validated on (0.1 s at 1 kHz).
+pub const MIN_VALIDATION_FRAMES: u32 = 100;
+
 /// The complete default configuration, with a comment on every key.
 /// `pwfcd config default` prints it; a test checks it equals [`Config::default`].
 pub const DEFAULT_TOML: &str = include_str!("default.toml");
@@ -824,9 +827,9 @@ impl Config {
         v.range(
             "predictor.validation_frames",
             p.validation_frames as f64,
-            0.0,
+            MIN_VALIDATION_FRAMES as f64,
             1_000_000.0,
-            "held-out POL frames each new filter must predict better than the pure delay",
+            "held-out POL frames each new filter must predict better than the pure delay (no filter goes live unvalidated: 0 would turn the check off)",
         );
         v.range(
             "predictor.max_validation_score",

@@ -189,3 +189,14 @@ fn run_time_settings_are_validated_like_the_file() {
     assert!(e.contains("sideways") || e.contains("variant"), "{e}");
     assert_eq!(c.get("predictor.history"), Some(toml::Value::Integer(10)));
 }
+
+/// Turning validation off is refused: no filter goes live unvalidated.
+#[test]
+fn validation_frames_zero_is_refused() {
+    let err = Config::parse("[predictor]\nvalidation_frames = 0\n", "v.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("predictor.validation_frames = 0"), "{err}");
+    assert!(err.contains("100 ≤ predictor.validation_frames"), "{err}");
+    Config::parse("[predictor]\nvalidation_frames = 100\n", "v.toml", &[]).unwrap();
+}
