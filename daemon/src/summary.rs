@@ -204,13 +204,32 @@ pub fn simulate(
     json: bool,
     csv: Option<&Path>,
 ) -> anyhow::Result<()> {
+    // What can fail after the run, checked before it: the memory for every
+    // frame's record and the CSV file.
+    let record_bytes = frames.saturating_mul(std::mem::size_of::<FrameRecord>() as u64);
+    if let Some(available) = available_memory_bytes() {
+        if record_bytes > available / 2 {
+            anyhow::bail!(
+                "--frames {frames} would keep {:.1} GB of per-frame records and this machine has {:.1} GB available: give at most --frames {}",
+                record_bytes as f64 / 1e9,
+                available as f64 / 1e9,
+                available / 2 / std::mem::size_of::<FrameRecord>() as u64
+            );
+        }
+    }
+    let csv_file = csv
+        .map(|path| {
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot write the CSV file {}", path.display()))
+        })
+        .transpose()?;
     let (mut hw, mut pipeline) = build(cfg)?;
     let mut records: Vec<FrameRecord> = Vec::with_capacity(frames as usize);
     let t0 = Instant::now();
     run_unpaced(&mut hw, &mut pipeline, frames, |r, _| records.push(*r))?;
     let wall = t0.elapsed().as_secs_f64();
-    if let Some(path) = csv {
-        write_csv(path, &records).with_context(|| format!("cannot write {}", path.display()))?;
+    if let (Some(path), Some(file)) = (csv, csv_file) {
+        write_csv(file, &records).with_context(|| format!("cannot write {}", path.display()))?;
     }
     let kept = &records[(settle as usize).min(records.len())..];
     let stat =
@@ -293,8 +312,8 @@ fn print_table(s: &Summary) {
     );
 }
 
-fn write_csv(path: &Path, records: &[FrameRecord]) -> std::io::Result<()> {
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+fn write_csv(file: std::fs::File, records: &[FrameRecord]) -> std::io::Result<()> {
+    let mut w = std::io::BufWriter::new(file);
     writeln!(
         w,
         "frame,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,open_loop_rms_nm,strehl_k,clipped_actuators,dark_subapertures,compute_ns"
@@ -377,4 +396,12 @@ pub fn train_command(
         prefix.display()
     );
     Ok(())
+}
+
+/// MemAvailable from /proc/meminfo, in bytes (None where it cannot be read).
+fn available_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }

@@ -492,3 +492,44 @@ fn record_refuses_bad_durations_and_counts() {
     }
     assert!(!out.exists(), "a refused recording created its directory");
 }
+
+/// `pwfcd simulate` finds what would fail after the run before it starts:
+/// per-frame records that cannot fit in memory (it aborted on the
+/// allocation), and a CSV path it cannot write. Each exits non-zero at once
+/// (before calibration) with what to give instead.
+#[test]
+fn simulate_refuses_what_would_fail_after_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let unwritable = dir.path().join("no-such-dir").join("frames.csv");
+    for (args, expect) in [
+        (
+            vec!["simulate", "--frames", "100000000000000"],
+            "give at most --frames",
+        ),
+        (
+            vec![
+                "simulate",
+                "--frames",
+                "10",
+                "--csv",
+                unwritable.to_str().unwrap(),
+            ],
+            "cannot write the CSV file",
+        ),
+    ] {
+        let t = std::time::Instant::now();
+        let o = pwfcd().args(&args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(expect), "{args:?}: {stderr}");
+        assert!(
+            !stderr.contains("panicked") && !stderr.contains("calibrated"),
+            "{args:?}: {stderr}"
+        );
+        assert!(
+            t.elapsed().as_secs_f64() < 5.0,
+            "{args:?} took {:?}",
+            t.elapsed()
+        );
+    }
+}
