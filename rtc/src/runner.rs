@@ -96,12 +96,12 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
                 for k in 0..frames {
                     // Before exposure k the hardware needs command k − 1 − ahead.
                     if k > ahead {
-                        let Ok(command) = command_rx.recv() else {
+                        let Ok(command) = recv_spinning(&command_rx) else {
                             return Ok(()); // the pipeline stopped (its error is returned)
                         };
                         hw.apply_command(&command)?;
                     }
-                    let Ok(mut frame) = empty_rx.recv() else {
+                    let Ok(mut frame) = recv_spinning(&empty_rx) else {
                         return Ok(());
                     };
                     hw.read_frame(&mut frame)?;
@@ -124,7 +124,7 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
             .expect("spawn the simulated hardware's thread");
         let mut command = DmCommand::default();
         for _ in 0..frames {
-            let Ok(exposed) = frame_rx.recv() else {
+            let Ok(exposed) = recv_spinning(&frame_rx) else {
                 break; // the hardware's thread ended: its error below
             };
             let frame_ready_ns = monotonic_ns();
@@ -155,6 +155,25 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
             Err(panic) => std::panic::resume_unwind(panic),
         }
     })
+}
+
+/// Receive, spinning for up to two milliseconds before blocking: each thread
+/// has a CPU of its own here, and a wake-up from a blocked receive cost more
+/// than a frame's work on a loaded VM (most of the overlap was lost to it).
+fn recv_spinning<T>(rx: &mpsc::Receiver<T>) -> Result<T, mpsc::RecvError> {
+    let start = std::time::Instant::now();
+    loop {
+        for _ in 0..64 {
+            match rx.try_recv() {
+                Ok(v) => return Ok(v),
+                Err(mpsc::TryRecvError::Disconnected) => return Err(mpsc::RecvError),
+                Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+            }
+        }
+        if start.elapsed() > std::time::Duration::from_millis(2) {
+            return rx.recv();
+        }
+    }
 }
 
 /// A frame from the hardware's thread with what the hardware knew of it.
