@@ -196,6 +196,22 @@ fn fits_recordings_survive_sigterm_sigkill_rotation_and_their_daemon_stopping() 
     assert_eq!(json["services"][0]["files"][0]["complete"], true);
     assert!(d.join("metrics.fits").exists() && files(&d)["metrics.fits"]["complete"] == true);
 
+    // The README's service figures come from scripts/service_figures.py:
+    // on this recording it counts the rows astropy counted, no loss, a rate.
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/service_figures.py");
+    let o = Command::new("python3")
+        .args([script, a.join("metrics.fits").to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fig: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(fig["frames_recorded"], fa["metrics.fits"]["rows"], "{fig}");
+    assert_eq!(fig["frames_missing_from_recording"], 0, "{fig}");
+    assert_eq!(fig["frames_lost_by_loop"], 0, "{fig}");
+    let rate = fig["camera_rate_hz"].as_f64().unwrap();
+    assert!(rate > 100.0 && rate < 1100.0, "{fig}");
+    assert!(fig["integrator_median_nm"].as_f64().unwrap() > 1.0, "{fig}");
+
     // A's AOT file: not written after the signal (the recorder stops at
     // once); `pwfcd aot` writes it. aotpy finds nothing SERIOUS or
     // CRITICAL, reads the system, and its measurements and commands are
