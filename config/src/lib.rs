@@ -17,6 +17,45 @@ pub use stability::{integrator_gain_limit, integrator_is_stable};
 /// pipeline's history buffer is sized for it, so n can change at run time.
 pub const MAX_HISTORY: u32 = 16;
 
+/// The online CPUs (/sys/devices/system/cpu/online, a list like "0-3,6"),
+/// whatever this process's affinity; None where the file cannot be read.
+pub fn online_cpus() -> Option<Vec<usize>> {
+    parse_cpu_list(
+        std::fs::read_to_string("/sys/devices/system/cpu/online")
+            .ok()?
+            .trim(),
+    )
+}
+
+/// A kernel CPU list ("0-3,6") as CPU numbers.
+pub fn parse_cpu_list(text: &str) -> Option<Vec<usize>> {
+    let mut cpus = Vec::new();
+    for part in text.split(',').filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (usize, usize) = (a.parse().ok()?, b.parse().ok()?);
+                if b < a || b - a > 65_536 {
+                    return None;
+                }
+                cpus.extend(a..=b);
+            }
+            None => cpus.push(part.parse().ok()?),
+        }
+    }
+    Some(cpus)
+}
+
+fn cpu_list_text(cpus: &[usize]) -> String {
+    match (cpus.first(), cpus.last()) {
+        (Some(a), Some(b)) if b - a + 1 == cpus.len() => format!("{a}-{b}"),
+        _ => cpus
+            .iter()
+            .map(|c| c.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+    }
+}
+
 /// The fewest held-out frames a filter is validated on (0.1 s at 1 kHz).
 pub const MIN_VALIDATION_FRAMES: u32 = 100;
 
@@ -926,17 +965,26 @@ impl Config {
             "camera frames the pipeline may fall behind before the oldest is lost",
         );
         let rt = &self.realtime;
-        let cpus = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1) as f64;
         if rt.cpu != -1 {
-            v.range(
-                "realtime.cpu",
-                rt.cpu as f64,
-                0.0,
-                cpus - 1.0,
-                "the hard-real-time thread is pinned to this CPU (-1: do not pin)",
-            );
+            // The machine's online CPUs, not this process's affinity: an
+            // isolated core (isolcpus) or one outside systemd's CPUAffinity=
+            // is exactly where the RT thread belongs.
+            match online_cpus() {
+                Some(online) if rt.cpu < 0 || !online.contains(&(rt.cpu as usize)) => v.push_str(
+                    "realtime.cpu",
+                    &rt.cpu.to_string(),
+                    &format!("an online CPU ({}) or -1", cpu_list_text(&online)),
+                    "the hard-real-time thread is pinned to this CPU (-1: do not pin)",
+                ),
+                Some(_) => {}
+                None => v.range(
+                    "realtime.cpu",
+                    rt.cpu as f64,
+                    0.0,
+                    1023.0,
+                    "the hard-real-time thread is pinned to this CPU (-1: do not pin)",
+                ),
+            }
         }
         v.range(
             "realtime.sched_fifo_priority",

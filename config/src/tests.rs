@@ -200,3 +200,28 @@ fn validation_frames_zero_is_refused() {
     assert!(err.contains("100 ≤ predictor.validation_frames"), "{err}");
     Config::parse("[predictor]\nvalidation_frames = 100\n", "v.toml", &[]).unwrap();
 }
+
+#[test]
+fn cpu_lists_parse_as_the_kernel_writes_them() {
+    assert_eq!(parse_cpu_list("0-3,6"), Some(vec![0, 1, 2, 3, 6]));
+    assert_eq!(parse_cpu_list("0"), Some(vec![0]));
+    assert_eq!(parse_cpu_list("3-1"), None);
+    assert_eq!(parse_cpu_list("x"), None);
+}
+
+/// realtime.cpu is checked against the machine's online CPUs: one past the
+/// last is refused naming them.
+#[test]
+fn realtime_cpu_must_be_an_online_cpu() {
+    let Some(online) = online_cpus() else { return };
+    let past = online.iter().max().unwrap() + 1;
+    let err = Config::parse(&format!("[realtime]\ncpu = {past}\n"), "c.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&format!("realtime.cpu = {past}")) && err.contains("online CPU"),
+        "{err}"
+    );
+    let last = online.iter().max().unwrap();
+    Config::parse(&format!("[realtime]\ncpu = {last}\n"), "c.toml", &[]).unwrap();
+}

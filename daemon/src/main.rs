@@ -244,6 +244,21 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             action: ConfigAction::Check { file },
         }) => match Config::load(file, &cli.overrides) {
             Ok(cfg) => {
+                // The files the config names, as the daemon will read them.
+                match summary::configured_filter(&cfg) {
+                    Ok(Some(f)) => println!(
+                        "predictor.filter_file = {}: ok (filter {}, n = {}, score {:.3})",
+                        cfg.predictor.filter_file,
+                        f.meta.id,
+                        f.meta.history,
+                        f.meta.validation.score
+                    ),
+                    Ok(None) => {}
+                    Err(e) => {
+                        eprintln!("{}: {e:#}", file.display());
+                        return Ok(ExitCode::from(2));
+                    }
+                }
                 println!(
                     "{}: ok ({} mode, {} Hz, gain {}, latency {} frames)",
                     file.display(),

@@ -45,6 +45,8 @@ pub fn calibrated_pipeline(
     cfg: &Config,
     stop: Option<&std::sync::atomic::AtomicBool>,
 ) -> anyhow::Result<Pipeline> {
+    // A filter file that cannot be used fails before the calibration, not after it.
+    let configured = configured_filter(cfg)?;
     let t1 = Instant::now();
     let calibration = match stop {
         Some(stop) => Calibration::measure(&mut UntilStopped { hw, stop }, cfg),
@@ -62,22 +64,7 @@ pub fn calibrated_pipeline(
         config::MAX_HISTORY as usize,
     );
     pipeline.set_half_precision_gain(cfg.realtime.half_precision_gain);
-    if !cfg.predictor.filter_file.is_empty() {
-        let path = std::path::Path::new(&cfg.predictor.filter_file);
-        let mut filter = crate::filter_file::load(path)
-            .with_context(|| format!("predictor.filter_file = {}", path.display()))?;
-        // No live POL yet: the file's own validation must meet the rule.
-        rtc::filter::accept(
-            &filter.meta.validation,
-            &rtc::predictor::TrainingParams::from_config(cfg),
-            filter.meta.law.is_some(),
-        )
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "predictor.filter_file = {}: the validation recorded in the file does not beat the pure delay by the rule a new filter meets ({e}); the filter is not used",
-                path.display()
-            )
-        })?;
+    if let Some(mut filter) = configured {
         if !filter.meta.outputs_restricted {
             filter.restrict_outputs(pipeline.calibration().controlled_modes.as_ref());
             tracing::info!(
@@ -102,7 +89,7 @@ pub fn calibrated_pipeline(
         pipeline.adopt_filter(filter).map_err(|_| {
             anyhow::anyhow!(
                 "the filter in {} needs predictor.history ≥ its n",
-                path.display()
+                cfg.predictor.filter_file
             )
         })?;
     }
@@ -404,4 +391,28 @@ fn available_memory_bytes() -> Option<u64> {
     let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// predictor.filter_file, loaded and checked by the rule a new filter meets
+/// on the validation recorded in it (there is no live POL yet); None when
+/// no file is configured. `pwfcd config check` runs this too.
+pub fn configured_filter(cfg: &Config) -> anyhow::Result<Option<rtc::filter::Filter>> {
+    if cfg.predictor.filter_file.is_empty() {
+        return Ok(None);
+    }
+    let path = std::path::Path::new(&cfg.predictor.filter_file);
+    let filter = crate::filter_file::load(path)
+        .with_context(|| format!("predictor.filter_file = {}", path.display()))?;
+    rtc::filter::accept(
+        &filter.meta.validation,
+        &rtc::predictor::TrainingParams::from_config(cfg),
+        filter.meta.law.is_some(),
+    )
+    .map_err(|e| {
+        anyhow::anyhow!(
+            "predictor.filter_file = {}: the validation recorded in the file does not beat the pure delay by the rule a new filter meets ({e}); the filter is not used",
+            path.display()
+        )
+    })?;
+    Ok(Some(filter))
 }

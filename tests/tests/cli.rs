@@ -533,3 +533,54 @@ fn simulate_refuses_what_would_fail_after_the_run() {
         );
     }
 }
+
+/// `config check` reads the files the config names as the daemon will: a
+/// missing predictor.filter_file is an error naming it (it passed, and the
+/// daemon failed after calibrating); and realtime.cpu is checked against the
+/// machine's online CPUs, not this process's affinity (pinning to a core
+/// outside CPUAffinity= or an isolated one was refused).
+#[test]
+fn config_check_reads_the_filter_file_and_takes_any_online_cpu() {
+    let file = write_temp("[predictor]\nfilter_file = \"/nonexistent/night1.json\"\n");
+    let err = check_fails(&file);
+    assert!(
+        err.contains("predictor.filter_file = /nonexistent/night1.json")
+            && err.contains("cannot read"),
+        "{err}"
+    );
+    // The daemon refuses it before calibrating.
+    let o = pwfcd()
+        .args([
+            "--set",
+            "predictor.filter_file=/nonexistent/night1.json",
+            "simulate",
+            "--frames",
+            "10",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && stderr.contains("night1") && !stderr.contains("calibrated"),
+        "{stderr}"
+    );
+
+    let online = config::online_cpus().expect("this machine lists its online CPUs");
+    let last = *online.iter().max().unwrap();
+    if last == 0 {
+        return; // one CPU: nothing outside the affinity to pin to
+    }
+    let ok = write_temp(&format!("[realtime]\ncpu = {last}\n"));
+    let o = std::process::Command::new("taskset")
+        .args(["-c", "0"])
+        .arg(pwfc_e2e_tests::pwfcd_path())
+        .args(["config", "check"])
+        .arg(ok.path())
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "CPU {last} refused under taskset -c 0: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
