@@ -528,8 +528,29 @@ impl fmt::Display for Problem {
         write!(
             f,
             "{} = {} is not allowed: allowed {}; {}",
-            self.key, self.value, self.allowed, self.why
+            self.key,
+            Clipped(&self.value),
+            self.allowed,
+            self.why
         )
+    }
+}
+
+/// Text from outside (a value, a parser's message quoting the input) as an
+/// error shows it: at most [`CLIPPED_CHARS`] characters and how many more
+/// there were, so a huge array is not echoed back whole.
+struct Clipped<'a>(&'a str);
+
+const CLIPPED_CHARS: usize = 300;
+
+impl fmt::Display for Clipped<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let total = self.0.chars().count();
+        if total <= CLIPPED_CHARS {
+            return f.write_str(self.0);
+        }
+        let head: String = self.0.chars().take(CLIPPED_CHARS).collect();
+        write!(f, "{head}… ({} more characters)", total - CLIPPED_CHARS)
     }
 }
 
@@ -572,15 +593,17 @@ impl fmt::Display for ConfigError {
                 line,
                 column,
                 message,
-            } => write!(f, "{source}:{line}:{column}: {message}"),
+            } => write!(f, "{source}:{line}:{column}: {}", Clipped(message)),
             ConfigError::Override {
                 assignment,
                 message,
             } => write!(
                 f,
-                "--set {assignment}: {message} (write it as section.key=value, e.g. loop.gain=0.3)"
+                "--set {}: {} (write it as section.key=value, e.g. loop.gain=0.3)",
+                Clipped(assignment),
+                Clipped(message)
             ),
-            ConfigError::Setting { key, message } => write!(f, "{key}: {message}"),
+            ConfigError::Setting { key, message } => write!(f, "{key}: {}", Clipped(message)),
             ConfigError::Invalid { source, problems } => {
                 write!(f, "{source}: {} invalid value(s):", problems.len())?;
                 for p in problems {
@@ -614,6 +637,9 @@ impl Config {
         let config: Config = if overrides.is_empty() {
             toml::from_str(text).map_err(|e| syntax_error(text, source, &e))?
         } else {
+            // The file on its own first: its own errors keep its name, line
+            // and column instead of being blamed on the --set below.
+            toml::from_str::<Config>(text).map_err(|e| syntax_error(text, source, &e))?;
             let mut table: toml::Table = text
                 .parse()
                 .map_err(|e: toml::de::Error| syntax_error(text, source, &e))?;

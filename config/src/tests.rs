@@ -225,3 +225,36 @@ fn realtime_cpu_must_be_an_online_cpu() {
     let last = online.iter().max().unwrap();
     Config::parse(&format!("[realtime]\ncpu = {last}\n"), "c.toml", &[]).unwrap();
 }
+
+/// An error in the file keeps the file's name, line and column when a
+/// --set is also given (it was blamed on the --set).
+#[test]
+fn a_file_error_is_the_files_even_with_an_override() {
+    let text = "[loop]\ngain = 0.5\n\n[sim]\nnoise = \"yes\"\n";
+    let err = Config::parse(text, "f.toml", &["loop.gain=0.3".to_string()])
+        .unwrap_err()
+        .to_string();
+    assert!(err.starts_with("f.toml:5:"), "{err}");
+    assert!(!err.contains("--set"), "{err}");
+}
+
+/// A half-million-element value (2 MB of text) is not echoed back whole: the error stays
+/// short and says how much it left out.
+#[test]
+fn huge_values_are_clipped_in_errors() {
+    let huge = format!(
+        "[sim.turbulence]\nr0_m = [{}]\n",
+        vec!["1.0"; 500_000].join(",")
+    );
+    let err = Config::parse(&huge, "h.toml", &[]).unwrap_err().to_string();
+    assert!(err.len() < 2_000, "{} bytes", err.len());
+    assert!(err.contains("h.toml:2:"), "{err}");
+    let set = format!("sim.turbulence.r0_m=[{}]", vec!["1.0"; 500_000].join(","));
+    let err = Config::parse("", "h.toml", &[set]).unwrap_err().to_string();
+    assert!(
+        err.len() < 2_000 && err.contains("more characters"),
+        "{} bytes: {}",
+        err.len(),
+        &err[..200.min(err.len())]
+    );
+}
