@@ -200,17 +200,21 @@ fn an_observing_dm_gain_scales_the_integrator_gain() {
 
 /// Sky mode, V = 6.5, noise on: the true residual is dominated by fitting
 /// error (90–160 nm, tip/tilt removed), and a gain sweep has a minimum.
+/// Every gain sees the same atmosphere and camera streams (a fresh simulator
+/// from the same seed): the 0.5/0.85 difference, ≈ 2 nm, is smaller than the
+/// spread between successive stretches of the atmosphere, which decided the
+/// test when the gains ran one after the other on one simulator.
 #[test]
 fn sky_residual_is_fitting_error_dominated_and_gain_sweep_has_a_minimum() {
     let cfg = config(&["loop.allow_unstable=true"]);
-    let mut hw = SimulatedAo::new(&cfg);
-    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let cal = Calibration::measure(&mut SimulatedAo::new(&cfg), &cfg).unwrap();
     let mut truths = Vec::new();
     for g in [0.1, 0.5, 0.85] {
         let law = ControlLaw {
             gain: g,
             ..ControlLaw::from_config(&cfg)
         };
+        let mut hw = SimulatedAo::new(&cfg);
         let (rec, truth, clipped) = run(&mut hw, &cal, law, 2500, 500);
         println!("g = {g}: SHWFS {rec:.1} nm, true (tip/tilt removed) {truth:.1} nm, clipped ≤ {clipped}");
         truths.push(truth);
