@@ -9,6 +9,7 @@ pub mod clock;
 pub mod experiment;
 pub mod filter_file;
 pub mod fits;
+pub mod outputs;
 pub mod plots;
 pub mod realtime;
 pub mod record;

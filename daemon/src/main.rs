@@ -305,6 +305,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Some(Command::Train { out, pol, save_pol }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
+            pwfcd::outputs::file(out, "--out")?;
+            if let Some(p) = save_pol {
+                pwfcd::outputs::file(p, "--save-pol")?;
+            }
             summary::train_command(&cfg, out, pol.as_deref(), save_pol.as_deref())?;
             Ok(ExitCode::SUCCESS)
         }
@@ -320,6 +324,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     discard,
                     integrator,
                 } => {
+                    pwfcd::outputs::directory(out, "--out")?;
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
@@ -342,6 +347,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     discard,
                     integrator,
                 } => {
+                    pwfcd::outputs::directory(out, "--out")?;
                     let args = experiment::ScanArgs {
                         integrator: *integrator,
                         out: out.clone(),
@@ -370,6 +376,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
+            if let Some(path) = json {
+                pwfcd::outputs::file(path, "--json")?;
+            }
             let args = benchmark::BenchmarkArgs {
                 seconds: *seconds,
                 rate_hz: *rate,

@@ -584,3 +584,47 @@ fn config_check_reads_the_filter_file_and_takes_any_online_cpu() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// Outputs that cannot be written are found before the run, not after it:
+/// train's prefix, the experiments' directories, the benchmark's JSON. Each
+/// fails at once (before calibration) naming the path.
+#[test]
+fn unwritable_outputs_fail_before_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let a_file = dir.path().join("a-file");
+    std::fs::write(&a_file, "x").unwrap();
+    let missing = dir.path().join("no-such-dir").join("filter");
+    let under_file = a_file.join("out");
+    let (missing, under_file) = (missing.to_str().unwrap(), under_file.to_str().unwrap());
+    for args in [
+        vec!["train", "--out", missing],
+        vec!["experiment", "onoff", "--out", under_file],
+        vec![
+            "experiment",
+            "scan",
+            "--param",
+            "m",
+            "--values",
+            "0,1",
+            "--out",
+            under_file,
+        ],
+        vec!["benchmark", "--seconds", "1", "--json", missing],
+    ] {
+        let t = std::time::Instant::now();
+        let o = pwfcd().args(&args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} was accepted");
+        let path = args.last().unwrap();
+        assert!(stderr.contains(path), "{args:?}: {stderr}");
+        assert!(
+            !stderr.contains("calibrated") && !stderr.contains("panicked"),
+            "{args:?}: {stderr}"
+        );
+        assert!(
+            t.elapsed().as_secs_f64() < 5.0,
+            "{args:?} took {:?}",
+            t.elapsed()
+        );
+    }
+}
