@@ -204,19 +204,16 @@ pub fn simulate(
             );
         }
     }
-    let csv_file = csv
-        .map(|path| {
-            std::fs::File::create(path)
-                .with_context(|| format!("cannot write the CSV file {}", path.display()))
-        })
-        .transpose()?;
+    if let Some(path) = csv {
+        crate::outputs::file(path, "--csv").context("cannot write the CSV file")?;
+    }
     let (mut hw, mut pipeline) = build(cfg)?;
     let mut records: Vec<FrameRecord> = Vec::with_capacity(frames as usize);
     let t0 = Instant::now();
     run_unpaced(&mut hw, &mut pipeline, frames, |r, _| records.push(*r))?;
     let wall = t0.elapsed().as_secs_f64();
-    if let (Some(path), Some(file)) = (csv, csv_file) {
-        write_csv(file, &records).with_context(|| format!("cannot write {}", path.display()))?;
+    if let Some(path) = csv {
+        write_csv(path, &records).with_context(|| format!("cannot write {}", path.display()))?;
     }
     let kept = &records[(settle as usize).min(records.len())..];
     let stat =
@@ -299,8 +296,8 @@ fn print_table(s: &Summary) {
     );
 }
 
-fn write_csv(file: std::fs::File, records: &[FrameRecord]) -> std::io::Result<()> {
-    let mut w = std::io::BufWriter::new(file);
+fn write_csv(path: &Path, records: &[FrameRecord]) -> std::io::Result<()> {
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
     writeln!(
         w,
         "frame,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,open_loop_rms_nm,strehl_k,clipped_actuators,dark_subapertures,compute_ns"

@@ -40,14 +40,11 @@ impl LoopStep {
         pipeline: &mut Pipeline,
     ) -> Result<FrameRecord, HardwareError> {
         hw.read_frame(&mut self.frame)?;
-        let frame_ready_ns = monotonic_ns();
-        pipeline.report_mirror(hw.mirror_command_frame());
-        pipeline.command(&self.frame, &mut self.command);
-        self.command.timestamp_ns = monotonic_ns();
-        hw.apply_command(&self.command)?;
-        let mut step = pipeline.complete();
-        step.compute_ns = (self.command.timestamp_ns - frame_ready_ns) as u32;
-        pipeline.prepare_next();
+        let mirror = hw.mirror_command_frame();
+        let (step, frame_ready_ns) =
+            step_on(pipeline, &self.frame, mirror, &mut self.command, |c| {
+                hw.apply_command(c)
+            })?;
         Ok(FrameRecord {
             step,
             truth: hw.truth(),
@@ -59,6 +56,27 @@ impl LoopStep {
     pub fn command(&self) -> &DmCommand {
         &self.command
     }
+}
+
+/// The step on a frame in hand: the command (the critical path, timed into
+/// `compute_ns` from now until it is ready), `send` it, then complete the
+/// step and prepare the next. Returns the metrics and when the frame was in hand.
+fn step_on<E>(
+    pipeline: &mut Pipeline,
+    frame: &CameraFrame,
+    mirror: Option<Option<u64>>,
+    command: &mut DmCommand,
+    send: impl FnOnce(&DmCommand) -> Result<(), E>,
+) -> Result<(StepMetrics, u64), E> {
+    let frame_ready_ns = monotonic_ns();
+    pipeline.report_mirror(mirror);
+    pipeline.command(frame, command);
+    command.timestamp_ns = monotonic_ns();
+    send(command)?;
+    let mut step = pipeline.complete();
+    step.compute_ns = (command.timestamp_ns - frame_ready_ns) as u32;
+    pipeline.prepare_next();
+    Ok((step, frame_ready_ns))
 }
 
 /// Run `frames` frames unpaced; `on_frame` sees every record and the pipeline
@@ -127,16 +145,16 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
             let Ok(exposed) = recv_spinning(&frame_rx) else {
                 break; // the hardware's thread ended: its error below
             };
-            let frame_ready_ns = monotonic_ns();
-            pipeline.report_mirror(exposed.mirror);
-            pipeline.command(&exposed.frame, &mut command);
-            command.timestamp_ns = monotonic_ns();
-            if command_tx.send(command).is_err() {
-                break;
-            }
-            let mut step = pipeline.complete();
-            step.compute_ns = (command.timestamp_ns - frame_ready_ns) as u32;
-            pipeline.prepare_next();
+            let sent = step_on(
+                pipeline,
+                &exposed.frame,
+                exposed.mirror,
+                &mut command,
+                |c| command_tx.send(*c).map_err(|_| ()),
+            );
+            let Ok((step, frame_ready_ns)) = sent else {
+                break; // the hardware's thread ended: its error below
+            };
             let _ = empty_tx.send(exposed.frame);
             on_frame(
                 &FrameRecord {
