@@ -186,16 +186,13 @@ impl Ocam2k {
                         } else {
                             chunk.electrons[k] as u64
                         };
-                        let out_e = if !cfg.excess_noise {
-                            electrons as f64 * cfg.em_gain
-                        } else if electrons < 5 {
-                            let mut p = 1.0;
-                            for _ in 0..electrons {
-                                p *= 1.0 - draws.uniform();
-                            }
-                            -p.ln() * cfg.em_gain
-                        } else {
+                        // The vector pass settled every count below 5 (rest 1
+                        // is a count ≥ 5, rest 2 one beyond POISSON_STEPS).
+                        debug_assert!(electrons >= 5);
+                        let out_e = if cfg.excess_noise {
                             gamma_large(draws, electrons, cfg.em_gain)
+                        } else {
+                            electrons as f64 * cfg.em_gain
                         };
                         let read_e = law.read_out_e * chunk.z[CHUNK + k];
                         chunk.adu[k] = law.adu(out_e as f32 + read_e);
