@@ -1,7 +1,7 @@
 //! The step's parts at Keck size (308 subapertures, 616 slopes, M = 349,
 //! n = 10, m = 0.4) on frames rendered once: the critical path (frame →
 //! command), what follows it, and the mat-vecs alone, best of five blocks:
-//! `cargo run --release -p pwfc-rtc --example critical_path [-- --half]`.
+//! `cargo run --release -p pwfc-rtc --example critical_path [-- --half] [--gap US]`.
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::Filter;
@@ -20,7 +20,21 @@ fn main() {
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let reconstructor = cal.reconstructor.clone();
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
-    let half = std::env::args().any(|a| a == "--half");
+    let args: Vec<String> = std::env::args().collect();
+    let half = args.iter().any(|a| a == "--half");
+    // --gap US: idle that long after each frame's preparation, as the
+    // service does until the next frame arrives (0: back to back).
+    let gap_ns = args
+        .iter()
+        .position(|a| a == "--gap")
+        .map(|i| {
+            let us: f64 = args
+                .get(i + 1)
+                .and_then(|v| v.parse().ok())
+                .expect("--gap takes microseconds");
+            (us * 1e3) as u64
+        })
+        .unwrap_or(0);
     p.set_half_precision_gain(half);
     let mut frames = Vec::new();
     let mut cmd = DmCommand::default();
@@ -56,6 +70,9 @@ fn main() {
             let t2 = protocol::monotonic_ns();
             p.prepare_next();
             let t3 = protocol::monotonic_ns();
+            while protocol::monotonic_ns() < t3 + gap_ns {
+                std::hint::spin_loop();
+            }
             c += t1 - t0;
             a += t2 - t1;
             q += t3 - t2;
@@ -82,8 +99,15 @@ fn main() {
         std::hint::black_box(&sl);
     }
     let centroids = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    let t = Instant::now();
+    for _ in 0..5000 {
+        p.calibration().centroider.centroids(&frames[0], &mut sl);
+        std::hint::black_box(&sl);
+    }
+    let centroids_hot = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
     println!(
-        "{{\"half_precision_gain\": {half}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"centroids_us\": {centroids:.1}, \"one_matrix_steps\": {}}}",
+        "{{\"half_precision_gain\": {half}, \"gap_us\": {}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"centroids_us\": {centroids:.1}, \"centroids_hot_us\": {centroids_hot:.1}, \"one_matrix_steps\": {}}}",
+        gap_ns / 1000,
         p.one_matrix_steps()
     );
 }

@@ -95,61 +95,220 @@ impl Centroider {
     }
 }
 
-kernels::simd! {
-    /// [`Centroider::centroids`] for 4 × 4 pixels (the OCAM2k's and the
-    /// simulator's): each subaperture's 16 thresholded pixels as one
-    /// vector, the three sums by halving (8 lanes at a time), so no chain
-    /// of dependent additions per pixel.
-    fn centroids_4x4(
-        pixels: &[u16],
-        origins: &[usize],
-        dark_adu: &[f32],
-        threshold_adu: f32,
-        slopes_px: &mut [f32],
-    ) -> u32 {
-        const WX: [f32; 16] = [
-            0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5,
-        ];
-        const WY: [f32; 16] = [
-            0.5, 0.5, 0.5, 0.5, 1.5, 1.5, 1.5, 1.5, 2.5, 2.5, 2.5, 2.5, 3.5, 3.5, 3.5, 3.5,
-        ];
-        let n = origins.len();
-        let mut dark_subs = 0;
-        for (s, (&origin, dark)) in origins.iter().zip(dark_adu.chunks_exact(16)).enumerate() {
-            let mut v = [0.0f32; 16];
-            for y in 0..4 {
-                let row = &pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + 4];
-                for x in 0..4 {
-                    v[4 * y + x] = (row[x] as f32 - dark[4 * y + x] - threshold_adu).max(0.0);
-                }
-            }
-            let (mut a, mut b, mut c) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
-            for i in 0..8 {
-                a[i] = v[i] + v[i + 8];
-                b[i] = v[i] * WX[i] + v[i + 8] * WX[i + 8];
-                c[i] = v[i] * WY[i] + v[i + 8] * WY[i + 8];
-            }
-            let half = |z: [f32; 8]| {
-                let q = [z[0] + z[4], z[1] + z[5], z[2] + z[6], z[3] + z[7]];
-                (q[0] + q[2]) + (q[1] + q[3])
-            };
-            let (sum, sx, sy) = (half(a), half(b), half(c));
-            if sum > 0.0 {
-                slopes_px[s] = sx / sum - 2.0;
-                slopes_px[n + s] = sy / sum - 2.0;
-            } else {
-                slopes_px[s] = 0.0;
-                slopes_px[n + s] = 0.0;
-                dark_subs += 1;
+/// [`Centroider::centroids`] for 4 × 4 pixels (the OCAM2k's and the
+/// simulator's): AVX2 where the CPU has it, else the same sums in plain
+/// code; both give the same bits.
+fn centroids_4x4(
+    pixels: &[u16],
+    origins: &[usize],
+    dark_adu: &[f32],
+    threshold_adu: f32,
+    slopes_px: &mut [f32],
+) -> u32 {
+    let n = origins.len();
+    assert!(
+        dark_adu.len() == 16 * n && slopes_px.len() == 2 * n,
+        "centroids: {n} subapertures need {} dark pixels and {} slopes",
+        16 * n,
+        2 * n
+    );
+    let last = 3 * FRAME_WIDTH + 4;
+    assert!(
+        origins
+            .iter()
+            .all(|&o| o.checked_add(last).is_some_and(|e| e <= pixels.len())),
+        "centroids: a subaperture lies outside the frame"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if kernels::has_avx2_fma() {
+        // SAFETY: AVX2 checked just above; every subaperture's four rows of
+        // four pixels, its dark pixels and its two slopes are inside their
+        // slices (asserted above).
+        return unsafe { centroids_4x4_avx2(pixels, origins, dark_adu, threshold_adu, slopes_px) };
+    }
+    centroids_4x4_plain(pixels, origins, dark_adu, threshold_adu, slopes_px)
+}
+
+/// The slope pair from the three sums, or none for a dark subaperture.
+#[inline(always)]
+fn slope_pair(sum: f32, sx: f32, sy: f32) -> Option<(f32, f32)> {
+    (sum > 0.0).then(|| (sx / sum - 2.0, sy / sum - 2.0))
+}
+
+/// x weights (pixel centres) of a subaperture's 16 pixels, row by row, and
+/// the y weights.
+const WX: [f32; 16] = [
+    0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5, 0.5, 1.5, 2.5, 3.5,
+];
+const WY: [f32; 16] = [
+    0.5, 0.5, 0.5, 0.5, 1.5, 1.5, 1.5, 1.5, 2.5, 2.5, 2.5, 2.5, 3.5, 3.5, 3.5, 3.5,
+];
+
+/// Each subaperture's 16 thresholded pixels v as two halves of eight, the
+/// three sums by halving: (v[i] + v[i+8]), then lanes i and i+4, then
+/// (0 + 2) + (1 + 3) — the order the AVX2 path adds in.
+fn centroids_4x4_plain(
+    pixels: &[u16],
+    origins: &[usize],
+    dark_adu: &[f32],
+    threshold_adu: f32,
+    slopes_px: &mut [f32],
+) -> u32 {
+    let n = origins.len();
+    let mut dark_subs = 0;
+    for (s, (&origin, dark)) in origins.iter().zip(dark_adu.chunks_exact(16)).enumerate() {
+        let mut v = [0.0f32; 16];
+        for y in 0..4 {
+            let row = &pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + 4];
+            for x in 0..4 {
+                v[4 * y + x] = (row[x] as f32 - dark[4 * y + x] - threshold_adu).max(0.0);
             }
         }
-        dark_subs
+        let (mut a, mut b, mut c) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+        for i in 0..8 {
+            a[i] = v[i] + v[i + 8];
+            b[i] = v[i] * WX[i] + v[i + 8] * WX[i + 8];
+            c[i] = v[i] * WY[i] + v[i + 8] * WY[i + 8];
+        }
+        let half = |z: [f32; 8]| {
+            let q = [z[0] + z[4], z[1] + z[5], z[2] + z[6], z[3] + z[7]];
+            (q[0] + q[2]) + (q[1] + q[3])
+        };
+        let (x, y) = slope_pair(half(a), half(b), half(c)).unwrap_or_else(|| {
+            dark_subs += 1;
+            (0.0, 0.0)
+        });
+        slopes_px[s] = x;
+        slopes_px[n + s] = y;
     }
+    dark_subs
+}
+
+/// The AVX2 form of [`centroids_4x4_plain`]: rows 0–1 and rows 2–3 of a
+/// subaperture are one vector each (two 8-byte loads, widened to f32), and
+/// the three 8-lane sums are halved together. ≈ 25 instructions per
+/// subaperture, against a scalar conversion per pixel before.
+///
+/// # Safety
+/// AVX2 and FMA; `dark_adu` holds 16 per origin, `slopes_px` 2 per origin,
+/// and every origin's rows lie inside `pixels` (checked by [`centroids_4x4`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn centroids_4x4_avx2(
+    pixels: &[u16],
+    origins: &[usize],
+    dark_adu: &[f32],
+    threshold_adu: f32,
+    slopes_px: &mut [f32],
+) -> u32 {
+    use std::arch::x86_64::*;
+    let n = origins.len();
+    let (px, dk, out) = (pixels.as_ptr(), dark_adu.as_ptr(), slopes_px.as_mut_ptr());
+    let thr = _mm256_set1_ps(threshold_adu);
+    let zero = _mm256_setzero_ps();
+    let wx = _mm256_loadu_ps(WX.as_ptr());
+    let (wy0, wy1) = (
+        _mm256_loadu_ps(WY.as_ptr()),
+        _mm256_loadu_ps(WY.as_ptr().add(8)),
+    );
+    let row = |p: *const u16| _mm_loadl_epi64(p as *const __m128i);
+    let widen = |a: __m128i, b: __m128i| {
+        _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(_mm_unpacklo_epi64(a, b)))
+    };
+    // [z0+z4, z1+z5, z2+z6, z3+z7]
+    let fold = |z: __m256| _mm_add_ps(_mm256_castps256_ps128(z), _mm256_extractf128_ps(z, 1));
+    let mut dark_subs = 0;
+    for (s, &origin) in origins.iter().enumerate() {
+        let p = px.add(origin);
+        let top = widen(row(p), row(p.add(FRAME_WIDTH)));
+        let bottom = widen(row(p.add(2 * FRAME_WIDTH)), row(p.add(3 * FRAME_WIDTH)));
+        let d = dk.add(16 * s);
+        let v0 = _mm256_max_ps(
+            _mm256_sub_ps(_mm256_sub_ps(top, _mm256_loadu_ps(d)), thr),
+            zero,
+        );
+        let v1 = _mm256_max_ps(
+            _mm256_sub_ps(_mm256_sub_ps(bottom, _mm256_loadu_ps(d.add(8))), thr),
+            zero,
+        );
+        let a = fold(_mm256_add_ps(v0, v1));
+        let b = fold(_mm256_add_ps(_mm256_mul_ps(v0, wx), _mm256_mul_ps(v1, wx)));
+        let c = fold(_mm256_add_ps(
+            _mm256_mul_ps(v0, wy0),
+            _mm256_mul_ps(v1, wy1),
+        ));
+        // (q0 + q2) + (q1 + q3) for a and b at once, then for c.
+        let ab = _mm_add_ps(_mm_unpacklo_ps(a, b), _mm_unpackhi_ps(a, b));
+        let ab = _mm_add_ps(ab, _mm_movehl_ps(ab, ab));
+        let cc = _mm_add_ps(c, _mm_movehl_ps(c, c));
+        let sum = _mm_cvtss_f32(ab);
+        let sx = _mm_cvtss_f32(_mm_shuffle_ps(ab, ab, 1));
+        let sy = _mm_cvtss_f32(_mm_add_ss(cc, _mm_shuffle_ps(cc, cc, 1)));
+        let (x, y) = slope_pair(sum, sx, sy).unwrap_or_else(|| {
+            dark_subs += 1;
+            (0.0, 0.0)
+        });
+        *out.add(s) = x;
+        *out.add(n + s) = y;
+    }
+    dark_subs
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The AVX2 kernel gives the plain kernel's bits on noisy frames with
+    /// pixels below the dark, at the threshold and saturated.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_centroids_equal_the_plain_ones_bit_for_bit() {
+        if !kernels::has_avx2_fma() {
+            return;
+        }
+        let origins: Vec<usize> = (0..57)
+            .map(|i| (8 + 4 * (i % 19)) + (12 + 4 * (i / 19)) * FRAME_WIDTH)
+            .collect();
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let dark: Vec<f32> = (0..57 * 16)
+            .map(|_| 390.0 + (next() % 200) as f32 * 0.1)
+            .collect();
+        for _ in 0..20 {
+            let mut frame = CameraFrame::new_boxed();
+            for p in frame.pixels.iter_mut() {
+                *p = match next() % 10 {
+                    0 => u16::MAX,
+                    1 => 0,
+                    _ => 380 + (next() % 3000) as u16,
+                };
+            }
+            let (mut a, mut b) = (vec![f32::NAN; 114], vec![f32::NAN; 114]);
+            let da = centroids_4x4_plain(&frame.pixels, &origins, &dark, 20.0, &mut a);
+            // SAFETY: AVX2 checked above; the origins lie inside the frame.
+            let db = unsafe { centroids_4x4_avx2(&frame.pixels, &origins, &dark, 20.0, &mut b) };
+            assert_eq!(da, db);
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!(x.to_bits(), y.to_bits());
+            }
+        }
+    }
+
+    /// A subaperture whose last row would fall off the frame is refused
+    /// before any pixel is read.
+    #[test]
+    #[should_panic(expected = "outside the frame")]
+    fn a_subaperture_outside_the_frame_is_refused() {
+        let frame = CameraFrame::new_boxed();
+        let origin = frame.pixels.len() - 2 * FRAME_WIDTH;
+        let c = Centroider::new(&[(origin % FRAME_WIDTH, origin / FRAME_WIDTH)], 4, 0.0);
+        c.centroids(&frame, &mut [0.0; 2]);
+    }
 
     /// The 4 × 4 path against the plain centre of gravity of every pixel,
     /// in f64, on spots anywhere in their subapertures and a dark one.
