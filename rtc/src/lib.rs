@@ -10,6 +10,7 @@ pub mod law;
 pub mod pipeline;
 pub mod predictor;
 pub mod runner;
+pub mod supervisor;
 
 pub use calibration::Calibration;
 pub use law::ControlLaw;

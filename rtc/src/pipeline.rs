@@ -113,6 +113,10 @@ pub struct Pipeline {
     /// Frames whose command came from the one-matrix path.
     one_matrix_steps: u64,
     filter: Option<Box<Filter>>,
+    /// A filter the loop-health supervisor took out of service
+    /// ([`Pipeline::veto_filter`]): while it is the one in service, the
+    /// integrator runs.
+    vetoed_filter: Option<u64>,
 }
 
 impl Pipeline {
@@ -172,6 +176,7 @@ impl Pipeline {
             steps: 0,
             one_matrix_steps: 0,
             filter: None,
+            vetoed_filter: None,
         };
         pipeline.refresh_gains();
         pipeline
@@ -343,7 +348,33 @@ impl Pipeline {
         self.predicting = self.closed
             && self.mode == ControllerMode::Predictor
             && self.law.mix > 0.0
-            && self.filter_fits();
+            && self.filter_fits()
+            && !self.filter_vetoed();
+    }
+
+    /// Take filter `id` out of service from the next frame (the integrator
+    /// runs) until another filter arrives or [`Pipeline::clear_veto`]; the
+    /// requested mode stays. Allocation-free.
+    pub fn veto_filter(&mut self, id: u64) {
+        self.vetoed_filter = Some(id);
+        self.update_predicting();
+    }
+
+    /// Let a vetoed filter run again (the operator asked for the predictor).
+    pub fn clear_veto(&mut self) {
+        self.vetoed_filter = None;
+        self.update_predicting();
+    }
+
+    /// Whether the filter in service is the one vetoed.
+    pub fn filter_vetoed(&self) -> bool {
+        self.vetoed_filter.is_some()
+            && self.filter.as_ref().map(|f| f.meta.id) == self.vetoed_filter
+    }
+
+    /// The high-order command of the last frame, nm.
+    pub fn command_nm(&self) -> &[f32; N_ACTUATORS] {
+        &self.command_nm
     }
 
     /// Off the real-time thread: attach F₀R for this loop's reconstructor
