@@ -374,6 +374,9 @@ pub struct Status {
     pub telemetry_dropped: u64,
     pub filter: Option<FilterStatus>,
     pub worker: WorkerStatus,
+    /// The loop-health supervisor (None: supervisor.enabled = false).
+    #[serde(default)]
+    pub supervisor: Option<SupervisorStatus>,
     /// The running settings, key → value.
     pub settings: serde_json::Map<String, serde_json::Value>,
 }
@@ -430,6 +433,30 @@ pub struct WorkerStatus {
     pub building: bool,
     pub pol_gaps: u64,
     pub last_rejection: Option<String>,
+}
+
+/// What the loop-health supervisor sees (rtc::supervisor).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SupervisorStatus {
+    /// Its shadow integrator has settled (after start, a lost frame or a new gain).
+    pub settled: bool,
+    /// The predictor's RMS residual over the current window / the shadow
+    /// integrator's (None before a predictor frame was judged).
+    pub residual_ratio: Option<f64>,
+    /// Its RMS command / the shadow integrator's, likewise.
+    pub command_ratio: Option<f64>,
+    /// Predictor frames in the window, of `window_frames`.
+    pub window_fill: u64,
+    pub window_frames: u64,
+    /// Predictor frames not judged because a deadline was missed or frames
+    /// were lost just before (late commands the shadow does not model).
+    #[serde(default)]
+    pub frames_skipped: u64,
+    /// The filter taken out of service, while it is.
+    pub vetoed_filter: Option<u64>,
+    pub reverts: u64,
+    /// The last revert as a sentence (filter, frame, reason, figures).
+    pub last_revert: Option<String>,
 }
 
 #[cfg(test)]

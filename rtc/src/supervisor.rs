@@ -26,8 +26,8 @@
 //! shadow's threefold over the last [`RUNAWAY_FRAMES`] frames. A revert
 //! vetoes the filter in service ([`crate::Pipeline::veto_filter`]): the
 //! predictor returns only with a new filter (one that validated) or when the
-//! operator asks for it again, and the new filter is judged on a fresh
-//! window, so the loop cannot flap faster than the filters are rebuilt.
+//! operator asks for it again, and either is judged on a fresh window, so
+//! the loop cannot flap faster than the filters are rebuilt.
 //!
 //! Allocation-free after [`Supervisor::new`]: it could run on the real-time
 //! thread; the service runs it on the telemetry thread.
@@ -40,6 +40,14 @@ use serde::{Deserialize, Serialize};
 pub const RUNAWAY_FRAMES: usize = 20;
 /// Residual ratio (RMS over [`RUNAWAY_FRAMES`]) that reverts at once.
 pub const RUNAWAY_RATIO: f64 = 3.0;
+/// Frames after a disturbed one (a missed deadline, a lost frame) that are
+/// not judged: the live loop then carries late commands the shadow does
+/// not model, whichever controller runs.
+pub const DISTURBANCE_FRAMES: u64 = 20;
+/// Frames the vetoed filter may still be seen running the predictor after
+/// a revert (the veto travels to the real-time thread); beyond them the
+/// operator has re-admitted it, and it is judged afresh.
+pub const VETO_GRACE_FRAMES: u64 = 50;
 
 /// Why the predictor was reverted.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -116,6 +124,10 @@ pub struct Observation<'a> {
     pub residual_nm: &'a [f32],
     pub command_nm: &'a [f32],
     pub clipped: u32,
+    /// The frame's command missed its deadline (or frames were lost
+    /// before it): this frame and the next [`DISTURBANCE_FRAMES`] are not
+    /// judged, the shadow runs on.
+    pub disturbed: bool,
 }
 
 /// The supervisor's figures now, for status.
@@ -130,6 +142,8 @@ pub struct Health {
     pub command_ratio: f64,
     /// Predictor frames in the current window.
     pub window_fill: u64,
+    /// Predictor frames left out after disturbances, so far.
+    pub frames_skipped: u64,
     /// The filter the supervisor took out of service, while it is vetoed.
     pub vetoed_filter: Option<u64>,
     pub reverts: u64,
@@ -210,12 +224,17 @@ pub struct Supervisor {
     leak: f32,
     last_frame: Option<u64>,
     settle_left: u64,
+    /// Frames still to pass unjudged after a disturbance.
+    quiet_left: u64,
+    frames_skipped: u64,
     window: Window,
     runaway: Window,
     /// The filter judged in `window` and its predictor frames so far.
     judging: Option<u64>,
     frames_predicting: u64,
     vetoed: Option<u64>,
+    /// Predictor frames of the vetoed filter seen since the veto.
+    vetoed_seen: u64,
     reverts: u64,
 }
 
@@ -244,11 +263,14 @@ impl Supervisor {
             leak: f32::NAN,
             last_frame: None,
             settle_left: settings.settle_frames as u64,
+            quiet_left: 0,
+            frames_skipped: 0,
             window: Window::new(settings.window_frames as usize),
             runaway: Window::new(RUNAWAY_FRAMES),
             judging: None,
             frames_predicting: 0,
             vetoed: None,
+            vetoed_seen: 0,
             reverts: 0,
         }
     }
@@ -279,6 +301,7 @@ impl Supervisor {
                 f64::NAN
             },
             window_fill: self.window.len as u64,
+            frames_skipped: self.frames_skipped,
             vetoed_filter: self.vetoed,
             reverts: self.reverts,
         }
@@ -316,7 +339,23 @@ impl Supervisor {
             self.settle_left -= 1;
             return None;
         }
-        if !o.predicting || self.vetoed == Some(o.filter_id) {
+        if o.predicting && self.vetoed == Some(o.filter_id) {
+            self.vetoed_seen += 1;
+            if self.vetoed_seen <= VETO_GRACE_FRAMES {
+                return None;
+            }
+            // Still predicting long after the veto: the operator re-admitted it.
+            self.vetoed = None;
+        }
+        if !o.predicting {
+            return None;
+        }
+        if o.disturbed {
+            self.quiet_left = DISTURBANCE_FRAMES + 1;
+        }
+        if self.quiet_left > 0 {
+            self.quiet_left -= 1;
+            self.frames_skipped += 1;
             return None;
         }
         if self.judging != Some(o.filter_id) {
@@ -369,6 +408,7 @@ impl Supervisor {
             clipped_mean: w.mean(CLIPPED),
         };
         self.vetoed = Some(o.filter_id);
+        self.vetoed_seen = 0;
         self.judging = None;
         self.reverts += 1;
         self.window.clear();
@@ -442,6 +482,8 @@ mod tests {
         /// The same shadow, fed the same POL: the independent baseline.
         twin: Supervisor,
         k: u64,
+        /// The next frames' commands missed their deadlines.
+        disturbed: bool,
     }
 
     impl Run {
@@ -450,6 +492,7 @@ mod tests {
                 judged: Supervisor::new(s, M, 4000.0, latency),
                 twin: Supervisor::new(s, M, 4000.0, latency),
                 k: 1000,
+                disturbed: false,
             }
         }
 
@@ -486,6 +529,7 @@ mod tests {
                 residual_nm: &zeros,
                 command_nm: &zeros,
                 clipped: 0,
+                disturbed: false,
             });
             let r: Vec<f32> = self
                 .twin
@@ -504,6 +548,7 @@ mod tests {
                 residual_nm: &r,
                 command_nm: &c,
                 clipped,
+                disturbed: self.disturbed,
             })
         }
     }
@@ -527,6 +572,7 @@ mod tests {
                 residual_nm: &[0.0; M],
                 command_nm: &[0.0; M],
                 clipped: 0,
+                disturbed: false,
             });
             let mut next = [0.0f64; M];
             for a in 0..M {
@@ -560,7 +606,8 @@ mod tests {
     fn a_worse_residual_is_reverted_after_one_window() {
         let mut run = Run::new(&settings(), 2.0);
         let mut verdicts = Vec::new();
-        for i in 0..400 {
+        // Within the grace after the revert the filter may still be seen.
+        for i in 0..150 + VETO_GRACE_FRAMES as usize {
             if let Some(r) = run.frame(7, true, 1.2, 0) {
                 verdicts.push((i, r));
             }
@@ -587,6 +634,17 @@ mod tests {
             }
         }
         assert_eq!(new, Some((99, 8)));
+    }
+
+    /// The vetoed filter still predicting after the grace: the operator
+    /// re-admitted it, and it is judged again on a full window.
+    #[test]
+    fn a_readmitted_filter_is_judged_again() {
+        let mut run = Run::new(&settings(), 2.0);
+        let first = (0..400).find_map(|i| run.frame(7, true, 1.2, 0).map(|_| i));
+        assert_eq!(first, Some(149));
+        let again = (0..400).find_map(|i| run.frame(7, true, 1.2, 0).map(|_| i));
+        assert_eq!(again, Some(VETO_GRACE_FRAMES as usize + 100 - 1));
     }
 
     #[test]
@@ -621,6 +679,29 @@ mod tests {
             }
         }
         assert_eq!(reason, Some((Reason::Command, true)));
+    }
+
+    /// Frames after a missed deadline are not judged: a burst of late
+    /// commands does not revert a filter, and judging resumes after.
+    #[test]
+    fn disturbed_frames_are_not_judged() {
+        let mut run = Run::new(&settings(), 2.0);
+        for _ in 0..60 {
+            assert_eq!(run.frame(3, true, 1.0, 0), None);
+        }
+        run.disturbed = true;
+        for _ in 0..10 {
+            assert_eq!(run.frame(3, true, 8.0, 0), None, "a stall's burst");
+        }
+        run.disturbed = false;
+        for _ in 0..DISTURBANCE_FRAMES {
+            assert_eq!(run.frame(3, true, 8.0, 0), None, "its aftermath");
+        }
+        assert_eq!(run.judged.health().frames_skipped, 10 + DISTURBANCE_FRAMES);
+        let r = run.frame(3, true, 8.0, 0);
+        assert_eq!(r.map(|r| r.reason), None, "one frame is not a runaway");
+        let r = (0..RUNAWAY_FRAMES).find_map(|_| run.frame(3, true, 8.0, 0));
+        assert_eq!(r.map(|r| r.reason), Some(Reason::Runaway));
     }
 
     #[test]

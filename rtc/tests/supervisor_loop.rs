@@ -83,6 +83,7 @@ fn run(
             residual_nm: p.residual_nm(),
             command_nm: p.command_nm(),
             clipped: r.step.clipped_actuators,
+            disturbed: false,
         });
         if i >= 400 {
             residual.push(r.step.residual_rms_nm as f64);

@@ -17,6 +17,10 @@ pub const SHORT_TRAINING: &[&str] = &[
     "predictor.alpha_relative=0.1",
     "predictor.max_validation_score=3",
     "predictor.mix=0.3",
+    // Filters this poor (up to 3× the delay's error, n = 2) are often worse
+    // than the integrator, and the loop-health supervisor would take them
+    // out of service; tests of the supervisor turn it back on.
+    "supervisor.enabled=false",
 ];
 
 /// `pwfcd record`'s numpy rows, as a test reads them back.

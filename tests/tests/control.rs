@@ -635,6 +635,79 @@ fn a_saved_filter_loads_back_after_validation_on_live_pol() {
     );
 }
 
+/// The loop-health supervisor in the service: on a mirror whose stroke
+/// (500 nm) the atmosphere exceeds, every predictor window clips more
+/// actuators than supervisor.max_clipped_actuators = 0 allows, so the
+/// first filter is taken out of service after settle + one window; status
+/// says why, the integrator runs while the predictor stays requested, and
+/// `pwfcctl mode predictor` re-admits the filter, which is judged (and
+/// reverted) again.
+#[test]
+fn the_supervisor_takes_a_degrading_filter_out_and_the_operator_can_readmit_it() {
+    let _one = serial();
+    let site = Site::new("ctl-supervisor");
+    let mut daemon = site.start(
+        &[
+            "supervisor.enabled=true",
+            "sim.dm.stroke_nm=500",
+            "supervisor.max_clipped_actuators=0",
+            "supervisor.window_frames=300",
+        ],
+        &[],
+    );
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let s = wait_status(
+        &site.socket,
+        Duration::from_secs(90),
+        "the supervisor's first revert",
+        |s| s["supervisor"]["reverts"].as_u64() >= Some(1),
+    );
+    let id = s["supervisor"]["vetoed_filter"]
+        .as_u64()
+        .expect("a vetoed filter");
+    let s = wait_status(
+        &site.socket,
+        Duration::from_secs(5),
+        "the integrator running",
+        |s| s["mode_running"] == "integrator",
+    );
+    assert_eq!(s["mode_requested"], "predictor", "{s:#}");
+    let reason = s["mode_reason"].as_str().unwrap_or_default();
+    assert!(
+        reason.contains("loop-health supervisor")
+            && reason.contains(&format!("filter {id}"))
+            && reason.contains("stroke limit"),
+        "{reason}"
+    );
+    let (code, table, _) = ctl(&site.socket, &["status"]);
+    assert_eq!(code, 0);
+    assert!(
+        table.contains(&format!("filter {id} out of service")),
+        "{table}"
+    );
+    // The operator re-admits it: it predicts again, and is judged again.
+    let (code, out, err) = ctl(&site.socket, &["mode", "predictor"]);
+    assert_eq!(code, 0, "{out}{err}");
+    wait_status(
+        &site.socket,
+        Duration::from_secs(5),
+        "the predictor re-admitted",
+        |s| s["mode_running"] == "predictor",
+    );
+    wait_status(
+        &site.socket,
+        Duration::from_secs(30),
+        "a second revert",
+        |s| s["supervisor"]["reverts"].as_u64() >= Some(2) && s["mode_running"] == "integrator",
+    );
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains(&format!("loop-health supervisor: filter {id} reverted")),
+        "{log}"
+    );
+}
+
 /// SIGTERM during calibration ends the daemon cleanly (exit 0) at once;
 /// SIGUSR1 then never kills it.
 #[test]

@@ -384,10 +384,37 @@ fn status_table(s: &Status) -> String {
             if w.building { " | building" } else { "" }
         ),
     );
+    row("supervisor", supervisor_line(s.supervisor.as_ref()));
     for (k, v) in &s.settings {
         row(k, v.to_string());
     }
     t
+}
+
+/// The loop-health supervisor in one line.
+fn supervisor_line(v: Option<&control::SupervisorStatus>) -> String {
+    let Some(v) = v else {
+        return "off (supervisor.enabled = false): nothing reverts a predictor that degrades the loop".into();
+    };
+    let now = match (v.vetoed_filter, v.residual_ratio) {
+        (Some(id), _) => format!("filter {id} out of service"),
+        (None, _) if !v.settled => "shadow integrator settling".into(),
+        (None, Some(r)) => format!(
+            "watching: residual {r:.2}×, commands {:.2}× the shadow integrator's over {} of {} frames",
+            v.command_ratio.unwrap_or(f64::NAN),
+            v.window_fill,
+            v.window_frames
+        ),
+        (None, None) => "watching (no predictor frames yet)".into(),
+    };
+    format!(
+        "{now} | {} predictor frames skipped after missed deadlines | reverts {}{}",
+        v.frames_skipped,
+        v.reverts,
+        v.last_revert
+            .as_ref()
+            .map_or(String::new(), |r| format!(" | last: {r}"))
+    )
 }
 
 fn watch(client: &mut Client, command: &Command, json: bool) -> Result<(), Failure> {

@@ -117,6 +117,8 @@ pub struct Shared {
     pub counters: Arc<RtCounters>,
     pub worker: Arc<WorkerControl>,
     pub live: Arc<Mutex<control::LoopWindow>>,
+    /// The loop-health supervisor's figures (None: supervisor.enabled = false).
+    pub supervisor: Option<Arc<Mutex<control::SupervisorStatus>>>,
     pub stop: Arc<AtomicBool>,
     pub access: Access,
     pub started: Instant,
@@ -489,6 +491,13 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             }
             let old =
                 ControllerMode::from_u32(s.counters.state.mode_requested.load(Ordering::Relaxed));
+            if mode == ControllerMode::Predictor && predictor_vetoed(s).is_some() {
+                tracing::warn!(
+                    uid,
+                    filter = s.counters.state.filter_id.load(Ordering::Relaxed),
+                    "control socket: the operator re-admits the filter the loop-health supervisor took out of service"
+                );
+            }
             match send(s, Request::Mode(mode)) {
                 Ok(frame) => {
                     tracing::info!(uid, old = ?old.map(|m| m.name()), new = mode.name(), frame, "control socket: mode changed");
@@ -630,6 +639,22 @@ fn predictor_unavailable(s: &Shared) -> Option<String> {
     None
 }
 
+/// Why the supervisor holds the predictor back, while it does (`pwfcctl
+/// mode predictor` overrides it, so this is status's reason, not a refusal).
+fn predictor_vetoed(s: &Shared) -> Option<String> {
+    if !s.counters.state.filter_vetoed.load(Ordering::Relaxed) {
+        return None;
+    }
+    let why = s
+        .supervisor
+        .as_ref()
+        .and_then(|v| v.lock().unwrap().last_revert.clone())
+        .unwrap_or_else(|| "the loop degraded".into());
+    Some(format!(
+        "the loop-health supervisor took the filter out of service: {why}; the predictor returns with the next filter that validates, or now with pwfcctl mode predictor"
+    ))
+}
+
 fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Reply {
     let v = match json_to_toml(&value) {
         Some(v) => v,
@@ -734,7 +759,7 @@ pub fn status(s: &Shared) -> Status {
     });
     let mode_reason = match (requested, running) {
         (Some(ControllerMode::Predictor), Some(ControllerMode::Integrator)) => {
-            predictor_unavailable(s)
+            predictor_unavailable(s).or_else(|| predictor_vetoed(s))
         }
         _ => None,
     };
@@ -763,6 +788,7 @@ pub fn status(s: &Shared) -> Status {
             pol_gaps: w.pol_gaps,
             last_rejection: w.last_rejection.clone(),
         },
+        supervisor: s.supervisor.as_ref().map(|v| v.lock().unwrap().clone()),
         settings: settings(&cfg),
     }
 }

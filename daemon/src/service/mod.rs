@@ -11,6 +11,7 @@
 
 pub mod camera;
 pub mod control;
+pub mod health;
 pub mod iox;
 pub mod rt;
 pub mod trs;
@@ -166,6 +167,17 @@ pub fn run_with(
     let worker_control = Arc::new(WorkerControl::new(cfg));
     let _ = worker_slot.set(worker_control.clone());
     let live = Arc::new(Mutex::new(protocol::control::LoopWindow::default()));
+    // The loop-health supervisor, on the telemetry thread.
+    let (vetoes_tx, vetoes_rx) = rtrb::RingBuffer::new(16);
+    let supervisor_status = Arc::new(Mutex::new(protocol::control::SupervisorStatus::default()));
+    let watch = cfg.supervisor.enabled.then(|| {
+        health::Watch::new(
+            cfg,
+            pipeline.calibration().stroke_nm,
+            vetoes_tx,
+            supervisor_status.clone(),
+        )
+    });
 
     let trs = {
         let (cfg, names, counters, ws, live, stop) = (
@@ -180,7 +192,16 @@ pub fn run_with(
             .name("pwfc-trs".into())
             .spawn(move || {
                 let _stop = StopOnExit(stop.clone());
-                trs::run(&cfg, &names, tel_rx, counters, ws, live, stop.clone())
+                trs::run(
+                    &cfg,
+                    &names,
+                    tel_rx,
+                    counters,
+                    ws,
+                    live,
+                    watch,
+                    stop.clone(),
+                )
             })?
     };
     let workers = worker::spawn(
@@ -205,6 +226,7 @@ pub fn run_with(
             filters_in: filters_rx,
             filters_out: retired_tx,
             requests: requests_rx,
+            vetoes: vetoes_rx,
             commands: sink,
             counters: counters.clone(),
             stop: stop.clone(),
@@ -234,6 +256,7 @@ pub fn run_with(
                 counters: counters.clone(),
                 worker: worker_control.clone(),
                 live: live.clone(),
+                supervisor: cfg.supervisor.enabled.then(|| supervisor_status.clone()),
                 stop: stop.clone(),
                 access: control::Access::from_config(&cfg.control_socket)?,
                 started: std::time::Instant::now(),

@@ -117,6 +117,8 @@ pub struct RtState {
     pub filter_id: AtomicU64,
     /// Whether that filter fits the law in force.
     pub filter_fits: AtomicBool,
+    /// Whether the loop-health supervisor took that filter out of service.
+    pub filter_vetoed: AtomicBool,
     /// Camera frame counter of the last frame stepped (the telemetry's).
     pub last_frame: AtomicU64,
     /// The last frame stepped before the latest request took effect: the
@@ -134,6 +136,8 @@ impl RtState {
         self.filter_id
             .store(p.filter().map_or(0, |f| f.meta.id), Ordering::Relaxed);
         self.filter_fits.store(p.filter_fits(), Ordering::Relaxed);
+        self.filter_vetoed
+            .store(p.filter_vetoed(), Ordering::Relaxed);
     }
 }
 
@@ -146,6 +150,10 @@ pub struct RtContext {
     pub filters_out: rtrb::Producer<Box<Filter>>,
     /// Changes from the control server.
     pub requests: rtrb::Consumer<Request>,
+    /// From the loop-health supervisor (on the telemetry thread): filters
+    /// to take out of service (the integrator runs until another filter
+    /// arrives, or the operator asks for the predictor again).
+    pub vetoes: rtrb::Consumer<u64>,
     pub commands: CommandSink,
     pub counters: Arc<RtCounters>,
     pub stop: Arc<AtomicBool>,
@@ -421,6 +429,10 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
 
 /// Apply the control server's requests (allocation-free: plain values).
 fn apply_requests(ctx: &mut RtContext) {
+    while let Ok(id) = ctx.vetoes.pop() {
+        ctx.pipeline.veto_filter(id);
+        ctx.counters.state.publish(&ctx.pipeline);
+    }
     while let Ok(r) = ctx.requests.pop() {
         match r {
             // The server checked the law against the configuration's rules;
@@ -428,7 +440,14 @@ fn apply_requests(ctx: &mut RtContext) {
             Request::Law(law) => {
                 let _ = ctx.pipeline.set_law(law);
             }
-            Request::Mode(m) => ctx.pipeline.set_mode(m),
+            Request::Mode(m) => {
+                // Asking for the predictor re-admits a filter the
+                // supervisor took out of service.
+                if m == ControllerMode::Predictor {
+                    ctx.pipeline.clear_veto();
+                }
+                ctx.pipeline.set_mode(m)
+            }
             Request::OpenLoop => ctx.pipeline.open_loop(),
             Request::CloseLoop => ctx.pipeline.close_loop(),
             Request::Flatten => ctx.pipeline.reset(),

@@ -146,6 +146,7 @@ pub fn run(
     counters: Arc<RtCounters>,
     worker: Arc<super::worker::WorkerControl>,
     live: Arc<Mutex<LoopWindow>>,
+    mut watch: Option<super::health::Watch>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<TrsReport> {
     let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
@@ -199,6 +200,9 @@ pub fn run(
             let m = &t.metrics;
             window.record(m);
             second.record(m);
+            if let Some(w) = watch.as_mut() {
+                w.observe(&t, &counters);
+            }
             if m.header.filter_id != filter_in_service {
                 let mode =
                     ControllerMode::from_u32(m.header.mode).unwrap_or(ControllerMode::Integrator);
@@ -217,6 +221,9 @@ pub fn run(
         if now - last_live >= 1_000_000_000 {
             let seconds = (now - last_live) as f64 * 1e-9;
             *live.lock().unwrap() = second.summary(seconds, last.as_ref());
+            if let Some(w) = &watch {
+                w.publish();
+            }
             second.clear();
             last_live = now;
         }
