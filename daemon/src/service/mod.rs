@@ -195,12 +195,14 @@ pub fn run_with(
                 trs::run(
                     &cfg,
                     &names,
-                    tel_rx,
-                    counters,
-                    ws,
-                    live,
-                    watch,
-                    stop.clone(),
+                    trs::Links {
+                        ring: tel_rx,
+                        counters,
+                        worker: ws,
+                        live,
+                        watch,
+                        stop: stop.clone(),
+                    },
                 )
             })?
     };

@@ -139,16 +139,28 @@ pub struct TrsReport {
     pub latencies: Latencies,
 }
 
-pub fn run(
-    cfg: &Config,
-    names: &ServiceNames,
-    mut ring: rtrb::Consumer<Telemetry>,
-    counters: Arc<RtCounters>,
-    worker: Arc<super::worker::WorkerControl>,
-    live: Arc<Mutex<LoopWindow>>,
-    mut watch: Option<super::health::Watch>,
-    stop: Arc<AtomicBool>,
-) -> anyhow::Result<TrsReport> {
+/// What the TRS thread reads from and writes to.
+pub struct Links {
+    /// Every frame's telemetry from the RT thread.
+    pub ring: rtrb::Consumer<Telemetry>,
+    pub counters: Arc<RtCounters>,
+    pub worker: Arc<super::worker::WorkerControl>,
+    /// The last second's figures, for status.
+    pub live: Arc<Mutex<LoopWindow>>,
+    /// The loop-health supervisor (None: supervisor.enabled = false).
+    pub watch: Option<super::health::Watch>,
+    pub stop: Arc<AtomicBool>,
+}
+
+pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<TrsReport> {
+    let Links {
+        mut ring,
+        counters,
+        worker,
+        live,
+        mut watch,
+        stop,
+    } = links;
     let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
     let qos = Qos::telemetry(&cfg.service);
     let pol = iox::publisher(&iox::pubsub::<PolFrame, ()>(&node, &names.pol(), qos)?)?;
