@@ -413,7 +413,11 @@ pub struct FilterStatus {
     pub build_seconds: f64,
     pub score: f64,
     pub history: usize,
+    /// Training samples used (gaps in the POL drop the samples that cross them).
     pub training_frames: usize,
+    /// Contiguous stretches of POL those samples came from.
+    #[serde(default)]
+    pub training_segments: usize,
     pub alpha_relative: f64,
     /// The m the filter was trained for in closed loop (None: for x_{k+τ}).
     pub trained_for_mix: Option<f64>,
@@ -432,6 +436,10 @@ pub struct WorkerStatus {
     pub frozen: bool,
     pub building: bool,
     pub pol_gaps: u64,
+    /// POL frames since the last gap: a build waits until they hold the
+    /// validation frames.
+    #[serde(default)]
+    pub frames_contiguous: usize,
     pub last_rejection: Option<String>,
 }
 

@@ -3,7 +3,7 @@
 //! held-out frames, and training from a recorded POL sequence.
 
 use crate::law::ControlLaw;
-use crate::predictor::{normal_fast, solve, Regularisation, TrainingParams};
+use crate::predictor::{normal_fast, solve, Normal, Regularisation, TrainingParams};
 use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
 
@@ -120,7 +120,15 @@ pub struct FilterMeta {
     pub outputs_restricted: bool,
     /// Frame counters [first, last] of the frames the filter was trained on.
     pub trained_on: [u64; 2],
+    /// Contiguous stretches of POL the training samples came from (gaps in
+    /// the stream drop only the samples that cross them); 1 without gaps.
+    #[serde(default = "one")]
+    pub training_segments: usize,
     pub validation: Validation,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl FilterMeta {
@@ -265,6 +273,7 @@ impl Filter {
                 law: None,
                 outputs_restricted: false,
                 trained_on: [0, 0],
+                training_segments: 1,
                 validation: Validation {
                     frames: 0,
                     filter_rms_nm: f64::NAN,
@@ -434,38 +443,103 @@ pub fn train_with(
     par: Par,
     seen: Option<faer::MatRef<'_, f64>>,
 ) -> Result<Filter, String> {
+    train_segments(
+        std::slice::from_ref(record),
+        p,
+        validation_frames,
+        id,
+        par,
+        seen,
+    )
+}
+
+/// The normal equations summed over contiguous pieces of POL (each M ×
+/// frames, row-major by frame, minus `mean`): a piece contributes the
+/// samples whose history and target lie inside it, after its own lead-in
+/// (in closed-loop training the law's filters start from rest in each
+/// piece). Returns them with the samples used and the pieces that gave any.
+pub fn normal_over_pieces(
+    pieces: &[&[f32]],
+    m: usize,
+    mean: &[f64],
+    p: &TrainingParams,
+    par: Par,
+) -> Option<(Normal, usize, usize)> {
+    let mut sum: Option<Normal> = None;
+    let (mut samples, mut used) = (0, 0);
+    for piece in pieces {
+        let frames = piece.len() / m;
+        let Some(window) = p.full_window(frames) else {
+            continue;
+        };
+        let normal = match p.law {
+            // Closed-loop training: regress the residual u on the history x̃ as the law filters them.
+            Some(law) => {
+                let (history, target) = law.sequences(piece, m, mean);
+                normal_fast(history.as_ref(), target.as_ref(), p, window, par)
+            }
+            None => {
+                let x = Mat::<f64>::from_fn(m, frames, |r, c| piece[c * m + r] as f64 - mean[r]);
+                normal_fast(x.as_ref(), x.as_ref(), p, window, par)
+            }
+        };
+        samples += window.count;
+        used += 1;
+        sum = Some(match sum {
+            None => normal,
+            Some(s) => Normal {
+                ddt: s.ddt + normal.ddt,
+                pdt: s.pdt + normal.pdt,
+            },
+        });
+    }
+    sum.map(|n| (n, samples, used))
+}
+
+/// [`train_with`] on POL that arrived in contiguous `segments` (oldest
+/// first; the frames between them were lost): the normal equations add
+/// over the segments, so a lost frame costs the few samples whose history
+/// or target crosses it, not the window. The newest `validation_frames`
+/// frames of the last segment are held out.
+pub fn train_segments(
+    segments: &[PolRecord],
+    p: &TrainingParams,
+    validation_frames: usize,
+    id: u64,
+    par: Par,
+    seen: Option<faer::MatRef<'_, f64>>,
+) -> Result<Filter, String> {
     let t0 = std::time::Instant::now();
+    let record = segments.last().ok_or("no POL frames to train on")?;
     let m = record.actuators;
     let total = record.frames();
     let train_frames = total
         .checked_sub(validation_frames)
         .filter(|&f| f > p.history + p.lookahead() + 1)
-        .ok_or_else(|| format!("{total} POL frames are too few to train with n = {} and {validation_frames} held out", p.history))?;
+        .ok_or_else(|| {
+            if segments.len() > 1 {
+                format!("the newest contiguous stretch of POL ({total} frames since the last gap) is too short to hold out {validation_frames} frames and train with n = {}", p.history)
+            } else {
+                format!("{total} POL frames are too few to train with n = {} and {validation_frames} held out", p.history)
+            }
+        })?;
     p.lead_in()?;
+    let pieces: Vec<&[f32]> = segments[..segments.len() - 1]
+        .iter()
+        .map(|s| &s.data[..])
+        .chain([&record.data[..train_frames * m]])
+        .collect();
     let mut mean = vec![0.0f64; m];
     if p.remove_mean {
-        for frame in record.data[..train_frames * m].chunks_exact(m) {
+        let frames: usize = pieces.iter().map(|d| d.len() / m).sum();
+        for frame in pieces.iter().flat_map(|d| d.chunks_exact(m)) {
             for (mu, &v) in mean.iter_mut().zip(frame) {
-                *mu += v as f64 / train_frames as f64;
+                *mu += v as f64 / frames as f64;
             }
         }
     }
-    let window = p
-        .full_window(train_frames)
-        .ok_or("no complete training sample")?;
-    let normal = match p.law {
-        // Closed-loop training: regress the residual u on the history x̃ as the law filters them.
-        Some(law) => {
-            let (history, target) = law.sequences(&record.data[..train_frames * m], m, &mean);
-            normal_fast(history.as_ref(), target.as_ref(), p, window, par)
-        }
-        None => {
-            let x = Mat::<f64>::from_fn(m, train_frames, |r, c| {
-                record.data[c * m + r] as f64 - mean[r]
-            });
-            normal_fast(x.as_ref(), x.as_ref(), p, window, par)
-        }
-    };
+    let (normal, samples, segments_used) =
+        normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
     let (f, alpha) = solve(&normal, p)?;
     let mn = m * p.history;
     let matrix: Vec<f32> = (0..m)
@@ -492,7 +566,7 @@ pub fn train_with(
             build_seconds: 0.0,
             actuators: m,
             history: p.history,
-            training_frames: window.count,
+            training_frames: samples,
             horizon_frames: p.law.map_or(p.horizon, |l| l.latency_frames),
             alpha_relative: p.alpha_relative,
             alpha,
@@ -501,9 +575,10 @@ pub fn train_with(
             law: p.law,
             outputs_restricted: false,
             trained_on: [
-                record.first_frame,
+                segments[0].first_frame,
                 record.first_frame + train_frames as u64 - 1,
             ],
+            training_segments: segments_used,
             validation: Validation {
                 frames: 0,
                 filter_rms_nm: f64::NAN,
@@ -577,6 +652,144 @@ pub fn accept(v: &Validation, p: &TrainingParams, closed_loop: bool) -> Result<(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A POL-like sequence: each actuator a damped oscillation driven by
+    /// deterministic noise, frames × M row-major.
+    fn sequence(m: usize, frames: usize) -> Vec<f32> {
+        let mut x = vec![0.0f32; m * frames];
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for k in 0..frames {
+            for a in 0..m {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                let e = (state % 2001) as f32 / 1000.0 - 1.0;
+                let prev = if k >= 1 { x[(k - 1) * m + a] } else { 0.0 };
+                let prev2 = if k >= 2 { x[(k - 2) * m + a] } else { 0.0 };
+                x[k * m + a] = 1.6 * prev - 0.7 * prev2 + e + 0.1 * a as f32;
+            }
+        }
+        x
+    }
+
+    /// Pieces of POL separated by lost frames: the summed normal equations
+    /// are those of exactly the samples whose history (n frames back) and
+    /// target (τ = 1.5: frames k+1 and k+2) lie inside one piece, formed
+    /// here sample by sample from the unbroken sequence in f64.
+    #[test]
+    fn normal_equations_over_pieces_are_the_samples_that_do_not_cross_a_gap() {
+        let (m, n, frames) = (4, 3, 300);
+        let x = sequence(m, frames);
+        let p = TrainingParams {
+            history: n,
+            horizon: 1.5,
+            alpha_relative: 1e-3,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: None,
+            max_score: 1.0,
+        };
+        // Frames 120..123 and 200 lost.
+        let ranges = [0..120, 123..200, 201..300];
+        let pieces: Vec<&[f32]> = ranges.iter().map(|r| &x[r.start * m..r.end * m]).collect();
+        let mean = vec![0.0; m];
+        let (normal, samples, used) = normal_over_pieces(&pieces, m, &mean, &p, Par::Seq).unwrap();
+        let (mut ddt, mut pdt) = (vec![0.0f64; (n * m) * (n * m)], vec![0.0f64; m * n * m]);
+        let mut count = 0;
+        for r in &ranges {
+            // Sample k: history k, k−1 … k−n+1; target 0.5·x_{k+1} + 0.5·x_{k+2}.
+            for k in r.start + n - 1..r.end.saturating_sub(2) {
+                let d: Vec<f64> = (0..n * m)
+                    .map(|i| x[(k - i / m) * m + i % m] as f64)
+                    .collect();
+                let y: Vec<f64> = (0..m)
+                    .map(|a| 0.5 * x[(k + 1) * m + a] as f64 + 0.5 * x[(k + 2) * m + a] as f64)
+                    .collect();
+                for i in 0..n * m {
+                    for j in 0..n * m {
+                        ddt[i * n * m + j] += d[i] * d[j];
+                    }
+                }
+                for a in 0..m {
+                    for j in 0..n * m {
+                        pdt[a * n * m + j] += y[a] * d[j];
+                    }
+                }
+                count += 1;
+            }
+        }
+        assert_eq!((samples, used), (count, 3));
+        assert_eq!(count, (120 - 2 - 2) + (77 - 2 - 2) + (99 - 2 - 2));
+        let rel = |got: f64, want: f64| (got - want).abs() / (1.0 + want.abs());
+        for i in 0..n * m {
+            for j in 0..n * m {
+                assert!(
+                    rel(normal.ddt[(i, j)], ddt[i * n * m + j]) < 1e-9,
+                    "DDᵀ ({i}, {j})"
+                );
+            }
+        }
+        for a in 0..m {
+            for j in 0..n * m {
+                assert!(
+                    rel(normal.pdt[(a, j)], pdt[a * n * m + j]) < 1e-9,
+                    "PDᵀ ({a}, {j})"
+                );
+            }
+        }
+        // A piece too short for one sample adds nothing.
+        let short = [&x[..4 * m]];
+        assert!(normal_over_pieces(&short, m, &mean, &p, Par::Seq).is_none());
+    }
+
+    /// Closed-loop training over segments: each segment's lead-in (the
+    /// history and the law's settling) is spent again, the rest are samples;
+    /// the filter records how many and from how many segments.
+    #[test]
+    fn training_over_segments_counts_its_samples() {
+        let m = 4;
+        let x = sequence(m, 3000);
+        let law = ControlLaw {
+            gain: 0.5,
+            leak: 0.99,
+            mix: 1.0,
+            latency_frames: 2.0,
+            tip_tilt: Default::default(),
+        };
+        let p = TrainingParams {
+            history: 2,
+            horizon: 2.0,
+            alpha_relative: 1e-3,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: Some(law),
+            max_score: 10.0,
+        };
+        let record = |r: std::ops::Range<usize>| PolRecord {
+            actuators: m,
+            first_frame: r.start as u64,
+            data: x[r.start * m..r.end * m].to_vec(),
+        };
+        let segments = [record(0..1000), record(1010..3000)];
+        let f = train_segments(&segments, &p, 500, 1, Par::Seq, None).unwrap();
+        let lead = p.lead_in().unwrap() + p.lookahead();
+        assert_eq!(f.meta.training_segments, 2);
+        assert_eq!(f.meta.training_frames, (1000 - lead) + (1990 - 500 - lead));
+        assert_eq!(f.meta.trained_on, [0, 1010 + 1490 - 1]);
+        assert!(f.meta.validation.frames > 0);
+        // The newest segment must hold the validation frames and a sample.
+        let err = train_segments(
+            &[record(0..2800), record(2810..3000)],
+            &p,
+            500,
+            2,
+            Par::Seq,
+            None,
+        )
+        .err()
+        .expect("refused");
+        assert!(err.contains("since the last gap"), "{err}");
+    }
 
     /// Splitting the prediction across frames (rest after frame k, head
     /// when frame k+1 arrives) gives the whole product, for n = 1 and n > 1.

@@ -708,6 +708,53 @@ fn the_supervisor_takes_a_degrading_filter_out_and_the_operator_can_readmit_it()
     );
 }
 
+/// The filter worker losing a POL frame every 1 500 (`PWFC_TEST_FAULT=
+/// pol-gap@1500`) still builds: its 4 000-frame window holds three or four
+/// gap-free segments, the filter is trained on their samples (fewer than
+/// the 3 000 training frames, more than the longest segment alone), and
+/// status counts the gaps.
+#[test]
+fn lost_pol_frames_cost_samples_not_the_training_window() {
+    let _one = serial();
+    let site = Site::new("ctl-gaps");
+    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", "pol-gap@1500")]);
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let s = wait_status(&site.socket, Duration::from_secs(90), "a filter", |s| {
+        s["filter"]["id"].as_u64().is_some()
+    });
+    let f = &s["filter"];
+    let (samples, segments) = (
+        f["training_frames"].as_u64().unwrap(),
+        f["training_segments"].as_u64().unwrap(),
+    );
+    println!(
+        "filter trained on {samples} samples from {segments} segments; {} POL gaps so far",
+        s["worker"]["pol_gaps"]
+    );
+    assert!((2..=4).contains(&segments), "{f:#}");
+    assert!(samples > 1500 && samples < 3000, "{f:#}");
+    assert!(
+        s["worker"]["pol_gaps"].as_u64() >= Some(2),
+        "{:#}",
+        s["worker"]
+    );
+    assert_eq!(
+        s["worker"]["rejected"].as_u64(),
+        Some(0),
+        "{:#}",
+        s["worker"]
+    );
+    let (code, table, _) = ctl(&site.socket, &["status"]);
+    assert_eq!(code, 0);
+    assert!(table.contains("gap-free segments"), "{table}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("training leaves out the samples that cross them"),
+        "{log}"
+    );
+}
+
 /// SIGTERM during calibration ends the daemon cleanly (exit 0) at once;
 /// SIGUSR1 then never kills it.
 #[test]

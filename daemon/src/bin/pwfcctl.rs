@@ -353,13 +353,18 @@ fn status_table(s: &Status) -> String {
         "filter",
         match &s.filter {
             Some(f) => format!(
-                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}{}{})",
+                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}{}{}{})",
                 f.id,
                 f.age_s,
                 f.build_seconds,
                 f.score,
                 f.history,
                 f.training_frames,
+                if f.training_segments > 1 {
+                    format!(" samples from {} gap-free segments", f.training_segments)
+                } else {
+                    String::new()
+                },
                 f.trained_for_mix
                     .map_or(String::new(), |m| format!(", trained for m = {m}")),
                 if f.fits {
@@ -375,9 +380,17 @@ fn status_table(s: &Status) -> String {
     row(
         "worker",
         format!(
-            "{} of {} POL frames | builds {} rejected {}{}{}",
+            "{} of {} POL frames{} | builds {} rejected {}{}{}",
             w.frames_held,
             w.frames_needed,
+            if w.pol_gaps > 0 {
+                format!(
+                    " ({} gaps so far, {} frames since the last)",
+                    w.pol_gaps, w.frames_contiguous
+                )
+            } else {
+                String::new()
+            },
             w.builds,
             w.rejected,
             if w.frozen { " | frozen" } else { "" },

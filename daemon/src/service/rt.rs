@@ -54,8 +54,8 @@ pub enum Request {
 }
 
 /// A fault a thread injects on itself, for the tests of failing safe
-/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES`, `rt-panic@FRAMES` or
-/// `camera-panic@FRAMES`).
+/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES`, `rt-panic@FRAMES`,
+/// `camera-panic@FRAMES` or `pol-gap@EVERY`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fault {
     /// Stop the RT loop (and its heartbeat) after this many frames, as a hung thread would.
@@ -64,6 +64,9 @@ pub enum Fault {
     Panic(u64),
     /// Panic on the camera thread after it published this many frames.
     CameraPanic(u64),
+    /// The filter worker loses every POL frame whose counter is a multiple
+    /// of this (gaps in the stream it trains on).
+    PolGap(u64),
 }
 
 impl Fault {
@@ -77,6 +80,7 @@ impl Fault {
             "rt-stall" => Some(Fault::Stall(frames)),
             "rt-panic" => Some(Fault::Panic(frames)),
             "camera-panic" => Some(Fault::CameraPanic(frames)),
+            "pol-gap" if frames > 0 => Some(Fault::PolGap(frames)),
             _ => None,
         }
     }

@@ -30,8 +30,12 @@ pub struct WorkerStatus {
     pub rejected: u64,
     /// The last filter handed to the pipeline.
     pub last: Option<filter::FilterMeta>,
-    /// Gaps in the POL stream that forced the buffer to restart.
+    /// Gaps in the POL stream (lost frames) so far; training leaves out
+    /// the samples that cross them.
     pub pol_gaps: u64,
+    /// Frames since the last gap: a build waits until they hold the
+    /// validation frames.
+    pub frames_contiguous: usize,
     /// A build is running.
     pub building: bool,
     /// Why the last build or load was refused.
@@ -123,40 +127,55 @@ impl WorkerControl {
     }
 }
 
-/// The last `capacity` frames of POL, in arrival order, without reallocating.
+/// The last `capacity` frames of POL, in arrival order, without
+/// reallocating, with their frame counters: a gap (lost frames) splits it
+/// into contiguous segments, and training adds over them.
 struct PolWindow {
     data: Vec<f32>,
+    counters: Vec<u64>,
     capacity: usize,
     /// Index of the next frame to write.
     next: usize,
     len: usize,
     /// Frame counter of the newest frame.
     newest: Option<u64>,
+    /// Frames since the last gap (the newest contiguous stretch), ≤ len.
+    contiguous: usize,
 }
 
 impl PolWindow {
     fn new(capacity: usize) -> PolWindow {
         PolWindow {
             data: vec![0.0; capacity * N_ACTUATORS],
+            counters: vec![0; capacity],
             capacity,
             next: 0,
             len: 0,
             newest: None,
+            contiguous: 0,
         }
     }
 
-    /// Append a frame; a gap in the frame counters restarts the window
-    /// (training needs contiguous frames). Returns whether it restarted.
+    /// Append a frame; returns whether frames were lost before it (a new
+    /// segment starts). A counter that goes backwards (a restarted camera)
+    /// starts the window again: the older frames cannot be ordered with it.
     fn push(&mut self, counter: u64, values: &[f32; N_ACTUATORS]) -> bool {
         let gap = self.newest.is_some_and(|n| counter != n + 1);
-        if gap {
+        if self.newest.is_some_and(|n| counter <= n) {
             self.len = 0;
         }
+        self.contiguous = if gap {
+            1
+        } else {
+            (self.contiguous + 1).min(self.capacity)
+        };
         self.newest = Some(counter);
         let m = N_ACTUATORS;
         self.data[self.next * m..(self.next + 1) * m].copy_from_slice(values);
+        self.counters[self.next] = counter;
         self.next = (self.next + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
+        self.contiguous = self.contiguous.min(self.len);
         gap
     }
 
@@ -169,33 +188,57 @@ impl PolWindow {
         if capacity == self.capacity {
             return;
         }
-        let kept = self.newest_frames(capacity);
-        let keep = kept.frames();
-        let newest = self.newest;
-        *self = PolWindow::new(capacity);
-        self.data[..kept.data.len()].copy_from_slice(&kept.data);
-        self.len = keep;
-        self.next = keep % capacity;
-        self.newest = newest;
-    }
-
-    /// The newest `frames` frames (or all there are), in time order, as a record.
-    fn newest_frames(&self, frames: usize) -> PolRecord {
-        let m = N_ACTUATORS;
-        let n = frames.min(self.len);
-        let first = self.newest.unwrap_or(0) + 1 - n as u64;
-        let mut r = PolRecord::new(m, first, n);
-        let start = (self.next + self.capacity - n) % self.capacity;
-        for i in 0..n {
-            let j = (start + i) % self.capacity;
-            r.push(&self.data[j * m..(j + 1) * m]);
+        let keep = self.len.min(capacity);
+        let order: Vec<usize> = self.order(keep).collect();
+        let mut new = PolWindow::new(capacity);
+        for (i, j) in order.into_iter().enumerate() {
+            let m = N_ACTUATORS;
+            new.data[i * m..(i + 1) * m].copy_from_slice(&self.data[j * m..(j + 1) * m]);
+            new.counters[i] = self.counters[j];
         }
-        r
+        new.len = keep;
+        new.next = keep % capacity;
+        new.newest = self.newest;
+        new.contiguous = self.contiguous.min(keep);
+        *self = new;
     }
 
-    /// The window in time order, as a training record.
-    fn snapshot(&self) -> PolRecord {
-        self.newest_frames(self.len)
+    /// Ring indices of the newest `frames` frames, oldest first.
+    fn order(&self, frames: usize) -> impl Iterator<Item = usize> + '_ {
+        let n = frames.min(self.len);
+        let start = (self.next + self.capacity - n) % self.capacity;
+        (0..n).map(move |i| (start + i) % self.capacity)
+    }
+
+    /// The newest `frames` frames (or all there are), in time order, as
+    /// contiguous segments (oldest first).
+    fn segments(&self, frames: usize) -> Vec<PolRecord> {
+        let m = N_ACTUATORS;
+        let mut out: Vec<PolRecord> = Vec::new();
+        let mut previous: Option<u64> = None;
+        for j in self.order(frames) {
+            let k = self.counters[j];
+            if previous.is_none_or(|p| k != p + 1) {
+                out.push(PolRecord::new(m, k, 0));
+            }
+            out.last_mut()
+                .expect("a segment was started")
+                .push(&self.data[j * m..(j + 1) * m]);
+            previous = Some(k);
+        }
+        out
+    }
+
+    /// The newest `frames` contiguous frames (fewer if the last gap is nearer).
+    fn newest_frames(&self, frames: usize) -> PolRecord {
+        self.segments(frames.min(self.contiguous))
+            .pop()
+            .unwrap_or_else(|| PolRecord::new(N_ACTUATORS, 0, 0))
+    }
+
+    /// The whole window, as contiguous segments.
+    fn snapshot(&self) -> Vec<PolRecord> {
+        self.segments(self.len)
     }
 }
 
@@ -224,7 +267,8 @@ pub struct LoopModel {
 /// Work for the trainer thread.
 enum Job {
     Train {
-        record: PolRecord,
+        /// The window as contiguous segments, oldest first.
+        segments: Vec<PolRecord>,
         settings: WorkerSettings,
     },
     Validate {
@@ -292,6 +336,7 @@ fn collect(
     let mut window = PolWindow::new(control.settings.lock().unwrap().capacity());
     let mut last_build: Option<Instant> = None;
     let mut unreported_gaps = 0u64;
+    let fault = super::rt::Fault::from_env();
     let mut last_gap_warning: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
         let settings = control.settings.lock().unwrap().clone();
@@ -299,6 +344,11 @@ fn collect(
         let mut gaps = 0;
         while let Some(s) = sub.receive().map_err(|e| anyhow!("POL: {e:?}"))? {
             let pol = s.payload();
+            if let Some(super::rt::Fault::PolGap(every)) = fault {
+                if pol.header.frame_counter % every == 0 {
+                    continue;
+                }
+            }
             if window.push(pol.header.frame_counter, &pol.values_nm) {
                 gaps += 1;
             }
@@ -315,6 +365,7 @@ fn collect(
         {
             let mut st = control.status.lock().unwrap();
             st.frames_held = window.len;
+            st.frames_contiguous = window.contiguous;
             st.pol_gaps += gaps;
         }
         // One warning per 10 s at most, with the count since the last.
@@ -324,7 +375,7 @@ fn collect(
         {
             tracing::warn!(
                 gaps = unreported_gaps,
-                "gaps in the POL stream: the training window restarts at each (frames lost: is the machine overloaded?)"
+                "gaps in the POL stream (frames lost: is the machine overloaded?): training leaves out the samples that cross them"
             );
             unreported_gaps = 0;
             last_gap_warning = Some(Instant::now());
@@ -335,7 +386,7 @@ fn collect(
             + settings.training.lookahead()
             + 1;
         let mut load = control.load.lock().unwrap();
-        if load.is_some() && window.len >= needed {
+        if load.is_some() && window.contiguous >= needed {
             let job = load.take().expect("checked");
             let record = window.newest_frames(needed);
             if let Err(mpsc::TrySendError::Full(Job::Validate { job, .. })) =
@@ -349,12 +400,13 @@ fn collect(
             }
         }
         drop(load);
-        if due && window.full() {
+        // The newest frames since the last gap hold the validation frames.
+        if due && window.full() && window.contiguous >= needed {
             // The trainer takes one job at a time; if it is busy the build waits.
             // A request stays pending until a build starts.
             if to_trainer
                 .try_send(Job::Train {
-                    record: window.snapshot(),
+                    segments: window.snapshot(),
                     settings,
                 })
                 .is_ok()
@@ -410,8 +462,8 @@ fn train_loop(
         control.status.lock().unwrap().building = true;
         let t0 = Instant::now();
         let outcome = match job {
-            Job::Train { record, settings } => filter::train_with(
-                &record,
+            Job::Train { segments, settings } => filter::train_segments(
+                &segments,
                 &settings.training,
                 settings.validation_frames,
                 id,
@@ -445,8 +497,22 @@ fn train_loop(
                 } else {
                     "new filter"
                 };
+                let trained = if reply.is_some() {
+                    String::new()
+                } else {
+                    format!(
+                        ", trained on {} samples from {} gap-free segment{}",
+                        f.meta.training_frames,
+                        f.meta.training_segments,
+                        if f.meta.training_segments == 1 {
+                            ""
+                        } else {
+                            "s"
+                        }
+                    )
+                };
                 let message = format!(
-                    "{what} validated: id {id}, on live POL ({}), in {:.2} s; the pipeline adopts it at the next frame",
+                    "{what} validated: id {id}, on live POL ({}){trained}, in {:.2} s; the pipeline adopts it at the next frame",
                     f.meta.validation.describe(),
                     t0.elapsed().as_secs_f64()
                 );
@@ -524,6 +590,10 @@ mod tests {
         [v; N_ACTUATORS]
     }
 
+    fn firsts(r: &PolRecord) -> Vec<f32> {
+        (0..r.frames()).map(|i| r.data[i * N_ACTUATORS]).collect()
+    }
+
     #[test]
     fn window_keeps_the_newest_frames_in_order() {
         let mut w = PolWindow::new(3);
@@ -531,19 +601,15 @@ mod tests {
             assert!(!w.push(10 + k, &frame(k as f32)));
         }
         let r = w.snapshot();
-        assert_eq!(r.first_frame, 12);
-        assert_eq!(r.frames(), 3);
-        let firsts: Vec<f32> = (0..3).map(|i| r.data[i * N_ACTUATORS]).collect();
-        assert_eq!(firsts, vec![2.0, 3.0, 4.0]);
+        assert_eq!(r.len(), 1);
+        assert_eq!(r[0].first_frame, 12);
+        assert_eq!(firsts(&r[0]), vec![2.0, 3.0, 4.0]);
     }
 
     /// A new l keeps the newest frames that fit, in order, and the window
     /// goes on filling from there; newest_frames takes the tail.
     #[test]
     fn resizing_keeps_the_newest_frames_in_order() {
-        let firsts = |r: &PolRecord| -> Vec<f32> {
-            (0..r.frames()).map(|i| r.data[i * N_ACTUATORS]).collect()
-        };
         let mut w = PolWindow::new(4);
         for k in 0..6u64 {
             w.push(k, &frame(k as f32));
@@ -551,30 +617,50 @@ mod tests {
         assert_eq!(firsts(&w.newest_frames(2)), vec![4.0, 5.0]);
         assert_eq!(w.newest_frames(2).first_frame, 4);
         w.resize(3);
-        assert_eq!(
-            (w.snapshot().first_frame, firsts(&w.snapshot())),
-            (3, vec![3.0, 4.0, 5.0])
-        );
+        let s = w.snapshot();
+        assert_eq!((s[0].first_frame, firsts(&s[0])), (3, vec![3.0, 4.0, 5.0]));
         w.push(6, &frame(6.0));
-        assert_eq!(firsts(&w.snapshot()), vec![4.0, 5.0, 6.0]);
+        assert_eq!(firsts(&w.snapshot()[0]), vec![4.0, 5.0, 6.0]);
         w.resize(5);
         assert!(!w.full());
         w.push(7, &frame(7.0));
         w.push(8, &frame(8.0));
         assert!(w.full());
-        assert_eq!(firsts(&w.snapshot()), vec![4.0, 5.0, 6.0, 7.0, 8.0]);
+        assert_eq!(firsts(&w.snapshot()[0]), vec![4.0, 5.0, 6.0, 7.0, 8.0]);
     }
 
+    /// A gap splits the window into segments instead of emptying it; the
+    /// frames since the last gap are counted (a build needs its validation
+    /// frames there), and newest_frames never reaches across the gap.
     #[test]
-    fn a_gap_restarts_the_window() {
-        let mut w = PolWindow::new(3);
+    fn a_gap_splits_the_window_into_segments() {
+        let mut w = PolWindow::new(6);
         w.push(1, &frame(1.0));
         w.push(2, &frame(2.0));
-        assert!(w.push(4, &frame(4.0)));
-        assert_eq!(w.len, 1);
-        assert!(!w.full());
-        let r = w.snapshot();
-        assert_eq!(r.first_frame, 4);
-        assert_eq!(r.data[0], 4.0);
+        assert!(w.push(4, &frame(4.0)), "frame 3 lost");
+        w.push(5, &frame(5.0));
+        assert_eq!((w.len, w.contiguous), (4, 2));
+        let s = w.snapshot();
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[0].first_frame, firsts(&s[0])), (1, vec![1.0, 2.0]));
+        assert_eq!((s[1].first_frame, firsts(&s[1])), (4, vec![4.0, 5.0]));
+        assert_eq!(firsts(&w.newest_frames(3)), vec![4.0, 5.0]);
+        // Resizing keeps the segments.
+        w.resize(3);
+        let s = w.snapshot();
+        assert_eq!(
+            s.iter()
+                .map(|r| (r.first_frame, r.frames()))
+                .collect::<Vec<_>>(),
+            vec![(2, 1), (4, 2)]
+        );
+        // The gap leaves the window once its older frames are overwritten.
+        w.push(6, &frame(6.0));
+        w.push(7, &frame(7.0));
+        assert_eq!(w.snapshot().len(), 1);
+        assert_eq!(w.contiguous, 3);
+        // A camera that restarts its counter starts the window again.
+        assert!(w.push(1, &frame(9.0)));
+        assert_eq!((w.len, w.contiguous, w.snapshot().len()), (1, 1, 1));
     }
 }
