@@ -342,6 +342,9 @@ pub struct SimConfig {
     /// The hardware's true WFS→DM latency in frames; 0: loop.latency_frames,
     /// the latency the RTC assumes for its POL.
     pub latency_frames: f64,
+    /// After a stall of the camera thread the exposures it missed are lost
+    /// (the frame counter jumps), as a real camera's unread frames are.
+    pub drop_frames_after_stall: bool,
     pub pupil: PupilConfig,
     pub turbulence: TurbulenceConfig,
     pub star: StarConfig,
@@ -370,6 +373,7 @@ impl Default for SimConfig {
             noise: true,
             samples_per_subaperture: 6,
             latency_frames: 0.0,
+            drop_frames_after_stall: true,
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),
             star: StarConfig::default(),

@@ -37,15 +37,43 @@ impl Pacer {
         }
     }
 
-    /// Wait for the next slot; returns how late the wake-up was, ns.
-    pub fn wait(&mut self) -> u64 {
+    /// Wait for the next slot; returns how late the wake-up was (ns) and
+    /// how many slots were skipped because the caller came too late for them.
+    pub fn wait(&mut self) -> (u64, u64) {
         let now = monotonic_ns();
+        let mut skipped = 0;
         if now > self.start + (self.k + 1) * self.period {
-            self.k = (now - self.start) / self.period;
+            let k = (now - self.start) / self.period;
+            skipped = k - self.k;
+            self.k = k;
         }
         let deadline = self.start + self.k * self.period;
         sleep_until(deadline);
         self.k += 1;
-        monotonic_ns().saturating_sub(deadline)
+        (monotonic_ns().saturating_sub(deadline), skipped)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A caller that stalls for about five periods skips those slots (and
+    /// says how many) instead of bursting through them.
+    #[test]
+    fn a_stall_skips_its_slots() {
+        let period = 2_000_000;
+        let mut p = Pacer::new(period);
+        assert_eq!(p.wait().1, 0);
+        assert_eq!(p.wait().1, 0);
+        std::thread::sleep(std::time::Duration::from_nanos(5 * period + period / 2));
+        let (_, skipped) = p.wait();
+        assert!((4..=7).contains(&skipped), "skipped {skipped}");
+        let t = monotonic_ns();
+        assert_eq!(p.wait().1, 0, "back on the grid");
+        assert!(
+            monotonic_ns() - t > period / 4,
+            "the next slot is a period on, not a burst"
+        );
     }
 }

@@ -76,4 +76,11 @@ pub trait AoHardware {
     fn frames_ahead(&self) -> usize {
         0
     }
+    /// The thread reading the camera fell `frames` frame periods behind: a
+    /// real camera has overwritten those exposures unread, so its frame
+    /// counter jumps by them and the next frame shows the atmosphere of now.
+    /// A simulator moves its time on likewise (the default: nothing to do).
+    fn skip_frames(&mut self, frames: u64) {
+        let _ = frames;
+    }
 }

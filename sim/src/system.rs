@@ -161,6 +161,10 @@ kernels::simd! {
     }
 }
 
+/// Frames of atmosphere [`AoHardware::skip_frames`] moves on at most
+/// (10 s at 1 kHz; ≈ 40 µs each).
+pub const MAX_SKIPPED_FRAMES: u64 = 10_000;
+
 pub struct SimulatedAo {
     grid: PupilGrid,
     atmosphere: Atmosphere,
@@ -426,6 +430,19 @@ impl AoHardware for SimulatedAo {
 
     fn settle_frames(&self) -> usize {
         self.settle_frames
+    }
+
+    /// The exposures of a stall are lost: the counter skips them and the
+    /// atmosphere moves on as it would have (up to [`MAX_SKIPPED_FRAMES`]
+    /// frames of it; a longer stall resumes on an atmosphere that moved on
+    /// that far, the frozen-flow statistics being the same).
+    fn skip_frames(&mut self, frames: u64) {
+        if self.source == LightSource::Science {
+            for _ in 0..frames.min(MAX_SKIPPED_FRAMES) {
+                self.atmosphere.advance();
+            }
+        }
+        self.frame_counter += frames;
     }
 
     fn truth(&self) -> Option<TruthMetrics> {

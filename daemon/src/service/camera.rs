@@ -35,6 +35,8 @@ pub enum Commands {
 /// What the camera measured about itself.
 pub struct ServeReport {
     pub frames: u64,
+    /// Exposures lost because this thread stalled past their slots.
+    pub frames_skipped: u64,
     /// How late the camera's clock wake-ups were, ns: the OS's jitter.
     pub wake_late: hdrhistogram::Histogram<u64>,
 }
@@ -89,6 +91,7 @@ pub fn serve(
     let mut control_sequence = 0u64;
     let mut pacer = Pacer::new(cfg.frame_period_ns());
     let mut published = 0u64;
+    let mut frames_skipped = 0u64;
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let fault = super::rt::Fault::from_env();
@@ -96,8 +99,14 @@ pub fn serve(
         if let Some(super::rt::Fault::CameraPanic(n)) = fault {
             assert!(published < n, "test fault: camera-panic after {n} frames");
         }
-        let late = pacer.wait();
+        let (late, skipped) = pacer.wait();
         let _ = wake_late.record(late.clamp(1, 10_000_000_000));
+        if skipped > 0 && cfg.sim.drop_frames_after_stall {
+            // This thread stalled: those exposures are lost, as a real
+            // camera's unread frames are (the loop sees a gap, not a burst).
+            hw.skip_frames(skipped);
+            frames_skipped += skipped;
+        }
         // Commands computed since the last frame reach the mirror model first.
         match &mut commands {
             Commands::Ring(ring) => {
@@ -171,6 +180,7 @@ pub fn serve(
     }
     Ok(ServeReport {
         frames: published,
+        frames_skipped,
         wake_late,
     })
 }

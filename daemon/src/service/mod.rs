@@ -334,7 +334,11 @@ pub fn run_with(
         worker: worker_control.status.lock().unwrap().clone(),
         camera: camera_report,
     };
-    tracing::info!(frames = report.frames, "stopped cleanly");
+    tracing::info!(
+        frames = report.frames,
+        camera_frames_skipped = report.camera.as_ref().map_or(0, |c| c.frames_skipped),
+        "stopped cleanly"
+    );
     Ok(report)
 }
 
