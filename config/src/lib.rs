@@ -154,6 +154,9 @@ pub struct PredictorConfig {
     pub filter_file: String,
     pub rebuild_interval_s: f64,
     pub max_validation_score: f64,
+    /// Lets max_validation_score exceed 1 (filters worse than the pure
+    /// delay go live): for tests of the machinery, like loop.allow_unstable.
+    pub allow_worse_than_delay: bool,
 }
 
 impl Default for PredictorConfig {
@@ -171,6 +174,7 @@ impl Default for PredictorConfig {
             filter_file: String::new(),
             rebuild_interval_s: 120.0,
             max_validation_score: 1.0,
+            allow_worse_than_delay: false,
         }
     }
 }
@@ -935,6 +939,14 @@ impl Config {
             10.0,
             "a new filter is used only if its held-out error is below this fraction of the pure delay's",
         );
+        if p.max_validation_score > 1.0 && !p.allow_worse_than_delay {
+            v.push(
+                "predictor.max_validation_score",
+                p.max_validation_score,
+                "≤ 1 (the filter must beat the pure delay), or set predictor.allow_worse_than_delay = true",
+                "above 1 a filter that predicts worse than holding the last wavefront goes live, for new and loaded filters alike",
+            );
+        }
         let sv = &self.supervisor;
         v.range(
             "supervisor.window_frames",

@@ -201,6 +201,37 @@ fn validation_frames_zero_is_refused() {
     Config::parse("[predictor]\nvalidation_frames = 100\n", "v.toml", &[]).unwrap();
 }
 
+/// One rule for every filter: a score above 1 (worse than the pure delay)
+/// only behind predictor.allow_worse_than_delay, in the file, with --set
+/// and through a run-time set.
+#[test]
+fn a_score_above_one_needs_its_flag() {
+    let err = Config::parse("[predictor]\nmax_validation_score = 2.0\n", "v.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("predictor.max_validation_score = 2"), "{err}");
+    assert!(err.contains("allow_worse_than_delay"), "{err}");
+    let ok = Config::parse(
+        "[predictor]\nmax_validation_score = 2.0\nallow_worse_than_delay = true\n",
+        "v.toml",
+        &[],
+    )
+    .unwrap();
+    assert_eq!(ok.predictor.max_validation_score, 2.0);
+    Config::embedded(&[
+        "predictor.max_validation_score=3".into(),
+        "predictor.allow_worse_than_delay=true".into(),
+    ])
+    .unwrap();
+    let running = Config::default();
+    assert!(running
+        .with_setting("predictor.max_validation_score", toml::Value::Float(1.5))
+        .is_err());
+    running
+        .with_setting("predictor.max_validation_score", toml::Value::Float(0.8))
+        .unwrap();
+}
+
 #[test]
 fn cpu_lists_parse_as_the_kernel_writes_them() {
     assert_eq!(parse_cpu_list("0-3,6"), Some(vec![0, 1, 2, 3, 6]));

@@ -117,6 +117,15 @@ pub struct Pipeline {
     /// ([`Pipeline::veto_filter`]): while it is the one in service, the
     /// integrator runs.
     vetoed_filter: Option<u64>,
+    /// The first frame after the last gap in the frame counters: the
+    /// history h_k is contiguous only from n − 1 frames after it, and until
+    /// then the integrator runs (a history across lost frames predicts
+    /// from frames that are not the ones before).
+    contiguous_from: u64,
+    /// The last command mixed the prediction in.
+    last_predicted: bool,
+    /// Frame counter `offset_nm` was prepared for.
+    prepared_frame: u64,
 }
 
 impl Pipeline {
@@ -177,6 +186,9 @@ impl Pipeline {
             one_matrix_steps: 0,
             filter: None,
             vetoed_filter: None,
+            contiguous_from: 0,
+            last_predicted: false,
+            prepared_frame: 0,
         };
         pipeline.refresh_gains();
         pipeline
@@ -372,6 +384,21 @@ impl Pipeline {
             && self.filter.as_ref().map(|f| f.meta.id) == self.vetoed_filter
     }
 
+    /// Whether the prediction is mixed into frame `k`'s command: the
+    /// predictor runs and the history holds n contiguous frames by then.
+    fn predicting_at(&self, k: u64) -> bool {
+        self.predicting
+            && self.filter.as_ref().is_some_and(|f| {
+                k >= self.contiguous_from + f.meta.history.saturating_sub(1) as u64
+            })
+    }
+
+    /// Whether the last command mixed the prediction in (after a gap in the
+    /// frame counters the integrator runs until the history is whole again).
+    pub fn last_predicted(&self) -> bool {
+        self.last_predicted
+    }
+
     /// The high-order command of the last frame, nm.
     pub fn command_nm(&self) -> &[f32; N_ACTUATORS] {
         &self.command_nm
@@ -431,7 +458,8 @@ impl Pipeline {
             &mut assumed,
         );
         self.assumed_on_mirror_nm = assumed;
-        if self.predicting {
+        self.prepared_frame = next;
+        if self.predicting_at(next) {
             let Some(f) = &self.filter else { return };
             f.predict_rest(&self.history_nm, &mut self.rest_nm);
             self.rest_for = Some((self.steps, f.meta.id));
@@ -504,6 +532,10 @@ impl Pipeline {
         let n = n2 / 2;
         let k = frame.frame_counter;
         let m = N_ACTUATORS;
+        if self.last_frame.is_some_and(|l| k != l + 1) {
+            self.contiguous_from = k;
+        }
+        let predicting = self.predicting_at(k);
 
         // 1. Dark-subtracted, thresholded centre of gravity → slopes (px).
         let dark_subapertures = cal.centroider.centroids(frame, &mut self.slopes_px);
@@ -540,12 +572,13 @@ impl Pipeline {
         //    sum, regrouped; m = 0 is the leaky integrator to float rounding.
         let one_matrix = self.closed
             && self.prepared == Some(self.steps)
-            && (!self.predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
+            && self.prepared_frame == k
+            && (!predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
         let mut clipped = 0u32;
         let stroke_nm = cal.stroke_nm;
         let tt_stroke = cal.tt_stroke_nm_per_m;
         if one_matrix {
-            let (gain, gain_f16) = if self.predicting {
+            let (gain, gain_f16) = if predicting {
                 (&self.gain_predictor, &self.gain_predictor_f16)
             } else {
                 (&self.gain_integrator, &self.gain_integrator_f16)
@@ -570,7 +603,7 @@ impl Pipeline {
         } else {
             self.measure_pol();
             // Prediction ŷ_k = F·h_k (only when it is mixed in).
-            let law = if self.predicting {
+            let law = if predicting {
                 if let Some(f) = &self.filter {
                     if self.rest_for == Some((self.steps, f.meta.id)) {
                         f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
@@ -601,7 +634,7 @@ impl Pipeline {
             self.deferred = false;
         }
         out.actuators_nm = self.command_nm;
-        let law = if self.predicting {
+        let law = if predicting {
             self.mixed
         } else {
             self.integrator
@@ -618,6 +651,7 @@ impl Pipeline {
         let ring = self.sent.len() as u64;
         self.sent[(k % ring) as usize] = (k, self.command_nm);
         self.last_frame = Some(k);
+        self.last_predicted = predicting;
         self.steps += 1;
         self.pending = StepMetrics {
             frame_counter: k,
@@ -625,7 +659,7 @@ impl Pipeline {
             clipped_actuators: clipped,
             dark_subapertures,
             compute_ns: 0,
-            filter_id: if self.predicting {
+            filter_id: if predicting {
                 self.filter.as_ref().map_or(0, |f| f.meta.id)
             } else {
                 0

@@ -460,3 +460,73 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
         "{without} vs {with}"
     );
 }
+
+/// After lost frames (a jump in the frame counter) the history h_k would
+/// join frames that are not consecutive: for the next n − 1 frames the
+/// integrator's update makes the command (written out here from the
+/// residual and the previous command), then the predictor returns.
+#[test]
+fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let stroke = cal.stroke_nm;
+    let law = ControlLaw {
+        mix: 0.6,
+        ..ControlLaw::from_config(&cfg)
+    };
+    let mut p = Pipeline::new(cal, law, 10);
+    let n = 4;
+    p.adopt_filter(perturbed_persistence(9, n)).ok().unwrap();
+    p.set_mode(protocol::services::ControllerMode::Predictor);
+    let mut frame = CameraFrame::new_boxed();
+    let mut cmd = DmCommand::default();
+    let mut counter = 0u64;
+    let mut step = |p: &mut Pipeline, counter: u64| {
+        hw.read_frame(&mut frame).unwrap();
+        frame.frame_counter = counter;
+        let before = *p.command_nm();
+        let m = p.step(&frame, &mut cmd);
+        hw.apply_command(&cmd).unwrap();
+        p.prepare_next();
+        (m, before)
+    };
+    for i in 0..50 {
+        let (m, _) = step(&mut p, counter);
+        // From the start too the history fills first.
+        assert_eq!(m.filter_id, if i + 1 < n { 0 } else { 9 }, "frame {i}");
+        counter += 1;
+    }
+    counter += 7; // seven frames lost
+    for i in 0..n + 2 {
+        let (m, before) = step(&mut p, counter);
+        counter += 1;
+        if i + 1 < n {
+            assert_eq!(
+                (m.filter_id, p.last_predicted()),
+                (0, false),
+                "frame {i} after the gap"
+            );
+            let c = law.with_mix(0.0).coefficients::<f32>();
+            for a in 0..protocol::N_ACTUATORS {
+                let want =
+                    (c.leak * before[a] + c.gain * p.residual_nm()[a]).clamp(-stroke, stroke);
+                let got = p.command_nm()[a];
+                assert!(
+                    (got - want).abs() <= 1e-3 * (1.0 + want.abs()),
+                    "frame {i} after the gap, actuator {a}: {got} against the integrator's {want}"
+                );
+            }
+        } else {
+            assert_eq!(
+                (m.filter_id, p.last_predicted()),
+                (9, true),
+                "frame {i} after the gap"
+            );
+        }
+    }
+}

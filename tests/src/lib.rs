@@ -16,6 +16,7 @@ pub const SHORT_TRAINING: &[&str] = &[
     "predictor.history=2",
     "predictor.alpha_relative=0.1",
     "predictor.max_validation_score=3",
+    "predictor.allow_worse_than_delay=true",
     "predictor.mix=0.3",
     // Filters this poor (up to 3× the delay's error, n = 2) are often worse
     // than the integrator, and the loop-health supervisor would take them

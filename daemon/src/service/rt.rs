@@ -371,7 +371,14 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         // 4. Telemetry to the TRS thread, written in place in the ring.
         let mut step = step;
         step.compute_ns = (published - available) as u32;
-        let running = ctx.pipeline.running();
+        // What produced this command (after lost frames the integrator runs
+        // until the predictor's history is contiguous again).
+        let running = match ctx.pipeline.running() {
+            ControllerMode::Predictor if !ctx.pipeline.last_predicted() => {
+                ControllerMode::Integrator
+            }
+            r => r,
+        };
         let header = TelemetryHeader {
             frame_counter: k,
             timestamp_ns: camera_ns,
