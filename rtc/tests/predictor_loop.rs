@@ -512,10 +512,13 @@ fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
                 "frame {i} after the gap"
             );
             let c = law.with_mix(0.0).coefficients::<f32>();
-            for a in 0..protocol::N_ACTUATORS {
-                let want =
-                    (c.leak * before[a] + c.gain * p.residual_nm()[a]).clamp(-stroke, stroke);
-                let got = p.command_nm()[a];
+            for (a, ((prev, r), &got)) in before
+                .iter()
+                .zip(p.residual_nm())
+                .zip(p.command_nm())
+                .enumerate()
+            {
+                let want = (c.leak * prev + c.gain * r).clamp(-stroke, stroke);
                 assert!(
                     (got - want).abs() <= 1e-3 * (1.0 + want.abs()),
                     "frame {i} after the gap, actuator {a}: {got} against the integrator's {want}"
