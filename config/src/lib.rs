@@ -377,7 +377,7 @@ impl Default for SimConfig {
             noise: true,
             samples_per_subaperture: 6,
             latency_frames: 0.0,
-            drop_frames_after_stall: true,
+            drop_frames_after_stall: false,
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),
             star: StarConfig::default(),

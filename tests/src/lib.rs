@@ -22,9 +22,6 @@ pub const SHORT_TRAINING: &[&str] = &[
     // than the integrator, and the loop-health supervisor would take them
     // out of service; tests of the supervisor turn it back on.
     "supervisor.enabled=false",
-    // The tests count frames the pipeline, TRS and recorders lose; the
-    // simulated camera's own stalls (this VM's) would add to them.
-    "sim.drop_frames_after_stall=false",
 ];
 
 /// `pwfcd record`'s numpy rows, as a test reads them back.
