@@ -244,6 +244,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             action: ConfigAction::Check { file },
         }) => match Config::load(file, &cli.overrides) {
             Ok(cfg) => {
+                if let Err(e) = pwfcd::service::iox::check_shared_memory(
+                    &cfg.service,
+                    std::path::Path::new("/dev/shm"),
+                ) {
+                    eprintln!("{}: {e:#}", file.display());
+                    return Ok(ExitCode::from(2));
+                }
                 // The files the config names, as the daemon will read them.
                 match summary::configured_filter(&cfg) {
                     Ok(Some(f)) => println!(

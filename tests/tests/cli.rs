@@ -628,3 +628,46 @@ fn unwritable_outputs_fail_before_the_run() {
         );
     }
 }
+
+/// Telemetry settings whose shared memory exceeds what /dev/shm has free
+/// (64 subscribers × 100 000 frames of five services is ≈ 45 GB) are
+/// refused by `config check` and by the daemon before anything starts,
+/// naming the settings and the free space.
+#[test]
+fn shared_memory_larger_than_dev_shm_is_refused() {
+    let file = write_temp(
+        "[service]\nmax_subscribers = 64\nsubscriber_buffer_frames = 100000\nhistory_frames = 100000\n",
+    );
+    let err = check_fails(&file);
+    assert!(
+        err.contains("/dev/shm has") && err.contains("service.subscriber_buffer_frames = 100000"),
+        "{err}"
+    );
+    let t0 = std::time::Instant::now();
+    let o = pwfcd()
+        .args([
+            "--config",
+            file.path().to_str().unwrap(),
+            "--set",
+            "service.prefix=shmcheck",
+            "run",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && stderr.contains("/dev/shm has"),
+        "{stderr}"
+    );
+    assert!(
+        t0.elapsed() < std::time::Duration::from_secs(10),
+        "refused before calibrating"
+    );
+    // The defaults fit.
+    let ok = write_temp("");
+    let o = pwfcd()
+        .args(["config", "check", ok.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -343,3 +343,53 @@ pub fn report_footprint<T>(name: &str, qos: Qos) -> usize {
     );
     bytes
 }
+
+/// The shared memory the daemon's publishers preallocate (camera frames,
+/// the five telemetry services, DM commands and hardware control), bytes.
+pub fn daemon_footprint(s: &config::ServiceConfig) -> usize {
+    use protocol::services::{FrameMetrics, PolFrame, ResidualFrame, SlopesFrame};
+    use protocol::{CameraFrame, DmCommand};
+    let t = Qos::telemetry(s).preallocated_samples();
+    Qos::camera(s).preallocated_samples() * std::mem::size_of::<CameraFrame>()
+        + t * (std::mem::size_of::<PolFrame>()
+            + std::mem::size_of::<ResidualFrame>()
+            + std::mem::size_of::<SlopesFrame>()
+            + std::mem::size_of::<DmCommand>()
+            + std::mem::size_of::<FrameMetrics>())
+        + Qos::control().preallocated_samples() * 2 * std::mem::size_of::<DmCommand>()
+}
+
+/// Refuse a configuration whose publishers need more shared memory than
+/// `dir` (/dev/shm, where iceoryx2 keeps the data) has free: without this
+/// iceoryx2 fails, or the kernel kills the daemon, partway through start-up.
+pub fn check_shared_memory(s: &config::ServiceConfig, dir: &std::path::Path) -> anyhow::Result<()> {
+    let need = daemon_footprint(s) as u64;
+    let Some(free) = free_bytes(dir) else {
+        return Ok(()); // Nothing to measure against: iceoryx2 reports its own error.
+    };
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    if need > free {
+        return Err(anyhow!(
+            "the daemon's shared memory would be {:.0} MiB (camera: 2 subscribers × (service.camera_buffer_frames = {} + 2) frames of 113 KiB; telemetry: service.max_subscribers = {} × (service.subscriber_buffer_frames = {} + 2) + service.history_frames = {} samples of 5 services) but {} has {:.0} MiB free: lower those settings, or enlarge it (mount -o remount,size=… {})",
+            mib(need),
+            s.camera_buffer_frames,
+            s.max_subscribers,
+            s.subscriber_buffer_frames,
+            s.history_frames,
+            dir.display(),
+            mib(free),
+            dir.display()
+        ));
+    }
+    Ok(())
+}
+
+/// Free bytes on the filesystem holding `dir` (None where it cannot be read).
+fn free_bytes(dir: &std::path::Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: statvfs writes into the struct we own; the path is NUL-terminated.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::statvfs(path.as_ptr(), &mut st) };
+    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}

@@ -98,6 +98,7 @@ pub fn run_with(
     opts: Options,
     make: impl FnOnce(&AtomicBool) -> anyhow::Result<Hardware>,
 ) -> anyhow::Result<ServiceReport> {
+    iox::check_shared_memory(&cfg.service, std::path::Path::new("/dev/shm"))?;
     iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
