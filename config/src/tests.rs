@@ -289,3 +289,49 @@ fn huge_values_are_clipped_in_errors() {
         &err[..200.min(err.len())]
     );
 }
+
+/// Property: the default file damaged anywhere (bytes changed, cut,
+/// inserted, lines repeated) gives a configuration or an error that names
+/// the file, never a panic; 3 000 damaged files.
+#[test]
+fn damaged_config_files_never_panic() {
+    let mut state = 0x853c_49e6_748f_ea9bu64;
+    let mut next = move |n: usize| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % n.max(1) as u64) as usize
+    };
+    let base = DEFAULT_TOML.as_bytes();
+    let alphabet = b"=[]\"'.,#-+e0123456789 \n\tabcxyz_{}";
+    for case in 0..3000 {
+        let mut b = base.to_vec();
+        for _ in 0..1 + next(4) {
+            let at = next(b.len());
+            match next(5) {
+                0 => b[at] = alphabet[next(alphabet.len())],
+                1 => {
+                    let end = (at + next(40)).min(b.len());
+                    b.drain(at..end);
+                }
+                2 => b.insert(at, alphabet[next(alphabet.len())]),
+                3 => b.truncate(at),
+                _ => {
+                    let end = (at + next(80)).min(b.len());
+                    let piece = b[at..end].to_vec();
+                    b.splice(at..at, piece);
+                }
+            }
+        }
+        let text = String::from_utf8_lossy(&b).into_owned();
+        let outcome = std::panic::catch_unwind(|| Config::parse(&text, "v.toml", &[]));
+        match outcome {
+            Err(_) => panic!("case {case}: the parser panicked on:\n{text}"),
+            Ok(Ok(cfg)) => assert!(
+                cfg.validate().is_empty(),
+                "case {case}: parse passed a config validate refuses"
+            ),
+            Ok(Err(e)) => assert!(e.to_string().contains("v.toml"), "case {case}: {e}"),
+        }
+    }
+}

@@ -208,12 +208,16 @@ impl ValuesRow {
 /// A `pol.npy` this recorder wrote, as a training record: the longest
 /// stretch of contiguous frames (training needs contiguous frames).
 pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
-    let rows: Vec<ValuesRow> = npyz::NpyFile::new(bytes)?.into_vec().with_context(|| {
-        format!(
-            "{}: not a pwfcd POL recording (fields frame_counter, …, values_nm[349])",
-            path.display()
-        )
-    })?;
+    let not_npy = || format!("{}: not a readable .npy file", path.display());
+    let rows: Vec<ValuesRow> = npyz::NpyFile::new(bytes)
+        .with_context(not_npy)?
+        .into_vec()
+        .with_context(|| {
+            format!(
+                "{}: not a pwfcd POL recording (fields frame_counter, …, values_nm[349])",
+                path.display()
+            )
+        })?;
     let counters: Vec<u64> = rows.iter().map(|r| r.frame_counter).collect();
     let values: Vec<f32> = rows.iter().flat_map(|r| r.values_nm).collect();
     pol_record(&counters, &values, path)
@@ -1463,6 +1467,83 @@ mod tests {
         let via_loader = crate::filter_file::load_pol(&path2, N_ACTUATORS).unwrap();
         std::fs::remove_file(&path2).unwrap();
         assert_eq!(via_loader.frames(), 30);
+    }
+
+    /// Property: a POL recording (FITS table or numpy structured array)
+    /// damaged anywhere reads as an error naming the file or as whole
+    /// frames, never a panic (200 damaged files of each).
+    #[test]
+    fn damaged_pol_recordings_never_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let (fits_path, npy_path) = (dir.path().join("pol.fits"), dir.path().join("pol.npy"));
+        let mut t = fits::TableFile::create::<ValuesRow>(
+            &fits_path,
+            "POL",
+            &[Card::new("ORIGIN", "pwfc", "")],
+            &[Card::new("NFRAMES", 0i64, "frames")],
+        )
+        .unwrap();
+        let mut w = writer::<ValuesRow>(&npy_path).unwrap();
+        for k in 0..12u64 {
+            let header = TelemetryHeader {
+                frame_counter: k,
+                ..Default::default()
+            };
+            let row = ValuesRow::new(&header, [k as f32; N_ACTUATORS]);
+            t.push(&row);
+            w.push(&row).unwrap();
+        }
+        t.set(&[Card::new("NFRAMES", 12u64, "frames")]).unwrap();
+        t.finish().unwrap();
+        w.finish().unwrap();
+        let mut state = 0x6a09_e667_f3bc_c908u64;
+        let mut next = move |n: usize| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % n.max(1) as u64) as usize
+        };
+        for (original, ext) in [(&fits_path, "fits"), (&npy_path, "npy")] {
+            let bytes = std::fs::read(original).unwrap();
+            for case in 0..200 {
+                let mut b = bytes.clone();
+                // Headers first: that is where sizes and shapes are read.
+                let reach = if next(2) == 0 {
+                    2880.min(b.len())
+                } else {
+                    b.len()
+                };
+                for _ in 0..1 + next(3) {
+                    let at = next(reach.min(b.len()));
+                    match next(4) {
+                        0 => b[at] = next(256) as u8,
+                        1 => {
+                            let end = (at + next(80)).min(b.len());
+                            b.drain(at..end);
+                        }
+                        2 => b.insert(at, next(256) as u8),
+                        _ => b.truncate(at),
+                    }
+                }
+                let p = dir.path().join(format!("d{case}.{ext}"));
+                std::fs::write(&p, &b).unwrap();
+                let outcome = std::panic::catch_unwind(|| {
+                    if ext == "fits" {
+                        read_pol_fits(&p)
+                    } else {
+                        read_pol_recording(&b, &p)
+                    }
+                });
+                match outcome {
+                    Err(_) => panic!("{ext} case {case}: the reader panicked"),
+                    Ok(Ok(r)) => assert_eq!(r.data.len(), r.frames() * N_ACTUATORS),
+                    Ok(Err(e)) => assert!(
+                        format!("{e:#}").contains(&format!("d{case}")),
+                        "{ext} case {case}: {e:#}"
+                    ),
+                }
+            }
+        }
     }
 
     /// The FITS table reads back as the numpy file does: the same longest
