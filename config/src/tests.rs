@@ -295,34 +295,12 @@ fn huge_values_are_clipped_in_errors() {
 /// the file, never a panic; 3 000 damaged files.
 #[test]
 fn damaged_config_files_never_panic() {
-    let mut state = 0x853c_49e6_748f_ea9bu64;
-    let mut next = move |n: usize| {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state % n.max(1) as u64) as usize
-    };
-    let base = DEFAULT_TOML.as_bytes();
+    use pwfc_e2e_tests::damage::{damage, Rng};
+    let mut rng = Rng::new(0x853c_49e6_748f_ea9b);
     let alphabet = b"=[]\"'.,#-+e0123456789 \n\tabcxyz_{}";
     for case in 0..3000 {
-        let mut b = base.to_vec();
-        for _ in 0..1 + next(4) {
-            let at = next(b.len());
-            match next(5) {
-                0 => b[at] = alphabet[next(alphabet.len())],
-                1 => {
-                    let end = (at + next(40)).min(b.len());
-                    b.drain(at..end);
-                }
-                2 => b.insert(at, alphabet[next(alphabet.len())]),
-                3 => b.truncate(at),
-                _ => {
-                    let end = (at + next(80)).min(b.len());
-                    let piece = b[at..end].to_vec();
-                    b.splice(at..at, piece);
-                }
-            }
-        }
+        let mut b = DEFAULT_TOML.as_bytes().to_vec();
+        damage(&mut b, usize::MAX, alphabet, &mut rng);
         let text = String::from_utf8_lossy(&b).into_owned();
         let outcome = std::panic::catch_unwind(|| Config::parse(&text, "v.toml", &[]));
         match outcome {

@@ -417,37 +417,12 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
     }
 
-    /// Damage a file's bytes: change, cut, insert or truncate at random places.
-    fn damage(bytes: &mut Vec<u8>, next: &mut impl FnMut(usize) -> usize) {
-        for _ in 0..1 + next(3) {
-            let at = next(bytes.len());
-            match next(4) {
-                0 => bytes[at] = next(256) as u8,
-                1 => {
-                    let end = (at + next(64)).min(bytes.len());
-                    bytes.drain(at..end);
-                }
-                2 => bytes.insert(at, next(256) as u8),
-                _ => bytes.truncate(at),
-            }
-        }
-    }
-
-    fn rng(seed: u64) -> impl FnMut(usize) -> usize {
-        let mut state = seed;
-        move |n| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state % n.max(1) as u64) as usize
-        }
-    }
-
     /// Property: a filter whose .npy, .bias.npy or .json is damaged anywhere
     /// loads as an error, or as a filter whose shapes agree; never a panic
     /// (300 damaged files, the damage mostly in the headers).
     #[test]
     fn damaged_filter_files_never_panic() {
+        use pwfc_e2e_tests::damage::{damage, Rng};
         let dir = tempfile::tempdir().unwrap();
         let good = dir.path().join("good");
         save(&sample(1), &good).unwrap();
@@ -455,22 +430,16 @@ mod tests {
             .into_iter()
             .map(|e| (e, std::fs::read(with_suffix(&good, e)).unwrap()))
             .collect();
-        let mut next = rng(0x9e37_79b9_7f4a_7c15);
+        let mut rng = Rng::new(0x9e37_79b9_7f4a_7c15);
         for case in 0..300 {
             let prefix = dir.path().join(format!("c{case}"));
-            let which = next(3);
+            let which = rng.below(3);
             for (i, (ext, bytes)) in originals.iter().enumerate() {
                 let mut b = bytes.clone();
                 if i == which {
                     // Headers and metadata are where a loader trusts sizes.
-                    let head = if *ext == ".json" {
-                        b.len()
-                    } else {
-                        256.min(b.len())
-                    };
-                    let mut h = b[..head].to_vec();
-                    damage(&mut h, &mut next);
-                    b.splice(..head, h);
+                    let head = if *ext == ".json" { b.len() } else { 256 };
+                    damage(&mut b, head, &[], &mut rng);
                 }
                 std::fs::write(with_suffix(&prefix, ext), &b).unwrap();
             }
@@ -495,6 +464,7 @@ mod tests {
     /// error naming it or whole frames of 349; never a panic.
     #[test]
     fn damaged_pol_recordings_never_panic() {
+        use pwfc_e2e_tests::damage::{damage, Rng};
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("pol.npy");
         let mut rec = PolRecord::new(protocol::N_ACTUATORS, 0, 20);
@@ -503,10 +473,10 @@ mod tests {
         }
         save_pol(&rec, &path).unwrap();
         let original = std::fs::read(&path).unwrap();
-        let mut next = rng(0x2545_f491_4f6c_dd1d);
+        let mut rng = Rng::new(0x2545_f491_4f6c_dd1d);
         for case in 0..300 {
             let mut b = original.clone();
-            damage(&mut b, &mut next);
+            damage(&mut b, usize::MAX, &[], &mut rng);
             let p = dir.path().join(format!("p{case}.npy"));
             std::fs::write(&p, &b).unwrap();
             match std::panic::catch_unwind(|| load_pol(&p, protocol::N_ACTUATORS)) {

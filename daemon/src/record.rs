@@ -1469,13 +1469,15 @@ mod tests {
         assert_eq!(via_loader.frames(), 30);
     }
 
-    /// Property: a POL recording (FITS table or numpy structured array)
-    /// damaged anywhere reads as an error naming the file or as whole
-    /// frames, never a panic (200 damaged files of each).
-    #[test]
-    fn damaged_pol_recordings_never_panic() {
-        let dir = tempfile::tempdir().unwrap();
-        let (fits_path, npy_path) = (dir.path().join("pol.fits"), dir.path().join("pol.npy"));
+    /// The same POL rows (frame counters `counters`, values `value(k, a)`)
+    /// as DIR/pol.fits and DIR/pol.npy; the FITS file is flushed every 7
+    /// rows, so its rows must continue where they stopped.
+    fn write_pol_pair(
+        dir: &Path,
+        counters: &[u64],
+        value: impl Fn(u64, usize) -> f32,
+    ) -> (std::path::PathBuf, std::path::PathBuf) {
+        let (fits_path, npy_path) = (dir.join("pol.fits"), dir.join("pol.npy"));
         let mut t = fits::TableFile::create::<ValuesRow>(
             &fits_path,
             "POL",
@@ -1484,47 +1486,42 @@ mod tests {
         )
         .unwrap();
         let mut w = writer::<ValuesRow>(&npy_path).unwrap();
-        for k in 0..12u64 {
+        for (n, &k) in counters.iter().enumerate() {
             let header = TelemetryHeader {
                 frame_counter: k,
                 ..Default::default()
             };
-            let row = ValuesRow::new(&header, [k as f32; N_ACTUATORS]);
+            let row = ValuesRow::new(&header, std::array::from_fn(|a| value(k, a)));
             t.push(&row);
             w.push(&row).unwrap();
+            if n % 7 == 0 {
+                t.flush().unwrap();
+            }
         }
-        t.set(&[Card::new("NFRAMES", 12u64, "frames")]).unwrap();
+        t.set(&[Card::new("NFRAMES", counters.len() as u64, "frames")])
+            .unwrap();
         t.finish().unwrap();
         w.finish().unwrap();
-        let mut state = 0x6a09_e667_f3bc_c908u64;
-        let mut next = move |n: usize| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state % n.max(1) as u64) as usize
-        };
+        (fits_path, npy_path)
+    }
+
+    /// Property: a POL recording (FITS table or numpy structured array)
+    /// damaged anywhere reads as an error naming the file or as whole
+    /// frames, never a panic (200 damaged files of each).
+    #[test]
+    fn damaged_pol_recordings_never_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let counters: Vec<u64> = (0..12).collect();
+        let (fits_path, npy_path) = write_pol_pair(dir.path(), &counters, |k, _| k as f32);
+        use pwfc_e2e_tests::damage::{damage, Rng};
+        let mut rng = Rng::new(0x6a09_e667_f3bc_c908);
         for (original, ext) in [(&fits_path, "fits"), (&npy_path, "npy")] {
             let bytes = std::fs::read(original).unwrap();
             for case in 0..200 {
                 let mut b = bytes.clone();
-                // Headers first: that is where sizes and shapes are read.
-                let reach = if next(2) == 0 {
-                    2880.min(b.len())
-                } else {
-                    b.len()
-                };
-                for _ in 0..1 + next(3) {
-                    let at = next(reach.min(b.len()));
-                    match next(4) {
-                        0 => b[at] = next(256) as u8,
-                        1 => {
-                            let end = (at + next(80)).min(b.len());
-                            b.drain(at..end);
-                        }
-                        2 => b.insert(at, next(256) as u8),
-                        _ => b.truncate(at),
-                    }
-                }
+                // Headers first half the time: that is where sizes and shapes are read.
+                let reach = if rng.below(2) == 0 { 2880 } else { usize::MAX };
+                damage(&mut b, reach, &[], &mut rng);
                 let p = dir.path().join(format!("d{case}.{ext}"));
                 std::fs::write(&p, &b).unwrap();
                 let outcome = std::panic::catch_unwind(|| {
@@ -1551,37 +1548,10 @@ mod tests {
     #[test]
     fn a_fits_pol_recording_reads_back_as_the_numpy_one() {
         let dir = tempfile::tempdir().unwrap();
-        let (fits_path, npy_path) = (dir.path().join("pol.fits"), dir.path().join("pol.npy"));
-        let mut t = fits::TableFile::create::<ValuesRow>(
-            &fits_path,
-            "POL",
-            &[Card::new("ORIGIN", "pwfc", "")],
-            &[Card::new("NFRAMES", 0i64, "frames")],
-        )
-        .unwrap();
-        let mut w = writer::<ValuesRow>(&npy_path).unwrap();
         let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
-        for (n, &k) in counters.iter().enumerate() {
-            let header = TelemetryHeader {
-                frame_counter: k,
-                ..Default::default()
-            };
-            let mut v = [0.0f32; N_ACTUATORS];
-            for (a, x) in v.iter_mut().enumerate() {
-                *x = (k as f32) * 0.5 + a as f32 * 1e-3;
-            }
-            let row = ValuesRow::new(&header, v);
-            t.push(&row);
-            w.push(&row).unwrap();
-            // Flushes between rows: the rows must continue where they stopped.
-            if n % 7 == 0 {
-                t.flush().unwrap();
-            }
-        }
-        t.set(&[Card::new("NFRAMES", counters.len() as u64, "frames")])
-            .unwrap();
-        t.finish().unwrap();
-        w.finish().unwrap();
+        let (fits_path, npy_path) = write_pol_pair(dir.path(), &counters, |k, a| {
+            (k as f32) * 0.5 + a as f32 * 1e-3
+        });
         let from_fits = read_pol_fits(&fits_path).unwrap();
         let from_npy = read_pol_recording(&std::fs::read(&npy_path).unwrap(), &npy_path).unwrap();
         assert_eq!(from_fits.first_frame, 200);

@@ -2,6 +2,7 @@
 //! executable (cargo builds every workspace binary before it runs tests).
 
 pub mod alloc_count;
+pub mod damage;
 
 /// The settings the service tests run with: a cheaper simulator and a filter
 /// worker that trains on short windows (l = 3000), so that several rebuilds
