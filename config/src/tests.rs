@@ -302,14 +302,16 @@ fn damaged_config_files_never_panic() {
         let mut b = DEFAULT_TOML.as_bytes().to_vec();
         damage(&mut b, usize::MAX, alphabet, &mut rng);
         let text = String::from_utf8_lossy(&b).into_owned();
-        let outcome = std::panic::catch_unwind(|| Config::parse(&text, "v.toml", &[]));
-        match outcome {
-            Err(_) => panic!("case {case}: the parser panicked on:\n{text}"),
-            Ok(Ok(cfg)) => assert!(
-                cfg.validate().is_empty(),
-                "case {case}: parse passed a config validate refuses"
-            ),
-            Ok(Err(e)) => assert!(e.to_string().contains("v.toml"), "case {case}: {e}"),
-        }
+        pwfc_e2e_tests::damage::assert_read(
+            &format!("case {case}"),
+            "v.toml",
+            || Config::parse(&text, "v.toml", &[]),
+            |cfg| {
+                assert!(
+                    cfg.validate().is_empty(),
+                    "case {case}: parse passed a config validate refuses"
+                )
+            },
+        );
     }
 }

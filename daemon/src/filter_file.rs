@@ -422,7 +422,7 @@ mod tests {
     /// (300 damaged files, the damage mostly in the headers).
     #[test]
     fn damaged_filter_files_never_panic() {
-        use pwfc_e2e_tests::damage::{damage, Rng};
+        use pwfc_e2e_tests::damage::{assert_read, damage, Rng};
         let dir = tempfile::tempdir().unwrap();
         let good = dir.path().join("good");
         save(&sample(1), &good).unwrap();
@@ -443,20 +443,18 @@ mod tests {
                 }
                 std::fs::write(with_suffix(&prefix, ext), &b).unwrap();
             }
-            match std::panic::catch_unwind(|| load(&prefix)) {
-                Err(_) => panic!("case {case}: load panicked"),
-                Ok(Ok(f)) => {
+            assert_read(
+                &format!("case {case}"),
+                &format!("c{case}"),
+                || load(&prefix),
+                |f| {
                     let (m, n) = (f.meta.actuators, f.meta.history);
                     assert!(
                         n >= 1 && f.matrix.len() == m * m * n && f.bias.len() == m,
                         "case {case}"
                     );
-                }
-                Ok(Err(e)) => assert!(
-                    format!("{e:#}").contains(&format!("c{case}")),
-                    "case {case}: {e:#}"
-                ),
-            }
+                },
+            );
         }
     }
 
@@ -464,7 +462,7 @@ mod tests {
     /// error naming it or whole frames of 349; never a panic.
     #[test]
     fn damaged_pol_recordings_never_panic() {
-        use pwfc_e2e_tests::damage::{damage, Rng};
+        use pwfc_e2e_tests::damage::{assert_read, damage, Rng};
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("pol.npy");
         let mut rec = PolRecord::new(protocol::N_ACTUATORS, 0, 20);
@@ -479,18 +477,18 @@ mod tests {
             damage(&mut b, usize::MAX, &[], &mut rng);
             let p = dir.path().join(format!("p{case}.npy"));
             std::fs::write(&p, &b).unwrap();
-            match std::panic::catch_unwind(|| load_pol(&p, protocol::N_ACTUATORS)) {
-                Err(_) => panic!("case {case}: load_pol panicked"),
-                Ok(Ok(r)) => assert_eq!(
-                    r.data.len(),
-                    r.frames() * protocol::N_ACTUATORS,
-                    "case {case}"
-                ),
-                Ok(Err(e)) => assert!(
-                    format!("{e:#}").contains(&format!("p{case}")),
-                    "case {case}: {e:#}"
-                ),
-            }
+            assert_read(
+                &format!("case {case}"),
+                &format!("p{case}"),
+                || load_pol(&p, protocol::N_ACTUATORS),
+                |r| {
+                    assert_eq!(
+                        r.data.len(),
+                        r.frames() * protocol::N_ACTUATORS,
+                        "case {case}"
+                    )
+                },
+            );
         }
     }
 }

@@ -1513,7 +1513,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let counters: Vec<u64> = (0..12).collect();
         let (fits_path, npy_path) = write_pol_pair(dir.path(), &counters, |k, _| k as f32);
-        use pwfc_e2e_tests::damage::{damage, Rng};
+        use pwfc_e2e_tests::damage::{assert_read, damage, Rng};
         let mut rng = Rng::new(0x6a09_e667_f3bc_c908);
         for (original, ext) in [(&fits_path, "fits"), (&npy_path, "npy")] {
             let bytes = std::fs::read(original).unwrap();
@@ -1524,21 +1524,18 @@ mod tests {
                 damage(&mut b, reach, &[], &mut rng);
                 let p = dir.path().join(format!("d{case}.{ext}"));
                 std::fs::write(&p, &b).unwrap();
-                let outcome = std::panic::catch_unwind(|| {
-                    if ext == "fits" {
-                        read_pol_fits(&p)
-                    } else {
-                        read_pol_recording(&b, &p)
-                    }
-                });
-                match outcome {
-                    Err(_) => panic!("{ext} case {case}: the reader panicked"),
-                    Ok(Ok(r)) => assert_eq!(r.data.len(), r.frames() * N_ACTUATORS),
-                    Ok(Err(e)) => assert!(
-                        format!("{e:#}").contains(&format!("d{case}")),
-                        "{ext} case {case}: {e:#}"
-                    ),
-                }
+                assert_read(
+                    &format!("{ext} case {case}"),
+                    &format!("d{case}"),
+                    || {
+                        if ext == "fits" {
+                            read_pol_fits(&p)
+                        } else {
+                            read_pol_recording(&b, &p)
+                        }
+                    },
+                    |r| assert_eq!(r.data.len(), r.frames() * N_ACTUATORS),
+                );
             }
         }
     }

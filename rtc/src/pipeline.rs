@@ -97,7 +97,8 @@ pub struct Pipeline {
     /// The c̄_k that `offset_nm` assumed; a frame whose c̄ differs (a lost
     /// frame, a late command) takes the two-product path.
     assumed_on_mirror_nm: [f32; N_ACTUATORS],
-    /// Steps done when `offset_nm` was prepared (valid for the next step only).
+    /// The frame counter `offset_nm` was prepared for; taken by the next
+    /// step, so it is valid for that step only, and only if it is that frame.
     prepared: Option<u64>,
     /// The last [`Pipeline::command`] took the one-matrix path: the residual,
     /// POL and history are still to be computed ([`Pipeline::complete`]).
@@ -124,8 +125,6 @@ pub struct Pipeline {
     contiguous_from: u64,
     /// The last command mixed the prediction in.
     last_predicted: bool,
-    /// Frame counter `offset_nm` was prepared for.
-    prepared_frame: u64,
 }
 
 impl Pipeline {
@@ -188,7 +187,6 @@ impl Pipeline {
             vetoed_filter: None,
             contiguous_from: 0,
             last_predicted: false,
-            prepared_frame: 0,
         };
         pipeline.refresh_gains();
         pipeline
@@ -458,7 +456,6 @@ impl Pipeline {
             &mut assumed,
         );
         self.assumed_on_mirror_nm = assumed;
-        self.prepared_frame = next;
         if self.predicting_at(next) {
             let Some(f) = &self.filter else { return };
             f.predict_rest(&self.history_nm, &mut self.rest_nm);
@@ -498,7 +495,7 @@ impl Pipeline {
             }
         }
         kernels::prefetch(&self.calibration.centroider.dark_adu);
-        self.prepared = Some(self.steps);
+        self.prepared = Some(next);
     }
 
     /// Zero the integrators: the next command starts from a flat mirror.
@@ -536,6 +533,7 @@ impl Pipeline {
             self.contiguous_from = k;
         }
         let predicting = self.predicting_at(k);
+        let prepared = self.prepared.take();
 
         // 1. Dark-subtracted, thresholded centre of gravity → slopes (px).
         let dark_subapertures = cal.centroider.centroids(frame, &mut self.slopes_px);
@@ -571,8 +569,7 @@ impl Pipeline {
         //    ŷ_k = F₀(R·s_k + c̄_k) + Σ_{j≥1} F_j x_{k−j} + bias is the same
         //    sum, regrouped; m = 0 is the leaky integrator to float rounding.
         let one_matrix = self.closed
-            && self.prepared == Some(self.steps)
-            && self.prepared_frame == k
+            && prepared == Some(k)
             && (!predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
         let mut clipped = 0u32;
         let stroke_nm = cal.stroke_nm;

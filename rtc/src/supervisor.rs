@@ -280,12 +280,6 @@ impl Supervisor {
         &self.shadow_residual
     }
 
-    /// The operator re-admitted the predictor (or a new filter came): the
-    /// veto the supervisor holds is dropped.
-    pub fn clear_veto(&mut self) {
-        self.vetoed = None;
-    }
-
     pub fn health(&self) -> Health {
         let judged = self.window.len > 0;
         Health {

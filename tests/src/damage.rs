@@ -48,3 +48,25 @@ pub fn damage(bytes: &mut Vec<u8>, reach: usize, alphabet: &[u8], rng: &mut Rng)
         }
     }
 }
+
+/// Read damaged input `name` with `read` (test case `case`): a panic fails
+/// the test, an error must name `name` (its `{:#}` form, the whole chain),
+/// and a value must pass `ok`.
+pub fn assert_read<T, E: std::fmt::Display>(
+    case: &str,
+    name: &str,
+    read: impl FnOnce() -> Result<T, E> + std::panic::UnwindSafe,
+    ok: impl FnOnce(&T),
+) {
+    match std::panic::catch_unwind(read) {
+        Err(_) => panic!("{case}: the reader panicked"),
+        Ok(Ok(v)) => ok(&v),
+        Ok(Err(e)) => {
+            let e = format!("{e:#}");
+            assert!(
+                e.contains(name),
+                "{case}: the error does not name {name}: {e}"
+            );
+        }
+    }
+}

@@ -50,6 +50,26 @@ fn default_config_prints_and_checks() {
 }
 
 /// `pwfcd config check FILE` must refuse the file with exit status 2; returns stderr.
+/// Run pwfcd with `args`: it must fail within `limit_s` seconds, its stderr
+/// containing `expect`, without a panic and before any calibration.
+fn refused_quickly(args: &[&str], expect: &str, limit_s: f64) -> String {
+    let t = std::time::Instant::now();
+    let o = pwfcd().args(args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "{args:?} was accepted");
+    assert!(stderr.contains(expect), "{args:?}: {stderr}");
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("calibrated"),
+        "{args:?}: {stderr}"
+    );
+    assert!(
+        t.elapsed().as_secs_f64() < limit_s,
+        "{args:?} took {:?}",
+        t.elapsed()
+    );
+    stderr
+}
+
 fn check_fails(file: &tempfile::NamedTempFile) -> String {
     let out = pwfcd()
         .args(["config", "check"])
@@ -441,15 +461,7 @@ fn benchmark_refuses_bad_durations_and_rates() {
         (&["--rate", "0"][..], "--rate 0"),
         (&["--replay-frames", "0"][..], "--replay-frames 0"),
     ] {
-        let t = std::time::Instant::now();
-        let out = pwfcd().arg("benchmark").args(args).output().unwrap();
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{args:?} was accepted");
-        assert!(stderr.contains(expect), "{args:?}: {stderr}");
-        assert!(
-            t.elapsed().as_secs_f64() < 10.0,
-            "{args:?} ran before refusing"
-        );
+        refused_quickly(&[&["benchmark"][..], args].concat(), expect, 10.0);
     }
 }
 
@@ -475,20 +487,8 @@ fn record_refuses_bad_durations_and_counts() {
             "need --format fits",
         ),
     ] {
-        let t = std::time::Instant::now();
-        let o = pwfcd()
-            .args(["record", "--out", out.to_str().unwrap(), "--service", "pol"])
-            .args(args)
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success(), "{args:?} was accepted");
-        assert!(stderr.contains(expect), "{args:?}: {stderr}");
-        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
-        assert!(
-            t.elapsed().as_secs_f64() < 10.0,
-            "{args:?} ran before refusing"
-        );
+        let base = ["record", "--out", out.to_str().unwrap(), "--service", "pol"];
+        refused_quickly(&[&base[..], args].concat(), expect, 10.0);
     }
     assert!(!out.exists(), "a refused recording created its directory");
 }
@@ -517,20 +517,7 @@ fn simulate_refuses_what_would_fail_after_the_run() {
             "cannot write the CSV file",
         ),
     ] {
-        let t = std::time::Instant::now();
-        let o = pwfcd().args(&args).output().unwrap();
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success(), "{args:?} was accepted");
-        assert!(stderr.contains(expect), "{args:?}: {stderr}");
-        assert!(
-            !stderr.contains("panicked") && !stderr.contains("calibrated"),
-            "{args:?}: {stderr}"
-        );
-        assert!(
-            t.elapsed().as_secs_f64() < 5.0,
-            "{args:?} took {:?}",
-            t.elapsed()
-        );
+        refused_quickly(&args, expect, 5.0);
     }
 }
 
@@ -611,21 +598,7 @@ fn unwritable_outputs_fail_before_the_run() {
         ],
         vec!["benchmark", "--seconds", "1", "--json", missing],
     ] {
-        let t = std::time::Instant::now();
-        let o = pwfcd().args(&args).output().unwrap();
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success(), "{args:?} was accepted");
-        let path = args.last().unwrap();
-        assert!(stderr.contains(path), "{args:?}: {stderr}");
-        assert!(
-            !stderr.contains("calibrated") && !stderr.contains("panicked"),
-            "{args:?}: {stderr}"
-        );
-        assert!(
-            t.elapsed().as_secs_f64() < 5.0,
-            "{args:?} took {:?}",
-            t.elapsed()
-        );
+        refused_quickly(&args, args.last().unwrap(), 5.0);
     }
 }
 
@@ -643,25 +616,17 @@ fn shared_memory_larger_than_dev_shm_is_refused() {
         err.contains("/dev/shm has") && err.contains("service.subscriber_buffer_frames = 100000"),
         "{err}"
     );
-    let t0 = std::time::Instant::now();
-    let o = pwfcd()
-        .args([
+    let config = file.path().to_str().unwrap();
+    refused_quickly(
+        &[
             "--config",
-            file.path().to_str().unwrap(),
+            config,
             "--set",
             "service.prefix=shmcheck",
             "run",
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success() && stderr.contains("/dev/shm has"),
-        "{stderr}"
-    );
-    assert!(
-        t0.elapsed() < std::time::Duration::from_secs(10),
-        "refused before calibrating"
+        ],
+        "/dev/shm has",
+        10.0,
     );
     // The defaults fit.
     let ok = write_temp("");
