@@ -29,6 +29,11 @@ impl PolRecord {
         self.data.len() / self.actuators.max(1)
     }
 
+    /// Frame counter of the last frame (of the first, when empty).
+    pub fn last_frame(&self) -> u64 {
+        self.first_frame + self.frames().saturating_sub(1) as u64
+    }
+
     pub fn push(&mut self, pol_nm: &[f32]) {
         debug_assert_eq!(pol_nm.len(), self.actuators);
         self.data.extend_from_slice(pol_nm);
@@ -409,6 +414,71 @@ impl Filter {
     }
 }
 
+impl Filter {
+    /// Frames at the start of a segment that serve only as history (and,
+    /// for a closed-loop filter, the law's settling): never judged.
+    pub fn validation_lead_in(&self) -> usize {
+        let settle = self
+            .meta
+            .law
+            .map_or(0, |l| l.settling_frames().unwrap_or(0));
+        self.meta.history.saturating_sub(1) + settle
+    }
+
+    /// [`Filter::validate`] on the newest `frames` frames of POL that arrived
+    /// in contiguous `segments` (oldest first): each segment they reach is
+    /// judged on its own, with its earlier frames as history and lead-in,
+    /// and the errors are pooled over the frames judged, so a lost frame
+    /// costs the targets whose history or settling crosses it.
+    pub fn validate_segments(
+        &self,
+        segments: &[PolRecord],
+        frames: usize,
+        horizon: f64,
+    ) -> Validation {
+        let (first, from) = split_newest(segments, frames);
+        let lead_in = self.validation_lead_in();
+        let (mut judged, mut filter_sq, mut delay_sq) = (0usize, 0.0f64, 0.0f64);
+        let mut integrator_sq: Option<f64> = None;
+        for (i, s) in segments.iter().enumerate().skip(first) {
+            let from = if i == first { from } else { 0 };
+            let v = self.validate(s, from.max(lead_in), s.frames(), horizon);
+            if v.frames == 0 {
+                continue;
+            }
+            let w = v.frames as f64;
+            judged += v.frames;
+            filter_sq += w * v.filter_rms_nm.powi(2);
+            delay_sq += w * v.delay_rms_nm.powi(2);
+            if let Some(r) = v.integrator_rms_nm {
+                *integrator_sq.get_or_insert(0.0) += w * r.powi(2);
+            }
+        }
+        let rms = |sq: f64| (sq / judged as f64).sqrt();
+        let (filter_rms_nm, delay_rms_nm) = (rms(filter_sq), rms(delay_sq));
+        Validation {
+            frames: judged,
+            filter_rms_nm,
+            delay_rms_nm,
+            score: filter_rms_nm / delay_rms_nm,
+            integrator_rms_nm: integrator_sq.map(rms),
+        }
+    }
+}
+
+/// Where the newest `frames` frames of `segments` begin: (segment, frame
+/// within it). (0, 0) when the segments hold fewer.
+fn split_newest(segments: &[PolRecord], frames: usize) -> (usize, usize) {
+    let mut left = frames;
+    for (i, s) in segments.iter().enumerate().rev() {
+        if left <= s.frames() {
+            return (i, s.frames() - left);
+        }
+        left -= s.frames();
+    }
+    (0, 0)
+}
+
 impl PolRecord {
     /// h_k = [x_k; x_{k−1}; …; x_{k−n+1}] into `h` (n·M long).
     fn history(&self, k: usize, n: usize, h: &mut [f32]) {
@@ -500,7 +570,9 @@ pub fn normal_over_pieces(
 /// first; the frames between them were lost): the normal equations add
 /// over the segments, so a lost frame costs the few samples whose history
 /// or target crosses it, not the window. The newest `validation_frames`
-/// frames of the last segment are held out.
+/// frames are held out, across gaps if they span some
+/// ([`Filter::validate_segments`]); a build whose held-out frames are so
+/// broken that fewer than half can be judged is refused.
 pub fn train_segments(
     segments: &[PolRecord],
     p: &TrainingParams,
@@ -510,25 +582,36 @@ pub fn train_segments(
     seen: Option<faer::MatRef<'_, f64>>,
 ) -> Result<Filter, String> {
     let t0 = std::time::Instant::now();
-    let record = segments.last().ok_or("no POL frames to train on")?;
-    let m = record.actuators;
-    let total = record.frames();
-    let train_frames = total
-        .checked_sub(validation_frames)
-        .filter(|&f| f > p.history + p.lookahead() + 1)
-        .ok_or_else(|| {
-            if segments.len() > 1 {
-                format!("the newest contiguous stretch of POL ({total} frames since the last gap) is too short to hold out {validation_frames} frames and train with n = {}", p.history)
-            } else {
-                format!("{total} POL frames are too few to train with n = {} and {validation_frames} held out", p.history)
-            }
-        })?;
-    p.lead_in()?;
-    let pieces: Vec<&[f32]> = segments[..segments.len() - 1]
+    let m = segments
+        .first()
+        .ok_or("no POL frames to train on")?
+        .actuators;
+    let total: usize = segments.iter().map(PolRecord::frames).sum();
+    // The newest validation_frames are held out, across gaps if need be.
+    let (split_segment, split_frame) = split_newest(segments, validation_frames);
+    let pieces: Vec<&[f32]> = segments[..split_segment]
         .iter()
         .map(|s| &s.data[..])
-        .chain([&record.data[..train_frames * m]])
+        .chain(
+            segments
+                .get(split_segment)
+                .map(|s| &s.data[..split_frame * m]),
+        )
+        .filter(|d| !d.is_empty())
         .collect();
+    let train_frames: usize = pieces.iter().map(|d| d.len() / m).sum();
+    if total < validation_frames || train_frames <= p.history + p.lookahead() + 1 {
+        return Err(format!(
+            "{total} POL frames{} are too few to train with n = {} and {validation_frames} held out",
+            if segments.len() > 1 {
+                format!(" in {} segments", segments.len())
+            } else {
+                String::new()
+            },
+            p.history
+        ));
+    }
+    p.lead_in()?;
     let mut mean = vec![0.0f64; m];
     if p.remove_mean {
         let frames: usize = pieces.iter().map(|d| d.len() / m).sum();
@@ -541,6 +624,10 @@ pub fn train_segments(
     let (normal, samples, segments_used) =
         normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
     let (f, alpha) = solve(&normal, p)?;
+    let last_trained = match split_frame {
+        0 => segments[split_segment - 1].last_frame(),
+        o => segments[split_segment].first_frame + o as u64 - 1,
+    };
     let mn = m * p.history;
     let matrix: Vec<f32> = (0..m)
         .flat_map(|r| (0..mn).map(move |c| (r, c)))
@@ -574,10 +661,7 @@ pub fn train_segments(
             remove_mean: p.remove_mean,
             law: p.law,
             outputs_restricted: false,
-            trained_on: [
-                segments[0].first_frame,
-                record.first_frame + train_frames as u64 - 1,
-            ],
+            trained_on: [segments[0].first_frame, last_trained],
             training_segments: segments_used,
             validation: Validation {
                 frames: 0,
@@ -595,9 +679,16 @@ pub fn train_segments(
     if let Some(modes) = seen {
         filter.restrict_outputs(modes);
     }
-    filter.meta.validation = filter.validate(record, train_frames, total, p.horizon);
+    filter.meta.validation = filter.validate_segments(segments, validation_frames, p.horizon);
     filter.meta.build_seconds = t0.elapsed().as_secs_f64();
     if validation_frames > 0 {
+        let judged = filter.meta.validation.frames;
+        if judged * 2 < validation_frames {
+            return Err(format!(
+                "too many gaps in the newest {validation_frames} POL frames: only {judged} could be judged (each segment spends its first {} frames as history and settling); the next build tries again",
+                filter.validation_lead_in()
+            ));
+        }
         accept(&filter.meta.validation, p, p.law.is_some())?;
     }
     Ok(filter)
@@ -777,8 +868,10 @@ mod tests {
         assert_eq!(f.meta.training_frames, (1000 - lead) + (1990 - 500 - lead));
         assert_eq!(f.meta.trained_on, [0, 1010 + 1490 - 1]);
         assert!(f.meta.validation.frames > 0);
-        // The newest segment must hold the validation frames and a sample.
-        let err = train_segments(
+        // Held-out frames across a gap: 310 before it, and those after it
+        // less the segment's own lead-in (history and settling).
+        let settle = law.settling_frames().unwrap();
+        let f = train_segments(
             &[record(0..2800), record(2810..3000)],
             &p,
             500,
@@ -786,9 +879,63 @@ mod tests {
             Par::Seq,
             None,
         )
-        .err()
-        .expect("refused");
-        assert!(err.contains("since the last gap"), "{err}");
+        .unwrap();
+        assert_eq!(f.validation_lead_in(), 1 + settle);
+        assert_eq!(f.meta.validation.frames, 310 + 190 - (1 + settle));
+        assert_eq!(f.meta.trained_on, [0, 2489]);
+        assert_eq!(f.meta.training_segments, 1);
+        // Held-out frames so broken that fewer than half can be judged.
+        let broken: Vec<PolRecord> = std::iter::once(record(0..2000))
+            .chain((0..25).map(|i| record(2000 + 40 * i..2000 + 40 * i + 20)))
+            .collect();
+        let err = train_segments(&broken, &p, 500, 3, Par::Seq, None)
+            .err()
+            .expect("refused");
+        assert!(err.contains("too many gaps"), "{err}");
+    }
+
+    /// Validation over segments judges each target whose history lies in
+    /// its own segment and pools the squared errors: the figures equal the
+    /// errors summed here frame by frame over exactly those targets.
+    #[test]
+    fn validation_over_segments_pools_the_targets_inside_each_segment() {
+        let (m, n) = (3, 3);
+        let x = sequence(m, 600);
+        let mut f = Filter::persistence(m, n);
+        for (i, v) in f.matrix.iter_mut().enumerate() {
+            *v = ((i * 31) % 7) as f32 * 0.05 - 0.1;
+        }
+        let record = |r: std::ops::Range<usize>| PolRecord {
+            actuators: m,
+            first_frame: r.start as u64,
+            data: x[r.start * m..r.end * m].to_vec(),
+        };
+        let segments = [record(0..300), record(305..400), record(402..600)];
+        let horizon = 2.0;
+        let v = f.validate_segments(&segments, 350, horizon);
+        // The newest 350: all 198 of the third segment, all 95 of the
+        // second, the last 57 of the first (243..300); targets 2 frames
+        // ahead and histories of 3 frames inside their segment.
+        let judged: [(usize, std::ops::Range<usize>); 3] = [(0, 243..298), (1, 2..93), (2, 2..196)];
+        let (mut e_f, mut e_d, mut count) = (0.0f64, 0.0f64, 0usize);
+        for (s, ks) in judged {
+            let seg = &segments[s];
+            for k in ks {
+                let h: Vec<f32> = (0..n).flat_map(|j| seg.frame(k - j).to_vec()).collect();
+                let mut y_hat = vec![0.0f32; m];
+                f.predict(&h, &mut y_hat);
+                for a in 0..m {
+                    let y = seg.frame(k + 2)[a] as f64;
+                    e_f += (y - y_hat[a] as f64).powi(2);
+                    e_d += (y - h[a] as f64).powi(2);
+                }
+                count += 1;
+            }
+        }
+        assert_eq!(v.frames, count);
+        let rms = |e: f64| (e / (count * m) as f64).sqrt();
+        assert!((v.filter_rms_nm - rms(e_f)).abs() < 1e-6 * rms(e_f));
+        assert!((v.delay_rms_nm - rms(e_d)).abs() < 1e-6 * rms(e_d));
     }
 
     /// Splitting the prediction across frames (rest after frame k, head

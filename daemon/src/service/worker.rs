@@ -229,13 +229,6 @@ impl PolWindow {
         out
     }
 
-    /// The newest `frames` contiguous frames (fewer if the last gap is nearer).
-    fn newest_frames(&self, frames: usize) -> PolRecord {
-        self.segments(frames.min(self.contiguous))
-            .pop()
-            .unwrap_or_else(|| PolRecord::new(N_ACTUATORS, 0, 0))
-    }
-
     /// The whole window, as contiguous segments.
     fn snapshot(&self) -> Vec<PolRecord> {
         self.segments(self.len)
@@ -273,7 +266,8 @@ enum Job {
     },
     Validate {
         job: LoadJob,
-        record: PolRecord,
+        /// The newest frames, as contiguous segments.
+        segments: Vec<PolRecord>,
         settings: WorkerSettings,
     },
 }
@@ -336,7 +330,7 @@ fn collect(
     let mut window = PolWindow::new(control.settings.lock().unwrap().capacity());
     let mut last_build: Option<Instant> = None;
     let mut unreported_gaps = 0u64;
-    let fault = super::rt::Fault::from_env();
+    let pol_gap = super::rt::Faults::from_env().pol_gap;
     let mut last_gap_warning: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
         let settings = control.settings.lock().unwrap().clone();
@@ -344,7 +338,7 @@ fn collect(
         let mut gaps = 0;
         while let Some(s) = sub.receive().map_err(|e| anyhow!("POL: {e:?}"))? {
             let pol = s.payload();
-            if let Some(super::rt::Fault::PolGap(every)) = fault {
+            if let Some(every) = pol_gap {
                 if pol.header.frame_counter % every == 0 {
                     continue;
                 }
@@ -386,13 +380,13 @@ fn collect(
             + settings.training.lookahead()
             + 1;
         let mut load = control.load.lock().unwrap();
-        if load.is_some() && window.contiguous >= needed {
+        if load.is_some() && window.len >= needed {
             let job = load.take().expect("checked");
-            let record = window.newest_frames(needed);
+            let segments = window.segments(needed);
             if let Err(mpsc::TrySendError::Full(Job::Validate { job, .. })) =
                 to_trainer.try_send(Job::Validate {
                     job,
-                    record,
+                    segments,
                     settings: settings.clone(),
                 })
             {
@@ -400,8 +394,9 @@ fn collect(
             }
         }
         drop(load);
-        // The newest frames since the last gap hold the validation frames.
-        if due && window.full() && window.contiguous >= needed {
+        // The newest frames hold the validation frames, across gaps if
+        // need be (each segment judged on its own).
+        if due && window.full() {
             // The trainer takes one job at a time; if it is busy the build waits.
             // A request stays pending until a build starts.
             if to_trainer
@@ -474,9 +469,9 @@ fn train_loop(
             .map_err(|e| (e, None)),
             Job::Validate {
                 job,
-                record,
+                segments,
                 settings,
-            } => match validate_loaded(job.filter, id, &record, &settings, seen_modes) {
+            } => match validate_loaded(job.filter, id, &segments, &settings, seen_modes) {
                 Ok(f) => Ok((f, settings.generation, Some(job.reply))),
                 Err(e) => Err((e, Some(job.reply))),
             },
@@ -556,7 +551,7 @@ fn train_loop(
 fn validate_loaded(
     mut f: Box<Filter>,
     id: u64,
-    record: &PolRecord,
+    segments: &[PolRecord],
     settings: &WorkerSettings,
     seen_modes: &faer::Mat<f64>,
 ) -> Result<Box<Filter>, String> {
@@ -569,8 +564,17 @@ fn validate_loaded(
     if !f.meta.outputs_restricted {
         f.restrict_outputs(seen_modes.as_ref());
     }
-    let from = record.frames().saturating_sub(settings.validation_frames);
-    let v = f.validate(record, from, record.frames(), settings.training.horizon);
+    let v = f.validate_segments(
+        segments,
+        settings.validation_frames,
+        settings.training.horizon,
+    );
+    if v.frames * 2 < settings.validation_frames {
+        return Err(format!(
+            "too many gaps in the newest {} POL frames: only {} could be judged; load it again when the loop runs steadily",
+            settings.validation_frames, v.frames
+        ));
+    }
     filter::accept(&v, &settings.training, f.meta.law.is_some())?;
     tracing::info!(
         file_id = f.meta.id,
@@ -607,15 +611,15 @@ mod tests {
     }
 
     /// A new l keeps the newest frames that fit, in order, and the window
-    /// goes on filling from there; newest_frames takes the tail.
+    /// goes on filling from there; segments(f) takes the tail.
     #[test]
     fn resizing_keeps_the_newest_frames_in_order() {
         let mut w = PolWindow::new(4);
         for k in 0..6u64 {
             w.push(k, &frame(k as f32));
         }
-        assert_eq!(firsts(&w.newest_frames(2)), vec![4.0, 5.0]);
-        assert_eq!(w.newest_frames(2).first_frame, 4);
+        assert_eq!(firsts(&w.segments(2)[0]), vec![4.0, 5.0]);
+        assert_eq!(w.segments(2)[0].first_frame, 4);
         w.resize(3);
         let s = w.snapshot();
         assert_eq!((s[0].first_frame, firsts(&s[0])), (3, vec![3.0, 4.0, 5.0]));
@@ -630,8 +634,8 @@ mod tests {
     }
 
     /// A gap splits the window into segments instead of emptying it; the
-    /// frames since the last gap are counted (a build needs its validation
-    /// frames there), and newest_frames never reaches across the gap.
+    /// frames since the last gap are counted, and the newest frames come as
+    /// segments that never reach across the gap.
     #[test]
     fn a_gap_splits_the_window_into_segments() {
         let mut w = PolWindow::new(6);
@@ -644,7 +648,9 @@ mod tests {
         assert_eq!(s.len(), 2);
         assert_eq!((s[0].first_frame, firsts(&s[0])), (1, vec![1.0, 2.0]));
         assert_eq!((s[1].first_frame, firsts(&s[1])), (4, vec![4.0, 5.0]));
-        assert_eq!(firsts(&w.newest_frames(3)), vec![4.0, 5.0]);
+        let newest = w.segments(3);
+        assert_eq!((newest.len(), firsts(&newest[0])), (2, vec![2.0]));
+        assert_eq!(firsts(&newest[1]), vec![4.0, 5.0]);
         // Resizing keeps the segments.
         w.resize(3);
         let s = w.snapshot();
