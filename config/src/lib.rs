@@ -91,6 +91,7 @@ pub struct LoopConfig {
     pub tt_leak: f64,
     pub centroid_threshold_adu: f64,
     pub allow_unstable: bool,
+    pub anti_windup: bool,
 }
 
 impl Default for LoopConfig {
@@ -104,6 +105,7 @@ impl Default for LoopConfig {
             tt_leak: 0.99,
             centroid_threshold_adu: 20.0,
             allow_unstable: false,
+            anti_windup: true,
         }
     }
 }
@@ -227,6 +229,7 @@ pub struct RealtimeConfig {
     pub status_interval_s: f64,
     pub measure_cpu_time: bool,
     pub half_precision_gain: bool,
+    pub stale_after_frames: u32,
 }
 
 impl Default for RealtimeConfig {
@@ -239,6 +242,7 @@ impl Default for RealtimeConfig {
             status_interval_s: 5.0,
             measure_cpu_time: false,
             half_precision_gain: false,
+            stale_after_frames: 8,
         }
     }
 }

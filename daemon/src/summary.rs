@@ -64,6 +64,7 @@ pub fn calibrated_pipeline(
         config::MAX_HISTORY as usize,
     );
     pipeline.set_half_precision_gain(cfg.realtime.half_precision_gain);
+    pipeline.set_anti_windup(cfg.control.anti_windup);
     if let Some(mut filter) = configured {
         if !filter.meta.outputs_restricted {
             filter.restrict_outputs(pipeline.calibration().controlled_modes.as_ref());

@@ -371,6 +371,22 @@ pub struct Status {
     pub window: LoopWindow,
     pub deadline_misses: u64,
     pub frames_lost: u64,
+    /// Of the lost frames, those the RT thread skipped after a stall of its
+    /// own, as stale (realtime.stale_after_frames).
+    #[serde(default)]
+    pub frames_skipped: u64,
+    /// Frames exposed while an older command than the latency's was still on
+    /// the mirror (the hardware's report): commands that arrived late.
+    #[serde(default)]
+    pub late_commands: u64,
+    /// Frames the camera sent twice (stepped once).
+    #[serde(default)]
+    pub frames_repeated: u64,
+    /// Frames whose timestamp could not be right (ahead of the RT thread's
+    /// clock, or older than the camera buffer reaches): the receive time
+    /// replaced it.
+    #[serde(default)]
+    pub timestamp_faults: u64,
     pub telemetry_dropped: u64,
     pub filter: Option<FilterStatus>,
     pub worker: WorkerStatus,
@@ -396,6 +412,12 @@ pub struct LoopWindow {
     pub strehl_k_median: Option<f64>,
     pub compute_us: Percentiles,
     pub wake_up_us: Percentiles,
+    /// In the newest frame: subapertures without light (their slopes are
+    /// taken as zero) and actuators at the stroke limit.
+    #[serde(default)]
+    pub dark_subapertures: u32,
+    #[serde(default)]
+    pub clipped_actuators: u32,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

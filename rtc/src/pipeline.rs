@@ -125,6 +125,13 @@ pub struct Pipeline {
     contiguous_from: u64,
     /// The last command mixed the prediction in.
     last_predicted: bool,
+    /// Anti-windup ([`Pipeline::set_anti_windup`]): when the hardware reports
+    /// that an older command than the latency's was on the mirror, the law
+    /// integrates x_k − c̄_k as the latency gives it.
+    anti_windup: bool,
+    /// Frames whose command was known not to have reached the mirror in
+    /// time (the hardware reported an older one).
+    late_commands: u64,
 }
 
 impl Pipeline {
@@ -187,6 +194,8 @@ impl Pipeline {
             vetoed_filter: None,
             contiguous_from: 0,
             last_predicted: false,
+            anti_windup: true,
+            late_commands: 0,
         };
         pipeline.refresh_gains();
         pipeline
@@ -234,6 +243,26 @@ impl Pipeline {
         self.gain_integrator_f16 = vec![half::f16::ZERO; len];
         self.gain_predictor_f16 = vec![half::f16::ZERO; len];
         self.refresh_gains();
+    }
+
+    /// Anti-windup for commands known not to have reached the mirror (config
+    /// loop.anti_windup; on by default). When the hardware reports that the
+    /// mirror still held an older command than the latency implies during
+    /// an exposure (the RT thread ran late, or stepped a backlog of frames
+    /// all exposed before its commands landed), the measured residual
+    /// r_k = x_k − c̄_k(reported) does not yet show the commands in flight,
+    /// and integrating it would add the same error once per frame until they
+    /// land (windup, then overshoot). With anti-windup the law integrates
+    /// the residual the mirror will show once they have landed,
+    /// r_k + c̄_k(reported) − c̄_k(latency) = x_k − c̄_k(latency): the loop
+    /// as if the commands had arrived in time. The POL keeps the reported c̄.
+    pub fn set_anti_windup(&mut self, on: bool) {
+        self.anti_windup = on;
+    }
+
+    /// Frames whose command reached the mirror late, as the hardware reported.
+    pub fn late_commands(&self) -> u64 {
+        self.late_commands
     }
 
     /// Frames whose command came from the one matrix K (the rest, after a
@@ -554,14 +583,34 @@ impl Pipeline {
         //    (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}, as sent (after mixing and
         //    clipping) — or, when the hardware reports that an older command
         //    was still there (this one arrived late), that command.
+        let report = self.mirror_report.take();
         mirror_during(
             &self.sent,
             self.latency_whole,
             self.latency_fraction,
             k,
-            self.mirror_report.take(),
+            report,
             &mut self.on_mirror_nm,
         );
+        // A command the latency puts on the mirror was sent, but the
+        // hardware reports an older one there: it is in flight.
+        let late = report.flatten().is_some_and(|j| {
+            k.checked_sub(self.latency_whole).is_some_and(|newer| {
+                j < newer && self.sent[(newer % self.sent.len() as u64) as usize].0 == newer
+            })
+        });
+        if late {
+            self.late_commands += 1;
+            mirror_during(
+                &self.sent,
+                self.latency_whole,
+                self.latency_fraction,
+                k,
+                None,
+                &mut self.assumed_on_mirror_nm,
+            );
+        }
+        let windup = late && self.anti_windup;
 
         // 4. The command. One matrix when b was prepared for this frame's c̄:
         //    c_k = K·s_k + b_k. The control law (crate::law, the one update)
@@ -571,6 +620,9 @@ impl Pipeline {
         let one_matrix = self.closed
             && prepared == Some(k)
             && (!predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
+        // Anti-windup adds g·(c̄(reported) − c̄(latency)) to the integrator's
+        // update (the predictor's share takes the two products below).
+        let windup_gain = if windup { self.integrator.gain } else { 0.0 };
         let mut clipped = 0u32;
         let stroke_nm = cal.stroke_nm;
         let tt_stroke = cal.tt_stroke_nm_per_m;
@@ -585,13 +637,18 @@ impl Pipeline {
             } else {
                 kernels::matvec_f16(gain_f16, &self.slopes_px, &mut self.gain_product_nm);
             }
-            for ((c, ks), b) in self
+            for (a, ((c, ks), b)) in self
                 .command_nm
                 .iter_mut()
                 .zip(&self.gain_product_nm)
                 .zip(&self.offset_nm)
+                .enumerate()
             {
-                let (next, was_clipped) = clip(ks + b, stroke_nm);
+                let mut next = ks + b;
+                if windup {
+                    next += windup_gain * (self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]);
+                }
+                let (next, was_clipped) = clip(next, stroke_nm);
                 *c = next;
                 clipped += was_clipped as u32;
             }
@@ -618,11 +675,12 @@ impl Pipeline {
             // An open loop holds the mirrors flat.
             if self.closed {
                 for a in 0..m {
-                    let next = law.next(
-                        self.command_nm[a],
-                        self.residual_nm[a],
-                        self.prediction_nm[a],
-                    );
+                    let residual = if windup {
+                        self.residual_nm[a] + self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]
+                    } else {
+                        self.residual_nm[a]
+                    };
+                    let next = law.next(self.command_nm[a], residual, self.prediction_nm[a]);
                     let (next, was_clipped) = clip(next, stroke_nm);
                     self.command_nm[a] = next;
                     clipped += was_clipped as u32;

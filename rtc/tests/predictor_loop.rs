@@ -421,6 +421,10 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
         let cal = Calibration::measure(&mut hw, &cfg).unwrap();
         let q = controlled_part(&cal);
         let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
+        // The POL alone: anti-windup (tested below) changes the commands of
+        // the late frames, and with them how far the centroids are from
+        // linear (1.003e-2 here with it on).
+        p.set_anti_windup(false);
         let mut frame = CameraFrame::new_boxed();
         let mut command = DmCommand::default();
         // Commands held back: (iteration after whose exposure they are applied, command).
@@ -452,7 +456,7 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
     };
     let (with, without) = (worst_error(true), worst_error(false));
     println!(
-        "worst relative POL error with late commands: reported {with:.4}, assumed {without:.4}"
+        "worst relative POL error with late commands: reported {with:.5}, assumed {without:.5}"
     );
     assert!(with < 0.01, "{with}");
     assert!(
@@ -532,4 +536,72 @@ fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
             );
         }
     }
+}
+
+/// A stall of the mirror: for `stall` frames the commands stay in flight
+/// (the RT thread steps frames exposed before any of them landed, as after a
+/// backlog), then they land together. The hardware reports what was on the
+/// mirror. Without anti-windup the integrator adds the same measured error
+/// once per frame and the loop overshoots when the commands land: the
+/// residual after the stall exceeds the worst the stall itself caused. With
+/// it the law integrates x_k − c̄_k(latency), and the residual after the
+/// commands land stays below the stall's worst and returns to the level
+/// before the stall. Returns (worst before, worst during, worst after).
+fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64) {
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
+    p.set_anti_windup(anti_windup);
+    let mut frame = CameraFrame::new_boxed();
+    let mut command = DmCommand::default();
+    let (start, end) = (300u64, 300 + stall);
+    let mut held: Vec<DmCommand> = Vec::new();
+    let (mut before, mut during, mut after) = (0.0f64, 0.0f64, 0.0f64);
+    for k in 0..end + 60 {
+        hw.read_frame(&mut frame).unwrap();
+        p.report_mirror(hw.mirror_command_frame());
+        let r = p.step(&frame, &mut command).residual_rms_nm as f64;
+        match k {
+            _ if k < 200 => {} // the loop closing
+            _ if k < start => before = before.max(r),
+            _ if k < end + 2 => during = during.max(r),
+            _ => after = after.max(r),
+        }
+        if (start..end).contains(&k) {
+            held.push(command);
+        } else {
+            for c in held.drain(..) {
+                hw.apply_command(&c).unwrap();
+            }
+            hw.apply_command(&command).unwrap();
+        }
+        p.prepare_next();
+    }
+    (before, during, after, p.late_commands())
+}
+
+#[test]
+fn anti_windup_keeps_commands_in_flight_from_being_integrated_twice() {
+    let stall = 8;
+    let (before, during, with, late) = residual_around_a_stall(true, stall);
+    let (_, during_without, without, late_without) = residual_around_a_stall(false, stall);
+    println!(
+        "worst residual: before the stall {before:.1} nm, during {during:.1} nm; after it with anti-windup {with:.1} nm, without {without:.1} nm (during {during_without:.1} nm)"
+    );
+    // Exposures start + 2 … end saw the command of start − 1 (2 frames of
+    // latency; the last held command lands in time for its own exposure):
+    // stall − 1 frames reported late, in both runs.
+    assert_eq!((late, late_without), (stall - 1, stall - 1));
+    assert!(
+        without > during_without,
+        "no overshoot to cure: {without} vs {during_without}"
+    );
+    assert!(with < during, "{with} vs {during}");
+    assert!(with < 1.5 * before, "{with} vs {before} before the stall");
+    assert!(with < 0.5 * without, "{with} vs {without}");
 }

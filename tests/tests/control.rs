@@ -899,3 +899,72 @@ fn the_live_onoff_experiment_writes_the_papers_report() {
         "{log}"
     );
 }
+
+/// Faults of the camera, the mirror and the RT thread, injected together
+/// (`PWFC_TEST_FAULT`), each with its response:
+/// - a frame sent twice is stepped once (counted; nothing lost);
+/// - a 50 ms stall of the RT thread: the frames older than
+///   realtime.stale_after_frames (8) are skipped to the newest (counted,
+///   and as lost frames), the younger ones caught up in turn;
+/// - a dead subaperture reads as dark (its slopes zero), counted each frame;
+/// - a stuck actuator: the loop goes on correcting around it (Strehl(K)
+///   stays near the healthy loop's 0.86);
+/// - camera timestamps 10 s ahead: replaced by the receive time (counted
+///   frame by frame), so deadlines are still measured on this clock.
+#[test]
+fn injected_faults_get_their_defined_responses() {
+    let _one = serial();
+    let site = Site::new("ctl-faults");
+    let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,timestamp-jump@6000";
+    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", faults)]);
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    // The camera counter went on through calibration: count from here.
+    let first = wait_status(&site.socket, Duration::from_secs(10), "a frame", |s| {
+        s["frame"].as_u64() > Some(0)
+    })["frame"]
+        .as_u64()
+        .unwrap();
+    let before_jump = wait_status(&site.socket, Duration::from_secs(30), "4500 frames", |s| {
+        s["frame"].as_u64() > Some(first + 4500)
+    });
+    let s = wait_status(&site.socket, Duration::from_secs(30), "9000 frames", |s| {
+        s["frame"].as_u64() > Some(first + 9000)
+    });
+    println!(
+        "repeated {} | skipped {} of {} lost | dark subapertures {} | Strehl(K) {} | bad timestamps {} | misses {} before the jump, {} at frame {}",
+        s["frames_repeated"],
+        s["frames_skipped"],
+        s["frames_lost"],
+        s["dark_subapertures"],
+        s["strehl_k_median"],
+        s["timestamp_faults"],
+        before_jump["deadline_misses"],
+        s["deadline_misses"],
+        s["frame"]
+    );
+    let n = |k: &str| s[k].as_u64().unwrap_or_else(|| panic!("{k}: {s:#}"));
+    // One frame in 700 of the 9 000 at least was sent twice.
+    assert!(n("frames_repeated") >= 12, "{s:#}");
+    assert_eq!(n("frames_lost"), n("frames_skipped"), "{s:#}");
+    // 50 ms at 1 kHz less the 8 frames young enough to step.
+    assert!((30..=50).contains(&n("frames_skipped")), "{s:#}");
+    assert!(n("dark_subapertures") >= 1, "{s:#}");
+    assert!(s["strehl_k_median"].as_f64() > Some(0.6), "{s:#}");
+    // Every frame from the loop's 6000th on had its timestamp replaced.
+    assert!(
+        n("timestamp_faults") + 500 >= n("frame") - first - 6000,
+        "{s:#}"
+    );
+    assert_eq!(before_jump["timestamp_faults"].as_u64(), Some(0));
+    let misses_after = n("deadline_misses") - before_jump["deadline_misses"].as_u64().unwrap();
+    assert!(
+        misses_after < 500,
+        "{misses_after} misses after the jump: {s:#}"
+    );
+    let (code, table, _) = ctl(&site.socket, &["status"]);
+    assert_eq!(code, 0);
+    assert!(table.contains("repeated frames"), "{table}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(!log.contains("does not know"), "{log}");
+}

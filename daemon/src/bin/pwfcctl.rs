@@ -345,8 +345,18 @@ fn status_table(s: &Status) -> String {
     row(
         "counters",
         format!(
-            "misses {} | lost frames {} | telemetry dropped {}",
-            s.deadline_misses, s.frames_lost, s.telemetry_dropped
+            "misses {} | lost frames {} ({} skipped after stalls) | late commands {} | telemetry dropped {}",
+            s.deadline_misses, s.frames_lost, s.frames_skipped, s.late_commands, s.telemetry_dropped
+        ),
+    );
+    row(
+        "faults",
+        format!(
+            "{} dark subapertures | {} clipped actuators | {} repeated frames | {} bad timestamps",
+            s.window.dark_subapertures,
+            s.window.clipped_actuators,
+            s.frames_repeated,
+            s.timestamp_faults
         ),
     );
     row(

@@ -10,6 +10,7 @@
 //! implements [`AoHardware`] over the same services, for calibration.
 
 use super::iox::{self, Pub, Qos, Sub};
+use super::rt::Faults;
 use crate::clock::Pacer;
 use anyhow::anyhow;
 use config::Config;
@@ -94,9 +95,32 @@ pub fn serve(
     let mut frames_skipped = 0u64;
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
-    let fault = super::rt::Fault::from_env();
+    let faults = Faults::from_env();
+    let stuck = faults.stuck_actuator.map(|a| a as usize);
+    // A dead subaperture's pixels: (first pixel of each row, pixels per row).
+    let dead: Option<(Vec<usize>, usize)> = match faults.dead_subaperture {
+        Some(s) => {
+            let g = hw.geometry();
+            let &(x, y) = g.subaperture_origins.get(s as usize).ok_or_else(|| {
+                anyhow!(
+                    "test fault dead-subaperture@{s}: there are {} subapertures",
+                    g.subaperture_origins.len()
+                )
+            })?;
+            let p = g.pixels_per_subaperture;
+            Some((
+                (0..p)
+                    .map(|r| (y + r) * protocol::FRAME_WIDTH + x)
+                    .collect(),
+                p,
+            ))
+        }
+        None => None,
+    };
+    // The copy of a frame the repeat-frame fault publishes twice.
+    let mut repeat = faults.repeat_frame.map(|_| CameraFrame::new_boxed());
     while !stop.load(Ordering::Relaxed) {
-        if let Some(super::rt::Fault::CameraPanic(n)) = fault {
+        if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
         }
         let (late, skipped) = pacer.wait();
@@ -111,13 +135,13 @@ pub fn serve(
         match &mut commands {
             Commands::Ring(ring) => {
                 while let Ok(c) = ring.pop() {
-                    apply(hw, &c)?;
+                    apply(hw, &c, stuck)?;
                 }
             }
             Commands::Service => {
                 if let Some(dm) = &dm {
                     while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
-                        apply(hw, s.payload())?;
+                        apply(hw, s.payload(), stuck)?;
                     }
                 }
             }
@@ -154,6 +178,14 @@ pub fn serve(
         hw.read_frame(frame)
             .map_err(|e| anyhow!("camera read-out failed: {e}"))?;
         frame.timestamp_ns = monotonic_ns();
+        if faults.timestamp_jump.is_some_and(|n| published >= n) {
+            frame.timestamp_ns += 10_000_000_000;
+        }
+        if let Some((rows, p)) = &dead {
+            for &r in rows {
+                frame.pixels[r..r + p].fill(0);
+            }
+        }
         let truth = hw.truth();
         *sample.user_header_mut() = FrameInfo {
             truth: truth.unwrap_or_default(),
@@ -164,9 +196,28 @@ pub fn serve(
         };
         // SAFETY: every byte was initialised above.
         let sample = unsafe { sample.assume_init() };
+        let again = match (faults.repeat_frame, &mut repeat) {
+            (Some(n), Some(copy)) if published % n == 0 => {
+                (**copy).clone_from(sample.payload());
+                Some(*sample.user_header())
+            }
+            _ => None,
+        };
         sample
             .send()
             .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
+        if let (Some(info), Some(frame)) = (again, &repeat) {
+            let mut copy = publisher
+                .loan_uninit()
+                .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
+            // SAFETY: the loaned sample is ours until sent; the copy writes
+            // every byte of the plain-data frame before it is assumed initialised.
+            unsafe { std::ptr::copy_nonoverlapping(&**frame, copy.payload_mut().as_mut_ptr(), 1) };
+            *copy.user_header_mut() = info;
+            unsafe { copy.assume_init() }
+                .send()
+                .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
+        }
         notify(&notifier);
         published += 1;
         if let Some((p, g)) = &geometry {
@@ -185,9 +236,18 @@ pub fn serve(
     })
 }
 
-fn apply(hw: &mut dyn AoHardware, c: &DmCommand) -> anyhow::Result<()> {
-    hw.apply_command(c)
-        .map_err(|e| anyhow!("the mirrors refused a command: {e}"))
+/// Send a command to the mirrors; `stuck`: an actuator that stays flat
+/// whatever it is told (a test fault).
+fn apply(hw: &mut dyn AoHardware, c: &DmCommand, stuck: Option<usize>) -> anyhow::Result<()> {
+    let result = match stuck {
+        Some(a) if a < c.actuators_nm.len() => {
+            let mut c = *c;
+            c.actuators_nm[a] = 0.0;
+            hw.apply_command(&c)
+        }
+        _ => hw.apply_command(c),
+    };
+    result.map_err(|e| anyhow!("the mirrors refused a command: {e}"))
 }
 
 fn notify(n: &Notifier<ipc::Service>) {

@@ -777,6 +777,10 @@ pub fn status(s: &Shared) -> Status {
         window: live,
         deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
         frames_lost: c.frames_lost.load(Ordering::Relaxed),
+        frames_skipped: c.frames_skipped.load(Ordering::Relaxed),
+        late_commands: c.late_commands.load(Ordering::Relaxed),
+        frames_repeated: c.frames_repeated.load(Ordering::Relaxed),
+        timestamp_faults: c.timestamp_faults.load(Ordering::Relaxed),
         telemetry_dropped: c.telemetry_dropped.load(Ordering::Relaxed),
         filter,
         worker: control::WorkerStatus {

@@ -42,6 +42,8 @@ pub struct Options {
 pub struct ServiceReport {
     pub frames: u64,
     pub frames_lost: u64,
+    /// Of those, skipped by the RT thread after its own stalls.
+    pub frames_skipped: u64,
     pub deadline_misses: u64,
     pub telemetry_dropped: u64,
     pub filter_swaps: u64,
@@ -328,6 +330,7 @@ pub fn run_with(
     let report = ServiceReport {
         frames: counters.frames.load(Ordering::Relaxed),
         frames_lost: counters.frames_lost.load(Ordering::Relaxed),
+        frames_skipped: counters.frames_skipped.load(Ordering::Relaxed),
         deadline_misses: counters.deadline_misses.load(Ordering::Relaxed),
         telemetry_dropped: counters.telemetry_dropped.load(Ordering::Relaxed),
         filter_swaps: counters.filter_swaps.load(Ordering::Relaxed),

@@ -53,36 +53,70 @@ pub enum Request {
     Flatten,
 }
 
-/// A fault a thread injects on itself, for the tests of failing safe
-/// (environment `PWFC_TEST_FAULT=rt-stall@FRAMES`, `rt-panic@FRAMES`,
-/// `camera-panic@FRAMES` or `pol-gap@EVERY`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Fault {
-    /// Stop the RT loop (and its heartbeat) after this many frames, as a hung thread would.
-    Stall(u64),
-    /// Panic on the RT thread after this many frames.
-    Panic(u64),
-    /// Panic on the camera thread after it published this many frames.
-    CameraPanic(u64),
-    /// The filter worker loses every POL frame whose counter is a multiple
-    /// of this (gaps in the stream it trains on).
-    PolGap(u64),
+/// Faults injected for the tests of failing safe (environment
+/// `PWFC_TEST_FAULT=KIND@N[,KIND@N…]`; README, "Faults and their
+/// responses"). Each is off (None) unless named.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Faults {
+    /// `rt-stall@N`: stop the RT loop (and its heartbeat) after N frames, as a hung thread would.
+    pub rt_stall: Option<u64>,
+    /// `rt-panic@N`: panic on the RT thread after N frames.
+    pub rt_panic: Option<u64>,
+    /// `rt-pause@N`: the RT thread stalls for 50 ms once, after N frames.
+    pub rt_pause: Option<u64>,
+    /// `camera-panic@N`: panic on the camera thread after it published N frames.
+    pub camera_panic: Option<u64>,
+    /// `pol-gap@N`: the filter worker loses every POL frame whose counter is
+    /// a multiple of N (gaps in the stream it trains on).
+    pub pol_gap: Option<u64>,
+    /// `repeat-frame@N`: the camera publishes every N-th frame of the loop twice.
+    pub repeat_frame: Option<u64>,
+    /// `timestamp-jump@N`: from the N-th frame of the loop on, the camera's
+    /// timestamps are 10 s ahead of the clock.
+    pub timestamp_jump: Option<u64>,
+    /// `dead-subaperture@S`: subaperture S reads zero (a dead readout: no
+    /// light, below the dark).
+    pub dead_subaperture: Option<u64>,
+    /// `stuck-actuator@A`: actuator A stays flat whatever it is commanded.
+    pub stuck_actuator: Option<u64>,
 }
 
-impl Fault {
+impl Faults {
     pub const ENV: &'static str = "PWFC_TEST_FAULT";
 
-    pub fn from_env() -> Option<Fault> {
-        let v = std::env::var(Self::ENV).ok()?;
-        let (kind, frames) = v.split_once('@')?;
-        let frames = frames.parse().ok()?;
-        match kind {
-            "rt-stall" => Some(Fault::Stall(frames)),
-            "rt-panic" => Some(Fault::Panic(frames)),
-            "camera-panic" => Some(Fault::CameraPanic(frames)),
-            "pol-gap" if frames > 0 => Some(Fault::PolGap(frames)),
-            _ => None,
+    /// The faults named in the environment; one it cannot read is reported
+    /// (a test that means to inject one must not pass without it).
+    pub fn from_env() -> Faults {
+        let mut f = Faults::default();
+        let Ok(v) = std::env::var(Self::ENV) else {
+            return f;
+        };
+        for item in v.split(',').filter(|s| !s.is_empty()) {
+            let parsed = item
+                .split_once('@')
+                .and_then(|(kind, n)| Some((kind, n.parse::<u64>().ok()?)));
+            let slot = match parsed {
+                Some(("rt-stall", _)) => &mut f.rt_stall,
+                Some(("rt-panic", _)) => &mut f.rt_panic,
+                Some(("rt-pause", _)) => &mut f.rt_pause,
+                Some(("camera-panic", _)) => &mut f.camera_panic,
+                Some(("pol-gap", n)) if n > 0 => &mut f.pol_gap,
+                Some(("repeat-frame", n)) if n > 0 => &mut f.repeat_frame,
+                Some(("timestamp-jump", _)) => &mut f.timestamp_jump,
+                Some(("dead-subaperture", _)) => &mut f.dead_subaperture,
+                Some(("stuck-actuator", _)) => &mut f.stuck_actuator,
+                _ => {
+                    tracing::error!(
+                        fault = item,
+                        "{} names a fault pwfcd does not know: ignored",
+                        Self::ENV
+                    );
+                    continue;
+                }
+            };
+            *slot = parsed.map(|p| p.1);
         }
+        f
     }
 }
 
@@ -100,6 +134,18 @@ pub struct RtCounters {
     pub frames: AtomicU64,
     /// Camera frames that never reached the pipeline (gaps in the frame counter).
     pub frames_lost: AtomicU64,
+    /// Of those, the stale frames this thread skipped after a stall of its
+    /// own (realtime.stale_after_frames).
+    pub frames_skipped: AtomicU64,
+    /// Frames whose exposure the hardware reported with an older command on
+    /// the mirror than the latency implies (their commands arrived late).
+    pub late_commands: AtomicU64,
+    /// Frames that arrived again with the counter of the frame before
+    /// (stepped once, the copy dropped).
+    pub frames_repeated: AtomicU64,
+    /// Frames whose timestamp lay ahead of this thread's clock or further
+    /// behind it than the camera buffer reaches: the receive time replaced it.
+    pub timestamp_faults: AtomicU64,
     pub deadline_misses: AtomicU64,
     /// Telemetry records the TRS ring had no room for.
     pub telemetry_dropped: AtomicU64,
@@ -268,6 +314,10 @@ fn send(sink: &mut CommandSink, ports: &Ports, command: DmCommand) {
 fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<()> {
     let period = cfg.frame_period_ns();
     let measure_cpu = cfg.realtime.measure_cpu_time;
+    let stale_ns = u64::from(cfg.realtime.stale_after_frames) * period;
+    // The oldest a frame can be and still be in the camera buffer.
+    let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
+    let mut paused = false;
     let mut command = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
@@ -276,21 +326,32 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     // builds the connection): do it here, before the loop. A camera that
     // reconnects later costs those allocations once more.
     let mut pending = first_frame(ports, &ctx.stop);
-    let fault = Fault::from_env();
+    let faults = Faults::from_env();
     if let Some(h) = ctx.hooks {
         (h.start)();
     }
     loop {
         counters.heartbeat.fetch_add(1, Ordering::Relaxed);
-        match fault {
-            Some(Fault::Stall(n)) if counters.frames.load(Ordering::Relaxed) >= n => {
+        let frames_so_far = counters.frames.load(Ordering::Relaxed);
+        match faults {
+            Faults {
+                rt_stall: Some(n), ..
+            } if frames_so_far >= n => {
                 // Hung: no frames, no heartbeat, until told to stop.
                 while !ctx.stop.load(Ordering::Relaxed) {
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }
-            Some(Fault::Panic(n)) if counters.frames.load(Ordering::Relaxed) >= n => {
-                panic!("test fault {}: rt-panic after {n} frames", Fault::ENV)
+            Faults {
+                rt_panic: Some(n), ..
+            } if frames_so_far >= n => {
+                panic!("test fault {}: rt-panic after {n} frames", Faults::ENV)
+            }
+            Faults {
+                rt_pause: Some(n), ..
+            } if !paused && frames_so_far >= n => {
+                paused = true;
+                std::thread::sleep(Duration::from_millis(50));
             }
             _ => {}
         }
@@ -307,6 +368,18 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             None => ports.frames.receive(),
         };
         let sample = match received {
+            // After a stall, the newest frame waiting: the older ones' commands
+            // could only arrive later still (they are counted, and the
+            // pipeline sees the gap in the frame counter).
+            Ok(Some(s)) if age(&s, oldest_ns) > stale_ns => {
+                let (s, skipped) = newest(&ports.frames, s, stale_ns, oldest_ns);
+                if skipped > 0 {
+                    counters
+                        .frames_skipped
+                        .fetch_add(skipped, Ordering::Relaxed);
+                }
+                s
+            }
             Ok(Some(s)) => s,
             other => {
                 // Nothing yet (or a receive error, counted): wait, do not spin hot
@@ -331,6 +404,21 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         let frame: &CameraFrame = sample.payload();
         let info = *sample.user_header();
         let k = frame.frame_counter;
+        if last_counter == Some(k) {
+            // The camera sent this frame again: it was stepped once.
+            counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        // A timestamp that cannot be right (ahead of this clock, or older
+        // than the camera buffer reaches) is replaced by the receive time,
+        // so deadlines and the telemetry stay on this machine's clock.
+        let camera_ns = match frame.timestamp_ns {
+            t if t > available + period || available - t > oldest_ns => {
+                counters.timestamp_faults.fetch_add(1, Ordering::Relaxed);
+                available
+            }
+            t => t,
+        };
         counters.state.last_frame.store(k, Ordering::Relaxed);
         let lost = match last_counter {
             Some(prev) if k > prev + 1 => k - prev - 1,
@@ -345,7 +433,6 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
                 info.mirror_command_frame,
             ));
         ctx.pipeline.command(frame, &mut command);
-        let camera_ns = frame.timestamp_ns;
         drop(sample);
 
         // 3. The command out; then what it did not need (the residual, the
@@ -359,6 +446,9 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             0
         };
         let step = ctx.pipeline.complete();
+        counters
+            .late_commands
+            .store(ctx.pipeline.late_commands(), Ordering::Relaxed);
         let missed = published > camera_ns + period;
         counters.frames.fetch_add(1, Ordering::Relaxed);
         if lost > 0 {
@@ -486,6 +576,38 @@ fn thread_cpu_ns() -> u64 {
 }
 
 type FrameSample = iceoryx2::sample::Sample<ipc::Service, CameraFrame, FrameInfo>;
+
+/// How long ago the frame was exposed, ns: 0 for a timestamp ahead of the
+/// clock or older than `oldest_ns` (one that cannot be right says nothing of
+/// the frame's age).
+fn age(sample: &FrameSample, oldest_ns: u64) -> u64 {
+    match monotonic_ns().checked_sub(sample.payload().timestamp_ns) {
+        Some(a) if a <= oldest_ns => a,
+        _ => 0,
+    }
+}
+
+/// From the stale `sample` on, the first frame waiting that is not stale
+/// (older than `stale_ns`), or the newest: the ones before it are released
+/// unstepped. Returns it with the number skipped.
+fn newest(
+    frames: &Sub<CameraFrame, FrameInfo>,
+    mut sample: FrameSample,
+    stale_ns: u64,
+    oldest_ns: u64,
+) -> (FrameSample, u64) {
+    let mut skipped = 0;
+    while age(&sample, oldest_ns) > stale_ns {
+        match frames.receive() {
+            Ok(Some(newer)) => {
+                sample = newer;
+                skipped += 1;
+            }
+            _ => break,
+        }
+    }
+    (sample, skipped)
+}
 
 /// Wait for the camera's first frame (or `stop`).
 fn first_frame(ports: &Ports, stop: &AtomicBool) -> Option<FrameSample> {

@@ -128,6 +128,8 @@ impl Window {
             strehl_k_median: finite(Stat::of(&mut self.strehls).median),
             compute_us: us(&self.lat.compute),
             wake_up_us: us(&self.lat.wake),
+            dark_subapertures: last.map_or(0, |m| m.step.dark_subapertures),
+            clipped_actuators: last.map_or(0, |m| m.step.clipped_actuators),
         }
     }
 }
