@@ -233,9 +233,10 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
     })
 }
 
-/// A POL sequence from an .npy of shape (frames, actuators), or a
-/// `pol.npy` that `pwfcd record` wrote.
-pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<PolRecord> {
+/// A POL sequence from an .npy of shape (frames, actuators) (one segment),
+/// or a `pol.npy` or `pol.fits` that `pwfcd record` wrote (its gap-free
+/// segments, oldest first).
+pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<Vec<PolRecord>> {
     let mut magic = [0u8; 9];
     let fits = std::io::Read::read_exact(
         &mut File::open(path).with_context(|| format!("cannot read {}", path.display()))?,
@@ -265,11 +266,11 @@ pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<PolRecord> {
             path.display()
         );
     }
-    Ok(PolRecord {
+    Ok(vec![PolRecord {
         actuators,
         first_frame: 0,
         data,
-    })
+    }])
 }
 
 pub fn save_pol(record: &PolRecord, path: &Path) -> anyhow::Result<()> {
@@ -481,12 +482,14 @@ mod tests {
                 &format!("case {case}"),
                 &format!("p{case}"),
                 || load_pol(&p, protocol::N_ACTUATORS),
-                |r| {
-                    assert_eq!(
-                        r.data.len(),
-                        r.frames() * protocol::N_ACTUATORS,
-                        "case {case}"
-                    )
+                |segments| {
+                    for r in segments {
+                        assert_eq!(
+                            r.data.len(),
+                            r.frames() * protocol::N_ACTUATORS,
+                            "case {case}"
+                        )
+                    }
                 },
             );
         }

@@ -205,9 +205,12 @@ impl ValuesRow {
     }
 }
 
-/// A `pol.npy` this recorder wrote, as a training record: the longest
-/// stretch of contiguous frames (training needs contiguous frames).
-pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
+/// A `pol.npy` this recorder wrote, as training records: its gap-free
+/// segments, oldest first.
+pub fn read_pol_recording(
+    bytes: &[u8],
+    path: &Path,
+) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
     let not_npy = || format!("{}: not a readable .npy file", path.display());
     let rows: Vec<ValuesRow> = npyz::NpyFile::new(bytes)
         .with_context(not_npy)?
@@ -220,11 +223,12 @@ pub fn read_pol_recording(bytes: &[u8], path: &Path) -> anyhow::Result<rtc::filt
         })?;
     let counters: Vec<u64> = rows.iter().map(|r| r.frame_counter).collect();
     let values: Vec<f32> = rows.iter().flat_map(|r| r.values_nm).collect();
-    pol_record(&counters, &values, path)
+    pol_segments(&counters, &values, path)
 }
 
-/// A `pol.fits` this recorder wrote (table POL), as a training record.
-pub fn read_pol_fits(path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
+/// A `pol.fits` this recorder wrote (table POL), as training records: its
+/// gap-free segments, oldest first.
+pub fn read_pol_fits(path: &Path) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
     let counters = fits::read_i64_column(path, "POL", "frame_counter")?;
     let (values, repeat) = fits::read_f32_column(path, "POL", "values_nm")?;
     if repeat != N_ACTUATORS {
@@ -237,52 +241,43 @@ pub fn read_pol_fits(path: &Path) -> anyhow::Result<rtc::filter::PolRecord> {
         anyhow::bail!("{}: frame counter {c} is negative", path.display());
     }
     let counters: Vec<u64> = counters.iter().map(|&c| c as u64).collect();
-    pol_record(&counters, &values, path)
+    pol_segments(&counters, &values, path)
 }
 
-/// The longest stretch of contiguous frames of a recording (one row of
-/// `values` per counter, in order).
-fn pol_record(
+/// A recording's frames as contiguous segments (one row of `values` per
+/// counter, in order; a new segment at each gap in the counters): training
+/// adds over them, so a lost frame costs the samples that cross it.
+fn pol_segments(
     counters: &[u64],
     values: &[f32],
     path: &Path,
-) -> anyhow::Result<rtc::filter::PolRecord> {
-    let (mut best, mut start) = ((0usize, 0usize), 0usize);
-    for i in 1..=counters.len() {
-        if i == counters.len() || counters[i] != counters[i - 1] + 1 {
-            if i - start > best.1 - best.0 {
-                best = (start, i);
-            }
-            start = i;
-        }
-    }
-    if best.1 - best.0 < counters.len() {
-        tracing::warn!(
-            file = %path.display(),
-            frames = counters.len(),
-            used = best.1 - best.0,
-            "the recording has gaps: training on its longest contiguous stretch"
-        );
-    }
-    let mut record = rtc::filter::PolRecord::new(
-        N_ACTUATORS,
-        counters.get(best.0).copied().unwrap_or(0),
-        best.1 - best.0,
-    );
-    for (i, row) in values[best.0 * N_ACTUATORS..best.1 * N_ACTUATORS]
-        .chunks_exact(N_ACTUATORS)
+) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
+    let mut segments: Vec<rtc::filter::PolRecord> = Vec::new();
+    for (i, (&k, row)) in counters
+        .iter()
+        .zip(values.chunks_exact(N_ACTUATORS))
         .enumerate()
     {
         if row.iter().any(|v| !v.is_finite()) {
-            anyhow::bail!(
-                "{}: frame {} holds non-finite values",
-                path.display(),
-                counters[best.0 + i]
-            );
+            anyhow::bail!("{}: frame {k} holds non-finite values", path.display());
         }
-        record.push(row);
+        if i == 0 || k != counters[i - 1] + 1 {
+            segments.push(rtc::filter::PolRecord::new(N_ACTUATORS, k, 0));
+        }
+        segments
+            .last_mut()
+            .expect("a segment was started")
+            .push(row);
     }
-    Ok(record)
+    if segments.len() > 1 {
+        tracing::info!(
+            file = %path.display(),
+            frames = counters.len(),
+            segments = segments.len(),
+            "the recording has gaps: training adds over its gap-free segments"
+        );
+    }
+    Ok(segments)
 }
 
 telemetry_row! {
@@ -1389,7 +1384,7 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
                 service = %c.record.service,
                 gaps = c.record.gaps,
                 missing = c.record.missing_frames,
-                "frames missing: the recorder fell a whole buffer behind (raise service.subscriber_buffer_frames or give the recorder a CPU)"
+                "frames missing from the stream: the frames the loop lost (pwfcctl status: lost frames; the metrics' frames_lost_before) and, if more are missing, frames this recorder fell a whole buffer behind for (raise service.subscriber_buffer_frames or give the recorder a CPU)"
             );
         }
         records.push(c.record);
@@ -1438,9 +1433,9 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
 mod tests {
     use super::*;
 
-    /// A recording with a gap trains on its longest contiguous stretch, in order.
+    /// A recording with gaps reads back as its gap-free segments, in order.
     #[test]
-    fn a_pol_recording_reads_back_as_its_longest_contiguous_stretch() {
+    fn a_pol_recording_reads_back_as_its_segments() {
         let path = std::env::temp_dir().join(format!("pwfc-pol-{}.npy", std::process::id()));
         let mut w = writer::<ValuesRow>(&path).unwrap();
         let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
@@ -1454,19 +1449,27 @@ mod tests {
         }
         w.finish().unwrap();
         let bytes = std::fs::read(&path).unwrap();
-        let record = read_pol_recording(&bytes, &path).unwrap();
+        let segments = read_pol_recording(&bytes, &path).unwrap();
         std::fs::remove_file(&path).unwrap();
-        assert_eq!(record.first_frame, 200);
-        assert_eq!(record.frames(), 30);
-        for i in 0..30 {
-            assert_eq!(record.data[i * N_ACTUATORS], (200 + i) as f32);
+        let spans: Vec<(u64, usize)> = segments
+            .iter()
+            .map(|r| (r.first_frame, r.frames()))
+            .collect();
+        assert_eq!(spans, vec![(100, 10), (200, 30), (300, 5)]);
+        for r in &segments {
+            for i in 0..r.frames() {
+                assert_eq!(r.data[i * N_ACTUATORS], (r.first_frame + i as u64) as f32);
+            }
         }
         // The plain-array loader takes the same file through its dtype check.
         let path2 = std::env::temp_dir().join(format!("pwfc-pol2-{}.npy", std::process::id()));
         std::fs::write(&path2, &bytes).unwrap();
         let via_loader = crate::filter_file::load_pol(&path2, N_ACTUATORS).unwrap();
         std::fs::remove_file(&path2).unwrap();
-        assert_eq!(via_loader.frames(), 30);
+        assert_eq!(
+            via_loader.iter().map(|r| r.frames()).collect::<Vec<_>>(),
+            vec![10, 30, 5]
+        );
     }
 
     /// The same POL rows (frame counters `counters`, values `value(k, a)`)
@@ -1534,14 +1537,18 @@ mod tests {
                             read_pol_recording(&b, &p)
                         }
                     },
-                    |r| assert_eq!(r.data.len(), r.frames() * N_ACTUATORS),
+                    |segments| {
+                        for r in segments {
+                            assert_eq!(r.data.len(), r.frames() * N_ACTUATORS)
+                        }
+                    },
                 );
             }
         }
     }
 
-    /// The FITS table reads back as the numpy file does: the same longest
-    /// contiguous stretch, the same values, the header keywords in place.
+    /// The FITS table reads back as the numpy file does: the same segments,
+    /// the same values, the header keywords in place.
     #[test]
     fn a_fits_pol_recording_reads_back_as_the_numpy_one() {
         let dir = tempfile::tempdir().unwrap();
@@ -1551,11 +1558,12 @@ mod tests {
         });
         let from_fits = read_pol_fits(&fits_path).unwrap();
         let from_npy = read_pol_recording(&std::fs::read(&npy_path).unwrap(), &npy_path).unwrap();
-        assert_eq!(from_fits.first_frame, 200);
-        assert_eq!(from_fits.frames(), 30);
-        assert_eq!(from_fits.first_frame, from_npy.first_frame);
-        assert_eq!(from_fits.data, from_npy.data);
-        assert_eq!(from_fits.data[N_ACTUATORS + 2], 201.0 * 0.5 + 2e-3);
+        assert_eq!(from_fits.len(), 3);
+        assert_eq!((from_fits[1].first_frame, from_fits[1].frames()), (200, 30));
+        for (f, n) in from_fits.iter().zip(&from_npy) {
+            assert_eq!((f.first_frame, &f.data), (n.first_frame, &n.data));
+        }
+        assert_eq!(from_fits[1].data[N_ACTUATORS + 2], 201.0 * 0.5 + 2e-3);
         let all = fits::read_i64_column(&fits_path, "POL", "frame_counter").unwrap();
         assert_eq!(all, counters.iter().map(|&c| c as i64).collect::<Vec<_>>());
         // Keyword rewritten in place, not appended.

@@ -329,13 +329,13 @@ pub fn train_command(
     pol: Option<&Path>,
     save_pol: Option<&Path>,
 ) -> anyhow::Result<()> {
-    use rtc::filter::{train_with, PolRecord};
+    use rtc::filter::{train_segments, PolRecord};
     use rtc::predictor::TrainingParams;
     let p = &cfg.predictor;
     // The controlled modes of the simulator's calibration; a recorded POL
     // comes without one (the daemon that loads the filter restricts it).
     let mut seen: Option<faer::Mat<f64>> = None;
-    let record = match pol {
+    let segments = match pol {
         Some(path) => crate::filter_file::load_pol(path, protocol::N_ACTUATORS)?,
         None => {
             let (mut hw, mut pipeline) = build(cfg)?;
@@ -351,15 +351,15 @@ pub fn train_command(
                 crate::filter_file::save_pol(&record, path)?;
             }
             seen = Some(pipeline.calibration().controlled_modes.clone());
-            record
+            vec![record]
         }
     };
     let params = TrainingParams::from_config(cfg);
     let id = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(1, |d| d.as_secs());
-    let filter = train_with(
-        &record,
+    let filter = train_segments(
+        &segments,
         &params,
         p.validation_frames as usize,
         id,
@@ -371,11 +371,15 @@ pub fn train_command(
     crate::filter_file::save(&filter, &prefix)?;
     let v = filter.meta.validation;
     println!(
-        "filter {} ({} × {}) trained on {} frames in {:.1} s: validation {}; wrote {}.npy, .bias.npy, .json",
+        "filter {} ({} × {}) trained on {} samples{} in {:.1} s: validation {}; wrote {}.npy, .bias.npy, .json",
         filter.meta.id,
         filter.meta.actuators,
         filter.meta.actuators * filter.meta.history,
         filter.meta.training_frames,
+        match filter.meta.training_segments {
+            1 => String::new(),
+            n => format!(" from {n} gap-free segments"),
+        },
         filter.meta.build_seconds,
         v.describe(),
         prefix.display()

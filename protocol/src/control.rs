@@ -387,6 +387,12 @@ pub struct Status {
     /// replaced it.
     #[serde(default)]
     pub timestamp_faults: u64,
+    /// Pixels at the camera's full scale in the valid subapertures of the
+    /// newest frame, and the frames so far that held any.
+    #[serde(default)]
+    pub saturated_pixels: u32,
+    #[serde(default)]
+    pub frames_saturated: u64,
     pub telemetry_dropped: u64,
     pub filter: Option<FilterStatus>,
     pub worker: WorkerStatus,

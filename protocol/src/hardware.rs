@@ -28,7 +28,7 @@ impl std::error::Error for HardwareError {}
 
 /// Geometry the pipeline needs to read the camera: where each valid
 /// subaperture's pixels are.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct WfsGeometry {
     /// Pixels on a side of one subaperture.
     pub pixels_per_subaperture: usize,

@@ -295,7 +295,14 @@ impl HardwareGeometry {
         Ok(out)
     }
 
-    /// Back to the pipeline's form, checking what another process sent.
+    /// The most settle frames a camera may announce (a second at 1 kHz):
+    /// calibration waits this long after each of its ≈ 1 400 pokes.
+    pub const MAX_SETTLE_FRAMES: u32 = 1000;
+
+    /// Back to the pipeline's form, checking what another process sent: a
+    /// usable number of subapertures inside the frame and not overlapping,
+    /// finite actuator positions, positive strokes, and 1 to
+    /// [`Self::MAX_SETTLE_FRAMES`] settle frames.
     pub fn to_geometry(&self) -> Result<WfsGeometry, String> {
         let n = self.subapertures as usize;
         let p = self.pixels_per_subaperture as usize;
@@ -313,6 +320,40 @@ impl HardwareGeometry {
             .any(|&(x, y)| x + p > crate::FRAME_WIDTH || y + p > crate::FRAME_HEIGHT)
         {
             return Err("the camera announced a subaperture outside the 240 × 240 frame".into());
+        }
+        // Each pixel belongs to one subaperture at most.
+        let mut owner = vec![u32::MAX; crate::FRAME_PIXELS];
+        for (s, &(x, y)) in origins.iter().enumerate() {
+            for row in y..y + p {
+                for px in &mut owner[row * crate::FRAME_WIDTH + x..row * crate::FRAME_WIDTH + x + p]
+                {
+                    if *px != u32::MAX {
+                        return Err(format!(
+                            "the camera announced overlapping subapertures: {} and {s} share pixels (origins {:?} and {:?})",
+                            *px,
+                            origins[*px as usize],
+                            (x, y)
+                        ));
+                    }
+                    *px = s as u32;
+                }
+            }
+        }
+        if let Some(a) = self
+            .actuator_positions_m
+            .iter()
+            .position(|a| !(a[0].is_finite() && a[1].is_finite()))
+        {
+            return Err(format!(
+                "the DM announced a position for actuator {a} that is not a finite number"
+            ));
+        }
+        if !(1..=Self::MAX_SETTLE_FRAMES).contains(&self.settle_frames) {
+            return Err(format!(
+                "the camera announced {} settle frames: calibration needs 1 to {} (the frames between a command and its full effect)",
+                self.settle_frames,
+                Self::MAX_SETTLE_FRAMES
+            ));
         }
         let positive = |v: f32| v.is_finite() && v > 0.0;
         if !(positive(self.stroke_nm) && positive(self.tt_stroke_nm_per_m)) {
@@ -386,6 +427,38 @@ impl ServiceNames {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What an external camera announces is checked before calibration
+    /// trusts it: each bad announcement is refused, naming what is wrong.
+    #[test]
+    fn a_bad_geometry_announcement_is_refused_with_its_reason() {
+        let good = WfsGeometry {
+            pixels_per_subaperture: 4,
+            subaperture_origins: vec![(0, 0), (4, 0), (100, 200)],
+            actuator_positions_m: vec![(0.5, -0.5); N_ACTUATORS],
+            stroke_nm: 4000.0,
+            tt_stroke_nm_per_m: 1000.0,
+        };
+        let g = HardwareGeometry::from_geometry(&good, 3).unwrap();
+        assert_eq!(g.to_geometry().unwrap(), good);
+        let refused = |change: &dyn Fn(&mut HardwareGeometry), says: &str| {
+            let mut bad = g;
+            change(&mut bad);
+            let err = bad.to_geometry().expect_err(says);
+            assert!(err.contains(says), "{err}");
+        };
+        refused(
+            &|g| g.origins[1] = [2, 2],
+            "overlapping subapertures: 0 and 1",
+        );
+        refused(&|g| g.origins[2] = [238, 0], "outside the 240 × 240 frame");
+        refused(&|g| g.subapertures = 0, "not a usable SHWFS");
+        refused(&|g| g.pixels_per_subaperture = 64, "not a usable SHWFS");
+        refused(&|g| g.actuator_positions_m[7][1] = f64::NAN, "actuator 7");
+        refused(&|g| g.stroke_nm = -1.0, "stroke");
+        refused(&|g| g.settle_frames = 0, "0 settle frames");
+        refused(&|g| g.settle_frames = 1_000_000, "1000000 settle frames");
+    }
 
     #[test]
     fn payloads_have_the_documented_sizes() {

@@ -36,6 +36,22 @@ impl Centroider {
         self.origins.len()
     }
 
+    /// Pixels of the valid subapertures at or above `full_scale_adu` (the
+    /// camera's saturation): a saturated spot or a hot pixel pulls its
+    /// subaperture's centre of gravity. Allocation-free; the RT thread
+    /// counts them after the command is out.
+    pub fn saturated_pixels(&self, frame: &CameraFrame, full_scale_adu: u16) -> u32 {
+        let p = self.pixels_per_subaperture;
+        let mut n = 0;
+        for &origin in &self.origins {
+            for y in 0..p {
+                let row = &frame.pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + p];
+                n += row.iter().filter(|&&v| v >= full_scale_adu).count() as u32;
+            }
+        }
+        n
+    }
+
     /// Slopes in pixels from the subaperture centre, `[x_0 … x_{N−1}, y_0 … y_{N−1}]`.
     /// Returns the number of subapertures with no flux above threshold (slope 0).
     pub fn centroids(&self, frame: &CameraFrame, slopes_px: &mut [f32]) -> u32 {
@@ -257,6 +273,22 @@ unsafe fn centroids_4x4_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Saturated pixels are counted in the valid subapertures only, at and
+    /// above full scale.
+    #[test]
+    fn saturated_pixels_are_counted_inside_the_subapertures() {
+        let c = Centroider::new(&[(10, 10), (14, 10)], 4, 20.0);
+        let mut frame = CameraFrame::new_boxed();
+        frame.pixels.fill(400);
+        assert_eq!(c.saturated_pixels(&frame, 16383), 0);
+        frame.pixels[10 * FRAME_WIDTH + 10] = 16383; // in the first
+        frame.pixels[13 * FRAME_WIDTH + 17] = u16::MAX; // the second's last pixel
+        frame.pixels[14 * FRAME_WIDTH + 10] = u16::MAX; // below both
+        frame.pixels[10 * FRAME_WIDTH + 18] = u16::MAX; // right of both
+        frame.pixels[11 * FRAME_WIDTH + 11] = 16382; // not full scale
+        assert_eq!(c.saturated_pixels(&frame, 16383), 2);
+    }
 
     /// The AVX2 kernel gives the plain kernel's bits on noisy frames with
     /// pixels below the dark, at the threshold and saturated.

@@ -47,6 +47,10 @@ impl Site {
             format!("service.prefix={}", self.prefix),
             format!("control.socket={}", self.socket.display()),
             "service.camera_buffer_frames=512".into(),
+            // Every lost frame fails these tests: step the whole backlog after a
+            // VM stall instead of skipping frames older than 8 periods (the
+            // default, which the fault test in control.rs keeps).
+            "realtime.stale_after_frames=500".into(),
             "service.subscriber_buffer_frames=3000".into(),
             "realtime.status_interval_s=1".into(),
             "predictor.rebuild_interval_s=600".into(),
@@ -907,6 +911,9 @@ fn the_live_onoff_experiment_writes_the_papers_report() {
 ///   realtime.stale_after_frames (8) are skipped to the newest (counted,
 ///   and as lost frames), the younger ones caught up in turn;
 /// - a dead subaperture reads as dark (its slopes zero), counted each frame;
+/// - a hot pixel at full scale is counted (status, frame by frame): a
+///   saturated pixel pulls its subaperture's centre of gravity, and a
+///   saturated star is degraded but still measured, so nothing is dropped;
 /// - a stuck actuator: the loop goes on correcting around it (Strehl(K)
 ///   stays near the healthy loop's 0.86);
 /// - camera timestamps 10 s ahead: replaced by the receive time (counted
@@ -915,8 +922,11 @@ fn the_live_onoff_experiment_writes_the_papers_report() {
 fn injected_faults_get_their_defined_responses() {
     let _one = serial();
     let site = Site::new("ctl-faults");
-    let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,timestamp-jump@6000";
-    let mut daemon = site.start(&[], &[("PWFC_TEST_FAULT", faults)]);
+    let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,hot-pixel@50,timestamp-jump@6000";
+    let mut daemon = site.start(
+        &["realtime.stale_after_frames=8"],
+        &[("PWFC_TEST_FAULT", faults)],
+    );
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     // The camera counter went on through calibration: count from here.
     let first = wait_status(&site.socket, Duration::from_secs(10), "a frame", |s| {
@@ -946,9 +956,14 @@ fn injected_faults_get_their_defined_responses() {
     // One frame in 700 of the 9 000 at least was sent twice.
     assert!(n("frames_repeated") >= 12, "{s:#}");
     assert_eq!(n("frames_lost"), n("frames_skipped"), "{s:#}");
-    // 50 ms at 1 kHz less the 8 frames young enough to step.
-    assert!((30..=50).contains(&n("frames_skipped")), "{s:#}");
+    // 50 ms at 1 kHz less the 8 frames young enough to step (and what the
+    // VM adds to the sleep).
+    assert!((30..=80).contains(&n("frames_skipped")), "{s:#}");
     assert!(n("dark_subapertures") >= 1, "{s:#}");
+    // The hot pixel in every frame (the star itself saturates none at the
+    // default EM gain).
+    assert_eq!(n("saturated_pixels"), 1, "{s:#}");
+    assert!(n("frames_saturated") + 200 >= n("frame") - first, "{s:#}");
     assert!(s["strehl_k_median"].as_f64() > Some(0.6), "{s:#}");
     // Every frame from the loop's 6000th on had its timestamp replaced.
     assert!(

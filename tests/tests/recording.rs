@@ -23,6 +23,10 @@ fn args(prefix: &str, tail: &[&str]) -> Vec<String> {
         format!("service.prefix={prefix}"),
         // This VM stalls threads for up to half a second at times.
         "service.camera_buffer_frames=512".into(),
+        // Every lost frame fails these tests: step the whole backlog after a
+        // VM stall instead of skipping frames older than 8 periods (the
+        // default, which the fault test in control.rs keeps).
+        "realtime.stale_after_frames=500".into(),
         "service.subscriber_buffer_frames=3000".into(),
         "predictor.rebuild_interval_s=1.5".into(),
     ]

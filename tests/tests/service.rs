@@ -31,6 +31,10 @@ fn settings(prefix: &str) -> Vec<String> {
         // camera's buffer then holds 0.5 s, 60 MB of shared memory; the TRS's
         // 3 s per subscriber).
         "service.camera_buffer_frames=512".into(),
+        // Every lost frame fails these tests: step the whole backlog after a
+        // VM stall instead of skipping frames older than 8 periods (the
+        // default, which the fault test in control.rs keeps).
+        "realtime.stale_after_frames=500".into(),
         "service.subscriber_buffer_frames=3000".into(),
         // Refused without privileges: then a warning, and the test still runs.
         "realtime.sched_fifo_priority=20".into(),

@@ -352,8 +352,10 @@ fn status_table(s: &Status) -> String {
     row(
         "faults",
         format!(
-            "{} dark subapertures | {} clipped actuators | {} repeated frames | {} bad timestamps",
+            "{} dark subapertures | {} saturated pixels ({} frames with any) | {} clipped actuators | {} repeated frames | {} bad timestamps",
             s.window.dark_subapertures,
+            s.saturated_pixels,
+            s.frames_saturated,
             s.window.clipped_actuators,
             s.frames_repeated,
             s.timestamp_faults

@@ -97,6 +97,21 @@ pub fn serve(
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let faults = Faults::from_env();
     let stuck = faults.stuck_actuator.map(|a| a as usize);
+    // A hot pixel: the first of this subaperture.
+    let hot = match faults.hot_pixel {
+        Some(s) => {
+            let g = hw.geometry();
+            let &(x, y) = g.subaperture_origins.get(s as usize).ok_or_else(|| {
+                anyhow!(
+                    "test fault hot-pixel@{s}: there are {} subapertures",
+                    g.subaperture_origins.len()
+                )
+            })?;
+            Some(y * protocol::FRAME_WIDTH + x)
+        }
+        None => None,
+    };
+    let full_scale = ((1u32 << cfg.sim.camera.bits.min(16)) - 1) as u16;
     // A dead subaperture's pixels: (first pixel of each row, pixels per row).
     let dead: Option<(Vec<usize>, usize)> = match faults.dead_subaperture {
         Some(s) => {
@@ -186,6 +201,9 @@ pub fn serve(
                 frame.pixels[r..r + p].fill(0);
             }
         }
+        if let Some(i) = hot {
+            frame.pixels[i] = full_scale;
+        }
         let truth = hw.truth();
         *sample.user_header_mut() = FrameInfo {
             truth: truth.unwrap_or_default(),
@@ -197,7 +215,7 @@ pub fn serve(
         // SAFETY: every byte was initialised above.
         let sample = unsafe { sample.assume_init() };
         let again = match (faults.repeat_frame, &mut repeat) {
-            (Some(n), Some(copy)) if published % n == 0 => {
+            (Some(n), Some(copy)) if published.is_multiple_of(n) => {
                 (**copy).clone_from(sample.payload());
                 Some(*sample.user_header())
             }
@@ -332,7 +350,7 @@ impl RemoteHardware {
             commands: iox::publisher(&commands_f)?,
             control: iox::publisher(&control_f)?,
             geometry,
-            settle_frames: announced.settle_frames.max(1) as usize,
+            settle_frames: announced.settle_frames as usize,
             sequence: 0,
             truth: None,
             mirror: None,

@@ -781,6 +781,8 @@ pub fn status(s: &Shared) -> Status {
         late_commands: c.late_commands.load(Ordering::Relaxed),
         frames_repeated: c.frames_repeated.load(Ordering::Relaxed),
         timestamp_faults: c.timestamp_faults.load(Ordering::Relaxed),
+        saturated_pixels: c.saturated_pixels.load(Ordering::Relaxed),
+        frames_saturated: c.frames_saturated.load(Ordering::Relaxed),
         telemetry_dropped: c.telemetry_dropped.load(Ordering::Relaxed),
         filter,
         worker: control::WorkerStatus {

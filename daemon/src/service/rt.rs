@@ -79,6 +79,8 @@ pub struct Faults {
     pub dead_subaperture: Option<u64>,
     /// `stuck-actuator@A`: actuator A stays flat whatever it is commanded.
     pub stuck_actuator: Option<u64>,
+    /// `hot-pixel@S`: the first pixel of subaperture S reads full scale.
+    pub hot_pixel: Option<u64>,
 }
 
 impl Faults {
@@ -105,6 +107,7 @@ impl Faults {
                 Some(("timestamp-jump", _)) => &mut f.timestamp_jump,
                 Some(("dead-subaperture", _)) => &mut f.dead_subaperture,
                 Some(("stuck-actuator", _)) => &mut f.stuck_actuator,
+                Some(("hot-pixel", _)) => &mut f.hot_pixel,
                 _ => {
                     tracing::error!(
                         fault = item,
@@ -146,6 +149,11 @@ pub struct RtCounters {
     /// Frames whose timestamp lay ahead of this thread's clock or further
     /// behind it than the camera buffer reaches: the receive time replaced it.
     pub timestamp_faults: AtomicU64,
+    /// Pixels at the camera's full scale in the valid subapertures of the
+    /// newest frame (counted after its command is out).
+    pub saturated_pixels: AtomicU32,
+    /// Frames that held any.
+    pub frames_saturated: AtomicU64,
     pub deadline_misses: AtomicU64,
     /// Telemetry records the TRS ring had no room for.
     pub telemetry_dropped: AtomicU64,
@@ -318,6 +326,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     // The oldest a frame can be and still be in the camera buffer.
     let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
     let mut paused = false;
+    let full_scale = ((1u32 << cfg.sim.camera.bits.min(16)) - 1) as u16;
     let mut command = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
@@ -368,9 +377,10 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             None => ports.frames.receive(),
         };
         let sample = match received {
-            // After a stall, the newest frame waiting: the older ones' commands
-            // could only arrive later still (they are counted, and the
-            // pipeline sees the gap in the frame counter).
+            // After a stall, frames older than realtime.stale_after_frames
+            // are skipped to the first young one (or the newest): their
+            // commands could only arrive later still. They are counted, and
+            // the pipeline sees the gap in the frame counter.
             Ok(Some(s)) if age(&s, oldest_ns) > stale_ns => {
                 let (s, skipped) = newest(&ports.frames, s, stale_ns, oldest_ns);
                 if skipped > 0 {
@@ -413,7 +423,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         // than the camera buffer reaches) is replaced by the receive time,
         // so deadlines and the telemetry stay on this machine's clock.
         let camera_ns = match frame.timestamp_ns {
-            t if t > available + period || available - t > oldest_ns => {
+            t if t > available + period || available.saturating_sub(t) > oldest_ns => {
                 counters.timestamp_faults.fetch_add(1, Ordering::Relaxed);
                 available
             }
@@ -433,13 +443,24 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
                 info.mirror_command_frame,
             ));
         ctx.pipeline.command(frame, &mut command);
-        drop(sample);
 
         // 3. The command out; then what it did not need (the residual, the
-        //    POL and the history).
+        //    POL and the history, the frame's saturated pixels).
         command.timestamp_ns = monotonic_ns();
         send(&mut ctx.commands, ports, command);
         let published = monotonic_ns();
+        let saturated = ctx
+            .pipeline
+            .calibration()
+            .centroider
+            .saturated_pixels(frame, full_scale);
+        drop(sample);
+        counters
+            .saturated_pixels
+            .store(saturated, Ordering::Relaxed);
+        if saturated > 0 {
+            counters.frames_saturated.fetch_add(1, Ordering::Relaxed);
+        }
         let compute_cpu_ns = if measure_cpu {
             thread_cpu_ns().saturating_sub(cpu_start)
         } else {

@@ -33,8 +33,8 @@ pub struct WorkerStatus {
     /// Gaps in the POL stream (lost frames) so far; training leaves out
     /// the samples that cross them.
     pub pol_gaps: u64,
-    /// Frames since the last gap: a build waits until they hold the
-    /// validation frames.
+    /// Frames since the last gap (for status; training and validation
+    /// add over the gaps).
     pub frames_contiguous: usize,
     /// A build is running.
     pub building: bool,

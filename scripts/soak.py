@@ -1,0 +1,272 @@
+#!/usr/bin/env python3
+"""The soak: the service for an hour at 1 kHz with the predictor toggled every
+minute and recorders coming and going, then a check that nothing was lost.
+
+    cargo build --release
+    python3 scripts/soak.py --minutes 60 --out /tmp/soak      # one hour
+    python3 scripts/soak.py --minutes 3 --out /tmp/soak-short # a rehearsal
+
+What it runs (a daemon of its own, on its own prefix and socket):
+- `pwfcd run` with the predictor at m = 1, trained in closed loop, rebuilt
+  every 120 s (README, "The service for 10 minutes");
+- a recorder on metrics for the whole run, rotating its FITS file every
+  10 minutes;
+- from the first filter on, every minute a mode toggle (integrator,
+  predictor, integrator, ...) through pwfcctl, and a status snapshot
+  (OUT/status.jsonl);
+- every 5 minutes a recorder for 90 s on another set of services (pol +
+  residual, slopes + commands, pol alone, residual + metrics), so
+  subscribers connect and leave while the loop runs.
+
+What it checks (OUT/soak.json, and the exit status):
+- the daemon and every recorder exit 0, every toggle is acknowledged;
+- the metrics recording misses no frame the loop stepped (the gaps in its
+  frame counter are exactly the loop's own lost frames);
+- every short recording holds every frame the metrics recording holds over
+  its span: nothing a subscriber was sent is lost;
+- the TRS dropped no telemetry.
+It reports the camera rate, misses, lost and skipped frames, the residual
+with each mode, the filters built and refused and the supervisor's reverts.
+Needs numpy and astropy (scripts/test.sh installs them).
+"""
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from astropy.io import fits
+
+SERVICE_SETS = [
+    "predictor.mix=1",
+    "predictor.compensate_control_law=true",
+    "predictor.alpha_relative=1e-4",
+    "predictor.rebuild_interval_s=120",
+]
+SHORT_RECORDINGS = [["pol", "residual"], ["slopes", "commands"], ["pol"], ["residual", "metrics"]]
+TABLES = {"pol": "POL", "residual": "RESIDUAL", "slopes": "SLOPES", "commands": "COMMANDS", "metrics": "METRICS"}
+
+
+def log(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Soak:
+    def __init__(self, a):
+        self.a = a
+        self.out = Path(a.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.prefix = f"soak{os.getpid()}"
+        self.socket = self.out / "pwfcd.sock"
+        self.sets = SERVICE_SETS + [
+            f"service.prefix={self.prefix}",
+            f"control.socket={self.socket}",
+            "service.subscriber_buffer_frames=4000",
+        ] + a.set
+        self.problems = []
+        self.toggles = []
+
+    def pwfcd(self, *args):
+        cmd = [self.a.pwfcd]
+        for s in self.sets:
+            cmd += ["--set", s]
+        return cmd + list(args)
+
+    def ctl(self, *args, timeout=15):
+        r = subprocess.run([self.a.pwfcctl, "--socket", str(self.socket), "--json", *args],
+                           capture_output=True, text=True, timeout=timeout)
+        return r.returncode, r.stdout, r.stderr
+
+    def status(self):
+        code, out, _ = self.ctl("status")
+        return json.loads(out) if code == 0 and out.strip() else None
+
+    def start_recorder(self, name, services, seconds=None, rotate=None):
+        d = self.out / name
+        args = ["record", "--out", str(d)]
+        for s in services:
+            args += ["--service", s]
+        if seconds is not None:
+            args += ["--seconds", str(seconds)]
+        if rotate is not None:
+            args += ["--rotate-seconds", str(rotate)]
+        logf = open(self.out / f"{name}.log", "w")
+        p = subprocess.Popen(self.pwfcd(*args), stdout=logf, stderr=subprocess.STDOUT)
+        log(f"recorder {name}: {', '.join(services)}" + (f" for {seconds} s" if seconds else ""))
+        return {"name": name, "services": services, "dir": d, "proc": p, "log": logf}
+
+    def run(self):
+        a = self.a
+        daemon_log = open(self.out / "pwfcd.log", "w")
+        daemon = subprocess.Popen(self.pwfcd("run"), stdout=daemon_log, stderr=subprocess.STDOUT)
+        log(f"pwfcd started (pid {daemon.pid}, prefix {self.prefix}); waiting for the loop")
+        t0 = time.time()
+        while True:
+            if daemon.poll() is not None:
+                sys.exit(f"pwfcd exited with {daemon.returncode} before the loop closed: see {self.out}/pwfcd.log")
+            s = self.status() if self.socket.exists() else None
+            if s and s.get("loop_closed") and s["frame"] > 0:
+                break
+            if time.time() - t0 > 180:
+                daemon.terminate()
+                sys.exit("the loop did not close within 180 s")
+            time.sleep(1)
+        # The toggles need a filter to toggle to: the clock starts with the first.
+        log("loop closed; waiting for the first filter (65 s of POL and a build)")
+        while True:
+            s = self.status()
+            if s and s.get("filter"):
+                break
+            if daemon.poll() is not None or time.time() - t0 > 900:
+                daemon.terminate()
+                sys.exit(f"no filter within 15 minutes: see {self.out}/pwfcd.log")
+            time.sleep(2)
+        log(f"filter {s['filter']['id']} in service: the soak's {a.minutes:g} minutes start")
+        start = time.time()
+        end = start + a.minutes * 60
+        whole = self.start_recorder("metrics", ["metrics"], rotate=600)
+        short = []
+        statuses = open(self.out / "status.jsonl", "w")
+        minute = 0
+        while time.time() < end:
+            next_minute = start + (minute + 1) * 60
+            time.sleep(max(0.0, min(next_minute, end) - time.time()))
+            if time.time() >= end - 1:
+                break
+            minute += 1
+            mode = "integrator" if minute % 2 == 1 else "predictor"
+            code, out, err = self.ctl("mode", mode)
+            s = self.status()
+            ok = code == 0 and s is not None and s.get("mode_requested") == mode
+            self.toggles.append({"minute": minute, "mode": mode, "ok": ok, "t": time.time() - start})
+            if not ok:
+                self.problems.append(f"minute {minute}: mode {mode} not acknowledged ({code}: {err.strip()})")
+            if s is not None:
+                statuses.write(json.dumps({"minute": minute, "t": time.time() - start, "status": s}) + "\n")
+                statuses.flush()
+                log(f"minute {minute}: mode {mode} | running {s.get('mode_running')} | {s['frame_rate_hz']:.0f} Hz | "
+                    f"residual {s['residual_median_nm']:.1f} nm | lost {s['frames_lost']} | filter "
+                    f"{(s.get('filter') or {}).get('id', 'none')} | builds {s['worker']['builds']}")
+            if minute % 5 == 1 and time.time() + 100 < end:
+                services = SHORT_RECORDINGS[(minute // 5) % len(SHORT_RECORDINGS)]
+                short.append(self.start_recorder(f"short{minute:03d}", services, seconds=90))
+        final = self.status()
+        for r in short:
+            try:
+                r["proc"].wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                r["proc"].kill()
+                self.problems.append(f"recorder {r['name']} did not stop after its 90 s")
+        whole["proc"].send_signal(signal.SIGTERM)
+        try:
+            whole["proc"].wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            whole["proc"].kill()
+            self.problems.append("the metrics recorder did not stop on SIGTERM")
+        daemon.send_signal(signal.SIGTERM)
+        try:
+            daemon.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+            self.problems.append("pwfcd did not stop on SIGTERM within 60 s")
+        for r in short + [whole]:
+            if r["proc"].returncode != 0:
+                self.problems.append(f"recorder {r['name']} exited with {r['proc'].returncode} (see {r['name']}.log)")
+        if daemon.returncode != 0:
+            self.problems.append(f"pwfcd exited with {daemon.returncode} (see pwfcd.log)")
+        return self.check(whole, short, final, time.time() - start)
+
+    def check(self, whole, short, final, seconds):
+        metrics = read_service(whole["dir"], "metrics")
+        frames = metrics["frame_counter"].astype(np.int64)
+        lost_before = metrics["frames_lost_before"].astype(np.int64)
+        # The recorder's gaps, against the loop's own count of what it lost.
+        gaps = np.diff(frames) - 1
+        missing = int(gaps.sum())
+        lost_in_span = int(lost_before[1:].sum())
+        if missing != lost_in_span:
+            self.problems.append(f"metrics recording: {missing} frames missing, the loop lost {lost_in_span}")
+        stepped = set(frames.tolist())
+        shorts = []
+        for r in short:
+            for svc in r["services"]:
+                got = read_service(r["dir"], svc)["frame_counter"].astype(np.int64)
+                lo, hi = int(got.min()), int(got.max())
+                want = {k for k in stepped if lo <= k <= hi}
+                lost = len(want - set(got.tolist()))
+                shorts.append({"recording": r["name"], "service": svc, "frames": int(len(got)), "lost": lost})
+                if lost:
+                    self.problems.append(f"{r['name']}/{svc}: {lost} of {len(want)} frames the loop stepped are missing")
+        t = metrics["timestamp_ns"].astype(np.float64) * 1e-9
+        residual = metrics["residual_rms_nm"].astype(np.float64)
+        predictor = metrics["filter_id"] != 0
+        w = (final or {}).get("worker", {})
+        sup = (final or {}).get("supervisor") or {}
+        report = {
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "minutes": self.a.minutes,
+            "seconds": seconds,
+            "frames_recorded": int(len(frames)),
+            "camera_rate_hz": float((frames[-1] - frames[0]) / (t[-1] - t[0])),
+            "deadline_miss_fraction": float(np.mean(metrics["deadline_missed"] != 0)),
+            "frames_lost_by_loop": lost_in_span,
+            "frames_missing_from_recording": missing,
+            "frames_skipped_after_stalls": (final or {}).get("frames_skipped"),
+            "late_commands": (final or {}).get("late_commands"),
+            "telemetry_dropped": (final or {}).get("telemetry_dropped"),
+            "predictor_median_nm": float(np.median(residual[predictor])) if predictor.any() else None,
+            "integrator_median_nm": float(np.median(residual[~predictor])) if (~predictor).any() else None,
+            "predictor_frames": int(predictor.sum()),
+            "filters_built": w.get("builds"),
+            "filters_rejected": w.get("rejected"),
+            "pol_gaps": w.get("pol_gaps"),
+            "supervisor_reverts": sup.get("reverts"),
+            "toggles": len(self.toggles),
+            "toggles_acknowledged": sum(t["ok"] for t in self.toggles),
+            "short_recordings": shorts,
+            "problems": self.problems,
+        }
+        if (final or {}).get("telemetry_dropped"):
+            self.problems.append(f"the TRS dropped {final['telemetry_dropped']} telemetry records")
+        (self.out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+        return report
+
+
+def read_service(d, service):
+    """A service's rows from its FITS files in d (NAME.fits or NAME.NNNN.fits), in order."""
+    files = sorted(Path(d).glob(f"{service}.*fits")) or [Path(d) / f"{service}.fits"]
+    parts = []
+    for f in files:
+        with fits.open(f) as h:
+            parts.append(np.array(h[TABLES[service]].data))
+    return np.concatenate(parts)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--out", required=True, help="directory for the logs, recordings and soak.json")
+    ap.add_argument("--pwfcd", default="target/release/pwfcd")
+    ap.add_argument("--pwfcctl", default="target/release/pwfcctl")
+    ap.add_argument("--set", action="append", default=[], help="another KEY=VALUE for the daemon and recorders")
+    a = ap.parse_args()
+    for exe in (a.pwfcd, a.pwfcctl):
+        if not os.access(exe, os.X_OK):
+            sys.exit(f"{exe} not found: run `cargo build --release` first")
+    if a.minutes < 2:
+        sys.exit("--minutes: at least 2 (a toggle a minute)")
+    report = Soak(a).run()
+    brief = {k: v for k, v in report.items() if k != "short_recordings"}
+    print(json.dumps(brief, indent=2))
+    print(f"{len(report['short_recordings'])} short recordings checked; report in {a.out}/soak.json")
+    if report["problems"]:
+        print("PROBLEMS:\n  " + "\n  ".join(report["problems"]))
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
