@@ -787,6 +787,12 @@ impl Config {
         (1e9 / self.control.frame_rate_hz).round() as u64
     }
 
+    /// The camera's full scale, ADU: 2^sim.camera.bits − 1 (pixels there are
+    /// saturated; frames are u16).
+    pub fn full_scale_adu(&self) -> u16 {
+        ((1u32 << self.sim.camera.bits.min(16)) - 1) as u16
+    }
+
     /// Every value outside its allowed range, each with the reason.
     pub fn validate(&self) -> Vec<Problem> {
         let mut v = Validator::default();

@@ -39,6 +39,18 @@ fn run(
     out
 }
 
+/// The noise-free bench with 4 samples a subaperture (fast), calibrated.
+fn small_bench() -> (Config, SimulatedAo, Calibration) {
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    (cfg, hw, cal)
+}
+
 /// Q = −R·IM (M × M, row-major): the part of an injected DM shape the
 /// reconstructor sees, which is what the POL must equal on the bench.
 fn controlled_part(cal: &Calibration) -> Vec<f64> {
@@ -471,13 +483,7 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
 /// residual and the previous command), then the predictor returns.
 #[test]
 fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
-    let cfg = config(&[
-        "sim.samples_per_subaperture=4",
-        "sim.mode=bench",
-        "sim.noise=false",
-    ]);
-    let mut hw = SimulatedAo::new(&cfg);
-    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let (cfg, mut hw, cal) = small_bench();
     let stroke = cal.stroke_nm;
     let law = ControlLaw {
         mix: 0.6,
@@ -548,13 +554,7 @@ fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
 /// commands land stays below the stall's worst and returns to the level
 /// before the stall. Returns (worst before, worst during, worst after).
 fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64) {
-    let cfg = config(&[
-        "sim.samples_per_subaperture=4",
-        "sim.mode=bench",
-        "sim.noise=false",
-    ]);
-    let mut hw = SimulatedAo::new(&cfg);
-    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let (cfg, mut hw, cal) = small_bench();
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     p.set_anti_windup(anti_windup);
     let mut frame = CameraFrame::new_boxed();

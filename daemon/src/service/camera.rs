@@ -97,39 +97,14 @@ pub fn serve(
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let faults = Faults::from_env();
     let stuck = faults.stuck_actuator.map(|a| a as usize);
-    // A hot pixel: the first of this subaperture.
+    // A hot pixel: the first of its subaperture; a dead subaperture: all.
     let hot = match faults.hot_pixel {
-        Some(s) => {
-            let g = hw.geometry();
-            let &(x, y) = g.subaperture_origins.get(s as usize).ok_or_else(|| {
-                anyhow!(
-                    "test fault hot-pixel@{s}: there are {} subapertures",
-                    g.subaperture_origins.len()
-                )
-            })?;
-            Some(y * protocol::FRAME_WIDTH + x)
-        }
+        Some(s) => Some(subaperture_rows(&*hw, "hot-pixel", s)?.0[0]),
         None => None,
     };
-    let full_scale = ((1u32 << cfg.sim.camera.bits.min(16)) - 1) as u16;
-    // A dead subaperture's pixels: (first pixel of each row, pixels per row).
-    let dead: Option<(Vec<usize>, usize)> = match faults.dead_subaperture {
-        Some(s) => {
-            let g = hw.geometry();
-            let &(x, y) = g.subaperture_origins.get(s as usize).ok_or_else(|| {
-                anyhow!(
-                    "test fault dead-subaperture@{s}: there are {} subapertures",
-                    g.subaperture_origins.len()
-                )
-            })?;
-            let p = g.pixels_per_subaperture;
-            Some((
-                (0..p)
-                    .map(|r| (y + r) * protocol::FRAME_WIDTH + x)
-                    .collect(),
-                p,
-            ))
-        }
+    let full_scale = cfg.full_scale_adu();
+    let dead = match faults.dead_subaperture {
+        Some(s) => Some(subaperture_rows(&*hw, "dead-subaperture", s)?),
         None => None,
     };
     // The copy of a frame the repeat-frame fault publishes twice.
@@ -252,6 +227,29 @@ pub fn serve(
         frames_skipped,
         wake_late,
     })
+}
+
+/// Subaperture `s`: the frame index of the first pixel of each of its rows,
+/// and its pixels per row (for the test faults that act on it).
+fn subaperture_rows(
+    hw: &dyn AoHardware,
+    fault: &str,
+    s: u64,
+) -> anyhow::Result<(Vec<usize>, usize)> {
+    let g = hw.geometry();
+    let &(x, y) = g.subaperture_origins.get(s as usize).ok_or_else(|| {
+        anyhow!(
+            "test fault {fault}@{s}: there are {} subapertures",
+            g.subaperture_origins.len()
+        )
+    })?;
+    let p = g.pixels_per_subaperture;
+    Ok((
+        (0..p)
+            .map(|r| (y + r) * protocol::FRAME_WIDTH + x)
+            .collect(),
+        p,
+    ))
 }
 
 /// Send a command to the mirrors; `stuck`: an actuator that stays flat

@@ -326,7 +326,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     // The oldest a frame can be and still be in the camera buffer.
     let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
     let mut paused = false;
-    let full_scale = ((1u32 << cfg.sim.camera.bits.min(16)) - 1) as u16;
+    let full_scale = cfg.full_scale_adu();
     let mut command = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
@@ -381,9 +381,10 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             // are skipped to the first young one (or the newest): their
             // commands could only arrive later still. They are counted, and
             // the pipeline sees the gap in the frame counter.
-            Ok(Some(s)) if age(&s, oldest_ns) > stale_ns => {
-                let (s, skipped) = newest(&ports.frames, s, stale_ns, oldest_ns);
-                if skipped > 0 {
+            Ok(Some(s)) if age(&s) > stale_ns => {
+                let (s, skipped) = newest(&ports.frames, s, stale_ns);
+                // (Frames before the loop's first were never the loop's to lose.)
+                if skipped > 0 && last_counter.is_some() {
                     counters
                         .frames_skipped
                         .fetch_add(skipped, Ordering::Relaxed);
@@ -598,14 +599,10 @@ fn thread_cpu_ns() -> u64 {
 
 type FrameSample = iceoryx2::sample::Sample<ipc::Service, CameraFrame, FrameInfo>;
 
-/// How long ago the frame was exposed, ns: 0 for a timestamp ahead of the
-/// clock or older than `oldest_ns` (one that cannot be right says nothing of
-/// the frame's age).
-fn age(sample: &FrameSample, oldest_ns: u64) -> u64 {
-    match monotonic_ns().checked_sub(sample.payload().timestamp_ns) {
-        Some(a) if a <= oldest_ns => a,
-        _ => 0,
-    }
+/// How long ago the frame was exposed, ns (0 for a timestamp ahead of the
+/// clock: such a frame is stepped, and its timestamp replaced).
+fn age(sample: &FrameSample) -> u64 {
+    monotonic_ns().saturating_sub(sample.payload().timestamp_ns)
 }
 
 /// From the stale `sample` on, the first frame waiting that is not stale
@@ -615,10 +612,9 @@ fn newest(
     frames: &Sub<CameraFrame, FrameInfo>,
     mut sample: FrameSample,
     stale_ns: u64,
-    oldest_ns: u64,
 ) -> (FrameSample, u64) {
     let mut skipped = 0;
-    while age(&sample, oldest_ns) > stale_ns {
+    while age(&sample) > stale_ns {
         match frames.receive() {
             Ok(Some(newer)) => {
                 sample = newer;
