@@ -607,7 +607,7 @@ fn age(sample: &FrameSample) -> u64 {
 
 /// From the stale `sample` on, the first frame waiting that is not stale
 /// (older than `stale_ns`), or the newest: the ones before it are released
-/// unstepped. Returns it with the number skipped.
+/// unstepped. Returns it with the number of distinct frames skipped.
 fn newest(
     frames: &Sub<CameraFrame, FrameInfo>,
     mut sample: FrameSample,
@@ -617,8 +617,12 @@ fn newest(
     while age(&sample) > stale_ns {
         match frames.receive() {
             Ok(Some(newer)) => {
+                // A copy of the frame just passed (a camera that sent it
+                // twice) is not another frame skipped.
+                if newer.payload().frame_counter != sample.payload().frame_counter {
+                    skipped += 1;
+                }
                 sample = newer;
-                skipped += 1;
             }
             _ => break,
         }
