@@ -17,9 +17,18 @@ import numpy as np
 from astropy.io import fits
 
 
+def read_metrics(paths):
+    """The METRICS rows of one file or of rotated files (in order), joined."""
+    parts = []
+    for path in [paths] if isinstance(paths, str) else paths:
+        with fits.open(path) as f:
+            parts.append(np.array(f["METRICS"].data))
+    return np.concatenate(parts)
+
+
 def figures(path):
-    with fits.open(path) as f:
-        m = f["METRICS"].data
+    """The figures of a metrics recording: one file, or its rotated files in order."""
+    m = read_metrics(path)
     frames = m["frame_counter"].astype(np.int64)
     if len(frames) < 2:
         sys.exit(f"{path}: {len(frames)} frames: nothing to measure")
@@ -32,7 +41,7 @@ def figures(path):
     residual = m["residual_rms_nm"].astype(np.float64)
     predictor = m["filter_id"] != 0
     out = {
-        "file": path,
+        "file": path if isinstance(path, str) else [str(p) for p in path],
         "frames_recorded": int(len(frames)),
         "seconds": float(t[-1] - t[0]),
         "camera_rate_hz": float((span_frames - 1) / (t[-1] - t[0])),

@@ -41,6 +41,9 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from service_figures import figures  # noqa: E402  (the one place a metrics recording is summarised)
+
 SERVICE_SETS = [
     "predictor.mix=1",
     "predictor.compensate_control_law=true",
@@ -181,16 +184,14 @@ class Soak:
         return self.check(whole, short, final, time.time() - start)
 
     def check(self, whole, short, final, seconds):
-        metrics = read_service(whole["dir"], "metrics")
-        frames = metrics["frame_counter"].astype(np.int64)
-        lost_before = metrics["frames_lost_before"].astype(np.int64)
-        # The recorder's gaps, against the loop's own count of what it lost.
-        gaps = np.diff(frames) - 1
-        missing = int(gaps.sum())
-        lost_in_span = int(lost_before[1:].sum())
-        if missing != lost_in_span:
-            self.problems.append(f"metrics recording: {missing} frames missing, the loop lost {lost_in_span}")
-        stepped = set(frames.tolist())
+        metric_files = service_files(whole["dir"], "metrics")
+        fig = figures([str(f) for f in metric_files])
+        # The recorder's gaps are exactly the loop's own lost frames, or it lost some.
+        if fig["frames_missing_from_recording"] != fig["frames_lost_by_loop"]:
+            self.problems.append(
+                f"metrics recording: {fig['frames_missing_from_recording']} frames missing, "
+                f"the loop lost {fig['frames_lost_by_loop']}")
+        stepped = set(read_service(whole["dir"], "metrics")["frame_counter"].astype(np.int64).tolist())
         shorts = []
         for r in short:
             for svc in r["services"]:
@@ -201,26 +202,18 @@ class Soak:
                 shorts.append({"recording": r["name"], "service": svc, "frames": int(len(got)), "lost": lost})
                 if lost:
                     self.problems.append(f"{r['name']}/{svc}: {lost} of {len(want)} frames the loop stepped are missing")
-        t = metrics["timestamp_ns"].astype(np.float64) * 1e-9
-        residual = metrics["residual_rms_nm"].astype(np.float64)
-        predictor = metrics["filter_id"] != 0
+        if (final or {}).get("telemetry_dropped"):
+            self.problems.append(f"the TRS dropped {final['telemetry_dropped']} telemetry records")
         w = (final or {}).get("worker", {})
         sup = (final or {}).get("supervisor") or {}
         report = {
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "minutes": self.a.minutes,
-            "seconds": seconds,
-            "frames_recorded": int(len(frames)),
-            "camera_rate_hz": float((frames[-1] - frames[0]) / (t[-1] - t[0])),
-            "deadline_miss_fraction": float(np.mean(metrics["deadline_missed"] != 0)),
-            "frames_lost_by_loop": lost_in_span,
-            "frames_missing_from_recording": missing,
+            "wall_seconds": seconds,
+            **{k: v for k, v in fig.items() if k != "file"},
             "frames_skipped_after_stalls": (final or {}).get("frames_skipped"),
             "late_commands": (final or {}).get("late_commands"),
             "telemetry_dropped": (final or {}).get("telemetry_dropped"),
-            "predictor_median_nm": float(np.median(residual[predictor])) if predictor.any() else None,
-            "integrator_median_nm": float(np.median(residual[~predictor])) if (~predictor).any() else None,
-            "predictor_frames": int(predictor.sum()),
             "filters_built": w.get("builds"),
             "filters_rejected": w.get("rejected"),
             "pol_gaps": w.get("pol_gaps"),
@@ -230,17 +223,19 @@ class Soak:
             "short_recordings": shorts,
             "problems": self.problems,
         }
-        if (final or {}).get("telemetry_dropped"):
-            self.problems.append(f"the TRS dropped {final['telemetry_dropped']} telemetry records")
         (self.out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
         return report
 
 
+def service_files(d, service):
+    """A service's FITS files in d: NAME.fits, or its rotated NAME.NNNN.fits in order."""
+    return sorted(Path(d).glob(f"{service}.*fits")) or [Path(d) / f"{service}.fits"]
+
+
 def read_service(d, service):
-    """A service's rows from its FITS files in d (NAME.fits or NAME.NNNN.fits), in order."""
-    files = sorted(Path(d).glob(f"{service}.*fits")) or [Path(d) / f"{service}.fits"]
+    """A service's rows from its FITS files in d, in order."""
     parts = []
-    for f in files:
+    for f in service_files(d, service):
         with fits.open(f) as h:
             parts.append(np.array(h[TABLES[service]].data))
     return np.concatenate(parts)

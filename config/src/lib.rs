@@ -502,6 +502,14 @@ pub enum SpotModel {
     Gaussian,
 }
 
+impl CameraConfig {
+    /// The camera's full scale, ADU: 2^bits − 1 (pixels there are saturated;
+    /// frames are u16, bits ≤ 16 by validation).
+    pub fn full_scale_adu(&self) -> u16 {
+        ((1u32 << self.bits.min(16)) - 1) as u16
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
@@ -785,12 +793,6 @@ impl Config {
     /// Frame period in nanoseconds.
     pub fn frame_period_ns(&self) -> u64 {
         (1e9 / self.control.frame_rate_hz).round() as u64
-    }
-
-    /// The camera's full scale, ADU: 2^sim.camera.bits − 1 (pixels there are
-    /// saturated; frames are u16).
-    pub fn full_scale_adu(&self) -> u16 {
-        ((1u32 << self.sim.camera.bits.min(16)) - 1) as u16
     }
 
     /// Every value outside its allowed range, each with the reason.

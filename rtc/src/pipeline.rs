@@ -595,9 +595,8 @@ impl Pipeline {
         // A command the latency puts on the mirror was sent, but the
         // hardware reports an older one there: it is in flight.
         let late = report.flatten().is_some_and(|j| {
-            k.checked_sub(self.latency_whole).is_some_and(|newer| {
-                j < newer && self.sent[(newer % self.sent.len() as u64) as usize].0 == newer
-            })
+            k.checked_sub(self.latency_whole)
+                .is_some_and(|newer| j < newer && sent_command(&self.sent, newer).is_some())
         });
         if late {
             self.late_commands += 1;
@@ -620,9 +619,6 @@ impl Pipeline {
         let one_matrix = self.closed
             && prepared == Some(k)
             && (!predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
-        // Anti-windup adds g·(c̄(reported) − c̄(latency)) to the integrator's
-        // update (the predictor's share takes the two products below).
-        let windup_gain = if windup { self.integrator.gain } else { 0.0 };
         let mut clipped = 0u32;
         let stroke_nm = cal.stroke_nm;
         let tt_stroke = cal.tt_stroke_nm_per_m;
@@ -645,8 +641,12 @@ impl Pipeline {
                 .enumerate()
             {
                 let mut next = ks + b;
+                // Anti-windup adds g·(c̄(reported) − c̄(latency)) to the
+                // integrator's update (the predictor's share takes the two
+                // products below).
                 if windup {
-                    next += windup_gain * (self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]);
+                    next += self.integrator.gain
+                        * (self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]);
                 }
                 let (next, was_clipped) = clip(next, stroke_nm);
                 *c = next;
@@ -773,6 +773,13 @@ fn clip(next: f32, stroke_nm: f32) -> (f32, bool) {
     }
 }
 
+/// The command sent for frame `j`, if the ring of sent commands still holds it.
+#[inline]
+fn sent_command(sent: &[(u64, [f32; N_ACTUATORS])], j: u64) -> Option<&(u64, [f32; N_ACTUATORS])> {
+    let s = &sent[(j % sent.len() as u64) as usize];
+    (s.0 == j).then_some(s)
+}
+
 /// c̄ for exposure `k` into `out`, from the commands `sent` (by frame counter
 /// modulo the ring): (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}; `report`, what the
 /// hardware said was on the mirror, overrides the latency when it names
@@ -786,12 +793,8 @@ fn mirror_during(
     report: Option<Option<u64>>,
     out: &mut [f32; N_ACTUATORS],
 ) {
-    let ring = sent.len() as u64;
     let newer = k.checked_sub(latency_whole);
-    let slot = |j: Option<u64>| {
-        j.map(|j| &sent[(j % ring) as usize])
-            .filter(|s| Some(s.0) == j)
-    };
+    let slot = |j: Option<u64>| j.and_then(|j| sent_command(sent, j));
     match report {
         // The hardware reports a different command than the latency
         // implies (it reached the DM late): that one was on the mirror.

@@ -90,7 +90,7 @@ impl Ocam2k {
             cfg: cfg.clone(),
             noise,
             background_e: cfg.dark_e_per_px_s / frame_rate_hz + cfg.cic_e_per_px,
-            full_scale: ((1u32 << cfg.bits) - 1) as f64,
+            full_scale: cfg.full_scale_adu() as f64,
             draws: (0..ROI / BAND)
                 .map(|b| Draws::new(seed.wrapping_add(b as u64 * 7919)))
                 .collect(),

@@ -96,19 +96,25 @@ pub fn serve(
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let faults = Faults::from_env();
-    let stuck = faults.stuck_actuator.map(|a| a as usize);
+    let stuck = match faults.stuck_actuator {
+        Some(a) if a as usize >= protocol::N_ACTUATORS => {
+            anyhow::bail!(
+                "test fault stuck-actuator@{a}: there are {} actuators",
+                protocol::N_ACTUATORS
+            )
+        }
+        a => a.map(|a| a as usize),
+    };
     // A hot pixel: the first of its subaperture; a dead subaperture: all.
     let hot = match faults.hot_pixel {
         Some(s) => Some(subaperture_rows(&*hw, "hot-pixel", s)?.0[0]),
         None => None,
     };
-    let full_scale = cfg.full_scale_adu();
+    let full_scale = cfg.sim.camera.full_scale_adu();
     let dead = match faults.dead_subaperture {
         Some(s) => Some(subaperture_rows(&*hw, "dead-subaperture", s)?),
         None => None,
     };
-    // The copy of a frame the repeat-frame fault publishes twice.
-    let mut repeat = faults.repeat_frame.map(|_| CameraFrame::new_boxed());
     while !stop.load(Ordering::Relaxed) {
         if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
@@ -189,26 +195,33 @@ pub fn serve(
         };
         // SAFETY: every byte was initialised above.
         let sample = unsafe { sample.assume_init() };
-        let again = match (faults.repeat_frame, &mut repeat) {
-            (Some(n), Some(copy)) if published.is_multiple_of(n) => {
-                (**copy).clone_from(sample.payload());
-                Some(*sample.user_header())
+        // The repeat-frame fault: a second sample with the same frame.
+        let again = match faults.repeat_frame {
+            Some(n) if published.is_multiple_of(n) => {
+                let mut copy = publisher
+                    .loan_uninit()
+                    .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
+                // SAFETY: the loaned sample is ours until sent; the copy
+                // writes every byte of the plain-data frame before it is
+                // assumed initialised.
+                let copy = unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        sample.payload(),
+                        copy.payload_mut().as_mut_ptr(),
+                        1,
+                    );
+                    *copy.user_header_mut() = *sample.user_header();
+                    copy.assume_init()
+                };
+                Some(copy)
             }
             _ => None,
         };
         sample
             .send()
             .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
-        if let (Some(info), Some(frame)) = (again, &repeat) {
-            let mut copy = publisher
-                .loan_uninit()
-                .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
-            // SAFETY: the loaned sample is ours until sent; the copy writes
-            // every byte of the plain-data frame before it is assumed initialised.
-            unsafe { std::ptr::copy_nonoverlapping(&**frame, copy.payload_mut().as_mut_ptr(), 1) };
-            *copy.user_header_mut() = info;
-            unsafe { copy.assume_init() }
-                .send()
+        if let Some(copy) = again {
+            copy.send()
                 .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
         }
         notify(&notifier);
@@ -253,15 +266,15 @@ fn subaperture_rows(
 }
 
 /// Send a command to the mirrors; `stuck`: an actuator that stays flat
-/// whatever it is told (a test fault).
+/// whatever it is told (a test fault; checked against N_ACTUATORS at start).
 fn apply(hw: &mut dyn AoHardware, c: &DmCommand, stuck: Option<usize>) -> anyhow::Result<()> {
     let result = match stuck {
-        Some(a) if a < c.actuators_nm.len() => {
+        Some(a) => {
             let mut c = *c;
             c.actuators_nm[a] = 0.0;
             hw.apply_command(&c)
         }
-        _ => hw.apply_command(c),
+        None => hw.apply_command(c),
     };
     result.map_err(|e| anyhow!("the mirrors refused a command: {e}"))
 }

@@ -326,7 +326,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     // The oldest a frame can be and still be in the camera buffer.
     let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
     let mut paused = false;
-    let full_scale = cfg.full_scale_adu();
+    let full_scale = cfg.sim.camera.full_scale_adu();
     let mut command = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
