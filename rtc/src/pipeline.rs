@@ -60,10 +60,14 @@ pub struct Pipeline {
     /// POL: [`SENT_COMMANDS`] of them, so that a command the hardware reports
     /// on the mirror is still here when the loop runs behind the camera.
     sent: Vec<(u64, [f32; N_ACTUATORS])>,
+    /// The tip/tilt commands sent, in the same slots as `sent`.
+    sent_tt: Vec<(u64, [f32; 2])>,
     latency_whole: u64,
     latency_fraction: f32,
     /// What was on the mirror during the current exposure (the POL's c̄_k).
     on_mirror_nm: [f32; N_ACTUATORS],
+    /// The tip/tilt mirror's c̄_k, nm/m.
+    tt_on_mirror: [f32; 2],
     /// What the hardware says was on the mirror during the next frame to step
     /// ([`Pipeline::report_mirror`]); taken by that step.
     mirror_report: Option<Option<u64>>,
@@ -167,9 +171,11 @@ impl Pipeline {
                 (u64::MAX, [0.0; N_ACTUATORS]);
                 SENT_COMMANDS.max(latency_whole as usize + 2)
             ],
+            sent_tt: vec![(u64::MAX, [0.0; 2]); SENT_COMMANDS.max(latency_whole as usize + 2)],
             latency_whole,
             latency_fraction: (latency_frames - latency_whole as f64) as f32,
             on_mirror_nm: [0.0; N_ACTUATORS],
+            tt_on_mirror: [0.0; 2],
             mirror_report: None,
             pol_nm: vec![0.0; m],
             history_nm: vec![0.0; m * history_capacity.max(1)],
@@ -610,6 +616,27 @@ impl Pipeline {
             );
         }
         let windup = late && self.anti_windup;
+        // The same for the tip/tilt mirror, whose integrator would wind up
+        // the same way (and, at full stroke, throw the spots off the sensor).
+        mirror_during(
+            &self.sent_tt,
+            self.latency_whole,
+            self.latency_fraction,
+            k,
+            report,
+            &mut self.tt_on_mirror,
+        );
+        let mut tt_assumed = self.tt_on_mirror;
+        if windup {
+            mirror_during(
+                &self.sent_tt,
+                self.latency_whole,
+                self.latency_fraction,
+                k,
+                None,
+                &mut tt_assumed,
+            );
+        }
 
         // 4. The command. One matrix when b was prepared for this frame's c̄:
         //    c_k = K·s_k + b_k. The control law (crate::law, the one update)
@@ -696,15 +723,16 @@ impl Pipeline {
         };
         for (i, c) in self.tt_nm_per_m.iter_mut().enumerate() {
             if self.closed {
-                *c = law
-                    .next_tip_tilt(*c, tt_residual[i])
-                    .clamp(-tt_stroke, tt_stroke);
+                // Anti-windup as for the high-order mirror.
+                let residual = tt_residual[i] + (self.tt_on_mirror[i] - tt_assumed[i]);
+                *c = law.next_tip_tilt(*c, residual).clamp(-tt_stroke, tt_stroke);
             }
             out.tip_tilt_nm_per_m[i] = *c;
         }
         out.frame_counter = k;
         let ring = self.sent.len() as u64;
         self.sent[(k % ring) as usize] = (k, self.command_nm);
+        self.sent_tt[(k % ring) as usize] = (k, self.tt_nm_per_m);
         self.last_frame = Some(k);
         self.last_predicted = predicting;
         self.steps += 1;
@@ -775,7 +803,7 @@ fn clip(next: f32, stroke_nm: f32) -> (f32, bool) {
 
 /// The command sent for frame `j`, if the ring of sent commands still holds it.
 #[inline]
-fn sent_command(sent: &[(u64, [f32; N_ACTUATORS])], j: u64) -> Option<&(u64, [f32; N_ACTUATORS])> {
+fn sent_command<const N: usize>(sent: &[(u64, [f32; N])], j: u64) -> Option<&(u64, [f32; N])> {
     let s = &sent[(j % sent.len() as u64) as usize];
     (s.0 == j).then_some(s)
 }
@@ -785,13 +813,13 @@ fn sent_command(sent: &[(u64, [f32; N_ACTUATORS])], j: u64) -> Option<&(u64, [f3
 /// hardware said was on the mirror, overrides the latency when it names
 /// another command (`Some(None)`: the mirror was flat). Before the first
 /// command the mirror is flat; a missing command leaves `out` as it was.
-fn mirror_during(
-    sent: &[(u64, [f32; N_ACTUATORS])],
+fn mirror_during<const N: usize>(
+    sent: &[(u64, [f32; N])],
     latency_whole: u64,
     latency_fraction: f32,
     k: u64,
     report: Option<Option<u64>>,
-    out: &mut [f32; N_ACTUATORS],
+    out: &mut [f32; N],
 ) {
     let newer = k.checked_sub(latency_whole);
     let slot = |j: Option<u64>| j.and_then(|j| sent_command(sent, j));
@@ -803,7 +831,7 @@ fn mirror_during(
                 *out = s.1;
             }
         }
-        Some(None) => *out = [0.0; N_ACTUATORS],
+        Some(None) => *out = [0.0; N],
         _ => match (slot(newer), slot(newer.and_then(|j| j.checked_sub(1)))) {
             (Some(a), Some(b)) => {
                 let f = latency_fraction;
@@ -812,7 +840,7 @@ fn mirror_during(
                 }
             }
             (Some(a), None) => *out = a.1,
-            _ if newer.is_none() => *out = [0.0; N_ACTUATORS],
+            _ if newer.is_none() => *out = [0.0; N],
             _ => {}
         },
     }

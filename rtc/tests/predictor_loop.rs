@@ -553,7 +553,7 @@ fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
 /// it the law integrates x_k − c̄_k(latency), and the residual after the
 /// commands land stays below the stall's worst and returns to the level
 /// before the stall. Returns (worst before, worst during, worst after).
-fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64) {
+fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64, [f64; 2]) {
     let (cfg, mut hw, cal) = small_bench();
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     p.set_anti_windup(anti_windup);
@@ -562,8 +562,21 @@ fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64
     let (start, end) = (300u64, 300 + stall);
     let mut held: Vec<DmCommand> = Vec::new();
     let (mut before, mut during, mut after) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut tip_tilt_before, mut tip_tilt_after) = (0.0f64, 0.0f64);
     for k in 0..end + 60 {
         hw.read_frame(&mut frame).unwrap();
+        // The true tip/tilt left on the wavefront (the tip/tilt mirror has
+        // its own integrator, and anti-windup).
+        let t = hw.truth().unwrap();
+        let tt = ((t.residual_rms_nm as f64).powi(2) - (t.residual_rms_no_tt_nm as f64).powi(2))
+            .max(0.0)
+            .sqrt();
+        match k {
+            _ if k < 200 => {}
+            _ if k < start => tip_tilt_before = tip_tilt_before.max(tt),
+            _ if k >= end + 2 => tip_tilt_after = tip_tilt_after.max(tt),
+            _ => {}
+        }
         p.report_mirror(hw.mirror_command_frame());
         let r = p.step(&frame, &mut command).residual_rms_nm as f64;
         match k {
@@ -582,16 +595,24 @@ fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64
         }
         p.prepare_next();
     }
-    (before, during, after, p.late_commands())
+    (
+        before,
+        during,
+        after,
+        p.late_commands(),
+        [tip_tilt_before, tip_tilt_after],
+    )
 }
 
 #[test]
 fn anti_windup_keeps_commands_in_flight_from_being_integrated_twice() {
     let stall = 8;
-    let (before, during, with, late) = residual_around_a_stall(true, stall);
-    let (_, during_without, without, late_without) = residual_around_a_stall(false, stall);
+    let (before, during, with, late, tt_with) = residual_around_a_stall(true, stall);
+    let (_, during_without, without, late_without, tt_without) =
+        residual_around_a_stall(false, stall);
     println!(
-        "worst residual: before the stall {before:.1} nm, during {during:.1} nm; after it with anti-windup {with:.1} nm, without {without:.1} nm (during {during_without:.1} nm)"
+        "worst residual: before the stall {before:.1} nm, during {during:.1} nm; after it with anti-windup {with:.1} nm, without {without:.1} nm (during {during_without:.1} nm); true tip/tilt: worst before the stall {:.1} nm, after it {:.1} nm with anti-windup, {:.1} nm without",
+        tt_with[0], tt_with[1], tt_without[1]
     );
     // Exposures start + 2 … end saw the command of start − 1 (2 frames of
     // latency; the last held command lands in time for its own exposure):
@@ -604,4 +625,96 @@ fn anti_windup_keeps_commands_in_flight_from_being_integrated_twice() {
     assert!(with < during, "{with} vs {during}");
     assert!(with < 1.5 * before, "{with} vs {before} before the stall");
     assert!(with < 0.5 * without, "{with} vs {without}");
+    // The tip/tilt mirror's integrator: measured 2026-12-17, 16.9 nm with
+    // its anti-windup against 70.4 nm with the high-order mirror's alone
+    // and 61.0 nm with neither.
+    assert!(
+        tt_with[1] < 0.5 * tt_without[1],
+        "tip/tilt {tt_with:?} vs {tt_without:?}"
+    );
+    assert!(
+        tt_with[1] < 1.5 * tt_with[0].max(5.0),
+        "tip/tilt {tt_with:?}"
+    );
+}
+
+/// A loop that runs `behind` frames behind the camera for `frames` frames
+/// (the service on a loaded machine: the RT thread steps each frame in turn
+/// but `behind` frames late, so each command lands `behind` frames after the
+/// latency meant). Returns the worst true residual (with tip/tilt) before
+/// the backlog and during it.
+fn true_residual_behind_the_camera(
+    anti_windup: bool,
+    predictor: bool,
+    behind: usize,
+    frames: u64,
+) -> (f64, f64) {
+    let (cfg, mut hw, cal) = small_bench();
+    let mut law = ControlLaw::from_config(&cfg);
+    let mut filter = Filter::persistence(349, 2);
+    filter.restrict_outputs(cal.controlled_modes.as_ref());
+    let mut p = Pipeline::new(cal, law, 10);
+    if predictor {
+        law.mix = 1.0;
+        p.set_law(law).unwrap();
+        p.swap_filter(Some(Box::new(filter))).ok().unwrap();
+        p.set_mode(protocol::services::ControllerMode::Predictor);
+    }
+    p.set_anti_windup(anti_windup);
+    let mut frame = CameraFrame::new_boxed();
+    let mut command = DmCommand::default();
+    let start = 300u64;
+    let mut in_flight = std::collections::VecDeque::new();
+    let (mut before, mut during) = (0.0f64, 0.0f64);
+    for k in 0..start + frames {
+        hw.read_frame(&mut frame).unwrap();
+        let truth = hw.truth().unwrap().residual_rms_nm as f64;
+        match k {
+            _ if k < 200 => {}
+            _ if k < start => before = before.max(truth),
+            _ => during = during.max(truth),
+        }
+        p.report_mirror(hw.mirror_command_frame());
+        p.step(&frame, &mut command);
+        in_flight.push_back(command);
+        let delay = if k < start { 0 } else { behind };
+        while in_flight.len() > delay {
+            hw.apply_command(&in_flight.pop_front().unwrap()).unwrap();
+        }
+        p.prepare_next();
+    }
+    assert_eq!(p.last_predicted(), predictor);
+    (before, during)
+}
+
+/// The soak of 2026-12-17 ran minutes with the RT thread 2–7 frames behind
+/// the camera. Each late command then meets the integrator's error again:
+/// without anti-windup the loop is an integrator at g = 0.5 behind 2.6 + 5
+/// frames, beyond its stability limit (g ≲ 0.2 there), and the residual
+/// grows without bound. With it the law closes on its own commands at the
+/// nominal latency, stable whatever the extra delay; the residual is what
+/// the lag costs. The predictor at m = 1 (a persistence filter) predicts
+/// from the POL, which the reported commands keep right, so it stays stable
+/// too (its tip/tilt has the same anti-windup). (The simulated mirror takes late commands as they come:
+/// before that fix it held one command for as long as the loop ran behind.)
+#[test]
+fn a_loop_behind_the_camera_stays_stable_with_anti_windup() {
+    let (before, with) = true_residual_behind_the_camera(true, false, 5, 400);
+    let (_, without) = true_residual_behind_the_camera(false, false, 5, 400);
+    let (predictor_before, predictor) = true_residual_behind_the_camera(true, true, 5, 400);
+    println!(
+        "5 frames behind for 400 frames, worst true residual: integrator {with:.1} nm with anti-windup, {without:.1} nm without ({before:.1} nm before); predictor (m = 1) {predictor:.1} nm ({predictor_before:.1} nm before)"
+    );
+    assert!(
+        with < 4.0 * before,
+        "{with} nm with anti-windup, {before} nm before"
+    );
+    assert!(
+        without > 3.0 * with,
+        "{without} nm without anti-windup, {with} nm with"
+    );
+    assert!(
+        predictor < 4.0 * predictor_before,
+        "predictor {predictor} nm, {predictor_before} nm before"
+    );
 }

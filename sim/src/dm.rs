@@ -190,27 +190,40 @@ impl DelayedMirrors {
         (slot.0 == frame as u64).then_some(&slot.1)
     }
 
-    /// Set `on_mirror` for exposure `frame`. A command that never came leaves
-    /// the mirror where it was.
+    /// Set `on_mirror` for exposure `frame`: the newest command received
+    /// that the latency lets it see. On time, that is c_{k−⌊L⌋}, blended with
+    /// c_{k−⌊L⌋−1}; a command that came late (the loop fell behind the
+    /// camera) is on the mirror from the exposure after it arrived, as a real
+    /// DM applies what it receives; before any command the mirror is flat.
     pub fn advance_to(&mut self, frame: u64) {
         let newer = frame as i64 - self.delay_whole as i64;
-        let older = newer - 1;
         let f = self.delay_fraction;
-        let blended = match (self.command_for(newer), self.command_for(older)) {
-            (Some(a), Some(b)) if f > 0.0 => {
-                let mut m = *a;
-                for (x, y) in m.actuators_nm.iter_mut().zip(&b.actuators_nm) {
-                    *x = (1.0 - f) * *x + f * y;
+        let latest = self
+            .slots
+            .iter()
+            .filter(|s| s.0 != u64::MAX && (s.0 as i64) <= newer)
+            .max_by_key(|s| s.0);
+        let blended = match latest {
+            Some((j, a)) if *j as i64 == newer => match self.command_for(newer - 1) {
+                Some(b) if f > 0.0 => {
+                    let mut m = *a;
+                    for (x, y) in m.actuators_nm.iter_mut().zip(&b.actuators_nm) {
+                        *x = (1.0 - f) * *x + f * y;
+                    }
+                    for (x, y) in m.tip_tilt_nm_per_m.iter_mut().zip(&b.tip_tilt_nm_per_m) {
+                        *x = (1.0 - f) * *x + f * y;
+                    }
+                    Some((m, Some(*j)))
                 }
-                for (x, y) in m.tip_tilt_nm_per_m.iter_mut().zip(&b.tip_tilt_nm_per_m) {
-                    *x = (1.0 - f) * *x + f * y;
-                }
-                Some((m, Some(newer as u64)))
+                _ => Some((*a, Some(*j))),
+            },
+            // Older: c_{k−⌊L⌋} never came (a lost frame) or is still in
+            // flight; the newest that did is on the mirror whole.
+            Some((j, a)) => Some((*a, Some(*j))),
+            None if newer < 0 || self.on_mirror_frame.is_none() => {
+                Some((DmCommand::default(), None))
             }
-            (Some(a), _) => Some((*a, Some(newer as u64))),
-            (None, Some(b)) if newer < 0 || f > 0.0 => Some((*b, Some(older as u64))),
-            _ if newer < 0 => Some((DmCommand::default(), None)),
-            _ => None,
+            None => None,
         };
         if let Some((m, from)) = blended {
             self.on_mirror = m;
@@ -281,6 +294,42 @@ mod tests {
         m.advance_to(4);
         // 0.3·c_3 + 0.7·c_2
         assert!((m.on_mirror.actuators_nm[0] - (0.3 * 30.0 + 0.7 * 20.0)).abs() < 1e-4);
+    }
+
+    /// A loop that falls behind the camera: its commands arrive after the
+    /// exposures the latency meant them for. The mirror takes each as it
+    /// comes (and says which), rather than holding an old one while it waits
+    /// for a command of exactly the right age.
+    #[test]
+    fn late_commands_reach_the_mirror_when_they_arrive() {
+        let mut m = DelayedMirrors::new(&DmConfig::default(), 2.6);
+        let command = |k: u64| {
+            let mut c = DmCommand {
+                frame_counter: k,
+                ..Default::default()
+            };
+            c.actuators_nm[0] = 10.0 * (k + 1) as f32;
+            c.tip_tilt_nm_per_m[1] = k as f32;
+            c
+        };
+        m.receive(&command(0));
+        m.receive(&command(1));
+        m.advance_to(3);
+        // On time: 0.4·c_1 + 0.6·c_0.
+        assert!((m.on_mirror.actuators_nm[0] - (0.4 * 20.0 + 0.6 * 10.0)).abs() < 1e-4);
+        assert_eq!(m.on_mirror_frame, Some(1));
+        // Five frames behind: exposure e sees c_{e−5}, the newest received.
+        for e in 6..40u64 {
+            m.receive(&command(e - 5));
+            m.advance_to(e);
+            assert_eq!(m.on_mirror_frame, Some(e - 5), "exposure {e}");
+            assert_eq!(m.on_mirror.actuators_nm[0], 10.0 * (e - 4) as f32);
+            assert_eq!(m.on_mirror.tip_tilt_nm_per_m[1], (e - 5) as f32);
+        }
+        // A command younger than the latency allows is not yet seen.
+        m.receive(&command(39));
+        m.advance_to(40);
+        assert_eq!(m.on_mirror_frame, Some(34));
     }
 
     #[test]
