@@ -52,7 +52,11 @@ def figures(path):
         "predictor_median_nm": float(np.median(residual[predictor])) if predictor.any() else None,
         "predictor_frames": int(predictor.sum()),
         "predictor_fraction_above_100nm": float(np.mean(residual[predictor] > 100.0)) if predictor.any() else None,
-        "compute_latency_us_p50": float(np.median(m["compute_latency_ns"]) / 1e3),
+        # Frames a newer one overtook while they waited: observed, no command
+        # (command_published_ns 0, so a compute latency of 0).
+        "frames_overtaken": int(np.sum(m["compute_latency_ns"] == 0)),
+        "compute_latency_us_p50": float(np.median(m["compute_latency_ns"][m["compute_latency_ns"] != 0]) / 1e3)
+        if (m["compute_latency_ns"] != 0).any() else None,
     }
     return out
 

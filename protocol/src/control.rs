@@ -379,6 +379,11 @@ pub struct Status {
     /// the mirror (the hardware's report): commands that arrived late.
     #[serde(default)]
     pub late_commands: u64,
+    /// Frames a newer one overtook while they waited: observed (slopes,
+    /// POL, telemetry) but not commanded; the newest frame's command went
+    /// out instead.
+    #[serde(default)]
+    pub frames_overtaken: u64,
     /// Frames the camera sent twice (stepped once).
     #[serde(default)]
     pub frames_repeated: u64,

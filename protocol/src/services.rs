@@ -12,7 +12,7 @@
 //! | `PREFIX/trs/pol`           | publish-subscribe | [`PolFrame`]                  | the TRS                |
 //! | `PREFIX/trs/residual`      | publish-subscribe | [`ResidualFrame`]             | the TRS                |
 //! | `PREFIX/trs/slopes`        | publish-subscribe | [`SlopesFrame`]               | the TRS                |
-//! | `PREFIX/trs/commands`      | publish-subscribe | [`crate::DmCommand`] (as applied)    | the TRS                |
+//! | `PREFIX/trs/commands`      | publish-subscribe | [`crate::DmCommand`] (as applied; for a frame observed without a command, the one in force) | the TRS |
 //! | `PREFIX/trs/metrics`       | publish-subscribe | [`FrameMetrics`]              | the TRS                |
 //!
 //! Each sample carries the frame counter of the camera frame it came from, so
@@ -127,7 +127,10 @@ pub struct FrameMetrics {
     pub deadline_missed: u32,
     /// CLOCK_MONOTONIC ns when the pipeline had the frame in hand.
     pub frame_available_ns: u64,
-    /// CLOCK_MONOTONIC ns when the command was published.
+    /// CLOCK_MONOTONIC ns when the command was published; 0 for a frame a
+    /// newer one overtook while it waited (the loop behind the camera): it
+    /// was observed (slopes, POL, telemetry) and sent no command, and
+    /// `deadline_missed` is 1.
     pub command_published_ns: u64,
     /// Camera frames lost before this one (gap in the frame counter).
     pub frames_lost_before: u64,

@@ -554,29 +554,25 @@ impl Pipeline {
         self.complete()
     }
 
-    /// The critical path: pixels → slopes → the command in `out`. With b
-    /// prepared ([`Pipeline::prepare_next`]) the command is c = K·s + b, one
-    /// M × 2N product; otherwise r = R·s, the POL, the prediction and the
-    /// control law here. Call [`Pipeline::complete`] after sending it.
-    pub fn command(&mut self, frame: &CameraFrame, out: &mut DmCommand) {
-        let cal = &self.calibration;
-        let n2 = self.slopes_px.len();
-        let n = n2 / 2;
+    /// Steps 1–3 of every frame: the slopes, the tip/tilt residual, and c̄_k
+    /// (DM and tip/tilt) — (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1} as sent, after
+    /// mixing and clipping, or, when the hardware reports that an older
+    /// command was still there (this one arrived late, or was never sent),
+    /// that command. Returns the dark subapertures, the tip/tilt residual and
+    /// the report.
+    fn sense(&mut self, frame: &CameraFrame) -> (u32, [f32; 2], Option<Option<u64>>) {
         let k = frame.frame_counter;
-        let m = N_ACTUATORS;
         if self.last_frame.is_some_and(|l| k != l + 1) {
             self.contiguous_from = k;
         }
-        let predicting = self.predicting_at(k);
-        let prepared = self.prepared.take();
-
-        // 1. Dark-subtracted, thresholded centre of gravity → slopes (px).
+        let cal = &self.calibration;
+        let n = self.slopes_px.len() / 2;
+        // Dark-subtracted, thresholded centre of gravity → slopes (px).
         let dark_subapertures = cal.centroider.centroids(frame, &mut self.slopes_px);
         for (s, r) in self.slopes_px.iter_mut().zip(&cal.reference_slopes_px) {
             *s -= r;
         }
-
-        // 2. Tip/tilt: the mean slope drives the tip/tilt mirror.
+        // Tip/tilt: the mean slope drives the tip/tilt mirror.
         let mean_x = self.slopes_px[..n].iter().sum::<f32>() / n as f32;
         let mean_y = self.slopes_px[n..].iter().sum::<f32>() / n as f32;
         let t = &cal.tt_reconstructor;
@@ -584,25 +580,70 @@ impl Pipeline {
             t[0][0] * mean_x + t[0][1] * mean_y,
             t[1][0] * mean_x + t[1][1] * mean_y,
         ];
-
-        // 3. c̄_k, the command on the mirror during exposure k:
-        //    (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}, as sent (after mixing and
-        //    clipping) — or, when the hardware reports that an older command
-        //    was still there (this one arrived late), that command.
         let report = self.mirror_report.take();
+        let (whole, fraction) = (self.latency_whole, self.latency_fraction);
         mirror_during(
             &self.sent,
-            self.latency_whole,
-            self.latency_fraction,
+            whole,
+            fraction,
             k,
             report,
             &mut self.on_mirror_nm,
         );
+        mirror_during(
+            &self.sent_tt,
+            whole,
+            fraction,
+            k,
+            report,
+            &mut self.tt_on_mirror,
+        );
+        (dark_subapertures, tt_residual, report)
+    }
+
+    /// A frame that a newer one overtook before it could be stepped (the
+    /// loop fell behind the camera): its slopes, residual, POL and history,
+    /// so that the telemetry and the filter's training stay whole, but no
+    /// command — the newer frame's goes out instead, and a command from this
+    /// one would only have been replaced by it at once. The integrators and
+    /// the commands sent are untouched. Allocation-free.
+    pub fn observe(&mut self, frame: &CameraFrame) -> StepMetrics {
+        let k = frame.frame_counter;
+        self.prepared = None;
+        let (dark_subapertures, _, _) = self.sense(frame);
+        self.measure_pol();
+        self.deferred = false;
+        self.last_frame = Some(k);
+        // The history moved: a prepared rest is no longer this frame's.
+        self.steps += 1;
+        self.pending = StepMetrics {
+            frame_counter: k,
+            residual_rms_nm: 0.0,
+            clipped_actuators: 0,
+            dark_subapertures,
+            compute_ns: 0,
+            ..self.pending
+        };
+        self.complete()
+    }
+
+    /// The critical path: pixels → slopes → the command in `out`. With b
+    /// prepared ([`Pipeline::prepare_next`]) the command is c = K·s + b, one
+    /// M × 2N product; otherwise r = R·s, the POL, the prediction and the
+    /// control law here. Call [`Pipeline::complete`] after sending it.
+    pub fn command(&mut self, frame: &CameraFrame, out: &mut DmCommand) {
+        let k = frame.frame_counter;
+        let m = N_ACTUATORS;
+        let prepared = self.prepared.take();
+
+        // 1–3. Slopes, the tip/tilt residual, and c̄_k as the hardware reports it.
+        let (dark_subapertures, tt_residual, report) = self.sense(frame);
+        let predicting = self.predicting_at(k);
+        let cal = &self.calibration;
         // A command the latency puts on the mirror was sent, but the
         // hardware reports an older one there: it is in flight.
         let late = report.flatten().is_some_and(|j| {
-            k.checked_sub(self.latency_whole)
-                .is_some_and(|newer| j < newer && sent_command(&self.sent, newer).is_some())
+            latency_source(&self.sent, self.latency_whole, k).is_some_and(|s| j < s)
         });
         if late {
             self.late_commands += 1;
@@ -618,14 +659,6 @@ impl Pipeline {
         let windup = late && self.anti_windup;
         // The same for the tip/tilt mirror, whose integrator would wind up
         // the same way (and, at full stroke, throw the spots off the sensor).
-        mirror_during(
-            &self.sent_tt,
-            self.latency_whole,
-            self.latency_fraction,
-            k,
-            report,
-            &mut self.tt_on_mirror,
-        );
         let mut tt_assumed = self.tt_on_mirror;
         if windup {
             mirror_during(
@@ -808,11 +841,27 @@ fn sent_command<const N: usize>(sent: &[(u64, [f32; N])], j: u64) -> Option<&(u6
     (s.0 == j).then_some(s)
 }
 
+/// The newest command sent that the latency puts on the mirror for exposure
+/// `k`: c_{k−⌊L⌋}, or, when that frame was lost or only observed, the newest
+/// sent before it that the ring still holds.
+fn latency_source<const N: usize>(
+    sent: &[(u64, [f32; N])],
+    latency_whole: u64,
+    k: u64,
+) -> Option<u64> {
+    let newer = k.checked_sub(latency_whole)?;
+    (0..sent.len() as u64)
+        .map_while(|d| newer.checked_sub(d))
+        .find(|&j| sent_command(sent, j).is_some())
+}
+
 /// c̄ for exposure `k` into `out`, from the commands `sent` (by frame counter
-/// modulo the ring): (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}; `report`, what the
+/// modulo the ring): (1−f)·c_{k−⌊L⌋} + f·c_{k−⌊L⌋−1}; when c_{k−⌊L⌋} was
+/// not sent, the newest command sent before it, whole. `report`, what the
 /// hardware said was on the mirror, overrides the latency when it names
 /// another command (`Some(None)`: the mirror was flat). Before the first
-/// command the mirror is flat; a missing command leaves `out` as it was.
+/// command the mirror is flat; a command the ring no longer holds leaves
+/// `out` as it was.
 fn mirror_during<const N: usize>(
     sent: &[(u64, [f32; N])],
     latency_whole: u64,
@@ -841,7 +890,12 @@ fn mirror_during<const N: usize>(
             }
             (Some(a), None) => *out = a.1,
             _ if newer.is_none() => *out = [0.0; N],
-            _ => {}
+            _ => {
+                if let Some(s) = latency_source(sent, latency_whole, k).and_then(|j| slot(Some(j)))
+                {
+                    *out = s.1;
+                }
+            }
         },
     }
 }

@@ -718,3 +718,74 @@ fn a_loop_behind_the_camera_stays_stable_with_anti_windup() {
         "predictor {predictor} nm, {predictor_before} nm before"
     );
 }
+
+/// The loop fell behind: it wakes every third frame and finds three
+/// waiting. It observes the two that the newest overtook (slopes, residual,
+/// POL, history: no command) and commands from the newest. Every frame's
+/// POL still equals the injected turbulence's controlled part as closely as
+/// the commanded frames' (the mirror report names the command really there,
+/// which is never an observed frame's), and the predictor's history stays contiguous: it predicts at
+/// every commanded frame.
+#[test]
+fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
+    let cfg = config(&["sim.mode=bench", "sim.noise=false", "predictor.mix=1"]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal = Calibration::measure(&mut hw, &cfg).unwrap();
+    let q = controlled_part(&cal);
+    let mut filter = Filter::persistence(349, 3);
+    filter.restrict_outputs(cal.controlled_modes.as_ref());
+    let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
+    p.swap_filter(Some(Box::new(filter))).ok().unwrap();
+    p.set_mode(protocol::services::ControllerMode::Predictor);
+    let mut command = DmCommand::default();
+    let mut waiting: Vec<(Box<CameraFrame>, Option<Option<u64>>, Vec<f32>)> = Vec::new();
+    let (mut worst_observed, mut worst_commanded) = (0.0f64, 0.0f64);
+    let (mut observed, mut commanded_predicting) = (0, 0);
+    for k in 0..900u64 {
+        let mut frame = CameraFrame::new_boxed();
+        hw.read_frame(&mut frame).unwrap();
+        waiting.push((
+            frame,
+            hw.mirror_command_frame(),
+            hw.bench_command_nm().to_vec(),
+        ));
+        if k < 300 {
+            let (frame, report, _) = waiting.pop().unwrap();
+            p.report_mirror(report);
+            p.step(&frame, &mut command);
+        } else if waiting.len() == 3 {
+            let newest = waiting.pop().unwrap();
+            for (frame, report, t) in waiting.drain(..) {
+                p.report_mirror(report);
+                let m = p.observe(&frame);
+                assert_eq!(m.frame_counter, frame.frame_counter);
+                worst_observed = worst_observed.max(pol_error(&q, &t, p.pol_nm()));
+                observed += 1;
+            }
+            let (frame, report, t) = newest;
+            p.report_mirror(report);
+            p.step(&frame, &mut command);
+            worst_commanded = worst_commanded.max(pol_error(&q, &t, p.pol_nm()));
+            commanded_predicting += p.last_predicted() as u32;
+        } else {
+            continue;
+        }
+        hw.apply_command(&command).unwrap();
+        p.prepare_next();
+    }
+    println!(
+        "{observed} frames observed: worst relative POL error {worst_observed:.5} observed, {worst_commanded:.5} commanded; {commanded_predicting} of 200 commanded frames predicted"
+    );
+    // The lag of a loop that acts every third frame leaves larger residuals,
+    // where the centroids are less linear (1.07e-2 and 1.05e-2 on
+    // 2026-12-17, against < 1e-2 in step); a c̄ one frame off would err by
+    // the frame-to-frame change of the command, ≈ 4%.
+    assert_eq!(observed, 400);
+    assert!(worst_observed < 0.02, "{worst_observed}");
+    assert!(worst_commanded < 0.02, "{worst_commanded}");
+    assert!(
+        worst_observed < 1.25 * worst_commanded,
+        "{worst_observed} vs {worst_commanded}"
+    );
+    assert_eq!(commanded_predicting, 200);
+}

@@ -345,8 +345,13 @@ fn status_table(s: &Status) -> String {
     row(
         "counters",
         format!(
-            "misses {} | lost frames {} ({} skipped after stalls) | late commands {} | telemetry dropped {}",
-            s.deadline_misses, s.frames_lost, s.frames_skipped, s.late_commands, s.telemetry_dropped
+            "misses {} | lost frames {} ({} skipped after stalls) | overtaken {} | late commands {} | telemetry dropped {}",
+            s.deadline_misses,
+            s.frames_lost,
+            s.frames_skipped,
+            s.frames_overtaken,
+            s.late_commands,
+            s.telemetry_dropped
         ),
     );
     row(

@@ -779,6 +779,7 @@ pub fn status(s: &Shared) -> Status {
         frames_lost: c.frames_lost.load(Ordering::Relaxed),
         frames_skipped: c.frames_skipped.load(Ordering::Relaxed),
         late_commands: c.late_commands.load(Ordering::Relaxed),
+        frames_overtaken: c.frames_overtaken.load(Ordering::Relaxed),
         frames_repeated: c.frames_repeated.load(Ordering::Relaxed),
         timestamp_faults: c.timestamp_faults.load(Ordering::Relaxed),
         saturated_pixels: c.saturated_pixels.load(Ordering::Relaxed),

@@ -13,7 +13,7 @@ use iceoryx2::prelude::*;
 use protocol::services::{
     ControllerMode, FrameInfo, FrameMetrics, ServiceNames, TelemetryHeader, MAX_SLOPES,
 };
-use protocol::{monotonic_ns, CameraFrame, DmCommand, N_ACTUATORS};
+use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
 use rtc::filter::Filter;
 use rtc::{ControlLaw, Pipeline};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -143,6 +143,10 @@ pub struct RtCounters {
     /// Frames whose exposure the hardware reported with an older command on
     /// the mirror than the latency implies (their commands arrived late).
     pub late_commands: AtomicU64,
+    /// Frames a newer one overtook while they waited (the loop fell behind
+    /// the camera): observed — slopes, POL, telemetry — but not commanded;
+    /// the newest frame's command went out instead.
+    pub frames_overtaken: AtomicU64,
     /// Frames that arrived again with the counter of the frame before
     /// (stepped once, the copy dropped).
     pub frames_repeated: AtomicU64,
@@ -410,32 +414,57 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
                 continue;
             }
         };
-        let available = monotonic_ns();
+        // A newer frame already waits: this one was overtaken while it
+        // waited (the loop is behind the camera). Its command would be
+        // replaced by the newer one's at once, and would land later than the
+        // latency allows; so it is observed — slopes, POL, history,
+        // telemetry — and the newest waiting frame is commanded.
+        let mut sample = sample;
+        let mut behind = false;
+        while let Ok(Some(newer)) = ports.frames.receive() {
+            if newer.payload().frame_counter == sample.payload().frame_counter {
+                counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            behind = true;
+            let Some(admitted) = admit(&sample, &mut last_counter, &counters, period, oldest_ns)
+            else {
+                sample = newer;
+                continue;
+            };
+            let frame: &CameraFrame = sample.payload();
+            let info = *sample.user_header();
+            ctx.pipeline
+                .report_mirror(protocol::services::decode_mirror_report(
+                    info.mirror_command_frame,
+                ));
+            let mut step = ctx.pipeline.observe(frame);
+            count_saturated(&ctx.pipeline, frame, full_scale, &counters);
+            drop(sample);
+            sample = newer;
+            let done = monotonic_ns();
+            counters.frames_overtaken.fetch_add(1, Ordering::Relaxed);
+            counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
+            step.compute_ns = (done - admitted.available) as u32;
+            // No command for this frame: command_published_ns = 0, and the
+            // command recorded for it is the one in force (its timestamp the
+            // time that one was sent).
+            let metrics = frame_metrics(ctx, &counters, &admitted, &info, step, 0, true, 0);
+            let in_force = DmCommand {
+                frame_counter: admitted.k,
+                ..command
+            };
+            if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &in_force).is_err() {
+                counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
         let cpu_start = if measure_cpu { thread_cpu_ns() } else { 0 };
+        let Some(admitted) = admit(&sample, &mut last_counter, &counters, period, oldest_ns) else {
+            // The camera sent this frame again: it was stepped once.
+            continue;
+        };
         let frame: &CameraFrame = sample.payload();
         let info = *sample.user_header();
-        let k = frame.frame_counter;
-        if last_counter == Some(k) {
-            // The camera sent this frame again: it was stepped once.
-            counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
-            continue;
-        }
-        // A timestamp that cannot be right (ahead of this clock, or older
-        // than the camera buffer reaches) is replaced by the receive time,
-        // so deadlines and the telemetry stay on this machine's clock.
-        let camera_ns = match frame.timestamp_ns {
-            t if t > available + period || available.saturating_sub(t) > oldest_ns => {
-                counters.timestamp_faults.fetch_add(1, Ordering::Relaxed);
-                available
-            }
-            t => t,
-        };
-        counters.state.last_frame.store(k, Ordering::Relaxed);
-        let lost = match last_counter {
-            Some(prev) if k > prev + 1 => k - prev - 1,
-            _ => 0,
-        };
-        last_counter = Some(k);
 
         // 2. The step, on the frame in shared memory (told which command the
         //    hardware had on the mirror, so a late one does not corrupt the POL).
@@ -450,72 +479,34 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         command.timestamp_ns = monotonic_ns();
         send(&mut ctx.commands, ports, command);
         let published = monotonic_ns();
-        let saturated = ctx
-            .pipeline
-            .calibration()
-            .centroider
-            .saturated_pixels(frame, full_scale);
+        count_saturated(&ctx.pipeline, frame, full_scale, &counters);
         drop(sample);
-        counters
-            .saturated_pixels
-            .store(saturated, Ordering::Relaxed);
-        if saturated > 0 {
-            counters.frames_saturated.fetch_add(1, Ordering::Relaxed);
-        }
         let compute_cpu_ns = if measure_cpu {
             thread_cpu_ns().saturating_sub(cpu_start)
         } else {
             0
         };
-        let step = ctx.pipeline.complete();
+        let mut step = ctx.pipeline.complete();
         counters
             .late_commands
             .store(ctx.pipeline.late_commands(), Ordering::Relaxed);
-        let missed = published > camera_ns + period;
-        counters.frames.fetch_add(1, Ordering::Relaxed);
-        if lost > 0 {
-            counters.frames_lost.fetch_add(lost, Ordering::Relaxed);
-        }
+        let missed = behind || published > admitted.camera_ns + period;
         if missed {
             counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
         }
 
         // 4. Telemetry to the TRS thread, written in place in the ring.
-        let mut step = step;
-        step.compute_ns = (published - available) as u32;
-        // What produced this command (after lost frames the integrator runs
-        // until the predictor's history is contiguous again).
-        let running = match ctx.pipeline.running() {
-            ControllerMode::Predictor if !ctx.pipeline.last_predicted() => {
-                ControllerMode::Integrator
-            }
-            r => r,
-        };
-        let header = TelemetryHeader {
-            frame_counter: k,
-            timestamp_ns: camera_ns,
-            filter_id: step.filter_id,
-            mode: running as u32,
-            mix: if running == ControllerMode::Predictor {
-                ctx.pipeline.law().mix as f32
-            } else {
-                0.0
-            },
-        };
-        let metrics = FrameMetrics {
-            header,
+        step.compute_ns = (published - admitted.available) as u32;
+        let metrics = frame_metrics(
+            ctx,
+            &counters,
+            &admitted,
+            &info,
             step,
-            truth: info.truth,
-            has_truth: info.has_truth,
-            deadline_missed: missed as u32,
-            frame_available_ns: available,
-            command_published_ns: published,
-            frames_lost_before: lost,
+            published,
+            missed,
             compute_cpu_ns,
-            settings_generation: counters.settings_generation.load(Ordering::Relaxed),
-            loop_gain: ctx.pipeline.law().gain as f32,
-            loop_leak: ctx.pipeline.law().leak as f32,
-        };
+        );
         if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &command).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -547,6 +538,123 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         apply_requests(ctx);
 
         ctx.pipeline.prepare_next();
+    }
+}
+
+/// A frame taken from the camera buffer, as the loop accounts for it.
+struct Admitted {
+    k: u64,
+    /// The camera's timestamp, or the receive time where that cannot be right.
+    camera_ns: u64,
+    /// Frames lost before it (a jump in the counter).
+    lost: u64,
+    /// When this thread had it in hand.
+    available: u64,
+}
+
+/// Account for the frame in `sample`: None for a copy of the frame before
+/// (a camera that sent it twice: it was stepped once); otherwise its
+/// counter, a timestamp this clock can use, and the frames lost before it,
+/// all counted.
+fn admit(
+    sample: &FrameSample,
+    last_counter: &mut Option<u64>,
+    counters: &RtCounters,
+    period: u64,
+    oldest_ns: u64,
+) -> Option<Admitted> {
+    let available = monotonic_ns();
+    let frame: &CameraFrame = sample.payload();
+    let k = frame.frame_counter;
+    if *last_counter == Some(k) {
+        counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
+        return None;
+    }
+    // A timestamp that cannot be right (ahead of this clock, or older
+    // than the camera buffer reaches) is replaced by the receive time,
+    // so deadlines and the telemetry stay on this machine's clock.
+    let camera_ns = match frame.timestamp_ns {
+        t if t > available + period || available.saturating_sub(t) > oldest_ns => {
+            counters.timestamp_faults.fetch_add(1, Ordering::Relaxed);
+            available
+        }
+        t => t,
+    };
+    counters.state.last_frame.store(k, Ordering::Relaxed);
+    let lost = match *last_counter {
+        Some(prev) if k > prev + 1 => k - prev - 1,
+        _ => 0,
+    };
+    *last_counter = Some(k);
+    counters.frames.fetch_add(1, Ordering::Relaxed);
+    if lost > 0 {
+        counters.frames_lost.fetch_add(lost, Ordering::Relaxed);
+    }
+    Some(Admitted {
+        k,
+        camera_ns,
+        lost,
+        available,
+    })
+}
+
+/// The frame's pixels at full scale in the valid subapertures (after its
+/// command is out, or with no command: an observed frame).
+fn count_saturated(p: &Pipeline, frame: &CameraFrame, full_scale: u16, counters: &RtCounters) {
+    let saturated = p
+        .calibration()
+        .centroider
+        .saturated_pixels(frame, full_scale);
+    counters
+        .saturated_pixels
+        .store(saturated, Ordering::Relaxed);
+    if saturated > 0 {
+        counters.frames_saturated.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// The frame's metrics for the TRS: what produced its command (after lost
+/// frames the integrator runs until the predictor's history is contiguous
+/// again); `published` 0 for a frame observed without a command.
+#[allow(clippy::too_many_arguments)]
+fn frame_metrics(
+    ctx: &RtContext,
+    counters: &RtCounters,
+    admitted: &Admitted,
+    info: &FrameInfo,
+    step: StepMetrics,
+    published: u64,
+    missed: bool,
+    compute_cpu_ns: u64,
+) -> FrameMetrics {
+    let running = match ctx.pipeline.running() {
+        ControllerMode::Predictor if !ctx.pipeline.last_predicted() => ControllerMode::Integrator,
+        r => r,
+    };
+    let header = TelemetryHeader {
+        frame_counter: admitted.k,
+        timestamp_ns: admitted.camera_ns,
+        filter_id: step.filter_id,
+        mode: running as u32,
+        mix: if running == ControllerMode::Predictor {
+            ctx.pipeline.law().mix as f32
+        } else {
+            0.0
+        },
+    };
+    FrameMetrics {
+        header,
+        step,
+        truth: info.truth,
+        has_truth: info.has_truth,
+        deadline_missed: missed as u32,
+        frame_available_ns: admitted.available,
+        command_published_ns: published,
+        frames_lost_before: admitted.lost,
+        compute_cpu_ns,
+        settings_generation: counters.settings_generation.load(Ordering::Relaxed),
+        loop_gain: ctx.pipeline.law().gain as f32,
+        loop_leak: ctx.pipeline.law().leak as f32,
     }
 }
 
