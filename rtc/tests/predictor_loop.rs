@@ -738,7 +738,9 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     p.swap_filter(Some(Box::new(filter))).ok().unwrap();
     p.set_mode(protocol::services::ControllerMode::Predictor);
     let mut command = DmCommand::default();
-    let mut waiting: Vec<(Box<CameraFrame>, Option<Option<u64>>, Vec<f32>)> = Vec::new();
+    // (frame, the mirror report, the bench turbulence) of each frame waiting.
+    type Waiting = (Box<CameraFrame>, Option<Option<u64>>, Vec<f32>);
+    let mut waiting: Vec<Waiting> = Vec::new();
     let (mut worst_observed, mut worst_commanded) = (0.0f64, 0.0f64);
     let (mut observed, mut commanded_predicting) = (0, 0);
     for k in 0..900u64 {
