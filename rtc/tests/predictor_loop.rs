@@ -719,13 +719,15 @@ fn a_loop_behind_the_camera_stays_stable_with_anti_windup() {
     );
 }
 
-/// The loop fell behind: it wakes every third frame and finds three
-/// waiting. It observes the two that the newest overtook (slopes, residual,
-/// POL, history: no command) and commands from the newest. Every frame's
-/// POL still equals the injected turbulence's controlled part as closely as
-/// the commanded frames' (the mirror report names the command really there,
-/// which is never an observed frame's), and the predictor's history stays contiguous: it predicts at
-/// every commanded frame.
+/// The loop falls behind again and again: of every five frames, three
+/// arrive together (the loop observes the two that the newest overtook —
+/// slopes, residual, POL, history: no command — and commands from the
+/// newest with the integrator's update), then two come one by one. Every
+/// frame's POL equals the injected turbulence's controlled part as closely
+/// as the commanded frames' (the mirror report names the command really
+/// there, which is never an observed frame's), and the predictor's history
+/// stays contiguous: the predictor runs again at the very next frame (after
+/// lost frames it would wait n − 1 = 2 frames).
 #[test]
 fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     let cfg = config(&["sim.mode=bench", "sim.noise=false", "predictor.mix=1"]);
@@ -742,8 +744,10 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     type Waiting = (Box<CameraFrame>, Option<Option<u64>>, Vec<f32>);
     let mut waiting: Vec<Waiting> = Vec::new();
     let (mut worst_observed, mut worst_commanded) = (0.0f64, 0.0f64);
-    let (mut observed, mut commanded_predicting) = (0, 0);
-    for k in 0..900u64 {
+    let mut observed = 0;
+    // Commanded frames by their place in the cycle: [newest of a backlog, next, next].
+    let (mut commanded, mut predicted) = ([0u32; 3], [0u32; 3]);
+    for k in 0..1000u64 {
         let mut frame = CameraFrame::new_boxed();
         hw.read_frame(&mut frame).unwrap();
         waiting.push((
@@ -751,43 +755,43 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
             hw.mirror_command_frame(),
             hw.bench_command_nm().to_vec(),
         ));
-        if k < 300 {
-            let (frame, report, _) = waiting.pop().unwrap();
-            p.report_mirror(report);
-            p.step(&frame, &mut command);
-        } else if waiting.len() == 3 {
-            let newest = waiting.pop().unwrap();
-            for (frame, report, t) in waiting.drain(..) {
-                p.report_mirror(report);
-                let m = p.observe(&frame);
-                assert_eq!(m.frame_counter, frame.frame_counter);
-                worst_observed = worst_observed.max(pol_error(&q, &t, p.pol_nm()));
-                observed += 1;
-            }
-            let (frame, report, t) = newest;
-            p.report_mirror(report);
-            p.step(&frame, &mut command);
+        let phase = (k % 5) as usize;
+        if k >= 300 && phase < 2 {
+            continue; // waiting behind the next frame
+        }
+        let (frame, report, t) = waiting.pop().unwrap();
+        for (old, old_report, old_t) in waiting.drain(..) {
+            p.report_mirror(old_report);
+            let m = p.observe(&old);
+            assert_eq!(m.frame_counter, old.frame_counter);
+            worst_observed = worst_observed.max(pol_error(&q, &old_t, p.pol_nm()));
+            observed += 1;
+        }
+        p.report_mirror(report);
+        p.step(&frame, &mut command);
+        if k >= 300 {
             worst_commanded = worst_commanded.max(pol_error(&q, &t, p.pol_nm()));
-            commanded_predicting += p.last_predicted() as u32;
-        } else {
-            continue;
+            commanded[phase - 2] += 1;
+            predicted[phase - 2] += p.last_predicted() as u32;
         }
         hw.apply_command(&command).unwrap();
         p.prepare_next();
     }
     println!(
-        "{observed} frames observed: worst relative POL error {worst_observed:.5} observed, {worst_commanded:.5} commanded; {commanded_predicting} of 200 commanded frames predicted"
+        "{observed} frames observed: worst relative POL error {worst_observed:.5} observed, {worst_commanded:.5} commanded; predicted {predicted:?} of {commanded:?} commanded frames (newest of a backlog, next, next)"
     );
-    // The lag of a loop that acts every third frame leaves larger residuals,
-    // where the centroids are less linear (1.07e-2 and 1.05e-2 on
-    // 2026-12-17, against < 1e-2 in step); a c̄ one frame off would err by
-    // the frame-to-frame change of the command, ≈ 4%.
-    assert_eq!(observed, 400);
+    // The lag of a loop that falls behind leaves larger residuals, where the
+    // centroids are less linear (1.6e-2 here on 2026-12-17, observed and
+    // commanded alike, against < 1e-2 in step); a c̄
+    // one frame off would err by the frame-to-frame change of the command,
+    // ≈ 4%.
+    assert_eq!(observed, 280);
     assert!(worst_observed < 0.02, "{worst_observed}");
     assert!(worst_commanded < 0.02, "{worst_commanded}");
     assert!(
         worst_observed < 1.25 * worst_commanded,
         "{worst_observed} vs {worst_commanded}"
     );
-    assert_eq!(commanded_predicting, 200);
+    assert_eq!(commanded, [140; 3]);
+    assert_eq!(predicted, [0, 140, 140]);
 }

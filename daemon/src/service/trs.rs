@@ -202,6 +202,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
     let mut last_status = monotonic_ns();
     let mut last_cleanup = last_status;
     let mut filter_in_service = 0u64;
+    let (mut last_change_logged, mut changes_unlogged) = (0u64, 0u64);
     let mut last: Option<FrameMetrics> = None;
     let mut second = Window::default();
     let mut last_live = last_status;
@@ -218,14 +219,26 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
                 w.observe(&t, &counters);
             }
             if m.header.filter_id != filter_in_service {
-                let mode =
-                    ControllerMode::from_u32(m.header.mode).unwrap_or(ControllerMode::Integrator);
-                tracing::info!(
-                    frame = m.header.frame_counter,
-                    filter = m.header.filter_id,
-                    mode = mode.name(),
-                    "controller changed"
-                );
+                // Logged at most once a second: after lost or overtaken
+                // frames the integrator makes a few commands and the
+                // predictor returns, which on a loaded machine is many
+                // changes a second (the telemetry has each one).
+                let now = monotonic_ns();
+                if now.saturating_sub(last_change_logged) >= 1_000_000_000 {
+                    let mode = ControllerMode::from_u32(m.header.mode)
+                        .unwrap_or(ControllerMode::Integrator);
+                    tracing::info!(
+                        frame = m.header.frame_counter,
+                        filter = m.header.filter_id,
+                        mode = mode.name(),
+                        changes_not_logged = changes_unlogged,
+                        "controller changed"
+                    );
+                    last_change_logged = now;
+                    changes_unlogged = 0;
+                } else {
+                    changes_unlogged += 1;
+                }
                 filter_in_service = m.header.filter_id;
             }
             report.frames += 1;
