@@ -127,8 +127,6 @@ pub struct Pipeline {
     /// then the integrator runs (a history across lost frames predicts
     /// from frames that are not the ones before).
     contiguous_from: u64,
-    /// Frames were observed since the last command ([`Pipeline::observe`]).
-    observed: bool,
     /// The last command mixed the prediction in.
     last_predicted: bool,
     /// Anti-windup ([`Pipeline::set_anti_windup`]): when the hardware reports
@@ -201,7 +199,6 @@ impl Pipeline {
             filter: None,
             vetoed_filter: None,
             contiguous_from: 0,
-            observed: false,
             last_predicted: false,
             anti_windup: true,
             late_commands: 0,
@@ -609,25 +606,30 @@ impl Pipeline {
     /// so that the telemetry and the filter's training stay whole, but no
     /// command — the newer frame's goes out instead, and a command from this
     /// one would only have been replaced by it at once. The integrators and
-    /// the commands sent are untouched; the next command is the integrator's
-    /// update. Allocation-free.
+    /// the commands sent are untouched. Its metrics name the controller in
+    /// service (the one the next command comes from). The next command
+    /// computes its prediction whole (its prepared part assumed this frame
+    /// commanded): one more pass over F, once per backlog. Allocation-free.
     pub fn observe(&mut self, frame: &CameraFrame) -> StepMetrics {
         let k = frame.frame_counter;
         self.prepared = None;
         let (dark_subapertures, _, _) = self.sense(frame);
         self.measure_pol();
         self.deferred = false;
-        self.observed = true;
         self.last_frame = Some(k);
         // The history moved: a prepared rest is no longer this frame's.
         self.steps += 1;
+        self.last_predicted = self.predicting_at(k);
         self.pending = StepMetrics {
             frame_counter: k,
             residual_rms_nm: 0.0,
             clipped_actuators: 0,
             dark_subapertures,
             compute_ns: 0,
-            ..self.pending
+            filter_id: match &self.filter {
+                Some(f) if self.last_predicted => f.meta.id,
+                _ => 0,
+            },
         };
         self.complete()
     }
@@ -643,12 +645,7 @@ impl Pipeline {
 
         // 1–3. Slopes, the tip/tilt residual, and c̄_k as the hardware reports it.
         let (dark_subapertures, tt_residual, report) = self.sense(frame);
-        // The newest frame of a backlog (frames were observed before it) is
-        // commanded by the integrator's update: the prediction would stream
-        // the whole F once more on its critical path, while the loop is
-        // behind. The history stays whole, so the predictor returns at the
-        // next frame (prepared as usual).
-        let predicting = self.predicting_at(k) && !std::mem::take(&mut self.observed);
+        let predicting = self.predicting_at(k);
         let cal = &self.calibration;
         // A command the latency puts on the mirror was sent, but the
         // hardware reports an older one there: it is in flight.

@@ -722,12 +722,13 @@ fn a_loop_behind_the_camera_stays_stable_with_anti_windup() {
 /// The loop falls behind again and again: of every five frames, three
 /// arrive together (the loop observes the two that the newest overtook —
 /// slopes, residual, POL, history: no command — and commands from the
-/// newest with the integrator's update), then two come one by one. Every
+/// newest), then two come one by one. Every
 /// frame's POL equals the injected turbulence's controlled part as closely
 /// as the commanded frames' (the mirror report names the command really
 /// there, which is never an observed frame's), and the predictor's history
-/// stays contiguous: the predictor runs again at the very next frame (after
-/// lost frames it would wait n − 1 = 2 frames).
+/// stays contiguous: the predictor commands every frame, the newest of a
+/// backlog too (after lost frames it would wait n − 1 = 2 frames), and the
+/// observed frames name it as the controller in service.
 #[test]
 fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     let cfg = config(&["sim.mode=bench", "sim.noise=false", "predictor.mix=1"]);
@@ -735,6 +736,7 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
     let q = controlled_part(&cal);
     let mut filter = Filter::persistence(349, 3);
+    filter.meta.id = 7;
     filter.restrict_outputs(cal.controlled_modes.as_ref());
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     p.swap_filter(Some(Box::new(filter))).ok().unwrap();
@@ -764,6 +766,7 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
             p.report_mirror(old_report);
             let m = p.observe(&old);
             assert_eq!(m.frame_counter, old.frame_counter);
+            assert_eq!((m.filter_id, p.last_predicted()), (7, true));
             worst_observed = worst_observed.max(pol_error(&q, &old_t, p.pol_nm()));
             observed += 1;
         }
@@ -793,5 +796,5 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
         "{worst_observed} vs {worst_commanded}"
     );
     assert_eq!(commanded, [140; 3]);
-    assert_eq!(predicted, [0, 140, 140]);
+    assert_eq!(predicted, [140, 140, 140]);
 }
