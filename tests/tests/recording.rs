@@ -486,8 +486,14 @@ fn the_python_subscriber_receives_contiguous_pol_frames_as_recorded() {
         env!("CARGO_MANIFEST_DIR"),
         "/../examples/python/subscribe_pol.py"
     );
+    // Three seconds of buffer (the daemon's subscriber_buffer_frames here):
+    // on 2026-12-17 a CI run saw 4 frames missing with the example's default
+    // second (whether the subscriber or the loop lost them was not known
+    // then; a gap now says which).
     let out = Command::new("python3")
-        .args([script, "--prefix", &prefix, "--frames", "3000", "--json"])
+        .args([
+            script, "--prefix", &prefix, "--frames", "3000", "--buffer", "3000", "--json",
+        ])
         .output()
         .expect("python3 runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -509,8 +515,30 @@ fn the_python_subscriber_receives_contiguous_pol_frames_as_recorded() {
         .iter()
         .map(|f| f["frame_counter"].as_u64().unwrap())
         .collect();
-    for w in counters.windows(2) {
-        assert_eq!(w[1], w[0] + 1, "Python: frame {} follows {}", w[1], w[0]);
+    if let Some(w) = counters.windows(2).find(|w| w[1] != w[0] + 1) {
+        // Who lost them: the loop (the recording lacks them too) or the
+        // Python subscriber (its buffer overflowed)?
+        let held = python(
+            r#"
+import sys
+from astropy.io import fits
+k = fits.getdata(sys.argv[1] + "/pol.fits", "POL")["frame_counter"]
+lo, hi = int(sys.argv[2]), int(sys.argv[3])
+print(sum(1 for x in k if lo < int(x) < hi))
+"#,
+            &[
+                dir.path().to_str().unwrap(),
+                &w[0].to_string(),
+                &w[1].to_string(),
+            ],
+        );
+        panic!(
+            "Python: frame {} follows {}; the FITS recording holds {} of the {} frames between",
+            w[1],
+            w[0],
+            held.trim(),
+            w[1] - w[0] - 1
+        );
     }
     let received = dir.path().join("python.json");
     std::fs::write(&received, serde_json::to_string(&frames).unwrap()).unwrap();
