@@ -117,7 +117,7 @@ fn wait_status(
 
 /// `pwfcctl mode integrator` and `mode predictor` while a recorder runs: the
 /// POL's mode field changes at exactly one frame each time (no flapping),
-/// and the DM command at each switch moves no more than the 99.9th
+/// and the DM command at each switch moves no more than 1.5× the 99.9th
 /// percentile of its frame-to-frame change elsewhere (bumpless). Then `set
 /// predictor.mix` reaches the POL frames' m.
 #[test]
@@ -238,9 +238,33 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
         "command change at the switches {switching:?} nm; 99.9th percentile elsewhere {p999:.1} nm"
     );
     assert_eq!(switching.len(), transitions.len());
+    // A switch is an ordinary frame of one law or the other, so its change
+    // may land in the tail by chance (a CI run on 2026-12-17 saw 554 nm
+    // against a 99.9th percentile of 518 nm): the bound is 1.5× that
+    // percentile. A bump, a controller starting from a state not the
+    // loop's, moves the command by the order of the command itself, which
+    // the second assertion checks lies far above the bound.
+    let bound = 1.5 * p999;
+    let mut norms: Vec<f64> = commands
+        .iter()
+        .map(|c| {
+            c.actuators_nm
+                .iter()
+                .map(|&x| (x as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    norms.sort_by(|a, b| a.total_cmp(b));
+    let median_norm = norms[norms.len() / 2];
+    println!("bound {bound:.1} nm; median command norm {median_norm:.1} nm");
     assert!(
-        switching.iter().all(|&d| d <= p999),
-        "a bump: {switching:?} against {p999}"
+        switching.iter().all(|&d| d <= bound),
+        "a bump: {switching:?} against {bound} (1.5× the 99.9th percentile elsewhere)"
+    );
+    assert!(
+        bound < 0.5 * median_norm,
+        "the bound {bound} nm is too loose to see a bump in commands of {median_norm} nm"
     );
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
