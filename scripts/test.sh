@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
 command -v python3 >/dev/null || { echo "python3 not found: install Python 3 (apt install python3 python3-pip)" >&2; exit 1; }
-if ! python3 -c "import astropy, numpy, iceoryx2" 2>/dev/null; then
+if ! python3 -c "import astropy, numpy, iceoryx2, aotpy" 2>/dev/null; then
     echo "installing the tests' Python packages (tests/python/requirements.txt)" >&2
     python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 fi
