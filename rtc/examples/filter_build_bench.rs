@@ -1,8 +1,9 @@
 //! Filter build time at Keck size: M = 349, n = 10, l = 60 000, τ = 2, the
 //! fast lag-covariance formation against the direct D Dᵀ, plus the Cholesky
 //! solve, and the closed-loop training for the control law g = 0.5, m = 1
-//! (filtering the POL twice, then one product for the lag covariances of
-//! both sequences). Beside the build: its GFLOP/s against faer's own matmul on the
+//! (filtering the POL once through the law's denominator, then one GEMM per
+//! lag of that one sequence, `normal_law`; beside it the formation on the
+//! two filtered sequences it replaced, and the direct formation on them). Beside the build: its GFLOP/s against faer's own matmul on the
 //! same shapes in the same run (the limit on this machine), and the filter's
 //! relative difference from the one the direct formation gives. Prints one
 //! JSON object.
@@ -11,7 +12,7 @@ use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rtc::predictor::{
-    normal_direct, normal_fast, solve, ControlLaw, Regularisation, TrainingParams,
+    normal_direct, normal_fast, normal_law, solve, ControlLaw, Regularisation, TrainingParams,
 };
 use std::time::Instant;
 
@@ -93,16 +94,33 @@ fn main() {
         .map(|(k, r)| x[(r, k)] as f32)
         .collect();
     drop(x);
-    let t = Instant::now();
+    // The two filtered copies as two sequences (2n GEMMs), the way the
+    // closed-loop training formed them before normal_law, for the ratio.
     let (xt, u) = law.sequences(&record, m, &vec![0.0; m]);
-    let filter_s = t.elapsed().as_secs_f64();
     let wl = pl.full_window(frames).unwrap();
     let t = Instant::now();
-    let normal = normal_fast(xt.as_ref(), u.as_ref(), &pl, wl, par);
+    let two = normal_fast(xt.as_ref(), u.as_ref(), &pl, wl, par);
+    let two_sequence_s = t.elapsed().as_secs_f64();
+    drop(two);
+    // What the service runs: the one sequence w = x/A, one GEMM per lag.
+    let t = Instant::now();
+    let wseq = law.common_sequence(&record, m, &vec![0.0; m]);
+    let filter_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let normal = normal_law(wseq.as_ref(), &law, &pl, wl, par);
     let law_formation_s = t.elapsed().as_secs_f64();
-    std::hint::black_box(&normal);
+    let (law_direct_s, law_filter_error) = if skip_direct {
+        (f64::NAN, f64::NAN)
+    } else {
+        let t = Instant::now();
+        let direct = normal_direct(xt.as_ref(), u.as_ref(), &pl, wl);
+        let s = t.elapsed().as_secs_f64();
+        let (fd, _) = solve(&direct, &pl).unwrap();
+        let (fl, _) = solve(&normal, &pl).unwrap();
+        (s, (&fl - &fd).norm_l2() / fd.norm_l2())
+    };
     println!(
-        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_gflops\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_over_matmul\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_total_build_s\": {:.3}}}",
+        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_gflops\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_over_matmul\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_two_sequence_formation_s\": {two_sequence_s:.3}, \"closed_loop_direct_formation_s\": {law_direct_s:.3}, \"closed_loop_speedup\": {:.2}, \"closed_loop_filter_relative_error_vs_direct\": {law_filter_error:.2e}, \"closed_loop_total_build_s\": {:.3}}}",
         w.count,
         rayon_threads(),
         fast_s + solve_s,
@@ -110,6 +128,7 @@ fn main() {
         formation_flop / fast_s / 1e9,
         formation_flop / matmul_s / 1e9,
         fast_s / matmul_s,
+        law_direct_s / law_formation_s,
         filter_s + law_formation_s + solve_s
     );
 }

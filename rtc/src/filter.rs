@@ -3,7 +3,7 @@
 //! held-out frames, and training from a recorded POL sequence.
 
 use crate::law::ControlLaw;
-use crate::predictor::{normal_fast, solve, Normal, Regularisation, TrainingParams};
+use crate::predictor::{normal_fast, normal_law, solve, Normal, Regularisation, TrainingParams};
 use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
 
@@ -545,8 +545,8 @@ pub fn normal_over_pieces(
         let normal = match p.law {
             // Closed-loop training: regress the residual u on the history x̃ as the law filters them.
             Some(law) => {
-                let (history, target) = law.sequences(piece, m, mean);
-                normal_fast(history.as_ref(), target.as_ref(), p, window, par)
+                let w = law.common_sequence(piece, m, mean);
+                normal_law(w.as_ref(), &law, p, window, par)
             }
             None => {
                 let x = Mat::<f64>::from_fn(m, frames, |r, c| piece[c * m + r] as f64 - mean[r]);

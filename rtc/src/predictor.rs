@@ -163,6 +163,17 @@ impl ControlLaw {
         ))
     }
 
+    /// w = (1/A)·x, the one sequence both of [`ControlLaw::sequences`] are
+    /// short FIR filters of (M × frames, from a POL record minus `mean`):
+    /// what [`normal_law`] forms the normal equations from.
+    pub fn common_sequence(&self, x: &[f32], m: usize, mean: &[f64]) -> Mat<f64> {
+        Rational {
+            num: vec![1.0],
+            den: self.denominator(),
+        }
+        .apply(x, m, mean)
+    }
+
     /// The two filtered copies of a POL record (frames × M, f32) the
     /// closed-loop training regresses: (x̃ for the history, u for the target).
     pub fn sequences(&self, x: &[f32], m: usize, mean: &[f64]) -> (Mat<f64>, Mat<f64>) {
@@ -287,8 +298,9 @@ pub fn normal_direct(
 }
 
 /// The fast exact formation (see the module documentation). `target` is the
-/// sequence the targets come from: `x` itself, or u in closed-loop training
-/// (then its cross-lag covariances with x take their own GEMMs).
+/// sequence the targets come from: `x` itself, or another sequence (then
+/// its cross-lag covariances with x take their own GEMMs; closed-loop
+/// training uses [`normal_law`], which needs none).
 pub fn normal_fast(
     x: MatRef<'_, f64>,
     target: MatRef<'_, f64>,
@@ -311,21 +323,19 @@ pub fn normal_fast(
     let mut s = Mat::<f64>::zeros(m, m);
     for lag in 0..=max_lag {
         // Window starts at which this lag's covariance is needed, and where it goes.
-        let mut gram: Vec<(usize, Use)> = Vec::new();
+        let mut gram: Vec<Use> = Vec::new();
         if lag < n {
             for i in 0..n - lag {
-                gram.push((k0 - i, Use::Gram { i, j: i + lag }));
+                gram.push(Use::plain(k0 - i, Block::Gram { i, j: i + lag }, 1.0));
             }
         }
-        let mut targets: Vec<(usize, Use)> = Vec::new();
+        let mut targets: Vec<Use> = Vec::new();
         for &(shift, weight) in &shifts {
             if lag >= shift && lag - shift < n {
-                targets.push((
+                targets.push(Use::plain(
                     k0 + shift,
-                    Use::Target {
-                        j: lag - shift,
-                        weight,
-                    },
+                    Block::Target { j: lag - shift },
+                    weight,
                 ));
             }
         }
@@ -337,12 +347,106 @@ pub fn normal_fast(
             lagged(&mut s, target, x, lag, w.count, &targets, &mut normal, par);
         }
     }
+    mirror_gram(&mut normal, m, n);
     normal
+}
+
+/// The closed-loop training's normal equations from w = (1/A)·x, the POL
+/// through the law's common denominator ([`ControlLaw::common_sequence`]).
+/// Both regressed sequences are short FIR filters of w (x̃ = gm·Λ(z)·w,
+/// u = (1 − a·z⁻¹)·w), so every block of D̃ D̃ᵀ and U D̃ᵀ is a weighted sum
+/// of lag covariances of w alone: one GEMM per lag, 0 … n + L (13 at
+/// n = 10, L = 2) in place of the 2n that x̃ and u as two sequences need.
+/// Equal to [`normal_direct`] on [`ControlLaw::sequences`] to rounding (test).
+pub fn normal_law(
+    w: MatRef<'_, f64>,
+    law: &ControlLaw,
+    p: &TrainingParams,
+    win: Window,
+    par: Par,
+) -> Normal {
+    check(w, w, p, win);
+    let (m, n) = (w.nrows(), p.history);
+    let k0 = win.first;
+    let taps = |r: Rational| -> Vec<(usize, f64)> {
+        r.num
+            .iter()
+            .enumerate()
+            .filter(|t| *t.1 != 0.0)
+            .map(|(d, &c)| (d, c))
+            .collect()
+    };
+    let (history, target) = (taps(law.history_filter()), taps(law.target_filter()));
+    // Σ_k w_{k−a} w_{k−b}ᵀ over the window: the lag-|b−a| product,
+    // transposed when b < a.
+    let term = |a: usize, b: usize, block: Block, coef: f64| -> (usize, Use) {
+        let (lag, start, transpose) = if b >= a {
+            (b - a, k0 - a, false)
+        } else {
+            (a - b, k0 - b, true)
+        };
+        (
+            lag,
+            Use {
+                start,
+                block,
+                coef,
+                transpose,
+            },
+        )
+    };
+    let mut terms: Vec<(usize, Use)> = Vec::new();
+    for i in 0..n {
+        for j in i..n {
+            for &(d, hd) in &history {
+                for &(e, he) in &history {
+                    terms.push(term(i + d, j + e, Block::Gram { i, j }, hd * he));
+                }
+            }
+        }
+        // Block i of U D̃ᵀ: Σ_k u_k x̃_{k−i}ᵀ.
+        for &(e, te) in &target {
+            for &(d, hd) in &history {
+                terms.push(term(e, i + d, Block::Target { j: i }, te * hd));
+            }
+        }
+    }
+    assert!(
+        terms.iter().all(|(lag, u)| u.start >= *lag),
+        "the window starts before the law's taps reach"
+    );
+    let mut normal = Normal {
+        ddt: Mat::<f64>::zeros(m * n, m * n),
+        pdt: Mat::<f64>::zeros(m, m * n),
+    };
+    let mut s = Mat::<f64>::zeros(m, m);
+    let max_lag = terms.iter().map(|t| t.0).max().unwrap_or(0);
+    for lag in 0..=max_lag {
+        let uses: Vec<Use> = terms.iter().filter(|t| t.0 == lag).map(|t| t.1).collect();
+        lagged(&mut s, w, w, lag, win.count, &uses, &mut normal, par);
+    }
+    mirror_gram(&mut normal, m, n);
+    normal
+}
+
+/// D Dᵀ is symmetric: the blocks below the diagonal are the transposes of
+/// those above it, which the formations fill. Each written down its
+/// columns (faer is column-major): no strided stores.
+fn mirror_gram(normal: &mut Normal, m: usize, n: usize) {
+    for i in 0..n {
+        for j in i + 1..n {
+            let (upper, mut lower) = normal.ddt.as_mut().split_at_row_mut(j * m);
+            lower
+                .as_mut()
+                .submatrix_mut(0, i * m, m, m)
+                .copy_from(upper.as_ref().submatrix(i * m, j * m, m, m).transpose());
+        }
+    }
 }
 
 /// Σ_{q=a}^{a+count−1} y_q x_{q−lag}ᵀ for every window start a that `uses`
 /// names: one GEMM at the lowest start, then rank-one slides, each result
-/// written where its use says.
+/// added where its use says.
 #[allow(clippy::too_many_arguments)]
 fn lagged(
     s: &mut Mat<f64>,
@@ -350,14 +454,14 @@ fn lagged(
     x: MatRef<'_, f64>,
     lag: usize,
     count: usize,
-    uses: &[(usize, Use)],
+    uses: &[Use],
     normal: &mut Normal,
     par: Par,
 ) {
     let m = x.nrows();
     let (Some(lo), Some(hi)) = (
-        uses.iter().map(|u| u.0).min(),
-        uses.iter().map(|u| u.0).max(),
+        uses.iter().map(|u| u.start).min(),
+        uses.iter().map(|u| u.start).max(),
     ) else {
         return;
     };
@@ -375,40 +479,54 @@ fn lagged(
             rank_one(s, y, x, a - 1, a - 1 - lag, -1.0);
             rank_one(s, y, x, a + count - 1, a + count - 1 - lag, 1.0);
         }
-        for (_, u) in uses.iter().filter(|u| u.0 == a) {
-            match *u {
-                Use::Gram { i, j } => {
-                    // Block (i, j) and its transpose, each written down its
-                    // columns (faer is column-major): no strided stores.
-                    normal
-                        .ddt
-                        .as_mut()
-                        .submatrix_mut(i * m, j * m, m, m)
-                        .copy_from(s.as_ref());
-                    if i != j {
-                        normal
-                            .ddt
-                            .as_mut()
-                            .submatrix_mut(j * m, i * m, m, m)
-                            .copy_from(s.as_ref().transpose());
-                    }
-                }
-                Use::Target { j, weight } => {
-                    for r in 0..m {
-                        for c in 0..m {
-                            normal.pdt[(r, j * m + c)] += weight * s[(r, c)];
-                        }
-                    }
-                }
+        for u in uses.iter().filter(|u| u.start == a) {
+            let mut dst = match u.block {
+                Block::Gram { i, j } => normal.ddt.as_mut().submatrix_mut(i * m, j * m, m, m),
+                Block::Target { j } => normal.pdt.as_mut().submatrix_mut(0, j * m, m, m),
+            };
+            let src = if u.transpose {
+                s.as_ref().transpose()
+            } else {
+                s.as_ref()
+            };
+            // Down the destination's columns (column-major).
+            for c in 0..m {
+                dst.as_mut()
+                    .col_mut(c)
+                    .iter_mut()
+                    .zip(src.col(c).iter())
+                    .for_each(|(d, &v)| *d += u.coef * v);
             }
         }
     }
 }
 
+/// One place a lag product goes: `coef` × S (Sᵀ when `transpose`), S the
+/// product over the window starting at `start`, added into `block`.
 #[derive(Clone, Copy)]
-enum Use {
+struct Use {
+    start: usize,
+    block: Block,
+    coef: f64,
+    transpose: bool,
+}
+
+impl Use {
+    fn plain(start: usize, block: Block, coef: f64) -> Use {
+        Use {
+            start,
+            block,
+            coef,
+            transpose: false,
+        }
+    }
+}
+
+/// A block of the normal equations: (i, j ≥ i) of D Dᵀ, or j of P Dᵀ.
+#[derive(Clone, Copy)]
+enum Block {
     Gram { i: usize, j: usize },
-    Target { j: usize, weight: f64 },
+    Target { j: usize },
 }
 
 /// S += sign · y_a x_bᵀ.
@@ -521,6 +639,47 @@ mod tests {
                     e1 < 1e-10 && e2 < 1e-10,
                     "n = {n}, τ = {tau}, {law:?}: {e1:e} {e2:e}"
                 );
+            }
+        }
+    }
+
+    /// Closed-loop training from the one sequence w = x/A against the direct
+    /// formation on the two filtered copies x̃ and u, for whole and
+    /// fractional latencies, several m and every history length.
+    #[test]
+    fn law_formation_equals_direct_on_the_filtered_sequences() {
+        let (m, frames) = (7usize, 900usize);
+        let x = random(m, frames, 11);
+        let record: Vec<f32> = (0..frames)
+            .flat_map(|k| (0..m).map(move |r| (k, r)))
+            .map(|(k, r)| x[(r, k)] as f32)
+            .collect();
+        let mean: Vec<f64> = (0..m).map(|r| 0.1 * r as f64).collect();
+        for (mix, latency) in [(1.0, 2.0), (0.4, 2.0), (0.7, 1.6), (1.0, 2.6), (0.3, 3.0)] {
+            let law = ControlLaw {
+                gain: 0.5,
+                leak: 0.99,
+                mix,
+                latency_frames: latency,
+                tip_tilt: Default::default(),
+            };
+            let (xt, u) = law.sequences(&record, m, &mean);
+            let w = law.common_sequence(&record, m, &mean);
+            for n in [1, 2, 5, 10] {
+                let p = TrainingParams {
+                    law: Some(law),
+                    ..params(n, latency)
+                };
+                let win = p.full_window(frames).unwrap();
+                let d = normal_direct(xt.as_ref(), u.as_ref(), &p, win);
+                let f = normal_law(w.as_ref(), &law, &p, win, Par::Seq);
+                let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
+                assert!(
+                    e1 < 1e-10 && e2 < 1e-10,
+                    "n = {n}, m = {mix}, L = {latency}: {e1:e} {e2:e}"
+                );
+                // Symmetric to rounding (the solve reads its lower half).
+                assert!(rel_diff(&f.ddt, &f.ddt.transpose().to_owned()) < 1e-14);
             }
         }
     }
