@@ -132,6 +132,19 @@ impl Default for ReconstructorConfig {
     }
 }
 
+/// How the critical path stores its one matrix K (realtime.gain_precision).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GainPrecision {
+    /// f32: exact to the f32 formula.
+    #[default]
+    F32,
+    /// IEEE binary16 (11 significant bits), widened by F16C.
+    F16,
+    /// bfloat16 (8 significant bits), widened by a shift and a mask.
+    Bf16,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Regularisation {
@@ -228,7 +241,7 @@ pub struct RealtimeConfig {
     pub mlockall: bool,
     pub status_interval_s: f64,
     pub measure_cpu_time: bool,
-    pub half_precision_gain: bool,
+    pub gain_precision: GainPrecision,
     pub stale_after_frames: u32,
 }
 
@@ -241,7 +254,7 @@ impl Default for RealtimeConfig {
             mlockall: false,
             status_interval_s: 5.0,
             measure_cpu_time: false,
-            half_precision_gain: false,
+            gain_precision: GainPrecision::Bf16,
             stale_after_frames: 8,
         }
     }

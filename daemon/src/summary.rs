@@ -63,7 +63,7 @@ pub fn calibrated_pipeline(
         // Room for any n (predictor.history may change while the loop runs).
         config::MAX_HISTORY as usize,
     );
-    pipeline.set_half_precision_gain(cfg.realtime.half_precision_gain);
+    pipeline.set_gain_precision(cfg.realtime.gain_precision);
     pipeline.set_anti_windup(cfg.control.anti_windup);
     if let Some(mut filter) = configured {
         if !filter.meta.outputs_restricted {

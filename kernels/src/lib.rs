@@ -360,6 +360,145 @@ unsafe fn matvec_f16_avx2(m: &[half::f16], x: &[f32], y: &mut [f32]) {
     );
 }
 
+/// A row-major matrix in bfloat16 (f32's exponent, 8 significant bits:
+/// relative rounding 2⁻⁹ ≈ 2e-3 per element), half the bytes of f32, packed
+/// so that AVX2 widens sixteen elements with one shift and one mask and no
+/// conversion instruction: in each group of sixteen columns c … c+15, word w
+/// holds column c+w in its low half and column c+8+w in its high half (a
+/// last partial group is padded with zeros).
+#[derive(Clone, Debug, Default)]
+pub struct Bf16Matrix {
+    rows: usize,
+    cols: usize,
+    /// Words per row: eight per group of sixteen columns.
+    stride: usize,
+    data: Vec<u32>,
+}
+
+impl Bf16Matrix {
+    /// A `rows × cols` matrix of zeros (allocates; [`Bf16Matrix::pack`] does not).
+    pub fn new(rows: usize, cols: usize) -> Bf16Matrix {
+        let stride = cols.div_ceil(16) * 8;
+        Bf16Matrix {
+            rows,
+            cols,
+            stride,
+            data: vec![0; rows * stride],
+        }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Where column `c` of a row lives: (word, high half?).
+    fn slot(c: usize) -> (usize, bool) {
+        let (group, w) = (c / 16, c % 16);
+        (group * 8 + w % 8, w >= 8)
+    }
+
+    /// Round the row-major f32 matrix `m` (rows × cols) to nearest into this one.
+    pub fn pack(&mut self, m: &[f32]) {
+        assert_eq!(m.len(), self.rows * self.cols, "M must be rows × cols");
+        self.data.fill(0);
+        for (r, row) in m.chunks_exact(self.cols.max(1)).enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                let bits = half::bf16::from_f32(v).to_bits() as u32;
+                let (w, high) = Self::slot(c);
+                self.data[r * self.stride + w] |= if high { bits << 16 } else { bits };
+            }
+        }
+    }
+
+    /// Element (r, c) as the products read it.
+    pub fn get(&self, r: usize, c: usize) -> f32 {
+        assert!(r < self.rows && c < self.cols);
+        let (w, high) = Self::slot(c);
+        let word = self.data[r * self.stride + w];
+        f32::from_bits(if high { word & 0xFFFF_0000 } else { word << 16 })
+    }
+
+    /// The packed words, for [`prefetch`].
+    pub fn words(&self) -> &[u32] {
+        &self.data
+    }
+
+    /// y = M·x, summed in f32 (the f32 product of the rounded matrix).
+    pub fn matvec(&self, x: &[f32], y: &mut [f32]) {
+        assert!(
+            x.len() == self.cols && y.len() == self.rows,
+            "x must have cols and y rows elements"
+        );
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            // SAFETY: AVX2 and FMA checked just above; the shapes were checked.
+            unsafe { self.matvec_avx2(x, y) };
+            return;
+        }
+        for (r, yr) in y.iter_mut().enumerate() {
+            *yr = (0..self.cols).map(|c| self.get(r, c) * x[c]).sum();
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn matvec_avx2(&self, x: &[f32], y: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let (cols, stride) = (self.cols, self.stride);
+        let xp = x.as_ptr();
+        let high_mask = _mm256_set1_epi32(0xFFFF_0000u32 as i32);
+        let widen = |p: *const u32| {
+            let v = _mm256_loadu_si256(p as *const __m256i);
+            (
+                _mm256_castsi256_ps(_mm256_slli_epi32::<16>(v)),
+                _mm256_castsi256_ps(_mm256_and_si256(v, high_mask)),
+            )
+        };
+        let full = cols / 16;
+        // The columns after the full groups and the low half of a partial one.
+        let tail = |r: usize, from: usize| -> f32 {
+            (from..cols).map(|c| self.get(r, c) * *xp.add(c)).sum()
+        };
+        let mut r = 0;
+        while r < self.rows {
+            let rows = (self.rows - r).min(4);
+            // Fewer than four rows left: the missing ones repeat the last
+            // (read, never stored).
+            let p: [*const u32; 4] =
+                std::array::from_fn(|i| self.data.as_ptr().add((r + i.min(rows - 1)) * stride));
+            let mut a = [_mm256_setzero_ps(); 4];
+            let mut b = [_mm256_setzero_ps(); 4];
+            for g in 0..full {
+                let x0 = _mm256_loadu_ps(xp.add(16 * g));
+                let x1 = _mm256_loadu_ps(xp.add(16 * g + 8));
+                for i in 0..4 {
+                    let (lo, hi) = widen(p[i].add(8 * g));
+                    a[i] = _mm256_fmadd_ps(lo, x0, a[i]);
+                    b[i] = _mm256_fmadd_ps(hi, x1, b[i]);
+                }
+            }
+            let mut c = 16 * full;
+            if c + 8 <= cols {
+                // A partial group of eight or more: its low halves whole.
+                let x0 = _mm256_loadu_ps(xp.add(c));
+                for i in 0..4 {
+                    let (lo, _) = widen(p[i].add(8 * full));
+                    a[i] = _mm256_fmadd_ps(lo, x0, a[i]);
+                }
+                c += 8;
+            }
+            for i in 0..rows {
+                *y.get_unchecked_mut(r + i) = hsum256(_mm256_add_ps(a[i], b[i])) + tail(r + i, c);
+            }
+            r += rows;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -437,6 +576,57 @@ mod tests {
                 .sum();
             assert!((a[i] + b[i] - whole[i]).abs() < 1e-4);
             assert!(((a[i] + b[i]) as f64 - direct).abs() < 1e-4);
+        }
+    }
+
+    /// Packing keeps every element where `get` finds it, rounded to bf16, for
+    /// shapes around the sixteen-column groups; the product is the f32
+    /// product of the rounded matrix, within 2⁻⁸ of the f32 one.
+    #[test]
+    fn bf16_matvec_is_the_product_of_the_rounded_matrix() {
+        for (rows, cols) in [
+            (1, 1),
+            (3, 7),
+            (5, 8),
+            (6, 9),
+            (4, 15),
+            (7, 16),
+            (9, 17),
+            (13, 31),
+            (349, 616),
+        ] {
+            let m: Vec<f32> = (0..rows * cols)
+                .map(|i| ((i * 37) % 101) as f32 * 0.013 - 0.6)
+                .collect();
+            let mut b = Bf16Matrix::new(rows, cols);
+            b.pack(&m);
+            let x: Vec<f32> = (0..cols).map(|i| (i as f32 * 0.29).cos()).collect();
+            let mut y = vec![0.0f32; rows];
+            b.matvec(&x, &mut y);
+            for r in 0..rows {
+                let (mut exact, mut full, mut scale) = (0.0f64, 0.0f64, 0.0f64);
+                for c in 0..cols {
+                    let v = m[r * cols + c];
+                    let rounded = b.get(r, c);
+                    assert_eq!(
+                        rounded,
+                        half::bf16::from_f32(v).to_f32(),
+                        "{rows}x{cols} ({r}, {c})"
+                    );
+                    assert!((rounded - v).abs() <= v.abs() / 256.0);
+                    exact += rounded as f64 * x[c] as f64;
+                    full += v as f64 * x[c] as f64;
+                    scale += (v as f64 * x[c] as f64).abs();
+                }
+                assert!(
+                    (y[r] as f64 - exact).abs() <= 1e-5 * (1.0 + scale),
+                    "{rows}x{cols} row {r}"
+                );
+                assert!(
+                    (y[r] as f64 - full).abs() <= scale / 256.0,
+                    "{rows}x{cols} row {r}"
+                );
+            }
         }
     }
 

@@ -1,7 +1,7 @@
 //! The step's parts at Keck size (308 subapertures, 616 slopes, M = 349,
 //! n = 10, m = 0.4) on frames rendered once: the critical path (frame →
 //! command), what follows it, and the mat-vecs alone, best of five blocks:
-//! `cargo run --release -p pwfc-rtc --example critical_path [-- --half] [--gap US]`.
+//! `cargo run --release -p pwfc-rtc --example critical_path [-- --precision f32|f16|bf16] [--gap US]`.
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::Filter;
@@ -21,7 +21,17 @@ fn main() {
     let reconstructor = cal.reconstructor.clone();
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     let args: Vec<String> = std::env::args().collect();
-    let half = args.iter().any(|a| a == "--half");
+    // --precision: how K is stored (realtime.gain_precision).
+    let precision: config::GainPrecision = args
+        .iter()
+        .position(|a| a == "--precision")
+        .map(|i| match args.get(i + 1).map(String::as_str) {
+            Some("f32") => config::GainPrecision::F32,
+            Some("f16") => config::GainPrecision::F16,
+            Some("bf16") => config::GainPrecision::Bf16,
+            _ => panic!("--precision takes f32, f16 or bf16"),
+        })
+        .unwrap_or_default();
     // --gap US: idle that long after each frame's preparation, as the
     // service does until the next frame arrives (0: back to back).
     let gap_ns = args
@@ -35,7 +45,7 @@ fn main() {
             (us * 1e3) as u64
         })
         .unwrap_or(0);
-    p.set_half_precision_gain(half);
+    p.set_gain_precision(precision);
     let mut frames = Vec::new();
     let mut cmd = DmCommand::default();
     for _ in 0..256 {
@@ -90,6 +100,38 @@ fn main() {
         std::hint::black_box(&y);
     }
     let hot = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    let h: Vec<half::f16> = k.iter().map(|&v| half::f16::from_f32(v)).collect();
+    let t = Instant::now();
+    for _ in 0..5000 {
+        kernels::matvec_f16(&h, &s, &mut y);
+        std::hint::black_box(&y);
+    }
+    let hot_f16 = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    let mut b = kernels::Bf16Matrix::new(349, slopes);
+    b.pack(&k);
+    let t = Instant::now();
+    for _ in 0..5000 {
+        b.matvec(&s, &mut y);
+        std::hint::black_box(&y);
+    }
+    let hot_bf16 = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
+    // Each reduced K's error on the loop's own slopes: ‖K̃s − Ks‖ / ‖Ks‖
+    // over the 256 frames.
+    let (mut e16, mut eb16, mut norm) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut y16, mut yb) = (vec![0.0f32; 349], vec![0.0f32; 349]);
+    for f in &frames {
+        p.step(f, &mut cmd);
+        let s = p.slopes_px();
+        kernels::matvec(&k, s, &mut y);
+        kernels::matvec_f16(&h, s, &mut y16);
+        b.matvec(s, &mut yb);
+        for i in 0..349 {
+            norm += (y[i] as f64).powi(2);
+            e16 += ((y16[i] - y[i]) as f64).powi(2);
+            eb16 += ((yb[i] - y[i]) as f64).powi(2);
+        }
+    }
+    let (err_f16, err_bf16) = ((e16 / norm).sqrt(), (eb16 / norm).sqrt());
     let t = Instant::now();
     let mut sl = vec![0.0f32; slopes];
     for i in 0..5000 {
@@ -106,7 +148,7 @@ fn main() {
     }
     let centroids_hot = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
     println!(
-        "{{\"half_precision_gain\": {half}, \"gap_us\": {}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"centroids_us\": {centroids:.1}, \"centroids_hot_us\": {centroids_hot:.1}, \"one_matrix_steps\": {}}}",
+        "{{\"gain_precision\": \"{precision:?}\", \"gap_us\": {}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"matvec_f16_hot_us\": {hot_f16:.1}, \"matvec_bf16_hot_us\": {hot_bf16:.1}, \"ks_relative_error_f16\": {err_f16:.2e}, \"ks_relative_error_bf16\": {err_bf16:.2e}, \"centroids_us\": {centroids:.1}, \"centroids_hot_us\": {centroids_hot:.1}, \"one_matrix_steps\": {}}}",
         gap_ns / 1000,
         p.one_matrix_steps()
     );

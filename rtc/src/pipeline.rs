@@ -7,6 +7,7 @@
 use crate::calibration::Calibration;
 use crate::filter::Filter;
 use crate::law::{Coefficients, ControlLaw};
+pub use config::GainPrecision;
 use protocol::services::ControllerMode;
 use protocol::{CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
 
@@ -85,15 +86,11 @@ pub struct Pipeline {
     rest_for: Option<(u64, u64)>,
     /// The one matrix of the critical path, c_k = K·s_k + b_k, for the
     /// integrator: K = g·R (M × 2N).
-    gain_integrator: Vec<f32>,
+    gain_integrator: Gain,
     /// ... and for the predictor: K = g·((1−m)·I + m·F₀)·R = g(1−m)·R + g·m·(F₀R),
     /// valid for the filter whose id `gain_predictor_for` holds.
-    gain_predictor: Vec<f32>,
+    gain_predictor: Gain,
     gain_predictor_for: Option<u64>,
-    /// The same two in half precision, when the critical path reads those
-    /// ([`Pipeline::set_half_precision_gain`]); empty otherwise.
-    gain_integrator_f16: Vec<half::f16>,
-    gain_predictor_f16: Vec<half::f16>,
     /// b_k: everything of the next command that does not need its frame
     /// ([`Pipeline::prepare_next`]): leak and the integrator state, and with
     /// the predictor g·m·(F₀c̄_k + Σ_{j≥1} F_j x_{k−j} + bias) − g·m·c_{k−1}.
@@ -182,11 +179,9 @@ impl Pipeline {
             prediction_nm: vec![0.0; m],
             rest_nm: vec![0.0; m],
             rest_for: None,
-            gain_integrator: vec![0.0; m * n2],
-            gain_predictor: vec![0.0; m * n2],
+            gain_integrator: Gain::new(m, n2),
+            gain_predictor: Gain::new(m, n2),
             gain_predictor_for: None,
-            gain_integrator_f16: Vec::new(),
-            gain_predictor_f16: Vec::new(),
             offset_nm: vec![0.0; m],
             assumed_on_mirror_nm: [0.0; N_ACTUATORS],
             prepared: None,
@@ -213,7 +208,7 @@ impl Pipeline {
     fn refresh_gains(&mut self) {
         let c = self.law.coefficients::<f32>();
         let r = &self.calibration.reconstructor;
-        for (k, r) in self.gain_integrator.iter_mut().zip(r) {
+        for (k, r) in self.gain_integrator.full.iter_mut().zip(r) {
             *k = c.gain * r;
         }
         self.gain_predictor_for = None;
@@ -222,6 +217,7 @@ impl Pipeline {
                 let (direct, predicted) = (c.gain * (1.0 - c.mix), c.gain * c.mix);
                 for ((k, r), h) in self
                     .gain_predictor
+                    .full
                     .iter_mut()
                     .zip(r)
                     .zip(&f.head_reconstructor)
@@ -231,24 +227,22 @@ impl Pipeline {
                 self.gain_predictor_for = Some(f.meta.id);
             }
         }
-        for (half, full) in [
-            (&mut self.gain_integrator_f16, &self.gain_integrator),
-            (&mut self.gain_predictor_f16, &self.gain_predictor),
-        ] {
-            for (h, v) in half.iter_mut().zip(full) {
-                *h = half::f16::from_f32(*v);
-            }
-        }
+        self.gain_integrator.round();
+        self.gain_predictor.round();
         self.prepared = None;
     }
 
-    /// Whether the critical path reads K in half precision (config
-    /// realtime.half_precision_gain). Allocates: call it off the real-time thread.
-    pub fn set_half_precision_gain(&mut self, on: bool) {
-        let len = if on { self.gain_integrator.len() } else { 0 };
-        self.gain_integrator_f16 = vec![half::f16::ZERO; len];
-        self.gain_predictor_f16 = vec![half::f16::ZERO; len];
+    /// How the critical path stores K (config realtime.gain_precision).
+    /// Allocates: call it off the real-time thread.
+    pub fn set_gain_precision(&mut self, precision: GainPrecision) {
+        self.gain_integrator.set_precision(precision);
+        self.gain_predictor.set_precision(precision);
         self.refresh_gains();
+    }
+
+    /// How the critical path stores K.
+    pub fn gain_precision(&self) -> GainPrecision {
+        self.gain_integrator.precision()
     }
 
     /// Anti-windup for commands known not to have reached the mirror (config
@@ -513,21 +507,13 @@ impl Pipeline {
             }
             // The products streamed n·M² floats through the cache: bring
             // back what the next frame's critical path reads.
-            if self.gain_predictor_f16.is_empty() {
-                kernels::prefetch(&self.gain_predictor);
-            } else {
-                kernels::prefetch(&self.gain_predictor_f16);
-            }
+            self.gain_predictor.prefetch();
         } else {
             let leak = self.integrator.leak;
             for (b, prev) in self.offset_nm.iter_mut().zip(&self.command_nm) {
                 *b = leak * prev;
             }
-            if self.gain_integrator_f16.is_empty() {
-                kernels::prefetch(&self.gain_integrator);
-            } else {
-                kernels::prefetch(&self.gain_integrator_f16);
-            }
+            self.gain_integrator.prefetch();
         }
         kernels::prefetch(&self.calibration.centroider.dark_adu);
         self.prepared = Some(next);
@@ -690,16 +676,12 @@ impl Pipeline {
         let stroke_nm = cal.stroke_nm;
         let tt_stroke = cal.tt_stroke_nm_per_m;
         if one_matrix {
-            let (gain, gain_f16) = if predicting {
-                (&self.gain_predictor, &self.gain_predictor_f16)
+            let gain = if predicting {
+                &self.gain_predictor
             } else {
-                (&self.gain_integrator, &self.gain_integrator_f16)
+                &self.gain_integrator
             };
-            if gain_f16.is_empty() {
-                kernels::matvec(gain, &self.slopes_px, &mut self.gain_product_nm);
-            } else {
-                kernels::matvec_f16(gain_f16, &self.slopes_px, &mut self.gain_product_nm);
-            }
+            gain.matvec(&self.slopes_px, &mut self.gain_product_nm);
             for (a, ((c, ks), b)) in self
                 .command_nm
                 .iter_mut()
@@ -904,5 +886,78 @@ fn mirror_during<const N: usize>(
                 }
             }
         },
+    }
+}
+
+/// One matrix K of the critical path: its f32 values, and the copy the
+/// product reads when it reads a reduced precision.
+struct Gain {
+    full: Vec<f32>,
+    reduced: Reduced,
+    rows: usize,
+    cols: usize,
+}
+
+enum Reduced {
+    None,
+    F16(Vec<half::f16>),
+    Bf16(kernels::Bf16Matrix),
+}
+
+impl Gain {
+    fn new(rows: usize, cols: usize) -> Gain {
+        Gain {
+            full: vec![0.0; rows * cols],
+            reduced: Reduced::None,
+            rows,
+            cols,
+        }
+    }
+
+    /// Allocates the reduced copy (off the real-time thread); [`Gain::round`] fills it.
+    fn set_precision(&mut self, precision: GainPrecision) {
+        self.reduced = match precision {
+            GainPrecision::F32 => Reduced::None,
+            GainPrecision::F16 => Reduced::F16(vec![half::f16::ZERO; self.full.len()]),
+            GainPrecision::Bf16 => Reduced::Bf16(kernels::Bf16Matrix::new(self.rows, self.cols)),
+        };
+    }
+
+    fn precision(&self) -> GainPrecision {
+        match self.reduced {
+            Reduced::None => GainPrecision::F32,
+            Reduced::F16(_) => GainPrecision::F16,
+            Reduced::Bf16(_) => GainPrecision::Bf16,
+        }
+    }
+
+    /// The reduced copy from `full`, rounded to nearest (allocates nothing).
+    fn round(&mut self) {
+        match &mut self.reduced {
+            Reduced::None => {}
+            Reduced::F16(h) => {
+                for (h, v) in h.iter_mut().zip(&self.full) {
+                    *h = half::f16::from_f32(*v);
+                }
+            }
+            Reduced::Bf16(b) => b.pack(&self.full),
+        }
+    }
+
+    fn matvec(&self, x: &[f32], y: &mut [f32]) {
+        match &self.reduced {
+            Reduced::None => kernels::matvec(&self.full, x, y),
+            Reduced::F16(h) => kernels::matvec_f16(h, x, y),
+            Reduced::Bf16(b) => b.matvec(x, y),
+        }
+    }
+
+    /// Bring what [`Gain::matvec`] reads into the cache.
+    fn prefetch(&self) {
+        match &self.reduced {
+            Reduced::None => kernels::prefetch(&self.full),
+            Reduced::F16(h) => kernels::prefetch(h),
+            Reduced::Bf16(b) => kernels::prefetch(b.words()),
+        }
     }
 }

@@ -7,6 +7,7 @@ use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use rtc::filter::Filter;
+use rtc::pipeline::GainPrecision;
 use rtc::{Calibration, ControlLaw, Pipeline};
 
 #[global_allocator]
@@ -19,7 +20,18 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
     drop(std::hint::black_box(Box::new(7u64)));
     unwatch();
     assert_eq!(take_events(), 2);
+    steps_allocate_nothing(GainPrecision::F32);
+}
 
+/// The same with K stored in bfloat16 and in binary16: rounding the new K
+/// after the swap and the law change allocates nothing either.
+#[test]
+fn step_allocates_nothing_with_a_reduced_precision_gain() {
+    steps_allocate_nothing(GainPrecision::Bf16);
+    steps_allocate_nothing(GainPrecision::F16);
+}
+
+fn steps_allocate_nothing(precision: GainPrecision) {
     let cfg = config::Config::embedded(&["sim.samples_per_subaperture=4".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
@@ -32,6 +44,7 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
         },
         10,
     );
+    p.set_gain_precision(precision);
     // Both filters carry F₀R, so the steps take the one-matrix path, and the
     // swap and the law change rebuild K, all while watching.
     let attached = |n: usize| {
@@ -83,5 +96,8 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
         retired.is_some_and(|r| r.is_some()),
         "the swap handed back the old filter"
     );
-    assert_eq!(total, 0, "{total} allocations or frees in 10 000 steps");
+    assert_eq!(
+        total, 0,
+        "{precision:?}: {total} allocations or frees in 10 000 steps"
+    );
 }

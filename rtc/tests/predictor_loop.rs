@@ -6,6 +6,7 @@ use config::Config;
 use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, DmCommand};
 use rtc::filter::{train, Filter, PolRecord};
+use rtc::pipeline::GainPrecision;
 use rtc::predictor::{Regularisation, TrainingParams};
 use rtc::runner::run_unpaced;
 use rtc::{Calibration, ControlLaw, Pipeline};
@@ -284,6 +285,43 @@ fn prepared_prediction_is_the_whole_product() {
 /// integrator (m = 0). Noise-free, so both simulations see the same light.
 #[test]
 fn one_matrix_on_the_critical_path_is_the_control_law() {
+    let (predictor, integrator, pol, _) = one_matrix_against_two_products(GainPrecision::F32);
+    // The POL and residual come out the same either way.
+    assert!(pol < 1.0, "POL differs by {pol} nm");
+    // Rounding accumulates through the integrator (≈ 0.2 nm on 300 nm
+    // commands); a wrong b or K gives tens of nm.
+    assert!(
+        predictor < 1.0,
+        "predictor commands differ by {predictor} nm"
+    );
+    assert!(
+        integrator < 1.0,
+        "integrator commands differ by {integrator} nm"
+    );
+}
+
+/// The same with K read in bfloat16 (realtime.gain_precision = "bf16") and
+/// binary16: each element of K rounded by at most 2⁻⁹ (2⁻¹²), the commands
+/// stay within 1% (0.1%) of their size of the f32 law's.
+#[test]
+fn a_reduced_precision_gain_gives_the_control_law_to_its_rounding() {
+    for (precision, bound) in [(GainPrecision::Bf16, 1e-2), (GainPrecision::F16, 1e-3)] {
+        let (predictor, integrator, pol, size) = one_matrix_against_two_products(precision);
+        println!(
+            "{precision:?}: commands differ by {predictor} / {integrator} nm, POL by {pol} nm, of {size} nm"
+        );
+        assert!(
+            predictor.max(integrator).max(pol) < bound * size,
+            "{precision:?}: commands differ by {predictor} / {integrator} nm, POL by {pol} nm, of {size} nm"
+        );
+    }
+}
+
+/// Two loops on the same light, a taking the two products every frame and
+/// b the one matrix (K stored in `precision`) where it can: the largest
+/// command difference with the predictor and with the integrator, the
+/// largest POL difference, and the largest command.
+fn one_matrix_against_two_products(precision: GainPrecision) -> (f32, f32, f32, f32) {
     let cfg = config(&[
         "sim.samples_per_subaperture=4",
         "sim.mode=bench",
@@ -307,11 +345,13 @@ fn one_matrix_on_the_critical_path_is_the_control_law() {
     // a: the two products every frame; b: one matrix where it can.
     let mut a = Pipeline::new(cal.clone(), law, 10);
     let mut b = Pipeline::new(cal, law, 10);
+    b.set_gain_precision(precision);
     a.swap_filter(Some(filter(1, 5, false))).ok().unwrap();
     b.swap_filter(Some(filter(1, 5, true))).ok().unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
     let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
     let (mut largest_predictor, mut largest_integrator) = (0.0f32, 0.0f32);
+    let (mut size, mut largest_pol) = (0.0f32, 0.0f32);
     let mut one_matrix_before_integrator = 0;
     for k in 0..900 {
         match k {
@@ -344,15 +384,16 @@ fn one_matrix_on_the_critical_path_is_the_control_law() {
         let mut this = 0.0f32;
         for (x, y) in ca.actuators_nm.iter().zip(&cb.actuators_nm) {
             this = this.max((x - y).abs());
+            size = size.max(x.abs());
         }
-        // The POL and residual come out the same either way.
+        // How far the POL and residual come out apart.
         let pol = a
             .pol_nm()
             .iter()
             .zip(b.pol_nm())
             .map(|(x, y)| (x - y).abs())
             .fold(0.0f32, f32::max);
-        assert!(pol < 1.0, "frame {k}: POL differs by {pol} nm");
+        largest_pol = largest_pol.max(pol);
         if k < 600 {
             largest_predictor = largest_predictor.max(this);
         } else {
@@ -361,22 +402,13 @@ fn one_matrix_on_the_critical_path_is_the_control_law() {
         hw_a.apply_command(&ca).unwrap();
         hw_b.apply_command(&cb).unwrap();
     }
-    // Rounding accumulates through the integrator (≈ 0.2 nm on 300 nm
-    // commands); a wrong b or K gives tens of nm.
-    assert!(
-        largest_predictor < 1.0,
-        "predictor commands differ by {largest_predictor} nm"
-    );
-    assert!(
-        largest_integrator < 1.0,
-        "integrator commands differ by {largest_integrator} nm"
-    );
     // Every frame but the first after each change took the one matrix.
     assert!(
         one_matrix_before_integrator >= 595,
         "{one_matrix_before_integrator} of 600 predictor frames"
     );
     assert!(b.one_matrix_steps() - one_matrix_before_integrator >= 298);
+    (largest_predictor, largest_integrator, largest_pol, size)
 }
 
 /// A command the sensor cannot see (a mode below the SVD cutoff) comes back
