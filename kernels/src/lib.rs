@@ -360,6 +360,33 @@ unsafe fn matvec_f16_avx2(m: &[half::f16], x: &[f32], y: &mut [f32]) {
     );
 }
 
+/// f32 → bfloat16 bits, rounded to nearest, ties to even (as
+/// `half::bf16::from_f32`; a NaN stays a quiet NaN). Branch-free, so the
+/// packing loop vectorises.
+#[inline(always)]
+fn round_bf16(v: f32) -> u32 {
+    let b = v.to_bits();
+    let rounded = (b + 0x7FFF + ((b >> 16) & 1)) >> 16;
+    let nan = (b & 0x7FFF_FFFF) > 0x7F80_0000;
+    if nan {
+        (b >> 16) | 0x40
+    } else {
+        rounded
+    }
+}
+
+simd! {
+    /// The whole groups of sixteen columns of one row into their eight
+    /// words each ([`Bf16Matrix`]'s layout).
+    fn pack_bf16_groups(words: &mut [u32], row: &[f32]) {
+        for (group, src) in words.chunks_exact_mut(8).zip(row.chunks_exact(16)) {
+            for w in 0..8 {
+                group[w] = round_bf16(src[w]) | (round_bf16(src[w + 8]) << 16);
+            }
+        }
+    }
+}
+
 /// A row-major matrix in bfloat16 (f32's exponent, 8 significant bits:
 /// relative rounding 2⁻⁹ ≈ 2e-3 per element), half the bytes of f32, packed
 /// so that AVX2 widens sixteen elements with one shift and one mask and no
@@ -404,12 +431,25 @@ impl Bf16Matrix {
     /// Round the row-major f32 matrix `m` (rows × cols) to nearest into this one.
     pub fn pack(&mut self, m: &[f32]) {
         assert_eq!(m.len(), self.rows * self.cols, "M must be rows × cols");
-        self.data.fill(0);
-        for (r, row) in m.chunks_exact(self.cols.max(1)).enumerate() {
-            for (c, &v) in row.iter().enumerate() {
-                let bits = half::bf16::from_f32(v).to_bits() as u32;
-                let (w, high) = Self::slot(c);
-                self.data[r * self.stride + w] |= if high { bits << 16 } else { bits };
+        if self.cols == 0 {
+            return;
+        }
+        // One pass, word by word, without per-element index arithmetic: the
+        // pipeline repacks K on the real-time thread when a filter or the
+        // law changes (0.2 M elements at Keck size).
+        let cols = self.cols;
+        let full = cols / 16;
+        let at = |row: &[f32], c: usize| if c < cols { round_bf16(row[c]) } else { 0 };
+        for (row, words) in m
+            .chunks_exact(cols)
+            .zip(self.data.chunks_exact_mut(self.stride))
+        {
+            pack_bf16_groups(words, row);
+            if full * 8 < words.len() {
+                let c = 16 * full;
+                for (w, d) in words[full * 8..].iter_mut().enumerate() {
+                    *d = at(row, c + w) | at(row, c + 8 + w) << 16;
+                }
             }
         }
     }
@@ -582,6 +622,33 @@ mod tests {
     /// Packing keeps every element where `get` finds it, rounded to bf16, for
     /// shapes around the sixteen-column groups; the product is the f32
     /// product of the rounded matrix, within 2⁻⁸ of the f32 one.
+    #[test]
+    fn bf16_rounding_is_halfs() {
+        let mut specials = vec![
+            0.0f32,
+            -0.0,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MIN_POSITIVE,
+            1.0 + 2f32.powi(-8),
+            1.0 + 3.0 * 2f32.powi(-8),
+            1.0 + 2f32.powi(-9),
+        ];
+        // Every 65 537th bit pattern: ties, subnormals, both signs.
+        specials.extend((0..65_536u32).map(|i| f32::from_bits(i.wrapping_mul(65_537))));
+        for v in specials.into_iter().filter(|v| !v.is_nan()) {
+            assert_eq!(
+                round_bf16(v),
+                half::bf16::from_f32(v).to_bits() as u32,
+                "{v:e} ({:#x})",
+                v.to_bits()
+            );
+        }
+        assert!(f32::from_bits(round_bf16(f32::NAN) << 16).is_nan());
+    }
+
     #[test]
     fn bf16_matvec_is_the_product_of_the_rounded_matrix() {
         for (rows, cols) in [

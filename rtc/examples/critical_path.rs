@@ -108,7 +108,13 @@ fn main() {
     }
     let hot_f16 = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
     let mut b = kernels::Bf16Matrix::new(349, slopes);
-    b.pack(&k);
+    // Repacking K (a filter swap or a law change, on the real-time thread).
+    let t = Instant::now();
+    for _ in 0..100 {
+        b.pack(&k);
+        std::hint::black_box(&b);
+    }
+    let pack = t.elapsed().as_secs_f64() / 100.0 * 1e6;
     let t = Instant::now();
     for _ in 0..5000 {
         b.matvec(&s, &mut y);
@@ -148,7 +154,7 @@ fn main() {
     }
     let centroids_hot = t.elapsed().as_secs_f64() / 5000.0 * 1e6;
     println!(
-        "{{\"gain_precision\": \"{precision:?}\", \"gap_us\": {}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"matvec_f16_hot_us\": {hot_f16:.1}, \"matvec_bf16_hot_us\": {hot_bf16:.1}, \"ks_relative_error_f16\": {err_f16:.2e}, \"ks_relative_error_bf16\": {err_bf16:.2e}, \"centroids_us\": {centroids:.1}, \"centroids_hot_us\": {centroids_hot:.1}, \"one_matrix_steps\": {}}}",
+        "{{\"gain_precision\": \"{precision:?}\", \"gap_us\": {}, \"slopes\": {slopes}, \"command_us\": {best_cmd:.1}, \"after_command_us\": {best_after:.1}, \"prepare_next_us\": {best_prep:.1}, \"matvec_349x{slopes}_hot_us\": {hot:.1}, \"matvec_f16_hot_us\": {hot_f16:.1}, \"matvec_bf16_hot_us\": {hot_bf16:.1}, \"bf16_pack_us\": {pack:.1}, \"ks_relative_error_f16\": {err_f16:.2e}, \"ks_relative_error_bf16\": {err_bf16:.2e}, \"centroids_us\": {centroids:.1}, \"centroids_hot_us\": {centroids_hot:.1}, \"one_matrix_steps\": {}}}",
         gap_ns / 1000,
         p.one_matrix_steps()
     );
