@@ -69,11 +69,15 @@ mod tests {
         std::thread::sleep(std::time::Duration::from_nanos(5 * period + period / 2));
         let (_, skipped) = p.wait();
         assert!((4..=7).contains(&skipped), "skipped {skipped}");
-        let t = monotonic_ns();
-        assert_eq!(p.wait().1, 0, "back on the grid");
+        // Without the skip the next slots would all lie in the past and
+        // come due at once, each 3–5 periods late. (Asserted on the lateness
+        // the pacer reports rather than on how long the call slept: CI on
+        // 2026-12-17 descheduled the test between its clock reads.)
+        let (late, skipped) = p.wait();
+        assert_eq!(skipped, 0, "back on the grid");
         assert!(
-            monotonic_ns() - t > period / 4,
-            "the next slot is a period on, not a burst"
+            late < 2 * period,
+            "the next slot is a period on, not a burst: {late} ns late"
         );
     }
 }
