@@ -250,6 +250,16 @@ pub struct Normal {
     pub pdt: Mat<f64>,
 }
 
+impl Normal {
+    /// D Dᵀ (nM × nM) and P Dᵀ (M × nM) of zeros, for M actuators and history n.
+    fn zeros(m: usize, n: usize) -> Normal {
+        Normal {
+            ddt: Mat::<f64>::zeros(m * n, m * n),
+            pdt: Mat::<f64>::zeros(m, m * n),
+        }
+    }
+}
+
 fn check(x: MatRef<'_, f64>, target: MatRef<'_, f64>, p: &TrainingParams, w: Window) {
     assert!(
         p.history >= 1 && p.horizon > 0.0,
@@ -316,10 +326,7 @@ pub fn normal_fast(
         && x.row_stride() == target.row_stride()
         && x.col_stride() == target.col_stride();
     let max_lag = n - 1 + shifts.iter().map(|s| s.0).max().unwrap_or(0);
-    let mut normal = Normal {
-        ddt: Mat::<f64>::zeros(m * n, m * n),
-        pdt: Mat::<f64>::zeros(m, m * n),
-    };
+    let mut normal = Normal::zeros(m, n);
     let mut s = Mat::<f64>::zeros(m, m);
     for lag in 0..=max_lag {
         // Window starts at which this lag's covariance is needed, and where it goes.
@@ -415,10 +422,7 @@ pub fn normal_law(
         terms.iter().all(|(lag, u)| u.start >= *lag),
         "the window starts before the law's taps reach"
     );
-    let mut normal = Normal {
-        ddt: Mat::<f64>::zeros(m * n, m * n),
-        pdt: Mat::<f64>::zeros(m, m * n),
-    };
+    let mut normal = Normal::zeros(m, n);
     let mut s = Mat::<f64>::zeros(m, m);
     let max_lag = terms.iter().map(|t| t.0).max().unwrap_or(0);
     for lag in 0..=max_lag {
