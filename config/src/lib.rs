@@ -255,7 +255,7 @@ impl Default for RealtimeConfig {
             status_interval_s: 5.0,
             measure_cpu_time: false,
             gain_precision: GainPrecision::Bf16,
-            stale_after_frames: 8,
+            stale_after_frames: 100,
         }
     }
 }
