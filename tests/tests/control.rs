@@ -932,8 +932,9 @@ fn the_live_onoff_experiment_writes_the_papers_report() {
 /// (`PWFC_TEST_FAULT`), each with its response:
 /// - a frame sent twice is stepped once (counted; nothing lost);
 /// - a 50 ms stall of the RT thread: the frames older than
-///   realtime.stale_after_frames (8) are skipped to the newest (counted,
-///   and as lost frames), the younger ones caught up in turn;
+///   realtime.stale_after_frames (30 here, 100 by default) are skipped
+///   (counted, and as lost frames), the younger ones observed, the newest
+///   commanded;
 /// - a dead subaperture reads as dark (its slopes zero), counted each frame;
 /// - a hot pixel at full scale is counted (status, frame by frame): a
 ///   saturated pixel pulls its subaperture's centre of gravity, and a
@@ -948,7 +949,7 @@ fn injected_faults_get_their_defined_responses() {
     let site = Site::new("ctl-faults");
     let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,hot-pixel@50,timestamp-jump@8000";
     let mut daemon = site.start(
-        &["realtime.stale_after_frames=8"],
+        &["realtime.stale_after_frames=30"],
         &[("PWFC_TEST_FAULT", faults)],
     );
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
@@ -980,9 +981,10 @@ fn injected_faults_get_their_defined_responses() {
     // One frame in 700 of the 11 000 at least was sent twice.
     assert!(n("frames_repeated") >= 12, "{s:#}");
     assert_eq!(n("frames_lost"), n("frames_skipped"), "{s:#}");
-    // 50 ms at 1 kHz less the 8 frames young enough to step: at least 30
-    // (this VM's own stalls of more than 8 ms skip more).
-    assert!(n("frames_skipped") >= 30, "{s:#}");
+    // 50 ms at 1 kHz less the 30 frames young enough to observe: at least
+    // 12 (this VM's own stalls skip more), and those 30 observed, not lost.
+    assert!(n("frames_skipped") >= 12, "{s:#}");
+    assert!(n("frames_overtaken") >= 25, "{s:#}");
     assert!(n("dark_subapertures") >= 1, "{s:#}");
     // The hot pixel in every frame (the star itself saturates none at the
     // default EM gain).
