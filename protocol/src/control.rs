@@ -384,6 +384,11 @@ pub struct Status {
     /// out instead.
     #[serde(default)]
     pub frames_overtaken: u64,
+    /// Frames commanded by the one matrix, c = K·s + b (the rest took the
+    /// two products r = R·s and F₀·x: after a change of the law or the
+    /// filter until its K was prepared, after lost frames, late commands).
+    #[serde(default)]
+    pub one_matrix_frames: u64,
     /// Frames the camera sent twice (stepped once).
     #[serde(default)]
     pub frames_repeated: u64,

@@ -6,6 +6,7 @@
 pub mod calibration;
 pub mod centroid;
 pub mod filter;
+pub mod gain;
 pub mod law;
 pub mod pipeline;
 pub mod predictor;

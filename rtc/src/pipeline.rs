@@ -6,8 +6,8 @@
 
 use crate::calibration::Calibration;
 use crate::filter::Filter;
+pub use crate::gain::{GainPrecision, GainRequest, Gains};
 use crate::law::{Coefficients, ControlLaw};
-pub use config::GainPrecision;
 use protocol::services::ControllerMode;
 use protocol::{CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
 
@@ -85,12 +85,16 @@ pub struct Pipeline {
     /// (steps done, filter id) that `rest_nm` was prepared for.
     rest_for: Option<(u64, u64)>,
     /// The one matrix of the critical path, c_k = K·s_k + b_k, for the
-    /// integrator: K = g·R (M × 2N).
-    gain_integrator: Gain,
-    /// ... and for the predictor: K = g·((1−m)·I + m·F₀)·R = g(1−m)·R + g·m·(F₀R),
-    /// valid for the filter whose id `gain_predictor_for` holds.
-    gain_predictor: Gain,
-    gain_predictor_for: Option<u64>,
+    /// integrator (K = g·R, M × 2N) and the predictor (K = g(1−m)·R + g·m·(F₀R)),
+    /// made for the request they name ([`crate::gain`]).
+    gains: Box<Gains>,
+    /// The request the law and the filter in service make.
+    gains_wanted: GainRequest,
+    /// Prepare K here on every change ([`Pipeline::new`]'s default), or
+    /// leave it to another thread ([`Pipeline::prepare_gains_elsewhere`]).
+    gains_here: bool,
+    /// The last request handed out by [`Pipeline::take_gain_request`].
+    gains_requested: Option<GainRequest>,
     /// b_k: everything of the next command that does not need its frame
     /// ([`Pipeline::prepare_next`]): leak and the integrator state, and with
     /// the predictor g·m·(F₀c̄_k + Σ_{j≥1} F_j x_{k−j} + bias) − g·m·c_{k−1}.
@@ -179,9 +183,14 @@ impl Pipeline {
             prediction_nm: vec![0.0; m],
             rest_nm: vec![0.0; m],
             rest_for: None,
-            gain_integrator: Gain::new(m, n2),
-            gain_predictor: Gain::new(m, n2),
-            gain_predictor_for: None,
+            gains: Box::new(Gains::new(m, n2, GainPrecision::F32)),
+            gains_wanted: GainRequest {
+                gain: f32::NAN,
+                mix: f32::NAN,
+                filter: None,
+            },
+            gains_here: true,
+            gains_requested: None,
             offset_nm: vec![0.0; m],
             assumed_on_mirror_nm: [0.0; N_ACTUATORS],
             prepared: None,
@@ -198,51 +207,102 @@ impl Pipeline {
             anti_windup: true,
             late_commands: 0,
         };
-        pipeline.refresh_gains();
+        pipeline.gains_changed();
         pipeline
     }
 
-    /// K for the integrator and, with a filter whose F₀R is attached, for
-    /// the predictor: 2 × M × 2N multiply-adds between frames (≈ 0.4 M at
-    /// Keck size), on every change of the law or the filter; allocation-free.
-    fn refresh_gains(&mut self) {
-        let c = self.law.coefficients::<f32>();
-        let r = &self.calibration.reconstructor;
-        for (k, r) in self.gain_integrator.full.iter_mut().zip(r) {
-            *k = c.gain * r;
-        }
-        self.gain_predictor_for = None;
-        if let Some(f) = &self.filter {
-            if f.has_head_reconstructor(r.len()) {
-                let (direct, predicted) = (c.gain * (1.0 - c.mix), c.gain * c.mix);
-                for ((k, r), h) in self
-                    .gain_predictor
-                    .full
-                    .iter_mut()
-                    .zip(r)
-                    .zip(&f.head_reconstructor)
-                {
-                    *k = direct * r + predicted * h;
-                }
-                self.gain_predictor_for = Some(f.meta.id);
-            }
-        }
-        self.gain_integrator.round();
-        self.gain_predictor.round();
+    /// The law or the filter changed: the K they make. Prepared here
+    /// (2 × M × 2N multiply-adds and the rounding, ≈ 0.2 ms at Keck size)
+    /// unless another thread prepares it; until it fits, frames take the two
+    /// products. Allocation-free.
+    fn gains_changed(&mut self) {
         self.prepared = None;
+        let c = self.law.coefficients::<f32>();
+        let len = self.calibration.reconstructor.len();
+        let head = self
+            .filter
+            .as_deref()
+            .filter(|f| f.has_head_reconstructor(len));
+        self.gains_wanted = GainRequest {
+            gain: c.gain,
+            mix: c.mix,
+            filter: head.map(|f| f.meta.id),
+        };
+        if self.gains_here && !self.gains.fit(&self.gains_wanted) {
+            self.gains.prepare(
+                self.gains_wanted,
+                &self.calibration.reconstructor,
+                head.map(|f| &f.head_reconstructor[..]),
+            );
+        }
+    }
+
+    /// From now on K is prepared by another thread: the pipeline asks for
+    /// it ([`Pipeline::take_gain_request`]) and installs what comes back
+    /// ([`Pipeline::install_gains`]), and prepares nothing itself.
+    pub fn prepare_gains_elsewhere(&mut self) {
+        self.gains_here = false;
+    }
+
+    /// The K that the law and filter in service need, if the one installed
+    /// does not fit and it was not asked for yet: once per change (after
+    /// [`Pipeline::gain_request_lost`], again). Allocation-free.
+    pub fn take_gain_request(&mut self) -> Option<GainRequest> {
+        let wanted = self.gains_wanted;
+        let asked = self.gains_requested.is_some_and(|r| {
+            r.gain.to_bits() == wanted.gain.to_bits()
+                && r.mix.to_bits() == wanted.mix.to_bits()
+                && r.filter == wanted.filter
+        });
+        if self.gains_here || self.gains.fit(&wanted) || asked {
+            return None;
+        }
+        self.gains_requested = Some(wanted);
+        Some(wanted)
+    }
+
+    /// The request from [`Pipeline::take_gain_request`] did not reach the
+    /// preparer: ask again.
+    pub fn gain_request_lost(&mut self) {
+        self.gains_requested = None;
+    }
+
+    /// Put K prepared elsewhere in service from the next frame, if it fits
+    /// the law and filter in service (and the precision and shape); returns
+    /// the one it replaces, or `gains` itself if it does not fit (made for a
+    /// law or filter since replaced), for the caller to recycle.
+    /// Allocation-free.
+    pub fn install_gains(&mut self, gains: Box<Gains>) -> Box<Gains> {
+        if gains.shape() != self.gains.shape() || !gains.fit(&self.gains_wanted) {
+            return gains;
+        }
+        self.prepared = None;
+        std::mem::replace(&mut self.gains, gains)
+    }
+
+    /// An empty K of this pipeline's shape and precision, for the thread
+    /// that prepares them (allocates).
+    pub fn spare_gains(&self) -> Box<Gains> {
+        let (rows, cols, precision) = self.gains.shape();
+        Box::new(Gains::new(rows, cols, precision))
+    }
+
+    /// Whether the K installed fits the law and filter in service.
+    pub fn gains_fit(&self) -> bool {
+        self.gains.fit(&self.gains_wanted)
     }
 
     /// How the critical path stores K (config realtime.gain_precision).
     /// Allocates: call it off the real-time thread.
     pub fn set_gain_precision(&mut self, precision: GainPrecision) {
-        self.gain_integrator.set_precision(precision);
-        self.gain_predictor.set_precision(precision);
-        self.refresh_gains();
+        let (rows, cols, _) = self.gains.shape();
+        *self.gains = Gains::new(rows, cols, precision);
+        self.gains_changed();
     }
 
     /// How the critical path stores K.
     pub fn gain_precision(&self) -> GainPrecision {
-        self.gain_integrator.precision()
+        self.gains.shape().2
     }
 
     /// Anti-windup for commands known not to have reached the mirror (config
@@ -318,7 +378,7 @@ impl Pipeline {
         self.law = law;
         self.mixed = law.coefficients();
         self.integrator = law.with_mix(0.0).coefficients();
-        self.refresh_gains();
+        self.gains_changed();
         self.update_predicting();
         Ok(())
     }
@@ -457,7 +517,7 @@ impl Pipeline {
         }
         self.rest_for = None;
         let old = std::mem::replace(&mut self.filter, filter);
-        self.refresh_gains();
+        self.gains_changed();
         self.update_predicting();
         Ok(old)
     }
@@ -489,9 +549,10 @@ impl Pipeline {
             let Some(f) = &self.filter else { return };
             f.predict_rest(&self.history_nm, &mut self.rest_nm);
             self.rest_for = Some((self.steps, f.meta.id));
-            if self.gain_predictor_for != Some(f.meta.id) {
+            // K for this law and filter (not installed yet: two products).
+            let Some(gain) = self.gains.predictor(&self.gains_wanted) else {
                 return;
-            }
+            };
             // b = (leak − g·m)·c_{k−1} + g·m·(F₀c̄ + rest).
             let stride = f.meta.history * m;
             kernels::matvec_columns(&f.matrix, stride, 0, &assumed, &mut self.offset_nm);
@@ -507,13 +568,16 @@ impl Pipeline {
             }
             // The products streamed n·M² floats through the cache: bring
             // back what the next frame's critical path reads.
-            self.gain_predictor.prefetch();
+            gain.prefetch();
         } else {
+            let Some(gain) = self.gains.integrator(self.integrator.gain) else {
+                return;
+            };
             let leak = self.integrator.leak;
             for (b, prev) in self.offset_nm.iter_mut().zip(&self.command_nm) {
                 *b = leak * prev;
             }
-            self.gain_integrator.prefetch();
+            gain.prefetch();
         }
         kernels::prefetch(&self.calibration.centroider.dark_adu);
         self.prepared = Some(next);
@@ -669,18 +733,18 @@ impl Pipeline {
         //    c_k = leak·c_{k−1} + g·[(1−m)·r_k + m·(ŷ_k − c_{k−1})] with
         //    ŷ_k = F₀(R·s_k + c̄_k) + Σ_{j≥1} F_j x_{k−j} + bias is the same
         //    sum, regrouped; m = 0 is the leaky integrator to float rounding.
+        let gain = if predicting {
+            self.gains.predictor(&self.gains_wanted)
+        } else {
+            self.gains.integrator(self.integrator.gain)
+        };
         let one_matrix = self.closed
             && prepared == Some(k)
             && (!predicting || self.on_mirror_nm == self.assumed_on_mirror_nm);
         let mut clipped = 0u32;
         let stroke_nm = cal.stroke_nm;
         let tt_stroke = cal.tt_stroke_nm_per_m;
-        if one_matrix {
-            let gain = if predicting {
-                &self.gain_predictor
-            } else {
-                &self.gain_integrator
-            };
+        if let (true, Some(gain)) = (one_matrix, gain) {
             gain.matvec(&self.slopes_px, &mut self.gain_product_nm);
             for (a, ((c, ks), b)) in self
                 .command_nm
@@ -886,78 +950,5 @@ fn mirror_during<const N: usize>(
                 }
             }
         },
-    }
-}
-
-/// One matrix K of the critical path: its f32 values, and the copy the
-/// product reads when it reads a reduced precision.
-struct Gain {
-    full: Vec<f32>,
-    reduced: Reduced,
-    rows: usize,
-    cols: usize,
-}
-
-enum Reduced {
-    None,
-    F16(Vec<half::f16>),
-    Bf16(kernels::Bf16Matrix),
-}
-
-impl Gain {
-    fn new(rows: usize, cols: usize) -> Gain {
-        Gain {
-            full: vec![0.0; rows * cols],
-            reduced: Reduced::None,
-            rows,
-            cols,
-        }
-    }
-
-    /// Allocates the reduced copy (off the real-time thread); [`Gain::round`] fills it.
-    fn set_precision(&mut self, precision: GainPrecision) {
-        self.reduced = match precision {
-            GainPrecision::F32 => Reduced::None,
-            GainPrecision::F16 => Reduced::F16(vec![half::f16::ZERO; self.full.len()]),
-            GainPrecision::Bf16 => Reduced::Bf16(kernels::Bf16Matrix::new(self.rows, self.cols)),
-        };
-    }
-
-    fn precision(&self) -> GainPrecision {
-        match self.reduced {
-            Reduced::None => GainPrecision::F32,
-            Reduced::F16(_) => GainPrecision::F16,
-            Reduced::Bf16(_) => GainPrecision::Bf16,
-        }
-    }
-
-    /// The reduced copy from `full`, rounded to nearest (allocates nothing).
-    fn round(&mut self) {
-        match &mut self.reduced {
-            Reduced::None => {}
-            Reduced::F16(h) => {
-                for (h, v) in h.iter_mut().zip(&self.full) {
-                    *h = half::f16::from_f32(*v);
-                }
-            }
-            Reduced::Bf16(b) => b.pack(&self.full),
-        }
-    }
-
-    fn matvec(&self, x: &[f32], y: &mut [f32]) {
-        match &self.reduced {
-            Reduced::None => kernels::matvec(&self.full, x, y),
-            Reduced::F16(h) => kernels::matvec_f16(h, x, y),
-            Reduced::Bf16(b) => b.matvec(x, y),
-        }
-    }
-
-    /// Bring what [`Gain::matvec`] reads into the cache.
-    fn prefetch(&self) {
-        match &self.reduced {
-            Reduced::None => kernels::prefetch(&self.full),
-            Reduced::F16(h) => kernels::prefetch(h),
-            Reduced::Bf16(b) => kernels::prefetch(b.words()),
-        }
     }
 }

@@ -20,18 +20,25 @@ fn step_allocates_nothing_with_the_predictor_and_a_filter_swap() {
     drop(std::hint::black_box(Box::new(7u64)));
     unwatch();
     assert_eq!(take_events(), 2);
-    steps_allocate_nothing(GainPrecision::F32);
+    steps_allocate_nothing(GainPrecision::F32, false);
 }
 
 /// The same with K stored in bfloat16 and in binary16: rounding the new K
 /// after the swap and the law change allocates nothing either.
 #[test]
 fn step_allocates_nothing_with_a_reduced_precision_gain() {
-    steps_allocate_nothing(GainPrecision::Bf16);
-    steps_allocate_nothing(GainPrecision::F16);
+    steps_allocate_nothing(GainPrecision::Bf16, false);
+    steps_allocate_nothing(GainPrecision::F16, false);
 }
 
-fn steps_allocate_nothing(precision: GainPrecision) {
+/// The same with K prepared off the step's thread, as the service does:
+/// asking for it, preparing it and installing it allocate nothing.
+#[test]
+fn installing_k_prepared_elsewhere_allocates_nothing() {
+    steps_allocate_nothing(GainPrecision::Bf16, true);
+}
+
+fn steps_allocate_nothing(precision: GainPrecision, elsewhere: bool) {
     let cfg = config::Config::embedded(&["sim.samples_per_subaperture=4".into()]).unwrap();
     let mut hw = sim::SimulatedAo::new(&cfg);
     let cal = Calibration::measure(&mut hw, &cfg).unwrap();
@@ -45,6 +52,10 @@ fn steps_allocate_nothing(precision: GainPrecision) {
         10,
     );
     p.set_gain_precision(precision);
+    let mut spare = p.spare_gains();
+    if elsewhere {
+        p.prepare_gains_elsewhere();
+    }
     // Both filters carry F₀R, so the steps take the one-matrix path, and the
     // swap and the law change rebuild K, all while watching.
     let attached = |n: usize| {
@@ -54,6 +65,15 @@ fn steps_allocate_nothing(precision: GainPrecision) {
     };
     p.swap_filter(Some(attached(10))).ok().unwrap();
     let mut next = Some(attached(5));
+    // F₀R by filter id, for K prepared here.
+    let heads = [
+        attached(10).head_reconstructor,
+        next.as_ref().unwrap().head_reconstructor.clone(),
+    ];
+    if let Some(request) = p.take_gain_request() {
+        spare.prepare(request, &p_reconstructor, Some(&heads[0]));
+        spare = p.install_gains(spare);
+    }
     let mut retired = None;
     // Frames are produced ahead of time so that only the step runs while watching.
     let mut frames: Vec<Box<CameraFrame>> = Vec::new();
@@ -79,6 +99,15 @@ fn steps_allocate_nothing(precision: GainPrecision) {
                 };
                 p.set_law(law).unwrap();
             }
+            if let Some(request) = p.take_gain_request() {
+                let head = if retired.is_some() {
+                    &heads[1]
+                } else {
+                    &heads[0]
+                };
+                spare.prepare(request, &p_reconstructor, Some(head));
+                spare = p.install_gains(spare);
+            }
             p.step(f, &mut cmd);
             p.prepare_next();
             steps += 1;
@@ -87,6 +116,10 @@ fn steps_allocate_nothing(precision: GainPrecision) {
         total += take_events();
     }
     assert_eq!(steps, 10_000);
+    assert!(
+        !elsewhere || p.gains_fit(),
+        "the last K prepared elsewhere is in"
+    );
     assert!(
         p.one_matrix_steps() > 9_900,
         "{} of 10 000 steps took the one matrix",

@@ -830,3 +830,142 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     assert_eq!(commanded, [140; 3]);
     assert_eq!(predicted, [140, 140, 140]);
 }
+
+/// K prepared off the pipeline's thread (the service's gain thread): after a
+/// change of the law or the filter the pipeline asks once for the K they
+/// need, takes the two products until it arrives, installs it between frames
+/// and takes the one matrix again; a K made for a law already replaced, or
+/// without the F₀R its request names, is handed back unused. The loop's
+/// commands stay those of a pipeline that prepares K itself, to bf16
+/// rounding.
+#[test]
+fn k_prepared_elsewhere_is_installed_between_frames() {
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
+    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
+    Calibration::measure(&mut hw_b, &cfg).unwrap();
+    let law = ControlLaw {
+        mix: 0.6,
+        ..ControlLaw::from_config(&cfg)
+    };
+    let r = cal.reconstructor.clone();
+    let filter = |id: u64, n: usize| {
+        let mut f = perturbed_persistence(id, n);
+        f.attach_reconstructor(&r);
+        Box::new(f)
+    };
+    let heads: Vec<Vec<f32>> = (1..=2).map(|id| filter(id, 5).head_reconstructor).collect();
+    // a prepares K itself; b leaves it to this test, which answers each
+    // request `delay` frames later.
+    let mut a = Pipeline::new(cal.clone(), law, 10);
+    let mut b = Pipeline::new(cal, law, 10);
+    a.set_gain_precision(GainPrecision::Bf16);
+    b.set_gain_precision(GainPrecision::Bf16);
+    b.prepare_gains_elsewhere();
+    let mut spare = Some(b.spare_gains());
+    let delay = 3;
+    let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
+    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut largest, mut size) = (0.0f32, 0.0f32);
+    let mut asked: Vec<(u64, rtc::pipeline::GainRequest)> = Vec::new();
+    let mut installed = 0;
+    let mut one_matrix_at = Vec::new();
+    for k in 0..600u64 {
+        let changed = |gain: f64, mix: f64| ControlLaw { gain, mix, ..law };
+        match k {
+            0 | 300 => {
+                let id = 1 + k / 300;
+                a.swap_filter(Some(filter(id, 5))).ok().unwrap();
+                b.swap_filter(Some(filter(id, 5))).ok().unwrap();
+            }
+            150 => {
+                a.set_law(changed(0.4, 0.8)).unwrap();
+                b.set_law(changed(0.4, 0.8)).unwrap();
+            }
+            // Two changes in a row: the first one's K comes too late.
+            450 | 451 => {
+                let gain = if k == 450 { 0.35 } else { 0.45 };
+                a.set_law(changed(gain, 0.8)).unwrap();
+                b.set_law(changed(gain, 0.8)).unwrap();
+            }
+            _ => {}
+        }
+        if let Some(request) = b.take_gain_request() {
+            // Asked once per change.
+            assert_eq!(b.take_gain_request(), None, "frame {k}");
+            asked.push((k, request));
+        }
+        if let Some(&(at, request)) = asked.iter().find(|(at, _)| at + delay == k) {
+            let mut g = spare.take().unwrap();
+            let id = request.filter.expect("every request names the filter") as usize;
+            if at == 300 {
+                // Without the F₀R the request names: made for the
+                // integrator alone, and refused.
+                g.prepare(request, &r, None);
+                assert_eq!(g.made_for().unwrap().filter, None);
+                g = b.install_gains(g);
+                assert!(!b.gains_fit(), "frame {k}");
+            }
+            g.prepare(request, &r, Some(&heads[id - 1]));
+            let back = b.install_gains(g);
+            if at == 450 {
+                // Made for gain 0.35, replaced by 0.45 a frame later.
+                assert!(!b.gains_fit(), "frame {k}");
+                assert_eq!(back.made_for().map(|m| m.gain), Some(0.35));
+            } else {
+                assert!(b.gains_fit(), "frame {k}");
+                installed += 1;
+            }
+            spare = Some(back);
+        }
+        hw_a.read_frame(&mut fa).unwrap();
+        hw_b.read_frame(&mut fb).unwrap();
+        let before = b.one_matrix_steps();
+        a.step(&fa, &mut ca);
+        b.step(&fb, &mut cb);
+        a.prepare_next();
+        b.prepare_next();
+        one_matrix_at.push(b.one_matrix_steps() > before);
+        for (x, y) in ca.actuators_nm.iter().zip(&cb.actuators_nm) {
+            largest = largest.max((x - y).abs());
+            size = size.max(x.abs());
+        }
+        hw_a.apply_command(&ca).unwrap();
+        hw_b.apply_command(&cb).unwrap();
+    }
+    let frames: Vec<u64> = asked.iter().map(|(k, _)| *k).collect();
+    assert_eq!(frames, [0, 150, 300, 450, 451], "one request per change");
+    assert_eq!(installed, 4);
+    let (first, second) = (asked[1].1, asked[4].1);
+    assert_eq!((first.gain, first.mix, first.filter), (0.4, 0.8, Some(1)));
+    assert_eq!(
+        (second.gain, second.mix, second.filter),
+        (0.45, 0.8, Some(2))
+    );
+    // Two products from each change until its K is in (the frame it is
+    // installed at too: nothing was prepared for it), then one matrix. (At
+    // frame 0 the integrator's K fitted the first frames, before the history
+    // was long enough to predict.)
+    for (&(at, _), until) in asked[1..].iter().zip([3, 3, 4, 3]) {
+        let k = at as usize;
+        assert!(
+            one_matrix_at[k..=k + until].iter().all(|&one| !one),
+            "frames {k}..={}: {:?}",
+            k + until,
+            &one_matrix_at[k..k + until + 3]
+        );
+        assert!(
+            one_matrix_at[k + until + 1..k + until + 100]
+                .iter()
+                .all(|&one| one),
+            "from frame {}",
+            k + until + 1
+        );
+    }
+    println!("commands differ by at most {largest} nm of {size} nm");
+    assert!(largest < 1e-2 * size, "{largest} nm of {size} nm");
+}

@@ -266,6 +266,21 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
         bound < 0.5 * median_norm,
         "the bound {bound} nm is too loose to see a bump in commands of {median_norm} nm"
     );
+    // The new m needs a new K (g(1−m)R + g·m·F₀R): the gain thread made it
+    // off the RT thread, which installed it and commands by the one matrix
+    // again (without it every frame would take the two products).
+    let (a, b) = (status(socket), {
+        std::thread::sleep(Duration::from_secs(2));
+        status(socket)
+    });
+    let n = |s: &serde_json::Value, k: &str| s[k].as_u64().unwrap_or_else(|| panic!("{k}: {s:#}"));
+    let frames = n(&b, "frame") - n(&a, "frame");
+    let one_matrix = n(&b, "one_matrix_frames") - n(&a, "one_matrix_frames");
+    println!("{one_matrix} of {frames} frames by the one matrix after the set");
+    assert!(
+        one_matrix as f64 >= 0.9 * frames as f64 && frames > 1000,
+        "{one_matrix} of {frames} frames by the one matrix after the set"
+    );
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
     assert!(

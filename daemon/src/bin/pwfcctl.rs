@@ -345,13 +345,14 @@ fn status_table(s: &Status) -> String {
     row(
         "counters",
         format!(
-            "misses {} | lost frames {} ({} skipped after stalls) | overtaken {} | late commands {} | telemetry dropped {}",
+            "misses {} | lost frames {} ({} skipped after stalls) | overtaken {} | late commands {} | telemetry dropped {} | one-matrix commands {}",
             s.deadline_misses,
             s.frames_lost,
             s.frames_skipped,
             s.frames_overtaken,
             s.late_commands,
-            s.telemetry_dropped
+            s.telemetry_dropped,
+            s.one_matrix_frames
         ),
     );
     row(

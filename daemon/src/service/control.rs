@@ -780,6 +780,7 @@ pub fn status(s: &Shared) -> Status {
         frames_skipped: c.frames_skipped.load(Ordering::Relaxed),
         late_commands: c.late_commands.load(Ordering::Relaxed),
         frames_overtaken: c.frames_overtaken.load(Ordering::Relaxed),
+        one_matrix_frames: c.one_matrix_frames.load(Ordering::Relaxed),
         frames_repeated: c.frames_repeated.load(Ordering::Relaxed),
         timestamp_faults: c.timestamp_faults.load(Ordering::Relaxed),
         saturated_pixels: c.saturated_pixels.load(Ordering::Relaxed),

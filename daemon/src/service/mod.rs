@@ -11,6 +11,7 @@
 
 pub mod camera;
 pub mod control;
+pub mod gains;
 pub mod health;
 pub mod iox;
 pub mod rt;
@@ -164,6 +165,21 @@ pub fn run_with(
     let (filters_tx, filters_rx) = rtrb::RingBuffer::new(2);
     let (retired_tx, retired_rx) = rtrb::RingBuffer::new(4);
     let (requests_tx, requests_rx) = rtrb::RingBuffer::new(64);
+    // K for the critical path, prepared on a thread of its own at every
+    // change of the law or the filter (two boxes besides the pipeline's).
+    let (heads_tx, heads_rx) = std::sync::mpsc::channel();
+    if let Some(f) = pipeline
+        .filter()
+        .filter(|f| f.has_head_reconstructor(pipeline.calibration().reconstructor.len()))
+    {
+        let _ = heads_tx.send((f.meta.id, f.head_reconstructor.clone()));
+    }
+    let (gains_rt, gains_thread) = gains::spawn(
+        pipeline.calibration().reconstructor.clone(),
+        vec![pipeline.spare_gains(), pipeline.spare_gains()],
+        heads_rx,
+        stop.clone(),
+    )?;
     let counters = Arc::new(RtCounters::default());
     // The state is readable (status, mode) from the moment the socket opens.
     counters.state.publish(&pipeline);
@@ -214,6 +230,7 @@ pub fn run_with(
         &names,
         worker::Links {
             filters_to_rt: filters_tx,
+            heads_to_gains: heads_tx,
             retired: retired_rx,
             first_id: first_filter_id,
             control: worker_control.clone(),
@@ -232,6 +249,7 @@ pub fn run_with(
             filters_out: retired_tx,
             requests: requests_rx,
             vetoes: vetoes_rx,
+            gains: Some(gains_rt),
             commands: sink,
             counters: counters.clone(),
             stop: stop.clone(),
@@ -325,6 +343,9 @@ pub fn run_with(
         w.join()
             .map_err(|_| anyhow!("a filter worker thread panicked"))?;
     }
+    gains_thread
+        .join()
+        .map_err(|_| anyhow!("the thread that prepares K panicked"))?;
     rt_result?;
     let _ = control_thread.join();
     let report = ServiceReport {

@@ -147,6 +147,8 @@ pub struct RtCounters {
     /// the camera): observed — slopes, POL, telemetry — but not commanded;
     /// the newest frame's command went out instead.
     pub frames_overtaken: AtomicU64,
+    /// Frames commanded by the one matrix K ([`Pipeline::one_matrix_steps`]).
+    pub one_matrix_frames: AtomicU64,
     /// Frames that arrived again with the counter of the frame before
     /// (stepped once, the copy dropped).
     pub frames_repeated: AtomicU64,
@@ -216,6 +218,9 @@ pub struct RtContext {
     /// to take out of service (the integrator runs until another filter
     /// arrives, or the operator asks for the predictor again).
     pub vetoes: rtrb::Consumer<u64>,
+    /// To and from the thread that prepares K (None: the pipeline
+    /// prepares it itself, between frames).
+    pub gains: Option<super::gains::RtEnd>,
     pub commands: CommandSink,
     pub counters: Arc<RtCounters>,
     pub stop: Arc<AtomicBool>,
@@ -280,6 +285,9 @@ fn open_ports(cfg: &Config, names: &ServiceNames, external_dm: bool) -> anyhow::
 /// and systemd's `Restart=on-failure` acts.
 pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Result<()> {
     crate::realtime::apply(&cfg.realtime);
+    if ctx.gains.is_some() {
+        ctx.pipeline.prepare_gains_elsewhere();
+    }
     let ports = open_ports(cfg, names, matches!(ctx.commands, CommandSink::Service))?;
     let hooks = ctx.hooks;
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -490,6 +498,9 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
         counters
             .late_commands
             .store(ctx.pipeline.late_commands(), Ordering::Relaxed);
+        counters
+            .one_matrix_frames
+            .store(ctx.pipeline.one_matrix_steps(), Ordering::Relaxed);
         let missed = behind || published > admitted.camera_ns + period;
         if missed {
             counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
@@ -536,6 +547,12 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
 
         // 6. Changes from the control server take effect at this frame boundary.
         apply_requests(ctx);
+
+        // 7. K for the law and filter in force: install what the gain thread
+        //    made, and ask it for what a change needs.
+        if let Some(g) = &mut ctx.gains {
+            g.serve(&mut ctx.pipeline);
+        }
 
         ctx.pipeline.prepare_next();
     }

@@ -239,6 +239,9 @@ impl PolWindow {
 pub struct Links {
     /// New filters, to the hard-real-time thread.
     pub filters_to_rt: rtrb::Producer<Box<Filter>>,
+    /// Each new filter's F₀R (by id), to the thread that prepares K
+    /// (service::gains), sent before the filter goes to the RT thread.
+    pub heads_to_gains: super::gains::HeadsTx,
     /// Filters out of service, back from it, to be freed here.
     pub retired: rtrb::Consumer<Box<Filter>>,
     /// Id of the first filter this worker builds.
@@ -280,6 +283,7 @@ pub fn spawn(
 ) -> anyhow::Result<Vec<std::thread::JoinHandle<()>>> {
     let Links {
         filters_to_rt,
+        heads_to_gains,
         retired,
         first_id,
         control,
@@ -305,7 +309,7 @@ pub fn spawn(
             .spawn(move || {
                 train_loop(
                     from_collector,
-                    filters_to_rt,
+                    (filters_to_rt, heads_to_gains),
                     retired,
                     first_id,
                     &control,
@@ -417,7 +421,8 @@ fn collect(
 
 fn train_loop(
     jobs: mpsc::Receiver<Job>,
-    mut to_rt: rtrb::Producer<Box<Filter>>,
+    // New filters to the RT thread, and their F₀R to the gain thread.
+    (mut to_rt, heads): (rtrb::Producer<Box<Filter>>, super::gains::HeadsTx),
     mut retired: rtrb::Consumer<Box<Filter>>,
     first_id: u64,
     control: &WorkerControl,
@@ -516,6 +521,7 @@ fn train_loop(
                 // The copy kept for save-filter and status does not need F₀R.
                 let copy = (*f).clone();
                 f.attach_reconstructor(&model.reconstructor);
+                let _ = heads.send((id, f.head_reconstructor.clone()));
                 if to_rt.push(f).is_err() {
                     let why =
                         "the pipeline has not taken the previous filter yet; this one is dropped";
