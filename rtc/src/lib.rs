@@ -8,6 +8,7 @@ pub mod centroid;
 pub mod filter;
 pub mod gain;
 pub mod law;
+pub mod modal;
 pub mod pipeline;
 pub mod predictor;
 pub mod runner;

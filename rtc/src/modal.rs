@@ -1,0 +1,345 @@
+//! The EOF predictor in a modal basis, for deformable mirrors of thousands
+//! of actuators (Keck's HAKA): the POL x_k ∈ ℝ^M is expressed in its K
+//! leading empirical orthogonal functions, y_k = Bᵀ x_k (B: M × K,
+//! orthonormal columns, the eigenvectors of the POL covariance with the
+//! largest eigenvalues), and the filter is trained on y: F_y (K × nK) from
+//! the same normal equations ([`crate::predictor::normal_fast`],
+//! [`crate::predictor::solve`]) at K in place of M. In the actuators' space
+//! the filter is F = B·F_y·(I_n ⊗ Bᵀ): it reads the history through the K
+//! modes and predicts inside their span.
+//!
+//! Cost at M = 2 800, n = 10, l = 60 000 (12 lags): the lag covariances take
+//! 12·K²·l multiply-adds against 12·M²·l in the actuators' space, the solve
+//! (nK)³/3 against (nM)³/3; the basis costs one M × M covariance (M²·l) and
+//! its eigen-decomposition. With K = M the basis is a rotation and F is the
+//! full filter (test); with K < M it is the least-squares filter among
+//! those that read and write only the K modes (test: its training residual
+//! lies between the full filter's and that of the full filter projected onto
+//! the modes).
+
+use crate::predictor::{normal_fast, solve, TrainingParams, Window};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par, Side};
+
+/// The K leading EOFs of a POL sequence.
+pub struct ModalBasis {
+    /// M × K, orthonormal columns, by decreasing variance.
+    pub modes: Mat<f64>,
+    /// The variance of each mode (the covariance's eigenvalues), per sample.
+    pub variance: Vec<f64>,
+    /// The total variance of the sequence (the covariance's trace), per sample.
+    pub total_variance: f64,
+}
+
+impl ModalBasis {
+    /// The `k` leading EOFs of the columns `w.first − n + 1 … w.first + w.count`
+    /// of `x` (M × T), without removing a mean (the training removes it
+    /// before, where asked).
+    pub fn leading(x: MatRef<'_, f64>, k: usize, par: Par) -> Result<ModalBasis, String> {
+        let (m, t) = (x.nrows(), x.ncols());
+        if k == 0 || k > m {
+            return Err(format!("{k} modes asked of a POL of {m} actuators"));
+        }
+        if t == 0 {
+            return Err("no POL frames to take modes from".into());
+        }
+        let mut c = Mat::<f64>::zeros(m, m);
+        matmul(
+            c.as_mut(),
+            Accum::Replace,
+            x,
+            x.transpose(),
+            1.0 / t as f64,
+            par,
+        );
+        let total_variance = (0..m).map(|i| c[(i, i)]).sum();
+        let evd = c
+            .self_adjoint_eigen(Side::Lower)
+            .map_err(|e| format!("the POL covariance's eigen-decomposition failed: {e:?}"))?;
+        // Ascending: the leading modes are the last columns.
+        let s = evd.S().column_vector();
+        let u = evd.U();
+        let modes = Mat::<f64>::from_fn(m, k, |r, j| u[(r, m - 1 - j)]);
+        let variance = (0..k).map(|j| s[m - 1 - j]).collect();
+        Ok(ModalBasis {
+            modes,
+            variance,
+            total_variance,
+        })
+    }
+
+    pub fn actuators(&self) -> usize {
+        self.modes.nrows()
+    }
+
+    pub fn len(&self) -> usize {
+        self.modes.ncols()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.modes.ncols() == 0
+    }
+
+    /// The fraction of the variance the modes hold.
+    pub fn variance_fraction(&self) -> f64 {
+        self.variance.iter().sum::<f64>() / self.total_variance
+    }
+
+    /// y = Bᵀ x for every column of `x` (M × T → K × T).
+    pub fn project(&self, x: MatRef<'_, f64>, par: Par) -> Mat<f64> {
+        let mut y = Mat::<f64>::zeros(self.len(), x.ncols());
+        matmul(
+            y.as_mut(),
+            Accum::Replace,
+            self.modes.transpose(),
+            x,
+            1.0,
+            par,
+        );
+        y
+    }
+
+    /// F = B·F_y·(I_n ⊗ Bᵀ): a modal filter (K × nK) in the actuators'
+    /// space (M × nM). For tests and small M; the real-time form applies
+    /// the three factors.
+    pub fn expand(&self, f_y: MatRef<'_, f64>) -> Mat<f64> {
+        let (m, k) = (self.actuators(), self.len());
+        assert_eq!(f_y.nrows(), k, "F_y must have K rows");
+        assert_eq!(f_y.ncols() % k, 0, "F_y must be K × nK");
+        let n = f_y.ncols() / k;
+        let bf = &self.modes * f_y; // M × nK
+        let mut f = Mat::<f64>::zeros(m, n * m);
+        for j in 0..n {
+            matmul(
+                f.as_mut().submatrix_mut(0, j * m, m, m),
+                Accum::Replace,
+                bf.as_ref().submatrix(0, j * k, m, k),
+                self.modes.transpose(),
+                1.0,
+                Par::Seq,
+            );
+        }
+        f
+    }
+}
+
+/// A filter trained in a modal basis.
+pub struct ModalFilter {
+    pub basis: ModalBasis,
+    /// K × nK, history newest first, as [`crate::predictor::solve`] gives it.
+    pub f: Mat<f64>,
+    /// The absolute regularisation used.
+    pub alpha: f64,
+    /// Where the build's time went.
+    pub seconds: ModalSeconds,
+}
+
+/// Seconds per stage of [`train_modal`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ModalSeconds {
+    /// The POL covariance and its eigen-decomposition.
+    pub basis: f64,
+    /// y = Bᵀx.
+    pub project: f64,
+    /// The normal equations on y.
+    pub normal: f64,
+    /// The Cholesky solve.
+    pub solve: f64,
+}
+
+/// Train the EOF filter of `p` on the `k` leading modes of `x` (M × T) over
+/// window `w`: the basis from the frames the window reads, then
+/// [`normal_fast`] and [`solve`] on y = Bᵀx. `alpha_relative` is relative
+/// to the modal normal matrix, as in the actuators' space.
+pub fn train_modal(
+    x: MatRef<'_, f64>,
+    p: &TrainingParams,
+    w: Window,
+    k: usize,
+    par: Par,
+) -> Result<ModalFilter, String> {
+    let first = w.first + 1 - p.history;
+    let last = w.first + w.count + p.lookahead();
+    if last > x.ncols() {
+        return Err(format!(
+            "the window needs {last} frames, the POL has {}",
+            x.ncols()
+        ));
+    }
+    let clock = std::time::Instant::now();
+    let lap = || clock.elapsed().as_secs_f64();
+    let basis = ModalBasis::leading(x.subcols(first, last - first), k, par)?;
+    let t_basis = lap();
+    let y = basis.project(x, par);
+    let t_project = lap();
+    let normal = normal_fast(y.as_ref(), y.as_ref(), p, w, par);
+    drop(y);
+    let t_normal = lap();
+    let (f, alpha) = solve(&normal, p)?;
+    let t_solve = lap();
+    Ok(ModalFilter {
+        basis,
+        f,
+        alpha,
+        seconds: ModalSeconds {
+            basis: t_basis,
+            project: t_project - t_basis,
+            normal: t_normal - t_project,
+            solve: t_solve - t_normal,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predictor::{normal_direct, Regularisation};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// A POL with spatial and temporal structure: M actuators on a line,
+    /// a few smooth modes with AR(2) dynamics each (their own frequency),
+    /// and white noise.
+    fn structured(m: usize, t: usize, seed: u64) -> Mat<f64> {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let modes = 6;
+        let mut state = vec![[0.0f64; 2]; modes];
+        let mut x = Mat::<f64>::zeros(m, t);
+        for c in 0..t {
+            for (q, s) in state.iter_mut().enumerate() {
+                let (r, w) = (0.97, 0.05 + 0.04 * q as f64);
+                let e: f64 = StandardNormal.sample(&mut rng);
+                let next = 2.0 * r * w.cos() * s[0] - r * r * s[1] + e;
+                *s = [next, s[0]];
+                let amp = 1.0 / (1.0 + q as f64);
+                for a in 0..m {
+                    let phase = (q + 1) as f64 * std::f64::consts::PI * (a as f64 + 0.5) / m as f64;
+                    x[(a, c)] += amp * next * phase.cos();
+                }
+            }
+            for a in 0..m {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                x[(a, c)] += 0.05 * e;
+            }
+        }
+        x
+    }
+
+    fn params(history: usize, alpha_relative: f64) -> TrainingParams {
+        TrainingParams {
+            history,
+            horizon: 2.0,
+            alpha_relative,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: None,
+            max_score: 1.0,
+        }
+    }
+
+    /// ‖P − F D‖² over the window, from the direct formation.
+    fn residual(x: MatRef<'_, f64>, f: MatRef<'_, f64>, p: &TrainingParams, w: Window) -> f64 {
+        let (m, n) = (x.nrows(), p.history);
+        let mut sum = 0.0;
+        for col in 0..w.count {
+            let k = w.first + col;
+            for a in 0..m {
+                let mut pred = 0.0;
+                for j in 0..n {
+                    for b in 0..m {
+                        pred += f[(a, j * m + b)] * x[(b, k - j)];
+                    }
+                }
+                let target = x[(a, k + 2)];
+                sum += (target - pred).powi(2);
+            }
+        }
+        sum
+    }
+
+    fn full_filter(x: MatRef<'_, f64>, p: &TrainingParams, w: Window) -> Mat<f64> {
+        solve(&normal_direct(x, x, p, w), p).unwrap().0
+    }
+
+    /// With every mode the basis is a rotation of the actuators' space, the
+    /// regularisation (toward persistence, relative to the trace) is the
+    /// same, and the modal filter is the full one.
+    #[test]
+    fn all_modes_give_the_full_filter() {
+        let (m, n) = (12, 3);
+        let x = structured(m, 900, 1);
+        let p = params(n, 1e-3);
+        let w = p.full_window(x.ncols()).unwrap();
+        let full = full_filter(x.as_ref(), &p, w);
+        let modal = train_modal(x.as_ref(), &p, w, m, Par::Seq).unwrap();
+        let f = modal.basis.expand(modal.f.as_ref());
+        let scale = (0..full.ncols())
+            .flat_map(|c| (0..m).map(move |r| (r, c)))
+            .map(|(r, c)| full[(r, c)].abs())
+            .fold(0.0, f64::max);
+        let diff = (0..full.ncols())
+            .flat_map(|c| (0..m).map(move |r| (r, c)))
+            .map(|(r, c)| (full[(r, c)] - f[(r, c)]).abs())
+            .fold(0.0, f64::max);
+        assert!((modal.basis.variance_fraction() - 1.0).abs() < 1e-12);
+        assert!(diff < 1e-9 * scale, "modal {diff} against {scale}");
+    }
+
+    /// With fewer modes (and no regularisation to speak of) the modal filter
+    /// is the least-squares filter among those that read and write only the
+    /// modes: its training residual is at least the full filter's and at
+    /// most that of the full filter projected onto the modes, B Bᵀ F
+    /// (I ⊗ B Bᵀ), which is one of them.
+    #[test]
+    fn fewer_modes_lie_between_the_full_and_the_projected_filter() {
+        let (m, n) = (16, 3);
+        let x = structured(m, 1500, 2);
+        let p = params(n, 1e-10);
+        let w = p.full_window(x.ncols()).unwrap();
+        let full = full_filter(x.as_ref(), &p, w);
+        let r_full = residual(x.as_ref(), full.as_ref(), &p, w);
+        let mut last = f64::INFINITY;
+        for k in [3, 6, 10] {
+            let modal = train_modal(x.as_ref(), &p, w, k, Par::Seq).unwrap();
+            let f = modal.basis.expand(modal.f.as_ref());
+            let r_modal = residual(x.as_ref(), f.as_ref(), &p, w);
+            let bbt = &modal.basis.modes * modal.basis.modes.transpose();
+            let mut projected = Mat::<f64>::zeros(m, n * m);
+            for j in 0..n {
+                let block = full.as_ref().submatrix(0, j * m, m, m);
+                let pj = &bbt * block * &bbt;
+                projected
+                    .as_mut()
+                    .submatrix_mut(0, j * m, m, m)
+                    .copy_from(&pj);
+            }
+            let r_projected = residual(x.as_ref(), projected.as_ref(), &p, w);
+            println!(
+                "K = {k}: {:.4} of the variance; residual full {r_full:.2}, modal {r_modal:.2}, projected {r_projected:.2}",
+                modal.basis.variance_fraction()
+            );
+            assert!(r_modal >= r_full * (1.0 - 1e-9), "K = {k}");
+            assert!(r_modal <= r_projected * (1.0 + 1e-9), "K = {k}");
+            // More modes, a smaller residual.
+            assert!(r_modal <= last * (1.0 + 1e-9), "K = {k}");
+            last = r_modal;
+        }
+    }
+
+    #[test]
+    fn a_basis_of_no_modes_or_more_than_m_is_refused() {
+        let x = structured(5, 50, 3);
+        assert!(ModalBasis::leading(x.as_ref(), 0, Par::Seq).is_err());
+        assert!(ModalBasis::leading(x.as_ref(), 6, Par::Seq).is_err());
+        let b = ModalBasis::leading(x.as_ref(), 5, Par::Seq).unwrap();
+        // Orthonormal, by decreasing variance.
+        let g = b.modes.transpose() * &b.modes;
+        for i in 0..5 {
+            for j in 0..5 {
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((g[(i, j)] - want).abs() < 1e-12);
+            }
+        }
+        assert!(b.variance.windows(2).all(|v| v[0] >= v[1]));
+    }
+}
