@@ -8,12 +8,20 @@
 //! the per-frame cost of the modal filter's three products; `--json FILE`
 //! writes the same figures.
 //!
+//! Then the reduced real-time forms (the modes predicted in blocks, each
+//! block from its own history: `--blocks 1,10,50`), each scored against the
+//! whole modal filter and persistence on `--held-out` frames after the
+//! training window (RMS error of x_{k+2} per actuator), with its per-frame
+//! compute.
+//!
 //! cargo run --release -p pwfc-rtc --example haka_build -- [--modes K]
-//!     [--frames L] [--history N] [--grid G] [--json FILE]
+//!     [--frames L] [--history N] [--grid G] [--blocks B,B] [--held-out H]
+//!     [--json FILE]
 
-use faer::{Mat, Par};
-use rtc::modal::train_modal;
-use rtc::predictor::{Regularisation, TrainingParams};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+use rtc::modal::{solve_blocks, ModalBasis};
+use rtc::predictor::{normal_fast, solve, Regularisation, TrainingParams};
 use std::time::Instant;
 
 fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
@@ -45,6 +53,16 @@ fn main() {
     let frames: usize = arg(&args, "--frames", 60_000);
     let history: usize = arg(&args, "--history", 10);
     let grid: usize = arg(&args, "--grid", 60);
+    let held_out: usize = arg(&args, "--held-out", 5_000);
+    let blocks: Vec<usize> = args
+        .iter()
+        .position(|a| a == "--blocks")
+        .and_then(|i| args.get(i + 1))
+        .map_or(vec![1, 10, 50], |v| {
+            v.split(',')
+                .map(|b| b.parse().expect("--blocks takes sizes, e.g. 1,10,50"))
+                .collect()
+        });
     let json = args
         .iter()
         .position(|a| a == "--json")
@@ -86,8 +104,8 @@ fn main() {
     let mut opd = vec![0.0f32; grid * grid];
     let mut rng = <rand::rngs::SmallRng as rand::SeedableRng>::seed_from_u64(11);
     let normal = rand_distr::Normal::new(0.0, 10.0).unwrap();
-    let mut x = Mat::<f64>::zeros(m, total);
-    for k in 0..total {
+    let mut x = Mat::<f64>::zeros(m, total + held_out);
+    for k in 0..total + held_out {
         atmosphere.sample(&mut opd);
         for (a, &i) in valid.iter().enumerate() {
             x[(a, k)] = opd[i] as f64 + rand_distr::Distribution::sample(&normal, &mut rng);
@@ -97,7 +115,7 @@ fn main() {
     // The POL without its mean over the window (piston and any offset).
     for a in 0..m {
         let mean = (0..total).map(|k| x[(a, k)]).sum::<f64>() / total as f64;
-        for k in 0..total {
+        for k in 0..total + held_out {
             x[(a, k)] -= mean;
         }
     }
@@ -106,68 +124,195 @@ fn main() {
         "POL: {m} actuators ({grid} × {grid} at {pitch:.3} m), {total} frames, made in {generate_s:.1} s"
     );
 
+    // Training on the first `total` frames; the prediction is scored on the
+    // `held_out` after them.
     let w = p.full_window(total).unwrap();
-    let t0 = Instant::now();
-    let filter = train_modal(x.as_ref(), &p, w, modes, Par::rayon(0)).expect("the modal build");
-    let rebuild_s = t0.elapsed().as_secs_f64();
-    let peak = peak_rss();
-    let variance = filter.basis.variance_fraction();
-
-    // The real-time form's per-frame products in f32: y = Bᵀx (K × M), the
-    // prediction F_y·h_y (K × nK), ŷ = B·ŷ_y (M × K).
-    let bt: Vec<f32> = (0..modes)
-        .flat_map(|j| (0..m).map(move |a| (j, a)))
-        .map(|(j, a)| filter.basis.modes[(a, j)] as f32)
-        .collect();
-    let b: Vec<f32> = (0..m)
-        .flat_map(|a| (0..modes).map(move |j| (a, j)))
-        .map(|(a, j)| filter.basis.modes[(a, j)] as f32)
-        .collect();
-    let fy: Vec<f32> = (0..modes)
-        .flat_map(|r| (0..modes * history).map(move |c| (r, c)))
-        .map(|(r, c)| filter.f[(r, c)] as f32)
-        .collect();
-    let (xs, mut ys, hs, mut yhat, mut out) = (
-        vec![0.1f32; m],
-        vec![0.0f32; modes],
-        vec![0.1f32; modes * history],
-        vec![0.0f32; modes],
-        vec![0.0f32; m],
+    let train = x.as_ref().subcols(0, total);
+    let par = Par::rayon(0);
+    let clock = Instant::now();
+    let basis = ModalBasis::leading(train, modes, par).expect("the modal basis");
+    let t_basis = clock.elapsed().as_secs_f64();
+    let y_all = basis.project(x.as_ref(), par);
+    let t_project = clock.elapsed().as_secs_f64();
+    let normal = normal_fast(
+        y_all.as_ref().subcols(0, total),
+        y_all.as_ref().subcols(0, total),
+        &p,
+        w,
+        par,
     );
-    kernels::init();
-    let reps = 200;
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        kernels::matvec(&bt, std::hint::black_box(&xs), &mut ys);
-        kernels::matvec(&fy, std::hint::black_box(&hs), &mut yhat);
-        kernels::matvec(&b, std::hint::black_box(&yhat), &mut out);
-        std::hint::black_box(&out);
-    }
-    let per_frame_us = t0.elapsed().as_secs_f64() / reps as f64 * 1e6;
+    let t_normal = clock.elapsed().as_secs_f64();
+    let (whole, alpha) = solve(&normal, &p).expect("the modal solve");
+    let rebuild_s = clock.elapsed().as_secs_f64();
+    let st = [
+        t_basis,
+        t_project - t_basis,
+        t_normal - t_project,
+        rebuild_s - t_normal,
+    ];
+    let peak = peak_rss();
+    let variance = basis.variance_fraction();
 
-    println!("HAKA-size modal EOF rebuild (2026-12-17 build of rtc::modal)");
-    println!("  actuators M = {m}, modes K = {modes}, history n = {history}, l = {frames}");
-    println!("  the modes hold {:.4} of the POL variance", variance);
-    let st = filter.seconds;
+    // Reduced real-time forms: the modes predicted in blocks.
+    let mut forms: Vec<(String, Mat<f64>, usize, f64)> = vec![(
+        format!("all {modes} modes together"),
+        whole.clone(),
+        modes * modes * history,
+        0.0,
+    )];
+    for &b in &blocks {
+        let t0 = Instant::now();
+        let f = solve_blocks(&normal, history, b, alpha, p.regularisation).expect("blocks");
+        forms.push((
+            format!("blocks of {b} modes"),
+            f.dense(),
+            f.multiply_adds(),
+            t0.elapsed().as_secs_f64(),
+        ));
+    }
+    drop(normal);
+
+    // Scored on the held-out frames: the RMS error of x̂_{k+2} per actuator,
+    // the form predicting the K modes and persistence the rest,
+    // x̂ = x_k + B·(ŷ_y − y_k) (no product more than Bᵀx and B·ŷ). Its
+    // error outside the modes is persistence's there.
+    let first = total;
+    let count = held_out - p.lookahead();
+    let target = y_all.as_ref().subcols(first + 2, count);
+    let rms = |sq: f64| (sq / (count * m) as f64).sqrt();
+    let persistence: f64 = (0..count)
+        .map(|c| {
+            let k = first + c;
+            (0..m)
+                .map(|a| (x[(a, k + 2)] - x[(a, k)]).powi(2))
+                .sum::<f64>()
+        })
+        .sum();
+    let persistence_inside: f64 = (0..count)
+        .map(|c| {
+            let k = first + c;
+            (0..modes)
+                .map(|q| (y_all[(q, k + 2)] - y_all[(q, k)]).powi(2))
+                .sum::<f64>()
+        })
+        .sum();
+    let outside = persistence - persistence_inside;
+    let score = |f: &Mat<f64>| {
+        let mut pred = Mat::<f64>::zeros(modes, count);
+        for j in 0..history {
+            matmul(
+                pred.as_mut(),
+                Accum::Add,
+                f.as_ref().subcols(j * modes, modes),
+                y_all.as_ref().subcols(first - j, count),
+                1.0,
+                par,
+            );
+        }
+        let inside: f64 = (0..count)
+            .flat_map(|c| (0..modes).map(move |q| (q, c)))
+            .map(|(q, c)| (target[(q, c)] - pred[(q, c)]).powi(2))
+            .sum();
+        (rms(inside + outside), rms(inside))
+    };
+
+    // Per frame: y = Bᵀx and ŷ = B·ŷ_y in bf16 (the critical path's
+    // storage), the prediction in f32 (dense, or block by block from each
+    // block's own history).
+    kernels::init();
+    let mut bt = kernels::Bf16Matrix::new(modes, m);
+    bt.pack(
+        &(0..modes * m)
+            .map(|i| basis.modes[(i % m, i / m)] as f32)
+            .collect::<Vec<f32>>(),
+    );
+    let mut bm = kernels::Bf16Matrix::new(m, modes);
+    bm.pack(
+        &(0..m * modes)
+            .map(|i| basis.modes[(i / modes, i % modes)] as f32)
+            .collect::<Vec<f32>>(),
+    );
+    let reps = 200;
+    let time = |predict: &mut dyn FnMut(&[f32], &mut [f32])| {
+        let (xs, mut ys, mut yhat, mut out) = (
+            vec![0.1f32; m],
+            vec![0.0f32; modes],
+            vec![0.0f32; modes],
+            vec![0.0f32; m],
+        );
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            bt.matvec(std::hint::black_box(&xs), &mut ys);
+            predict(&ys, &mut yhat);
+            bm.matvec(&yhat, &mut out);
+            std::hint::black_box(&out);
+        }
+        t0.elapsed().as_secs_f64() / reps as f64 * 1e6
+    };
+    let mut rows = Vec::new();
+    for (name, f, macs, solve_s) in &forms {
+        let (error, inside) = score(f);
+        // Each block's (or the whole) filter in f32 with its history
+        // contiguous: one mat-vec per block.
+        let b = if name.starts_with("all") {
+            modes
+        } else {
+            name.split_whitespace().nth(2).unwrap().parse().unwrap()
+        };
+        let parts: Vec<(usize, usize, Vec<f32>)> = (0..modes)
+            .step_by(b)
+            .map(|a| {
+                let bb = b.min(modes - a);
+                let v = (0..bb)
+                    .flat_map(|r| (0..history * bb).map(move |c| (r, c)))
+                    .map(|(r, c)| f[(a + r, (c / bb) * modes + a + c % bb)] as f32)
+                    .collect();
+                (a, bb, v)
+            })
+            .collect();
+        let hist = vec![0.1f32; history * modes];
+        let us = time(&mut |_ys, yhat| {
+            let mut at = 0;
+            for (a, bb, v) in &parts {
+                kernels::matvec(v, &hist[at..at + history * bb], &mut yhat[*a..a + bb]);
+                at += history * bb;
+            }
+        });
+        rows.push((name.clone(), error, inside, *macs, us, *solve_s));
+    }
+    let (persistence_rms, persistence_inside_rms) = (rms(persistence), rms(persistence_inside));
+    println!("HAKA-size modal EOF rebuild (rtc::modal)");
+    println!("  actuators M = {m}, modes K = {modes}, history n = {history}, l = {frames}, scored on {count} held-out frames");
+    println!("  the modes hold {variance:.4} of the POL variance");
     println!(
         "  basis {:.1} s, projection {:.1} s, normal equations {:.1} s, solve {:.1} s",
-        st.basis, st.project, st.normal, st.solve
+        st[0], st[1], st[2], st[3]
     );
     println!(
         "  rebuild {rebuild_s:.1} s (target < 120 s), peak memory {:.2} GiB (target < 16 GiB)",
         peak as f64 / (1u64 << 30) as f64
     );
     println!(
-        "  real-time form in f32 (Bᵀx, F_y·h, B·ŷ: {:.1} M multiply-adds): {per_frame_us:.0} µs a frame on one core",
-        (2 * modes * m + modes * modes * history) as f64 / 1e6
+        "  prediction of x(k+2), RMS per actuator (of it, in the K modes): persistence {persistence_rms:.2} nm ({persistence_inside_rms:.2} nm)"
     );
+    for (name, error, inside, macs, us, solve_s) in &rows {
+        println!(
+            "  {name}: {error:.2} nm ({inside:.2} nm); {macs} multiply-adds to predict, {us:.0} µs a frame with Bᵀx and B·ŷ in bf16 (one core); block solve {solve_s:.2} s"
+        );
+    }
+    let forms_json: Vec<String> = rows
+        .iter()
+        .map(|(name, error, inside, macs, us, solve_s)| {
+            format!("{{\"form\":\"{name}\",\"rms_error_nm\":{error:.3},\"rms_error_in_modes_nm\":{inside:.3},\"predict_multiply_adds\":{macs},\"us_per_frame\":{us:.1},\"extra_solve_s\":{solve_s:.2}}}")
+        })
+        .collect();
     let figures = format!(
-        "{{\"benchmark\":\"haka_build\",\"actuators\":{m},\"grid\":{grid},\"modes\":{modes},\"history\":{history},\"frames\":{frames},\"generate_s\":{generate_s:.2},\"rebuild_s\":{rebuild_s:.2},\"basis_s\":{:.2},\"project_s\":{:.2},\"normal_s\":{:.2},\"solve_s\":{:.2},\"peak_memory_bytes\":{peak},\"variance_fraction\":{variance:.6},\"alpha\":{:.6e},\"realtime_form_us_per_frame\":{per_frame_us:.1},\"rebuild_under_120s\":{},\"memory_under_16gib\":{}}}",
-        st.basis,
-        st.project,
-        st.normal,
-        st.solve,
-        filter.alpha,
+        "{{\"benchmark\":\"haka_build\",\"actuators\":{m},\"grid\":{grid},\"modes\":{modes},\"history\":{history},\"frames\":{frames},\"held_out\":{count},\"generate_s\":{generate_s:.2},\"rebuild_s\":{rebuild_s:.2},\"basis_s\":{:.2},\"project_s\":{:.2},\"normal_s\":{:.2},\"solve_s\":{:.2},\"peak_memory_bytes\":{peak},\"variance_fraction\":{variance:.6},\"alpha\":{alpha:.6e},\"persistence_rms_nm\":{persistence_rms:.3},\"persistence_in_modes_rms_nm\":{persistence_inside_rms:.3},\"forms\":[{}],\"rebuild_under_120s\":{},\"memory_under_16gib\":{}}}",
+        st[0],
+        st[1],
+        st[2],
+        st[3],
+        forms_json.join(","),
         rebuild_s < 120.0,
         peak < 16 << 30
     );

@@ -17,7 +17,7 @@
 //! lies between the full filter's and that of the full filter projected onto
 //! the modes).
 
-use crate::predictor::{normal_fast, solve, TrainingParams, Window};
+use crate::predictor::{normal_fast, solve, Normal, Regularisation, TrainingParams, Window};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, Side};
 
@@ -130,21 +130,6 @@ pub struct ModalFilter {
     pub f: Mat<f64>,
     /// The absolute regularisation used.
     pub alpha: f64,
-    /// Where the build's time went.
-    pub seconds: ModalSeconds,
-}
-
-/// Seconds per stage of [`train_modal`].
-#[derive(Clone, Copy, Debug, Default)]
-pub struct ModalSeconds {
-    /// The POL covariance and its eigen-decomposition.
-    pub basis: f64,
-    /// y = Bᵀx.
-    pub project: f64,
-    /// The normal equations on y.
-    pub normal: f64,
-    /// The Cholesky solve.
-    pub solve: f64,
 }
 
 /// Train the EOF filter of `p` on the `k` leading modes of `x` (M × T) over
@@ -166,34 +151,106 @@ pub fn train_modal(
             x.ncols()
         ));
     }
-    let clock = std::time::Instant::now();
-    let lap = || clock.elapsed().as_secs_f64();
     let basis = ModalBasis::leading(x.subcols(first, last - first), k, par)?;
-    let t_basis = lap();
     let y = basis.project(x, par);
-    let t_project = lap();
     let normal = normal_fast(y.as_ref(), y.as_ref(), p, w, par);
     drop(y);
-    let t_normal = lap();
     let (f, alpha) = solve(&normal, p)?;
-    let t_solve = lap();
-    Ok(ModalFilter {
-        basis,
-        f,
-        alpha,
-        seconds: ModalSeconds {
-            basis: t_basis,
-            project: t_project - t_basis,
-            normal: t_normal - t_project,
-            solve: t_solve - t_normal,
-        },
+    Ok(ModalFilter { basis, f, alpha })
+}
+
+/// A modal filter whose modes are predicted in blocks of consecutive modes,
+/// each from the history of its own modes alone (CACAO predicts per block of
+/// modes this way): Σ b·n·b multiply-adds a frame in place of n·K².
+pub struct BlockFilter {
+    /// K, the modes in all.
+    pub modes: usize,
+    pub history: usize,
+    /// (first mode, b × n·b: the block's modes from their own history,
+    /// newest first, lag-major as in F_y).
+    pub blocks: Vec<(usize, Mat<f64>)>,
+}
+
+impl BlockFilter {
+    /// As a K × nK modal filter, zeros off the blocks.
+    pub fn dense(&self) -> Mat<f64> {
+        let (k, n) = (self.modes, self.history);
+        let mut f = Mat::<f64>::zeros(k, n * k);
+        for (a, fb) in &self.blocks {
+            let b = fb.nrows();
+            for j in 0..n {
+                for r in 0..b {
+                    for c in 0..b {
+                        f[(a + r, j * k + a + c)] = fb[(r, j * b + c)];
+                    }
+                }
+            }
+        }
+        f
+    }
+
+    /// The prediction's multiply-adds a frame.
+    pub fn multiply_adds(&self) -> usize {
+        self.blocks.iter().map(|(_, f)| f.nrows() * f.ncols()).sum()
+    }
+}
+
+/// Solve the modal normal equations ([`normal_fast`] on y, K modes, history
+/// `history`) for a [`BlockFilter`] of blocks of `block` modes (the last
+/// may be shorter), each block's system the rows and columns of its own
+/// modes at every lag, with the absolute regularisation `alpha` (that of
+/// the whole modal solve, so that one block of K modes is that solve).
+pub fn solve_blocks(
+    normal: &Normal,
+    history: usize,
+    block: usize,
+    alpha: f64,
+    regularisation: Regularisation,
+) -> Result<BlockFilter, String> {
+    let (k, n) = (normal.pdt.nrows(), history);
+    if block == 0 || normal.ddt.nrows() != n * k {
+        return Err(format!(
+            "blocks of {block} modes of normal equations for {k} modes and history {n}"
+        ));
+    }
+    let mut blocks = Vec::new();
+    for a in (0..k).step_by(block) {
+        let b = block.min(k - a);
+        let index = |c: usize| (c / b) * k + a + c % b;
+        let mut g = Mat::<f64>::from_fn(n * b, n * b, |r, c| normal.ddt[(index(r), index(c))]);
+        for i in 0..n * b {
+            g[(i, i)] += alpha;
+        }
+        let mut rhs = Mat::<f64>::from_fn(n * b, b, |r, c| normal.pdt[(a + c, index(r))]);
+        if regularisation == Regularisation::Persistence {
+            for i in 0..b {
+                rhs[(i, i)] += alpha;
+            }
+        }
+        let llt = g.llt(Side::Lower).map_err(|e| {
+            format!(
+                "modes {a}–{}: the block's normal matrix is not positive definite ({e:?}): raise α",
+                a + b - 1
+            )
+        })?;
+        faer::linalg::solvers::SolveCore::solve_in_place_with_conj(
+            &llt,
+            faer::Conj::No,
+            rhs.as_mut(),
+        );
+        blocks.push((a, rhs.transpose().to_owned()));
+    }
+    Ok(BlockFilter {
+        modes: k,
+        history: n,
+        blocks,
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::predictor::{normal_direct, Regularisation};
+    use crate::predictor::normal_direct;
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
 
@@ -324,6 +381,50 @@ mod tests {
             assert!(r_modal <= last * (1.0 + 1e-9), "K = {k}");
             last = r_modal;
         }
+    }
+
+    /// One block of every mode is the whole modal solve; smaller blocks
+    /// give the least-squares filter among the block-diagonal ones: a
+    /// training residual (in the modes) at least the whole modal filter's
+    /// and at most that of the whole filter with its off-block entries
+    /// zeroed.
+    #[test]
+    fn mode_blocks_lie_between_the_whole_modal_filter_and_its_block_diagonal() {
+        let (m, n, k) = (16, 3, 9);
+        let x = structured(m, 1500, 4);
+        let p = params(n, 1e-8);
+        let w = p.full_window(x.ncols()).unwrap();
+        let basis = ModalBasis::leading(x.as_ref(), k, Par::Seq).unwrap();
+        let y = basis.project(x.as_ref(), Par::Seq);
+        let normal = normal_fast(y.as_ref(), y.as_ref(), &p, w, Par::Seq);
+        let (whole, alpha) = solve(&normal, &p).unwrap();
+        let one = solve_blocks(&normal, n, k, alpha, p.regularisation).unwrap();
+        let d = one.dense();
+        let diff = (0..n * k)
+            .flat_map(|c| (0..k).map(move |r| (r, c)))
+            .map(|(r, c)| (d[(r, c)] - whole[(r, c)]).abs())
+            .fold(0.0, f64::max);
+        assert!(diff < 1e-10, "one block of all modes: {diff}");
+        assert_eq!(one.multiply_adds(), n * k * k);
+        let r_whole = residual(y.as_ref(), whole.as_ref(), &p, w);
+        for block in [1, 2, 4] {
+            let f = solve_blocks(&normal, n, block, alpha, p.regularisation).unwrap();
+            let r_blocks = residual(y.as_ref(), f.dense().as_ref(), &p, w);
+            let mut zeroed = whole.clone();
+            for r in 0..k {
+                for c in 0..n * k {
+                    if r / block != (c % k) / block {
+                        zeroed[(r, c)] = 0.0;
+                    }
+                }
+            }
+            let r_zeroed = residual(y.as_ref(), zeroed.as_ref(), &p, w);
+            println!("blocks of {block}: residual whole {r_whole:.2}, blocks {r_blocks:.2}, zeroed {r_zeroed:.2}");
+            assert!(r_blocks >= r_whole * (1.0 - 1e-9), "blocks of {block}");
+            assert!(r_blocks <= r_zeroed * (1.0 + 1e-9), "blocks of {block}");
+            assert_eq!(f.blocks.len(), k.div_ceil(block));
+        }
+        assert!(solve_blocks(&normal, n, 0, alpha, p.regularisation).is_err());
     }
 
     #[test]
