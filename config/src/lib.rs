@@ -710,7 +710,7 @@ impl Config {
             let merged = toml::to_string(&table).expect("a TOML table serialises");
             toml::from_str(&merged).map_err(|e| ConfigError::Override {
                 assignment: overrides.join(" "),
-                message: e.message().to_string(),
+                message: with_retired_hint(e.message()),
             })?
         };
         let problems = config.validate();
@@ -1396,6 +1396,26 @@ fn lookup(table: &toml::Table, key: &str) -> Option<toml::Value> {
     table.get(section)?.get(name).cloned()
 }
 
+/// Keys an earlier pwfc read, and what replaced them: a config file or a
+/// `--set` that still names one is told what to write instead.
+const RETIRED_KEYS: &[(&str, &str)] = &[(
+    "realtime.half_precision_gain",
+    "renamed on 2026-12-17: write realtime.gain_precision = \"f32\", \"f16\" or \"bf16\" (false was \"f32\", true \"f16\"; the default is now \"bf16\")",
+)];
+
+/// serde's message for an unknown field, with what replaced it if it is a
+/// retired key (serde names the field without its section).
+fn with_retired_hint(message: &str) -> String {
+    let hint = RETIRED_KEYS.iter().find(|(key, _)| {
+        let field = key.rsplit('.').next().unwrap_or(key);
+        message.contains(&format!("unknown field `{field}`"))
+    });
+    match hint {
+        Some((key, what)) => format!("{key} was {what}"),
+        None => message.to_string(),
+    }
+}
+
 fn syntax_error(text: &str, source: &str, e: &toml::de::Error) -> ConfigError {
     let (line, column) = match e.span() {
         Some(span) => line_column(text, span.start),
@@ -1405,7 +1425,7 @@ fn syntax_error(text: &str, source: &str, e: &toml::de::Error) -> ConfigError {
         source: source.to_string(),
         line,
         column,
-        message: e.message().trim().to_string(),
+        message: with_retired_hint(e.message().trim()),
     }
 }
 

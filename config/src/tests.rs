@@ -35,6 +35,29 @@ fn unknown_key_is_an_error_with_position() {
     assert!(msg.contains("gian"), "{msg}");
 }
 
+/// A key an earlier pwfc read says what replaced it, in a file and in a --set.
+#[test]
+fn a_retired_key_names_its_replacement() {
+    let e = Config::parse("[realtime]\nhalf_precision_gain = true\n", "old.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("old.toml:2:1:"), "{e}");
+    assert!(
+        e.contains("realtime.half_precision_gain was renamed")
+            && e.contains("realtime.gain_precision = \"f32\", \"f16\" or \"bf16\""),
+        "{e}"
+    );
+    let e = Config::embedded(&["realtime.half_precision_gain=false".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("realtime.gain_precision"), "{e}");
+    // Other unknown keys keep serde's message.
+    let e = Config::embedded(&["realtime.half_precision=false".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unknown field `half_precision`"), "{e}");
+}
+
 #[test]
 fn syntax_error_names_file_line_and_column() {
     let text = "[loop]\ngain = 0.4\nleak = = 0.9\n";
