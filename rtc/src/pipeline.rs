@@ -293,7 +293,9 @@ impl Pipeline {
     }
 
     /// How the critical path stores K (config realtime.gain_precision).
-    /// Allocates: call it off the real-time thread.
+    /// Allocates: call it off the real-time thread, and before
+    /// [`Pipeline::spare_gains`] (K prepared elsewhere must have the
+    /// pipeline's precision; one of another is refused).
     pub fn set_gain_precision(&mut self, precision: GainPrecision) {
         let (rows, cols, _) = self.gains.shape();
         *self.gains = Gains::new(rows, cols, precision);

@@ -222,16 +222,12 @@ fn perturbed_persistence(id: u64, n: usize) -> Filter {
     f
 }
 
-/// The between-frames preparation (`prepare_next`: Σ_{j≥1} F_j x after a
-/// frame, F_0 x_k when the next arrives) gives the same loop as the whole
-/// product every frame, across a filter swap; only the summation order
-/// differs, so the commands agree to rounding but not bit for bit (which
-/// shows the prepared path was taken).
-#[test]
-fn prepared_prediction_is_the_whole_product() {
-    // Noise-free: photon noise draws a different number of random numbers
-    // when the commands differ by a rounding, and the two simulations would
-    // then see different noise.
+/// Two simulators on the same noise-free light (the bench, 4 samples per
+/// subaperture), the calibration of the first (the second calibrated too,
+/// so both are at the same frame) and the law at m = 0.6. Noise-free:
+/// photon noise draws a different number of random numbers when the
+/// commands differ by a rounding, and the two would then see different noise.
+fn twin_loops() -> (SimulatedAo, SimulatedAo, Calibration, ControlLaw) {
     let cfg = config(&[
         "sim.samples_per_subaperture=4",
         "sim.mode=bench",
@@ -244,6 +240,17 @@ fn prepared_prediction_is_the_whole_product() {
         mix: 0.6,
         ..ControlLaw::from_config(&cfg)
     };
+    (hw_a, hw_b, cal, law)
+}
+
+/// The between-frames preparation (`prepare_next`: Σ_{j≥1} F_j x after a
+/// frame, F_0 x_k when the next arrives) gives the same loop as the whole
+/// product every frame, across a filter swap; only the summation order
+/// differs, so the commands agree to rounding but not bit for bit (which
+/// shows the prepared path was taken).
+#[test]
+fn prepared_prediction_is_the_whole_product() {
+    let (mut hw_a, mut hw_b, cal, law) = twin_loops();
     let filter = |id: u64, n: usize| Box::new(perturbed_persistence(id, n));
     let mut a = Pipeline::new(cal.clone(), law, 10);
     let mut b = Pipeline::new(cal, law, 10);
@@ -322,18 +329,7 @@ fn a_reduced_precision_gain_gives_the_control_law_to_its_rounding() {
 /// command difference with the predictor and with the integrator, the
 /// largest POL difference, and the largest command.
 fn one_matrix_against_two_products(precision: GainPrecision) -> (f32, f32, f32, f32) {
-    let cfg = config(&[
-        "sim.samples_per_subaperture=4",
-        "sim.mode=bench",
-        "sim.noise=false",
-    ]);
-    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
-    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
-    Calibration::measure(&mut hw_b, &cfg).unwrap();
-    let law = ControlLaw {
-        mix: 0.6,
-        ..ControlLaw::from_config(&cfg)
-    };
+    let (mut hw_a, mut hw_b, cal, law) = twin_loops();
     let reconstructor = cal.reconstructor.clone();
     let filter = |id: u64, n: usize, attach: bool| {
         let mut f = perturbed_persistence(id, n);
@@ -840,18 +836,7 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
 /// rounding.
 #[test]
 fn k_prepared_elsewhere_is_installed_between_frames() {
-    let cfg = config(&[
-        "sim.samples_per_subaperture=4",
-        "sim.mode=bench",
-        "sim.noise=false",
-    ]);
-    let (mut hw_a, mut hw_b) = (SimulatedAo::new(&cfg), SimulatedAo::new(&cfg));
-    let cal = Calibration::measure(&mut hw_a, &cfg).unwrap();
-    Calibration::measure(&mut hw_b, &cfg).unwrap();
-    let law = ControlLaw {
-        mix: 0.6,
-        ..ControlLaw::from_config(&cfg)
-    };
+    let (mut hw_a, mut hw_b, cal, law) = twin_loops();
     let r = cal.reconstructor.clone();
     let filter = |id: u64, n: usize| {
         let mut f = perturbed_persistence(id, n);
