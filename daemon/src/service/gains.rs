@@ -115,7 +115,9 @@ struct Preparer {
 
 fn run(mut p: Preparer) {
     let mut pending: Option<(GainRequest, Instant)> = None;
-    while !p.stop.load(Ordering::Relaxed) {
+    // Until the service stops, or the RT thread's end is gone (it ended, or
+    // the service failed to start after this thread did).
+    while !p.stop.load(Ordering::Relaxed) && !p.requests.is_abandoned() {
         while let Ok(head) = p.heads.try_recv() {
             p.kept.push_back(head);
             if p.kept.len() > HEADS_KEPT {
