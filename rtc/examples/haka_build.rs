@@ -21,7 +21,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use rtc::modal::{solve_blocks, ModalBasis};
-use rtc::predictor::{normal_fast, solve, Regularisation, TrainingParams};
+use rtc::predictor::{normal_fast, solve, TrainingParams};
 use std::time::Instant;
 
 fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
@@ -80,15 +80,7 @@ fn main() {
         })
         .collect();
     let m = valid.len();
-    let p = TrainingParams {
-        history,
-        horizon: 2.0,
-        alpha_relative: 1e-4,
-        regularisation: Regularisation::Persistence,
-        remove_mean: false,
-        law: None,
-        max_score: 1.0,
-    };
+    let p = TrainingParams::open_loop(history, 2.0, 1e-4);
     let total = frames + p.lead_in().unwrap() + p.lookahead();
 
     // The POL: the atmosphere at the actuators, plus measurement noise.
@@ -153,10 +145,12 @@ fn main() {
     let peak = peak_rss();
     let variance = basis.variance_fraction();
 
-    // Reduced real-time forms: the modes predicted in blocks.
-    let mut forms: Vec<(String, Mat<f64>, usize, f64)> = vec![(
+    // Reduced real-time forms: the modes predicted in blocks. Each form:
+    // (name, its K × nK filter, its block size, multiply-adds, extra solve s).
+    let mut forms: Vec<(String, Mat<f64>, usize, usize, f64)> = vec![(
         format!("all {modes} modes together"),
         whole.clone(),
+        modes,
         modes * modes * history,
         0.0,
     )];
@@ -166,6 +160,7 @@ fn main() {
         forms.push((
             format!("blocks of {b} modes"),
             f.dense(),
+            b,
             f.multiply_adds(),
             t0.elapsed().as_secs_f64(),
         ));
@@ -220,18 +215,17 @@ fn main() {
     // storage), the prediction in f32 (dense, or block by block from each
     // block's own history).
     kernels::init();
-    let mut bt = kernels::Bf16Matrix::new(modes, m);
-    bt.pack(
-        &(0..modes * m)
-            .map(|i| basis.modes[(i % m, i / m)] as f32)
-            .collect::<Vec<f32>>(),
-    );
-    let mut bm = kernels::Bf16Matrix::new(m, modes);
-    bm.pack(
-        &(0..m * modes)
-            .map(|i| basis.modes[(i / modes, i % modes)] as f32)
-            .collect::<Vec<f32>>(),
-    );
+    let packed = |rows: usize, cols: usize, at: &dyn Fn(usize, usize) -> f64| {
+        let mut b = kernels::Bf16Matrix::new(rows, cols);
+        b.pack(
+            &(0..rows * cols)
+                .map(|i| at(i / cols, i % cols) as f32)
+                .collect::<Vec<f32>>(),
+        );
+        b
+    };
+    let bt = packed(modes, m, &|j, a| basis.modes[(a, j)]);
+    let bm = packed(m, modes, &|a, j| basis.modes[(a, j)]);
     let reps = 200;
     let time = |predict: &mut dyn FnMut(&[f32], &mut [f32])| {
         let (xs, mut ys, mut yhat, mut out) = (
@@ -250,15 +244,11 @@ fn main() {
         t0.elapsed().as_secs_f64() / reps as f64 * 1e6
     };
     let mut rows = Vec::new();
-    for (name, f, macs, solve_s) in &forms {
+    for (name, f, b, macs, solve_s) in &forms {
         let (error, inside) = score(f);
         // Each block's (or the whole) filter in f32 with its history
         // contiguous: one mat-vec per block.
-        let b = if name.starts_with("all") {
-            modes
-        } else {
-            name.split_whitespace().nth(2).unwrap().parse().unwrap()
-        };
+        let b = *b;
         let parts: Vec<(usize, usize, Vec<f32>)> = (0..modes)
             .step_by(b)
             .map(|a| {

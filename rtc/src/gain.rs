@@ -24,7 +24,7 @@ pub struct GainRequest {
 
 impl GainRequest {
     /// The same request, bit for bit (a NaN never matches).
-    fn same(&self, other: &GainRequest) -> bool {
+    pub fn same(&self, other: &GainRequest) -> bool {
         self.gain.to_bits() == other.gain.to_bits()
             && self.mix.to_bits() == other.mix.to_bits()
             && self.filter == other.filter

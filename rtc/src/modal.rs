@@ -17,7 +17,9 @@
 //! lies between the full filter's and that of the full filter projected onto
 //! the modes).
 
-use crate::predictor::{normal_fast, solve, Normal, Regularisation, TrainingParams, Window};
+use crate::predictor::{
+    normal_fast, solve, solve_regularised, Normal, Regularisation, TrainingParams, Window,
+};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, Side};
 
@@ -32,9 +34,8 @@ pub struct ModalBasis {
 }
 
 impl ModalBasis {
-    /// The `k` leading EOFs of the columns `w.first − n + 1 … w.first + w.count`
-    /// of `x` (M × T), without removing a mean (the training removes it
-    /// before, where asked).
+    /// The `k` leading EOFs of the columns of `x` (M × T), without removing
+    /// a mean (the training removes it before, where asked).
     pub fn leading(x: MatRef<'_, f64>, k: usize, par: Par) -> Result<ModalBasis, String> {
         let (m, t) = (x.nrows(), x.ncols());
         if k == 0 || k > m {
@@ -217,28 +218,11 @@ pub fn solve_blocks(
     for a in (0..k).step_by(block) {
         let b = block.min(k - a);
         let index = |c: usize| (c / b) * k + a + c % b;
-        let mut g = Mat::<f64>::from_fn(n * b, n * b, |r, c| normal.ddt[(index(r), index(c))]);
-        for i in 0..n * b {
-            g[(i, i)] += alpha;
-        }
-        let mut rhs = Mat::<f64>::from_fn(n * b, b, |r, c| normal.pdt[(a + c, index(r))]);
-        if regularisation == Regularisation::Persistence {
-            for i in 0..b {
-                rhs[(i, i)] += alpha;
-            }
-        }
-        let llt = g.llt(Side::Lower).map_err(|e| {
-            format!(
-                "modes {a}–{}: the block's normal matrix is not positive definite ({e:?}): raise α",
-                a + b - 1
-            )
-        })?;
-        faer::linalg::solvers::SolveCore::solve_in_place_with_conj(
-            &llt,
-            faer::Conj::No,
-            rhs.as_mut(),
-        );
-        blocks.push((a, rhs.transpose().to_owned()));
+        let g = Mat::<f64>::from_fn(n * b, n * b, |r, c| normal.ddt[(index(r), index(c))]);
+        let rhs = Mat::<f64>::from_fn(n * b, b, |r, c| normal.pdt[(a + c, index(r))]);
+        let f = solve_regularised(g, rhs, alpha, regularisation)
+            .map_err(|e| format!("modes {a}–{}: {e}", a + b - 1))?;
+        blocks.push((a, f));
     }
     Ok(BlockFilter {
         modes: k,
@@ -283,15 +267,7 @@ mod tests {
     }
 
     fn params(history: usize, alpha_relative: f64) -> TrainingParams {
-        TrainingParams {
-            history,
-            horizon: 2.0,
-            alpha_relative,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
-            law: None,
-            max_score: 1.0,
-        }
+        TrainingParams::open_loop(history, 2.0, alpha_relative)
     }
 
     /// ‖P − F D‖² over the window, from the direct formation.

@@ -249,11 +249,7 @@ impl Pipeline {
     /// [`Pipeline::gain_request_lost`], again). Allocation-free.
     pub fn take_gain_request(&mut self) -> Option<GainRequest> {
         let wanted = self.gains_wanted;
-        let asked = self.gains_requested.is_some_and(|r| {
-            r.gain.to_bits() == wanted.gain.to_bits()
-                && r.mix.to_bits() == wanted.mix.to_bits()
-                && r.filter == wanted.filter
-        });
+        let asked = self.gains_requested.is_some_and(|r| r.same(&wanted));
         if self.gains_here || self.gains.fit(&wanted) || asked {
             return None;
         }

@@ -198,6 +198,20 @@ pub struct Window {
 }
 
 impl TrainingParams {
+    /// Open-loop training of x_{k+τ} from n frames, regularised toward
+    /// persistence, the mean kept, any validation score accepted.
+    pub fn open_loop(history: usize, horizon: f64, alpha_relative: f64) -> TrainingParams {
+        TrainingParams {
+            history,
+            horizon,
+            alpha_relative,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: None,
+            max_score: 1.0,
+        }
+    }
+
     /// The `[predictor]` section of a configuration as training parameters.
     pub fn from_config(cfg: &config::Config) -> TrainingParams {
         let p = &cfg.predictor;
@@ -556,25 +570,46 @@ fn rank_one(
 
 /// Solve for F (M × nM) from the normal matrices. Returns F and the absolute α.
 pub fn solve(normal: &Normal, p: &TrainingParams) -> Result<(Mat<f64>, f64), String> {
-    let (m, mn) = (normal.pdt.nrows(), normal.ddt.nrows());
+    let mn = normal.ddt.nrows();
     let mean_diag = (0..mn).map(|i| normal.ddt[(i, i)]).sum::<f64>() / mn as f64;
     let alpha = p.alpha_relative * mean_diag;
-    let mut g = normal.ddt.clone();
-    for i in 0..mn {
-        g[(i, i)] += alpha;
+    let f = solve_regularised(
+        normal.ddt.clone(),
+        normal.pdt.transpose().to_owned(),
+        alpha,
+        p.regularisation,
+    )?;
+    Ok((f, alpha))
+}
+
+/// F (rows × cols) from (D Dᵀ + αI) Fᵀ = (P Dᵀ)ᵀ (+ α·F₀ᵀ toward
+/// persistence, F₀ = [I 0 …]), given `ddt` = D Dᵀ (cols × cols) and
+/// `pdt_t` = (P Dᵀ)ᵀ (cols × rows), by Cholesky. The one solve of the
+/// actuators' space ([`solve`]) and of the modal blocks
+/// ([`crate::modal::solve_blocks`]).
+pub fn solve_regularised(
+    mut ddt: Mat<f64>,
+    mut pdt_t: Mat<f64>,
+    alpha: f64,
+    regularisation: Regularisation,
+) -> Result<Mat<f64>, String> {
+    for i in 0..ddt.nrows() {
+        ddt[(i, i)] += alpha;
     }
-    // G Fᵀ = Bᵀ with B = P Dᵀ (+ αF0 toward persistence).
-    let mut rhs = normal.pdt.transpose().to_owned();
-    if p.regularisation == Regularisation::Persistence {
-        for i in 0..m {
-            rhs[(i, i)] += alpha;
+    if regularisation == Regularisation::Persistence {
+        for i in 0..pdt_t.ncols() {
+            pdt_t[(i, i)] += alpha;
         }
     }
-    let llt = g.llt(faer::Side::Lower).map_err(|e| {
+    let llt = ddt.llt(faer::Side::Lower).map_err(|e| {
         format!("D Dᵀ + αI is not positive definite ({e:?}): raise the regularisation α")
     })?;
-    faer::linalg::solvers::SolveCore::solve_in_place_with_conj(&llt, faer::Conj::No, rhs.as_mut());
-    Ok((rhs.transpose().to_owned(), alpha))
+    faer::linalg::solvers::SolveCore::solve_in_place_with_conj(
+        &llt,
+        faer::Conj::No,
+        pdt_t.as_mut(),
+    );
+    Ok(pdt_t.transpose().to_owned())
 }
 
 #[cfg(test)]
@@ -589,15 +624,7 @@ mod tests {
     }
 
     fn params(history: usize, horizon: f64) -> TrainingParams {
-        TrainingParams {
-            history,
-            horizon,
-            alpha_relative: 1e-6,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
-            law: None,
-            max_score: 1.0,
-        }
+        TrainingParams::open_loop(history, horizon, 1e-6)
     }
 
     fn rel_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
