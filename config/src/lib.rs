@@ -118,6 +118,20 @@ pub struct ReconstructorConfig {
     pub poke_nm: f64,
     pub frames_per_poke: u32,
     pub dark_frames: u32,
+    pub pokes: Pokes,
+}
+
+/// How calibration pokes the DM (reconstructor.pokes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pokes {
+    /// One actuator at a time, pushed and pulled.
+    #[default]
+    Single,
+    /// Every actuator at once in ±1 Hadamard patterns, pushed and pulled:
+    /// each column of the interaction matrix is measured in every pattern,
+    /// for √P less noise (P the power of two ≥ M).
+    Hadamard,
 }
 
 impl Default for ReconstructorConfig {
@@ -128,6 +142,7 @@ impl Default for ReconstructorConfig {
             poke_nm: 400.0,
             frames_per_poke: 10,
             dark_frames: 200,
+            pokes: Pokes::Single,
         }
     }
 }
@@ -366,6 +381,7 @@ pub struct SimConfig {
     /// After a stall of the camera thread the exposures it missed are lost
     /// (the frame counter jumps), as a real camera's unread frames are.
     pub drop_frames_after_stall: bool,
+    pub geometry: GeometryConfig,
     pub pupil: PupilConfig,
     pub turbulence: TurbulenceConfig,
     pub star: StarConfig,
@@ -395,6 +411,7 @@ impl Default for SimConfig {
             samples_per_subaperture: 6,
             latency_frames: 0.0,
             drop_frames_after_stall: false,
+            geometry: GeometryConfig::default(),
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),
             star: StarConfig::default(),
@@ -402,6 +419,87 @@ impl Default for SimConfig {
             camera: CameraConfig::default(),
             dm: DmConfig::default(),
         }
+    }
+}
+
+/// The lenslet array and the DM in front of it (Fried geometry: an actuator
+/// at every corner of a subaperture, `subapertures + 1` across).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GeometryConfig {
+    /// Lenslets across the SHWFS (and DM pitches across the array).
+    pub subapertures: u32,
+    /// Subaperture and actuator pitch on the primary, m.
+    pub pitch_m: f64,
+    /// Actuators within this many pitches of the grid's centre are driven.
+    pub actuator_radius_pitches: f64,
+}
+
+impl Default for GeometryConfig {
+    /// Keck-II today: 20 × 20 lenslets at 0.5625 m, the Xinetics DM's 349
+    /// actuators i² + j² ≤ 112 on its 21 × 21 grid.
+    fn default() -> Self {
+        GeometryConfig {
+            subapertures: 20,
+            pitch_m: 0.5625,
+            actuator_radius_pitches: 10.6,
+        }
+    }
+}
+
+impl GeometryConfig {
+    /// Actuators across the grid.
+    pub fn actuators_across(&self) -> usize {
+        self.subapertures as usize + 1
+    }
+
+    /// Grid indices (column, row) of the driven actuators, in command order
+    /// (row-major): those within `actuator_radius_pitches` of the centre.
+    pub fn valid_actuators(&self) -> Vec<(usize, usize)> {
+        let g = self.actuators_across();
+        let c = (g as f64 - 1.0) / 2.0;
+        let r2 = self.actuator_radius_pitches * self.actuator_radius_pitches;
+        (0..g)
+            .flat_map(|j| (0..g).map(move |i| (i, j)))
+            .filter(|&(i, j)| {
+                let (x, y) = (i as f64 - c, j as f64 - c);
+                x * x + y * y <= r2 + 1e-9
+            })
+            .collect()
+    }
+
+    /// Most lenslets across: 4 pixels each on the 240-pixel OCAM2k frame.
+    pub const MAX_SUBAPERTURES: u32 = 60;
+
+    pub(crate) fn validate(&self, v: &mut Validator) {
+        v.range(
+            "sim.geometry.subapertures",
+            self.subapertures as f64,
+            2.0,
+            Self::MAX_SUBAPERTURES as f64,
+            "lenslets across: each images onto 4 × 4 pixels of the 240 × 240 OCAM2k frame",
+        );
+        v.range(
+            "sim.geometry.pitch_m",
+            self.pitch_m,
+            0.05,
+            2.0,
+            "subaperture and actuator pitch on the primary in metres (Keck-II 0.5625)",
+        );
+        let half = self.actuators_across() as f64 / 2.0;
+        v.range(
+            "sim.geometry.actuator_radius_pitches",
+            self.actuator_radius_pitches,
+            1.0,
+            half * std::f64::consts::SQRT_2,
+            "driven actuators lie within this many pitches of the grid's centre; past the grid's corners none are added",
+        );
+    }
+
+    /// Position (x, y) on the primary of grid actuator (column, row), m.
+    pub fn actuator_position_m(&self, (i, j): (usize, usize)) -> (f64, f64) {
+        let c = (self.actuators_across() as f64 - 1.0) / 2.0;
+        ((i as f64 - c) * self.pitch_m, (j as f64 - c) * self.pitch_m)
     }
 }
 
@@ -1148,6 +1246,7 @@ impl Config {
             32.0,
             "phase samples across one subaperture: fewer cannot show a slope, more is slow",
         );
+        s.geometry.validate(&mut v);
         if s.latency_frames != 0.0 {
             v.range(
                 "sim.latency_frames",

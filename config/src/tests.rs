@@ -338,3 +338,54 @@ fn damaged_config_files_never_panic() {
         );
     }
 }
+
+/// Every example in deploy/ loads and validates (a profile that rots fails here).
+#[test]
+fn every_deploy_profile_loads() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            Config::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            seen += 1;
+        }
+    }
+    assert!(seen >= 4, "{seen} profiles in {}", dir.display());
+}
+
+/// Keck-II's grid is the Xinetics' 349 (i² + j² ≤ 112 counted directly);
+/// HAKA's profile drives 2 724 of its 60 × 60, within 29.5 pitches, counted
+/// here by the same disc test on integer offsets (2i − 59)² + (2j − 59)² ≤ 59².
+#[test]
+fn geometry_counts_its_actuators() {
+    let keck = GeometryConfig::default();
+    let direct = (-10i32..=10)
+        .flat_map(|j| (-10i32..=10).map(move |i| i * i + j * j))
+        .filter(|&r2| r2 <= 112)
+        .count();
+    assert_eq!(keck.valid_actuators().len(), direct);
+    assert_eq!(direct, 349);
+    let haka = Config::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/haka.toml"),
+        &[],
+    )
+    .unwrap()
+    .sim
+    .geometry;
+    let direct = (0i64..60)
+        .flat_map(|j| (0i64..60).map(move |i| (2 * i - 59).pow(2) + (2 * j - 59).pow(2)))
+        .filter(|&r2| r2 <= 59 * 59)
+        .count();
+    assert_eq!(haka.valid_actuators().len(), direct);
+    assert_eq!(direct, 2724);
+    // Positions are centred on the grid and one pitch apart.
+    let p = haka.actuator_position_m((0, 0));
+    assert!((p.0 + 29.5 * 0.1856).abs() < 1e-12 && (p.1 - p.0).abs() < 1e-12);
+    // A grid too large for the frame is refused with the key named.
+    let err = Config::embedded(&["sim.geometry.subapertures=61".into()]).unwrap_err();
+    assert!(
+        err.to_string().contains("sim.geometry.subapertures"),
+        "{err}"
+    );
+}

@@ -14,7 +14,7 @@ use anyhow::Context;
 use config::{Config, PupilShape};
 use hdrhistogram::Histogram;
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
-use protocol::{CameraFrame, DmCommand, N_ACTUATORS};
+use protocol::{CameraFrame, MirrorCommand, N_ACTUATORS};
 use rtc::filter::Filter;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -47,7 +47,7 @@ impl AoHardware for Replay {
         self.next += 1;
         Ok(())
     }
-    fn apply_command(&mut self, _: &DmCommand) -> Result<(), HardwareError> {
+    fn apply_command(&mut self, _: &MirrorCommand) -> Result<(), HardwareError> {
         Ok(())
     }
     fn settle_frames(&self) -> usize {
@@ -223,6 +223,7 @@ pub fn configure(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<Config> 
 
 pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     let cfg = configure(base, args)?;
+    service::check_wire_geometry(&cfg)?;
     let noise = noise_floor(&cfg, 3.0)?;
     tracing::info!(
         gaps_over_100us_per_s = format!("{:.0}", noise.gaps_over_100us_per_s),
@@ -233,7 +234,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     hw.set_light_source(LightSource::Science);
     // Render closed-loop frames to replay.
     let mut frames = Vec::with_capacity(args.replay_frames);
-    let mut command = DmCommand::default();
+    let mut command = MirrorCommand::flat(pipeline.actuators());
     for _ in 0..args.replay_frames {
         let mut f = CameraFrame::new_boxed();
         hw.read_frame(&mut f)?;

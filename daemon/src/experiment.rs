@@ -102,6 +102,7 @@ impl Lab {
         cfg.predictor.history = config::MAX_HISTORY; // room for any n a scan asks for
         let integrator = ControlLaw::from_config(&cfg).with_mix(0.0);
         let (hw, pipeline) = build(&cfg)?;
+        let loop_step = LoopStep::new(pipeline.actuators());
         let progress = ProgressBar::new(total_frames);
         progress.set_style(
             ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames ({per_sec}, ETA {eta}) {msg}")
@@ -112,7 +113,7 @@ impl Lab {
             hw,
             pipeline,
             rows: Vec::with_capacity(total_frames as usize),
-            loop_step: LoopStep::default(),
+            loop_step,
             progress,
             next_filter_id: 1,
             integrator,
@@ -193,7 +194,7 @@ impl Lab {
     ) -> anyhow::Result<PolRecord> {
         self.block(settle, "settle", Controller::Integrator, p, settle, None)?;
         let mut record = PolRecord::new(
-            protocol::N_ACTUATORS,
+            self.pipeline.actuators(),
             self.rows.len() as u64,
             gather as usize,
         );

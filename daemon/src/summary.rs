@@ -28,11 +28,13 @@ pub fn build_until(
     tracing::info!(
         mode = ?cfg.sim.mode,
         pupil = ?cfg.sim.pupil.shape,
+        lenslets_across = cfg.sim.geometry.subapertures,
         valid_subapertures = hw.valid_subapertures(),
+        actuators = hw.geometry().actuator_positions_m.len(),
         spot_fwhm_arcsec = format!("{spot_fwhm:.2}"),
         spot_equivalent_gaussian_arcsec = format!("{spot_equivalent:.2}"),
         seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
-        "simulated Keck-II ready"
+        "simulated AO system ready"
     );
     let pipeline = calibrated_pipeline(&mut hw, cfg, stop)?;
     Ok((hw, pipeline))
@@ -124,7 +126,7 @@ impl AoHardware for UntilStopped<'_> {
     }
     fn apply_command(
         &mut self,
-        command: &protocol::DmCommand,
+        command: &protocol::MirrorCommand,
     ) -> Result<(), protocol::hardware::HardwareError> {
         self.hw.apply_command(command)
     }
@@ -342,7 +344,7 @@ pub fn train_command(
             pipeline.set_mode(protocol::services::ControllerMode::Integrator);
             let frames = p.training_frames as usize + p.validation_frames as usize;
             run_unpaced(&mut hw, &mut pipeline, 1000, |_, _| {})?;
-            let mut record = PolRecord::new(protocol::N_ACTUATORS, 1000, frames);
+            let mut record = PolRecord::new(pipeline.actuators(), 1000, frames);
             tracing::info!(frames, "gathering POL with the integrator");
             run_unpaced(&mut hw, &mut pipeline, frames as u64, |_, p| {
                 record.push(p.pol_nm())

@@ -1,7 +1,7 @@
 //! The interface between the pipeline and the AO hardware. The embedded
 //! simulator implements it; a real OCAM2k + Xinetics driver would too.
 
-use crate::{CameraFrame, DmCommand, TruthMetrics};
+use crate::{CameraFrame, MirrorCommand, TruthMetrics};
 
 /// What is in front of the wavefront sensor. Calibration needs the first two.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -53,7 +53,7 @@ pub trait AoHardware {
     /// Block until the next frame is exposed and read out; fill `frame`.
     fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError>;
     /// Send a command; it reaches the mirrors after the loop latency.
-    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError>;
+    fn apply_command(&mut self, command: &MirrorCommand) -> Result<(), HardwareError>;
     /// Frames between a command and its full effect on a frame (ceil of the latency + 1).
     fn settle_frames(&self) -> usize;
     /// The true residual of the last frame read. Only a simulator knows it.

@@ -18,10 +18,11 @@ pub const FRAME_WIDTH: usize = 240;
 pub const FRAME_HEIGHT: usize = 240;
 /// Pixels in one OCAM2k frame.
 pub const FRAME_PIXELS: usize = FRAME_WIDTH * FRAME_HEIGHT;
-/// Valid actuators of the Keck-II Xinetics DM: i² + j² ≤ 112 on the 21×21 grid.
+/// Actuators a [`DmCommand`] carries on the iceoryx2 wire and in the
+/// telemetry: the Keck-II Xinetics DM's, i² + j² ≤ 112 on its 21×21 grid.
+/// In process (the simulator, calibration, the pipeline, `pwfcd simulate`
+/// and `experiment`) a [`MirrorCommand`] has the geometry's own count.
 pub const N_ACTUATORS: usize = 349;
-/// Side of the Xinetics actuator grid.
-pub const DM_GRID: usize = 21;
 
 /// One camera read-out: 240×240 unsigned 16-bit pixels (14 bits used).
 #[repr(C)]
@@ -81,6 +82,85 @@ impl Default for DmCommand {
             actuators_nm: [0.0; N_ACTUATORS],
             tip_tilt_nm_per_m: [0.0; 2],
         }
+    }
+}
+
+/// A command for the high-order DM and the tip/tilt mirror as the pipeline
+/// makes it and the hardware takes it: as many actuators as the geometry
+/// has (349 on Keck-II today, 2 724 at HAKA's order). [`DmCommand`] is its
+/// fixed-size form on the wire.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MirrorCommand {
+    /// The camera frame this command was computed from.
+    pub frame_counter: u64,
+    /// CLOCK_MONOTONIC nanoseconds when the command was published.
+    pub timestamp_ns: u64,
+    /// Actuator commands in nm of wavefront (OPD), in command order.
+    pub actuators_nm: Vec<f32>,
+    /// Tip/tilt mirror: wavefront gradient in nm of OPD per metre of pupil (x, y).
+    pub tip_tilt_nm_per_m: [f32; 2],
+}
+
+impl MirrorCommand {
+    /// Both mirrors flat, for frame 0.
+    pub fn flat(actuators: usize) -> MirrorCommand {
+        MirrorCommand {
+            frame_counter: 0,
+            timestamp_ns: 0,
+            actuators_nm: vec![0.0; actuators],
+            tip_tilt_nm_per_m: [0.0; 2],
+        }
+    }
+
+    /// Become a copy of `other`; allocation-free when the actuator counts agree.
+    pub fn assign(&mut self, other: &MirrorCommand) {
+        self.frame_counter = other.frame_counter;
+        self.timestamp_ns = other.timestamp_ns;
+        self.actuators_nm.clone_from(&other.actuators_nm);
+        self.tip_tilt_nm_per_m = other.tip_tilt_nm_per_m;
+    }
+
+    /// Both mirrors flat, keeping the frame counter and timestamp.
+    pub fn flatten(&mut self) {
+        self.actuators_nm.fill(0.0);
+        self.tip_tilt_nm_per_m = [0.0; 2];
+    }
+
+    /// The wire form; None when the command does not have [`N_ACTUATORS`].
+    pub fn to_wire(&self) -> Option<DmCommand> {
+        let mut out = DmCommand::default();
+        self.write_wire(&mut out).then_some(out)
+    }
+
+    /// Into the wire form in place (allocation-free); false, and `out`
+    /// untouched, when the command does not have [`N_ACTUATORS`].
+    pub fn write_wire(&self, out: &mut DmCommand) -> bool {
+        if self.actuators_nm.len() != N_ACTUATORS {
+            return false;
+        }
+        out.frame_counter = self.frame_counter;
+        out.timestamp_ns = self.timestamp_ns;
+        out.actuators_nm.copy_from_slice(&self.actuators_nm);
+        out.tip_tilt_nm_per_m = self.tip_tilt_nm_per_m;
+        true
+    }
+
+    /// Take the wire form in place (allocation-free when this command has
+    /// [`N_ACTUATORS`]).
+    pub fn assign_wire(&mut self, wire: &DmCommand) {
+        self.frame_counter = wire.frame_counter;
+        self.timestamp_ns = wire.timestamp_ns;
+        self.actuators_nm.clear();
+        self.actuators_nm.extend_from_slice(&wire.actuators_nm);
+        self.tip_tilt_nm_per_m = wire.tip_tilt_nm_per_m;
+    }
+}
+
+impl From<&DmCommand> for MirrorCommand {
+    fn from(wire: &DmCommand) -> MirrorCommand {
+        let mut c = MirrorCommand::flat(N_ACTUATORS);
+        c.assign_wire(wire);
+        c
     }
 }
 

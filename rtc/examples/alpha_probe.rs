@@ -11,7 +11,7 @@ fn main() {
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     let mut rec = PolRecord::new(349, 0, 9000);
     let mut frame = protocol::CameraFrame::new_boxed();
-    let mut cmd = protocol::DmCommand::default();
+    let mut cmd = protocol::MirrorCommand::flat(protocol::N_ACTUATORS);
     for k in 0..9500 {
         hw.read_frame(&mut frame).unwrap();
         p.step(&frame, &mut cmd);

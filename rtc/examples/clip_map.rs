@@ -7,9 +7,9 @@ fn main() {
     let cal = rtc::Calibration::measure(&mut hw, &cfg).unwrap();
     let slaved = cal.slaved.clone();
     let mut p = rtc::Pipeline::new(cal, rtc::ControlLaw::from_config(&cfg), 10);
-    let mut last = protocol::DmCommand::default();
+    let mut last = protocol::MirrorCommand::flat(protocol::N_ACTUATORS);
     rtc::runner::run_unpaced(&mut hw, &mut p, 3000, |_, _| {}).unwrap();
-    last.actuators_nm = hw.on_mirror().actuators_nm;
+    last.actuators_nm.clone_from(&hw.on_mirror().actuators_nm);
     let pos = hw.geometry().actuator_positions_m;
     for (a, c) in last.actuators_nm.iter().enumerate() {
         if c.abs() > 2000.0 {

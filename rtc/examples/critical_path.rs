@@ -3,7 +3,7 @@
 //! command), what follows it, and the mat-vecs alone, best of five blocks:
 //! `cargo run --release -p pwfc-rtc --example critical_path [-- --precision f32|f16|bf16] [--gap US]`.
 use protocol::hardware::AoHardware;
-use protocol::{CameraFrame, DmCommand};
+use protocol::{CameraFrame, MirrorCommand};
 use rtc::filter::Filter;
 use rtc::{Calibration, ControlLaw, Pipeline};
 use std::time::Instant;
@@ -47,7 +47,7 @@ fn main() {
         .unwrap_or(0);
     p.set_gain_precision(precision);
     let mut frames = Vec::new();
-    let mut cmd = DmCommand::default();
+    let mut cmd = MirrorCommand::flat(protocol::N_ACTUATORS);
     for _ in 0..256 {
         let mut f = CameraFrame::new_boxed();
         hw.read_frame(&mut f).unwrap();

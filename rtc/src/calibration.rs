@@ -3,10 +3,10 @@
 //! control matrix by a truncated pseudo-inverse (faer SVD, f64).
 
 use crate::centroid::Centroider;
-use config::Config;
+use config::{Config, Pokes};
 use faer::Mat;
 use protocol::hardware::{AoHardware, HardwareError, LightSource};
-use protocol::{CameraFrame, DmCommand, N_ACTUATORS};
+use protocol::{CameraFrame, MirrorCommand};
 
 #[derive(Clone)]
 pub struct Calibration {
@@ -49,10 +49,9 @@ impl Calibration {
     pub fn measure(hw: &mut dyn AoHardware, cfg: &Config) -> Result<Calibration, HardwareError> {
         let geometry = hw.geometry();
         let m = geometry.actuator_positions_m.len();
-        assert_eq!(
-            m, N_ACTUATORS,
-            "the protocol's DM command has {N_ACTUATORS} actuators"
-        );
+        if m == 0 {
+            return Err(HardwareError("the hardware announced no actuators".into()));
+        }
         let mut centroider = Centroider::new(
             &geometry.subaperture_origins,
             geometry.pixels_per_subaperture,
@@ -61,10 +60,10 @@ impl Calibration {
         let n = centroider.subapertures();
         let mut frame = CameraFrame::new_boxed();
         let rc = &cfg.reconstructor;
-        let mut command = DmCommand::default();
+        let mut command = MirrorCommand::flat(m);
         // Commands carry the counter of the frame they follow, as the pipeline's do,
         // so the hardware applies them after its latency.
-        let send = |hw: &mut dyn AoHardware, c: &mut DmCommand, after: &CameraFrame| {
+        let send = |hw: &mut dyn AoHardware, c: &mut MirrorCommand, after: &CameraFrame| {
             c.frame_counter = after.frame_counter;
             hw.apply_command(c)
         };
@@ -83,7 +82,7 @@ impl Calibration {
         hw.set_light_source(LightSource::Flat);
         let mut reference = vec![0.0f64; 2 * n];
         let settle_and_average = |hw: &mut dyn AoHardware,
-                                  c: &mut DmCommand,
+                                  c: &mut MirrorCommand,
                                   frame: &mut CameraFrame,
                                   out: &mut [f64]|
          -> Result<(), HardwareError> {
@@ -109,17 +108,53 @@ impl Calibration {
         let poke = rc.poke_nm;
         let mut interaction = Mat::<f64>::zeros(2 * n, m);
         let (mut plus, mut minus) = (vec![0.0; 2 * n], vec![0.0; 2 * n]);
-        for a in 0..m {
-            command.actuators_nm = [0.0; N_ACTUATORS];
-            command.actuators_nm[a] = poke as f32;
+        let patterns = match rc.pokes {
+            Pokes::Single => m,
+            Pokes::Hadamard => m.next_power_of_two(),
+        };
+        let progress = Progress::new(patterns);
+        // Hadamard: y[i · P + p], slope i's response to pattern p (push − pull, per nm).
+        let mut y = match rc.pokes {
+            Pokes::Single => Vec::new(),
+            Pokes::Hadamard => vec![0.0f64; 2 * n * patterns],
+        };
+        for p in 0..patterns {
+            progress.at(p);
+            match rc.pokes {
+                Pokes::Single => {
+                    command.actuators_nm.fill(0.0);
+                    command.actuators_nm[p] = poke as f32;
+                }
+                Pokes::Hadamard => {
+                    for (a, c) in command.actuators_nm.iter_mut().enumerate() {
+                        *c = (hadamard_sign(a, p) * poke) as f32;
+                    }
+                }
+            }
             settle_and_average(hw, &mut command, &mut frame, &mut plus)?;
-            command.actuators_nm[a] = -poke as f32;
+            for c in command.actuators_nm.iter_mut() {
+                *c = -*c;
+            }
             settle_and_average(hw, &mut command, &mut frame, &mut minus)?;
             for i in 0..2 * n {
-                interaction[(i, a)] = (plus[i] - minus[i]) / (2.0 * poke);
+                let response = (plus[i] - minus[i]) / (2.0 * poke);
+                match rc.pokes {
+                    Pokes::Single => interaction[(i, p)] = response,
+                    Pokes::Hadamard => y[i * patterns + p] = response,
+                }
             }
         }
-        command.actuators_nm = [0.0; N_ACTUATORS];
+        if rc.pokes == Pokes::Hadamard {
+            // y_i[p] = Σ_a IM[i][a]·H[a][p] and H·H = P·I: IM[i][a] = (H·y_i)[a] / P.
+            for i in 0..2 * n {
+                let row = &mut y[i * patterns..(i + 1) * patterns];
+                walsh_hadamard(row);
+                for a in 0..m {
+                    interaction[(i, a)] = row[a] / patterns as f64;
+                }
+            }
+        }
+        command.actuators_nm.fill(0.0);
 
         // Tip/tilt mirror: response of the mean slopes.
         let tt_poke = poke / actuator_pitch(&geometry.actuator_positions_m);
@@ -287,6 +322,53 @@ fn slave_map(
     (s, slaved)
 }
 
+/// Entry (a, p) of the Sylvester Hadamard matrix of order 2^k: (−1)^popcount(a ∧ p).
+fn hadamard_sign(a: usize, p: usize) -> f64 {
+    if (a & p).count_ones().is_multiple_of(2) {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// In place, v ← H·v for the Sylvester Hadamard matrix H of order v.len()
+/// (a power of two): the fast Walsh–Hadamard transform, P·log₂P additions.
+fn walsh_hadamard(v: &mut [f64]) {
+    assert!(v.len().is_power_of_two());
+    let mut h = 1;
+    while h < v.len() {
+        for block in v.chunks_exact_mut(2 * h) {
+            let (lo, hi) = block.split_at_mut(h);
+            for (x, y) in lo.iter_mut().zip(hi.iter_mut()) {
+                (*x, *y) = (*x + *y, *x - *y);
+            }
+        }
+        h *= 2;
+    }
+}
+
+/// A log line at every tenth of the pokes, where there are enough of them
+/// for calibration to take a while (a large DM: minutes).
+struct Progress {
+    total: usize,
+}
+
+impl Progress {
+    fn new(total: usize) -> Progress {
+        Progress { total }
+    }
+
+    fn at(&self, done: usize) {
+        if self.total >= 1000 && done > 0 && done.is_multiple_of(self.total.div_ceil(10)) {
+            tracing::info!(
+                done,
+                of = self.total,
+                "calibration: push-pull pokes of the DM"
+            );
+        }
+    }
+}
+
 /// The actuator pitch: the distance from the first actuator to its nearest neighbour, m.
 fn actuator_pitch(positions: &[(f64, f64)]) -> f64 {
     positions
@@ -294,4 +376,33 @@ fn actuator_pitch(positions: &[(f64, f64)]) -> f64 {
         .skip(1)
         .map(|p| ((p.0 - positions[0].0).powi(2) + (p.1 - positions[0].1).powi(2)).sqrt())
         .fold(f64::INFINITY, f64::min)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fast transform is the product by the matrix of hadamard_sign, and
+    /// that matrix is orthogonal with H·H = P·I (checked entry by entry).
+    #[test]
+    fn walsh_hadamard_is_the_sylvester_matrix() {
+        let p = 16;
+        for a in 0..p {
+            for b in 0..p {
+                let hh: f64 = (0..p)
+                    .map(|k| hadamard_sign(a, k) * hadamard_sign(k, b))
+                    .sum();
+                assert_eq!(hh, if a == b { p as f64 } else { 0.0 });
+            }
+        }
+        let v: Vec<f64> = (0..p)
+            .map(|k| (k as f64 * 0.7).sin() + 0.1 * k as f64)
+            .collect();
+        let mut fast = v.clone();
+        walsh_hadamard(&mut fast);
+        for (a, f) in fast.iter().enumerate() {
+            let direct: f64 = (0..p).map(|k| hadamard_sign(a, k) * v[k]).sum();
+            assert!((f - direct).abs() < 1e-12, "{a}: {f} vs {direct}");
+        }
+    }
 }

@@ -9,7 +9,7 @@ use crate::filter::Filter;
 pub use crate::gain::{GainPrecision, GainRequest, Gains};
 use crate::law::{Coefficients, ControlLaw};
 use protocol::services::ControllerMode;
-use protocol::{CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
+use protocol::{CameraFrame, MirrorCommand, StepMetrics};
 
 /// Commands the pipeline remembers for the POL (0.36 MB): a backlog of this
 /// many frames between the camera and the loop still gives the exact POL
@@ -54,19 +54,19 @@ pub struct Pipeline {
     /// Reconstructed residual r = R·s, nm of wavefront at the actuators.
     residual_nm: Vec<f32>,
     /// Integrator state: the high-order command, nm.
-    command_nm: [f32; N_ACTUATORS],
+    command_nm: Vec<f32>,
     /// Integrator state: the tip/tilt command, nm/m.
     tt_nm_per_m: [f32; 2],
     /// The last commands sent, by frame counter modulo the ring length, for the
     /// POL: [`SENT_COMMANDS`] of them, so that a command the hardware reports
     /// on the mirror is still here when the loop runs behind the camera.
-    sent: Vec<(u64, [f32; N_ACTUATORS])>,
+    sent: Vec<(u64, Box<[f32]>)>,
     /// The tip/tilt commands sent, in the same slots as `sent`.
     sent_tt: Vec<(u64, [f32; 2])>,
     latency_whole: u64,
     latency_fraction: f32,
     /// What was on the mirror during the current exposure (the POL's c̄_k).
-    on_mirror_nm: [f32; N_ACTUATORS],
+    on_mirror_nm: Vec<f32>,
     /// The tip/tilt mirror's c̄_k, nm/m.
     tt_on_mirror: [f32; 2],
     /// What the hardware says was on the mirror during the next frame to step
@@ -101,7 +101,7 @@ pub struct Pipeline {
     offset_nm: Vec<f32>,
     /// The c̄_k that `offset_nm` assumed; a frame whose c̄ differs (a lost
     /// frame, a late command) takes the two-product path.
-    assumed_on_mirror_nm: [f32; N_ACTUATORS],
+    assumed_on_mirror_nm: Vec<f32>,
     /// The frame counter `offset_nm` was prepared for; taken by the next
     /// step, so it is valid for that step only, and only if it is that frame.
     prepared: Option<u64>,
@@ -148,7 +148,7 @@ impl Pipeline {
         let latency_frames = law.latency_frames;
         let n2 = calibration.reference_slopes_px.len();
         let m = calibration.reconstructor.len() / n2;
-        assert_eq!(m, N_ACTUATORS);
+        assert!(m > 0 && m * n2 == calibration.reconstructor.len());
         assert!(latency_frames >= 1.0, "latency below one frame is acausal");
         kernels::init();
         let latency_whole = latency_frames.floor() as u64;
@@ -166,16 +166,16 @@ impl Pipeline {
             predicting: false,
             slopes_px: vec![0.0; n2],
             residual_nm: vec![0.0; m],
-            command_nm: [0.0; N_ACTUATORS],
+            command_nm: vec![0.0; m],
             tt_nm_per_m: [0.0; 2],
             sent: vec![
-                (u64::MAX, [0.0; N_ACTUATORS]);
+                (u64::MAX, vec![0.0; m].into_boxed_slice());
                 SENT_COMMANDS.max(latency_whole as usize + 2)
             ],
             sent_tt: vec![(u64::MAX, [0.0; 2]); SENT_COMMANDS.max(latency_whole as usize + 2)],
             latency_whole,
             latency_fraction: (latency_frames - latency_whole as f64) as f32,
-            on_mirror_nm: [0.0; N_ACTUATORS],
+            on_mirror_nm: vec![0.0; m],
             tt_on_mirror: [0.0; 2],
             mirror_report: None,
             pol_nm: vec![0.0; m],
@@ -192,7 +192,7 @@ impl Pipeline {
             gains_here: true,
             gains_requested: None,
             offset_nm: vec![0.0; m],
-            assumed_on_mirror_nm: [0.0; N_ACTUATORS],
+            assumed_on_mirror_nm: vec![0.0; m],
             prepared: None,
             deferred: false,
             pending: StepMetrics::default(),
@@ -485,8 +485,14 @@ impl Pipeline {
     }
 
     /// The high-order command of the last frame, nm.
-    pub fn command_nm(&self) -> &[f32; N_ACTUATORS] {
+    pub fn command_nm(&self) -> &[f32] {
         &self.command_nm
+    }
+
+    /// Actuators this loop drives (the calibration's): the length of the
+    /// [`MirrorCommand`]s [`Pipeline::step`] fills.
+    pub fn actuators(&self) -> usize {
+        self.command_nm.len()
     }
 
     /// Off the real-time thread: attach F₀R for this loop's reconstructor
@@ -507,9 +513,8 @@ impl Pipeline {
         filter: Option<Box<Filter>>,
     ) -> Result<Option<Box<Filter>>, Option<Box<Filter>>> {
         if let Some(f) = &filter {
-            if f.meta.actuators != N_ACTUATORS
-                || f.meta.history * N_ACTUATORS > self.history_nm.len()
-            {
+            let m = self.command_nm.len();
+            if f.meta.actuators != m || f.meta.history * m > self.history_nm.len() {
                 return Err(filter);
             }
         }
@@ -529,20 +534,21 @@ impl Pipeline {
         if !self.closed {
             return;
         }
-        let m = N_ACTUATORS;
+        let m = self.command_nm.len();
         // c̄ of the next exposure as the latency gives it (a late command or
         // a lost frame makes that frame take the other path).
         let next = self.last_frame.map_or(0, |k| k + 1);
-        let mut assumed = self.on_mirror_nm;
+        self.assumed_on_mirror_nm
+            .copy_from_slice(&self.on_mirror_nm);
         mirror_during(
             &self.sent,
             self.latency_whole,
             self.latency_fraction,
             next,
             None,
-            &mut assumed,
+            &mut self.assumed_on_mirror_nm,
         );
-        self.assumed_on_mirror_nm = assumed;
+        let assumed = &self.assumed_on_mirror_nm;
         if self.predicting_at(next) {
             let Some(f) = &self.filter else { return };
             f.predict_rest(&self.history_nm, &mut self.rest_nm);
@@ -553,7 +559,7 @@ impl Pipeline {
             };
             // b = (leak − g·m)·c_{k−1} + g·m·(F₀c̄ + rest).
             let stride = f.meta.history * m;
-            kernels::matvec_columns(&f.matrix, stride, 0, &assumed, &mut self.offset_nm);
+            kernels::matvec_columns(&f.matrix, stride, 0, assumed, &mut self.offset_nm);
             let c = self.mixed;
             let (hold, predicted) = (c.leak - c.gain * c.mix, c.gain * c.mix);
             for ((b, r), prev) in self
@@ -584,7 +590,7 @@ impl Pipeline {
     /// Zero the integrators: the next command starts from a flat mirror.
     pub fn reset(&mut self) {
         self.prepared = None;
-        self.command_nm = [0.0; N_ACTUATORS];
+        self.command_nm.fill(0.0);
         self.tt_nm_per_m = [0.0; 2];
     }
 
@@ -597,7 +603,8 @@ impl Pipeline {
 
     /// One frame: pixels → slopes → command ([`Pipeline::command`]), then
     /// the residual, POL and history ([`Pipeline::complete`]).
-    pub fn step(&mut self, frame: &CameraFrame, out: &mut DmCommand) -> StepMetrics {
+    /// `out` has [`Pipeline::actuators`] actuators.
+    pub fn step(&mut self, frame: &CameraFrame, out: &mut MirrorCommand) -> StepMetrics {
         self.command(frame, out);
         self.complete()
     }
@@ -686,9 +693,9 @@ impl Pipeline {
     /// prepared ([`Pipeline::prepare_next`]) the command is c = K·s + b, one
     /// M × 2N product; otherwise r = R·s, the POL, the prediction and the
     /// control law here. Call [`Pipeline::complete`] after sending it.
-    pub fn command(&mut self, frame: &CameraFrame, out: &mut DmCommand) {
+    pub fn command(&mut self, frame: &CameraFrame, out: &mut MirrorCommand) {
         let k = frame.frame_counter;
-        let m = N_ACTUATORS;
+        let m = self.command_nm.len();
         let prepared = self.prepared.take();
 
         // 1–3. Slopes, the tip/tilt residual, and c̄_k as the hardware reports it.
@@ -799,7 +806,7 @@ impl Pipeline {
             }
             self.deferred = false;
         }
-        out.actuators_nm = self.command_nm;
+        out.actuators_nm.copy_from_slice(&self.command_nm);
         let law = if predicting {
             self.mixed
         } else {
@@ -815,7 +822,9 @@ impl Pipeline {
         }
         out.frame_counter = k;
         let ring = self.sent.len() as u64;
-        self.sent[(k % ring) as usize] = (k, self.command_nm);
+        let slot = &mut self.sent[(k % ring) as usize];
+        slot.0 = k;
+        slot.1.copy_from_slice(&self.command_nm);
         self.sent_tt[(k % ring) as usize] = (k, self.tt_nm_per_m);
         self.last_frame = Some(k);
         self.last_predicted = predicting;
@@ -844,7 +853,7 @@ impl Pipeline {
         }
         let sum_sq: f32 = self.residual_nm.iter().map(|r| r * r).sum();
         StepMetrics {
-            residual_rms_nm: (sum_sq / N_ACTUATORS as f32).sqrt(),
+            residual_rms_nm: (sum_sq / self.residual_nm.len() as f32).sqrt(),
             ..self.pending
         }
     }
@@ -862,7 +871,7 @@ impl Pipeline {
         {
             *x = r + c;
         }
-        let m = N_ACTUATORS;
+        let m = self.pol_nm.len();
         let cap = self.history_nm.len();
         self.history_nm.copy_within(0..cap - m, m);
         self.history_nm[..m].copy_from_slice(&self.pol_nm);
@@ -887,7 +896,7 @@ fn clip(next: f32, stroke_nm: f32) -> (f32, bool) {
 
 /// The command sent for frame `j`, if the ring of sent commands still holds it.
 #[inline]
-fn sent_command<const N: usize>(sent: &[(u64, [f32; N])], j: u64) -> Option<&(u64, [f32; N])> {
+fn sent_command<T: AsRef<[f32]>>(sent: &[(u64, T)], j: u64) -> Option<&(u64, T)> {
     let s = &sent[(j % sent.len() as u64) as usize];
     (s.0 == j).then_some(s)
 }
@@ -895,11 +904,7 @@ fn sent_command<const N: usize>(sent: &[(u64, [f32; N])], j: u64) -> Option<&(u6
 /// The newest command sent that the latency puts on the mirror for exposure
 /// `k`: c_{k−⌊L⌋}, or, when that frame was lost or only observed, the newest
 /// sent before it that the ring still holds.
-fn latency_source<const N: usize>(
-    sent: &[(u64, [f32; N])],
-    latency_whole: u64,
-    k: u64,
-) -> Option<u64> {
+fn latency_source<T: AsRef<[f32]>>(sent: &[(u64, T)], latency_whole: u64, k: u64) -> Option<u64> {
     let newer = k.checked_sub(latency_whole)?;
     (0..sent.len() as u64)
         .map_while(|d| newer.checked_sub(d))
@@ -913,13 +918,13 @@ fn latency_source<const N: usize>(
 /// another command (`Some(None)`: the mirror was flat). Before the first
 /// command the mirror is flat; a command the ring no longer holds leaves
 /// `out` as it was.
-fn mirror_during<const N: usize>(
-    sent: &[(u64, [f32; N])],
+fn mirror_during<T: AsRef<[f32]>>(
+    sent: &[(u64, T)],
     latency_whole: u64,
     latency_fraction: f32,
     k: u64,
     report: Option<Option<u64>>,
-    out: &mut [f32; N],
+    out: &mut [f32],
 ) {
     let newer = k.checked_sub(latency_whole);
     let slot = |j: Option<u64>| j.and_then(|j| sent_command(sent, j));
@@ -928,23 +933,23 @@ fn mirror_during<const N: usize>(
         // implies (it reached the DM late): that one was on the mirror.
         Some(Some(j)) if Some(j) != newer => {
             if let Some(s) = slot(Some(j)) {
-                *out = s.1;
+                out.copy_from_slice(s.1.as_ref());
             }
         }
-        Some(None) => *out = [0.0; N],
+        Some(None) => out.fill(0.0),
         _ => match (slot(newer), slot(newer.and_then(|j| j.checked_sub(1)))) {
             (Some(a), Some(b)) => {
                 let f = latency_fraction;
-                for ((m, x), y) in out.iter_mut().zip(&a.1).zip(&b.1) {
+                for ((m, x), y) in out.iter_mut().zip(a.1.as_ref()).zip(b.1.as_ref()) {
                     *m = (1.0 - f) * x + f * y;
                 }
             }
-            (Some(a), None) => *out = a.1,
-            _ if newer.is_none() => *out = [0.0; N],
+            (Some(a), None) => out.copy_from_slice(a.1.as_ref()),
+            _ if newer.is_none() => out.fill(0.0),
             _ => {
                 if let Some(s) = latency_source(sent, latency_whole, k).and_then(|j| slot(Some(j)))
                 {
-                    *out = s.1;
+                    out.copy_from_slice(s.1.as_ref());
                 }
             }
         },

@@ -4,7 +4,7 @@
 
 use crate::pipeline::Pipeline;
 use protocol::hardware::{AoHardware, HardwareError};
-use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, TruthMetrics};
+use protocol::{monotonic_ns, CameraFrame, MirrorCommand, StepMetrics, TruthMetrics};
 use std::sync::mpsc;
 
 /// One frame's record: what the pipeline measured and, from a simulator, the truth.
@@ -19,19 +19,18 @@ pub struct FrameRecord {
 /// The buffers of one loop iteration: read a frame, run the step, send the command.
 pub struct LoopStep {
     frame: Box<CameraFrame>,
-    command: DmCommand,
-}
-
-impl Default for LoopStep {
-    fn default() -> Self {
-        LoopStep {
-            frame: CameraFrame::new_boxed(),
-            command: DmCommand::default(),
-        }
-    }
+    command: MirrorCommand,
 }
 
 impl LoopStep {
+    /// Buffers for a loop of `actuators` ([`Pipeline::actuators`]).
+    pub fn new(actuators: usize) -> LoopStep {
+        LoopStep {
+            frame: CameraFrame::new_boxed(),
+            command: MirrorCommand::flat(actuators),
+        }
+    }
+
     /// Read a frame, compute the command (the critical path, timed into
     /// `compute_ns`), apply it, then complete the step and prepare the next.
     pub fn run<H: AoHardware + ?Sized>(
@@ -53,7 +52,7 @@ impl LoopStep {
     }
 
     /// The command sent by the last [`LoopStep::run`].
-    pub fn command(&self) -> &DmCommand {
+    pub fn command(&self) -> &MirrorCommand {
         &self.command
     }
 }
@@ -65,8 +64,8 @@ fn step_on<E>(
     pipeline: &mut Pipeline,
     frame: &CameraFrame,
     mirror: Option<Option<u64>>,
-    command: &mut DmCommand,
-    send: impl FnOnce(&DmCommand) -> Result<(), E>,
+    command: &mut MirrorCommand,
+    send: impl FnOnce(&MirrorCommand) -> Result<(), E>,
 ) -> Result<(StepMetrics, u64), E> {
     let frame_ready_ns = monotonic_ns();
     pipeline.report_mirror(mirror);
@@ -101,10 +100,16 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
     let buffers = ahead as usize + 2;
     let (frame_tx, frame_rx) = mpsc::sync_channel::<Exposed>(buffers);
     let (empty_tx, empty_rx) = mpsc::sync_channel::<Box<CameraFrame>>(buffers);
-    let (command_tx, command_rx) = mpsc::sync_channel::<DmCommand>(buffers);
+    // Commands go to the hardware's thread and come back to be reused.
+    let (command_tx, command_rx) = mpsc::sync_channel::<MirrorCommand>(buffers);
+    let (used_tx, used_rx) = mpsc::sync_channel::<MirrorCommand>(buffers);
+    let actuators = pipeline.actuators();
     for _ in 0..buffers {
         empty_tx
             .send(CameraFrame::new_boxed())
+            .expect("receiver held here");
+        used_tx
+            .send(MirrorCommand::flat(actuators))
             .expect("receiver held here");
     }
     std::thread::scope(|scope| {
@@ -118,6 +123,7 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
                             return Ok(()); // the pipeline stopped (its error is returned)
                         };
                         hw.apply_command(&command)?;
+                        let _ = used_tx.send(command);
                     }
                     let Ok(mut frame) = recv_spinning(&empty_rx) else {
                         return Ok(());
@@ -140,7 +146,7 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
                 Ok(())
             })
             .expect("spawn the simulated hardware's thread");
-        let mut command = DmCommand::default();
+        let mut command = MirrorCommand::flat(actuators);
         for _ in 0..frames {
             let Ok(exposed) = recv_spinning(&frame_rx) else {
                 break; // the hardware's thread ended: its error below
@@ -150,7 +156,11 @@ pub fn run_unpaced<H: AoHardware + Send + ?Sized>(
                 &exposed.frame,
                 exposed.mirror,
                 &mut command,
-                |c| command_tx.send(*c).map_err(|_| ()),
+                |c| {
+                    let mut copy = recv_spinning(&used_rx).map_err(|_| ())?;
+                    copy.assign(c);
+                    command_tx.send(copy).map_err(|_| ())
+                },
             );
             let Ok((step, frame_ready_ns)) = sent else {
                 break; // the hardware's thread ended: its error below
@@ -208,7 +218,7 @@ pub fn run_in_turn<H: AoHardware + ?Sized>(
     frames: u64,
     mut on_frame: impl FnMut(&FrameRecord, &Pipeline),
 ) -> Result<(), HardwareError> {
-    let mut step = LoopStep::default();
+    let mut step = LoopStep::new(pipeline.actuators());
     for _ in 0..frames {
         let record = step.run(hw, pipeline)?;
         on_frame(&record, pipeline);

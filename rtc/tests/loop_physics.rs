@@ -5,7 +5,7 @@
 
 use config::{Config, SimMode};
 use protocol::hardware::{AoHardware, LightSource};
-use protocol::{CameraFrame, DmCommand};
+use protocol::{CameraFrame, MirrorCommand};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rtc::runner::run_unpaced;
@@ -68,7 +68,7 @@ fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
     hw.set_light_source(LightSource::Flat);
     let mut rng = rand::rngs::SmallRng::seed_from_u64(42);
     let mut frame = CameraFrame::new_boxed();
-    let mut scratch = DmCommand::default();
+    let mut scratch = MirrorCommand::flat(protocol::N_ACTUATORS);
     for trial in 0..5 {
         let alpha: Vec<f64> = (0..k).map(|_| StandardNormal.sample(&mut rng)).collect();
         let mut shape: Vec<f64> = (0..m)
@@ -76,7 +76,7 @@ fn random_dm_shapes_are_recovered_from_noiseless_slopes() {
             .collect();
         let rms = (shape.iter().map(|v| v * v).sum::<f64>() / m as f64).sqrt();
         shape.iter_mut().for_each(|v| *v *= 100.0 / rms); // 100 nm RMS
-        let mut command = DmCommand::default();
+        let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
         for (a, c) in command.actuators_nm.iter_mut().enumerate() {
             let (x, y) = positions[a];
             *c = (shape[a] + 50.0 + 20.0 * x - 15.0 * y) as f32;
@@ -254,7 +254,7 @@ fn centroid_noise_follows_the_rendered_spot_and_the_photon_count() {
 
         hw.set_light_source(LightSource::Flat);
         let mut frame = CameraFrame::new_boxed();
-        let mut command = DmCommand::default();
+        let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
         let mut slopes = vec![0.0f32; 2 * n];
         let frames = 3000;
         let (mut sum, mut sum_sq) = (vec![0.0f64; 2 * n], vec![0.0f64; 2 * n]);

@@ -4,7 +4,7 @@
 //! and the between-frames preparation of the next prediction.
 
 use protocol::hardware::AoHardware;
-use protocol::{CameraFrame, DmCommand};
+use protocol::{CameraFrame, MirrorCommand};
 use pwfc_e2e_tests::alloc_count::{take_events, unwatch, watch, CountingAllocator};
 use rtc::filter::Filter;
 use rtc::pipeline::GainPrecision;
@@ -77,7 +77,7 @@ fn steps_allocate_nothing(precision: GainPrecision, elsewhere: bool) {
     let mut retired = None;
     // Frames are produced ahead of time so that only the step runs while watching.
     let mut frames: Vec<Box<CameraFrame>> = Vec::new();
-    let mut cmd = DmCommand::default();
+    let mut cmd = MirrorCommand::flat(protocol::N_ACTUATORS);
     let (mut total, mut steps) = (0u64, 0u64);
     for block in 0..20 {
         frames.clear();

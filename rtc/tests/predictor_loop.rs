@@ -4,7 +4,7 @@
 
 use config::Config;
 use protocol::hardware::AoHardware;
-use protocol::{CameraFrame, DmCommand};
+use protocol::{CameraFrame, MirrorCommand};
 use rtc::filter::{train, Filter, PolRecord};
 use rtc::pipeline::GainPrecision;
 use rtc::predictor::{Regularisation, TrainingParams};
@@ -133,7 +133,10 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
         .ok()
         .unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
-    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut ca, mut cb) = (
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+    );
     for _ in 0..500 {
         hw_a.read_frame(&mut fa).unwrap();
         hw_b.read_frame(&mut fb).unwrap();
@@ -257,7 +260,10 @@ fn prepared_prediction_is_the_whole_product() {
     a.swap_filter(Some(filter(1, 5))).ok().unwrap();
     b.swap_filter(Some(filter(1, 5))).ok().unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
-    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut ca, mut cb) = (
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+    );
     let (mut largest, mut differ) = (0.0f32, false);
     for k in 0..600 {
         if k == 300 {
@@ -345,7 +351,10 @@ fn one_matrix_against_two_products(precision: GainPrecision) -> (f32, f32, f32, 
     a.swap_filter(Some(filter(1, 5, false))).ok().unwrap();
     b.swap_filter(Some(filter(1, 5, true))).ok().unwrap();
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
-    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut ca, mut cb) = (
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+    );
     let (mut largest_predictor, mut largest_integrator) = (0.0f32, 0.0f32);
     let (mut size, mut largest_pol) = (0.0f32, 0.0f32);
     let mut one_matrix_before_integrator = 0;
@@ -466,9 +475,9 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
         // linear (1.003e-2 here with it on).
         p.set_anti_windup(false);
         let mut frame = CameraFrame::new_boxed();
-        let mut command = DmCommand::default();
+        let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
         // Commands held back: (iteration after whose exposure they are applied, command).
-        let mut held: Vec<(u64, DmCommand)> = Vec::new();
+        let mut held: Vec<(u64, MirrorCommand)> = Vec::new();
         let mut worst: f64 = 0.0;
         for k in 0..600u64 {
             hw.read_frame(&mut frame).unwrap();
@@ -486,7 +495,7 @@ fn pol_uses_the_command_the_hardware_reports_when_one_arrives_late() {
             }
             held.retain(|h| h.0 != k);
             if k % 7 == 3 {
-                held.push((k + 2, command));
+                held.push((k + 2, command.clone()));
             } else {
                 hw.apply_command(&command).unwrap();
             }
@@ -522,12 +531,12 @@ fn after_lost_frames_the_integrator_runs_until_the_history_is_whole() {
     p.adopt_filter(perturbed_persistence(9, n)).ok().unwrap();
     p.set_mode(protocol::services::ControllerMode::Predictor);
     let mut frame = CameraFrame::new_boxed();
-    let mut cmd = DmCommand::default();
+    let mut cmd = MirrorCommand::flat(protocol::N_ACTUATORS);
     let mut counter = 0u64;
     let mut step = |p: &mut Pipeline, counter: u64| {
         hw.read_frame(&mut frame).unwrap();
         frame.frame_counter = counter;
-        let before = *p.command_nm();
+        let before = p.command_nm().to_vec();
         let m = p.step(&frame, &mut cmd);
         hw.apply_command(&cmd).unwrap();
         p.prepare_next();
@@ -586,9 +595,9 @@ fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     p.set_anti_windup(anti_windup);
     let mut frame = CameraFrame::new_boxed();
-    let mut command = DmCommand::default();
+    let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
     let (start, end) = (300u64, 300 + stall);
-    let mut held: Vec<DmCommand> = Vec::new();
+    let mut held: Vec<MirrorCommand> = Vec::new();
     let (mut before, mut during, mut after) = (0.0f64, 0.0f64, 0.0f64);
     let (mut tip_tilt_before, mut tip_tilt_after) = (0.0f64, 0.0f64);
     for k in 0..end + 60 {
@@ -614,7 +623,7 @@ fn residual_around_a_stall(anti_windup: bool, stall: u64) -> (f64, f64, f64, u64
             _ => after = after.max(r),
         }
         if (start..end).contains(&k) {
-            held.push(command);
+            held.push(command.clone());
         } else {
             for c in held.drain(..) {
                 hw.apply_command(&c).unwrap();
@@ -690,7 +699,7 @@ fn true_residual_behind_the_camera(
     }
     p.set_anti_windup(anti_windup);
     let mut frame = CameraFrame::new_boxed();
-    let mut command = DmCommand::default();
+    let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
     let start = 300u64;
     let mut in_flight = std::collections::VecDeque::new();
     let (mut before, mut during) = (0.0f64, 0.0f64);
@@ -704,7 +713,7 @@ fn true_residual_behind_the_camera(
         }
         p.report_mirror(hw.mirror_command_frame());
         p.step(&frame, &mut command);
-        in_flight.push_back(command);
+        in_flight.push_back(command.clone());
         let delay = if k < start { 0 } else { behind };
         while in_flight.len() > delay {
             hw.apply_command(&in_flight.pop_front().unwrap()).unwrap();
@@ -769,7 +778,7 @@ fn observed_frames_keep_the_pol_whole_and_the_predictor_running() {
     let mut p = Pipeline::new(cal, ControlLaw::from_config(&cfg), 10);
     p.swap_filter(Some(Box::new(filter))).ok().unwrap();
     p.set_mode(protocol::services::ControllerMode::Predictor);
-    let mut command = DmCommand::default();
+    let mut command = MirrorCommand::flat(protocol::N_ACTUATORS);
     // (frame, the mirror report, the bench turbulence) of each frame waiting.
     type Waiting = (Box<CameraFrame>, Option<Option<u64>>, Vec<f32>);
     let mut waiting: Vec<Waiting> = Vec::new();
@@ -854,7 +863,10 @@ fn k_prepared_elsewhere_is_installed_between_frames() {
     let mut spare = Some(b.spare_gains());
     let delay = 3;
     let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
-    let (mut ca, mut cb) = (DmCommand::default(), DmCommand::default());
+    let (mut ca, mut cb) = (
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+    );
     let (mut largest, mut size) = (0.0f32, 0.0f32);
     let mut asked: Vec<(u64, rtc::pipeline::GainRequest)> = Vec::new();
     let mut installed = 0;

@@ -62,7 +62,7 @@ fn run(
         stroke,
         cfg.control.latency_frames,
     );
-    let mut step = LoopStep::default();
+    let mut step = LoopStep::new(protocol::N_ACTUATORS);
     let mut residual = Vec::with_capacity(frames);
     let mut revert = None;
     for i in 0..400 + frames {
@@ -111,7 +111,7 @@ fn the_supervisor_reverts_a_filter_the_wind_has_outgrown() {
     p.set_mode(ControllerMode::Integrator);
     let (l, validation) = (12_000, 2_000);
     let mut rec = PolRecord::new(protocol::N_ACTUATORS, 0, l + validation);
-    let mut step = LoopStep::default();
+    let mut step = LoopStep::new(protocol::N_ACTUATORS);
     for i in 0..300 + l + validation {
         step.run(&mut hw, &mut p).unwrap();
         if i >= 300 {

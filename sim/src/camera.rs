@@ -7,7 +7,7 @@
 //! 80×80 spot region, holds the bias level.
 
 use crate::random::{exp_nonpositive, ln_unit, normals, Draws};
-use crate::shwfs::{ROI, ROI_ORIGIN};
+use crate::shwfs::Roi;
 use config::CameraConfig;
 use protocol::{CameraFrame, FRAME_WIDTH};
 
@@ -20,12 +20,13 @@ pub struct Ocam2k {
     /// One generator per band of rows (bands could run in parallel with the
     /// same result; on a 2-core VM thread wake-ups cost more than they save).
     draws: Vec<Draws>,
-    /// ROI indices (y · ROI + x) of the simulated pixels (those of valid
+    /// ROI indices (y · side + x) of the simulated pixels (those of valid
     /// subapertures), in order; `bands[b]` is the range of them in band b.
     simulated: Vec<u32>,
     /// Index into the camera frame of each simulated pixel.
     frame_index: Vec<u32>,
     bands: Vec<std::ops::Range<usize>>,
+    roi: Roi,
     chunk: Box<Chunk>,
 }
 
@@ -65,21 +66,25 @@ struct Chunk {
 }
 
 impl Ocam2k {
-    /// `simulated[y * ROI + x]`: ROI pixels to simulate; the others read the bias.
+    /// `simulated[y * roi.side + x]`: ROI pixels to simulate; the others read the bias.
     pub fn new(
         cfg: &CameraConfig,
         noise: bool,
         frame_rate_hz: f64,
         seed: u64,
+        roi: Roi,
         simulated: Vec<bool>,
     ) -> Ocam2k {
-        assert_eq!(simulated.len(), ROI * ROI);
-        let band_of = |i: usize| i / (BAND * ROI);
-        let simulated: Vec<u32> = (0..ROI * ROI)
+        let side = roi.side;
+        assert_eq!(simulated.len(), roi.pixels());
+        let band_of = |i: usize| i / (BAND * side);
+        // The last band may be short (236 rows at HAKA's 59 lenslets).
+        let band_count = side.div_ceil(BAND);
+        let simulated: Vec<u32> = (0..roi.pixels())
             .filter(|&i| simulated[i])
             .map(|i| i as u32)
             .collect();
-        let bands = (0..ROI / BAND)
+        let bands = (0..band_count)
             .map(|b| {
                 let start = simulated.partition_point(|&i| band_of(i as usize) < b);
                 let end = simulated.partition_point(|&i| band_of(i as usize) <= b);
@@ -91,18 +96,19 @@ impl Ocam2k {
             noise,
             background_e: cfg.dark_e_per_px_s / frame_rate_hz + cfg.cic_e_per_px,
             full_scale: cfg.full_scale_adu() as f64,
-            draws: (0..ROI / BAND)
+            draws: (0..band_count)
                 .map(|b| Draws::new(seed.wrapping_add(b as u64 * 7919)))
                 .collect(),
             frame_index: simulated
                 .iter()
                 .map(|&i| {
-                    let (x, y) = (i as usize % ROI, i as usize / ROI);
-                    ((ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0 + x) as u32
+                    let (x, y) = (i as usize % side, i as usize / side);
+                    ((roi.origin.1 + y) * FRAME_WIDTH + roi.origin.0 + x) as u32
                 })
                 .collect(),
             simulated,
             bands,
+            roi,
             chunk: Box::new(Chunk {
                 bits: [0; CHUNK + WORDS * CHUNK / 2],
                 z: [0.0; 2 * CHUNK],
@@ -126,7 +132,7 @@ impl Ocam2k {
         self.full_scale
     }
 
-    /// Expose: `photons` per ROI pixel (ROI × ROI) into `frame`.
+    /// Expose: `photons` per ROI pixel (row-major over the ROI) into `frame`.
     ///
     /// A chunk of pixels at a time, in arrays the vector units fill
     /// ([`vector_pass`]): above [`NORMAL_LIMIT_E`] the normal limit of
@@ -135,7 +141,7 @@ impl Ocam2k {
     /// more (a larger Gamma, a count beyond [`POISSON_STEPS`]) are finished
     /// one by one.
     pub fn expose(&mut self, photons: &[f32], frame: &mut CameraFrame) {
-        assert_eq!(photons.len(), ROI * ROI);
+        assert_eq!(photons.len(), self.roi.pixels());
         // Outside the simulated pixels: bias. (Cheap: the frame is rewritten
         // each time so a caller's buffer never carries stale data.)
         let full_scale = self.full_scale;
@@ -364,6 +370,12 @@ fn gamma_large(draws: &mut Draws, n: u64, gain: f64) -> f64 {
 mod tests {
     use super::*;
 
+    /// Keck-II's 80 × 80 spot region.
+    const ROI: Roi = Roi {
+        side: 80,
+        origin: (80, 80),
+    };
+
     /// A camera simulating every ROI pixel, without read noise or
     /// background, `em_gain` and excess noise as given.
     fn bare_camera(em_gain: f64, excess_noise: bool) -> (Ocam2k, CameraConfig) {
@@ -376,7 +388,7 @@ mod tests {
             ..CameraConfig::default()
         };
         (
-            Ocam2k::new(&cfg, true, 1000.0, 3, vec![true; ROI * ROI]),
+            Ocam2k::new(&cfg, true, 1000.0, 3, ROI, vec![true; ROI.pixels()]),
             cfg,
         )
     }
@@ -385,14 +397,14 @@ mod tests {
     /// frames lit to a mean of `mean_e` electrons (output in electrons
     /// referred to the EM register's input).
     fn exposures(cam: &mut Ocam2k, cfg: &CameraConfig, mean_e: f64, frames: usize) -> Vec<f64> {
-        let photons = vec![(mean_e / cfg.qe) as f32; ROI * ROI];
+        let photons = vec![(mean_e / cfg.qe) as f32; ROI.pixels()];
         let mut frame = CameraFrame::new_boxed();
-        let mut out = Vec::with_capacity(frames * ROI * ROI);
+        let mut out = Vec::with_capacity(frames * ROI.pixels());
         for _ in 0..frames {
             cam.expose(&photons, &mut frame);
-            for y in 0..ROI {
-                let row = (ROI_ORIGIN.1 + y) * FRAME_WIDTH + ROI_ORIGIN.0;
-                for &adu in &frame.pixels[row..row + ROI] {
+            for y in 0..ROI.side {
+                let row = (ROI.origin.1 + y) * FRAME_WIDTH + ROI.origin.0;
+                for &adu in &frame.pixels[row..row + ROI.side] {
                     out.push((adu as f64 - cfg.bias_adu) * cfg.e_per_adu / cfg.em_gain);
                 }
             }
@@ -462,13 +474,13 @@ mod tests {
     #[test]
     fn saturates_at_14_bits_and_holds_bias_outside_the_roi() {
         let cfg = CameraConfig::default();
-        let mut cam = Ocam2k::new(&cfg, false, 1000.0, 1, vec![true; ROI * ROI]);
-        let mut photons = vec![0.0f32; ROI * ROI];
+        let mut cam = Ocam2k::new(&cfg, false, 1000.0, 1, ROI, vec![true; ROI.pixels()]);
+        let mut photons = vec![0.0f32; ROI.pixels()];
         photons[0] = 1e7;
         let mut frame = CameraFrame::new_boxed();
         cam.expose(&photons, &mut frame);
         assert_eq!(
-            frame.pixels[ROI_ORIGIN.1 * FRAME_WIDTH + ROI_ORIGIN.0],
+            frame.pixels[ROI.origin.1 * FRAME_WIDTH + ROI.origin.0],
             16383
         );
         assert_eq!(frame.pixels[0], 408);

@@ -1,34 +1,20 @@
-//! The Xinetics DM (349 actuators, Fried geometry, Gaussian influence
-//! functions, stroke limit) and the tip/tilt mirror, both acting after the
-//! configured, possibly fractional, latency.
+//! The DM (Fried geometry: the Xinetics' 349 actuators on Keck-II, or any
+//! sim.geometry; Gaussian influence functions, stroke limit) and the
+//! tip/tilt mirror, both acting after the configured, possibly fractional,
+//! latency.
 
-use crate::pupil::{PupilGrid, PITCH_M};
-use config::DmConfig;
-use protocol::{DmCommand, DM_GRID, N_ACTUATORS};
-
-/// Half-width of the actuator grid: indices run −10..=10.
-pub const GRID_HALF: i32 = 10;
-
-/// Grid indices (i, j) of the 349 valid actuators, i² + j² ≤ 112, in command
-/// order (row-major over j then i).
-pub fn valid_actuators() -> Vec<(i32, i32)> {
-    let mut v = Vec::with_capacity(N_ACTUATORS);
-    for j in -GRID_HALF..=GRID_HALF {
-        for i in -GRID_HALF..=GRID_HALF {
-            if i * i + j * j <= 112 {
-                v.push((i, j));
-            }
-        }
-    }
-    v
-}
+use crate::pupil::PupilGrid;
+use config::{DmConfig, GeometryConfig};
+use protocol::MirrorCommand;
 
 /// Separable influence: the surface of actuator (i, j) at grid sample (x, y)
 /// is g[x][i]·g[y][j]. Weights below 1e-4 are dropped.
 #[derive(Clone, Debug)]
 pub struct Influence {
     pub n: usize,
-    /// `weights[s * DM_GRID + a]`: 1-D influence of actuator column a at sample s.
+    /// Actuators across the grid (21 on Keck-II).
+    pub across: usize,
+    /// `weights[s * across + a]`: 1-D influence of actuator column a at sample s.
     pub weights: Vec<f32>,
     /// Non-zero actuator range [lo, hi) for each sample.
     pub ranges: Vec<(usize, usize)>,
@@ -38,18 +24,21 @@ pub struct Influence {
 impl Influence {
     pub fn gaussian(grid: &PupilGrid, coupling: f64) -> Influence {
         // exp(−p²/(2σ²)) = coupling.
-        let sigma_m = PITCH_M / (2.0 * (1.0 / coupling).ln()).sqrt();
+        let pitch = grid.pitch_m;
+        let sigma_m = pitch / (2.0 * (1.0 / coupling).ln()).sqrt();
         let n = grid.n;
-        let mut weights = vec![0.0f32; n * DM_GRID];
+        let across = grid.subapertures + 1;
+        let centre = grid.subapertures as f64 / 2.0;
+        let mut weights = vec![0.0f32; n * across];
         let mut ranges = vec![(0, 0); n];
         for s in 0..n {
             let x = grid.x(s);
-            let (mut lo, mut hi) = (DM_GRID, 0);
-            for a in 0..DM_GRID {
-                let xa = (a as f64 - GRID_HALF as f64) * PITCH_M;
+            let (mut lo, mut hi) = (across, 0);
+            for a in 0..across {
+                let xa = (a as f64 - centre) * pitch;
                 let w = (-(x - xa).powi(2) / (2.0 * sigma_m * sigma_m)).exp();
                 if w > 1e-4 {
-                    weights[s * DM_GRID + a] = w as f32;
+                    weights[s * across + a] = w as f32;
                     lo = lo.min(a);
                     hi = hi.max(a + 1);
                 }
@@ -58,6 +47,7 @@ impl Influence {
         }
         Influence {
             n,
+            across,
             weights,
             ranges,
             sigma_m,
@@ -65,10 +55,10 @@ impl Influence {
     }
 }
 
-/// Turns 21×21 grid commands into a wavefront on the phase grid.
+/// Turns grid commands (across × across) into a wavefront on the phase grid.
 pub struct ShapeBuilder {
     influence: Influence,
-    /// DM_GRID × n scratch: grid commands convolved along x.
+    /// across × n scratch: grid commands convolved along x.
     along_x: Vec<f32>,
 }
 
@@ -76,8 +66,8 @@ impl ShapeBuilder {
     pub fn new(influence: Influence) -> ShapeBuilder {
         let n = influence.n;
         ShapeBuilder {
+            along_x: vec![0.0; influence.across * n],
             influence,
-            along_x: vec![0.0; DM_GRID * n],
         }
     }
 
@@ -85,15 +75,17 @@ impl ShapeBuilder {
         &self.influence
     }
 
-    /// `out[y * n + x] = Σ_ij grid[j * 21 + i] g[x][i] g[y][j]` (nm of OPD).
-    pub fn build(&mut self, grid_nm: &[f32; DM_GRID * DM_GRID], out: &mut [f32]) {
+    /// `out[y * n + x] = Σ_ij grid[j * across + i] g[x][i] g[y][j]` (nm of OPD).
+    pub fn build(&mut self, grid_nm: &[f32], out: &mut [f32]) {
         let n = self.influence.n;
+        let g = self.influence.across;
+        assert_eq!(grid_nm.len(), g * g);
         let w = &self.influence.weights;
-        // along_x[j][x] = Σ_i grid[j][i] g[x][i]: the n × 21 weights times each row.
-        for j in 0..DM_GRID {
+        // along_x[j][x] = Σ_i grid[j][i] g[x][i]: the n × across weights times each row.
+        for j in 0..g {
             kernels::matvec(
                 w,
-                &grid_nm[j * DM_GRID..(j + 1) * DM_GRID],
+                &grid_nm[j * g..(j + 1) * g],
                 &mut self.along_x[j * n..(j + 1) * n],
             );
         }
@@ -102,7 +94,7 @@ impl ShapeBuilder {
             dst.fill(0.0);
             let (lo, hi) = self.influence.ranges[y];
             for j in lo..hi {
-                kernels::axpy(dst, w[y * DM_GRID + j], &self.along_x[j * n..(j + 1) * n]);
+                kernels::axpy(dst, w[y * g + j], &self.along_x[j * n..(j + 1) * n]);
             }
         }
     }
@@ -114,37 +106,40 @@ impl ShapeBuilder {
 pub struct DelayedMirrors {
     delay_whole: u64,
     delay_fraction: f32,
-    slots: Vec<(u64, DmCommand)>,
+    slots: Vec<(u64, MirrorCommand)>,
     stroke_nm: f32,
     tt_stroke_nm_per_m: f32,
-    /// Grid positions of the valid actuators, index into 21×21.
+    /// Grid positions of the valid actuators, index into the across × across grid.
     grid_index: Vec<usize>,
     /// What was on the mirror for the last exposure.
-    pub on_mirror: DmCommand,
-    pub on_mirror_grid: [f32; DM_GRID * DM_GRID],
+    pub on_mirror: MirrorCommand,
+    pub on_mirror_grid: Vec<f32>,
     /// Frame counter of the newest command in `on_mirror` (None: flat, no command yet).
     pub on_mirror_frame: Option<u64>,
     pub clipped_last_command: u32,
 }
 
 impl DelayedMirrors {
-    pub fn new(cfg: &DmConfig, latency_frames: f64) -> DelayedMirrors {
+    pub fn new(cfg: &DmConfig, geometry: &GeometryConfig, latency_frames: f64) -> DelayedMirrors {
         let delay_whole = latency_frames.floor() as u64;
-        let grid_index = valid_actuators()
+        let across = geometry.actuators_across();
+        let grid_index: Vec<usize> = geometry
+            .valid_actuators()
             .iter()
-            .map(|&(i, j)| ((j + GRID_HALF) as usize) * DM_GRID + (i + GRID_HALF) as usize)
+            .map(|&(i, j)| j * across + i)
             .collect();
+        let flat = MirrorCommand::flat(grid_index.len());
         // 1 mas = 4.848e-9 rad = 4.848 nm of OPD per metre.
         let tt_stroke_nm_per_m = (cfg.tt_stroke_mas * 4.848_137) as f32;
         DelayedMirrors {
             delay_whole,
             delay_fraction: (latency_frames - delay_whole as f64) as f32,
-            slots: vec![(u64::MAX, DmCommand::default()); delay_whole as usize + 2],
+            slots: vec![(u64::MAX, flat.clone()); delay_whole as usize + 2],
             stroke_nm: cfg.stroke_nm as f32,
             tt_stroke_nm_per_m,
             grid_index,
-            on_mirror: DmCommand::default(),
-            on_mirror_grid: [0.0; DM_GRID * DM_GRID],
+            on_mirror: flat,
+            on_mirror_grid: vec![0.0; across * across],
             on_mirror_frame: None,
             clipped_last_command: 0,
         }
@@ -157,10 +152,25 @@ impl DelayedMirrors {
         (self.delay_whole as usize).saturating_sub(1).min(1)
     }
 
-    /// Accept a command; the hardware enforces its stroke whatever it is sent.
-    pub fn receive(&mut self, command: &DmCommand) {
+    /// Actuators driven (349 on Keck-II).
+    pub fn actuators(&self) -> usize {
+        self.grid_index.len()
+    }
+
+    /// Accept a command; the hardware enforces its stroke whatever it is
+    /// sent. A command for another number of actuators is refused.
+    pub fn receive(&mut self, command: &MirrorCommand) -> Result<(), String> {
+        if command.actuators_nm.len() != self.actuators() {
+            return Err(format!(
+                "a command for {} actuators: this DM has {}",
+                command.actuators_nm.len(),
+                self.actuators()
+            ));
+        }
         let slot = (command.frame_counter % self.slots.len() as u64) as usize;
-        let mut c = *command;
+        let (counter, c) = &mut self.slots[slot];
+        *counter = u64::MAX;
+        c.assign(command);
         let mut clipped = 0;
         for a in c.actuators_nm.iter_mut() {
             if !a.is_finite() {
@@ -179,15 +189,8 @@ impl DelayedMirrors {
             };
         }
         self.clipped_last_command = clipped;
-        self.slots[slot] = (command.frame_counter, c);
-    }
-
-    fn command_for(&self, frame: i64) -> Option<&DmCommand> {
-        if frame < 0 {
-            return None;
-        }
-        let slot = &self.slots[(frame as u64 % self.slots.len() as u64) as usize];
-        (slot.0 == frame as u64).then_some(&slot.1)
+        *counter = command.frame_counter;
+        Ok(())
     }
 
     /// Set `on_mirror` for exposure `frame`: the newest command received
@@ -203,31 +206,36 @@ impl DelayedMirrors {
             .iter()
             .filter(|s| s.0 != u64::MAX && (s.0 as i64) <= newer)
             .max_by_key(|s| s.0);
-        let blended = match latest {
-            Some((j, a)) if *j as i64 == newer => match self.command_for(newer - 1) {
-                Some(b) if f > 0.0 => {
-                    let mut m = *a;
+        let m = &mut self.on_mirror;
+        match latest {
+            Some((j, a)) if *j as i64 == newer => {
+                m.assign(a);
+                let older = newer - 1;
+                let slot = &self.slots[(older.max(0) as u64 % self.slots.len() as u64) as usize];
+                if f > 0.0 && older >= 0 && slot.0 == older as u64 {
+                    let b = &slot.1;
                     for (x, y) in m.actuators_nm.iter_mut().zip(&b.actuators_nm) {
                         *x = (1.0 - f) * *x + f * y;
                     }
                     for (x, y) in m.tip_tilt_nm_per_m.iter_mut().zip(&b.tip_tilt_nm_per_m) {
                         *x = (1.0 - f) * *x + f * y;
                     }
-                    Some((m, Some(*j)))
                 }
-                _ => Some((*a, Some(*j))),
-            },
+                self.on_mirror_frame = Some(*j);
+            }
             // Older: c_{k−⌊L⌋} never came (a lost frame) or is still in
             // flight; the newest that did is on the mirror whole.
-            Some((j, a)) => Some((*a, Some(*j))),
-            None if newer < 0 || self.on_mirror_frame.is_none() => {
-                Some((DmCommand::default(), None))
+            Some((j, a)) => {
+                m.assign(a);
+                self.on_mirror_frame = Some(*j);
             }
-            None => None,
-        };
-        if let Some((m, from)) = blended {
-            self.on_mirror = m;
-            self.on_mirror_frame = from;
+            None if newer < 0 || self.on_mirror_frame.is_none() => {
+                m.frame_counter = 0;
+                m.timestamp_ns = 0;
+                m.flatten();
+                self.on_mirror_frame = None;
+            }
+            None => {}
         }
         for (k, &g) in self.grid_index.iter().enumerate() {
             self.on_mirror_grid[g] = self.on_mirror.actuators_nm[k];
@@ -253,18 +261,29 @@ mod tests {
 
     #[test]
     fn exactly_349_valid_actuators() {
-        assert_eq!(valid_actuators().len(), 349);
+        let keck = GeometryConfig::default();
+        assert_eq!(keck.valid_actuators().len(), 349);
+        // The same set as the Xinetics' i² + j² ≤ 112 on the centred 21 × 21 grid.
+        for (i, j) in keck.valid_actuators() {
+            let (x, y) = (i as i32 - 10, j as i32 - 10);
+            assert!(x * x + y * y <= 112, "({x}, {y})");
+        }
     }
 
     #[test]
     fn gaussian_influence_has_the_configured_coupling() {
-        let grid = PupilGrid::new(&config::PupilConfig::default(), 8);
+        let grid = PupilGrid::new(
+            &config::PupilConfig::default(),
+            &config::GeometryConfig::default(),
+            8,
+        );
         let inf = Influence::gaussian(&grid, 0.15);
-        assert!((inf.sigma_m / PITCH_M - 0.513).abs() < 0.001);
+        let pitch = grid.pitch_m;
+        assert!((inf.sigma_m / pitch - 0.513).abs() < 0.001);
         let sigma = inf.sigma_m;
         let mut b = ShapeBuilder::new(inf);
-        let mut cmd = [0.0f32; DM_GRID * DM_GRID];
-        cmd[10 * DM_GRID + 10] = 100.0; // the centre actuator, at (0, 0)
+        let mut cmd = [0.0f32; 21 * 21];
+        cmd[10 * 21 + 10] = 100.0; // the centre actuator, at (0, 0)
         let mut out = vec![0.0; grid.n * grid.n];
         b.build(&cmd, &mut out);
         // Samples straddle the actuator (0,0) at ±dx/2: interpolate the peak
@@ -273,7 +292,7 @@ mod tests {
         let peak = out[(n / 2) * n + n / 2];
         let neighbour = out[(n / 2) * n + n / 2 + 8];
         let ratio = neighbour / peak;
-        let expected = (-(PITCH_M.powi(2) + PITCH_M * grid.dx) / (2.0 * sigma * sigma)).exp();
+        let expected = (-(pitch.powi(2) + pitch * grid.dx) / (2.0 * sigma * sigma)).exp();
         assert!(
             (ratio as f64 / expected - 1.0).abs() < 0.01,
             "{ratio} vs {expected}"
@@ -282,14 +301,14 @@ mod tests {
 
     #[test]
     fn fractional_latency_blends_two_commands() {
-        let mut m = DelayedMirrors::new(&DmConfig::default(), 1.7);
+        let mut m = DelayedMirrors::new(&DmConfig::default(), &GeometryConfig::default(), 1.7);
         for k in 0..5u64 {
-            let mut c = DmCommand {
+            let mut c = MirrorCommand {
                 frame_counter: k,
-                ..Default::default()
+                ..MirrorCommand::flat(349)
             };
             c.actuators_nm[0] = 10.0 * k as f32;
-            m.receive(&c);
+            m.receive(&c).unwrap();
         }
         m.advance_to(4);
         // 0.3·c_3 + 0.7·c_2
@@ -302,43 +321,43 @@ mod tests {
     /// for a command of exactly the right age.
     #[test]
     fn late_commands_reach_the_mirror_when_they_arrive() {
-        let mut m = DelayedMirrors::new(&DmConfig::default(), 2.6);
+        let mut m = DelayedMirrors::new(&DmConfig::default(), &GeometryConfig::default(), 2.6);
         let command = |k: u64| {
-            let mut c = DmCommand {
+            let mut c = MirrorCommand {
                 frame_counter: k,
-                ..Default::default()
+                ..MirrorCommand::flat(349)
             };
             c.actuators_nm[0] = 10.0 * (k + 1) as f32;
             c.tip_tilt_nm_per_m[1] = k as f32;
             c
         };
-        m.receive(&command(0));
-        m.receive(&command(1));
+        m.receive(&command(0)).unwrap();
+        m.receive(&command(1)).unwrap();
         m.advance_to(3);
         // On time: 0.4·c_1 + 0.6·c_0.
         assert!((m.on_mirror.actuators_nm[0] - (0.4 * 20.0 + 0.6 * 10.0)).abs() < 1e-4);
         assert_eq!(m.on_mirror_frame, Some(1));
         // Five frames behind: exposure e sees c_{e−5}, the newest received.
         for e in 6..40u64 {
-            m.receive(&command(e - 5));
+            m.receive(&command(e - 5)).unwrap();
             m.advance_to(e);
             assert_eq!(m.on_mirror_frame, Some(e - 5), "exposure {e}");
             assert_eq!(m.on_mirror.actuators_nm[0], 10.0 * (e - 4) as f32);
             assert_eq!(m.on_mirror.tip_tilt_nm_per_m[1], (e - 5) as f32);
         }
         // A command younger than the latency allows is not yet seen.
-        m.receive(&command(39));
+        m.receive(&command(39)).unwrap();
         m.advance_to(40);
         assert_eq!(m.on_mirror_frame, Some(34));
     }
 
     #[test]
     fn stroke_is_enforced_and_counted() {
-        let mut m = DelayedMirrors::new(&DmConfig::default(), 2.0);
-        let mut c = DmCommand::default();
+        let mut m = DelayedMirrors::new(&DmConfig::default(), &GeometryConfig::default(), 2.0);
+        let mut c = MirrorCommand::flat(349);
         c.actuators_nm[3] = 1e6;
         c.actuators_nm[4] = -1e6;
-        m.receive(&c);
+        m.receive(&c).unwrap();
         assert_eq!(m.clipped_last_command, 2);
         m.advance_to(2);
         assert_eq!(m.on_mirror.actuators_nm[3], 4000.0);

@@ -1,31 +1,35 @@
 //! The pupil on the phase grid: the Keck segmented pupil or a disc.
 
-use config::{PupilConfig, PupilShape};
-
-/// Subapertures (and DM pitches) across the lenslet array.
-pub const N_SUBAPERTURES: usize = 20;
-/// Actuator / subaperture pitch on the primary, m (Xinetics on Keck-II).
-pub const PITCH_M: f64 = 0.5625;
+use config::{GeometryConfig, PupilConfig, PupilShape};
 /// Keck segment size: 1.8 m corner to corner.
 pub const KECK_SEGMENT_CIRCUMRADIUS_M: f64 = 0.9;
 /// Keck central obscuration diameter, m.
 pub const KECK_OBSCURATION_M: f64 = 2.6;
 
-/// The square phase grid that spans the lenslet array (20 pitches).
+/// The square phase grid that spans the lenslet array (`subapertures` pitches).
 #[derive(Clone, Debug)]
 pub struct PupilGrid {
     /// Samples across.
     pub n: usize,
     /// Sample spacing, m.
     pub dx: f64,
+    /// Lenslets across the array (sim.geometry.subapertures).
+    pub subapertures: usize,
+    /// Subaperture and actuator pitch, m.
+    pub pitch_m: f64,
     /// `mask[y * n + x]`: the sample is in the light.
     pub mask: Vec<bool>,
 }
 
 impl PupilGrid {
-    pub fn new(cfg: &PupilConfig, samples_per_subaperture: usize) -> PupilGrid {
-        let n = N_SUBAPERTURES * samples_per_subaperture;
-        let dx = PITCH_M / samples_per_subaperture as f64;
+    pub fn new(
+        cfg: &PupilConfig,
+        geometry: &GeometryConfig,
+        samples_per_subaperture: usize,
+    ) -> PupilGrid {
+        let subapertures = geometry.subapertures as usize;
+        let n = subapertures * samples_per_subaperture;
+        let dx = geometry.pitch_m / samples_per_subaperture as f64;
         let mut mask = vec![false; n * n];
         for y in 0..n {
             for x in 0..n {
@@ -39,7 +43,13 @@ impl PupilGrid {
                 };
             }
         }
-        PupilGrid { n, dx, mask }
+        PupilGrid {
+            n,
+            dx,
+            subapertures,
+            pitch_m: geometry.pitch_m,
+            mask,
+        }
     }
 
     /// Position in metres of sample index `i` along either axis (centre at 0).
@@ -99,7 +109,7 @@ mod tests {
 
     #[test]
     fn keck_pupil_has_36_segments_and_its_published_size() {
-        let grid = PupilGrid::new(&PupilConfig::default(), 32);
+        let grid = PupilGrid::new(&PupilConfig::default(), &GeometryConfig::default(), 32);
         // 36 hexagons of 2.104 m² less the part of ring 1 under the 2.6 m obscuration.
         let hex = 3.0 * 3f64.sqrt() / 2.0 * 0.81;
         let area = grid.illuminated_area_m2();

@@ -1,4 +1,4 @@
-//! The Shack-Hartmann sensor: 20×20 lenslets, each imaging a spot onto 4×4
+//! The Shack-Hartmann sensor: lenslets (20×20 on Keck-II), each imaging a spot onto 4×4
 //! OCAM2k pixels. Each spot moves with the average wavefront slope over its
 //! subaperture (least-squares tilt of the illuminated samples, so partially
 //! lit subapertures and the phase finer than a lenslet — aliasing — are
@@ -6,22 +6,45 @@
 //! illuminated area. The spot's shape ([`crate::spot`]) is the lenslet's
 //! short exposure of the star or a Gaussian, integrated over each pixel.
 
-use crate::pupil::{PupilGrid, N_SUBAPERTURES, PITCH_M};
+use crate::pupil::PupilGrid;
 use crate::spot::{Spot, SpotPhysics};
 use config::{ShwfsConfig, SpotModel, StarConfig};
 use protocol::{FRAME_HEIGHT, FRAME_WIDTH};
 
 /// Pixels across one subaperture on the OCAM2k.
 pub const PIXELS_PER_SUBAPERTURE: usize = 4;
-/// Side of the region of interest holding the spots (80×80 pixels).
-pub const ROI: usize = N_SUBAPERTURES * PIXELS_PER_SUBAPERTURE;
-/// Top-left pixel of the ROI: centred in the 240×240 frame.
-pub const ROI_ORIGIN: (usize, usize) = ((FRAME_WIDTH - ROI) / 2, (FRAME_HEIGHT - ROI) / 2);
+/// The region of interest holding the spots: `side` × `side` pixels
+/// (80 × 80 on Keck-II) centred in the 240 × 240 frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Roi {
+    pub side: usize,
+    /// Top-left pixel (x, y) in the frame.
+    pub origin: (usize, usize),
+}
+
+impl Roi {
+    /// The ROI of `subapertures` lenslets across.
+    pub fn new(subapertures: usize) -> Roi {
+        let side = subapertures * PIXELS_PER_SUBAPERTURE;
+        assert!(
+            side <= FRAME_WIDTH.min(FRAME_HEIGHT),
+            "{subapertures} lenslets of {PIXELS_PER_SUBAPERTURE} pixels do not fit the frame"
+        );
+        Roi {
+            side,
+            origin: ((FRAME_WIDTH - side) / 2, (FRAME_HEIGHT - side) / 2),
+        }
+    }
+
+    pub fn pixels(&self) -> usize {
+        self.side * self.side
+    }
+}
 
 const ARCSEC_PER_RAD: f64 = 206_264.806;
 
 pub struct Subaperture {
-    /// Lenslet column and row, 0..20.
+    /// Lenslet column and row, 0..subapertures.
     pub ix: usize,
     pub iy: usize,
     pub illuminated_fraction: f64,
@@ -34,6 +57,7 @@ pub struct Subaperture {
 
 pub struct Shwfs {
     pub subapertures: Vec<Subaperture>,
+    pub roi: Roi,
     spot: Spot,
     pixel_scale_arcsec: f64,
     /// Pixels of spot shift per nm/m of wavefront slope.
@@ -52,10 +76,11 @@ impl Shwfs {
         frame_rate_hz: f64,
         r0_500nm_m: Option<f64>,
     ) -> Shwfs {
-        let sps = grid.n / N_SUBAPERTURES;
+        let across = grid.subapertures;
+        let sps = grid.n / across;
         let mut subapertures = Vec::new();
-        for iy in 0..N_SUBAPERTURES {
-            for ix in 0..N_SUBAPERTURES {
+        for iy in 0..across {
+            for ix in 0..across {
                 let mut samples = Vec::new();
                 for y in iy * sps..(iy + 1) * sps {
                     for x in ix * sps..(ix + 1) * sps {
@@ -82,17 +107,18 @@ impl Shwfs {
         let photons_per_subaperture = star.zero_point_photons_per_s_m2
             * 10f64.powf(-0.4 * star.magnitude_v)
             * star.throughput
-            * PITCH_M
-            * PITCH_M
+            * grid.pitch_m
+            * grid.pitch_m
             / frame_rate_hz;
         Shwfs {
             subapertures,
+            roi: Roi::new(across),
             spot: match cfg.spot {
                 SpotModel::Gaussian => {
                     Spot::gaussian(cfg.spot_fwhm_arcsec / cfg.pixel_scale_arcsec)
                 }
                 SpotModel::Physical => Spot::physical(&SpotPhysics {
-                    lenslet_m: PITCH_M,
+                    lenslet_m: grid.pitch_m,
                     pixel_scale_arcsec: cfg.pixel_scale_arcsec,
                     band_nm: cfg.band_nm,
                     r0_500nm_m,
@@ -105,7 +131,7 @@ impl Shwfs {
         }
     }
 
-    /// Expected photons per ROI pixel (`ROI × ROI`, row-major) for a residual
+    /// Expected photons per ROI pixel (row-major over the ROI) for a residual
     /// OPD (nm) on the phase grid; `flux_scale` 0 gives darkness.
     pub fn render(&self, opd_nm: &[f32], flux_scale: f64, photons: &mut [f32]) {
         photons.fill(0.0);
@@ -128,7 +154,7 @@ impl Shwfs {
             self.spot.pixel_fractions(cy, &mut ey);
             let flux = self.photons_per_subaperture * sub.illuminated_fraction * flux_scale;
             for (py, fy) in ey.iter().enumerate() {
-                let row = (sub.iy * p + py) * ROI + sub.ix * p;
+                let row = (sub.iy * p + py) * self.roi.side + sub.ix * p;
                 for (px, fx) in ex.iter().enumerate() {
                     photons[row + px] = (flux * fx * fy) as f32;
                 }
@@ -193,7 +219,11 @@ mod tests {
         // come from the geometry, not from the 8-sample grid: a 32-sample grid
         // gives the same set to within a few edge subapertures.
         let count = |sps| {
-            let grid = PupilGrid::new(&config::PupilConfig::default(), sps);
+            let grid = PupilGrid::new(
+                &config::PupilConfig::default(),
+                &config::GeometryConfig::default(),
+                sps,
+            );
             Shwfs::new(
                 &grid,
                 &ShwfsConfig::default(),
@@ -211,7 +241,7 @@ mod tests {
             shape: config::PupilShape::Circular,
             ..Default::default()
         };
-        let grid = PupilGrid::new(&disc, 8);
+        let grid = PupilGrid::new(&disc, &config::GeometryConfig::default(), 8);
         let n = Shwfs::new(
             &grid,
             &ShwfsConfig::default(),
@@ -227,7 +257,11 @@ mod tests {
 
     #[test]
     fn tilt_weights_recover_a_plane_exactly() {
-        let grid = PupilGrid::new(&config::PupilConfig::default(), 8);
+        let grid = PupilGrid::new(
+            &config::PupilConfig::default(),
+            &config::GeometryConfig::default(),
+            8,
+        );
         let w = Shwfs::new(
             &grid,
             &ShwfsConfig::default(),

@@ -4,20 +4,20 @@
 
 use crate::atmosphere::Atmosphere;
 use crate::camera::Ocam2k;
-use crate::dm::{valid_actuators, DelayedMirrors, Influence, ShapeBuilder, GRID_HALF};
-use crate::pupil::{PupilGrid, PITCH_M};
-use crate::shwfs::{Shwfs, PIXELS_PER_SUBAPERTURE, ROI, ROI_ORIGIN};
-use config::{Config, SimMode};
+use crate::dm::{DelayedMirrors, Influence, ShapeBuilder};
+use crate::pupil::PupilGrid;
+use crate::shwfs::{Shwfs, PIXELS_PER_SUBAPERTURE};
+use config::{Config, GeometryConfig, SimMode};
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
 use protocol::{
-    marechal_strehl, monotonic_ns, CameraFrame, DmCommand, TruthMetrics, DM_GRID,
-    STREHL_WAVELENGTH_NM,
+    marechal_strehl, monotonic_ns, CameraFrame, MirrorCommand, TruthMetrics, STREHL_WAVELENGTH_NM,
 };
 
-/// Least-squares fit of a phase on the full 21×21 grid of separable
-/// Gaussians: C = Fx Φ Fxᵀ with Fx = (GᵀG)⁻¹Gᵀ (21 × n). The bench injects the
-/// fitted shape on the 349 valid actuators.
+/// Least-squares fit of a phase on the full actuator grid (21×21 on
+/// Keck-II) of separable Gaussians: C = Fx Φ Fxᵀ with Fx = (GᵀG)⁻¹Gᵀ
+/// (across × n). The bench injects the fitted shape on the valid actuators.
 struct BenchFit {
+    across: usize,
     fx: Vec<f32>,
     tmp: Vec<f32>,
 }
@@ -25,46 +25,49 @@ struct BenchFit {
 impl BenchFit {
     fn new(influence: &Influence) -> BenchFit {
         let n = influence.n;
-        let g = |s: usize, a: usize| influence.weights[s * DM_GRID + a] as f64;
-        let mut gtg = faer::Mat::<f64>::zeros(DM_GRID, DM_GRID);
-        for a in 0..DM_GRID {
-            for b in 0..DM_GRID {
+        let across = influence.across;
+        let g = |s: usize, a: usize| influence.weights[s * across + a] as f64;
+        let mut gtg = faer::Mat::<f64>::zeros(across, across);
+        for a in 0..across {
+            for b in 0..across {
                 gtg[(a, b)] = (0..n).map(|s| g(s, a) * g(s, b)).sum();
             }
         }
-        let gt = faer::Mat::<f64>::from_fn(DM_GRID, n, |a, s| g(s, a));
+        let gt = faer::Mat::<f64>::from_fn(across, n, |a, s| g(s, a));
         let llt = gtg
             .llt(faer::Side::Lower)
             .expect("GᵀG is positive definite");
         let sol = faer::linalg::solvers::Solve::solve(&llt, &gt);
-        let fx = (0..DM_GRID)
+        let fx = (0..across)
             .flat_map(|a| (0..n).map(move |s| (a, s)))
             .map(|(a, s)| sol[(a, s)] as f32)
             .collect();
         BenchFit {
+            across,
             fx,
-            tmp: vec![0.0; n * DM_GRID],
+            tmp: vec![0.0; n * across],
         }
     }
 
-    /// Fit `phase` (n×n) into `grid` (21×21).
-    fn fit(&mut self, phase: &[f32], n: usize, grid: &mut [f32; DM_GRID * DM_GRID]) {
+    /// Fit `phase` (n×n) into `grid` (across × across).
+    fn fit(&mut self, phase: &[f32], n: usize, grid: &mut [f32]) {
+        let g = self.across;
         // tmp[y][i] = Σ_x Φ[y][x] Fx[i][x]
         for y in 0..n {
             let row = &phase[y * n..(y + 1) * n];
-            for i in 0..DM_GRID {
+            for i in 0..g {
                 let f = &self.fx[i * n..(i + 1) * n];
-                self.tmp[y * DM_GRID + i] = row.iter().zip(f).map(|(a, b)| a * b).sum();
+                self.tmp[y * g + i] = row.iter().zip(f).map(|(a, b)| a * b).sum();
             }
         }
         // grid[j][i] = Σ_y Fx[j][y] tmp[y][i]
-        for j in 0..DM_GRID {
-            for i in 0..DM_GRID {
+        for j in 0..g {
+            for i in 0..g {
                 let mut s = 0.0;
                 for y in 0..n {
-                    s += self.fx[j * n + y] * self.tmp[y * DM_GRID + i];
+                    s += self.fx[j * n + y] * self.tmp[y * g + i];
                 }
-                grid[j * DM_GRID + i] = s;
+                grid[j * g + i] = s;
             }
         }
     }
@@ -166,6 +169,7 @@ kernels::simd! {
 pub const MAX_SKIPPED_FRAMES: u64 = 10_000;
 
 pub struct SimulatedAo {
+    geometry: GeometryConfig,
     grid: PupilGrid,
     atmosphere: Atmosphere,
     shapes: ShapeBuilder,
@@ -184,9 +188,12 @@ pub struct SimulatedAo {
     mirror_opd: Vec<f32>,
     residual_opd: Vec<f32>,
     photons: Vec<f32>,
-    bench_grid: [f32; DM_GRID * DM_GRID],
+    /// Actuator-grid buffers (across × across): the bench's injected shape,
+    /// the fit it is cut from, and bench − mirror.
+    bench_grid: Vec<f32>,
+    bench_fit_grid: Vec<f32>,
     bench_command_nm: Vec<f32>,
-    diff_grid: [f32; DM_GRID * DM_GRID],
+    diff_grid: Vec<f32>,
     truth: TruthMetrics,
     grid_x: Vec<f32>,
     /// Nanoseconds spent in each part over all frames: atmosphere, wavefront
@@ -198,18 +205,19 @@ impl SimulatedAo {
     pub fn new(cfg: &Config) -> SimulatedAo {
         let s = &cfg.sim;
         let sps = s.samples_per_subaperture as usize;
-        let grid = PupilGrid::new(&s.pupil, sps);
+        let grid = PupilGrid::new(&s.pupil, &s.geometry, sps);
         let rate = cfg.control.frame_rate_hz;
         let atmosphere = Atmosphere::new(&s.turbulence, grid.n, grid.dx, rate, s.seed);
         let influence = Influence::gaussian(&grid, s.dm.coupling);
         let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
         let seeing = (s.mode == SimMode::Sky).then_some(s.turbulence.r0_m);
         let shwfs = Shwfs::new(&grid, &s.shwfs, &s.star, rate, seeing);
-        let mut simulated = vec![false; ROI * ROI];
+        let roi = shwfs.roi;
+        let mut simulated = vec![false; roi.pixels()];
         for sub in &shwfs.subapertures {
             for y in 0..PIXELS_PER_SUBAPERTURE {
                 for x in 0..PIXELS_PER_SUBAPERTURE {
-                    simulated[(sub.iy * PIXELS_PER_SUBAPERTURE + y) * ROI
+                    simulated[(sub.iy * PIXELS_PER_SUBAPERTURE + y) * roi.side
                         + sub.ix * PIXELS_PER_SUBAPERTURE
                         + x] = true;
                 }
@@ -220,6 +228,7 @@ impl SimulatedAo {
             s.noise,
             rate,
             s.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            roi,
             simulated,
         );
         // The brightest pixel of a spot centred on a pixel.
@@ -237,11 +246,15 @@ impl SimulatedAo {
         let n = grid.n;
         let latency = s.true_latency_frames(cfg.control.latency_frames);
         let grid_x = (0..n).map(|i| grid.x(i) as f32).collect();
+        let mirrors = DelayedMirrors::new(&s.dm, &s.geometry, latency);
+        let actuators = mirrors.actuators();
+        let grid_len = influence.across * influence.across;
         SimulatedAo {
+            geometry: s.geometry.clone(),
             pupil: PupilStatistics::new(&grid),
             atmosphere,
             shapes: ShapeBuilder::new(influence),
-            mirrors: DelayedMirrors::new(&s.dm, latency),
+            mirrors,
             shwfs,
             camera,
             bench,
@@ -252,10 +265,11 @@ impl SimulatedAo {
             atmosphere_opd: vec![0.0; n * n],
             mirror_opd: vec![0.0; n * n],
             residual_opd: vec![0.0; n * n],
-            photons: vec![0.0; ROI * ROI],
-            bench_grid: [0.0; DM_GRID * DM_GRID],
-            bench_command_nm: vec![0.0; protocol::N_ACTUATORS],
-            diff_grid: [0.0; DM_GRID * DM_GRID],
+            photons: vec![0.0; roi.pixels()],
+            bench_grid: vec![0.0; grid_len],
+            bench_fit_grid: vec![0.0; grid_len],
+            bench_command_nm: vec![0.0; actuators],
+            diff_grid: vec![0.0; grid_len],
             truth: TruthMetrics::default(),
             grid_x,
             grid,
@@ -281,13 +295,13 @@ impl SimulatedAo {
         self.shwfs.subapertures.len()
     }
 
-    /// Bench mode: the turbulence injected on the 349 actuators in the last frame, nm.
+    /// Bench mode: the turbulence injected on the valid actuators in the last frame, nm.
     pub fn bench_command_nm(&self) -> &[f32] {
         &self.bench_command_nm
     }
 
     /// The command that was on the mirrors during the last exposure.
-    pub fn on_mirror(&self) -> &DmCommand {
+    pub fn on_mirror(&self) -> &MirrorCommand {
         &self.mirrors.on_mirror
     }
 
@@ -297,10 +311,10 @@ impl SimulatedAo {
         let grid_index = self.mirrors.grid_index();
         match (&mut self.bench, science) {
             (Some(fit), true) => {
-                // Bench: fit the screens onto the DM, keep the 349 valid actuators.
+                // Bench: fit the screens onto the DM, keep the valid actuators.
                 self.atmosphere.sample(&mut self.atmosphere_opd);
-                let mut full = [0.0f32; DM_GRID * DM_GRID];
-                fit.fit(&self.atmosphere_opd, n, &mut full);
+                let full = &mut self.bench_fit_grid;
+                fit.fit(&self.atmosphere_opd, n, full);
                 self.bench_grid.fill(0.0);
                 for (k, &g) in grid_index.iter().enumerate() {
                     self.bench_grid[g] = full[g];
@@ -363,14 +377,16 @@ impl AoHardware for SimulatedAo {
                 .iter()
                 .map(|s| {
                     (
-                        ROI_ORIGIN.0 + s.ix * PIXELS_PER_SUBAPERTURE,
-                        ROI_ORIGIN.1 + s.iy * PIXELS_PER_SUBAPERTURE,
+                        self.shwfs.roi.origin.0 + s.ix * PIXELS_PER_SUBAPERTURE,
+                        self.shwfs.roi.origin.1 + s.iy * PIXELS_PER_SUBAPERTURE,
                     )
                 })
                 .collect(),
-            actuator_positions_m: valid_actuators()
-                .iter()
-                .map(|&(i, j)| (i as f64 * PITCH_M, j as f64 * PITCH_M))
+            actuator_positions_m: self
+                .geometry
+                .valid_actuators()
+                .into_iter()
+                .map(|a| self.geometry.actuator_position_m(a))
                 .collect(),
             stroke_nm: self.mirrors.stroke_nm(),
             tt_stroke_nm_per_m: self.mirrors.tt_stroke_nm_per_m(),
@@ -423,9 +439,8 @@ impl AoHardware for SimulatedAo {
         Ok(())
     }
 
-    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError> {
-        self.mirrors.receive(command);
-        Ok(())
+    fn apply_command(&mut self, command: &MirrorCommand) -> Result<(), HardwareError> {
+        self.mirrors.receive(command).map_err(HardwareError)
     }
 
     fn settle_frames(&self) -> usize {
@@ -457,6 +472,3 @@ impl AoHardware for SimulatedAo {
         self.mirrors.frames_ahead()
     }
 }
-
-#[allow(dead_code)]
-const _: () = assert!(GRID_HALF as usize * 2 + 1 == DM_GRID);

@@ -806,7 +806,7 @@ fn sigterm_during_calibration_exits_zero_and_sigusr1_never_kills() {
     let _one = serial();
     let site = Site::new("ctl-calib");
     let mut daemon = site.start(&["reconstructor.frames_per_poke=40"], &[]);
-    daemon.wait_for_log("simulated Keck-II ready", Duration::from_secs(60));
+    daemon.wait_for_log("simulated AO system ready", Duration::from_secs(60));
     daemon.signal(libc::SIGUSR1);
     std::thread::sleep(Duration::from_millis(300));
     daemon.signal(libc::SIGTERM);

@@ -21,7 +21,7 @@ use protocol::services::{
     decode_mirror_report, encode_mirror_report, light_source_code, light_source_from_code,
     FrameInfo, HardwareControl, HardwareGeometry, ServiceNames,
 };
-use protocol::{monotonic_ns, CameraFrame, DmCommand};
+use protocol::{monotonic_ns, CameraFrame, DmCommand, MirrorCommand};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -115,6 +115,8 @@ pub fn serve(
         Some(s) => Some(subaperture_rows(&*hw, "dead-subaperture", s)?),
         None => None,
     };
+    // The wire's commands as the hardware takes them (reused: no allocation per frame).
+    let mut applied = MirrorCommand::flat(protocol::N_ACTUATORS);
     while !stop.load(Ordering::Relaxed) {
         if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
@@ -131,13 +133,13 @@ pub fn serve(
         match &mut commands {
             Commands::Ring(ring) => {
                 while let Ok(c) = ring.pop() {
-                    apply(hw, &c, stuck)?;
+                    apply(hw, &c, stuck, &mut applied)?;
                 }
             }
             Commands::Service => {
                 if let Some(dm) = &dm {
                     while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
-                        apply(hw, s.payload(), stuck)?;
+                        apply(hw, s.payload(), stuck, &mut applied)?;
                     }
                 }
             }
@@ -267,16 +269,18 @@ fn subaperture_rows(
 
 /// Send a command to the mirrors; `stuck`: an actuator that stays flat
 /// whatever it is told (a test fault; checked against N_ACTUATORS at start).
-fn apply(hw: &mut dyn AoHardware, c: &DmCommand, stuck: Option<usize>) -> anyhow::Result<()> {
-    let result = match stuck {
-        Some(a) => {
-            let mut c = *c;
-            c.actuators_nm[a] = 0.0;
-            hw.apply_command(&c)
-        }
-        None => hw.apply_command(c),
-    };
-    result.map_err(|e| anyhow!("the mirrors refused a command: {e}"))
+fn apply(
+    hw: &mut dyn AoHardware,
+    c: &DmCommand,
+    stuck: Option<usize>,
+    applied: &mut MirrorCommand,
+) -> anyhow::Result<()> {
+    applied.assign_wire(c);
+    if let Some(a) = stuck {
+        applied.actuators_nm[a] = 0.0;
+    }
+    hw.apply_command(applied)
+        .map_err(|e| anyhow!("the mirrors refused a command: {e}"))
 }
 
 fn notify(n: &Notifier<ipc::Service>) {
@@ -428,9 +432,16 @@ impl AoHardware for RemoteHardware {
     /// Send the command, then drop the frames already waiting: they were
     /// exposed before it and would make calibration attribute the previous
     /// poke's slopes to this one. (The settle frames then cover the latency.)
-    fn apply_command(&mut self, command: &DmCommand) -> Result<(), HardwareError> {
+    fn apply_command(&mut self, command: &MirrorCommand) -> Result<(), HardwareError> {
+        let wire = command.to_wire().ok_or_else(|| {
+            HardwareError(format!(
+                "a command for {} actuators: the DM commands service carries {}",
+                command.actuators_nm.len(),
+                protocol::N_ACTUATORS
+            ))
+        })?;
         self.commands
-            .send_copy(*command)
+            .send_copy(wire)
             .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:?}")))?;
         while let Ok(Some(_)) = self.frames.receive() {}
         Ok(())

@@ -83,6 +83,9 @@ pub enum Hardware {
 /// Run the service until SIGINT/SIGTERM (or `opts.max_frames`) on the
 /// hardware `service.hardware` names.
 pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
+    if cfg.service.hardware == HardwarePlacement::Embedded {
+        check_wire_geometry(cfg)?;
+    }
     run_with(cfg, opts, |stop| match cfg.service.hardware {
         HardwarePlacement::Embedded => {
             let (mut hw, pipeline) = crate::summary::build_until(cfg, Some(stop))?;
@@ -91,6 +94,20 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
         }
         HardwarePlacement::External => Ok(Hardware::External),
     })
+}
+
+/// The iceoryx2 services carry [`protocol::N_ACTUATORS`] actuators in each
+/// DM command and telemetry frame: a simulated geometry with another count
+/// runs in process only, for now.
+pub fn check_wire_geometry(cfg: &Config) -> anyhow::Result<()> {
+    let m = cfg.sim.geometry.valid_actuators().len();
+    if m != protocol::N_ACTUATORS {
+        anyhow::bail!(
+            "sim.geometry drives {m} actuators, but the iceoryx2 services (DM commands and telemetry) carry {}: the service runs Keck-II's geometry only, for now. Run this geometry in process with `pwfcd simulate` or `pwfcd experiment onoff` (README, \"HAKA scale\")",
+            protocol::N_ACTUATORS
+        );
+    }
+    Ok(())
 }
 
 /// Run the service on the hardware `make` sets up, once the single-daemon
@@ -403,6 +420,7 @@ pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
 
 /// `pwfcd hardware`: the simulated camera and DM as their own process.
 pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
+    check_wire_geometry(cfg)?;
     iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     // A crashed camera's publisher would hold the camera service's one slot.

@@ -13,7 +13,7 @@ use iceoryx2::prelude::*;
 use protocol::services::{
     ControllerMode, FrameInfo, FrameMetrics, ServiceNames, TelemetryHeader, MAX_SLOPES,
 };
-use protocol::{monotonic_ns, CameraFrame, DmCommand, StepMetrics, N_ACTUATORS};
+use protocol::{monotonic_ns, CameraFrame, DmCommand, MirrorCommand, StepMetrics, N_ACTUATORS};
 use rtc::filter::Filter;
 use rtc::{ControlLaw, Pipeline};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -290,8 +290,10 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     }
     let ports = open_ports(cfg, names, matches!(ctx.commands, CommandSink::Service))?;
     let hooks = ctx.hooks;
+    // The pipeline's command: made (and freed) outside the watched loop.
+    let mut command = MirrorCommand::flat(ctx.pipeline.actuators());
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        run_loop(cfg, &ports, &mut ctx)
+        run_loop(cfg, &ports, &mut ctx, &mut command)
     }));
     if let Some(h) = hooks {
         (h.end)();
@@ -331,7 +333,12 @@ fn send(sink: &mut CommandSink, ports: &Ports, command: DmCommand) {
     }
 }
 
-fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<()> {
+fn run_loop(
+    cfg: &Config,
+    ports: &Ports,
+    ctx: &mut RtContext,
+    command: &mut MirrorCommand,
+) -> anyhow::Result<()> {
     let period = cfg.frame_period_ns();
     let measure_cpu = cfg.realtime.measure_cpu_time;
     let stale_ns = u64::from(cfg.realtime.stale_after_frames) * period;
@@ -339,7 +346,9 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
     let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
     let mut paused = false;
     let full_scale = cfg.sim.camera.full_scale_adu();
-    let mut command = DmCommand::default();
+    // The command's wire form (the services carry N_ACTUATORS:
+    // service::run refused any other geometry).
+    let mut wire = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
     // The subscriber connects to the camera's publisher on its first
@@ -460,7 +469,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             let metrics = frame_metrics(ctx, &counters, &admitted, &info, step, 0, true, 0);
             let in_force = DmCommand {
                 frame_counter: admitted.k,
-                ..command
+                ..wire
             };
             if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &in_force).is_err() {
                 counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
@@ -480,12 +489,13 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             .report_mirror(protocol::services::decode_mirror_report(
                 info.mirror_command_frame,
             ));
-        ctx.pipeline.command(frame, &mut command);
+        ctx.pipeline.command(frame, command);
 
         // 3. The command out; then what it did not need (the residual, the
         //    POL and the history, the frame's saturated pixels).
         command.timestamp_ns = monotonic_ns();
-        send(&mut ctx.commands, ports, command);
+        command.write_wire(&mut wire);
+        send(&mut ctx.commands, ports, wire);
         let published = monotonic_ns();
         count_saturated(&ctx.pipeline, frame, full_scale, &counters);
         drop(sample);
@@ -518,7 +528,7 @@ fn run_loop(cfg: &Config, ports: &Ports, ctx: &mut RtContext) -> anyhow::Result<
             missed,
             compute_cpu_ns,
         );
-        if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &command).is_err() {
+        if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &wire).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
         }
 
