@@ -187,6 +187,10 @@ pub struct PredictorConfig {
     /// Lets max_validation_score exceed 1 (filters worse than the pure
     /// delay go live): for tests of the machinery, like loop.allow_unstable.
     pub allow_worse_than_delay: bool,
+    /// Train in the POL's this many leading EOFs (0: the actuators' space).
+    pub modes: u32,
+    /// With `modes`: modes per block predicted from their own history (0: all at once).
+    pub block_modes: u32,
 }
 
 impl Default for PredictorConfig {
@@ -205,6 +209,8 @@ impl Default for PredictorConfig {
             rebuild_interval_s: 120.0,
             max_validation_score: 1.0,
             allow_worse_than_delay: false,
+            modes: 0,
+            block_modes: 0,
         }
     }
 }
@@ -1062,6 +1068,23 @@ impl Config {
             10.0,
             "a new filter is used only if its held-out error is below this fraction of the pure delay's",
         );
+        if p.modes > 0 {
+            v.range(
+                "predictor.modes",
+                p.modes as f64,
+                1.0,
+                100_000.0,
+                "the POL's leading EOFs the filter is trained in (0: the actuators' space)",
+            );
+            if p.compensate_control_law {
+                v.push(
+                    "predictor.modes",
+                    p.modes as f64,
+                    "0 with predictor.compensate_control_law = true",
+                    "training in modes is open-loop only (the filter predicts x_{k+τ}): set predictor.compensate_control_law = false",
+                );
+            }
+        }
         if p.max_validation_score > 1.0 && !p.allow_worse_than_delay {
             v.push(
                 "predictor.max_validation_score",

@@ -389,3 +389,20 @@ fn geometry_counts_its_actuators() {
         "{err}"
     );
 }
+
+/// Training in modes is open-loop only: asking for it with closed-loop
+/// training is an error that names the key and says what to set.
+#[test]
+fn modes_refuse_closed_loop_training() {
+    let err = Config::embedded(&[
+        "predictor.modes=10".into(),
+        "predictor.compensate_control_law=true".into(),
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("predictor.modes") && err.contains("compensate_control_law = false"),
+        "{err}"
+    );
+    assert!(Config::embedded(&["predictor.modes=10".into()]).is_ok());
+}

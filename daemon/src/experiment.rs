@@ -315,7 +315,7 @@ fn table_markdown(
             r.strehl_median
         );
     }
-    s += &format!("\nMedian and STD are of the per-frame RMS of the SHWFS (reconstructed) residual over the 349 actuators. The first {discard_per_switch} frames after each switch ({discarded} in all) were discarded.\n");
+    s += &format!("\nMedian and STD are of the per-frame RMS of the SHWFS (reconstructed) residual over the DM's actuators (349 on Keck-II, 2 724 at HAKA's order). The first {discard_per_switch} frames after each switch ({discarded} in all) were discarded.\n");
     s
 }
 
@@ -373,17 +373,25 @@ pub fn onoff(
     user_set_alpha: bool,
 ) -> anyhow::Result<()> {
     let mut cfg = cfg.clone();
+    // Training in modes is open-loop only: the paper's m and α go with it.
+    let paper = a.paper || cfg.predictor.modes > 0;
+    if paper && !a.paper {
+        tracing::info!(
+            modes = cfg.predictor.modes,
+            "training in modes is open-loop (the filter predicts x_{{k+τ}}): the paper's m and α unless set"
+        );
+    }
     if !user_set_mix {
-        cfg.predictor.mix = if a.paper { PAPER_MIX } else { BEST_MIX };
+        cfg.predictor.mix = if paper { PAPER_MIX } else { BEST_MIX };
     }
     if !user_set_alpha {
-        cfg.predictor.alpha_relative = if a.paper {
+        cfg.predictor.alpha_relative = if paper {
             PAPER_ALPHA_RELATIVE
         } else {
             BEST_ALPHA_RELATIVE
         };
     }
-    if !a.paper {
+    if !paper {
         // Closed-loop training is right for every m (the paper's run keeps the
         // paper's training for x_{k+τ} unless the configuration asks otherwise).
         cfg.predictor.compensate_control_law = true;

@@ -172,7 +172,7 @@ pub struct Summary {
     pub frame_rate_hz: f64,
     pub gain: f64,
     pub latency_frames: f64,
-    /// RMS of the reconstructed residual over the 349 actuators (piston, tip/tilt removed), nm.
+    /// RMS of the reconstructed residual over the actuators (piston, tip/tilt removed), nm.
     pub residual_rms_nm: Stat,
     pub true_residual_rms_nm: Stat,
     pub true_residual_rms_no_tt_nm: Stat,

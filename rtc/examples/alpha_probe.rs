@@ -29,6 +29,8 @@ fn main() {
             remove_mean: false,
             law: None,
             max_score: 1.0,
+            modes: 0,
+            block_modes: 0,
         };
         let f = match train(&rec, &params, 1000, 1) {
             Ok(f) => f,

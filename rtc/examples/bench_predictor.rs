@@ -41,6 +41,8 @@ fn main() {
         remove_mean: false,
         law: None,
         max_score: 1.0,
+        modes: 0,
+        block_modes: 0,
     };
     let f = train(&rec, &params, 5000, 1).unwrap();
     println!(

@@ -27,6 +27,8 @@ fn main() {
         remove_mean: false,
         law: None,
         max_score: 1.0,
+        modes: 0,
+        block_modes: 0,
     };
     let frames = l + n - 1 + p.lookahead();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);

@@ -535,31 +535,49 @@ pub fn normal_over_pieces(
     p: &TrainingParams,
     par: Par,
 ) -> Option<(Normal, usize, usize)> {
-    let mut sum: Option<Normal> = None;
-    let (mut samples, mut used) = (0, 0);
-    for piece in pieces {
-        let frames = piece.len() / m;
-        let Some(window) = p.full_window(frames) else {
-            continue;
-        };
-        let normal = match p.law {
+    sum_over_pieces(
+        pieces,
+        |piece| piece.len() / m,
+        p,
+        |piece, window| match p.law {
             // Closed-loop training: regress the residual u on the history x̃ as the law filters them.
             Some(law) => {
                 let w = law.common_sequence(piece, m, mean);
                 normal_law(w.as_ref(), &law, p, window, par)
             }
             None => {
+                let frames = piece.len() / m;
                 let x = Mat::<f64>::from_fn(m, frames, |r, c| piece[c * m + r] as f64 - mean[r]);
                 normal_fast(x.as_ref(), x.as_ref(), p, window, par)
             }
+        },
+    )
+}
+
+/// The normal equations of `p` summed over `pieces` of `frames(piece)`
+/// frames each, `normal(piece, window)` giving one piece's over its full
+/// window; pieces too short for a sample are skipped. Returns the sum, the
+/// samples and the pieces used.
+pub fn sum_over_pieces<T>(
+    pieces: &[T],
+    frames: impl Fn(&T) -> usize,
+    p: &TrainingParams,
+    normal: impl Fn(&T, crate::predictor::Window) -> Normal,
+) -> Option<(Normal, usize, usize)> {
+    let mut sum: Option<Normal> = None;
+    let (mut samples, mut used) = (0, 0);
+    for piece in pieces {
+        let Some(window) = p.full_window(frames(piece)) else {
+            continue;
         };
+        let n = normal(piece, window);
         samples += window.count;
         used += 1;
         sum = Some(match sum {
-            None => normal,
+            None => n,
             Some(s) => Normal {
-                ddt: s.ddt + normal.ddt,
-                pdt: s.pdt + normal.pdt,
+                ddt: s.ddt + n.ddt,
+                pdt: s.pdt + n.pdt,
             },
         });
     }
@@ -621,9 +639,16 @@ pub fn train_segments(
             }
         }
     }
-    let (normal, samples, segments_used) =
-        normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
-    let (f, alpha) = solve(&normal, p)?;
+    let (f, alpha, samples, segments_used) = if p.modes > 0 {
+        let (modal, samples, used) = crate::modal::train_pieces(&pieces, m, &mean, p, par)?;
+        let f = modal.basis.expand_with_persistence(modal.f.as_ref(), par);
+        (f, modal.alpha, samples, used)
+    } else {
+        let (normal, samples, used) =
+            normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
+        let (f, alpha) = solve(&normal, p)?;
+        (f, alpha, samples, used)
+    };
     let last_trained = match split_frame {
         0 => segments[split_segment - 1].last_frame(),
         o => segments[split_segment].first_frame + o as u64 - 1,
@@ -779,6 +804,8 @@ mod tests {
             remove_mean: false,
             law: None,
             max_score: 1.0,
+            modes: 0,
+            block_modes: 0,
         };
         // Frames 120..123 and 200 lost.
         let ranges = [0..120, 123..200, 201..300];
@@ -855,6 +882,8 @@ mod tests {
             remove_mean: false,
             law: Some(law),
             max_score: 10.0,
+            modes: 0,
+            block_modes: 0,
         };
         let record = |r: std::ops::Range<usize>| PolRecord {
             actuators: m,
@@ -1000,6 +1029,8 @@ mod tests {
                 remove_mean: true,
                 law: Some(law),
                 max_score: 1.0,
+                modes: 0,
+                block_modes: 0,
             };
             let filter = train(&record, &p, 20_000, 1).unwrap();
             let (a, b, gm) = (leak - g * mix, g * (1.0 - mix), g * mix);
@@ -1059,6 +1090,8 @@ mod tests {
             remove_mean: false,
             law: Some(law),
             max_score: 1.0,
+            modes: 0,
+            block_modes: 0,
         };
         let filter = train(&record, &p, 5_000, 1).expect("a stable law's filter is kept");
         let v = filter.meta.validation;

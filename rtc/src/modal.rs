@@ -18,7 +18,7 @@
 //! the modes).
 
 use crate::predictor::{
-    normal_fast, solve, solve_regularised, Normal, Regularisation, TrainingParams, Window,
+    absolute_alpha, normal_fast, solve, solve_regularised, Normal, Regularisation, TrainingParams,
 };
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, Side};
@@ -103,12 +103,20 @@ impl ModalBasis {
     /// F = B·F_y·(I_n ⊗ Bᵀ): a modal filter (K × nK) in the actuators'
     /// space (M × nM). For tests and small M; the real-time form applies
     /// the three factors.
-    pub fn expand(&self, f_y: MatRef<'_, f64>) -> Mat<f64> {
+    pub fn expand(&self, f_y: MatRef<'_, f64>, par: Par) -> Mat<f64> {
         let (m, k) = (self.actuators(), self.len());
         assert_eq!(f_y.nrows(), k, "F_y must have K rows");
         assert_eq!(f_y.ncols() % k, 0, "F_y must be K × nK");
         let n = f_y.ncols() / k;
-        let bf = &self.modes * f_y; // M × nK
+        let mut bf = Mat::<f64>::zeros(m, n * k);
+        matmul(
+            bf.as_mut(),
+            Accum::Replace,
+            self.modes.as_ref(),
+            f_y,
+            1.0,
+            par,
+        );
         let mut f = Mat::<f64>::zeros(m, n * m);
         for j in 0..n {
             matmul(
@@ -117,8 +125,28 @@ impl ModalBasis {
                 bf.as_ref().submatrix(0, j * k, m, k),
                 self.modes.transpose(),
                 1.0,
-                Par::Seq,
+                par,
             );
+        }
+        f
+    }
+
+    /// F = B·F_y·(I_n ⊗ Bᵀ) + (I − B·Bᵀ) at lag 0: the modal filter in the
+    /// actuators' space, holding the part of x_k outside the modes as it is
+    /// (persistence) instead of predicting it zero.
+    pub fn expand_with_persistence(&self, f_y: MatRef<'_, f64>, par: Par) -> Mat<f64> {
+        let m = self.actuators();
+        let mut f = self.expand(f_y, par);
+        matmul(
+            f.as_mut().submatrix_mut(0, 0, m, m),
+            Accum::Add,
+            self.modes.as_ref(),
+            self.modes.transpose(),
+            -1.0,
+            par,
+        );
+        for i in 0..m {
+            f[(i, i)] += 1.0;
         }
         f
     }
@@ -133,31 +161,62 @@ pub struct ModalFilter {
     pub alpha: f64,
 }
 
-/// Train the EOF filter of `p` on the `k` leading modes of `x` (M × T) over
-/// window `w`: the basis from the frames the window reads, then
-/// [`normal_fast`] and [`solve`] on y = Bᵀx. `alpha_relative` is relative
-/// to the modal normal matrix, as in the actuators' space.
-pub fn train_modal(
-    x: MatRef<'_, f64>,
+/// Open-loop training of `p` in the `p.modes` leading EOFs of POL `pieces`
+/// (each frames × M, row-major by frame; `mean` removed first), for
+/// [`crate::filter::train_segments`]: the basis from all their frames, the
+/// normal equations over the pieces in the modes, the whole modal solve or
+/// `p.block_modes` blocks of it ([`solve_blocks`], at the whole solve's α),
+/// F_y (K × nK; zeros off the blocks). Its filter in the actuators' space is
+/// [`ModalBasis::expand_with_persistence`]. Returns it with the samples and
+/// pieces used.
+pub fn train_pieces(
+    pieces: &[&[f32]],
+    m: usize,
+    mean: &[f64],
     p: &TrainingParams,
-    w: Window,
-    k: usize,
     par: Par,
-) -> Result<ModalFilter, String> {
-    let first = w.first + 1 - p.history;
-    let last = w.first + w.count + p.lookahead();
-    if last > x.ncols() {
-        return Err(format!(
-            "the window needs {last} frames, the POL has {}",
-            x.ncols()
-        ));
+) -> Result<(ModalFilter, usize, usize), String> {
+    if p.law.is_some() {
+        return Err("training in modes (predictor.modes > 0) is open-loop only: set predictor.compensate_control_law = false".into());
     }
-    let basis = ModalBasis::leading(x.subcols(first, last - first), k, par)?;
-    let y = basis.project(x, par);
-    let normal = normal_fast(y.as_ref(), y.as_ref(), p, w, par);
+    let k = p.modes;
+    let frames: usize = pieces.iter().map(|d| d.len() / m).sum();
+    let mut x = Mat::<f64>::zeros(m, frames);
+    for (c, frame) in pieces.iter().flat_map(|d| d.chunks_exact(m)).enumerate() {
+        for r in 0..m {
+            x[(r, c)] = frame[r] as f64 - mean[r];
+        }
+    }
+    let basis = ModalBasis::leading(x.as_ref(), k, par)
+        .map_err(|e| format!("{e} (predictor.modes must be at most the actuators)"))?;
+    let y = basis.project(x.as_ref(), par);
+    drop(x);
+    // The pieces' columns of y, for the same normal equations in the modes.
+    let mut spans = Vec::with_capacity(pieces.len());
+    let mut c = 0;
+    for piece in pieces {
+        spans.push((c, piece.len() / m));
+        c += piece.len() / m;
+    }
+    let (normal, samples, used) = crate::filter::sum_over_pieces(
+        &spans,
+        |&(_, t)| t,
+        p,
+        |&(c, t), window| {
+            let piece = y.as_ref().subcols(c, t);
+            normal_fast(piece, piece, p, window, par)
+        },
+    )
+    .ok_or("no complete training sample")?;
     drop(y);
-    let (f, alpha) = solve(&normal, p)?;
-    Ok(ModalFilter { basis, f, alpha })
+    let (f, alpha) = if p.block_modes == 0 || p.block_modes >= k {
+        solve(&normal, p)?
+    } else {
+        let alpha = absolute_alpha(&normal, p);
+        let blocks = solve_blocks(&normal, p.history, p.block_modes, alpha, p.regularisation)?;
+        (blocks.dense(), alpha)
+    };
+    Ok((ModalFilter { basis, f, alpha }, samples, used))
 }
 
 /// A modal filter whose modes are predicted in blocks of consecutive modes,
@@ -234,7 +293,7 @@ pub fn solve_blocks(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::predictor::normal_direct;
+    use crate::predictor::{normal_direct, Window};
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
 
@@ -263,11 +322,25 @@ mod tests {
                 x[(a, c)] += 0.05 * e;
             }
         }
-        x
+        // f32 values, as a POL record holds them (train_pieces reads f32).
+        Mat::from_fn(m, t, |r, c| x[(r, c)] as f32 as f64)
     }
 
     fn params(history: usize, alpha_relative: f64) -> TrainingParams {
         TrainingParams::open_loop(history, 2.0, alpha_relative)
+    }
+
+    /// [`train_pieces`] on all of `x` (M × T) as one piece, in `k` modes:
+    /// the window is the full one, `p.full_window(T)`.
+    fn train_modal(x: MatRef<'_, f64>, p: &TrainingParams, k: usize) -> ModalFilter {
+        let m = x.nrows();
+        let piece: Vec<f32> = (0..x.ncols())
+            .flat_map(|c| (0..m).map(move |r| x[(r, c)] as f32))
+            .collect();
+        let p = TrainingParams { modes: k, ..*p };
+        train_pieces(&[&piece], m, &vec![0.0; m], &p, Par::Seq)
+            .unwrap()
+            .0
     }
 
     /// ‖P − F D‖² over the window, from the direct formation.
@@ -304,8 +377,8 @@ mod tests {
         let p = params(n, 1e-3);
         let w = p.full_window(x.ncols()).unwrap();
         let full = full_filter(x.as_ref(), &p, w);
-        let modal = train_modal(x.as_ref(), &p, w, m, Par::Seq).unwrap();
-        let f = modal.basis.expand(modal.f.as_ref());
+        let modal = train_modal(x.as_ref(), &p, m);
+        let f = modal.basis.expand(modal.f.as_ref(), Par::Seq);
         let scale = (0..full.ncols())
             .flat_map(|c| (0..m).map(move |r| (r, c)))
             .map(|(r, c)| full[(r, c)].abs())
@@ -333,8 +406,8 @@ mod tests {
         let r_full = residual(x.as_ref(), full.as_ref(), &p, w);
         let mut last = f64::INFINITY;
         for k in [3, 6, 10] {
-            let modal = train_modal(x.as_ref(), &p, w, k, Par::Seq).unwrap();
-            let f = modal.basis.expand(modal.f.as_ref());
+            let modal = train_modal(x.as_ref(), &p, k);
+            let f = modal.basis.expand(modal.f.as_ref(), Par::Seq);
             let r_modal = residual(x.as_ref(), f.as_ref(), &p, w);
             let bbt = &modal.basis.modes * modal.basis.modes.transpose();
             let mut projected = Mat::<f64>::zeros(m, n * m);
@@ -418,5 +491,88 @@ mod tests {
             }
         }
         assert!(b.variance.windows(2).all(|v| v[0] >= v[1]));
+    }
+
+    /// Training in modes through [`crate::filter::train_segments`]
+    /// (predictor.modes): with every mode it is the actuators' space filter
+    /// (B·Bᵀ = I: no persistence term); with fewer, a wavefront outside the
+    /// modes is held as it is (persistence) and one inside them predicted as
+    /// the modal filter F_y predicts it, all within f32 storage.
+    #[test]
+    fn modal_training_gives_a_filter_in_the_actuators_space() {
+        use crate::filter::{train_segments, PolRecord};
+        let (m, n, frames, held_out) = (12, 3, 1200, 200);
+        let x = structured(m, frames, 3);
+        let record = PolRecord {
+            actuators: m,
+            first_frame: 0,
+            data: (0..frames)
+                .flat_map(|c| (0..m).map(move |r| (r, c)))
+                .map(|(r, c)| x[(r, c)] as f32)
+                .collect(),
+        };
+        let p = params(n, 1e-3);
+        let train = |modes: usize| {
+            let p = TrainingParams { modes, ..p };
+            train_segments(
+                std::slice::from_ref(&record),
+                &p,
+                held_out,
+                1,
+                Par::Seq,
+                None,
+            )
+            .unwrap()
+        };
+        let (full, all) = (train(0), train(m));
+        let scale = full.matrix.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+        let diff = full
+            .matrix
+            .iter()
+            .zip(&all.matrix)
+            .fold(0.0f32, |a, (u, v)| a.max((u - v).abs()));
+        assert!(diff < 1e-4 * scale, "all modes {diff} against {scale}");
+
+        let k = 4;
+        let few = train(k);
+        let p = TrainingParams { modes: k, ..p };
+        let trained = &record.data[..(frames - held_out) * m];
+        let (modal, _, _) = train_pieces(&[trained], m, &vec![0.0; m], &p, Par::Seq).unwrap();
+        let b = &modal.basis.modes;
+        let apply = |v: &[f64]| -> Vec<f64> {
+            let mut h = vec![0.0f32; n * m];
+            for (h, v) in h.iter_mut().zip(v) {
+                *h = *v as f32;
+            }
+            let mut out = vec![0.0f32; m];
+            few.predict(&h, &mut out);
+            out.iter()
+                .zip(&few.bias)
+                .map(|(o, b)| (o - b) as f64)
+                .collect()
+        };
+        // Outside the modes: (I − B Bᵀ) e₀, held.
+        let mut outside: Vec<f64> = (0..m).map(|r| -b[(r, 0)] * b[(0, 0)]).collect();
+        for j in 1..k {
+            for (r, o) in outside.iter_mut().enumerate() {
+                *o -= b[(r, j)] * b[(0, j)];
+            }
+        }
+        outside[0] += 1.0;
+        for (got, want) in apply(&outside).iter().zip(&outside) {
+            assert!(
+                (got - want).abs() < 1e-5,
+                "outside the modes: {got} vs {want}"
+            );
+        }
+        // Mode 0 at lag 0: B·F_y[:, 0].
+        let mode0: Vec<f64> = (0..m).map(|r| b[(r, 0)]).collect();
+        for (r, got) in apply(&mode0).iter().enumerate() {
+            let want: f64 = (0..k).map(|i| b[(r, i)] * modal.f[(i, 0)]).sum();
+            assert!(
+                (got - want).abs() < 1e-5,
+                "mode 0, actuator {r}: {got} vs {want}"
+            );
+        }
     }
 }

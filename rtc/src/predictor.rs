@@ -39,6 +39,12 @@ pub struct TrainingParams {
     /// A filter is accepted only if its held-out error is below this
     /// fraction of the pure delay's (1: it must beat the delay).
     pub max_score: f64,
+    /// Train in the POL's `modes` leading EOFs ([`crate::modal`]; open-loop
+    /// training only); 0: in the actuators' space.
+    pub modes: usize,
+    /// With `modes`: predict each block of this many consecutive modes from
+    /// its own modes' history ([`crate::modal::solve_blocks`]); 0: all together.
+    pub block_modes: usize,
 }
 
 /// A causal rational filter y = (num/den)·x, den[0] = 1.
@@ -209,6 +215,8 @@ impl TrainingParams {
             remove_mean: false,
             law: None,
             max_score: 1.0,
+            modes: 0,
+            block_modes: 0,
         }
     }
 
@@ -223,6 +231,8 @@ impl TrainingParams {
             remove_mean: p.remove_mean,
             law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
             max_score: p.max_validation_score,
+            modes: p.modes as usize,
+            block_modes: p.block_modes as usize,
         }
     }
 
@@ -570,9 +580,7 @@ fn rank_one(
 
 /// Solve for F (M × nM) from the normal matrices. Returns F and the absolute α.
 pub fn solve(normal: &Normal, p: &TrainingParams) -> Result<(Mat<f64>, f64), String> {
-    let mn = normal.ddt.nrows();
-    let mean_diag = (0..mn).map(|i| normal.ddt[(i, i)]).sum::<f64>() / mn as f64;
-    let alpha = p.alpha_relative * mean_diag;
+    let alpha = absolute_alpha(normal, p);
     let f = solve_regularised(
         normal.ddt.clone(),
         normal.pdt.transpose().to_owned(),
@@ -580,6 +588,13 @@ pub fn solve(normal: &Normal, p: &TrainingParams) -> Result<(Mat<f64>, f64), Str
         p.regularisation,
     )?;
     Ok((f, alpha))
+}
+
+/// α: `p.alpha_relative` times the mean diagonal of D Dᵀ.
+pub fn absolute_alpha(normal: &Normal, p: &TrainingParams) -> f64 {
+    let mn = normal.ddt.nrows();
+    let mean_diag = (0..mn).map(|i| normal.ddt[(i, i)]).sum::<f64>() / mn as f64;
+    p.alpha_relative * mean_diag
 }
 
 /// F (rows × cols) from (D Dᵀ + αI) Fᵀ = (P Dᵀ)ᵀ (+ α·F₀ᵀ toward

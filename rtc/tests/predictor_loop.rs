@@ -174,6 +174,8 @@ fn bench_ratio(profile: &str) -> f64 {
         remove_mean: false,
         law: None,
         max_score: 1.0,
+        modes: 0,
+        block_modes: 0,
     };
     let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
     println!(
