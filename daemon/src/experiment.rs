@@ -435,9 +435,19 @@ pub fn onoff(
         meta.id,
         meta.horizon_frames,
         if meta.law.is_some() {
-            "trained for the control law"
+            "trained for the control law".to_string()
+        } else if meta.modes > 0 {
+            format!(
+                "trained for x_{{k+τ}} in the POL's {} leading modes ({})",
+                meta.modes,
+                match meta.block_modes {
+                    0 => "all together".to_string(),
+                    1 => "each mode from its own history".to_string(),
+                    b => format!("blocks of {b} modes"),
+                }
+            )
         } else {
-            "trained for x_{k+τ}"
+            "trained for x_{k+τ}".to_string()
         },
         meta.validation.describe(),
         meta.alpha,

@@ -130,6 +130,12 @@ pub struct FilterMeta {
     #[serde(default = "one")]
     pub training_segments: usize,
     pub validation: Validation,
+    /// Trained in the POL's this many leading modes (0: the actuators' space).
+    #[serde(default)]
+    pub modes: usize,
+    /// With `modes`: modes per block predicted from their own history (0: all together).
+    #[serde(default)]
+    pub block_modes: usize,
 }
 
 fn one() -> usize {
@@ -279,6 +285,8 @@ impl Filter {
                 outputs_restricted: false,
                 trained_on: [0, 0],
                 training_segments: 1,
+                modes: 0,
+                block_modes: 0,
                 validation: Validation {
                     frames: 0,
                     filter_rms_nm: f64::NAN,
@@ -688,6 +696,8 @@ pub fn train_segments(
             outputs_restricted: false,
             trained_on: [segments[0].first_frame, last_trained],
             training_segments: segments_used,
+            modes: p.modes,
+            block_modes: if p.modes > 0 { p.block_modes } else { 0 },
             validation: Validation {
                 frames: 0,
                 filter_rms_nm: f64::NAN,
