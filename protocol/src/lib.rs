@@ -219,3 +219,38 @@ pub fn monotonic_ns() -> u64 {
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A command of N_ACTUATORS goes to the wire and back unchanged, in
+    /// place (its buffer reused); one of another size is refused.
+    #[test]
+    fn mirror_commands_cross_the_wire_unchanged() {
+        let mut c = MirrorCommand::flat(N_ACTUATORS);
+        c.frame_counter = 7;
+        c.timestamp_ns = 11;
+        c.tip_tilt_nm_per_m = [1.5, -2.5];
+        for (a, v) in c.actuators_nm.iter_mut().enumerate() {
+            *v = a as f32 * 0.25 - 40.0;
+        }
+        let wire = c.to_wire().expect("349 actuators fit the wire");
+        let mut back = MirrorCommand::flat(N_ACTUATORS);
+        let buffer = back.actuators_nm.as_ptr();
+        back.assign_wire(&wire);
+        assert_eq!(back, c);
+        assert_eq!(
+            back.actuators_nm.as_ptr(),
+            buffer,
+            "assign_wire reallocated"
+        );
+        assert_eq!(MirrorCommand::from(&wire), c);
+
+        let haka = MirrorCommand::flat(2724);
+        let mut untouched = wire;
+        assert!(haka.to_wire().is_none());
+        assert!(!haka.write_wire(&mut untouched));
+        assert_eq!(untouched, wire);
+    }
+}

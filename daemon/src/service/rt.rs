@@ -494,7 +494,8 @@ fn run_loop(
         // 3. The command out; then what it did not need (the residual, the
         //    POL and the history, the frame's saturated pixels).
         command.timestamp_ns = monotonic_ns();
-        command.write_wire(&mut wire);
+        let written = command.write_wire(&mut wire);
+        debug_assert!(written, "service::run admits only N_ACTUATORS");
         send(&mut ctx.commands, ports, wire);
         let published = monotonic_ns();
         count_saturated(&ctx.pipeline, frame, full_scale, &counters);
