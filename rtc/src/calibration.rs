@@ -26,6 +26,11 @@ pub struct Calibration {
     pub slaved: Vec<usize>,
     pub stroke_nm: f32,
     pub tt_stroke_nm_per_m: f32,
+    /// The noise of each interaction-matrix entry as calibration estimated it,
+    /// px per nm (RMS; NaN where the matrix was not measured here): from
+    /// what push and pull leave of the reference when added, which holds
+    /// their noise and none of the response.
+    pub interaction_noise_px_per_nm: f64,
 }
 
 /// Projector that removes piston and tip/tilt from actuator vectors.
@@ -113,6 +118,10 @@ impl Calibration {
             Pokes::Hadamard => m.next_power_of_two(),
         };
         let progress = Progress::new(patterns);
+        // Σ over pokes and slopes of ((push + pull)/2 − reference)²: the
+        // response cancels, the noise stays (1.5× a response's, in variance:
+        // both averages and the reference's).
+        let mut sum_residual_sq = 0.0f64;
         // Hadamard: y[i · P + p], slope i's response to pattern p (push − pull, per nm).
         let mut y = match rc.pokes {
             Pokes::Single => Vec::new(),
@@ -137,6 +146,7 @@ impl Calibration {
             }
             settle_and_average(hw, &mut command, &mut frame, &mut minus)?;
             for i in 0..2 * n {
+                sum_residual_sq += ((plus[i] + minus[i]) / 2.0 - reference[i]).powi(2);
                 let response = (plus[i] - minus[i]) / (2.0 * poke);
                 match rc.pokes {
                     Pokes::Single => interaction[(i, p)] = response,
@@ -183,7 +193,16 @@ impl Calibration {
             [(-tt_im[1][1] / det) as f32, (tt_im[0][1] / det) as f32],
             [(tt_im[1][0] / det) as f32, (-tt_im[0][0] / det) as f32],
         ];
-        Self::from_interaction(
+        // A response (push − pull)/2 has a third of the sum residual's
+        // variance; an entry is one response over the poke (single pokes) or
+        // the mean of P of them (Hadamard).
+        let residual_var = sum_residual_sq / (patterns * 2 * n) as f64;
+        let averaged = match rc.pokes {
+            Pokes::Single => 1.0,
+            Pokes::Hadamard => patterns as f64,
+        };
+        let noise = (residual_var / 3.0 / (poke * poke) / averaged).sqrt();
+        let mut cal = Self::from_interaction(
             centroider,
             reference.iter().map(|&v| v as f32).collect(),
             interaction,
@@ -193,7 +212,43 @@ impl Calibration {
             rc.slave_threshold,
             geometry.stroke_nm,
             geometry.tt_stroke_nm_per_m,
-        )
+        )?;
+        cal.interaction_noise_px_per_nm = noise;
+        cal.judge_noise(rc.pokes);
+        Ok(cal)
+    }
+
+    /// Log the interaction matrix's signal against its estimated noise;
+    /// warn, saying what to change, where the noise rivals the signal.
+    fn judge_noise(&self, pokes: Pokes) {
+        let im = &self.interaction;
+        let mut norms: Vec<f64> = (0..im.ncols())
+            .map(|a| {
+                (0..im.nrows())
+                    .map(|i| im[(i, a)].powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        norms.sort_by(|a, b| a.total_cmp(b));
+        let median = norms[norms.len() / 2];
+        let noise = self.interaction_noise_px_per_nm * (im.nrows() as f64).sqrt();
+        let snr = median / noise;
+        if snr < 3.0 {
+            tracing::warn!(
+                column_snr = format!("{snr:.1}"),
+                "the interaction matrix is mostly noise: the median actuator's column is {snr:.1}× its noise; {}",
+                match pokes {
+                    Pokes::Single => "set reconstructor.pokes = \"hadamard\" (every actuator in every pattern) or raise reconstructor.frames_per_poke",
+                    Pokes::Hadamard => "raise reconstructor.frames_per_poke or reconstructor.poke_nm, or use a brighter calibration source",
+                }
+            );
+        } else {
+            tracing::info!(
+                column_snr = format!("{snr:.1}"),
+                "interaction matrix: the median actuator's column is {snr:.1}× its noise"
+            );
+        }
     }
 
     /// Build the control matrix R = −Π_act · S · pinv_k(Π_s · IM · Π_act · S) · Π_s,
@@ -272,6 +327,7 @@ impl Calibration {
             slaved,
             stroke_nm,
             tt_stroke_nm_per_m,
+            interaction_noise_px_per_nm: f64::NAN,
         })
     }
 }

@@ -1,20 +1,23 @@
 //! Calibration by Hadamard patterns against calibration by single pokes, on
-//! the simulator: the same interaction matrix, with √P less noise.
+//! the simulator: the same interaction matrix, with √P less noise, and the
+//! noise calibration estimates for itself against the noise measured.
 
 use config::{Config, Pokes};
 use faer::Mat;
 use rtc::Calibration;
 use sim::SimulatedAo;
 
-fn interaction(pokes: Pokes, noise: bool) -> Mat<f64> {
+fn calibrate(pokes: Pokes, noise: bool) -> Calibration {
     let mut cfg = Config::default();
     cfg.sim.noise = noise;
     cfg.reconstructor.pokes = pokes;
     cfg.reconstructor.frames_per_poke = 1;
     cfg.reconstructor.poke_nm = 100.0;
-    Calibration::measure(&mut SimulatedAo::new(&cfg), &cfg)
-        .expect("calibration")
-        .interaction
+    Calibration::measure(&mut SimulatedAo::new(&cfg), &cfg).expect("calibration")
+}
+
+fn interaction(pokes: Pokes, noise: bool) -> Mat<f64> {
+    calibrate(pokes, noise).interaction
 }
 
 fn rms(m: &Mat<f64>) -> f64 {
@@ -35,8 +38,25 @@ fn hadamard_patterns_measure_the_same_matrix_with_root_p_less_noise() {
     // odd-order non-linearity left by push-pull grows).
     assert!(difference < 0.03, "{difference}");
 
-    let single_error = rms(&(&interaction(Pokes::Single, true) - &single));
-    let hadamard_error = rms(&(&interaction(Pokes::Hadamard, true) - &hadamard));
+    let (noisy_single, noisy_hadamard) = (
+        calibrate(Pokes::Single, true),
+        calibrate(Pokes::Hadamard, true),
+    );
+    let single_error = rms(&(&noisy_single.interaction - &single));
+    let hadamard_error = rms(&(&noisy_hadamard.interaction - &hadamard));
+    // Calibration's own estimate of that error, from push + pull − 2·reference,
+    // against the error measured here against the noiseless matrix.
+    for (cal, error) in [
+        (&noisy_single, single_error),
+        (&noisy_hadamard, hadamard_error),
+    ] {
+        let estimate = cal.interaction_noise_px_per_nm;
+        println!("estimated noise {estimate:.3e} px/nm, measured {error:.3e}");
+        assert!(
+            estimate > 0.7 * error && estimate < 1.4 * error,
+            "{estimate} vs {error}"
+        );
+    }
     let ratio = single_error / hadamard_error;
     let expected = 512f64.sqrt();
     println!("noise: single {single_error:.3e}, Hadamard {hadamard_error:.3e} px/nm; ratio {ratio:.1} (√512 = {expected:.1})");
