@@ -222,16 +222,7 @@ impl Calibration {
     /// warn, saying what to change, where the noise rivals the signal.
     fn judge_noise(&self, pokes: Pokes) {
         let im = &self.interaction;
-        let mut norms: Vec<f64> = (0..im.ncols())
-            .map(|a| {
-                (0..im.nrows())
-                    .map(|i| im[(i, a)].powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            })
-            .collect();
-        norms.sort_by(|a, b| a.total_cmp(b));
-        let median = norms[norms.len() / 2];
+        let median = median_of(column_norms(im));
         let noise = self.interaction_noise_px_per_nm * (im.nrows() as f64).sqrt();
         let snr = median / noise;
         if snr < 3.0 {
@@ -341,17 +332,8 @@ fn slave_map(
     threshold: f64,
 ) -> (Mat<f64>, Vec<usize>) {
     let m = positions.len();
-    let norms: Vec<f64> = (0..m)
-        .map(|a| {
-            (0..interaction.nrows())
-                .map(|i| interaction[(i, a)].powi(2))
-                .sum::<f64>()
-                .sqrt()
-        })
-        .collect();
-    let mut sorted = norms.clone();
-    sorted.sort_by(|a, b| a.total_cmp(b));
-    let median = sorted[m / 2];
+    let norms = column_norms(interaction);
+    let median = median_of(norms.clone());
     let slaved: Vec<usize> = (0..m).filter(|&a| norms[a] < threshold * median).collect();
     let masters: Vec<usize> = (0..m).filter(|a| !slaved.contains(a)).collect();
     let pitch = actuator_pitch(positions);
@@ -423,6 +405,24 @@ impl Progress {
             );
         }
     }
+}
+
+/// The Euclidean norm of each column: an actuator's response over all slopes.
+fn column_norms(interaction: &Mat<f64>) -> Vec<f64> {
+    (0..interaction.ncols())
+        .map(|a| {
+            (0..interaction.nrows())
+                .map(|i| interaction[(i, a)].powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect()
+}
+
+/// The upper median (the middle value, or the upper of the two middle ones).
+fn median_of(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
 }
 
 /// The actuator pitch: the distance from the first actuator to its nearest neighbour, m.
