@@ -4,7 +4,7 @@
 //!
 //! Only the pixels of the valid subapertures are simulated (the pixels the
 //! RTC reads); the rest of the 240×240 frame, including unused parts of the
-//! 80×80 spot region, holds the bias level.
+//! spot region (80×80 on Keck-II), holds the bias level.
 
 use crate::random::{exp_nonpositive, ln_unit, normals, Draws};
 use crate::shwfs::Roi;
