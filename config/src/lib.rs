@@ -504,8 +504,13 @@ impl GeometryConfig {
 
     /// Position (x, y) on the primary of grid actuator (column, row), m.
     pub fn actuator_position_m(&self, (i, j): (usize, usize)) -> (f64, f64) {
-        let c = (self.actuators_across() as f64 - 1.0) / 2.0;
-        ((i as f64 - c) * self.pitch_m, (j as f64 - c) * self.pitch_m)
+        (self.actuator_offset_m(i), self.actuator_offset_m(j))
+    }
+
+    /// Position on the primary of grid column (or row) `index`, m: the
+    /// grid is centred, one pitch between actuators.
+    pub fn actuator_offset_m(&self, index: usize) -> f64 {
+        (index as f64 - (self.actuators_across() as f64 - 1.0) / 2.0) * self.pitch_m
     }
 }
 

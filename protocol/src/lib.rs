@@ -156,14 +156,6 @@ impl MirrorCommand {
     }
 }
 
-impl From<&DmCommand> for MirrorCommand {
-    fn from(wire: &DmCommand) -> MirrorCommand {
-        let mut c = MirrorCommand::flat(N_ACTUATORS);
-        c.assign_wire(wire);
-        c
-    }
-}
-
 /// What the hard-real-time step measured on one frame.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
@@ -245,7 +237,6 @@ mod tests {
             buffer,
             "assign_wire reallocated"
         );
-        assert_eq!(MirrorCommand::from(&wire), c);
 
         let haka = MirrorCommand::flat(2724);
         let mut untouched = wire;

@@ -122,11 +122,8 @@ impl Calibration {
         // response cancels, the noise stays (1.5× a response's, in variance:
         // both averages and the reference's).
         let mut sum_residual_sq = 0.0f64;
-        // Hadamard: y[i · P + p], slope i's response to pattern p (push − pull, per nm).
-        let mut y = match rc.pokes {
-            Pokes::Single => Vec::new(),
-            Pokes::Hadamard => vec![0.0f64; 2 * n * patterns],
-        };
+        // y[i · P + p]: slope i's response to pattern p (push − pull, per nm).
+        let mut y = vec![0.0f64; 2 * n * patterns];
         for p in 0..patterns {
             progress.at(p);
             match rc.pokes {
@@ -147,21 +144,22 @@ impl Calibration {
             settle_and_average(hw, &mut command, &mut frame, &mut minus)?;
             for i in 0..2 * n {
                 sum_residual_sq += ((plus[i] + minus[i]) / 2.0 - reference[i]).powi(2);
-                let response = (plus[i] - minus[i]) / (2.0 * poke);
-                match rc.pokes {
-                    Pokes::Single => interaction[(i, p)] = response,
-                    Pokes::Hadamard => y[i * patterns + p] = response,
-                }
+                y[i * patterns + p] = (plus[i] - minus[i]) / (2.0 * poke);
             }
         }
-        if rc.pokes == Pokes::Hadamard {
-            // y_i[p] = Σ_a IM[i][a]·H[a][p] and H·H = P·I: IM[i][a] = (H·y_i)[a] / P.
-            for i in 0..2 * n {
-                let row = &mut y[i * patterns..(i + 1) * patterns];
-                walsh_hadamard(row);
-                for a in 0..m {
-                    interaction[(i, a)] = row[a] / patterns as f64;
+        for i in 0..2 * n {
+            let row = &mut y[i * patterns..(i + 1) * patterns];
+            // Single pokes: pattern a is actuator a. Hadamard: y_i[p] =
+            // Σ_a IM[i][a]·H[a][p] and H·H = P·I, so IM[i][a] = (H·y_i)[a] / P.
+            let scale = match rc.pokes {
+                Pokes::Single => 1.0,
+                Pokes::Hadamard => {
+                    walsh_hadamard(row);
+                    1.0 / patterns as f64
                 }
+            };
+            for a in 0..m {
+                interaction[(i, a)] = row[a] * scale;
             }
         }
         command.actuators_nm.fill(0.0);

@@ -24,18 +24,17 @@ pub struct Influence {
 impl Influence {
     pub fn gaussian(grid: &PupilGrid, coupling: f64) -> Influence {
         // exp(−p²/(2σ²)) = coupling.
-        let pitch = grid.pitch_m;
-        let sigma_m = pitch / (2.0 * (1.0 / coupling).ln()).sqrt();
+        let geometry = &grid.geometry;
+        let sigma_m = geometry.pitch_m / (2.0 * (1.0 / coupling).ln()).sqrt();
         let n = grid.n;
-        let across = grid.subapertures + 1;
-        let centre = grid.subapertures as f64 / 2.0;
+        let across = geometry.actuators_across();
         let mut weights = vec![0.0f32; n * across];
         let mut ranges = vec![(0, 0); n];
         for s in 0..n {
             let x = grid.x(s);
             let (mut lo, mut hi) = (across, 0);
             for a in 0..across {
-                let xa = (a as f64 - centre) * pitch;
+                let xa = geometry.actuator_offset_m(a);
                 let w = (-(x - xa).powi(2) / (2.0 * sigma_m * sigma_m)).exp();
                 if w > 1e-4 {
                     weights[s * across + a] = w as f32;
@@ -169,7 +168,6 @@ impl DelayedMirrors {
         }
         let slot = (command.frame_counter % self.slots.len() as u64) as usize;
         let (counter, c) = &mut self.slots[slot];
-        *counter = u64::MAX;
         c.assign(command);
         let mut clipped = 0;
         for a in c.actuators_nm.iter_mut() {
@@ -210,10 +208,7 @@ impl DelayedMirrors {
         match latest {
             Some((j, a)) if *j as i64 == newer => {
                 m.assign(a);
-                let older = newer - 1;
-                let slot = &self.slots[(older.max(0) as u64 % self.slots.len() as u64) as usize];
-                if f > 0.0 && older >= 0 && slot.0 == older as u64 {
-                    let b = &slot.1;
+                if let Some(b) = command_for(&self.slots, newer - 1).filter(|_| f > 0.0) {
                     for (x, y) in m.actuators_nm.iter_mut().zip(&b.actuators_nm) {
                         *x = (1.0 - f) * *x + f * y;
                     }
@@ -255,6 +250,15 @@ impl DelayedMirrors {
     }
 }
 
+/// The command received for frame `frame`, if its slot still holds it.
+fn command_for(slots: &[(u64, MirrorCommand)], frame: i64) -> Option<&MirrorCommand> {
+    if frame < 0 {
+        return None;
+    }
+    let slot = &slots[(frame as u64 % slots.len() as u64) as usize];
+    (slot.0 == frame as u64).then_some(&slot.1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -278,7 +282,7 @@ mod tests {
             8,
         );
         let inf = Influence::gaussian(&grid, 0.15);
-        let pitch = grid.pitch_m;
+        let pitch = grid.geometry.pitch_m;
         assert!((inf.sigma_m / pitch - 0.513).abs() < 0.001);
         let sigma = inf.sigma_m;
         let mut b = ShapeBuilder::new(inf);

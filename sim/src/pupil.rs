@@ -13,10 +13,8 @@ pub struct PupilGrid {
     pub n: usize,
     /// Sample spacing, m.
     pub dx: f64,
-    /// Lenslets across the array (sim.geometry.subapertures).
-    pub subapertures: usize,
-    /// Subaperture and actuator pitch, m.
-    pub pitch_m: f64,
+    /// The lenslet array and DM it spans (sim.geometry).
+    pub geometry: GeometryConfig,
     /// `mask[y * n + x]`: the sample is in the light.
     pub mask: Vec<bool>,
 }
@@ -46,8 +44,7 @@ impl PupilGrid {
         PupilGrid {
             n,
             dx,
-            subapertures,
-            pitch_m: geometry.pitch_m,
+            geometry: geometry.clone(),
             mask,
         }
     }

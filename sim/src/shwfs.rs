@@ -76,7 +76,7 @@ impl Shwfs {
         frame_rate_hz: f64,
         r0_500nm_m: Option<f64>,
     ) -> Shwfs {
-        let across = grid.subapertures;
+        let across = grid.geometry.subapertures as usize;
         let sps = grid.n / across;
         let mut subapertures = Vec::new();
         for iy in 0..across {
@@ -107,8 +107,8 @@ impl Shwfs {
         let photons_per_subaperture = star.zero_point_photons_per_s_m2
             * 10f64.powf(-0.4 * star.magnitude_v)
             * star.throughput
-            * grid.pitch_m
-            * grid.pitch_m
+            * grid.geometry.pitch_m
+            * grid.geometry.pitch_m
             / frame_rate_hz;
         Shwfs {
             subapertures,
@@ -118,7 +118,7 @@ impl Shwfs {
                     Spot::gaussian(cfg.spot_fwhm_arcsec / cfg.pixel_scale_arcsec)
                 }
                 SpotModel::Physical => Spot::physical(&SpotPhysics {
-                    lenslet_m: grid.pitch_m,
+                    lenslet_m: grid.geometry.pitch_m,
                     pixel_scale_arcsec: cfg.pixel_scale_arcsec,
                     band_nm: cfg.band_nm,
                     r0_500nm_m,

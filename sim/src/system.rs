@@ -7,7 +7,7 @@ use crate::camera::Ocam2k;
 use crate::dm::{DelayedMirrors, Influence, ShapeBuilder};
 use crate::pupil::PupilGrid;
 use crate::shwfs::{Shwfs, PIXELS_PER_SUBAPERTURE};
-use config::{Config, GeometryConfig, SimMode};
+use config::{Config, SimMode};
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
 use protocol::{
     marechal_strehl, monotonic_ns, CameraFrame, MirrorCommand, TruthMetrics, STREHL_WAVELENGTH_NM,
@@ -169,7 +169,6 @@ kernels::simd! {
 pub const MAX_SKIPPED_FRAMES: u64 = 10_000;
 
 pub struct SimulatedAo {
-    geometry: GeometryConfig,
     grid: PupilGrid,
     atmosphere: Atmosphere,
     shapes: ShapeBuilder,
@@ -250,7 +249,6 @@ impl SimulatedAo {
         let actuators = mirrors.actuators();
         let grid_len = influence.across * influence.across;
         SimulatedAo {
-            geometry: s.geometry.clone(),
             pupil: PupilStatistics::new(&grid),
             atmosphere,
             shapes: ShapeBuilder::new(influence),
@@ -383,10 +381,11 @@ impl AoHardware for SimulatedAo {
                 })
                 .collect(),
             actuator_positions_m: self
+                .grid
                 .geometry
                 .valid_actuators()
                 .into_iter()
-                .map(|a| self.geometry.actuator_position_m(a))
+                .map(|a| self.grid.geometry.actuator_position_m(a))
                 .collect(),
             stroke_nm: self.mirrors.stroke_nm(),
             tt_stroke_nm_per_m: self.mirrors.tt_stroke_nm_per_m(),
