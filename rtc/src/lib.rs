@@ -7,6 +7,7 @@ pub mod calibration;
 pub mod centroid;
 pub mod filter;
 pub mod gain;
+pub mod lags;
 pub mod law;
 pub mod modal;
 pub mod pipeline;

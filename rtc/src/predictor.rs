@@ -8,14 +8,16 @@
 //!
 //! Block (i, j) of D Dᵀ is Σ_k x_{k−i} x_{k−j}ᵀ: the lag-(j−i) covariance
 //! over the sample window shifted by i. Block j of P Dᵀ is Σ_k x_{k+s} x_{k−j}ᵀ
-//! (s = ⌊τ⌋, ⌊τ⌋+1): lag s+j over the window shifted by −s. So one GEMM per
-//! lag, 0 … n−1+⌈τ⌉, gives every block after sliding its window with rank-one
-//! boundary updates: (n+⌈τ⌉)·2M²N flops instead of (Mn)²N.
+//! (s = ⌊τ⌋, ⌊τ⌋+1): lag s+j over the window shifted by −s. So the lag
+//! products 0 … n−1+⌈τ⌉ over one window give every block after sliding it
+//! with rank-one boundary updates. One GEMM per lag would cost
+//! (n+⌈τ⌉)·2M²N flops instead of the direct (Mn)²N; [`crate::lags`] forms
+//! them all together by FFT over tiles of the window, ≈ 4.2·M²N flops.
 
+use crate::lags::lag_products;
 use crate::law::fractional_offsets;
 pub use crate::law::ControlLaw;
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Mat, MatRef, Par};
 
 /// Toward what a large α pulls the filter: the configuration's type, one for
 /// the whole system (config, training, filter metadata).
@@ -350,34 +352,31 @@ pub fn normal_fast(
         && x.row_stride() == target.row_stride()
         && x.col_stride() == target.col_stride();
     let max_lag = n - 1 + shifts.iter().map(|s| s.0).max().unwrap_or(0);
-    let mut normal = Normal::zeros(m, n);
-    let mut s = Mat::<f64>::zeros(m, m);
+    // Where each lag's products go: products of x with itself, and (when
+    // the targets come from another sequence) of the target with x.
+    let mut xx: Vec<Vec<Use>> = vec![Vec::new(); max_lag + 1];
+    let mut tx: Vec<Vec<Use>> = vec![Vec::new(); max_lag + 1];
     for lag in 0..=max_lag {
         // Window starts at which this lag's covariance is needed, and where it goes.
-        let mut gram: Vec<Use> = Vec::new();
         if lag < n {
             for i in 0..n - lag {
-                gram.push(Use::plain(k0 - i, Block::Gram { i, j: i + lag }, 1.0));
+                xx[lag].push(Use::plain(k0 - i, Block::Gram { i, j: i + lag }, 1.0));
             }
         }
-        let mut targets: Vec<Use> = Vec::new();
         for &(shift, weight) in &shifts {
             if lag >= shift && lag - shift < n {
-                targets.push(Use::plain(
+                let into = if same { &mut xx } else { &mut tx };
+                into[lag].push(Use::plain(
                     k0 + shift,
                     Block::Target { j: lag - shift },
                     weight,
                 ));
             }
         }
-        if same {
-            gram.extend(targets);
-            lagged(&mut s, x, x, lag, w.count, &gram, &mut normal, par);
-        } else {
-            lagged(&mut s, x, x, lag, w.count, &gram, &mut normal, par);
-            lagged(&mut s, target, x, lag, w.count, &targets, &mut normal, par);
-        }
     }
+    let mut normal = Normal::zeros(m, n);
+    place_lags(x, x, w.count, &xx, &mut normal, par);
+    place_lags(target, x, w.count, &tx, &mut normal, par);
     mirror_gram(&mut normal, m, n);
     normal
 }
@@ -386,8 +385,9 @@ pub fn normal_fast(
 /// through the law's common denominator ([`ControlLaw::common_sequence`]).
 /// Both regressed sequences are short FIR filters of w (x̃ = gm·Λ(z)·w,
 /// u = (1 − a·z⁻¹)·w), so every block of D̃ D̃ᵀ and U D̃ᵀ is a weighted sum
-/// of lag covariances of w alone: one GEMM per lag, 0 … n + L (13 at
-/// n = 10, L = 2) in place of the 2n that x̃ and u as two sequences need.
+/// of lag covariances of w alone: its lag products 0 … n + L (13 at
+/// n = 10, L = 2, [`crate::lags`]) in place of the cross products of x̃ and u
+/// as two sequences.
 /// Equal to [`normal_direct`] on [`ControlLaw::sequences`] to rounding (test).
 pub fn normal_law(
     w: MatRef<'_, f64>,
@@ -446,13 +446,13 @@ pub fn normal_law(
         terms.iter().all(|(lag, u)| u.start >= *lag),
         "the window starts before the law's taps reach"
     );
-    let mut normal = Normal::zeros(m, n);
-    let mut s = Mat::<f64>::zeros(m, m);
     let max_lag = terms.iter().map(|t| t.0).max().unwrap_or(0);
-    for lag in 0..=max_lag {
-        let uses: Vec<Use> = terms.iter().filter(|t| t.0 == lag).map(|t| t.1).collect();
-        lagged(&mut s, w, w, lag, win.count, &uses, &mut normal, par);
+    let mut by_lag: Vec<Vec<Use>> = vec![Vec::new(); max_lag + 1];
+    for (lag, u) in terms {
+        by_lag[lag].push(u);
     }
+    let mut normal = Normal::zeros(m, n);
+    place_lags(w, w, win.count, &by_lag, &mut normal, par);
     mirror_gram(&mut normal, m, n);
     normal
 }
@@ -472,58 +472,63 @@ fn mirror_gram(normal: &mut Normal, m: usize, n: usize) {
     }
 }
 
-/// Σ_{q=a}^{a+count−1} y_q x_{q−lag}ᵀ for every window start a that `uses`
-/// names: one GEMM at the lowest start, then rank-one slides, each result
-/// added where its use says.
-#[allow(clippy::too_many_arguments)]
-fn lagged(
-    s: &mut Mat<f64>,
+/// Σ_{q=a}^{a+count−1} y_q x_{q−lag}ᵀ for every lag and window start a that
+/// `uses_by_lag` names, each added where its use says. The products over one
+/// common window come from [`lag_products`] (its FFT where that is cheaper);
+/// each lag's product then slides up to its uses' starts by rank-one updates.
+fn place_lags(
     y: MatRef<'_, f64>,
     x: MatRef<'_, f64>,
-    lag: usize,
     count: usize,
-    uses: &[Use],
+    uses_by_lag: &[Vec<Use>],
     normal: &mut Normal,
     par: Par,
 ) {
     let m = x.nrows();
-    let (Some(lo), Some(hi)) = (
-        uses.iter().map(|u| u.start).min(),
-        uses.iter().map(|u| u.start).max(),
+    let used = || {
+        uses_by_lag
+            .iter()
+            .enumerate()
+            .filter(|(_, uses)| !uses.is_empty())
+    };
+    let (Some(max_lag), Some(p0)) = (
+        used().map(|(lag, _)| lag).max(),
+        used()
+            .flat_map(|(lag, uses)| uses.iter().map(move |u| u.start - lag))
+            .min(),
     ) else {
         return;
     };
-    matmul(
-        s.as_mut(),
-        Accum::Replace,
-        y.subcols(lo, count),
-        x.subcols(lo - lag, count).transpose(),
-        1.0,
-        par,
-    );
-    for a in lo..=hi {
-        if a > lo {
-            // Slide the window up by one: drop q = a−1, add q = a+count−1.
-            rank_one(s, y, x, a - 1, a - 1 - lag, -1.0);
-            rank_one(s, y, x, a + count - 1, a + count - 1 - lag, 1.0);
-        }
-        for u in uses.iter().filter(|u| u.start == a) {
-            let mut dst = match u.block {
-                Block::Gram { i, j } => normal.ddt.as_mut().submatrix_mut(i * m, j * m, m, m),
-                Block::Target { j } => normal.pdt.as_mut().submatrix_mut(0, j * m, m, m),
-            };
-            let src = if u.transpose {
-                s.as_ref().transpose()
-            } else {
-                s.as_ref()
-            };
-            // Down the destination's columns (column-major).
-            for c in 0..m {
-                dst.as_mut()
-                    .col_mut(c)
-                    .iter_mut()
-                    .zip(src.col(c).iter())
-                    .for_each(|(d, &v)| *d += u.coef * v);
+    let products = lag_products(y, x, p0, count, max_lag, par);
+    for (lag, (mut s, uses)) in products.into_iter().zip(uses_by_lag).enumerate() {
+        let Some(hi) = uses.iter().map(|u| u.start).max() else {
+            continue;
+        };
+        // The product starts at q = p0 + lag.
+        for a in p0 + lag..=hi {
+            if a > p0 + lag {
+                // Slide the window up by one: drop q = a−1, add q = a+count−1.
+                rank_one(&mut s, y, x, a - 1, a - 1 - lag, -1.0);
+                rank_one(&mut s, y, x, a + count - 1, a + count - 1 - lag, 1.0);
+            }
+            for u in uses.iter().filter(|u| u.start == a) {
+                let mut dst = match u.block {
+                    Block::Gram { i, j } => normal.ddt.as_mut().submatrix_mut(i * m, j * m, m, m),
+                    Block::Target { j } => normal.pdt.as_mut().submatrix_mut(0, j * m, m, m),
+                };
+                let src = if u.transpose {
+                    s.as_ref().transpose()
+                } else {
+                    s.as_ref()
+                };
+                // Down the destination's columns (column-major).
+                for c in 0..m {
+                    dst.as_mut()
+                        .col_mut(c)
+                        .iter_mut()
+                        .zip(src.col(c).iter())
+                        .for_each(|(d, &v)| *d += u.coef * v);
+                }
             }
         }
     }
@@ -687,6 +692,61 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Windows long enough that the lag products go by FFT
+    /// ([`crate::lags`]): the open-loop, two-sequence and control-law
+    /// formations against the direct one at n = 10.
+    #[test]
+    fn formations_by_fft_equal_direct() {
+        use crate::lags::LagMethod;
+        let (m, frames) = (20usize, 2_400usize);
+        let x = random(m, frames, 21);
+        let u = random(m, frames, 22);
+        let law = ControlLaw {
+            gain: 0.5,
+            leak: 0.99,
+            mix: 0.7,
+            latency_frames: 1.6,
+            tip_tilt: Default::default(),
+        };
+        for (tau, law) in [(2.0, None), (1.6, Some(law))] {
+            let p = TrainingParams {
+                law,
+                ..params(10, tau)
+            };
+            let w = p.full_window(frames).unwrap();
+            let method = LagMethod::choose(m, m, w.count, 10 - 1 + p.lookahead());
+            assert!(matches!(method, LagMethod::Fft { .. }), "{method:?}");
+            let target = if law.is_some() {
+                u.as_ref()
+            } else {
+                x.as_ref()
+            };
+            let d = normal_direct(x.as_ref(), target, &p, w);
+            let f = normal_fast(x.as_ref(), target, &p, w, Par::Seq);
+            let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
+            assert!(e1 < 1e-10 && e2 < 1e-10, "τ = {tau}: {e1:e} {e2:e}");
+        }
+        let record: Vec<f32> = (0..frames)
+            .flat_map(|k| (0..m).map(move |r| (k, r)))
+            .map(|(k, r)| x[(r, k)] as f32)
+            .collect();
+        let mean = vec![0.0; m];
+        let (xt, ut) = law.sequences(&record, m, &mean);
+        let wl = law.common_sequence(&record, m, &mean);
+        let p = TrainingParams {
+            law: Some(law),
+            ..params(10, law.latency_frames)
+        };
+        let win = p.full_window(frames).unwrap();
+        let d = normal_direct(xt.as_ref(), ut.as_ref(), &p, win);
+        let f = normal_law(wl.as_ref(), &law, &p, win, Par::Seq);
+        let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
+        assert!(
+            e1 < 1e-10 && e2 < 1e-10,
+            "the law's formation: {e1:e} {e2:e}"
+        );
     }
 
     /// Closed-loop training from the one sequence w = x/A against the direct
