@@ -1,23 +1,41 @@
 //! Filter build time at Keck size: M = 349, n = 10, l = 60 000, τ = 2, the
 //! fast lag-covariance formation against the direct D Dᵀ, plus the Cholesky
 //! solve, and the closed-loop training for the control law g = 0.5, m = 1
-//! (filtering the POL once through the law's denominator, then one GEMM per
-//! lag of that one sequence, `normal_law`; beside it the formation on the
-//! two filtered sequences it replaced, and the direct formation on them). Beside the build: its GFLOP/s against faer's own matmul on the
-//! same shapes in the same run (the limit on this machine), and the filter's
-//! relative difference from the one the direct formation gives. Prints one
-//! JSON object.
-//! `cargo run --release -p pwfc-rtc --example filter_build_bench [-- --skip-direct]`
+//! (filtering the POL once through the law's denominator, then the lag
+//! products of that one sequence, `normal_law`; beside it the formation on
+//! the two filtered sequences it replaced, and the direct formation on them).
+//! Beside the build, its rates against faer's own matmul in the same run
+//! (the limit on this machine): the GEMM-equivalent rate (one M × l × M
+//! GEMM per lag, the flops the formation replaces) against matmul on those
+//! shapes, and the actual rate (the flops the chosen method spends,
+//! `LagMethod::flops`) against matmul on the FFT's spectral shapes; and the
+//! filter's relative difference from the one the direct formation gives.
+//! Prints one JSON object.
+//! The open-loop formations, fast and direct, are timed `--repeat` times
+//! (3 unless told) and their medians compared; every run's time is printed.
+//! `cargo run --release -p pwfc-rtc --example filter_build_bench [-- --skip-direct] [--repeat R]`
 use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
+use rtc::lags::LagMethod;
 use rtc::predictor::{
     normal_direct, normal_fast, normal_law, solve, ControlLaw, Regularisation, TrainingParams,
 };
 use std::time::Instant;
 
 fn main() {
-    let skip_direct = std::env::args().any(|a| a == "--skip-direct");
+    let args: Vec<String> = std::env::args().collect();
+    let skip_direct = args.iter().any(|a| a == "--skip-direct");
+    let repeat = match args.iter().position(|a| a == "--repeat") {
+        Some(i) => match args.get(i + 1).and_then(|v| v.parse::<usize>().ok()) {
+            Some(r) if r >= 1 => r,
+            _ => {
+                eprintln!("--repeat takes a whole number of runs, 1 or more");
+                std::process::exit(2);
+            }
+        },
+        None => 3,
+    };
     let (m, n, l) = (349, 10, 60_000);
     let p = TrainingParams {
         history: n,
@@ -42,9 +60,17 @@ fn main() {
     }
     let w = p.full_window(frames).unwrap();
     let par = Par::rayon(0);
-    let t = Instant::now();
-    let fast = normal_fast(x.as_ref(), x.as_ref(), &p, w, par);
-    let fast_s = t.elapsed().as_secs_f64();
+    // The VM's speed varies run to run: the open-loop formations are timed
+    // `repeat` times each and their medians compared (the spread printed).
+    let mut fast_runs = Vec::new();
+    let mut fast = None;
+    for _ in 0..repeat {
+        let t = Instant::now();
+        fast = Some(normal_fast(x.as_ref(), x.as_ref(), &p, w, par));
+        fast_runs.push(t.elapsed().as_secs_f64());
+    }
+    let fast = fast.unwrap();
+    let fast_s = median(&mut fast_runs);
     let t = Instant::now();
     let (f, _) = solve(&fast, &p).unwrap();
     let solve_s = t.elapsed().as_secs_f64();
@@ -67,13 +93,56 @@ fn main() {
         std::hint::black_box(&c);
     }
     let matmul_s = t.elapsed().as_secs_f64();
-    let formation_flop = 2.0 * (lags * m * m) as f64 * w.count as f64;
+    // The GEMM-per-lag flops (what "effective" rates count), and what the
+    // method the formation chose spends.
+    let formation_flop = LagMethod::Gemm.flops(m, m, w.count, lags - 1);
+    let method = LagMethod::choose(m, m, w.count, lags - 1);
+    let method_flop = method.flops(m, m, w.count, lags - 1);
+    // The machine's limit on the FFT's own shapes: its spectral GEMMs, 8 per
+    // frequency of M × tiles × M (the whole window in one group).
+    let spectral_s = match method {
+        LagMethod::Gemm => f64::NAN,
+        LagMethod::Fft { size } => {
+            let tiles = w.count.div_ceil(size - (lags - 1));
+            let a = Mat::<f64>::from_fn(m, tiles, |i, j| ((i * 7 + j * 3) % 11) as f64);
+            let t = Instant::now();
+            for _ in 0..8 * (size / 2 + 1) {
+                faer::linalg::matmul::matmul(
+                    c.as_mut(),
+                    faer::Accum::Replace,
+                    a.as_ref(),
+                    a.transpose(),
+                    1.0,
+                    par,
+                );
+                std::hint::black_box(&c);
+            }
+            t.elapsed().as_secs_f64()
+        }
+    };
+    let spectral_flop = match method {
+        LagMethod::Gemm => f64::NAN,
+        LagMethod::Fft { size } => {
+            8.0 * (size / 2 + 1) as f64
+                * 2.0
+                * (m * m) as f64
+                * w.count.div_ceil(size - (lags - 1)) as f64
+        }
+    };
+    let mut direct_runs = Vec::new();
     let (direct_s, filter_error) = if skip_direct {
         (f64::NAN, f64::NAN)
     } else {
-        let t = Instant::now();
-        let direct = normal_direct(x.as_ref(), x.as_ref(), &p, w);
-        let s = t.elapsed().as_secs_f64();
+        let mut runs = Vec::new();
+        let mut direct = None;
+        for _ in 0..repeat {
+            let t = Instant::now();
+            direct = Some(normal_direct(x.as_ref(), x.as_ref(), &p, w));
+            runs.push(t.elapsed().as_secs_f64());
+        }
+        let direct = direct.unwrap();
+        direct_runs = runs.clone();
+        let s = median(&mut runs);
         // The filter from the f64 direct formation is the truth.
         let (fd, _) = solve(&direct, &p).unwrap();
         let diff = (&f - &fd).norm_l2() / fd.norm_l2();
@@ -104,7 +173,7 @@ fn main() {
     let two = normal_fast(xt.as_ref(), u.as_ref(), &pl, wl, par);
     let two_sequence_s = t.elapsed().as_secs_f64();
     drop(two);
-    // What the service runs: the one sequence w = x/A, one GEMM per lag.
+    // What the service runs: the one sequence w = x/A, its lag products.
     let t = Instant::now();
     let wseq = law.common_sequence(&record, m, &vec![0.0; m]);
     let filter_s = t.elapsed().as_secs_f64();
@@ -122,17 +191,32 @@ fn main() {
         (s, (&fl - &fd).norm_l2() / fd.norm_l2())
     };
     println!(
-        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"fast_formation_s\": {fast_s:.3}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_gflops\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_over_matmul\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_two_sequence_formation_s\": {two_sequence_s:.3}, \"closed_loop_direct_formation_s\": {law_direct_s:.3}, \"closed_loop_speedup\": {:.2}, \"closed_loop_filter_relative_error_vs_direct\": {law_filter_error:.2e}, \"closed_loop_total_build_s\": {:.3}}}",
+        "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"repeat\": {repeat}, \"fast_formation_s\": {fast_s:.3}, \"fast_formation_runs_s\": {fast_runs:.3?}, \"direct_formation_runs_s\": {direct_runs:.3?}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_method\": \"{method:?}\", \"formation_gflops_gemm_equivalent\": {:.1}, \"formation_gflop_actual\": {:.1}, \"formation_gflops_actual\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_time_over_matmul_time\": {:.2}, \"matmul_fft_shapes_s\": {spectral_s:.3}, \"matmul_fft_shapes_gflops\": {:.1}, \"formation_actual_gflops_over_matmul_fft_shapes\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_two_sequence_formation_s\": {two_sequence_s:.3}, \"closed_loop_direct_formation_s\": {law_direct_s:.3}, \"closed_loop_speedup\": {:.2}, \"closed_loop_filter_relative_error_vs_direct\": {law_filter_error:.2e}, \"closed_loop_total_build_s\": {:.3}}}",
         w.count,
         rayon_threads(),
         fast_s + solve_s,
         direct_s / fast_s,
         formation_flop / fast_s / 1e9,
+        method_flop / 1e9,
+        method_flop / fast_s / 1e9,
         formation_flop / matmul_s / 1e9,
         fast_s / matmul_s,
+        spectral_flop / spectral_s / 1e9,
+        (method_flop / fast_s) / (spectral_flop / spectral_s),
         law_direct_s / law_formation_s,
         filter_s + law_formation_s + solve_s
     );
+}
+
+/// The median of `v` (sorted in place); the mean of the middle two when even.
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 fn rayon_threads() -> usize {
