@@ -5,6 +5,11 @@ minute and recorders coming and going, then a check that nothing was lost.
     cargo build --release
     python3 scripts/soak.py --minutes 60 --out /tmp/soak      # one hour
     python3 scripts/soak.py --minutes 3 --out /tmp/soak-short # a rehearsal
+    python3 scripts/soak.py --steady --minutes 10 --out /tmp/svc10  # issue 11's run
+
+With --steady it is the plain service run instead (README, "The service for
+10 minutes"): the same daemon, one recorder on pol + metrics, no toggles and no
+short recordings, so the predictor runs from the first filter to the end.
 
 What it runs (a daemon of its own, on its own prefix and socket):
 - `pwfcd run` with the predictor at m = 1, trained in closed loop, rebuilt
@@ -131,7 +136,7 @@ class Soak:
         log(f"filter {s['filter']['id']} in service: the soak's {a.minutes:g} minutes start")
         start = time.time()
         end = start + a.minutes * 60
-        whole = self.start_recorder("metrics", ["metrics"], rotate=600)
+        whole = self.start_recorder("metrics", ["pol", "metrics"] if a.steady else ["metrics"], rotate=600)
         short = []
         statuses = open(self.out / "status.jsonl", "w")
         minute = 0
@@ -141,6 +146,15 @@ class Soak:
             if time.time() >= end - 1:
                 break
             minute += 1
+            if a.steady:
+                s = self.status()
+                if s is not None:
+                    statuses.write(json.dumps({"minute": minute, "t": time.time() - start, "status": s}) + "\n")
+                    statuses.flush()
+                    log(f"minute {minute}: running {s.get('mode_running')} | {s['frame_rate_hz']:.0f} Hz | "
+                        f"residual {s['residual_median_nm']:.1f} nm | lost {s['frames_lost']} | filter "
+                        f"{(s.get('filter') or {}).get('id', 'none')} | builds {s['worker']['builds']}")
+                continue
             mode = "integrator" if minute % 2 == 1 else "predictor"
             code, out, err = self.ctl("mode", mode)
             s = self.status()
@@ -193,8 +207,10 @@ class Soak:
                 f"the loop lost {fig['frames_lost_by_loop']}")
         stepped = set(read_service(whole["dir"], "metrics")["frame_counter"].astype(np.int64).tolist())
         shorts = []
-        for r in short:
+        for r in short + ([whole] if self.a.steady else []):
             for svc in r["services"]:
+                if r is whole and svc == "metrics":
+                    continue
                 got = read_service(r["dir"], svc)["frame_counter"].astype(np.int64)
                 lo, hi = int(got.min()), int(got.max())
                 want = {k for k in stepped if lo <= k <= hi}
@@ -209,6 +225,7 @@ class Soak:
         report = {
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "minutes": self.a.minutes,
+            "steady": self.a.steady,
             "wall_seconds": seconds,
             **{k: v for k, v in fig.items() if k != "file"},
             "frames_skipped_after_stalls": (final or {}).get("frames_skipped"),
@@ -248,16 +265,20 @@ def main():
     ap.add_argument("--pwfcd", default="target/release/pwfcd")
     ap.add_argument("--pwfcctl", default="target/release/pwfcctl")
     ap.add_argument("--set", action="append", default=[], help="another KEY=VALUE for the daemon and recorders")
+    ap.add_argument("--steady", action="store_true",
+                    help="the plain service run: a recorder on pol + metrics, no toggles, no short recordings")
     a = ap.parse_args()
     for exe in (a.pwfcd, a.pwfcctl):
         if not os.access(exe, os.X_OK):
             sys.exit(f"{exe} not found: run `cargo build --release` first")
-    if a.minutes < 2:
+    if a.minutes < 2 and not a.steady:
         sys.exit("--minutes: at least 2 (a toggle a minute)")
+    if a.minutes <= 0:
+        sys.exit("--minutes: more than 0")
     report = Soak(a).run()
     brief = {k: v for k, v in report.items() if k != "short_recordings"}
     print(json.dumps(brief, indent=2))
-    print(f"{len(report['short_recordings'])} short recordings checked; report in {a.out}/soak.json")
+    print(f"{len(report['short_recordings'])} recordings checked against the metrics; report in {a.out}/soak.json")
     if report["problems"]:
         print("PROBLEMS:\n  " + "\n  ".join(report["problems"]))
         sys.exit(1)
