@@ -14,14 +14,23 @@
 //! training window (RMS error of x_{k+2} per actuator), with its per-frame
 //! compute.
 //!
+//! With `--full`, then the full filter in the actuators' space (M × nM,
+//! f64, the fast formation and Cholesky solve the service runs at Keck size):
+//! its build time, the process's peak memory after it, its own prediction
+//! error and per-frame compute (a dense f32 mat-vec), and what each reduced
+//! form loses against it on the same held-out frames. At M = 2 724, n = 10
+//! it needs ≈ 15 GiB (D Dᵀ and its Cholesky factor, 5.9 GB each).
+//!
 //! cargo run --release -p pwfc-rtc --example haka_build -- [--modes K]
 //!     [--frames L] [--history N] [--grid G] [--blocks B,B] [--held-out H]
-//!     [--json FILE]
+//!     [--full] [--full-alpha A] [--json FILE]
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use rtc::modal::{solve_blocks, ModalBasis};
-use rtc::predictor::{normal_fast, solve, TrainingParams};
+use rtc::predictor::{
+    absolute_alpha, normal_fast, solve, solve_regularised, Normal, TrainingParams,
+};
 use std::time::Instant;
 
 fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
@@ -54,6 +63,13 @@ fn main() {
     let history: usize = arg(&args, "--history", 10);
     let grid: usize = arg(&args, "--grid", 60);
     let held_out: usize = arg(&args, "--held-out", 5_000);
+    // The full filter's regularisation, relative as predictor.alpha_relative
+    // (the modal forms' 1e-4 unless told).
+    let full_alpha: f64 = arg(&args, "--full-alpha", 1e-4);
+    assert!(
+        full_alpha.is_finite() && full_alpha >= 0.0,
+        "--full-alpha takes a relative regularisation, 0 or more"
+    );
     let blocks: Vec<usize> = args
         .iter()
         .position(|a| a == "--blocks")
@@ -271,6 +287,57 @@ fn main() {
         rows.push((name.clone(), error, inside, *macs, us, *solve_s));
     }
     let (persistence_rms, persistence_inside_rms) = (rms(persistence), rms(persistence_inside));
+
+    // The full filter in the actuators' space, scored on the same frames.
+    let full = args.iter().any(|a| a == "--full").then(|| {
+        eprintln!("the full filter: {m} × {} in f64 …", history * m);
+        let clock = Instant::now();
+        let normal = normal_fast(train, train, &p, w, par);
+        let formation_s = clock.elapsed().as_secs_f64();
+        let alpha = absolute_alpha(
+            &normal,
+            &TrainingParams {
+                alpha_relative: full_alpha,
+                ..p
+            },
+        );
+        let Normal { ddt, pdt } = normal;
+        let pdt_t = pdt.transpose().to_owned();
+        drop(pdt);
+        let f = solve_regularised(ddt, pdt_t, alpha, p.regularisation).expect("the full solve");
+        let build_s = clock.elapsed().as_secs_f64();
+        let peak = peak_rss();
+        let mut pred = Mat::<f64>::zeros(m, count);
+        for j in 0..history {
+            matmul(
+                pred.as_mut(),
+                Accum::Add,
+                f.as_ref().subcols(j * m, m),
+                x.as_ref().subcols(first - j, count),
+                1.0,
+                par,
+            );
+        }
+        let sq: f64 = (0..count)
+            .flat_map(|c| (0..m).map(move |a| (a, c)))
+            .map(|(a, c)| (x[(a, first + c + 2)] - pred[(a, c)]).powi(2))
+            .sum();
+        // Per frame: the dense filter as the step streams it, f32 row-major.
+        let dense: Vec<f32> = (0..m)
+            .flat_map(|r| (0..history * m).map(move |c| (r, c)))
+            .map(|(r, c)| f[(r, c)] as f32)
+            .collect();
+        drop(f);
+        let (hist, mut out) = (vec![0.1f32; history * m], vec![0.0f32; m]);
+        let reps = 20;
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            kernels::matvec(&dense, std::hint::black_box(&hist), &mut out);
+            std::hint::black_box(&out);
+        }
+        let us = t0.elapsed().as_secs_f64() / reps as f64 * 1e6;
+        (formation_s, build_s, peak, rms(sq), us)
+    });
     println!("HAKA-size modal EOF rebuild (rtc::modal)");
     println!("  actuators M = {m}, modes K = {modes}, history n = {history}, l = {frames}, scored on {count} held-out frames");
     println!("  the modes hold {variance:.4} of the POL variance");
@@ -285,24 +352,38 @@ fn main() {
     println!(
         "  prediction of x(k+2), RMS per actuator (of it, in the K modes): persistence {persistence_rms:.2} nm ({persistence_inside_rms:.2} nm)"
     );
-    for (name, error, inside, macs, us, solve_s) in &rows {
+    if let Some((formation_s, build_s, peak, error, us)) = full {
         println!(
-            "  {name}: {error:.2} nm ({inside:.2} nm); {macs} multiply-adds to predict, {us:.0} µs a frame with Bᵀx and B·ŷ in bf16 (one core); block solve {solve_s:.2} s"
+            "  the full filter ({m} × {}, α = {full_alpha:e} relative): formation {formation_s:.1} s, built in {build_s:.1} s, peak memory {:.2} GiB; {error:.2} nm; {us:.0} µs a frame (dense f32, one core)",
+            history * m,
+            peak as f64 / (1u64 << 30) as f64
+        );
+    }
+    for (name, error, inside, macs, us, solve_s) in &rows {
+        let against = full.map_or(String::new(), |f| {
+            format!(", {:+.2} nm against the full filter", error - f.3)
+        });
+        println!(
+            "  {name}: {error:.2} nm ({inside:.2} nm{against}); {macs} multiply-adds to predict, {us:.0} µs a frame with Bᵀx and B·ŷ in bf16 (one core); block solve {solve_s:.2} s"
         );
     }
     let forms_json: Vec<String> = rows
         .iter()
         .map(|(name, error, inside, macs, us, solve_s)| {
-            format!("{{\"form\":\"{name}\",\"rms_error_nm\":{error:.3},\"rms_error_in_modes_nm\":{inside:.3},\"predict_multiply_adds\":{macs},\"us_per_frame\":{us:.1},\"extra_solve_s\":{solve_s:.2}}}")
+            let against = full.map_or("null".to_string(), |f| format!("{:.3}", error - f.3));
+            format!("{{\"form\":\"{name}\",\"rms_error_nm\":{error:.3},\"loss_vs_full_nm\":{against},\"rms_error_in_modes_nm\":{inside:.3},\"predict_multiply_adds\":{macs},\"us_per_frame\":{us:.1},\"extra_solve_s\":{solve_s:.2}}}")
         })
         .collect();
     let figures = format!(
-        "{{\"benchmark\":\"haka_build\",\"actuators\":{m},\"grid\":{grid},\"modes\":{modes},\"history\":{history},\"frames\":{frames},\"held_out\":{count},\"generate_s\":{generate_s:.2},\"rebuild_s\":{rebuild_s:.2},\"basis_s\":{:.2},\"project_s\":{:.2},\"normal_s\":{:.2},\"solve_s\":{:.2},\"peak_memory_bytes\":{peak},\"variance_fraction\":{variance:.6},\"alpha\":{alpha:.6e},\"persistence_rms_nm\":{persistence_rms:.3},\"persistence_in_modes_rms_nm\":{persistence_inside_rms:.3},\"forms\":[{}],\"rebuild_under_120s\":{},\"memory_under_16gib\":{}}}",
+        "{{\"benchmark\":\"haka_build\",\"actuators\":{m},\"grid\":{grid},\"modes\":{modes},\"history\":{history},\"frames\":{frames},\"held_out\":{count},\"generate_s\":{generate_s:.2},\"rebuild_s\":{rebuild_s:.2},\"basis_s\":{:.2},\"project_s\":{:.2},\"normal_s\":{:.2},\"solve_s\":{:.2},\"peak_memory_bytes\":{peak},\"variance_fraction\":{variance:.6},\"alpha\":{alpha:.6e},\"persistence_rms_nm\":{persistence_rms:.3},\"persistence_in_modes_rms_nm\":{persistence_inside_rms:.3},\"forms\":[{}],\"full\":{},\"rebuild_under_120s\":{},\"memory_under_16gib\":{}}}",
         st[0],
         st[1],
         st[2],
         st[3],
         forms_json.join(","),
+        full.map_or("null".to_string(), |(formation_s, build_s, peak, error, us)| format!(
+            "{{\"alpha_relative\":{full_alpha:e},\"formation_s\":{formation_s:.2},\"build_s\":{build_s:.2},\"peak_memory_bytes\":{peak},\"rms_error_nm\":{error:.3},\"us_per_frame\":{us:.1}}}"
+        )),
         rebuild_s < 120.0,
         peak < 16 << 30
     );
