@@ -146,29 +146,24 @@ class Soak:
             if time.time() >= end - 1:
                 break
             minute += 1
-            if a.steady:
-                s = self.status()
-                if s is not None:
-                    statuses.write(json.dumps({"minute": minute, "t": time.time() - start, "status": s}) + "\n")
-                    statuses.flush()
-                    log(f"minute {minute}: running {s.get('mode_running')} | {s['frame_rate_hz']:.0f} Hz | "
-                        f"residual {s['residual_median_nm']:.1f} nm | lost {s['frames_lost']} | filter "
-                        f"{(s.get('filter') or {}).get('id', 'none')} | builds {s['worker']['builds']}")
-                continue
-            mode = "integrator" if minute % 2 == 1 else "predictor"
-            code, out, err = self.ctl("mode", mode)
+            # --steady: no toggle, no short recording; the status every minute alike.
+            mode = None if a.steady else ("integrator" if minute % 2 == 1 else "predictor")
+            if mode is not None:
+                code, out, err = self.ctl("mode", mode)
             s = self.status()
-            ok = code == 0 and s is not None and s.get("mode_requested") == mode
-            self.toggles.append({"minute": minute, "mode": mode, "ok": ok, "t": time.time() - start})
-            if not ok:
-                self.problems.append(f"minute {minute}: mode {mode} not acknowledged ({code}: {err.strip()})")
+            if mode is not None:
+                ok = code == 0 and s is not None and s.get("mode_requested") == mode
+                self.toggles.append({"minute": minute, "mode": mode, "ok": ok, "t": time.time() - start})
+                if not ok:
+                    self.problems.append(f"minute {minute}: mode {mode} not acknowledged ({code}: {err.strip()})")
             if s is not None:
                 statuses.write(json.dumps({"minute": minute, "t": time.time() - start, "status": s}) + "\n")
                 statuses.flush()
-                log(f"minute {minute}: mode {mode} | running {s.get('mode_running')} | {s['frame_rate_hz']:.0f} Hz | "
+                toggled = f"mode {mode} | " if mode else ""
+                log(f"minute {minute}: {toggled}running {s.get('mode_running')} | {s['frame_rate_hz']:.0f} Hz | "
                     f"residual {s['residual_median_nm']:.1f} nm | lost {s['frames_lost']} | filter "
                     f"{(s.get('filter') or {}).get('id', 'none')} | builds {s['worker']['builds']}")
-            if minute % 5 == 1 and time.time() + 100 < end:
+            if mode is not None and minute % 5 == 1 and time.time() + 100 < end:
                 services = SHORT_RECORDINGS[(minute // 5) % len(SHORT_RECORDINGS)]
                 short.append(self.start_recorder(f"short{minute:03d}", services, seconds=90))
         final = self.status()

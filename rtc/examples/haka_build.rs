@@ -56,6 +56,31 @@ fn peak_rss() -> u64 {
         .map_or(0, |kb| kb * 1024)
 }
 
+/// A filter's predictions ŷ_k = Σ_j F_j s_(k−j) for the `count` frames of
+/// `seq` from `first` on, F = [F_0 … F_(n−1)] with square blocks.
+fn predict(
+    f: &Mat<f64>,
+    seq: faer::MatRef<'_, f64>,
+    first: usize,
+    count: usize,
+    history: usize,
+    par: Par,
+) -> Mat<f64> {
+    let rows = f.nrows();
+    let mut pred = Mat::<f64>::zeros(rows, count);
+    for j in 0..history {
+        matmul(
+            pred.as_mut(),
+            Accum::Add,
+            f.as_ref().subcols(j * rows, rows),
+            seq.subcols(first - j, count),
+            1.0,
+            par,
+        );
+    }
+    pred
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let modes: usize = arg(&args, "--modes", 800);
@@ -209,17 +234,7 @@ fn main() {
         .sum();
     let outside = persistence - persistence_inside;
     let score = |f: &Mat<f64>| {
-        let mut pred = Mat::<f64>::zeros(modes, count);
-        for j in 0..history {
-            matmul(
-                pred.as_mut(),
-                Accum::Add,
-                f.as_ref().subcols(j * modes, modes),
-                y_all.as_ref().subcols(first - j, count),
-                1.0,
-                par,
-            );
-        }
+        let pred = predict(f, y_all.as_ref(), first, count, history, par);
         let inside: f64 = (0..count)
             .flat_map(|c| (0..modes).map(move |q| (q, c)))
             .map(|(q, c)| (target[(q, c)] - pred[(q, c)]).powi(2))
@@ -307,17 +322,7 @@ fn main() {
         let f = solve_regularised(ddt, pdt_t, alpha, p.regularisation).expect("the full solve");
         let build_s = clock.elapsed().as_secs_f64();
         let peak = peak_rss();
-        let mut pred = Mat::<f64>::zeros(m, count);
-        for j in 0..history {
-            matmul(
-                pred.as_mut(),
-                Accum::Add,
-                f.as_ref().subcols(j * m, m),
-                x.as_ref().subcols(first - j, count),
-                1.0,
-                par,
-            );
-        }
+        let pred = predict(&f, x.as_ref(), first, count, history, par);
         let sq: f64 = (0..count)
             .flat_map(|c| (0..m).map(move |a| (a, c)))
             .map(|(a, c)| (x[(a, first + c + 2)] - pred[(a, c)]).powi(2))

@@ -659,6 +659,21 @@ mod tests {
         num / den
     }
 
+    /// The fast formation against the direct one on x's whole window, to
+    /// 1e-10 relative; the target is u for closed-loop training, else x.
+    fn fast_equals_direct(x: &Mat<f64>, u: &Mat<f64>, p: &TrainingParams, what: &str) {
+        let w = p.full_window(x.ncols()).unwrap();
+        let target = if p.law.is_some() {
+            u.as_ref()
+        } else {
+            x.as_ref()
+        };
+        let d = normal_direct(x.as_ref(), target, p, w);
+        let f = normal_fast(x.as_ref(), target, p, w, Par::Seq);
+        let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
+        assert!(e1 < 1e-10 && e2 < 1e-10, "{what}: {e1:e} {e2:e}");
+    }
+
     #[test]
     fn fast_formation_equals_direct_to_rounding() {
         let x = random(20, 700, 1);
@@ -677,19 +692,7 @@ mod tests {
                     law,
                     ..params(n, tau)
                 };
-                let w = p.full_window(x.ncols()).unwrap();
-                let target = if law.is_some() {
-                    u.as_ref()
-                } else {
-                    x.as_ref()
-                };
-                let d = normal_direct(x.as_ref(), target, &p, w);
-                let f = normal_fast(x.as_ref(), target, &p, w, Par::Seq);
-                let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
-                assert!(
-                    e1 < 1e-10 && e2 < 1e-10,
-                    "n = {n}, τ = {tau}, {law:?}: {e1:e} {e2:e}"
-                );
+                fast_equals_direct(&x, &u, &p, &format!("n = {n}, τ = {tau}, {law:?}"));
             }
         }
     }
@@ -718,15 +721,7 @@ mod tests {
             let w = p.full_window(frames).unwrap();
             let method = LagMethod::choose(m, m, w.count, 10 - 1 + p.lookahead());
             assert!(matches!(method, LagMethod::Fft { .. }), "{method:?}");
-            let target = if law.is_some() {
-                u.as_ref()
-            } else {
-                x.as_ref()
-            };
-            let d = normal_direct(x.as_ref(), target, &p, w);
-            let f = normal_fast(x.as_ref(), target, &p, w, Par::Seq);
-            let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
-            assert!(e1 < 1e-10 && e2 < 1e-10, "τ = {tau}: {e1:e} {e2:e}");
+            fast_equals_direct(&x, &u, &p, &format!("τ = {tau}"));
         }
         let record: Vec<f32> = (0..frames)
             .flat_map(|k| (0..m).map(move |r| (k, r)))
