@@ -259,6 +259,10 @@ pub struct RealtimeConfig {
     pub cpu: i32,
     pub spin_wait: bool,
     pub sched_fifo_priority: u32,
+    /// SCHED_FIFO priority of the embedded simulator's camera thread (0:
+    /// normal scheduling): it stands in for hardware that never waits for a
+    /// CPU.
+    pub camera_sched_fifo_priority: u32,
     pub mlockall: bool,
     pub status_interval_s: f64,
     pub measure_cpu_time: bool,
@@ -272,6 +276,7 @@ impl Default for RealtimeConfig {
             cpu: -1,
             spin_wait: false,
             sched_fifo_priority: 0,
+            camera_sched_fifo_priority: 0,
             mlockall: false,
             status_interval_s: 5.0,
             measure_cpu_time: false,
@@ -1246,6 +1251,13 @@ impl Config {
         v.range(
             "realtime.sched_fifo_priority",
             rt.sched_fifo_priority as f64,
+            0.0,
+            99.0,
+            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",
+        );
+        v.range(
+            "realtime.camera_sched_fifo_priority",
+            rt.camera_sched_fifo_priority as f64,
             0.0,
             99.0,
             "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",

@@ -406,3 +406,19 @@ fn modes_refuse_closed_loop_training() {
     );
     assert!(Config::embedded(&["predictor.modes=10".into()]).is_ok());
 }
+
+/// Both SCHED_FIFO priorities, the loop's and the embedded camera's, take 0
+/// (normal scheduling) to 99, and say so past it.
+#[test]
+fn sched_fifo_priorities_run_0_to_99() {
+    for key in ["sched_fifo_priority", "camera_sched_fifo_priority"] {
+        let ok = format!("[realtime]\n{key} = 99\n");
+        assert!(Config::parse(&ok, "r.toml", &[]).is_ok(), "{key} = 99");
+        let bad = format!("[realtime]\n{key} = 100\n");
+        let err = Config::parse(&bad, "r.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains(&format!("realtime.{key} = 100")), "{err}");
+        assert!(err.contains("1 to 99"), "{err}");
+    }
+    let c = Config::embedded(&["realtime.camera_sched_fifo_priority=70".into()]).unwrap();
+    assert_eq!(c.realtime.camera_sched_fifo_priority, 70);
+}

@@ -1,8 +1,27 @@
 //! Real-time settings for the hard-real-time thread: CPU pinning,
-//! SCHED_FIFO and mlockall. Each is optional; where the system refuses one,
+//! SCHED_FIFO and mlockall; SCHED_FIFO for the embedded camera thread too. Each is optional; where the system refuses one,
 //! a warning says what to change and the loop runs without it.
 
 use config::RealtimeConfig;
+
+/// SCHED_FIFO at `priority` for the calling thread (`what` names it in the
+/// log); 0 leaves it under normal scheduling. A refusal is a warning.
+pub fn sched_fifo(priority: u32, what: &str) {
+    if priority == 0 {
+        return;
+    }
+    let param = libc::sched_param {
+        sched_priority: priority as i32,
+    };
+    // SAFETY: pthread_self is this thread; param lives across the call.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        tracing::info!(priority, thread = what, "SCHED_FIFO enabled");
+    } else {
+        tracing::warn!(priority, thread = what, error = %std::io::Error::from_raw_os_error(rc),
+            "SCHED_FIFO refused; running with normal scheduling (grant CAP_SYS_NICE or LimitRTPRIO in the systemd unit)");
+    }
+}
 
 pub fn apply(cfg: &RealtimeConfig) {
     if cfg.cpu >= 0 {
@@ -18,20 +37,7 @@ pub fn apply(cfg: &RealtimeConfig) {
             tracing::warn!(cpu = cfg.cpu, error = %std::io::Error::last_os_error(), "could not pin the hard-real-time thread; running unpinned (check realtime.cpu)");
         }
     }
-    if cfg.sched_fifo_priority > 0 {
-        let param = libc::sched_param {
-            sched_priority: cfg.sched_fifo_priority as i32,
-        };
-        // SAFETY: pthread_self is this thread; param lives across the call.
-        let rc =
-            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
-        if rc == 0 {
-            tracing::info!(priority = cfg.sched_fifo_priority, "SCHED_FIFO enabled");
-        } else {
-            tracing::warn!(priority = cfg.sched_fifo_priority, error = %std::io::Error::from_raw_os_error(rc),
-                "SCHED_FIFO refused; running with normal scheduling (grant CAP_SYS_NICE or LimitRTPRIO in the systemd unit)");
-        }
-    }
+    sched_fifo(cfg.sched_fifo_priority, "hard-real-time");
     if cfg.mlockall {
         // SAFETY: mlockall has no memory-safety preconditions.
         let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
