@@ -62,15 +62,8 @@ fn main() {
     let par = Par::rayon(0);
     // The VM's speed varies run to run: the open-loop formations are timed
     // `repeat` times each and their medians compared (the spread printed).
-    let mut fast_runs = Vec::new();
-    let mut fast = None;
-    for _ in 0..repeat {
-        let t = Instant::now();
-        fast = Some(normal_fast(x.as_ref(), x.as_ref(), &p, w, par));
-        fast_runs.push(t.elapsed().as_secs_f64());
-    }
-    let fast = fast.unwrap();
-    let fast_s = median(&mut fast_runs);
+    let (fast, fast_runs) = timed(repeat, || normal_fast(x.as_ref(), x.as_ref(), &p, w, par));
+    let fast_s = median(&fast_runs);
     let t = Instant::now();
     let (f, _) = solve(&fast, &p).unwrap();
     let solve_s = t.elapsed().as_secs_f64();
@@ -98,15 +91,17 @@ fn main() {
     let formation_flop = LagMethod::Gemm.flops(m, m, w.count, lags - 1);
     let method = LagMethod::choose(m, m, w.count, lags - 1);
     let method_flop = method.flops(m, m, w.count, lags - 1);
-    // The machine's limit on the FFT's own shapes: its spectral GEMMs, 8 per
-    // frequency of M × tiles × M (the whole window in one group).
-    let spectral_s = match method {
-        LagMethod::Gemm => f64::NAN,
+    // The machine's limit on the FFT's own shapes: its spectral GEMMs,
+    // M × tiles × M, the whole window in one group (8 per frequency timed:
+    // twice the formation's 4, for a longer measurement).
+    let (spectral_s, spectral_flop) = match method {
+        LagMethod::Gemm => (f64::NAN, f64::NAN),
         LagMethod::Fft { size } => {
-            let tiles = w.count.div_ceil(size - (lags - 1));
+            let tiles = rtc::lags::tiles(w.count, lags - 1, size);
+            let gemms = 8 * (size / 2 + 1);
             let a = Mat::<f64>::from_fn(m, tiles, |i, j| ((i * 7 + j * 3) % 11) as f64);
             let t = Instant::now();
-            for _ in 0..8 * (size / 2 + 1) {
+            for _ in 0..gemms {
                 faer::linalg::matmul::matmul(
                     c.as_mut(),
                     faer::Accum::Replace,
@@ -117,32 +112,17 @@ fn main() {
                 );
                 std::hint::black_box(&c);
             }
-            t.elapsed().as_secs_f64()
-        }
-    };
-    let spectral_flop = match method {
-        LagMethod::Gemm => f64::NAN,
-        LagMethod::Fft { size } => {
-            8.0 * (size / 2 + 1) as f64
-                * 2.0
-                * (m * m) as f64
-                * w.count.div_ceil(size - (lags - 1)) as f64
+            let flop = gemms as f64 * 2.0 * (m * m * tiles) as f64;
+            (t.elapsed().as_secs_f64(), flop)
         }
     };
     let mut direct_runs = Vec::new();
     let (direct_s, filter_error) = if skip_direct {
         (f64::NAN, f64::NAN)
     } else {
-        let mut runs = Vec::new();
-        let mut direct = None;
-        for _ in 0..repeat {
-            let t = Instant::now();
-            direct = Some(normal_direct(x.as_ref(), x.as_ref(), &p, w));
-            runs.push(t.elapsed().as_secs_f64());
-        }
-        let direct = direct.unwrap();
-        direct_runs = runs.clone();
-        let s = median(&mut runs);
+        let (direct, runs) = timed(repeat, || normal_direct(x.as_ref(), x.as_ref(), &p, w));
+        let s = median(&runs);
+        direct_runs = runs;
         // The filter from the f64 direct formation is the truth.
         let (fd, _) = solve(&direct, &p).unwrap();
         let diff = (&f - &fd).norm_l2() / fd.norm_l2();
@@ -208,8 +188,22 @@ fn main() {
     );
 }
 
-/// The median of `v` (sorted in place); the mean of the middle two when even.
-fn median(v: &mut [f64]) -> f64 {
+/// `f` run `repeat` times (at least once): its last result and every run's
+/// seconds.
+fn timed<T>(repeat: usize, mut f: impl FnMut() -> T) -> (T, Vec<f64>) {
+    let mut runs = Vec::new();
+    let mut last = None;
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        last = Some(f());
+        runs.push(t.elapsed().as_secs_f64());
+    }
+    (last.expect("at least one run"), runs)
+}
+
+/// The median of `runs`; the mean of the middle two when even.
+fn median(runs: &[f64]) -> f64 {
+    let mut v = runs.to_vec();
     v.sort_by(f64::total_cmp);
     let n = v.len();
     if n % 2 == 1 {

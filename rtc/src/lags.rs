@@ -46,6 +46,12 @@ const PRODUCTS_BUDGET_BYTES: usize = 128 << 20;
 /// to run near the machine's speed: then one GEMM per lag.
 const MIN_GROUP: usize = 16;
 
+/// The tiles a window of `count` frames is cut into at FFT size `size`:
+/// each N − L frames long, the last one shorter.
+pub fn tiles(count: usize, max_lag: usize, size: usize) -> usize {
+    count.div_ceil(size.saturating_sub(max_lag).max(1))
+}
+
 /// How [`by_fft`] cuts the work: tiles of spectra per group, and the block
 /// of products (rows of y, rows of x) transformed back at a time.
 #[derive(Clone, Copy, Debug)]
@@ -87,7 +93,7 @@ impl LagMethod {
         let size = (16 * (max_lag + 1)).next_power_of_two().max(64);
         let fft = LagMethod::Fft { size };
         let tile = size - max_lag;
-        let tiles = count.div_ceil(tile);
+        let tiles = tiles(count, max_lag, size);
         let thick = plan(my, mx, tiles, size).group >= MIN_GROUP.min(tiles);
         let gemm = LagMethod::Gemm;
         if count >= 4 * tile
@@ -110,7 +116,7 @@ impl LagMethod {
         match self {
             LagMethod::Gemm => 2.0 * lags * m2 * count as f64,
             LagMethod::Fft { size } => {
-                let tiles = count.div_ceil(size - max_lag);
+                let tiles = tiles(count, max_lag, size);
                 let group = plan(my, mx, tiles, size).group;
                 let (tiles, freqs, n) = (tiles as f64, (size / 2 + 1) as f64, size as f64);
                 tiles * 8.0 * freqs * m2
@@ -167,8 +173,7 @@ pub fn lag_products_by(
             })
             .collect(),
         LagMethod::Fft { size } => {
-            let tiles = count.div_ceil(size.saturating_sub(max_lag).max(1));
-            let plan = plan(y.nrows(), x.nrows(), tiles, size);
+            let plan = plan(y.nrows(), x.nrows(), tiles(count, max_lag, size), size);
             by_fft(y, x, p0, count, max_lag, size, plan, par)
         }
     }
@@ -245,7 +250,7 @@ fn by_fft(
     let (my, mx) = (y.nrows(), x.nrows());
     let lags = max_lag + 1;
     let tile = size - max_lag;
-    let tiles = count.div_ceil(tile);
+    let tiles = tiles(count, max_lag, size);
     let freqs = size / 2 + 1;
     let fft = RealFftPlanner::<f64>::new().plan_fft_forward(size);
     let Plan {

@@ -674,6 +674,35 @@ mod tests {
         assert!(e1 < 1e-10 && e2 < 1e-10, "{what}: {e1:e} {e2:e}");
     }
 
+    /// x as a POL record: frame after frame, f32, as the worker stores it.
+    fn record_of(x: &Mat<f64>) -> Vec<f32> {
+        (0..x.ncols())
+            .flat_map(|k| (0..x.nrows()).map(move |r| (k, r)))
+            .map(|(k, r)| x[(r, k)] as f32)
+            .collect()
+    }
+
+    /// `normal_law` on w = x/A against the direct formation on the two
+    /// filtered copies x̃ and u, to 1e-10 relative, over the record's whole
+    /// window; returns `normal_law`'s.
+    fn law_equals_direct(
+        record: &[f32],
+        m: usize,
+        mean: &[f64],
+        p: &TrainingParams,
+        what: &str,
+    ) -> Normal {
+        let law = p.law.expect("a control law to train for");
+        let (xt, u) = law.sequences(record, m, mean);
+        let w = law.common_sequence(record, m, mean);
+        let win = p.full_window(record.len() / m).unwrap();
+        let d = normal_direct(xt.as_ref(), u.as_ref(), p, win);
+        let f = normal_law(w.as_ref(), &law, p, win, Par::Seq);
+        let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
+        assert!(e1 < 1e-10 && e2 < 1e-10, "{what}: {e1:e} {e2:e}");
+        f
+    }
+
     #[test]
     fn fast_formation_equals_direct_to_rounding() {
         let x = random(20, 700, 1);
@@ -723,25 +752,12 @@ mod tests {
             assert!(matches!(method, LagMethod::Fft { .. }), "{method:?}");
             fast_equals_direct(&x, &u, &p, &format!("τ = {tau}"));
         }
-        let record: Vec<f32> = (0..frames)
-            .flat_map(|k| (0..m).map(move |r| (k, r)))
-            .map(|(k, r)| x[(r, k)] as f32)
-            .collect();
-        let mean = vec![0.0; m];
-        let (xt, ut) = law.sequences(&record, m, &mean);
-        let wl = law.common_sequence(&record, m, &mean);
+        let record = record_of(&x);
         let p = TrainingParams {
             law: Some(law),
             ..params(10, law.latency_frames)
         };
-        let win = p.full_window(frames).unwrap();
-        let d = normal_direct(xt.as_ref(), ut.as_ref(), &p, win);
-        let f = normal_law(wl.as_ref(), &law, &p, win, Par::Seq);
-        let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
-        assert!(
-            e1 < 1e-10 && e2 < 1e-10,
-            "the law's formation: {e1:e} {e2:e}"
-        );
+        law_equals_direct(&record, m, &vec![0.0; m], &p, "the law's formation");
     }
 
     /// Closed-loop training from the one sequence w = x/A against the direct
@@ -751,10 +767,7 @@ mod tests {
     fn law_formation_equals_direct_on_the_filtered_sequences() {
         let (m, frames) = (7usize, 900usize);
         let x = random(m, frames, 11);
-        let record: Vec<f32> = (0..frames)
-            .flat_map(|k| (0..m).map(move |r| (k, r)))
-            .map(|(k, r)| x[(r, k)] as f32)
-            .collect();
+        let record = record_of(&x);
         let mean: Vec<f64> = (0..m).map(|r| 0.1 * r as f64).collect();
         for (mix, latency) in [(1.0, 2.0), (0.4, 2.0), (0.7, 1.6), (1.0, 2.6), (0.3, 3.0)] {
             let law = ControlLaw {
@@ -764,21 +777,13 @@ mod tests {
                 latency_frames: latency,
                 tip_tilt: Default::default(),
             };
-            let (xt, u) = law.sequences(&record, m, &mean);
-            let w = law.common_sequence(&record, m, &mean);
             for n in [1, 2, 5, 10] {
                 let p = TrainingParams {
                     law: Some(law),
                     ..params(n, latency)
                 };
-                let win = p.full_window(frames).unwrap();
-                let d = normal_direct(xt.as_ref(), u.as_ref(), &p, win);
-                let f = normal_law(w.as_ref(), &law, &p, win, Par::Seq);
-                let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
-                assert!(
-                    e1 < 1e-10 && e2 < 1e-10,
-                    "n = {n}, m = {mix}, L = {latency}: {e1:e} {e2:e}"
-                );
+                let what = format!("n = {n}, m = {mix}, L = {latency}");
+                let f = law_equals_direct(&record, m, &mean, &p, &what);
                 // Symmetric to rounding (the solve reads its lower half).
                 assert!(rel_diff(&f.ddt, &f.ddt.transpose().to_owned()) < 1e-14);
             }
@@ -791,10 +796,7 @@ mod tests {
     fn closed_loop_sequences_give_the_residual_the_law_measures() {
         let (m, n, frames) = (3usize, 3usize, 600usize);
         let x = random(m, frames, 5);
-        let record: Vec<f32> = (0..frames)
-            .flat_map(|k| (0..m).map(move |r| (k, r)))
-            .map(|(k, r)| x[(r, k)] as f32)
-            .collect();
+        let record = record_of(&x);
         let f = random(m, m * n, 6);
         for (mix, latency) in [(1.0, 2.0), (0.4, 2.0), (0.7, 1.6), (0.3, 3.0)] {
             let law = ControlLaw {
