@@ -259,9 +259,9 @@ pub struct RealtimeConfig {
     pub cpu: i32,
     pub spin_wait: bool,
     pub sched_fifo_priority: u32,
-    /// SCHED_FIFO priority of the embedded simulator's camera thread (0:
-    /// normal scheduling): it stands in for hardware that never waits for a
-    /// CPU.
+    /// SCHED_FIFO priority of the simulated camera's thread, embedded or in
+    /// `pwfcd hardware` (0: normal scheduling): it stands in for hardware
+    /// that never waits for a CPU.
     pub camera_sched_fifo_priority: u32,
     pub mlockall: bool,
     pub status_interval_s: f64,

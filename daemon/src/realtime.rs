@@ -1,5 +1,5 @@
 //! Real-time settings for the hard-real-time thread: CPU pinning,
-//! SCHED_FIFO and mlockall; SCHED_FIFO for the embedded camera thread too. Each is optional; where the system refuses one,
+//! SCHED_FIFO and mlockall; SCHED_FIFO for the simulated camera's thread too. Each is optional; where the system refuses one,
 //! a warning says what to change and the loop runs without it.
 
 use config::RealtimeConfig;

@@ -51,6 +51,8 @@ pub fn serve(
     stop: &AtomicBool,
 ) -> anyhow::Result<ServeReport> {
     let external = matches!(commands, Commands::Service);
+    // The simulator stands in for camera hardware, which never waits for a CPU.
+    crate::realtime::sched_fifo(cfg.realtime.camera_sched_fifo_priority, "simulated camera");
     let node = iox::node(&format!("pwfc-camera:{}", names.prefix))?;
     let camera_qos = Qos::camera(&cfg.service);
     let frames = iox::pubsub::<CameraFrame, FrameInfo>(&node, &names.camera_frames(), camera_qos)?;

@@ -158,10 +158,6 @@ pub fn run_with(
                 .name("pwfc-camera".into())
                 .spawn(move || {
                     let _stop = StopOnExit(stop.clone());
-                    crate::realtime::sched_fifo(
-                        cfg.realtime.camera_sched_fifo_priority,
-                        "embedded camera",
-                    );
                     camera::serve(
                         hw.as_mut(),
                         &cfg,
