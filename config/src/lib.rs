@@ -379,6 +379,26 @@ pub enum SimMode {
     Sky,
 }
 
+/// The simulated camera after its thread stalled past frame slots. The
+/// simulator stands in for a camera on its own clock, which goes on
+/// exposing whatever the host does; only the simulation needs a CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AfterStall {
+    /// The missed exposures are made at once, stamped with their slots'
+    /// times, and delivered back to back, as a frame grabber's ring hands a
+    /// late host the frames it holds; the mirror holds its command through
+    /// them. Beyond sim.grabber_ring_frames the oldest are lost, as in a
+    /// ring that overflowed.
+    Burst,
+    /// The missed exposures are lost: the frame counter jumps and the
+    /// atmosphere moves on (a camera with no ring).
+    Drop,
+    /// Simulated time stops during the stall: nothing is lost and the
+    /// stall shows as a lower camera rate (no real camera does this).
+    Pause,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
@@ -389,9 +409,12 @@ pub struct SimConfig {
     /// The hardware's true WFS→DM latency in frames; 0: loop.latency_frames,
     /// the latency the RTC assumes for its POL.
     pub latency_frames: f64,
-    /// After a stall of the camera thread the exposures it missed are lost
-    /// (the frame counter jumps), as a real camera's unread frames are.
-    pub drop_frames_after_stall: bool,
+    /// What the simulated camera does with the frame slots its thread
+    /// missed while it was held back (sim.after_stall).
+    pub after_stall: AfterStall,
+    /// Frames the simulated frame grabber's ring holds for a host that is
+    /// late to read them (sim.after_stall = "burst").
+    pub grabber_ring_frames: u32,
     pub geometry: GeometryConfig,
     pub pupil: PupilConfig,
     pub turbulence: TurbulenceConfig,
@@ -421,7 +444,8 @@ impl Default for SimConfig {
             noise: true,
             samples_per_subaperture: 6,
             latency_frames: 0.0,
-            drop_frames_after_stall: false,
+            after_stall: AfterStall::Burst,
+            grabber_ring_frames: 32,
             geometry: GeometryConfig::default(),
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),
@@ -1287,6 +1311,15 @@ impl Config {
             "phase samples across one subaperture: fewer cannot show a slope, more is slow",
         );
         s.geometry.validate(&mut v);
+        if s.after_stall == AfterStall::Burst {
+            v.range(
+                "sim.grabber_ring_frames",
+                s.grabber_ring_frames as f64,
+                1.0,
+                self.service.camera_buffer_frames as f64,
+                "the grabber's ring delivers its frames at once: more than service.camera_buffer_frames would overflow the loop's buffer",
+            );
+        }
         if s.latency_frames != 0.0 {
             v.range(
                 "sim.latency_frames",
@@ -1537,10 +1570,16 @@ fn lookup(table: &toml::Table, key: &str) -> Option<toml::Value> {
 
 /// Keys an earlier pwfc read, and what replaced them: a config file or a
 /// `--set` that still names one is told what to write instead.
-const RETIRED_KEYS: &[(&str, &str)] = &[(
-    "realtime.half_precision_gain",
-    "renamed on 2026-12-17: write realtime.gain_precision = \"f32\", \"f16\" or \"bf16\" (false was \"f32\", true \"f16\"; the default is now \"bf16\")",
-)];
+const RETIRED_KEYS: &[(&str, &str)] = &[
+    (
+        "realtime.half_precision_gain",
+        "renamed on 2026-12-17: write realtime.gain_precision = \"f32\", \"f16\" or \"bf16\" (false was \"f32\", true \"f16\"; the default is now \"bf16\")",
+    ),
+    (
+        "sim.drop_frames_after_stall",
+        "replaced on 2026-12-21: write sim.after_stall = \"burst\", \"drop\" or \"pause\" (true was \"drop\", false \"pause\"; the default is now \"burst\")",
+    ),
+];
 
 /// serde's message for an unknown field, with what replaced it if it is a
 /// retired key (serde names the field without its section).

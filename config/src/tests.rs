@@ -422,3 +422,50 @@ fn sched_fifo_priorities_run_0_to_99() {
     let c = Config::embedded(&["realtime.camera_sched_fifo_priority=70".into()]).unwrap();
     assert_eq!(c.realtime.camera_sched_fifo_priority, 70);
 }
+
+/// sim.after_stall reads its three policies and nothing else; the
+/// grabber's ring is at most the loop's camera buffer (its frames arrive at
+/// once); the retired boolean says what to write instead.
+#[test]
+fn after_stall_policies_and_the_grabber_ring_are_validated() {
+    for (word, policy) in [
+        ("burst", crate::AfterStall::Burst),
+        ("drop", crate::AfterStall::Drop),
+        ("pause", crate::AfterStall::Pause),
+    ] {
+        let c = Config::embedded(&[format!("sim.after_stall={word}")]).unwrap();
+        assert_eq!(c.sim.after_stall, policy);
+    }
+    assert_eq!(
+        Config::embedded(&[]).unwrap().sim.after_stall,
+        crate::AfterStall::Burst
+    );
+    let e = Config::embedded(&["sim.after_stall=skip".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("burst") && e.contains("pause"), "{e}");
+    let e = Config::embedded(&[
+        "service.camera_buffer_frames=64".into(),
+        "sim.grabber_ring_frames=65".into(),
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("sim.grabber_ring_frames = 65") && e.contains("service.camera_buffer_frames"),
+        "{e}"
+    );
+    // A ring that is not used is not checked.
+    assert!(Config::embedded(&[
+        "service.camera_buffer_frames=64".into(),
+        "sim.grabber_ring_frames=65".into(),
+        "sim.after_stall=drop".into(),
+    ])
+    .is_ok());
+    let e = Config::parse("[sim]\ndrop_frames_after_stall = true\n", "old.toml", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("sim.drop_frames_after_stall was replaced") && e.contains("\"drop\""),
+        "{e}"
+    );
+}

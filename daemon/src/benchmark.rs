@@ -97,6 +97,10 @@ struct Report {
     wake_up_us: Quantiles,
     /// How late the camera thread's clock wake-ups were (µs): the OS's jitter.
     camera_clock_late_us: Quantiles,
+    /// Exposures the camera thread made late after its own stalls and
+    /// delivered back to back (sim.after_stall = "burst"), and those it lost.
+    camera_frames_burst: u64,
+    camera_frames_skipped: u64,
     /// Interval between consecutive camera frames (µs).
     frame_interval_us: Quantiles,
     /// Camera frames that never reached the pipeline.
@@ -319,6 +323,8 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         compute_cpu_us: Quantiles::us(&lat.compute_cpu),
         wake_up_us: Quantiles::us(&lat.wake),
         camera_clock_late_us: Quantiles::us(camera.map_or(&empty, |c| &c.wake_late)),
+        camera_frames_burst: camera.map_or(0, |c| c.frames_burst),
+        camera_frames_skipped: camera.map_or(0, |c| c.frames_skipped),
         frame_interval_us: Quantiles::us(&lat.interval),
         dropped_frames: report.frames_lost,
         deadline_misses: report.deadline_misses,

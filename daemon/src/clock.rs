@@ -52,6 +52,12 @@ impl Pacer {
         self.k += 1;
         (monotonic_ns().saturating_sub(deadline), skipped)
     }
+
+    /// The time of the slot `back` slots before the one [`wait`](Self::wait)
+    /// last returned for (0: that slot itself).
+    pub fn slot_ns(&self, back: u64) -> u64 {
+        self.start + (self.k - 1).saturating_sub(back) * self.period
+    }
 }
 
 #[cfg(test)]
@@ -73,8 +79,12 @@ mod tests {
         // come due at once, each 3–5 periods late. (Asserted on the lateness
         // the pacer reports rather than on how long the call slept: CI on
         // 2026-12-17 descheduled the test between its clock reads.)
+        // The skipped slots lie on the grid just before the one waited for.
+        let now = p.slot_ns(0);
+        assert_eq!(now - p.slot_ns(skipped), skipped * period);
         let (late, skipped) = p.wait();
         assert_eq!(skipped, 0, "back on the grid");
+        assert_eq!(p.slot_ns(0) - now, period, "the next slot");
         assert!(
             late < 2 * period,
             "the next slot is a period on, not a burst: {late} ns late"

@@ -13,7 +13,7 @@ use super::iox::{self, Pub, Qos, Sub};
 use super::rt::Faults;
 use crate::clock::Pacer;
 use anyhow::anyhow;
-use config::Config;
+use config::{AfterStall, Config};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
@@ -38,6 +38,9 @@ pub struct ServeReport {
     pub frames: u64,
     /// Exposures lost because this thread stalled past their slots.
     pub frames_skipped: u64,
+    /// Exposures made late, after a stall, and delivered back to back
+    /// (sim.after_stall = "burst").
+    pub frames_burst: u64,
     /// How late the camera's clock wake-ups were, ns: the OS's jitter.
     pub wake_late: hdrhistogram::Histogram<u64>,
 }
@@ -95,9 +98,12 @@ pub fn serve(
     let mut pacer = Pacer::new(cfg.frame_period_ns());
     let mut published = 0u64;
     let mut frames_skipped = 0u64;
+    let mut frames_burst = 0u64;
+    let ring = u64::from(cfg.sim.grabber_ring_frames);
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let faults = Faults::from_env();
+    let mut stall = faults.camera_stall;
     let stuck = match faults.stuck_actuator {
         Some(a) if a as usize >= protocol::N_ACTUATORS => {
             anyhow::bail!(
@@ -123,127 +129,163 @@ pub fn serve(
         if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
         }
+        if stall.is_some_and(|n| published >= n) {
+            stall = None;
+            std::thread::sleep(Duration::from_millis(20));
+        }
         let (late, skipped) = pacer.wait();
         let _ = wake_late.record(late.clamp(1, 10_000_000_000));
-        if skipped > 0 && cfg.sim.drop_frames_after_stall {
-            // This thread stalled: those exposures are lost, as a real
-            // camera's unread frames are (the loop sees a gap, not a burst).
-            hw.skip_frames(skipped);
-            frames_skipped += skipped;
+        // This thread stalled past `skipped` slots (sim.after_stall).
+        let (backlog, lost) = after_stall(cfg.sim.after_stall, skipped, ring);
+        if lost > 0 {
+            // The oldest first: a ring that overflows keeps the newest.
+            hw.skip_frames(lost);
+            frames_skipped += lost;
         }
-        // Commands computed since the last frame reach the mirror model first.
-        match &mut commands {
-            Commands::Ring(ring) => {
-                while let Ok(c) = ring.pop() {
-                    apply(hw, &c, stuck, &mut applied)?;
+        frames_burst += backlog;
+        // The backlog's exposures, oldest first, then this slot's.
+        for back in (0..=backlog).rev() {
+            if back == backlog || back == 0 {
+                // Commands computed since the last frame reach the mirror model
+                // first. Through a backlog the mirror holds the command it had
+                // when the stall began, as it did while those exposures were
+                // made; the loop's commands for them land before this slot's.
+                match &mut commands {
+                    Commands::Ring(ring) => {
+                        while let Ok(c) = ring.pop() {
+                            apply(hw, &c, stuck, &mut applied)?;
+                        }
+                    }
+                    Commands::Service => {
+                        if let Some(dm) = &dm {
+                            while let Some(s) =
+                                dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))?
+                            {
+                                apply(hw, s.payload(), stuck, &mut applied)?;
+                            }
+                        }
+                    }
                 }
-            }
-            Commands::Service => {
-                if let Some(dm) = &dm {
-                    while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
-                        apply(hw, s.payload(), stuck, &mut applied)?;
+                if let Some(control) = &control {
+                    while let Some(s) = control
+                        .receive()
+                        .map_err(|e| anyhow!("hardware control: {e:?}"))?
+                    {
+                        let c = *s.payload();
+                        match light_source_from_code(c.light_source) {
+                            Some(l) => {
+                                source = l;
+                                hw.set_light_source(l);
+                                control_sequence = c.sequence;
+                            }
+                            None => tracing::warn!(
+                                code = c.light_source,
+                                "ignored a hardware control request with an unknown light source"
+                            ),
+                        }
                     }
                 }
             }
-        }
-        if let Some(control) = &control {
-            while let Some(s) = control
-                .receive()
-                .map_err(|e| anyhow!("hardware control: {e:?}"))?
-            {
-                let c = *s.payload();
-                match light_source_from_code(c.light_source) {
-                    Some(l) => {
-                        source = l;
-                        hw.set_light_source(l);
-                        control_sequence = c.sequence;
-                    }
-                    None => tracing::warn!(
-                        code = c.light_source,
-                        "ignored a hardware control request with an unknown light source"
-                    ),
+            let mut sample = publisher
+                .loan_uninit()
+                .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
+            let frame_ptr = sample.payload_mut().as_mut_ptr();
+            // SAFETY: the loaned sample is ours until sent; zeroing makes every
+            // byte of the plain-data frame initialised before a reference is made.
+            let frame = unsafe {
+                std::ptr::write_bytes(frame_ptr, 0, 1);
+                &mut *frame_ptr
+            };
+            hw.read_frame(frame)
+                .map_err(|e| anyhow!("camera read-out failed: {e}"))?;
+            // A backlog's frames carry their slots' times, as a grabber stamps
+            // a frame when it lands in the ring.
+            frame.timestamp_ns = if back > 0 {
+                pacer.slot_ns(back)
+            } else {
+                monotonic_ns()
+            };
+            if faults.timestamp_jump.is_some_and(|n| published >= n) {
+                frame.timestamp_ns += 10_000_000_000;
+            }
+            if let Some((rows, p)) = &dead {
+                for &r in rows {
+                    frame.pixels[r..r + p].fill(0);
                 }
             }
-        }
-        let mut sample = publisher
-            .loan_uninit()
-            .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
-        let frame_ptr = sample.payload_mut().as_mut_ptr();
-        // SAFETY: the loaned sample is ours until sent; zeroing makes every
-        // byte of the plain-data frame initialised before a reference is made.
-        let frame = unsafe {
-            std::ptr::write_bytes(frame_ptr, 0, 1);
-            &mut *frame_ptr
-        };
-        hw.read_frame(frame)
-            .map_err(|e| anyhow!("camera read-out failed: {e}"))?;
-        frame.timestamp_ns = monotonic_ns();
-        if faults.timestamp_jump.is_some_and(|n| published >= n) {
-            frame.timestamp_ns += 10_000_000_000;
-        }
-        if let Some((rows, p)) = &dead {
-            for &r in rows {
-                frame.pixels[r..r + p].fill(0);
+            if let Some(i) = hot {
+                frame.pixels[i] = full_scale;
             }
-        }
-        if let Some(i) = hot {
-            frame.pixels[i] = full_scale;
-        }
-        let truth = hw.truth();
-        *sample.user_header_mut() = FrameInfo {
-            truth: truth.unwrap_or_default(),
-            has_truth: truth.is_some() as u32,
-            light_source: light_source_code(source),
-            control_sequence,
-            mirror_command_frame: encode_mirror_report(hw.mirror_command_frame()),
-        };
-        // SAFETY: every byte was initialised above.
-        let sample = unsafe { sample.assume_init() };
-        // The repeat-frame fault: a second sample with the same frame.
-        let again = match faults.repeat_frame {
-            Some(n) if published.is_multiple_of(n) => {
-                let mut copy = publisher
-                    .loan_uninit()
-                    .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
-                // SAFETY: the loaned sample is ours until sent; the copy
-                // writes every byte of the plain-data frame before it is
-                // assumed initialised.
-                let copy = unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        sample.payload(),
-                        copy.payload_mut().as_mut_ptr(),
-                        1,
-                    );
-                    *copy.user_header_mut() = *sample.user_header();
-                    copy.assume_init()
-                };
-                Some(copy)
-            }
-            _ => None,
-        };
-        sample
-            .send()
-            .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
-        if let Some(copy) = again {
-            copy.send()
+            let truth = hw.truth();
+            *sample.user_header_mut() = FrameInfo {
+                truth: truth.unwrap_or_default(),
+                has_truth: truth.is_some() as u32,
+                light_source: light_source_code(source),
+                control_sequence,
+                mirror_command_frame: encode_mirror_report(hw.mirror_command_frame()),
+            };
+            // SAFETY: every byte was initialised above.
+            let sample = unsafe { sample.assume_init() };
+            // The repeat-frame fault: a second sample with the same frame.
+            let again = match faults.repeat_frame {
+                Some(n) if published.is_multiple_of(n) => {
+                    let mut copy = publisher
+                        .loan_uninit()
+                        .map_err(|e| anyhow!("cannot loan a camera frame: {e:?}"))?;
+                    // SAFETY: the loaned sample is ours until sent; the copy
+                    // writes every byte of the plain-data frame before it is
+                    // assumed initialised.
+                    let copy = unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            sample.payload(),
+                            copy.payload_mut().as_mut_ptr(),
+                            1,
+                        );
+                        *copy.user_header_mut() = *sample.user_header();
+                        copy.assume_init()
+                    };
+                    Some(copy)
+                }
+                _ => None,
+            };
+            sample
+                .send()
                 .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
-        }
-        notify(&notifier);
-        published += 1;
-        if let Some((p, g)) = &geometry {
-            let now = monotonic_ns();
-            if now - last_geometry > 500_000_000 {
-                p.send_copy(*g)
-                    .map_err(|e| anyhow!("cannot publish the geometry: {e:?}"))?;
-                last_geometry = now;
+            if let Some(copy) = again {
+                copy.send()
+                    .map_err(|e| anyhow!("cannot publish a camera frame: {e:?}"))?;
+            }
+            notify(&notifier);
+            published += 1;
+            if let Some((p, g)) = &geometry {
+                let now = monotonic_ns();
+                if now - last_geometry > 500_000_000 {
+                    p.send_copy(*g)
+                        .map_err(|e| anyhow!("cannot publish the geometry: {e:?}"))?;
+                    last_geometry = now;
+                }
             }
         }
     }
     Ok(ServeReport {
         frames: published,
         frames_skipped,
+        frames_burst,
         wake_late,
     })
+}
+
+/// Of `missed` slots after a stall: how many exposures are made now
+/// (delivered back to back before the current slot's) and how many are lost.
+pub fn after_stall(policy: AfterStall, missed: u64, ring: u64) -> (u64, u64) {
+    match policy {
+        AfterStall::Pause => (0, 0),
+        AfterStall::Drop => (0, missed),
+        AfterStall::Burst => {
+            let kept = missed.min(ring);
+            (kept, missed - kept)
+        }
+    }
 }
 
 /// Subaperture `s`: the frame index of the first pixel of each of its rows,

@@ -379,6 +379,7 @@ pub fn run_with(
     tracing::info!(
         frames = report.frames,
         camera_frames_skipped = report.camera.as_ref().map_or(0, |c| c.frames_skipped),
+        camera_frames_burst = report.camera.as_ref().map_or(0, |c| c.frames_burst),
         "stopped cleanly"
     );
     Ok(report)

@@ -66,6 +66,9 @@ pub struct Faults {
     pub rt_pause: Option<u64>,
     /// `camera-panic@N`: panic on the camera thread after it published N frames.
     pub camera_panic: Option<u64>,
+    /// `camera-stall@N`: the camera thread stalls for 20 ms once, after it
+    /// published N frames (sim.after_stall says what becomes of the slots).
+    pub camera_stall: Option<u64>,
     /// `pol-gap@N`: the filter worker loses every POL frame whose counter is
     /// a multiple of N (gaps in the stream it trains on).
     pub pol_gap: Option<u64>,
@@ -102,6 +105,7 @@ impl Faults {
                 Some(("rt-panic", _)) => &mut f.rt_panic,
                 Some(("rt-pause", _)) => &mut f.rt_pause,
                 Some(("camera-panic", _)) => &mut f.camera_panic,
+                Some(("camera-stall", _)) => &mut f.camera_stall,
                 Some(("pol-gap", n)) if n > 0 => &mut f.pol_gap,
                 Some(("repeat-frame", n)) if n > 0 => &mut f.repeat_frame,
                 Some(("timestamp-jump", _)) => &mut f.timestamp_jump,
