@@ -4,7 +4,6 @@
 //! a 20 ms stall at 1 kHz passes about 20 slots, and a camera on its own
 //! clock keeps one frame per slot.
 
-use iceoryx2::prelude::*;
 use protocol::services::{FrameInfo, ServiceNames};
 use protocol::CameraFrame;
 use pwfcd::service::{camera, iox};
