@@ -135,6 +135,7 @@ class Soak:
             time.sleep(2)
         log(f"filter {s['filter']['id']} in service: the soak's {a.minutes:g} minutes start")
         start = time.time()
+        self.cpu_at_start = cpu_times()
         end = start + a.minutes * 60
         whole = self.start_recorder("metrics", ["pol", "metrics"] if a.steady else ["metrics"], rotate=600)
         short = []
@@ -223,6 +224,9 @@ class Soak:
             "steady": self.a.steady,
             "wall_seconds": seconds,
             **{k: v for k, v in fig.items() if k != "file"},
+            # The hypervisor's share of the CPU time over the run (/proc/stat
+            # steal): the VM waiting for the host, which nothing in pwfcd can change.
+            "cpu_stolen_fraction": stolen_fraction(self.cpu_at_start, cpu_times()),
             "frames_skipped_after_stalls": (final or {}).get("frames_skipped"),
             "late_commands": (final or {}).get("late_commands"),
             "telemetry_dropped": (final or {}).get("telemetry_dropped"),
@@ -237,6 +241,24 @@ class Soak:
         }
         (self.out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
         return report
+
+
+def cpu_times():
+    """The machine's CPU times (jiffies) from /proc/stat's first line, or None."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def stolen_fraction(before, after):
+    """Steal (the 8th field) over all CPU time between two cpu_times()."""
+    if not before or not after or len(before) < 8 or len(after) < 8:
+        return None
+    d = [a - b for a, b in zip(after, before)]
+    total = sum(d[:8])
+    return d[7] / total if total > 0 else None
 
 
 def service_files(d, service):

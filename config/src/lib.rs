@@ -445,7 +445,7 @@ impl Default for SimConfig {
             samples_per_subaperture: 6,
             latency_frames: 0.0,
             after_stall: AfterStall::Burst,
-            grabber_ring_frames: 32,
+            grabber_ring_frames: 100,
             geometry: GeometryConfig::default(),
             pupil: PupilConfig::default(),
             turbulence: TurbulenceConfig::default(),

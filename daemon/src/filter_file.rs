@@ -225,11 +225,14 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
     // Whether it may go live is the caller's to decide, by the one rule
     // (rtc::filter::accept): on live POL in the service, on the validation
     // recorded in the file where there is nothing else.
+    // A file holds the dense matrix: a filter trained in modes loads as
+    // that, without its real-time factors.
     Ok(Filter {
         meta,
         matrix,
         bias,
         head_reconstructor: Vec::new(),
+        factored: None,
     })
 }
 

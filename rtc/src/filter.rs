@@ -2,6 +2,7 @@
 //! M × nM, newest history block first), its metadata, its validation on
 //! held-out frames, and training from a recorded POL sequence.
 
+use crate::factored::Factored;
 use crate::law::ControlLaw;
 use crate::predictor::{normal_fast, normal_law, solve, Normal, Regularisation, TrainingParams};
 use faer::{Mat, Par};
@@ -163,6 +164,11 @@ pub struct Filter {
     /// on the critical path. Empty until attached (the pipeline then runs
     /// the two products r = R·s and F₀·x).
     pub head_reconstructor: Vec<f32>,
+    /// For a filter trained in modes: its real-time form, the factors of
+    /// `matrix` applied one after another ([`crate::factored`]), which the
+    /// pipeline's per-frame methods use in its place. `matrix` stays the
+    /// filter (validation, F₀R, files).
+    pub factored: Option<Factored>,
 }
 
 impl Filter {
@@ -198,8 +204,13 @@ impl Filter {
     /// The part of the next frame's prediction that is known now:
     /// Σ_{j≥1} F_j x_{k+1−j} + b, from the history h_k (newest first) after
     /// frame k. With it, frame k+1 needs only F_0 x_{k+1} ([`Filter::predict_head`]).
+    /// The real-time form reads its own history of the same frames
+    /// ([`Filter::push_history`]). Allocation-free.
     #[inline]
-    pub fn predict_rest(&self, history: &[f32], out: &mut [f32]) {
+    pub fn predict_rest(&mut self, history: &[f32], out: &mut [f32]) {
+        if let Some(f) = &mut self.factored {
+            return f.rest(&self.bias, out);
+        }
         let m = self.meta.actuators;
         let n = self.meta.history;
         if n > 1 {
@@ -214,11 +225,48 @@ impl Filter {
 
     /// ŷ_k = F_0 x_k + rest, with `rest` from [`Filter::predict_rest`] of the frame before.
     #[inline]
-    pub fn predict_head(&self, newest: &[f32], rest: &[f32], out: &mut [f32]) {
-        let m = self.meta.actuators;
-        kernels::matvec_columns(&self.matrix, self.meta.history * m, 0, newest, out);
+    pub fn predict_head(&mut self, newest: &[f32], rest: &[f32], out: &mut [f32]) {
+        self.lag0(newest, out);
         for (o, r) in out.iter_mut().zip(rest) {
             *o += r;
+        }
+    }
+
+    /// F₀·v, the newest frame's block of F. Allocation-free.
+    #[inline]
+    pub fn lag0(&mut self, v: &[f32], out: &mut [f32]) {
+        if let Some(f) = &mut self.factored {
+            return f.lag0(v, out);
+        }
+        let m = self.meta.actuators;
+        kernels::matvec_columns(&self.matrix, self.meta.history * m, 0, v, out);
+    }
+
+    /// ŷ_k = F·h_k + b in the loop: `history` (nM, newest first) is the
+    /// one [`Filter::push_history`] was given, so the real-time form reads
+    /// its own. Allocation-free.
+    #[inline]
+    pub fn predict_newest(&mut self, history: &[f32], out: &mut [f32]) {
+        match &mut self.factored {
+            Some(f) => f.predict_newest(&history[..self.meta.actuators], &self.bias, out),
+            None => self.predict(history, out),
+        }
+    }
+
+    /// x_k joins the history of a filter in service: the real-time form
+    /// keeps its own, in modes (nothing for a dense filter). Allocation-free.
+    #[inline]
+    pub fn push_history(&mut self, x: &[f32]) {
+        if let Some(f) = &mut self.factored {
+            f.push(x);
+        }
+    }
+
+    /// The filter goes into service over the POL history (nM, newest
+    /// first): the real-time form projects it into its modes. Allocation-free.
+    pub fn prime_history(&mut self, history: &[f32]) {
+        if let Some(f) = &mut self.factored {
+            f.prime(&history[..self.meta.history * self.meta.actuators]);
         }
     }
 
@@ -238,7 +286,13 @@ impl Filter {
         assert_eq!(modes.nrows(), m, "modes must be M × k");
         // F₀ changes: F₀·R must be computed again.
         self.head_reconstructor.clear();
-        let q = modes.qr().compute_thin_Q();
+        let qr = modes.qr();
+        let q = qr.compute_thin_Q();
+        if let Some(fac) = &mut self.factored {
+            let full = qr.compute_Q();
+            let c = q.ncols();
+            fac.restrict_outputs(q.as_ref(), full.as_ref().subcols(c, m - c));
+        }
         let f = Mat::<f64>::from_fn(m, mn + 1, |r, c| {
             if c < mn {
                 self.matrix[r * mn + c] as f64
@@ -298,6 +352,7 @@ impl Filter {
             matrix,
             bias: vec![0.0; actuators],
             head_reconstructor: Vec::new(),
+            factored: None,
         }
     }
 
@@ -647,15 +702,16 @@ pub fn train_segments(
             }
         }
     }
-    let (f, alpha, samples, segments_used) = if p.modes > 0 {
+    let (f, factored, alpha, samples, segments_used) = if p.modes > 0 {
         let (modal, samples, used) = crate::modal::train_pieces(&pieces, m, &mean, p, par)?;
         let f = modal.basis.expand_with_persistence(modal.f.as_ref(), par);
-        (f, modal.alpha, samples, used)
+        let factored = Factored::new(modal.basis.modes.as_ref(), modal.f.as_ref(), p.block_modes);
+        (f, Some(factored), modal.alpha, samples, used)
     } else {
         let (normal, samples, used) =
             normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
         let (f, alpha) = solve(&normal, p)?;
-        (f, alpha, samples, used)
+        (f, None, alpha, samples, used)
     };
     let last_trained = match split_frame {
         0 => segments[split_segment - 1].last_frame(),
@@ -709,6 +765,7 @@ pub fn train_segments(
         matrix,
         bias,
         head_reconstructor: Vec::new(),
+        factored,
     };
     // Held-out frames: history may reach back into the training frames, targets may not.
     if let Some(modes) = seen {

@@ -5,6 +5,7 @@
 
 pub mod calibration;
 pub mod centroid;
+pub mod factored;
 pub mod filter;
 pub mod gain;
 pub mod lags;

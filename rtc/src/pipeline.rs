@@ -512,11 +512,13 @@ impl Pipeline {
         &mut self,
         filter: Option<Box<Filter>>,
     ) -> Result<Option<Box<Filter>>, Option<Box<Filter>>> {
-        if let Some(f) = &filter {
+        let mut filter = filter;
+        if let Some(f) = &mut filter {
             let m = self.command_nm.len();
             if f.meta.actuators != m || f.meta.history * m > self.history_nm.len() {
                 return Err(filter);
             }
+            f.prime_history(&self.history_nm);
         }
         self.rest_for = None;
         let old = std::mem::replace(&mut self.filter, filter);
@@ -534,7 +536,6 @@ impl Pipeline {
         if !self.closed {
             return;
         }
-        let m = self.command_nm.len();
         // c̄ of the next exposure as the latency gives it (a late command or
         // a lost frame makes that frame take the other path).
         let next = self.last_frame.map_or(0, |k| k + 1);
@@ -550,7 +551,7 @@ impl Pipeline {
         );
         let assumed = &self.assumed_on_mirror_nm;
         if self.predicting_at(next) {
-            let Some(f) = &self.filter else { return };
+            let Some(f) = &mut self.filter else { return };
             f.predict_rest(&self.history_nm, &mut self.rest_nm);
             self.rest_for = Some((self.steps, f.meta.id));
             // K for this law and filter (not installed yet: two products).
@@ -558,8 +559,7 @@ impl Pipeline {
                 return;
             };
             // b = (leak − g·m)·c_{k−1} + g·m·(F₀c̄ + rest).
-            let stride = f.meta.history * m;
-            kernels::matvec_columns(&f.matrix, stride, 0, assumed, &mut self.offset_nm);
+            f.lag0(assumed, &mut self.offset_nm);
             let c = self.mixed;
             let (hold, predicted) = (c.leak - c.gain * c.mix, c.gain * c.mix);
             for ((b, r), prev) in self
@@ -776,11 +776,11 @@ impl Pipeline {
             self.measure_pol();
             // Prediction ŷ_k = F·h_k (only when it is mixed in).
             let law = if predicting {
-                if let Some(f) = &self.filter {
+                if let Some(f) = &mut self.filter {
                     if self.rest_for == Some((self.steps, f.meta.id)) {
                         f.predict_head(&self.pol_nm, &self.rest_nm, &mut self.prediction_nm);
                     } else {
-                        f.predict(
+                        f.predict_newest(
                             &self.history_nm[..f.meta.history * m],
                             &mut self.prediction_nm,
                         );
@@ -875,6 +875,9 @@ impl Pipeline {
         let cap = self.history_nm.len();
         self.history_nm.copy_within(0..cap - m, m);
         self.history_nm[..m].copy_from_slice(&self.pol_nm);
+        if let Some(f) = &mut self.filter {
+            f.push_history(&self.pol_nm);
+        }
     }
 }
 

@@ -968,3 +968,83 @@ fn k_prepared_elsewhere_is_installed_between_frames() {
     println!("commands differ by at most {largest} nm of {size} nm");
     assert!(largest < 1e-2 * size, "{largest} nm of {size} nm");
 }
+
+/// A filter trained in modes (40 of them, in blocks of 10, outputs
+/// restricted to the controlled modes) runs in the loop in its factored
+/// real-time form and gives the loop of its dense matrix to float rounding:
+/// the twin simulators, one pipeline with the factors (the between-frames
+/// preparation on most frames, the whole prediction on the others, a swap
+/// in the middle that primes the modal history), the other with the dense
+/// matrix alone.
+#[test]
+fn the_factored_form_gives_the_dense_filters_loop() {
+    let (mut hw_a, mut hw_b, cal, law) = twin_loops();
+    // POL to train on: the integrator on the first simulator's light.
+    let cfg = config(&[
+        "sim.samples_per_subaperture=4",
+        "sim.mode=bench",
+        "sim.noise=false",
+    ]);
+    let mut hw = SimulatedAo::new(&cfg);
+    let cal_train = Calibration::measure(&mut hw, &cfg).unwrap();
+    let mut p = Pipeline::new(cal_train, ControlLaw::from_config(&cfg), 10);
+    let mut rec = PolRecord::new(349, 0, 4000);
+    run(&mut hw, &mut p, 4000, Some(&mut rec));
+    let trained = |history: usize, id: u64| -> Box<Filter> {
+        let params = TrainingParams {
+            history,
+            horizon: 2.0,
+            alpha_relative: 1e-3,
+            regularisation: Regularisation::Persistence,
+            remove_mean: false,
+            law: None,
+            max_score: 1.0,
+            modes: 40,
+            block_modes: 10,
+        };
+        let mut f = train(&rec, &params, 500, id).expect("a modal filter");
+        f.restrict_outputs(cal.controlled_modes.as_ref());
+        assert!(f.factored.is_some(), "trained in modes: factored");
+        Box::new(f)
+    };
+    let dense = |f: &Filter| {
+        let mut d = f.clone();
+        d.factored = None;
+        Box::new(d)
+    };
+    let (first, second) = (trained(5, 1), trained(8, 2));
+    let mut a = Pipeline::new(cal.clone(), law, 10);
+    let mut b = Pipeline::new(cal, law, 10);
+    b.swap_filter(Some(dense(&first))).ok().unwrap();
+    a.swap_filter(Some(first)).ok().unwrap();
+    let (mut fa, mut fb) = (CameraFrame::new_boxed(), CameraFrame::new_boxed());
+    let (mut ca, mut cb) = (
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+        MirrorCommand::flat(protocol::N_ACTUATORS),
+    );
+    let (mut largest, mut size) = (0.0f32, 0.0f32);
+    for k in 0..600 {
+        if k == 300 {
+            b.swap_filter(Some(dense(&second))).ok().unwrap();
+            a.swap_filter(Some(second.clone())).ok().unwrap();
+        }
+        hw_a.read_frame(&mut fa).unwrap();
+        hw_b.read_frame(&mut fb).unwrap();
+        a.step(&fa, &mut ca);
+        b.step(&fb, &mut cb);
+        if k % 7 != 0 {
+            a.prepare_next();
+        }
+        for (x, y) in ca.actuators_nm.iter().zip(&cb.actuators_nm) {
+            largest = largest.max((x - y).abs());
+            size = size.max(y.abs());
+        }
+        hw_a.apply_command(&ca).unwrap();
+        hw_b.apply_command(&cb).unwrap();
+    }
+    println!("factored against dense: commands differ by {largest} nm of {size} nm");
+    assert!(a.predicting() && b.predicting());
+    // Rounding accumulates through the integrator (≈ 0.2 nm on 300 nm
+    // commands in the tests above); a wrong lag or projection, tens of nm.
+    assert!(largest < 1.0, "commands differ by {largest} nm");
+}

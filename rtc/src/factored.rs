@@ -1,0 +1,348 @@
+//! The real-time form of a filter trained in the POL's K leading modes
+//! ([`crate::modal`]): the three factors applied one after another instead
+//! of the dense M × nM matrix they make.
+//!
+//! In the actuators' space the filter is
+//! F = P·[B·F_y·(I_n ⊗ Bᵀ) + (I − B·Bᵀ)·E₀], with B the modes (M × K,
+//! orthonormal), F_y the modal filter (K × nK, zero off its blocks), E₀ the
+//! newest frame of the history and P the projector onto the modes the
+//! sensor sees ([`crate::filter::Filter::restrict_outputs`]; I before).
+//! With y_j = Bᵀx_j, B' = P·B and P = I − Q⊥Q⊥ᵀ:
+//!
+//! ŷ_k = x_k − Q⊥(Q⊥ᵀx_k) + B'·(F_y·ỹ_k − y_k) + b,  ỹ_k = [y_k, y_{k−1}, …]
+//!
+//! which is the dense product to float rounding. A frame costs
+//! 2·M·K (the projections, y_k once per frame into a history of y) plus
+//! 2·M·r (r = M − rank P) plus Σ_blocks n·b² multiply-adds, against n·M²
+//! dense: at HAKA's order (M = 2 724, K = 800, n = 10, blocks of 50) about
+//! 8 M against 74 M.
+
+use faer::{Mat, MatRef};
+
+/// A block of modes predicted from their own history.
+#[derive(Clone, Debug)]
+struct Block {
+    first: usize,
+    size: usize,
+    /// size × n·size, row-major; column j·size + c is mode first + c at lag j.
+    f: Vec<f32>,
+}
+
+/// See the module documentation. All scratch is allocated here: every
+/// per-frame method is allocation-free.
+#[derive(Clone, Debug)]
+pub struct Factored {
+    actuators: usize,
+    modes: usize,
+    history: usize,
+    /// Bᵀ, K × M row-major: y = Bᵀx.
+    project: Vec<f32>,
+    /// B' = P·B, M × K row-major.
+    expand: Vec<f32>,
+    blocks: Vec<Block>,
+    /// Q⊥ (M × r) and Q⊥ᵀ (r × M), row-major; empty while P = I.
+    perp: Vec<f32>,
+    perp_t: Vec<f32>,
+    /// y_k, y_{k−1}, … (n × K, newest first), kept by [`Factored::push`].
+    history_y: Vec<f32>,
+    /// Scratch: a block's inputs (n × its size), two K-vectors, an r-vector
+    /// and Q⊥Q⊥ᵀx (M).
+    gathered: Vec<f32>,
+    z: Vec<f32>,
+    y: Vec<f32>,
+    w: Vec<f32>,
+    outside: Vec<f32>,
+}
+
+impl Factored {
+    /// From the modes B (M × K) and the modal filter F_y (K × nK, newest
+    /// lag first, as [`crate::modal::train_pieces`] gives it) predicted in
+    /// blocks of `block` modes (0: one block of all K). Entries of F_y off
+    /// the blocks are not read (they are zero in a block solve).
+    pub fn new(modes: MatRef<'_, f64>, f_y: MatRef<'_, f64>, block: usize) -> Factored {
+        let (m, k) = (modes.nrows(), modes.ncols());
+        assert_eq!(f_y.nrows(), k, "F_y must have K rows");
+        assert!(
+            k > 0 && f_y.ncols() % k == 0,
+            "F_y must be K × nK with K > 0"
+        );
+        let n = f_y.ncols() / k;
+        let block = if block == 0 { k } else { block.min(k) };
+        let blocks: Vec<Block> = (0..k)
+            .step_by(block)
+            .map(|a| {
+                let b = block.min(k - a);
+                let mut f = vec![0.0f32; b * n * b];
+                for r in 0..b {
+                    for j in 0..n {
+                        for c in 0..b {
+                            f[r * n * b + j * b + c] = f_y[(a + r, j * k + a + c)] as f32;
+                        }
+                    }
+                }
+                Block {
+                    first: a,
+                    size: b,
+                    f,
+                }
+            })
+            .collect();
+        Factored {
+            actuators: m,
+            modes: k,
+            history: n,
+            project: (0..k * m).map(|i| modes[(i % m, i / m)] as f32).collect(),
+            expand: (0..m * k).map(|i| modes[(i / k, i % k)] as f32).collect(),
+            blocks,
+            perp: Vec::new(),
+            perp_t: Vec::new(),
+            history_y: vec![0.0; n * k],
+            gathered: vec![0.0; n * block],
+            z: vec![0.0; k],
+            y: vec![0.0; k],
+            w: Vec::new(),
+            outside: vec![0.0; m],
+        }
+    }
+
+    /// K, the modes.
+    pub fn modes(&self) -> usize {
+        self.modes
+    }
+
+    /// Write the outputs only in the span of `q` (M × c, orthonormal
+    /// columns: the controlled modes' thin Q): B' ← P·B', and x_k's own
+    /// share P·x_k through the complement Q⊥ (M × (M − c)).
+    pub fn restrict_outputs(&mut self, q: MatRef<'_, f64>, q_perp: MatRef<'_, f64>) {
+        let (m, k) = (self.actuators, self.modes);
+        assert!(q.nrows() == m && q_perp.nrows() == m, "Q must have M rows");
+        let b = Mat::<f64>::from_fn(m, k, |i, j| self.expand[i * k + j] as f64);
+        let projected = q * (q.transpose() * &b);
+        self.expand = (0..m * k)
+            .map(|i| projected[(i / k, i % k)] as f32)
+            .collect();
+        let r = q_perp.ncols();
+        self.perp = (0..m * r).map(|i| q_perp[(i / r, i % r)] as f32).collect();
+        self.perp_t = (0..r * m).map(|i| q_perp[(i % m, i / m)] as f32).collect();
+        self.w = vec![0.0; r];
+    }
+
+    /// x_k joins the history: y_k = Bᵀx_k. Allocation-free.
+    #[inline]
+    pub fn push(&mut self, x: &[f32]) {
+        let k = self.modes;
+        let len = self.history_y.len();
+        self.history_y.copy_within(0..len - k, k);
+        kernels::matvec(&self.project, x, &mut self.history_y[..k]);
+    }
+
+    /// The history of y from the POL history (n × M, newest first), when
+    /// the filter goes into service: n projections. Allocation-free.
+    pub fn prime(&mut self, history: &[f32]) {
+        let (m, k) = (self.actuators, self.modes);
+        for j in 0..self.history {
+            kernels::matvec(
+                &self.project,
+                &history[j * m..(j + 1) * m],
+                &mut self.history_y[j * k..(j + 1) * k],
+            );
+        }
+    }
+
+    /// z = Σ_{j≥1} F_y,j y_{k+shift−j}: lags 1…n−1 of the modal history,
+    /// for the frame after the newest (`shift` = 1) or the newest itself (0).
+    fn lagged(&mut self, shift: usize) {
+        let (k, n) = (self.modes, self.history);
+        if n == 1 {
+            self.z.fill(0.0);
+            return;
+        }
+        for blk in &self.blocks {
+            let (a, b) = (blk.first, blk.size);
+            for j in 1..n {
+                let src = (j - shift) * k + a;
+                self.gathered[j * b..(j + 1) * b].copy_from_slice(&self.history_y[src..src + b]);
+            }
+            kernels::matvec_columns(
+                &blk.f,
+                n * b,
+                b,
+                &self.gathered[b..n * b],
+                &mut self.z[a..a + b],
+            );
+        }
+    }
+
+    /// out = x − Q⊥(Q⊥ᵀx) + B'·(z + (F_y,0 − I)·y), y = Bᵀx given in self.y.
+    fn finish(&mut self, x: &[f32], out: &mut [f32]) {
+        let n = self.history;
+        for blk in &self.blocks {
+            let (a, b) = (blk.first, blk.size);
+            let t = &mut self.gathered[..b];
+            kernels::matvec_columns(&blk.f, n * b, 0, &self.y[a..a + b], t);
+            for ((z, t), y) in self.z[a..a + b].iter_mut().zip(&*t).zip(&self.y[a..a + b]) {
+                *z += t - y;
+            }
+        }
+        kernels::matvec(&self.expand, &self.z, out);
+        for (o, v) in out.iter_mut().zip(x) {
+            *o += v;
+        }
+        if !self.perp.is_empty() {
+            kernels::matvec(&self.perp_t, x, &mut self.w);
+            kernels::matvec(&self.perp, &self.w, &mut self.outside);
+            for (o, v) in out.iter_mut().zip(&self.outside) {
+                *o -= v;
+            }
+        }
+    }
+
+    /// Σ_{j≥1} F_j x_{k+1−j} + bias for the frame after the newest pushed.
+    pub fn rest(&mut self, bias: &[f32], out: &mut [f32]) {
+        self.lagged(1);
+        kernels::matvec(&self.expand, &self.z, out);
+        for (o, b) in out.iter_mut().zip(bias) {
+            *o += b;
+        }
+    }
+
+    /// F₀·v (the newest frame's block of F).
+    pub fn lag0(&mut self, v: &[f32], out: &mut [f32]) {
+        kernels::matvec(&self.project, v, &mut self.y);
+        self.z.fill(0.0);
+        self.finish(v, out);
+    }
+
+    /// ŷ_k = F·h_k + bias for the newest frame pushed, x_k.
+    pub fn predict_newest(&mut self, x: &[f32], bias: &[f32], out: &mut [f32]) {
+        let k = self.modes;
+        self.y.copy_from_slice(&self.history_y[..k]);
+        self.lagged(0);
+        self.finish(x, out);
+        for (o, b) in out.iter_mut().zip(bias) {
+            *o += b;
+        }
+    }
+
+    /// Multiply-adds a frame: the two projections, x's restriction and the blocks.
+    pub fn multiply_adds(&self) -> usize {
+        self.project.len()
+            + self.expand.len()
+            + self.perp.len()
+            + self.perp_t.len()
+            + self.blocks.iter().map(|b| b.f.len()).sum::<usize>()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::Filter;
+    use crate::modal::ModalBasis;
+    use faer::Par;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    fn gaussian(rows: usize, cols: usize, rng: &mut rand::rngs::SmallRng) -> Mat<f64> {
+        Mat::from_fn(rows, cols, |_, _| StandardNormal.sample(rng))
+    }
+
+    /// A filter trained in K modes, dense (`matrix`) and factored, from an
+    /// orthonormal B (M × K) and an F_y that is zero off blocks of `block`.
+    fn modal_filter(m: usize, k: usize, n: usize, block: usize, seed: u64) -> Filter {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let modes = gaussian(m, k, &mut rng).qr().compute_thin_Q();
+        let b = if block == 0 { k } else { block };
+        let f_y = Mat::from_fn(k, n * k, |r, c| {
+            let (j, col) = (c / k, c % k);
+            if r / b != col / b {
+                return 0.0;
+            }
+            let v: f64 = StandardNormal.sample(&mut rng);
+            0.1 * v + if j == 0 && r == col { 0.8 } else { 0.0 }
+        });
+        let basis = ModalBasis {
+            modes,
+            variance: vec![1.0; k],
+            total_variance: k as f64,
+        };
+        let dense = basis.expand_with_persistence(f_y.as_ref(), Par::Seq);
+        let mut f = Filter::persistence(m, n);
+        for r in 0..m {
+            for c in 0..n * m {
+                f.matrix[r * n * m + c] = dense[(r, c)] as f32;
+            }
+        }
+        for (i, b) in f.bias.iter_mut().enumerate() {
+            *b = (i as f32 * 0.37).sin();
+        }
+        f.factored = Some(Factored::new(basis.modes.as_ref(), f_y.as_ref(), block));
+        f
+    }
+
+    /// Largest difference over the largest value.
+    fn relative(a: &[f32], b: &[f32]) -> f32 {
+        let scale = b.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+        a.iter()
+            .zip(b)
+            .fold(0.0f32, |s, (x, y)| s.max((x - y).abs()))
+            / scale
+    }
+
+    /// Each per-frame method of the factored form gives the dense
+    /// filter's product to f32 rounding, before and after the outputs are
+    /// restricted to a subspace (P ≠ I), for blocks of modes and for one
+    /// block of all of them, over a history that moves frame by frame
+    /// (push) and one put in at once (prime).
+    #[test]
+    fn the_factored_form_is_the_dense_filter() {
+        let (m, k, n) = (60, 18, 4);
+        for block in [0, 5] {
+            let mut fac = modal_filter(m, k, n, block, 3 + block as u64);
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(11);
+            let frames: Vec<Vec<f32>> = (0..12)
+                .map(|_| (0..m).map(|_| StandardNormal.sample(&mut rng)).collect())
+                .collect();
+            for restricted in [false, true] {
+                if restricted {
+                    let seen = gaussian(m, 45, &mut rng);
+                    fac.restrict_outputs(seen.as_ref());
+                }
+                let mut dense = fac.clone();
+                dense.factored = None;
+                // History h_k, newest first, after frame `k`.
+                let history =
+                    |k: usize| -> Vec<f32> { (0..n).flat_map(|j| frames[k - j].clone()).collect() };
+                fac.prime_history(&history(n - 1));
+                let (mut a, mut b) = (vec![0.0f32; m], vec![0.0f32; m]);
+                for kk in n..frames.len() {
+                    let h = history(kk);
+                    fac.push_history(&frames[kk]);
+                    fac.predict_newest(&h, &mut a);
+                    dense.predict_newest(&h, &mut b);
+                    assert!(
+                        relative(&a, &b) < 1e-5,
+                        "ŷ, block {block}, restricted {restricted}: {}",
+                        relative(&a, &b)
+                    );
+                    fac.predict_rest(&h, &mut a);
+                    dense.predict_rest(&h, &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "rest: {}", relative(&a, &b));
+                    let rest = b.clone();
+                    fac.lag0(&frames[kk - 1], &mut a);
+                    dense.lag0(&frames[kk - 1], &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "F₀: {}", relative(&a, &b));
+                    fac.predict_head(&frames[kk], &rest, &mut a);
+                    dense.predict_head(&frames[kk], &rest, &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "head: {}", relative(&a, &b));
+                }
+            }
+            let f = fac.factored.as_ref().unwrap();
+            // 2MK projections, 2M(M − 45) for P·x, the blocks' n·b² each.
+            let b = if block == 0 { k } else { block };
+            let blocks: usize = (0..k).step_by(b).map(|a| n * b.min(k - a).pow(2)).sum();
+            let perp = 2 * m * (m - 45);
+            assert_eq!(f.multiply_adds(), 2 * m * k + perp + blocks);
+        }
+    }
+}
