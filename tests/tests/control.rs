@@ -51,6 +51,9 @@ impl Site {
             // VM stall instead of skipping frames older than 8 periods (the
             // default, which the fault test in control.rs keeps).
             "realtime.stale_after_frames=500".into(),
+            // And the simulated camera's ring holds as many, so that a stall of its
+            // thread delivers its frames late instead of losing them.
+            "sim.grabber_ring_frames=500".into(),
             "service.subscriber_buffer_frames=3000".into(),
             "realtime.status_interval_s=1".into(),
             "predictor.rebuild_interval_s=600".into(),
