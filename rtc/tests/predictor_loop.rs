@@ -979,28 +979,16 @@ fn k_prepared_elsewhere_is_installed_between_frames() {
 #[test]
 fn the_factored_form_gives_the_dense_filters_loop() {
     let (mut hw_a, mut hw_b, cal, law) = twin_loops();
-    // POL to train on: the integrator on the first simulator's light.
-    let cfg = config(&[
-        "sim.samples_per_subaperture=4",
-        "sim.mode=bench",
-        "sim.noise=false",
-    ]);
-    let mut hw = SimulatedAo::new(&cfg);
-    let cal_train = Calibration::measure(&mut hw, &cfg).unwrap();
+    // POL to train on: the integrator on the same bench's light.
+    let (cfg, mut hw, cal_train) = small_bench();
     let mut p = Pipeline::new(cal_train, ControlLaw::from_config(&cfg), 10);
     let mut rec = PolRecord::new(349, 0, 4000);
     run(&mut hw, &mut p, 4000, Some(&mut rec));
     let trained = |history: usize, id: u64| -> Box<Filter> {
         let params = TrainingParams {
-            history,
-            horizon: 2.0,
-            alpha_relative: 1e-3,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
-            law: None,
-            max_score: 1.0,
             modes: 40,
             block_modes: 10,
+            ..TrainingParams::open_loop(history, 2.0, 1e-3)
         };
         let mut f = train(&rec, &params, 500, id).expect("a modal filter");
         f.restrict_outputs(cal.controlled_modes.as_ref());
