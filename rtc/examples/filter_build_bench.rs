@@ -170,7 +170,8 @@ fn main() {
         let (fl, _) = solve(&normal, &pl).unwrap();
         (s, (&fl - &fd).norm_l2() / fd.norm_l2())
     };
-    println!(
+    // Figures not measured (--skip-direct) are NaN: JSON has null for them.
+    let json = format!(
         "{{\"actuators\": {m}, \"history\": {n}, \"training_frames\": {}, \"threads\": {}, \"repeat\": {repeat}, \"fast_formation_s\": {fast_s:.3}, \"fast_formation_runs_s\": {fast_runs:.3?}, \"direct_formation_runs_s\": {direct_runs:.3?}, \"cholesky_solve_s\": {solve_s:.3}, \"total_build_s\": {:.3}, \"direct_formation_s\": {direct_s:.3}, \"speedup\": {:.2}, \"filter_relative_error_vs_direct\": {filter_error:.2e}, \"formation_method\": \"{method:?}\", \"formation_gflops_gemm_equivalent\": {:.1}, \"formation_gflop_actual\": {:.1}, \"formation_gflops_actual\": {:.1}, \"matmul_same_shapes_s\": {matmul_s:.3}, \"matmul_same_shapes_gflops\": {:.1}, \"formation_time_over_matmul_time\": {:.2}, \"matmul_fft_shapes_s\": {spectral_s:.3}, \"matmul_fft_shapes_gflops\": {:.1}, \"formation_actual_gflops_over_matmul_fft_shapes\": {:.2}, \"closed_loop_filtering_s\": {filter_s:.3}, \"closed_loop_formation_s\": {law_formation_s:.3}, \"closed_loop_two_sequence_formation_s\": {two_sequence_s:.3}, \"closed_loop_direct_formation_s\": {law_direct_s:.3}, \"closed_loop_speedup\": {:.2}, \"closed_loop_filter_relative_error_vs_direct\": {law_filter_error:.2e}, \"closed_loop_total_build_s\": {:.3}}}",
         w.count,
         rayon_threads(),
@@ -186,6 +187,7 @@ fn main() {
         law_direct_s / law_formation_s,
         filter_s + law_formation_s + solve_s
     );
+    println!("{}", json.replace("NaN", "null"));
 }
 
 /// `f` run `repeat` times (at least once): its last result and every run's
