@@ -72,7 +72,23 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
         std::thread::spawn(move || {
             let mut hw = sim::SimulatedAo::new(&cfg);
             let (_commands, rx) = rtrb::RingBuffer::new(4);
-            camera::serve(&mut hw, &cfg, &names, camera::Commands::Ring(rx), &stop).unwrap()
+            let counters = camera::CameraCounters::default();
+            let report = camera::serve(
+                &mut hw,
+                &cfg,
+                &names,
+                camera::Commands::Ring(rx),
+                &stop,
+                &counters,
+            )
+            .unwrap();
+            // The live counts end where the report does.
+            let live = counters.status();
+            assert_eq!(
+                (live.frames, live.frames_burst, live.frames_lost),
+                (report.frames, report.frames_burst, report.frames_skipped)
+            );
+            report
         })
     };
     let (mut counters, mut stamps) = (Vec::new(), Vec::new());

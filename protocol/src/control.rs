@@ -404,6 +404,10 @@ pub struct Status {
     #[serde(default)]
     pub frames_saturated: u64,
     pub telemetry_dropped: u64,
+    /// The embedded simulated camera's own counts (None for a camera in
+    /// another process).
+    #[serde(default)]
+    pub camera: Option<CameraStatus>,
     pub filter: Option<FilterStatus>,
     pub worker: WorkerStatus,
     /// The loop-health supervisor (None: supervisor.enabled = false).
@@ -411,6 +415,16 @@ pub struct Status {
     pub supervisor: Option<SupervisorStatus>,
     /// The running settings, key → value.
     pub settings: serde_json::Map<String, serde_json::Value>,
+}
+
+/// What the simulated camera did after stalls of its own thread
+/// (sim.after_stall): exposures made late and delivered back to back, and
+/// exposures lost (beyond the grabber's ring, or all with "drop").
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraStatus {
+    pub frames: u64,
+    pub frames_burst: u64,
+    pub frames_lost: u64,
 }
 
 /// The loop over a window of frames, as the telemetry thread measures it.

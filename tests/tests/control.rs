@@ -961,12 +961,14 @@ fn the_live_onoff_experiment_writes_the_papers_report() {
 /// - a stuck actuator: the loop goes on correcting around it (Strehl(K)
 ///   stays near the healthy loop's 0.86);
 /// - camera timestamps 10 s ahead: replaced by the receive time (counted
-///   frame by frame), so deadlines are still measured on this clock.
+///   frame by frame), so deadlines are still measured on this clock;
+/// - a 20 ms stall of the camera thread: the exposures it missed come late,
+///   in a burst, none lost (sim.after_stall = "burst"), counted in status.
 #[test]
 fn injected_faults_get_their_defined_responses() {
     let _one = serial();
     let site = Site::new("ctl-faults");
-    let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,hot-pixel@50,timestamp-jump@8000";
+    let faults = "repeat-frame@700,rt-pause@3000,dead-subaperture@100,stuck-actuator@174,hot-pixel@50,timestamp-jump@8000,camera-stall@2000";
     let mut daemon = site.start(
         &["realtime.stale_after_frames=30"],
         &[("PWFC_TEST_FAULT", faults)],
@@ -1024,9 +1026,15 @@ fn injected_faults_get_their_defined_responses() {
     if before_jump["deadline_misses"].as_u64() > Some(100) {
         assert!(misses_after > 0, "no miss after the jump: {s:#}");
     }
+    // The camera's 20 ms stall: its ≈ 19 missed exposures made late and
+    // delivered in a burst (the ring of 500 loses none), live in status.
+    let camera = &s["camera"];
+    assert!(camera["frames_burst"].as_u64() >= Some(18), "{s:#}");
+    assert_eq!(camera["frames_lost"].as_u64(), Some(0), "{s:#}");
     let (code, table, _) = ctl(&site.socket, &["status"]);
     assert_eq!(code, 0);
     assert!(table.contains("repeated frames"), "{table}");
+    assert!(table.contains("delivered in bursts"), "{table}");
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
     assert!(!log.contains("does not know"), "{log}");

@@ -367,6 +367,15 @@ fn status_table(s: &Status) -> String {
             s.timestamp_faults
         ),
     );
+    if let Some(c) = &s.camera {
+        row(
+            "camera",
+            format!(
+                "{} frames | {} made late after its thread stalled, delivered in bursts | {} lost to its stalls",
+                c.frames, c.frames_burst, c.frames_lost
+            ),
+        );
+    }
     row(
         "filter",
         match &s.filter {

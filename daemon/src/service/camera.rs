@@ -22,7 +22,7 @@ use protocol::services::{
     FrameInfo, HardwareControl, HardwareGeometry, ServiceNames,
 };
 use protocol::{monotonic_ns, CameraFrame, DmCommand, MirrorCommand};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 /// Where the DM commands come from.
@@ -31,6 +31,24 @@ pub enum Commands {
     Ring(rtrb::Consumer<DmCommand>),
     /// From `PREFIX/dm/commands` (another process).
     Service,
+}
+
+/// The camera's counts as it runs, for status (read from other threads).
+#[derive(Default, Debug)]
+pub struct CameraCounters {
+    pub frames: AtomicU64,
+    pub frames_burst: AtomicU64,
+    pub frames_lost: AtomicU64,
+}
+
+impl CameraCounters {
+    pub fn status(&self) -> protocol::control::CameraStatus {
+        protocol::control::CameraStatus {
+            frames: self.frames.load(Ordering::Relaxed),
+            frames_burst: self.frames_burst.load(Ordering::Relaxed),
+            frames_lost: self.frames_lost.load(Ordering::Relaxed),
+        }
+    }
 }
 
 /// What the camera measured about itself.
@@ -52,6 +70,7 @@ pub fn serve(
     names: &ServiceNames,
     mut commands: Commands,
     stop: &AtomicBool,
+    counters: &CameraCounters,
 ) -> anyhow::Result<ServeReport> {
     let external = matches!(commands, Commands::Service);
     // The simulator stands in for camera hardware, which never waits for a CPU.
@@ -143,6 +162,10 @@ pub fn serve(
             frames_skipped += lost;
         }
         frames_burst += backlog;
+        counters.frames_burst.store(frames_burst, Ordering::Relaxed);
+        counters
+            .frames_lost
+            .store(frames_skipped, Ordering::Relaxed);
         // The backlog's exposures, oldest first, then this slot's.
         for back in (0..=backlog).rev() {
             if back == backlog || back == 0 {
@@ -257,6 +280,7 @@ pub fn serve(
             }
             notify(&notifier);
             published += 1;
+            counters.frames.store(published, Ordering::Relaxed);
             if let Some((p, g)) = &geometry {
                 let now = monotonic_ns();
                 if now - last_geometry > 500_000_000 {

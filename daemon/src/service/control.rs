@@ -119,6 +119,8 @@ pub struct Shared {
     pub live: Arc<Mutex<control::LoopWindow>>,
     /// The loop-health supervisor's figures (None: supervisor.enabled = false).
     pub supervisor: Option<Arc<Mutex<control::SupervisorStatus>>>,
+    /// The embedded camera's counts (None: the camera is another process).
+    pub camera: Option<Arc<super::camera::CameraCounters>>,
     pub stop: Arc<AtomicBool>,
     pub access: Access,
     pub started: Instant,
@@ -786,6 +788,7 @@ pub fn status(s: &Shared) -> Status {
         saturated_pixels: c.saturated_pixels.load(Ordering::Relaxed),
         frames_saturated: c.frames_saturated.load(Ordering::Relaxed),
         telemetry_dropped: c.telemetry_dropped.load(Ordering::Relaxed),
+        camera: s.camera.as_ref().map(|c| c.status()),
         filter,
         worker: control::WorkerStatus {
             frames_held: w.frames_held,

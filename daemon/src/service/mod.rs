@@ -151,9 +151,12 @@ pub fn run_with(
         }
     };
     let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
+    let camera_counters = Arc::new(camera::CameraCounters::default());
+    let embedded_camera = matches!(hardware, Hardware::Embedded(..));
     let (pipeline, camera, sink) = match hardware {
         Hardware::Embedded(mut hw, pipeline) => {
             let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
+            let counters = camera_counters.clone();
             let camera = std::thread::Builder::new()
                 .name("pwfc-camera".into())
                 .spawn(move || {
@@ -164,6 +167,7 @@ pub fn run_with(
                         &names,
                         camera::Commands::Ring(dm_rx),
                         &stop,
+                        &counters,
                     )
                 })?;
             (*pipeline, Some(camera), CommandSink::Ring(dm_tx))
@@ -297,6 +301,7 @@ pub fn run_with(
                 worker: worker_control.clone(),
                 live: live.clone(),
                 supervisor: cfg.supervisor.enabled.then(|| supervisor_status.clone()),
+                camera: embedded_camera.then(|| camera_counters.clone()),
                 stop: stop.clone(),
                 access: control::Access::from_config(&cfg.control_socket)?,
                 started: std::time::Instant::now(),
@@ -439,7 +444,15 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
             .name("pwfc-camera".into())
             .spawn(move || {
                 let _stop = StopOnExit(stop.clone());
-                camera::serve(&mut hw, &cfg, &names, camera::Commands::Service, &stop)
+                let counters = camera::CameraCounters::default();
+                camera::serve(
+                    &mut hw,
+                    &cfg,
+                    &names,
+                    camera::Commands::Service,
+                    &stop,
+                    &counters,
+                )
             })?
     };
     wait_for_stop(&stop)?;
