@@ -1272,20 +1272,21 @@ impl Config {
                 ),
             }
         }
-        v.range(
-            "realtime.sched_fifo_priority",
-            rt.sched_fifo_priority as f64,
-            0.0,
-            99.0,
-            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",
-        );
-        v.range(
-            "realtime.camera_sched_fifo_priority",
-            rt.camera_sched_fifo_priority as f64,
-            0.0,
-            99.0,
-            "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",
-        );
+        for (key, priority) in [
+            ("realtime.sched_fifo_priority", rt.sched_fifo_priority),
+            (
+                "realtime.camera_sched_fifo_priority",
+                rt.camera_sched_fifo_priority,
+            ),
+        ] {
+            v.range(
+                key,
+                priority as f64,
+                0.0,
+                99.0,
+                "SCHED_FIFO priorities run 1 to 99 (0: normal scheduling)",
+            );
+        }
         v.range(
             "realtime.status_interval_s",
             rt.status_interval_s,

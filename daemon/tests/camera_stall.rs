@@ -73,7 +73,7 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
             let mut hw = sim::SimulatedAo::new(&cfg);
             let (_commands, rx) = rtrb::RingBuffer::new(4);
             let counters = camera::CameraCounters::default();
-            let report = camera::serve(
+            camera::serve(
                 &mut hw,
                 &cfg,
                 &names,
@@ -81,14 +81,7 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
                 &stop,
                 &counters,
             )
-            .unwrap();
-            // The live counts end where the report does.
-            let live = counters.status();
-            assert_eq!(
-                (live.frames, live.frames_burst, live.frames_lost),
-                (report.frames, report.frames_burst, report.frames_skipped)
-            );
-            report
+            .unwrap()
         })
     };
     let (mut counters, mut stamps) = (Vec::new(), Vec::new());
@@ -129,18 +122,18 @@ fn after_its_own_stall_the_camera_bursts_drops_or_pauses_as_configured() {
         burst.gaps(),
         burst.time_behind_counter(),
         burst.longest_exact_run(),
-        burst.report.frames_burst,
-        burst.report.frames_skipped
+        burst.report.counts.frames_burst,
+        burst.report.counts.frames_lost
     );
     assert_eq!(burst.gaps(), 0);
-    assert_eq!(burst.report.frames_skipped, 0);
+    assert_eq!(burst.report.counts.frames_lost, 0);
     assert!(burst.time_behind_counter().abs() < 2.0);
     assert!(
         burst.longest_exact_run() >= 15,
         "{}",
         burst.longest_exact_run()
     );
-    assert!(burst.report.frames_burst >= 18);
+    assert!(burst.report.counts.frames_burst >= 18);
 
     // A ring of 8: the 8 newest of the missed frames come late, the older
     // ≥ 10 are lost (the counter jumps), and the clock keeps its grid.
@@ -149,11 +142,11 @@ fn after_its_own_stall_the_camera_bursts_drops_or_pauses_as_configured() {
         "ring of 8: gaps {} | behind {:.2} | burst {} lost {}",
         small.gaps(),
         small.time_behind_counter(),
-        small.report.frames_burst,
-        small.report.frames_skipped
+        small.report.counts.frames_burst,
+        small.report.counts.frames_lost
     );
     assert!(small.gaps() >= 10, "{}", small.gaps());
-    assert_eq!(small.gaps(), small.report.frames_skipped);
+    assert_eq!(small.gaps(), small.report.counts.frames_lost);
     assert!(small.longest_exact_run() >= 7);
     assert!(small.time_behind_counter().abs() < 2.0);
 
@@ -166,8 +159,8 @@ fn after_its_own_stall_the_camera_bursts_drops_or_pauses_as_configured() {
         drop.longest_exact_run()
     );
     assert!(drop.gaps() >= 18, "{}", drop.gaps());
-    assert_eq!(drop.gaps(), drop.report.frames_skipped);
-    assert_eq!(drop.report.frames_burst, 0);
+    assert_eq!(drop.gaps(), drop.report.counts.frames_lost);
+    assert_eq!(drop.report.counts.frames_burst, 0);
     assert!(drop.time_behind_counter().abs() < 2.0);
 
     // Pause: nothing lost, and the camera's time falls ≈ 20 periods behind
@@ -179,6 +172,6 @@ fn after_its_own_stall_the_camera_bursts_drops_or_pauses_as_configured() {
         pause.time_behind_counter()
     );
     assert_eq!(pause.gaps(), 0);
-    assert_eq!(pause.report.frames_burst, 0);
+    assert_eq!(pause.report.counts.frames_burst, 0);
     assert!(pause.time_behind_counter() >= 18.0);
 }

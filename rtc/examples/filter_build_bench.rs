@@ -23,19 +23,18 @@ use rtc::predictor::{
 };
 use std::time::Instant;
 
+#[path = "common/mod.rs"]
+mod common;
+use common::{arg, median};
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let skip_direct = args.iter().any(|a| a == "--skip-direct");
-    let repeat = match args.iter().position(|a| a == "--repeat") {
-        Some(i) => match args.get(i + 1).and_then(|v| v.parse::<usize>().ok()) {
-            Some(r) if r >= 1 => r,
-            _ => {
-                eprintln!("--repeat takes a whole number of runs, 1 or more");
-                std::process::exit(2);
-            }
-        },
-        None => 3,
-    };
+    let repeat: usize = arg(&args, "--repeat", 3);
+    if repeat == 0 {
+        eprintln!("--repeat takes a whole number of runs, 1 or more");
+        std::process::exit(2);
+    }
     let (m, n, l) = (349, 10, 60_000);
     let p = TrainingParams {
         history: n,
@@ -201,18 +200,6 @@ fn timed<T>(repeat: usize, mut f: impl FnMut() -> T) -> (T, Vec<f64>) {
         runs.push(t.elapsed().as_secs_f64());
     }
     (last.expect("at least one run"), runs)
-}
-
-/// The median of `runs`; the mean of the middle two when even.
-fn median(runs: &[f64]) -> f64 {
-    let mut v = runs.to_vec();
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
 }
 
 fn rayon_threads() -> usize {

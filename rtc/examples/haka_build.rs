@@ -33,9 +33,9 @@ use rtc::predictor::{
 };
 use std::time::Instant;
 
-#[path = "common/args.rs"]
-mod args;
-use args::arg;
+#[path = "common/mod.rs"]
+mod common;
+use common::arg;
 
 /// Peak resident memory of this process, bytes (VmHWM).
 fn peak_rss() -> u64 {

@@ -22,14 +22,9 @@ use rtc::filter::Filter;
 use rtc::modal::ModalBasis;
 use std::time::Instant;
 
-#[path = "common/args.rs"]
-mod args;
-use args::arg;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+#[path = "common/mod.rs"]
+mod common;
+use common::{arg, median};
 
 /// Per-frame seconds of the pipeline's three calls, over `frames` frames,
 /// and the outputs of the last (rest, F₀c̄).
@@ -118,7 +113,7 @@ fn main() {
             .fold(0.0f32, |s, (x, y)| s.max((x - y).abs()));
         worst = worst.max(diff / scale);
     }
-    let (d, f) = (median(dense_t), median(fac_t));
+    let (d, f) = (median(&dense_t), median(&fac_t));
     let dense_mads = n * m * m;
     println!(
         "M = {m}, K = {k}, n = {n}, blocks of {block}, outputs in {seen} controlled modes; set-up {setup:.1} s"

@@ -105,11 +105,6 @@ impl Factored {
         }
     }
 
-    /// K, the modes.
-    pub fn modes(&self) -> usize {
-        self.modes
-    }
-
     /// Write the outputs only in the span of `q` (M × c, orthonormal
     /// columns: the controlled modes' thin Q): B' ← P·B', and x_k's own
     /// share P·x_k through the complement Q⊥ (M × (M − c)).

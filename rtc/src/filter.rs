@@ -287,12 +287,17 @@ impl Filter {
         // F₀ changes: F₀·R must be computed again.
         self.head_reconstructor.clear();
         let qr = modes.qr();
-        let q = qr.compute_thin_Q();
-        if let Some(fac) = &mut self.factored {
-            let full = qr.compute_Q();
-            let c = q.ncols();
-            fac.restrict_outputs(q.as_ref(), full.as_ref().subcols(c, m - c));
-        }
+        // The factored form needs the complement too: the full Q, whose
+        // first columns are the thin one; otherwise the thin Q alone.
+        let q = match &mut self.factored {
+            Some(fac) => {
+                let full = qr.compute_Q();
+                let c = modes.ncols().min(m);
+                fac.restrict_outputs(full.as_ref().subcols(0, c), full.as_ref().subcols(c, m - c));
+                full.as_ref().subcols(0, c).to_owned()
+            }
+            None => qr.compute_thin_Q(),
+        };
         let f = Mat::<f64>::from_fn(m, mn + 1, |r, c| {
             if c < mn {
                 self.matrix[r * mn + c] as f64

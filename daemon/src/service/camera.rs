@@ -53,12 +53,10 @@ impl CameraCounters {
 
 /// What the camera measured about itself.
 pub struct ServeReport {
-    pub frames: u64,
-    /// Exposures lost because this thread stalled past their slots.
-    pub frames_skipped: u64,
-    /// Exposures made late, after a stall, and delivered back to back
-    /// (sim.after_stall = "burst").
-    pub frames_burst: u64,
+    /// Its counters at the end: frames published, exposures made late after
+    /// stalls of this thread and delivered back to back (sim.after_stall =
+    /// "burst"), exposures lost to those stalls.
+    pub counts: protocol::control::CameraStatus,
     /// How late the camera's clock wake-ups were, ns: the OS's jitter.
     pub wake_late: hdrhistogram::Histogram<u64>,
 }
@@ -116,8 +114,6 @@ pub fn serve(
     let mut control_sequence = 0u64;
     let mut pacer = Pacer::new(cfg.frame_period_ns());
     let mut published = 0u64;
-    let mut frames_skipped = 0u64;
-    let mut frames_burst = 0u64;
     let ring = u64::from(cfg.sim.grabber_ring_frames);
     let mut last_geometry = 0u64;
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
@@ -159,13 +155,11 @@ pub fn serve(
         if lost > 0 {
             // The oldest first: a ring that overflows keeps the newest.
             hw.skip_frames(lost);
-            frames_skipped += lost;
+            counters.frames_lost.fetch_add(lost, Ordering::Relaxed);
         }
-        frames_burst += backlog;
-        counters.frames_burst.store(frames_burst, Ordering::Relaxed);
-        counters
-            .frames_lost
-            .store(frames_skipped, Ordering::Relaxed);
+        if backlog > 0 {
+            counters.frames_burst.fetch_add(backlog, Ordering::Relaxed);
+        }
         // The backlog's exposures, oldest first, then this slot's.
         for back in (0..=backlog).rev() {
             if back == backlog || back == 0 {
@@ -292,9 +286,7 @@ pub fn serve(
         }
     }
     Ok(ServeReport {
-        frames: published,
-        frames_skipped,
-        frames_burst,
+        counts: counters.status(),
         wake_late,
     })
 }

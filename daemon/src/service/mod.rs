@@ -383,8 +383,8 @@ pub fn run_with(
     };
     tracing::info!(
         frames = report.frames,
-        camera_frames_skipped = report.camera.as_ref().map_or(0, |c| c.frames_skipped),
-        camera_frames_burst = report.camera.as_ref().map_or(0, |c| c.frames_burst),
+        camera_frames_skipped = report.camera.as_ref().map_or(0, |c| c.counts.frames_lost),
+        camera_frames_burst = report.camera.as_ref().map_or(0, |c| c.counts.frames_burst),
         "stopped cleanly"
     );
     Ok(report)
@@ -458,6 +458,6 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
     wait_for_stop(&stop)?;
     stop.store(true, Ordering::Relaxed);
     let report = join(serving, "camera")?;
-    tracing::info!(frames = report.frames, "hardware stopped");
+    tracing::info!(frames = report.counts.frames, "hardware stopped");
     Ok(())
 }
