@@ -6,6 +6,12 @@ minute and recorders coming and going, then a check that nothing was lost.
     python3 scripts/soak.py --minutes 60 --out /tmp/soak      # one hour
     python3 scripts/soak.py --minutes 3 --out /tmp/soak-short # a rehearsal
     python3 scripts/soak.py --steady --minutes 10 --out /tmp/svc10  # issue 11's run
+    python3 scripts/soak.py --haka --minutes 6 --out /tmp/haka      # at HAKA's order
+
+With --haka it runs deploy/haka.toml (2 724 actuators, 4 300 slopes) at
+--rate Hz (default 200: the simulator makes about 300 frames a second at that
+size on two cores), with the filter trained open loop in 800 modes and mixed
+in at the paper's m = 0.4 (closed-loop training is for the actuators' space).
 
 With --steady it is the plain service run instead (README, "The service for
 10 minutes"): the same daemon, one recorder on pol + metrics, no toggles and no
@@ -55,6 +61,12 @@ SERVICE_SETS = [
     "predictor.alpha_relative=1e-4",
     "predictor.rebuild_interval_s=120",
 ]
+# deploy/haka.toml's filter: open loop in modes (its [predictor]), m = 0.4.
+HAKA_SETS = [
+    "predictor.mix=0.4",
+    "predictor.validation_frames=1000",
+    "predictor.rebuild_interval_s=120",
+]
 SHORT_RECORDINGS = [["pol", "residual"], ["slopes", "commands"], ["pol"], ["residual", "metrics"]]
 TABLES = {"pol": "POL", "residual": "RESIDUAL", "slopes": "SLOPES", "commands": "COMMANDS", "metrics": "METRICS"}
 
@@ -70,7 +82,7 @@ class Soak:
         self.out.mkdir(parents=True, exist_ok=True)
         self.prefix = f"soak{os.getpid()}"
         self.socket = self.out / "pwfcd.sock"
-        self.sets = SERVICE_SETS + [
+        self.sets = (HAKA_SETS + [f"loop.frame_rate_hz={a.rate:g}"] if a.haka else SERVICE_SETS) + [
             f"service.prefix={self.prefix}",
             f"control.socket={self.socket}",
             "service.subscriber_buffer_frames=4000",
@@ -79,7 +91,7 @@ class Soak:
         self.toggles = []
 
     def pwfcd(self, *args):
-        cmd = [self.a.pwfcd]
+        cmd = [self.a.pwfcd] + (["--config", "deploy/haka.toml"] if self.a.haka else [])
         for s in self.sets:
             cmd += ["--set", s]
         return cmd + list(args)
@@ -119,19 +131,19 @@ class Soak:
             s = self.status() if self.socket.exists() else None
             if s and s.get("loop_closed") and s["frame"] > 0:
                 break
-            if time.time() - t0 > 180:
+            if time.time() - t0 > (600 if a.haka else 180):
                 daemon.terminate()
-                sys.exit("the loop did not close within 180 s")
+                sys.exit("the loop did not close in time (calibration): see pwfcd.log")
             time.sleep(1)
         # The toggles need a filter to toggle to: the clock starts with the first.
-        log("loop closed; waiting for the first filter (65 s of POL and a build)")
+        log("loop closed; waiting for the first filter (its POL frames and a build)")
         while True:
             s = self.status()
             if s and s.get("filter"):
                 break
-            if daemon.poll() is not None or time.time() - t0 > 900:
+            if daemon.poll() is not None or time.time() - t0 > (1500 if a.haka else 900):
                 daemon.terminate()
-                sys.exit(f"no filter within 15 minutes: see {self.out}/pwfcd.log")
+                sys.exit(f"no filter in time: see {self.out}/pwfcd.log")
             time.sleep(2)
         log(f"filter {s['filter']['id']} in service: the soak's {a.minutes:g} minutes start")
         start = time.time()
@@ -222,6 +234,8 @@ class Soak:
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "minutes": self.a.minutes,
             "steady": self.a.steady,
+            "profile": "deploy/haka.toml" if self.a.haka else "default",
+            "settings": self.sets,
             "wall_seconds": seconds,
             **{k: v for k, v in fig.items() if k != "file"},
             # The hypervisor's share of the CPU time over the run (/proc/stat
@@ -282,6 +296,9 @@ def main():
     ap.add_argument("--pwfcd", default="target/release/pwfcd")
     ap.add_argument("--pwfcctl", default="target/release/pwfcctl")
     ap.add_argument("--set", action="append", default=[], help="another KEY=VALUE for the daemon and recorders")
+    ap.add_argument("--haka", action="store_true",
+                    help="deploy/haka.toml (HAKA's order), trained open loop in modes, m = 0.4, at --rate Hz")
+    ap.add_argument("--rate", type=float, default=200.0, help="with --haka: the frame rate, Hz")
     ap.add_argument("--steady", action="store_true",
                     help="the plain service run: a recorder on pol + metrics, no toggles, no short recordings")
     a = ap.parse_args()

@@ -14,7 +14,7 @@ use anyhow::Context;
 use config::{Config, PupilShape};
 use hdrhistogram::Histogram;
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
-use protocol::{CameraFrame, MirrorCommand, N_ACTUATORS};
+use protocol::{CameraFrame, MirrorCommand};
 use rtc::filter::Filter;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -227,7 +227,6 @@ pub fn configure(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<Config> 
 
 pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     let cfg = configure(base, args)?;
-    service::check_wire_geometry(&cfg)?;
     let noise = noise_floor(&cfg, 3.0)?;
     tracing::info!(
         gaps_over_100us_per_s = format!("{:.0}", noise.gaps_over_100us_per_s),
@@ -247,8 +246,9 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         frames.push(f);
     }
     let slopes = pipeline.slopes_px().len();
+    let actuators = pipeline.actuators();
     let first_counter = frames.last().map_or(0, |f| f.frame_counter + 1);
-    let mut filter = Filter::persistence(N_ACTUATORS, 10);
+    let mut filter = Filter::persistence(actuators, 10);
     filter.meta.id = 1;
     pipeline
         .adopt_filter(filter)
@@ -312,7 +312,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
         cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
         seconds: args.seconds,
         frame_rate_hz: args.rate_hz,
-        actuators: N_ACTUATORS,
+        actuators,
         slopes,
         history: 10,
         mix: cfg.predictor.mix,

@@ -248,13 +248,13 @@ pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<Vec<PolRecord>>
     .is_ok()
         && &magic == b"SIMPLE  =";
     if fits {
-        return crate::record::read_pol_fits(path);
+        return crate::record::read_pol_fits(path, actuators);
     }
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .with_context(|| format!("{} is not an .npy file", path.display()))?;
     if matches!(npy.dtype(), npyz::DType::Record(_)) {
-        return crate::record::read_pol_recording(&bytes, path);
+        return crate::record::read_pol_recording(&bytes, path, actuators);
     }
     let (shape, data) = read_npy(path)?;
     if shape.len() != 2 || shape[1] != actuators as u64 {

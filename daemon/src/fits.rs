@@ -242,10 +242,16 @@ impl<const N: usize> Field for [f32; N] {
     }
 }
 
-/// A row type a [`TableFile`] stores: its columns and how a row fills them.
+/// A row a [`TableFile`] stores: how it fills the columns.
 pub trait Row {
+    /// Push this row's fields into columns `first`, `first + 1`, …;
+    /// returns the next column.
+    fn push_fields(&self, to: &mut Columns, first: usize) -> usize;
+}
+
+/// A row whose type fixes its columns.
+pub trait FixedRow: Row {
     fn columns() -> Vec<Column>;
-    fn push(&self, to: &mut Columns);
 }
 
 /// One growing FITS table file.
@@ -283,11 +289,12 @@ pub(crate) fn cfitsio_error(path: &Path, what: &str, status: i32) -> anyhow::Err
 
 impl TableFile {
     /// Create `path` (it must not exist) with the table `extname` of
-    /// `R`'s columns; `primary` go into the primary header, `header` into
-    /// the table's (including every keyword [`TableFile::set`] will change).
-    pub fn create<R: Row>(
+    /// `columns`; `primary` go into the primary header, `header` into the
+    /// table's (including every keyword [`TableFile::set`] will change).
+    pub fn create(
         path: &Path,
         extname: &str,
+        columns: Vec<Column>,
         primary: &[Card],
         header: &[Card],
     ) -> anyhow::Result<TableFile> {
@@ -300,7 +307,6 @@ impl TableFile {
         let mut file = FitsFile::create(path)
             .open()
             .map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
-        let columns = R::columns();
         let descriptions = descriptions(&columns)?;
         // The new file's current HDU is its (empty) primary.
         for card in primary {
@@ -334,7 +340,9 @@ impl TableFile {
     }
 
     pub fn push<R: Row>(&mut self, row: &R) {
-        row.push(&mut self.pending);
+        let end = row.push_fields(&mut self.pending, 0);
+        debug_assert_eq!(end, self.columns.len(), "a row of the wrong columns");
+        self.pending.end_row();
     }
 
     /// Run `op` on the open file; after a failure, drop the handle
@@ -412,7 +420,7 @@ impl TableFile {
 
     /// Append a small table after the growing one (written once, when
     /// the file is finished: nothing may be pushed to this one afterwards).
-    pub fn append_table<R: Row>(
+    pub fn append_table<R: FixedRow>(
         mut self,
         extname: &str,
         rows: &[R],
@@ -613,7 +621,7 @@ mod tests {
         pixels_adu: [u16; 4],
     }
 
-    impl Row for Pixels {
+    impl FixedRow for Pixels {
         fn columns() -> Vec<Column> {
             vec![
                 Column {
@@ -630,10 +638,13 @@ mod tests {
                 },
             ]
         }
-        fn push(&self, to: &mut Columns) {
-            self.frame_counter.push_to(to, 0);
-            self.pixels_adu.push_to(to, 1);
-            to.end_row();
+    }
+
+    impl Row for Pixels {
+        fn push_fields(&self, to: &mut Columns, first: usize) -> usize {
+            self.frame_counter.push_to(to, first);
+            self.pixels_adu.push_to(to, first + 1);
+            first + 2
         }
     }
 
@@ -643,7 +654,7 @@ mod tests {
     fn camera_pixels_round_trip_as_unsigned_16_bit() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("camera.fits");
-        let mut t = TableFile::create::<Pixels>(&path, "CAMERA", &[], &[]).unwrap();
+        let mut t = TableFile::create(&path, "CAMERA", Pixels::columns(), &[], &[]).unwrap();
         let rows = [[0u16, 1, 32767, 32768], [65535, 16383, 408, 2]];
         for (k, p) in rows.iter().enumerate() {
             t.push(&Pixels {

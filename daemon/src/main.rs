@@ -246,6 +246,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(cfg) => {
                 if let Err(e) = pwfcd::service::iox::check_shared_memory(
                     &cfg.service,
+                    pwfcd::service::iox::Widths::bound(&cfg),
                     std::path::Path::new("/dev/shm"),
                 ) {
                     eprintln!("{}: {e:#}", file.display());

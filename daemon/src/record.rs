@@ -4,7 +4,7 @@
 //! Each service goes to `DIR/NAME.fits` (or `DIR/NAME.NNNN.fits` when the
 //! files rotate), one BINTABLE row per frame with the same columns as the
 //! numpy layout (`fits.getdata("pol.fits", "POL")["values_nm"]` is
-//! frames × 349), headers with the loop's settings, and, once the file is
+//! frames × actuators: 349 on Keck-II, 2 724 at HAKA's order), headers with the loop's settings, and, once the file is
 //! complete, FILTERS and GAPS tables. A FITS file is flushed at least once a
 //! second (rows, NAXIS2, DATE-END and the frame range), so a recorder killed
 //! with SIGKILL, or one whose disk filled, leaves every row up to its last
@@ -16,15 +16,13 @@
 //! subscriber buffer behind), the prefix and the time.
 
 use crate::fits::{self, Card};
-use crate::service::iox::{self, Sub};
+use crate::service::iox;
 use anyhow::{anyhow, Context};
 use clap::ValueEnum;
 use config::Config;
 use protocol::services::FrameInfo;
-use protocol::services::{
-    FrameMetrics, PolFrame, ResidualFrame, ServiceNames, SlopesFrame, TelemetryHeader, MAX_SLOPES,
-};
-use protocol::{CameraFrame, DmCommand, FRAME_PIXELS, N_ACTUATORS};
+use protocol::services::{FrameMetrics, ServiceNames, TelemetryHeader};
+use protocol::{CameraFrame, CommandHeader, FRAME_PIXELS};
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufWriter;
@@ -160,7 +158,7 @@ macro_rules! telemetry_row {
         #[derive(npyz::Serialize, npyz::Deserialize, npyz::AutoSerialize, Clone, Copy)]
         $v struct $name { $($fv $field: $ty,)* }
 
-        impl crate::fits::Row for $name {
+        impl crate::fits::FixedRow for $name {
             fn columns() -> Vec<crate::fits::Column> {
                 use crate::fits::Field;
                 vec![$(crate::fits::Column {
@@ -170,46 +168,183 @@ macro_rules! telemetry_row {
                     unit: crate::fits::unit_of(stringify!($field)),
                 },)*]
             }
-            fn push(&self, to: &mut crate::fits::Columns) {
+        }
+
+        impl crate::fits::Row for $name {
+            fn push_fields(&self, to: &mut crate::fits::Columns, first: usize) -> usize {
                 use crate::fits::Field;
-                let mut _column = 0;
-                $(self.$field.push_to(to, _column); _column += 1;)*
-                to.end_row();
+                let mut column = first;
+                $(self.$field.push_to(to, column); column += 1;)*
+                column
             }
         }
     };
 }
 
+/// A row of the fixed fields `R` and, last, one column of f32 as wide as
+/// the service's slices (the geometry's actuators or slopes), in both
+/// formats: a field `(name, '<f4', (width,))` of the numpy structured
+/// array, a column of `width` E values of the FITS table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Wide<R> {
+    pub head: R,
+    pub values: Vec<f32>,
+}
+
+impl<R: fits::FixedRow> Wide<R> {
+    /// The FITS columns: R's, then `name` of `width`.
+    fn columns(name: &'static str, width: usize) -> Vec<fits::Column> {
+        let mut c = R::columns();
+        c.push(fits::Column {
+            name,
+            kind: fits::Kind::F32,
+            repeat: width,
+            unit: fits::unit_of(name),
+        });
+        c
+    }
+}
+
+impl<R: fits::Row> fits::Row for Wide<R> {
+    fn push_fields(&self, to: &mut fits::Columns, first: usize) -> usize {
+        let column = self.head.push_fields(to, first);
+        to.push_f32(column, &self.values);
+        column + 1
+    }
+}
+
+/// The numpy dtype of `Wide<R>` with its values field `name` of `width`.
+fn wide_dtype<R: npyz::AutoSerialize>(name: &str, width: usize) -> npyz::DType {
+    use npyz::AutoSerialize;
+    let npyz::DType::Record(mut fields) = R::default_dtype() else {
+        unreachable!("telemetry rows are records")
+    };
+    fields.push(npyz::Field {
+        name: name.to_string(),
+        dtype: npyz::DType::Array(width as u64, Box::new(f32::default_dtype())),
+    });
+    npyz::DType::Record(fields)
+}
+
+/// A record dtype split into its first fields and its last, an array of
+/// that many elements of the last's type.
+fn split_wide(dtype: &npyz::DType) -> Result<(npyz::DType, u64, &npyz::DType), npyz::DTypeError> {
+    let bad =
+        || npyz::DTypeError::custom("not a telemetry row: a record whose last field is an array");
+    let npyz::DType::Record(fields) = dtype else {
+        return Err(bad());
+    };
+    let (last, head) = fields.split_last().ok_or_else(bad)?;
+    let npyz::DType::Array(width, inner) = &last.dtype else {
+        return Err(bad());
+    };
+    Ok((npyz::DType::Record(head.to_vec()), *width, inner))
+}
+
+pub struct WideWriter<W> {
+    head: W,
+    values: <f32 as npyz::Serialize>::TypeWriter,
+    width: usize,
+}
+
+impl<W: npyz::TypeWrite> npyz::TypeWrite for WideWriter<W>
+where
+    W::Value: Sized,
+{
+    type Value = Wide<W::Value>;
+
+    fn write_one<T: std::io::Write>(&self, mut to: T, row: &Self::Value) -> std::io::Result<()> {
+        if row.values.len() != self.width {
+            return Err(std::io::Error::other(format!(
+                "a row of {} values in a file of {}",
+                row.values.len(),
+                self.width
+            )));
+        }
+        self.head.write_one(&mut to, &row.head)?;
+        for v in &row.values {
+            self.values.write_one(&mut to, v)?;
+        }
+        Ok(())
+    }
+}
+
+impl<R: npyz::Serialize> npyz::Serialize for Wide<R> {
+    type TypeWriter = WideWriter<R::TypeWriter>;
+
+    fn writer(dtype: &npyz::DType) -> Result<Self::TypeWriter, npyz::DTypeError> {
+        let (head, width, inner) = split_wide(dtype)?;
+        Ok(WideWriter {
+            head: R::writer(&head)?,
+            values: f32::writer(inner)?,
+            width: width as usize,
+        })
+    }
+}
+
+pub struct WideReader<T> {
+    head: T,
+    values: <f32 as npyz::Deserialize>::TypeReader,
+    width: usize,
+}
+
+impl<T: npyz::TypeRead> npyz::TypeRead for WideReader<T> {
+    type Value = Wide<T::Value>;
+
+    fn read_one<I: std::io::Read>(&self, mut from: I) -> std::io::Result<Self::Value> {
+        let head = self.head.read_one(&mut from)?;
+        let values = (0..self.width)
+            .map(|_| self.values.read_one(&mut from))
+            .collect::<std::io::Result<Vec<f32>>>()?;
+        Ok(Wide { head, values })
+    }
+}
+
+impl<R: npyz::Deserialize> npyz::Deserialize for Wide<R> {
+    type TypeReader = WideReader<R::TypeReader>;
+
+    fn reader(dtype: &npyz::DType) -> Result<Self::TypeReader, npyz::DTypeError> {
+        let (head, width, inner) = split_wide(dtype)?;
+        Ok(WideReader {
+            head: R::reader(&head)?,
+            values: f32::reader(inner)?,
+            width: width as usize,
+        })
+    }
+}
+
 telemetry_row! {
-    /// One POL or residual frame as a row.
-    pub struct ValuesRow {
+    /// The fixed fields of a POL or residual row (the values follow: `values_nm`).
+    pub struct ValuesHead {
         frame_counter: u64,
         timestamp_ns: u64,
         filter_id: u64,
         mode: u32,
         mix: f32,
-        values_nm: [f32; N_ACTUATORS],
     }
 }
 
-impl ValuesRow {
-    fn new(h: &TelemetryHeader, values_nm: [f32; N_ACTUATORS]) -> ValuesRow {
-        ValuesRow {
+/// One POL or residual frame as a row.
+pub type ValuesRow = Wide<ValuesHead>;
+
+impl From<&TelemetryHeader> for ValuesHead {
+    fn from(h: &TelemetryHeader) -> ValuesHead {
+        ValuesHead {
             frame_counter: h.frame_counter,
             timestamp_ns: h.timestamp_ns,
             filter_id: h.filter_id,
             mode: h.mode,
             mix: h.mix,
-            values_nm,
         }
     }
 }
 
-/// A `pol.npy` this recorder wrote, as training records: its gap-free
-/// segments, oldest first.
+/// A `pol.npy` this recorder wrote, as training records of `actuators`:
+/// its gap-free segments, oldest first.
 pub fn read_pol_recording(
     bytes: &[u8],
     path: &Path,
+    actuators: usize,
 ) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
     let not_npy = || format!("{}: not a readable .npy file", path.display());
     let rows: Vec<ValuesRow> = npyz::NpyFile::new(bytes)
@@ -217,52 +352,62 @@ pub fn read_pol_recording(
         .into_vec()
         .with_context(|| {
             format!(
-                "{}: not a pwfcd POL recording (fields frame_counter, …, values_nm[349])",
+                "{}: not a pwfcd POL recording (fields frame_counter, …, values_nm[actuators])",
                 path.display()
             )
         })?;
-    let counters: Vec<u64> = rows.iter().map(|r| r.frame_counter).collect();
-    let values: Vec<f32> = rows.iter().flat_map(|r| r.values_nm).collect();
-    pol_segments(&counters, &values, path)
+    if let Some(r) = rows.first() {
+        check_width(path, r.values.len(), actuators)?;
+    }
+    let counters: Vec<u64> = rows.iter().map(|r| r.head.frame_counter).collect();
+    let values: Vec<f32> = rows.iter().flat_map(|r| r.values.iter().copied()).collect();
+    pol_segments(&counters, &values, actuators, path)
 }
 
-/// A `pol.fits` this recorder wrote (table POL), as training records: its
-/// gap-free segments, oldest first.
-pub fn read_pol_fits(path: &Path) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
-    let counters = fits::read_i64_column(path, "POL", "frame_counter")?;
-    let (values, repeat) = fits::read_f32_column(path, "POL", "values_nm")?;
-    if repeat != N_ACTUATORS {
+fn check_width(path: &Path, found: usize, actuators: usize) -> anyhow::Result<()> {
+    if found != actuators {
         anyhow::bail!(
-            "{}: values_nm holds {repeat} values a frame, not {N_ACTUATORS}",
+            "{}: values_nm holds {found} values a frame, but this geometry has {actuators} actuators (recorded with another sim.geometry?)",
             path.display()
         );
     }
+    Ok(())
+}
+
+/// A `pol.fits` this recorder wrote (table POL), as training records of
+/// `actuators`: its gap-free segments, oldest first.
+pub fn read_pol_fits(path: &Path, actuators: usize) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
+    let counters = fits::read_i64_column(path, "POL", "frame_counter")?;
+    let (values, repeat) = fits::read_f32_column(path, "POL", "values_nm")?;
+    check_width(path, repeat, actuators)?;
     if let Some(c) = counters.iter().find(|&&c| c < 0) {
         anyhow::bail!("{}: frame counter {c} is negative", path.display());
     }
     let counters: Vec<u64> = counters.iter().map(|&c| c as u64).collect();
-    pol_segments(&counters, &values, path)
+    pol_segments(&counters, &values, actuators, path)
 }
 
-/// A recording's frames as contiguous segments (one row of `values` per
-/// counter, in order; a new segment at each gap in the counters): training
-/// adds over them, so a lost frame costs the samples that cross it.
+/// A recording's frames as contiguous segments (one row of `values`, of
+/// `width`, per counter, in order; a new segment at each gap in the
+/// counters): training adds over them, so a lost frame costs the samples
+/// that cross it.
 fn pol_segments(
     counters: &[u64],
     values: &[f32],
+    width: usize,
     path: &Path,
 ) -> anyhow::Result<Vec<rtc::filter::PolRecord>> {
     let mut segments: Vec<rtc::filter::PolRecord> = Vec::new();
     for (i, (&k, row)) in counters
         .iter()
-        .zip(values.chunks_exact(N_ACTUATORS))
+        .zip(values.chunks_exact(width.max(1)))
         .enumerate()
     {
         if row.iter().any(|v| !v.is_finite()) {
             anyhow::bail!("{}: frame {k} holds non-finite values", path.display());
         }
         if i == 0 || k != counters[i - 1] + 1 {
-            segments.push(rtc::filter::PolRecord::new(N_ACTUATORS, k, 0));
+            segments.push(rtc::filter::PolRecord::new(width, k, 0));
         }
         segments
             .last_mut()
@@ -281,14 +426,15 @@ fn pol_segments(
 }
 
 telemetry_row! {
-    struct SlopesRow {
+    /// The fixed fields of a slopes row (`values_px` follows: x of every
+    /// valid subaperture, then y; `count` of them, all of the row).
+    struct SlopesHead {
         frame_counter: u64,
         timestamp_ns: u64,
         filter_id: u64,
         mode: u32,
         mix: f32,
         count: u32,
-        values_px: [f32; MAX_SLOPES],
     }
 }
 
@@ -302,10 +448,10 @@ telemetry_row! {
 }
 
 telemetry_row! {
-    struct CommandRow {
+    /// The fixed fields of a command row (`actuators_nm` follows).
+    struct CommandHead {
         frame_counter: u64,
         timestamp_ns: u64,
-        actuators_nm: [f32; N_ACTUATORS],
         tip_tilt_nm_per_m: [f32; 2],
     }
 }
@@ -339,11 +485,11 @@ telemetry_row! {
 
 type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
 
-fn writer<R: npyz::AutoSerialize>(path: &Path) -> anyhow::Result<Writer<R>> {
+fn writer<R: npyz::Serialize>(path: &Path, dtype: &npyz::DType) -> anyhow::Result<Writer<R>> {
     use npyz::WriterBuilder;
     let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     npyz::WriteOptions::new()
-        .default_dtype()
+        .dtype(dtype.clone())
         .writer(BufWriter::new(file))
         .begin_1d()
         .with_context(|| format!("cannot write {}", path.display()))
@@ -439,17 +585,28 @@ struct RecordingJson<'a> {
     layout: &'a str,
 }
 
-/// One service's rows from its files in order: frame counters, UNIX
-/// seconds (timestamp_ns + the file's MONOUNIX), `column` values (`width`
-/// a row), up to `max` rows.
+/// One service's rows read back from its files.
+struct ServiceRows {
+    frames: Vec<u64>,
+    /// UNIX seconds (timestamp_ns + the file's MONOUNIX).
+    times: Vec<f64>,
+    /// `width` values a row.
+    values: Vec<f32>,
+    width: usize,
+}
+
+/// One service's rows from its files in order: `column` values (the first
+/// `width` of each row, or all of the first file's width where None), up
+/// to `max` rows.
 fn read_service(
     files: &[PathBuf],
     extname: &str,
     column: &str,
-    width: usize,
+    width: Option<usize>,
     max: usize,
-) -> anyhow::Result<(Vec<u64>, Vec<f64>, Vec<f32>)> {
+) -> anyhow::Result<ServiceRows> {
     let (mut frames, mut times, mut values) = (Vec::new(), Vec::new(), Vec::new());
+    let mut width = width;
     for path in files {
         if frames.len() >= max {
             break;
@@ -459,6 +616,7 @@ fn read_service(
         let stamps = fits::read_i64_column(path, extname, "timestamp_ns")?;
         let take = counters.len().min(max - frames.len());
         let (v, repeat) = fits::read_f32_rows(path, extname, column, Some(0..take))?;
+        let width = *width.get_or_insert(repeat);
         if repeat < width {
             anyhow::bail!(
                 "{}: {column} holds {repeat} values a row, fewer than {width}",
@@ -475,7 +633,12 @@ fn read_service(
             values.extend_from_slice(&row[..width]);
         }
     }
-    Ok((frames, times, values))
+    Ok(ServiceRows {
+        frames,
+        times,
+        values,
+        width: width.unwrap_or(0),
+    })
 }
 
 /// A service's FITS files in DIR, in order: NAME.fits, or NAME.0000.fits, NAME.0001.fits, …
@@ -528,7 +691,7 @@ pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> 
             config::PupilShape::Circular => cfg.sim.pupil.circular_obscuration_m,
         },
         dm_stroke_m: cfg.sim.dm.stroke_nm * 1e-9,
-        actuators: N_ACTUATORS,
+        actuators: cfg.sim.geometry.valid_actuators().len(),
         subapertures: width / 2,
         frame_numbers: Vec::new(),
         timestamps_s: Vec::new(),
@@ -537,22 +700,24 @@ pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> 
     };
     if width > 0 && !commands.is_empty() {
         // Frames missing from either are left out: read a margin beyond `max`.
-        let (sf, st, sv) = read_service(&slopes, "SLOPES", "values_px", width, 2 * max)?;
-        let (cf, _, cv) =
-            read_service(&commands, "COMMANDS", "actuators_nm", N_ACTUATORS, 2 * max)?;
+        let s = read_service(&slopes, "SLOPES", "values_px", Some(width), 2 * max)?;
+        // The commands' width is the recorded mirror's.
+        let c = read_service(&commands, "COMMANDS", "actuators_nm", None, 2 * max)?;
+        let actuators = c.width;
+        sys.actuators = actuators;
         // Both in frame order: walk them together.
         let (mut i, mut j) = (0, 0);
-        while i < sf.len() && j < cf.len() && sys.frame_numbers.len() < max {
-            match sf[i].cmp(&cf[j]) {
+        while i < s.frames.len() && j < c.frames.len() && sys.frame_numbers.len() < max {
+            match s.frames[i].cmp(&c.frames[j]) {
                 std::cmp::Ordering::Less => i += 1,
                 std::cmp::Ordering::Greater => j += 1,
                 std::cmp::Ordering::Equal => {
-                    sys.frame_numbers.push(sf[i]);
-                    sys.timestamps_s.push(st[i]);
+                    sys.frame_numbers.push(s.frames[i]);
+                    sys.timestamps_s.push(s.times[i]);
                     sys.slopes_px
-                        .extend_from_slice(&sv[i * width..(i + 1) * width]);
+                        .extend_from_slice(&s.values[i * width..(i + 1) * width]);
                     sys.commands_nm
-                        .extend_from_slice(&cv[j * N_ACTUATORS..(j + 1) * N_ACTUATORS]);
+                        .extend_from_slice(&c.values[j * actuators..(j + 1) * actuators]);
                     i += 1;
                     j += 1;
                 }
@@ -789,16 +954,25 @@ trait Sink {
     fn finish(&mut self, record: &mut ServiceRecord) -> anyhow::Result<()>;
 }
 
-struct Typed<
-    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::Serialize,
-> {
-    sub: Sub<T, H>,
-    factory: iox::Factory<T, H>,
-    counter: fn(&T) -> u64,
-    row: fn(&T) -> R,
-    filter_of: fn(&T) -> Option<u64>,
+/// One sample as a file row, with what the recording notes about it.
+struct Received<R> {
+    counter: u64,
+    timestamp_ns: u64,
+    /// The filter in the sample's header, for services that carry one.
+    filter: Option<u64>,
+    row: R,
+}
+
+/// The next sample waiting on one service, as a row (None: none waits).
+type Receive<R> = Box<dyn FnMut() -> anyhow::Result<Option<Received<R>>>>;
+
+struct Typed<R: npyz::Serialize> {
+    receive: Receive<R>,
+    /// Publishers on the service.
+    publishers: Box<dyn Fn() -> usize>,
+    /// The rows' layout in each format (their width the service's).
+    columns: Vec<fits::Column>,
+    dtype: npyz::DType,
     spec: FileSpec,
     cfg: Config,
     output: Option<Output<R>>,
@@ -807,28 +981,26 @@ struct Typed<
     segment: u32,
     first_timestamp_ns: Option<u64>,
     last_timestamp_ns: u64,
-    timestamp: fn(&T) -> u64,
     filters: Vec<FilterChange>,
     gaps: Vec<Gap>,
     last_filter: Option<u64>,
 }
 
-impl<T, H, R> Typed<T, H, R>
+impl<R> Typed<R>
 where
-    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::AutoSerialize + fits::Row,
+    R: npyz::Serialize + fits::Row,
 {
     fn open_file(&mut self) -> anyhow::Result<()> {
         let name = self.spec.file_name(self.segment);
         let path = self.spec.dir.join(&name);
         self.output = Some(match self.spec.format {
-            Format::Npy => Output::Npy(writer::<R>(&path)?),
+            Format::Npy => Output::Npy(writer::<R>(&path, &self.dtype)?),
             Format::Fits => {
                 let (primary, table) = self.spec.header(&self.cfg, self.segment);
-                Output::Fits(fits::TableFile::create::<R>(
+                Output::Fits(fits::TableFile::create(
                     &path,
                     &self.spec.stem.to_uppercase(),
+                    self.columns.clone(),
                     &primary,
                     &table,
                 )?)
@@ -905,16 +1077,20 @@ where
     }
 }
 
-impl<T, H, R> Sink for Typed<T, H, R>
+impl<R> Sink for Typed<R>
 where
-    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::AutoSerialize + fits::Row,
+    R: npyz::Serialize + fits::Row,
 {
     fn drain(&mut self, record: &mut ServiceRecord, limit: u64) -> anyhow::Result<u64> {
         let mut received = 0;
         while record.frames < limit {
-            let Some(s) = self.sub.receive().map_err(|e| anyhow!("receive: {e:?}"))? else {
+            let Some(Received {
+                counter,
+                timestamp_ns: ts,
+                filter,
+                row,
+            }) = (self.receive)()?
+            else {
                 break;
             };
             if self.rotation_due() {
@@ -922,16 +1098,13 @@ where
                 self.segment += 1;
                 self.open_file()?;
             }
-            let p = s.payload();
-            let counter = (self.counter)(p);
             record.note(counter);
             if let Some(gap) = self.file.note(counter) {
                 self.gaps.push(gap);
             }
-            let ts = (self.timestamp)(p);
             self.first_timestamp_ns.get_or_insert(ts);
             self.last_timestamp_ns = ts;
-            if let Some(id) = (self.filter_of)(p) {
+            if let Some(id) = filter {
                 if self.last_filter != Some(id) {
                     self.filters.push(FilterChange {
                         frame_counter: counter,
@@ -940,7 +1113,6 @@ where
                     self.last_filter = Some(id);
                 }
             }
-            let row = (self.row)(p);
             match self.output.as_mut().expect("a file is open") {
                 Output::Npy(w) => w.push(&row).with_context(|| {
                     format!(
@@ -966,8 +1138,7 @@ where
     }
 
     fn publishers(&self) -> usize {
-        use iceoryx2::prelude::PortFactory;
-        self.factory.dynamic_config().number_of_publishers()
+        (self.publishers)()
     }
 
     fn finish(&mut self, record: &mut ServiceRecord) -> anyhow::Result<()> {
@@ -1015,30 +1186,24 @@ fn header_row(h: &TelemetryHeader) -> (u64, u64, u64, u32, f32) {
     (h.frame_counter, h.timestamp_ns, h.filter_id, h.mode, h.mix)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn channel<T, H, R>(
-    factory: iox::Factory<T, H>,
-    sub: Sub<T, H>,
+/// A channel writing `R` rows of `columns` (FITS) and `dtype` (numpy).
+fn channel<R>(
     spec: FileSpec,
     cfg: &Config,
-    counter: fn(&T) -> u64,
-    timestamp: fn(&T) -> u64,
-    filter_of: fn(&T) -> Option<u64>,
-    row: fn(&T) -> R,
+    receive: Receive<R>,
+    publishers: Box<dyn Fn() -> usize>,
+    columns: Vec<fits::Column>,
+    dtype: npyz::DType,
 ) -> anyhow::Result<Channel>
 where
-    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
-    R: npyz::AutoSerialize + fits::Row + 'static,
+    R: npyz::Serialize + fits::Row + 'static,
 {
     let service = spec.service.clone();
     let mut typed = Typed {
-        sub,
-        factory,
-        counter,
-        row,
-        filter_of,
-        timestamp,
+        receive,
+        publishers,
+        columns,
+        dtype,
         spec,
         cfg: cfg.clone(),
         output: None,
@@ -1060,6 +1225,89 @@ where
         sink: Box::new(typed),
         last_frame_at: Instant::now(),
     })
+}
+
+/// A channel of fixed rows `R` from a service of fixed samples `T`.
+fn fixed_channel<T, H, R>(
+    factory: iox::Factory<T, H>,
+    sub: iox::Sub<T, H>,
+    spec: FileSpec,
+    cfg: &Config,
+    row: fn(&T) -> Received<R>,
+) -> anyhow::Result<Channel>
+where
+    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    R: npyz::AutoSerialize + fits::FixedRow + 'static,
+{
+    use iceoryx2::prelude::PortFactory;
+    let name = spec.service.clone();
+    let receive = move || -> anyhow::Result<Option<Received<R>>> {
+        let s = sub
+            .receive()
+            .map_err(|e| anyhow!("{name}: receive: {e:?}"))?;
+        Ok(s.map(|s| row(s.payload())))
+    };
+    channel(
+        spec,
+        cfg,
+        Box::new(receive),
+        Box::new(move || factory.dynamic_config().number_of_publishers()),
+        R::columns(),
+        <R as npyz::AutoSerialize>::default_dtype(),
+    )
+}
+
+/// A channel of wide rows from a slice service: the fixed fields `R` from
+/// the header, then the slice as the column `values` (its width the
+/// service's [`iox::SLICE_LEN`]; a sample of another length is an error).
+fn wide_channel<H, R>(
+    factory: iox::Factory<[f32], H>,
+    sub: iox::Sub<[f32], H>,
+    spec: FileSpec,
+    cfg: &Config,
+    values: &'static str,
+    head: impl Fn(&H, usize) -> Received<R> + 'static,
+) -> anyhow::Result<Channel>
+where
+    H: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static,
+    R: npyz::AutoSerialize + fits::FixedRow + 'static,
+{
+    use iceoryx2::prelude::PortFactory;
+    let width = iox::slice_len(&factory)?;
+    let name = spec.service.clone();
+    let receive = move || -> anyhow::Result<Option<Received<Wide<R>>>> {
+        let Some(s) = sub
+            .receive()
+            .map_err(|e| anyhow!("{name}: receive: {e:?}"))?
+        else {
+            return Ok(None);
+        };
+        if s.payload().len() != width {
+            anyhow::bail!(
+                "{name}: a sample of {} values on a service of {width}",
+                s.payload().len()
+            );
+        }
+        let r = head(s.user_header(), width);
+        Ok(Some(Received {
+            counter: r.counter,
+            timestamp_ns: r.timestamp_ns,
+            filter: r.filter,
+            row: Wide {
+                head: r.row,
+                values: s.payload().to_vec(),
+            },
+        }))
+    };
+    channel(
+        spec,
+        cfg,
+        Box::new(receive),
+        Box::new(move || factory.dynamic_config().number_of_publishers()),
+        Wide::<R>::columns(values, width),
+        wide_dtype::<R>(values, width),
+    )
 }
 
 fn open_channel(
@@ -1089,9 +1337,6 @@ fn open_channel(
         clock,
     };
     macro_rules! open {
-        ($t:ty) => {
-            open!($t, ())
-        };
         ($t:ty, $h:ty) => {
             match iox::open_existing::<$t, $h>(node, &name)? {
                 Some(f) => {
@@ -1102,105 +1347,92 @@ fn open_channel(
             }
         };
     }
+    macro_rules! open_slice {
+        ($h:ty) => {
+            match iox::open_existing_slice::<f32, $h>(node, &name)? {
+                Some(f) => {
+                    let sub = iox::subscriber(&f, buffer, history)?;
+                    (f, sub)
+                }
+                None => return Ok(None),
+            }
+        };
+    }
+    let values = |h: &TelemetryHeader, _: usize| Received {
+        counter: h.frame_counter,
+        timestamp_ns: h.timestamp_ns,
+        filter: Some(h.filter_id),
+        row: ValuesHead::from(h),
+    };
     let ch = match s {
-        TrsService::Pol => {
-            let (f, sub) = open!(PolFrame);
-            channel(
-                f,
-                sub,
-                spec("nm"),
-                cfg,
-                |p: &PolFrame| p.header.frame_counter,
-                |p: &PolFrame| p.header.timestamp_ns,
-                |p: &PolFrame| Some(p.header.filter_id),
-                |p: &PolFrame| ValuesRow::new(&p.header, p.values_nm),
-            )?
-        }
-        TrsService::Residual => {
-            let (f, sub) = open!(ResidualFrame);
-            channel(
-                f,
-                sub,
-                spec("nm"),
-                cfg,
-                |p: &ResidualFrame| p.header.frame_counter,
-                |p: &ResidualFrame| p.header.timestamp_ns,
-                |p: &ResidualFrame| Some(p.header.filter_id),
-                |p: &ResidualFrame| ValuesRow::new(&p.header, p.values_nm),
-            )?
+        TrsService::Pol | TrsService::Residual => {
+            let (f, sub) = open_slice!(TelemetryHeader);
+            wide_channel(f, sub, spec("nm"), cfg, "values_nm", values)?
         }
         TrsService::Slopes => {
-            let (f, sub) = open!(SlopesFrame);
-            channel(
-                f,
-                sub,
-                spec("pixel"),
-                cfg,
-                |p: &SlopesFrame| p.header.frame_counter,
-                |p: &SlopesFrame| p.header.timestamp_ns,
-                |p: &SlopesFrame| Some(p.header.filter_id),
-                |p: &SlopesFrame| {
-                    let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&p.header);
-                    SlopesRow {
+            let (f, sub) = open_slice!(TelemetryHeader);
+            // `count` is the row's width, every slope: kept for readers of
+            // the layout from before the rows took the service's width.
+            let head = |h: &TelemetryHeader, width: usize| {
+                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(h);
+                Received {
+                    counter: h.frame_counter,
+                    timestamp_ns: h.timestamp_ns,
+                    filter: Some(h.filter_id),
+                    row: SlopesHead {
                         frame_counter,
                         timestamp_ns,
                         filter_id,
                         mode,
                         mix,
-                        count: p.count,
-                        values_px: p.values_px,
-                    }
-                },
-            )?
+                        count: width as u32,
+                    },
+                }
+            };
+            wide_channel(f, sub, spec("pixel"), cfg, "values_px", head)?
         }
         TrsService::Commands => {
-            let (f, sub) = open!(DmCommand);
-            channel(
+            let (f, sub) = open_slice!(CommandHeader);
+            wide_channel(
                 f,
                 sub,
                 spec("nm"),
                 cfg,
-                |p: &DmCommand| p.frame_counter,
-                |p: &DmCommand| p.timestamp_ns,
-                |_: &DmCommand| None,
-                |p: &DmCommand| CommandRow {
-                    frame_counter: p.frame_counter,
-                    timestamp_ns: p.timestamp_ns,
-                    actuators_nm: p.actuators_nm,
-                    tip_tilt_nm_per_m: p.tip_tilt_nm_per_m,
+                "actuators_nm",
+                |h: &CommandHeader, _| Received {
+                    counter: h.frame_counter,
+                    timestamp_ns: h.timestamp_ns,
+                    filter: None,
+                    row: CommandHead {
+                        frame_counter: h.frame_counter,
+                        timestamp_ns: h.timestamp_ns,
+                        tip_tilt_nm_per_m: h.tip_tilt_nm_per_m,
+                    },
                 },
             )?
         }
         TrsService::Camera => {
             let (f, sub) = open!(CameraFrame, FrameInfo);
-            channel(
-                f,
-                sub,
-                spec("adu"),
-                cfg,
-                |p: &CameraFrame| p.frame_counter,
-                |p: &CameraFrame| p.timestamp_ns,
-                |_: &CameraFrame| None,
-                |p: &CameraFrame| CameraRow {
+            fixed_channel(f, sub, spec("adu"), cfg, |p: &CameraFrame| Received {
+                counter: p.frame_counter,
+                timestamp_ns: p.timestamp_ns,
+                filter: None,
+                row: CameraRow {
                     frame_counter: p.frame_counter,
                     timestamp_ns: p.timestamp_ns,
                     pixels_adu: p.pixels,
                 },
-            )?
+            })?
         }
         TrsService::Metrics => {
-            let (f, sub) = open!(FrameMetrics);
-            channel(
-                f,
-                sub,
-                spec(""),
-                cfg,
-                |p: &FrameMetrics| p.header.frame_counter,
-                |p: &FrameMetrics| p.header.timestamp_ns,
-                |p: &FrameMetrics| Some(p.header.filter_id),
-                |m: &FrameMetrics| {
-                    let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&m.header);
-                    MetricsRow {
+            let (f, sub) = open!(FrameMetrics, ());
+            fixed_channel(f, sub, spec(""), cfg, |m: &FrameMetrics| {
+                let (frame_counter, timestamp_ns, filter_id, mode, mix) = header_row(&m.header);
+                Received {
+                    counter: m.header.frame_counter,
+                    timestamp_ns: m.header.timestamp_ns,
+                    filter: Some(m.header.filter_id),
+                    row: MetricsRow {
                         frame_counter,
                         timestamp_ns,
                         filter_id,
@@ -1223,9 +1455,9 @@ fn open_channel(
                         settings_generation: m.settings_generation,
                         loop_gain: m.loop_gain,
                         loop_leak: m.loop_leak,
-                    }
-                },
-            )?
+                    },
+                }
+            })?
         }
     };
     Ok(Some(ch))
@@ -1433,43 +1665,75 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
 mod tests {
     use super::*;
 
-    /// A recording with gaps reads back as its gap-free segments, in order.
+    use protocol::N_ACTUATORS;
+
+    fn values_row(h: &TelemetryHeader, values_nm: &[f32]) -> ValuesRow {
+        Wide {
+            head: ValuesHead::from(h),
+            values: values_nm.to_vec(),
+        }
+    }
+
+    fn pol_writer(path: &Path, width: usize) -> Writer<ValuesRow> {
+        writer::<ValuesRow>(path, &wide_dtype::<ValuesHead>("values_nm", width)).unwrap()
+    }
+
+    /// A recording with gaps reads back as its gap-free segments, in order,
+    /// at Keck-II's width and HAKA's; numpy sees the values as one field
+    /// of the geometry's width; a loader for another geometry refuses it.
     #[test]
     fn a_pol_recording_reads_back_as_its_segments() {
-        let path = std::env::temp_dir().join(format!("pwfc-pol-{}.npy", std::process::id()));
-        let mut w = writer::<ValuesRow>(&path).unwrap();
-        let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
-        for &k in &counters {
-            let header = TelemetryHeader {
-                frame_counter: k,
-                ..Default::default()
-            };
-            w.push(&ValuesRow::new(&header, [k as f32; N_ACTUATORS]))
-                .unwrap();
-        }
-        w.finish().unwrap();
-        let bytes = std::fs::read(&path).unwrap();
-        let segments = read_pol_recording(&bytes, &path).unwrap();
-        std::fs::remove_file(&path).unwrap();
-        let spans: Vec<(u64, usize)> = segments
-            .iter()
-            .map(|r| (r.first_frame, r.frames()))
-            .collect();
-        assert_eq!(spans, vec![(100, 10), (200, 30), (300, 5)]);
-        for r in &segments {
-            for i in 0..r.frames() {
-                assert_eq!(r.data[i * N_ACTUATORS], (r.first_frame + i as u64) as f32);
+        for m in [N_ACTUATORS, 2724] {
+            let path =
+                std::env::temp_dir().join(format!("pwfc-pol-{m}-{}.npy", std::process::id()));
+            let mut w = pol_writer(&path, m);
+            let counters: Vec<u64> = (100..110).chain(200..230).chain(300..305).collect();
+            for &k in &counters {
+                let header = TelemetryHeader {
+                    frame_counter: k,
+                    ..Default::default()
+                };
+                w.push(&values_row(&header, &vec![k as f32; m])).unwrap();
             }
+            w.finish().unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let npy_header = String::from_utf8_lossy(&bytes[..256]).into_owned();
+            assert!(
+                npy_header.contains(&format!("('values_nm', '<f4', ({m},))")),
+                "{npy_header}"
+            );
+            let segments = read_pol_recording(&bytes, &path, m).unwrap();
+            std::fs::remove_file(&path).unwrap();
+            let spans: Vec<(u64, usize)> = segments
+                .iter()
+                .map(|r| (r.first_frame, r.frames()))
+                .collect();
+            assert_eq!(spans, vec![(100, 10), (200, 30), (300, 5)]);
+            for r in &segments {
+                assert_eq!(r.actuators, m);
+                for i in 0..r.frames() {
+                    assert_eq!(r.data[i * m], (r.first_frame + i as u64) as f32);
+                }
+            }
+            // The plain-array loader takes the same file through its dtype check.
+            let path2 =
+                std::env::temp_dir().join(format!("pwfc-pol2-{m}-{}.npy", std::process::id()));
+            std::fs::write(&path2, &bytes).unwrap();
+            let via_loader = crate::filter_file::load_pol(&path2, m).unwrap();
+            let other = crate::filter_file::load_pol(&path2, m + 1).unwrap_err();
+            std::fs::remove_file(&path2).unwrap();
+            assert_eq!(
+                via_loader.iter().map(|r| r.frames()).collect::<Vec<_>>(),
+                vec![10, 30, 5]
+            );
+            assert!(
+                format!("{other:#}").contains(&format!(
+                    "holds {m} values a frame, but this geometry has {}",
+                    m + 1
+                )),
+                "{other:#}"
+            );
         }
-        // The plain-array loader takes the same file through its dtype check.
-        let path2 = std::env::temp_dir().join(format!("pwfc-pol2-{}.npy", std::process::id()));
-        std::fs::write(&path2, &bytes).unwrap();
-        let via_loader = crate::filter_file::load_pol(&path2, N_ACTUATORS).unwrap();
-        std::fs::remove_file(&path2).unwrap();
-        assert_eq!(
-            via_loader.iter().map(|r| r.frames()).collect::<Vec<_>>(),
-            vec![10, 30, 5]
-        );
     }
 
     /// The same POL rows (frame counters `counters`, values `value(k, a)`)
@@ -1481,20 +1745,22 @@ mod tests {
         value: impl Fn(u64, usize) -> f32,
     ) -> (std::path::PathBuf, std::path::PathBuf) {
         let (fits_path, npy_path) = (dir.join("pol.fits"), dir.join("pol.npy"));
-        let mut t = fits::TableFile::create::<ValuesRow>(
+        let mut t = fits::TableFile::create(
             &fits_path,
             "POL",
+            ValuesRow::columns("values_nm", N_ACTUATORS),
             &[Card::new("ORIGIN", "pwfc", "")],
             &[Card::new("NFRAMES", 0i64, "frames")],
         )
         .unwrap();
-        let mut w = writer::<ValuesRow>(&npy_path).unwrap();
+        let mut w = pol_writer(&npy_path, N_ACTUATORS);
         for (n, &k) in counters.iter().enumerate() {
             let header = TelemetryHeader {
                 frame_counter: k,
                 ..Default::default()
             };
-            let row = ValuesRow::new(&header, std::array::from_fn(|a| value(k, a)));
+            let values: Vec<f32> = (0..N_ACTUATORS).map(|a| value(k, a)).collect();
+            let row = values_row(&header, &values);
             t.push(&row);
             w.push(&row).unwrap();
             if n % 7 == 0 {
@@ -1532,9 +1798,9 @@ mod tests {
                     &format!("d{case}"),
                     || {
                         if ext == "fits" {
-                            read_pol_fits(&p)
+                            read_pol_fits(&p, N_ACTUATORS)
                         } else {
-                            read_pol_recording(&b, &p)
+                            read_pol_recording(&b, &p, N_ACTUATORS)
                         }
                     },
                     |segments| {
@@ -1556,8 +1822,9 @@ mod tests {
         let (fits_path, npy_path) = write_pol_pair(dir.path(), &counters, |k, a| {
             (k as f32) * 0.5 + a as f32 * 1e-3
         });
-        let from_fits = read_pol_fits(&fits_path).unwrap();
-        let from_npy = read_pol_recording(&std::fs::read(&npy_path).unwrap(), &npy_path).unwrap();
+        let from_fits = read_pol_fits(&fits_path, N_ACTUATORS).unwrap();
+        let from_npy =
+            read_pol_recording(&std::fs::read(&npy_path).unwrap(), &npy_path, N_ACTUATORS).unwrap();
         assert_eq!(from_fits.len(), 3);
         assert_eq!((from_fits[1].first_frame, from_fits[1].frames()), (200, 30));
         for (f, n) in from_fits.iter().zip(&from_npy) {

@@ -71,7 +71,8 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
         let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
         std::thread::spawn(move || {
             let mut hw = sim::SimulatedAo::new(&cfg);
-            let (_commands, rx) = rtrb::RingBuffer::new(4);
+            let (_commands, rx) =
+                pwfcd::service::slab::slab(4, cfg.sim.geometry.valid_actuators().len());
             let counters = camera::CameraCounters::default();
             camera::serve(
                 &mut hw,

@@ -5,10 +5,13 @@ and print each frame's counter, controller mode and POL RMS.
     python3 -m pip install iceoryx2==0.10.0 numpy
     python3 examples/python/subscribe_pol.py --prefix pwfc --frames 1000
 
-Run it as the daemon's user (see README, "Installing as a service"). The
-ctypes layouts below mirror protocol/src/services.rs (#[repr(C)] with the
-same #[type_name]): iceoryx2 refuses to connect when the name, size or
-alignment differ, so a changed layout fails loudly rather than misreads.
+Run it as the daemon's user (see README, "Installing as a service"). Each
+sample is a TelemetryHeader (the user header) and a slice of float32, one per
+actuator (349 on Keck-II, 2 724 at HAKA's order; the service's attribute
+pwfc.slice_len says how many before the first sample). The header below
+mirrors protocol/src/services.rs (#[repr(C)] with the same #[type_name]):
+iceoryx2 refuses to connect when the name, size or alignment differ, so a
+changed layout fails loudly rather than misreads.
 """
 
 import argparse
@@ -20,7 +23,6 @@ import time
 import iceoryx2 as iox2
 import numpy as np
 
-N_ACTUATORS = 349
 MODES = {0: "integrator", 1: "predictor", 2: "open"}
 
 
@@ -38,17 +40,13 @@ class TelemetryHeader(ctypes.Structure):
         return "pwfc::TelemetryHeader"
 
 
-class PolFrame(ctypes.Structure):
-    """x_k = r_k + c̄_k: nm of wavefront at each actuator, in command order."""
-
-    _fields_ = [
-        ("header", TelemetryHeader),
-        ("values_nm", ctypes.c_float * N_ACTUATORS),
-    ]
-
-    @staticmethod
-    def type_name() -> str:
-        return "pwfc::PolFrame"
+def slice_len(service) -> int:
+    """The actuators per frame the service announces (its attribute pwfc.slice_len)."""
+    key = iox2.AttributeKey.new("pwfc.slice_len")
+    values = service.attributes.key_values(key)
+    if not values:
+        raise SystemExit("the POL service does not say its width (pwfc.slice_len): another pwfc version?")
+    return int(values[0].to_string())
 
 
 def main() -> int:
@@ -75,7 +73,10 @@ def main() -> int:
     deadline = time.monotonic() + a.timeout
     while True:
         try:
-            service = node.service_builder(name).publish_subscribe(PolFrame).open()
+            service = (node.service_builder(name)
+                       .publish_subscribe(iox2.Slice[ctypes.c_float])
+                       .user_header(TelemetryHeader)
+                       .open())
             break
         except iox2.PublishSubscribeOpenError as e:
             if time.monotonic() > deadline:
@@ -86,6 +87,7 @@ def main() -> int:
     # Room for a second of frames: Python printing each one can fall behind
     # for a while without losing any (pwfcd allows up to
     # service.subscriber_buffer_frames; a subscriber further behind loses its oldest).
+    actuators = slice_len(service)
     subscriber = service.subscriber_builder().buffer_size(a.buffer).create()
     received, last = 0, None
     waited_since = time.monotonic()
@@ -98,9 +100,17 @@ def main() -> int:
             time.sleep(0.0005)
             continue
         waited_since = time.monotonic()
-        frame = sample.payload().contents
-        h = frame.header
-        x = np.ctypeslib.as_array(frame.values_nm)
+        h = sample.user_header().contents
+        values = sample.payload()
+        # The 0.10 binding reports a received slice's length in bytes
+        # (iceoryx2 issue #1533); a fixed one reports elements. Either way the
+        # frame must hold the service's width.
+        n = values.len()
+        if n not in (actuators, actuators * ctypes.sizeof(ctypes.c_float)):
+            print(f"a POL frame of {n} (bytes or values) on a service of {actuators} actuators",
+                  file=sys.stderr)
+            return 1
+        x = np.ctypeslib.as_array((ctypes.c_float * actuators).from_address(values.as_ptr()))
         rms = float(np.sqrt(np.mean(x.astype(np.float64) ** 2)))
         if a.json:
             print(json.dumps({"frame_counter": h.frame_counter, "mode": MODES.get(h.mode, h.mode),

@@ -2,9 +2,12 @@
 //! per-frame telemetry records, plus the hardware interface a camera and a
 //! mirror driver implement.
 //!
-//! This crate does no I/O. The payload types are `#[repr(C)]`, of fixed
-//! size and [`ZeroCopySend`]: they go into iceoryx2 shared memory unchanged
-//! (see [`services`] for the service names and the telemetry types).
+//! This crate does no I/O. The payload and header types are `#[repr(C)]`
+//! and [`ZeroCopySend`]: they go into iceoryx2 shared memory unchanged.
+//! What scales with the geometry (actuators, slopes) travels as a slice
+//! after a fixed header, so one wire serves Keck-II's 349 actuators and
+//! HAKA's 2 724 (see [`services`] for the service names and the telemetry
+//! types).
 
 pub mod control;
 pub mod hardware;
@@ -18,10 +21,9 @@ pub const FRAME_WIDTH: usize = 240;
 pub const FRAME_HEIGHT: usize = 240;
 /// Pixels in one OCAM2k frame.
 pub const FRAME_PIXELS: usize = FRAME_WIDTH * FRAME_HEIGHT;
-/// Actuators a [`DmCommand`] carries on the iceoryx2 wire and in the
-/// telemetry: the Keck-II Xinetics DM's, i² + j² ≤ 112 on its 21×21 grid.
-/// In process (the simulator, calibration, the pipeline, `pwfcd simulate`
-/// and `experiment`) a [`MirrorCommand`] has the geometry's own count.
+/// Actuators of the Keck-II Xinetics DM, i² + j² ≤ 112 on its 21×21 grid:
+/// the default geometry's. Every command, in process and on the wire
+/// (a [`CommandHeader`] and a slice), has the geometry's own count.
 pub const N_ACTUATORS: usize = 349;
 
 /// One camera read-out: 240×240 unsigned 16-bit pixels (14 bits used).
@@ -58,37 +60,27 @@ impl CameraFrame {
     }
 }
 
-/// A command for the high-order DM and the tip/tilt mirror.
+/// The fixed part of a DM command on the wire: the user header of
+/// `PREFIX/dm/commands` and `PREFIX/trs/commands`, whose samples carry the
+/// actuators as their `[f32]` payload (nm of wavefront, in command order;
+/// as many as the geometry has).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("pwfc::DmCommand")]
-pub struct DmCommand {
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("pwfc::CommandHeader")]
+pub struct CommandHeader {
     /// The camera frame this command was computed from.
     pub frame_counter: u64,
     /// CLOCK_MONOTONIC nanoseconds when the command was published.
     pub timestamp_ns: u64,
-    /// Actuator commands in nm of wavefront (OPD): the mirror surface moves half of it.
-    pub actuators_nm: [f32; N_ACTUATORS],
     /// Tip/tilt mirror: wavefront gradient in nm of OPD per metre of pupil (x, y).
     /// 1 nm/m is 1 nrad of tilt, 0.206 mas.
     pub tip_tilt_nm_per_m: [f32; 2],
 }
 
-impl Default for DmCommand {
-    fn default() -> Self {
-        DmCommand {
-            frame_counter: 0,
-            timestamp_ns: 0,
-            actuators_nm: [0.0; N_ACTUATORS],
-            tip_tilt_nm_per_m: [0.0; 2],
-        }
-    }
-}
-
 /// A command for the high-order DM and the tip/tilt mirror as the pipeline
 /// makes it and the hardware takes it: as many actuators as the geometry
-/// has (349 on Keck-II today, 2 724 at HAKA's order). [`DmCommand`] is its
-/// fixed-size form on the wire.
+/// has (349 on Keck-II today, 2 724 at HAKA's order). On the wire it is a
+/// [`CommandHeader`] and the actuators as a slice.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MirrorCommand {
     /// The camera frame this command was computed from.
@@ -126,33 +118,27 @@ impl MirrorCommand {
         self.tip_tilt_nm_per_m = [0.0; 2];
     }
 
-    /// The wire form; None when the command does not have [`N_ACTUATORS`].
-    pub fn to_wire(&self) -> Option<DmCommand> {
-        let mut out = DmCommand::default();
-        self.write_wire(&mut out).then_some(out)
+    /// The fixed part of the wire form (the actuators go as the slice).
+    pub fn header(&self) -> CommandHeader {
+        CommandHeader {
+            frame_counter: self.frame_counter,
+            timestamp_ns: self.timestamp_ns,
+            tip_tilt_nm_per_m: self.tip_tilt_nm_per_m,
+        }
     }
 
-    /// Into the wire form in place (allocation-free); false, and `out`
-    /// untouched, when the command does not have [`N_ACTUATORS`].
-    pub fn write_wire(&self, out: &mut DmCommand) -> bool {
-        if self.actuators_nm.len() != N_ACTUATORS {
+    /// Take the wire form in place; false, and this command untouched, when
+    /// `actuators_nm` does not have this command's count (so it never
+    /// reallocates: a command of another geometry is refused, not adopted).
+    pub fn assign_wire(&mut self, header: &CommandHeader, actuators_nm: &[f32]) -> bool {
+        if actuators_nm.len() != self.actuators_nm.len() {
             return false;
         }
-        out.frame_counter = self.frame_counter;
-        out.timestamp_ns = self.timestamp_ns;
-        out.actuators_nm.copy_from_slice(&self.actuators_nm);
-        out.tip_tilt_nm_per_m = self.tip_tilt_nm_per_m;
+        self.frame_counter = header.frame_counter;
+        self.timestamp_ns = header.timestamp_ns;
+        self.actuators_nm.copy_from_slice(actuators_nm);
+        self.tip_tilt_nm_per_m = header.tip_tilt_nm_per_m;
         true
-    }
-
-    /// Take the wire form in place (allocation-free when this command has
-    /// [`N_ACTUATORS`]).
-    pub fn assign_wire(&mut self, wire: &DmCommand) {
-        self.frame_counter = wire.frame_counter;
-        self.timestamp_ns = wire.timestamp_ns;
-        self.actuators_nm.clear();
-        self.actuators_nm.extend_from_slice(&wire.actuators_nm);
-        self.tip_tilt_nm_per_m = wire.tip_tilt_nm_per_m;
     }
 }
 
@@ -216,32 +202,32 @@ pub fn monotonic_ns() -> u64 {
 mod tests {
     use super::*;
 
-    /// A command of N_ACTUATORS goes to the wire and back unchanged, in
-    /// place (its buffer reused); one of another size is refused.
+    /// A command goes to the wire (header and slice) and back unchanged, in
+    /// place (its buffer reused), at Keck-II's count and HAKA's; one of
+    /// another count is refused and leaves the command untouched.
     #[test]
     fn mirror_commands_cross_the_wire_unchanged() {
-        let mut c = MirrorCommand::flat(N_ACTUATORS);
-        c.frame_counter = 7;
-        c.timestamp_ns = 11;
-        c.tip_tilt_nm_per_m = [1.5, -2.5];
-        for (a, v) in c.actuators_nm.iter_mut().enumerate() {
-            *v = a as f32 * 0.25 - 40.0;
+        for m in [N_ACTUATORS, 2724] {
+            let mut c = MirrorCommand::flat(m);
+            c.frame_counter = 7;
+            c.timestamp_ns = 11;
+            c.tip_tilt_nm_per_m = [1.5, -2.5];
+            for (a, v) in c.actuators_nm.iter_mut().enumerate() {
+                *v = a as f32 * 0.25 - 40.0;
+            }
+            let header = c.header();
+            let mut back = MirrorCommand::flat(m);
+            let buffer = back.actuators_nm.as_ptr();
+            assert!(back.assign_wire(&header, &c.actuators_nm));
+            assert_eq!(back, c);
+            assert_eq!(
+                back.actuators_nm.as_ptr(),
+                buffer,
+                "assign_wire reallocated"
+            );
+            let before = back.clone();
+            assert!(!back.assign_wire(&header, &c.actuators_nm[1..]));
+            assert_eq!(back, before);
         }
-        let wire = c.to_wire().expect("349 actuators fit the wire");
-        let mut back = MirrorCommand::flat(N_ACTUATORS);
-        let buffer = back.actuators_nm.as_ptr();
-        back.assign_wire(&wire);
-        assert_eq!(back, c);
-        assert_eq!(
-            back.actuators_nm.as_ptr(),
-            buffer,
-            "assign_wire reallocated"
-        );
-
-        let haka = MirrorCommand::flat(2724);
-        let mut untouched = wire;
-        assert!(haka.to_wire().is_none());
-        assert!(!haka.write_wire(&mut untouched));
-        assert_eq!(untouched, wire);
     }
 }

@@ -3,27 +3,27 @@
 //! Every service name starts with a configurable prefix (`service.prefix`,
 //! default `pwfc`), so that several systems can share a machine:
 //!
-//! | service                    | pattern        | payload                         | who publishes          |
+//! | service                    | pattern        | payload, user header            | who publishes          |
 //! |----------------------------|----------------|---------------------------------|------------------------|
-//! | `PREFIX/wfs/frames`        | publish-subscribe + event | [`crate::CameraFrame`], header [`FrameInfo`] | the camera (simulated or real) |
-//! | `PREFIX/dm/commands`       | publish-subscribe | [`crate::DmCommand`]                 | pwfcd, to an external DM |
+//! | `PREFIX/wfs/frames`        | publish-subscribe + event | [`crate::CameraFrame`], [`FrameInfo`] | the camera (simulated or real) |
+//! | `PREFIX/dm/commands`       | publish-subscribe | `[f32]` actuators (nm), [`crate::CommandHeader`] | pwfcd, to an external DM |
 //! | `PREFIX/hardware/control`  | publish-subscribe | [`HardwareControl`]           | pwfcd, to an external camera |
 //! | `PREFIX/hardware/geometry` | publish-subscribe | [`HardwareGeometry`]          | an external camera and DM |
-//! | `PREFIX/trs/pol`           | publish-subscribe | [`PolFrame`]                  | the TRS                |
-//! | `PREFIX/trs/residual`      | publish-subscribe | [`ResidualFrame`]             | the TRS                |
-//! | `PREFIX/trs/slopes`        | publish-subscribe | [`SlopesFrame`]               | the TRS                |
-//! | `PREFIX/trs/commands`      | publish-subscribe | [`crate::DmCommand`] (as applied; for a frame observed without a command, the one in force) | the TRS |
+//! | `PREFIX/trs/pol`           | publish-subscribe | `[f32]` POL at each actuator (nm), [`TelemetryHeader`] | the TRS |
+//! | `PREFIX/trs/residual`      | publish-subscribe | `[f32]` residual at each actuator (nm), [`TelemetryHeader`] | the TRS |
+//! | `PREFIX/trs/slopes`        | publish-subscribe | `[f32]` slopes (px: x of every valid subaperture, then y), [`TelemetryHeader`] | the TRS |
+//! | `PREFIX/trs/commands`      | publish-subscribe | `[f32]` actuators (nm), [`crate::CommandHeader`] (as applied; for a frame observed without a command, the one in force) | the TRS |
 //! | `PREFIX/trs/metrics`       | publish-subscribe | [`FrameMetrics`]              | the TRS                |
 //!
-//! Each sample carries the frame counter of the camera frame it came from, so
-//! a subscriber detects a lost sample as a gap.
+//! The slices have the geometry's length (349 actuators and 616 slopes on
+//! Keck-II today, 2 724 and 4 300 at HAKA's order) in every sample of a
+//! run, announced as the service attribute `pwfc.slice_len`. Each sample
+//! carries the frame counter of the camera frame it came from, so a
+//! subscriber detects a lost sample as a gap.
 
 use crate::hardware::WfsGeometry;
-use crate::{StepMetrics, TruthMetrics, N_ACTUATORS};
+use crate::{StepMetrics, TruthMetrics};
 use iceoryx2::prelude::ZeroCopySend;
-
-/// Most slopes a frame can have: 2 × the 20 × 20 subapertures.
-pub const MAX_SLOPES: usize = 2 * 20 * 20;
 
 /// The default service prefix.
 pub const DEFAULT_PREFIX: &str = "pwfc";
@@ -61,7 +61,8 @@ impl ControllerMode {
     }
 }
 
-/// The first fields of every TRS sample.
+/// The user header of every TRS sample but the commands' (and the first
+/// field of [`FrameMetrics`]).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("pwfc::TelemetryHeader")]
@@ -76,40 +77,6 @@ pub struct TelemetryHeader {
     pub mode: u32,
     /// The mixing factor m in force for this frame.
     pub mix: f32,
-}
-
-/// The pseudo-open-loop wavefront x_k = r_k + c̄_k of one frame: the new
-/// TRS data type, what the filter worker trains on.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("pwfc::PolFrame")]
-pub struct PolFrame {
-    pub header: TelemetryHeader,
-    /// nm of wavefront at each actuator, in command order.
-    pub values_nm: [f32; N_ACTUATORS],
-}
-
-/// The reconstructed residual r_k = R·s_k of one frame.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("pwfc::ResidualFrame")]
-pub struct ResidualFrame {
-    pub header: TelemetryHeader,
-    /// nm of wavefront at each actuator.
-    pub values_nm: [f32; N_ACTUATORS],
-}
-
-/// The slopes of one frame minus the reference: x of every valid
-/// subaperture, then y; `count` of `values_px` are used.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("pwfc::SlopesFrame")]
-pub struct SlopesFrame {
-    pub header: TelemetryHeader,
-    pub count: u32,
-    pub _reserved: u32,
-    /// Pixels.
-    pub values_px: [f32; MAX_SLOPES],
 }
 
 /// Everything measured about one frame, for status, recording and tests.
@@ -236,11 +203,16 @@ pub fn light_source_from_code(c: u32) -> Option<crate::hardware::LightSource> {
     }
 }
 
-/// Most valid subapertures a camera can announce (the 20 × 20 grid).
-pub const MAX_SUBAPERTURES: usize = 20 * 20;
+/// Most valid subapertures a camera can announce: a 60 × 60 grid (the
+/// largest `sim.geometry.subapertures`).
+pub const MAX_SUBAPERTURES: usize = 60 * 60;
+
+/// Most actuators a DM can announce: the 61 × 61 Fried grid over those.
+pub const MAX_ACTUATORS: usize = 61 * 61;
 
 /// What a camera and DM driver announce about themselves on
-/// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets it).
+/// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets
+/// it). Sized for the largest geometry (75 KiB), sent once.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("pwfc::HardwareGeometry")]
@@ -249,8 +221,10 @@ pub struct HardwareGeometry {
     pub subapertures: u32,
     /// Top-left pixel (x, y) of each valid subaperture; `subapertures` used.
     pub origins: [[u16; 2]; MAX_SUBAPERTURES],
-    /// Actuator positions (x, y) in metres, in command order.
-    pub actuator_positions_m: [[f64; 2]; N_ACTUATORS],
+    pub actuators: u32,
+    pub _reserved_a: u32,
+    /// Actuator positions (x, y) in metres, in command order; `actuators` used.
+    pub actuator_positions_m: [[f64; 2]; MAX_ACTUATORS],
     pub stroke_nm: f32,
     pub tt_stroke_nm_per_m: f32,
     /// Frames between a command and its full effect.
@@ -269,9 +243,9 @@ impl HardwareGeometry {
                 g.subaperture_origins.len()
             ));
         }
-        if g.actuator_positions_m.len() != N_ACTUATORS {
+        if g.actuator_positions_m.len() > MAX_ACTUATORS {
             return Err(format!(
-                "{} actuators: pwfc drives {N_ACTUATORS}",
+                "{} actuators: at most {MAX_ACTUATORS} fit the geometry message",
                 g.actuator_positions_m.len()
             ));
         }
@@ -279,7 +253,9 @@ impl HardwareGeometry {
             pixels_per_subaperture: g.pixels_per_subaperture as u32,
             subapertures: g.subaperture_origins.len() as u32,
             origins: [[0; 2]; MAX_SUBAPERTURES],
-            actuator_positions_m: [[0.0; 2]; N_ACTUATORS],
+            actuators: g.actuator_positions_m.len() as u32,
+            _reserved_a: 0,
+            actuator_positions_m: [[0.0; 2]; MAX_ACTUATORS],
             stroke_nm: g.stroke_nm,
             tt_stroke_nm_per_m: g.tt_stroke_nm_per_m,
             settle_frames: settle_frames as u32,
@@ -342,8 +318,14 @@ impl HardwareGeometry {
                 }
             }
         }
-        if let Some(a) = self
-            .actuator_positions_m
+        let m = self.actuators as usize;
+        if m == 0 || m > MAX_ACTUATORS {
+            return Err(format!(
+                "the DM announced {m} actuators: pwfc drives 1 to {MAX_ACTUATORS}"
+            ));
+        }
+        let positions = &self.actuator_positions_m[..m];
+        if let Some(a) = positions
             .iter()
             .position(|a| !(a[0].is_finite() && a[1].is_finite()))
         {
@@ -365,11 +347,7 @@ impl HardwareGeometry {
         Ok(WfsGeometry {
             pixels_per_subaperture: p,
             subaperture_origins: origins,
-            actuator_positions_m: self
-                .actuator_positions_m
-                .iter()
-                .map(|a| (a[0], a[1]))
-                .collect(),
+            actuator_positions_m: positions.iter().map(|a| (a[0], a[1])).collect(),
             stroke_nm: self.stroke_nm,
             tt_stroke_nm_per_m: self.tt_stroke_nm_per_m,
         })
@@ -438,14 +416,14 @@ mod tests {
         let good = WfsGeometry {
             pixels_per_subaperture: 4,
             subaperture_origins: vec![(0, 0), (4, 0), (100, 200)],
-            actuator_positions_m: vec![(0.5, -0.5); N_ACTUATORS],
+            actuator_positions_m: vec![(0.5, -0.5); crate::N_ACTUATORS],
             stroke_nm: 4000.0,
             tt_stroke_nm_per_m: 1000.0,
         };
         let g = HardwareGeometry::from_geometry(&good, 3).unwrap();
         assert_eq!(g.to_geometry().unwrap(), good);
         let refused = |change: &dyn Fn(&mut HardwareGeometry), says: &str| {
-            let mut bad = g;
+            let mut bad = Box::new(g);
             change(&mut bad);
             let err = bad.to_geometry().expect_err(says);
             assert!(err.contains(says), "{err}");
@@ -458,24 +436,19 @@ mod tests {
         refused(&|g| g.subapertures = 0, "not a usable SHWFS");
         refused(&|g| g.pixels_per_subaperture = 64, "not a usable SHWFS");
         refused(&|g| g.actuator_positions_m[7][1] = f64::NAN, "actuator 7");
+        refused(&|g| g.actuators = 0, "0 actuators");
+        refused(&|g| g.actuators = 5000, "5000 actuators");
         refused(&|g| g.stroke_nm = -1.0, "stroke");
         refused(&|g| g.settle_frames = 0, "0 settle frames");
         refused(&|g| g.settle_frames = 1_000_000, "1000000 settle frames");
     }
 
     #[test]
-    fn payloads_have_the_documented_sizes() {
+    fn headers_have_the_documented_sizes() {
         // The layout is part of the interface: a subscriber in another
-        // language maps these bytes. 32-byte header, then the values.
-        // Sizes round up to the 8-byte alignment of the header.
+        // language maps these bytes (the slice follows the header).
         assert_eq!(std::mem::size_of::<TelemetryHeader>(), 32);
-        assert_eq!(std::mem::offset_of!(PolFrame, values_nm), 32);
-        assert_eq!(
-            std::mem::size_of::<PolFrame>(),
-            (32 + 4 * N_ACTUATORS).next_multiple_of(8)
-        );
-        assert_eq!(std::mem::offset_of!(SlopesFrame, values_px), 40);
-        assert_eq!(std::mem::size_of::<SlopesFrame>(), 40 + 4 * MAX_SLOPES);
+        assert_eq!(std::mem::size_of::<crate::CommandHeader>(), 24);
     }
 
     #[test]

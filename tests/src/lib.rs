@@ -40,13 +40,13 @@ pub mod rows {
         pub values_nm: [f32; 349],
     }
 
-    /// commands.npy.
+    /// commands.npy (the geometry-wide field last, as in every row).
     #[derive(npyz::Deserialize, Clone, Copy)]
     pub struct CommandRow {
         pub frame_counter: u64,
         pub timestamp_ns: u64,
-        pub actuators_nm: [f32; 349],
         pub tip_tilt_nm_per_m: [f32; 2],
+        pub actuators_nm: [f32; 349],
     }
 
     /// metrics.npy.

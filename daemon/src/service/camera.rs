@@ -11,6 +11,7 @@
 
 use super::iox::{self, Pub, Qos, Sub};
 use super::rt::Faults;
+use super::slab::SlabConsumer;
 use crate::clock::Pacer;
 use anyhow::anyhow;
 use config::{AfterStall, Config};
@@ -21,14 +22,14 @@ use protocol::services::{
     decode_mirror_report, encode_mirror_report, light_source_code, light_source_from_code,
     FrameInfo, HardwareControl, HardwareGeometry, ServiceNames,
 };
-use protocol::{monotonic_ns, CameraFrame, DmCommand, MirrorCommand};
+use protocol::{monotonic_ns, CameraFrame, CommandHeader, MirrorCommand};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 /// Where the DM commands come from.
 pub enum Commands {
     /// From the pipeline in this process.
-    Ring(rtrb::Consumer<DmCommand>),
+    Ring(SlabConsumer<CommandHeader>),
     /// From `PREFIX/dm/commands` (another process).
     Service,
 }
@@ -76,14 +77,24 @@ pub fn serve(
     let node = iox::node(&format!("pwfc-camera:{}", names.prefix))?;
     let camera_qos = Qos::camera(&cfg.service);
     let frames = iox::pubsub::<CameraFrame, FrameInfo>(&node, &names.camera_frames(), camera_qos)?;
-    iox::report_footprint::<CameraFrame>(&names.camera_frames(), camera_qos);
+    iox::report_footprint(
+        &names.camera_frames(),
+        camera_qos,
+        std::mem::size_of::<CameraFrame>(),
+    );
     let publisher = iox::publisher(&frames)?;
     let notifier = iox::event(&node, &names.camera_frames())?
         .notifier_builder()
         .create()
         .map_err(|e| anyhow!("cannot create the frame notifier: {e:?}"))?;
-    let dm: Option<Sub<DmCommand>> = if external {
-        let f = iox::pubsub::<DmCommand, ()>(&node, &names.dm_commands(), Qos::control())?;
+    let actuators = hw.geometry().actuator_positions_m.len();
+    let dm: Option<Sub<[f32], CommandHeader>> = if external {
+        let f = iox::pubsub_slice::<f32, CommandHeader>(
+            &node,
+            &names.dm_commands(),
+            Qos::control(),
+            actuators,
+        )?;
         Some(iox::subscriber(&f, 16, 0)?)
     } else {
         None
@@ -120,11 +131,8 @@ pub fn serve(
     let faults = Faults::from_env();
     let mut stall = faults.camera_stall;
     let stuck = match faults.stuck_actuator {
-        Some(a) if a as usize >= protocol::N_ACTUATORS => {
-            anyhow::bail!(
-                "test fault stuck-actuator@{a}: there are {} actuators",
-                protocol::N_ACTUATORS
-            )
+        Some(a) if a as usize >= actuators => {
+            anyhow::bail!("test fault stuck-actuator@{a}: there are {actuators} actuators")
         }
         a => a.map(|a| a as usize),
     };
@@ -139,7 +147,7 @@ pub fn serve(
         None => None,
     };
     // The wire's commands as the hardware takes them (reused: no allocation per frame).
-    let mut applied = MirrorCommand::flat(protocol::N_ACTUATORS);
+    let mut applied = MirrorCommand::flat(actuators);
     while !stop.load(Ordering::Relaxed) {
         if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
@@ -169,8 +177,10 @@ pub fn serve(
                 // made; the loop's commands for them land before this slot's.
                 match &mut commands {
                     Commands::Ring(ring) => {
-                        while let Ok(c) = ring.pop() {
-                            apply(hw, &c, stuck, &mut applied)?;
+                        while let Some(r) =
+                            ring.pop(|h, values| apply(hw, h, values, stuck, &mut applied))
+                        {
+                            r?;
                         }
                     }
                     Commands::Service => {
@@ -178,7 +188,7 @@ pub fn serve(
                             while let Some(s) =
                                 dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))?
                             {
-                                apply(hw, s.payload(), stuck, &mut applied)?;
+                                apply(hw, s.user_header(), s.payload(), stuck, &mut applied)?;
                             }
                         }
                     }
@@ -328,14 +338,21 @@ fn subaperture_rows(
 }
 
 /// Send a command to the mirrors; `stuck`: an actuator that stays flat
-/// whatever it is told (a test fault; checked against N_ACTUATORS at start).
+/// whatever it is told (a test fault; checked against the geometry at start).
 fn apply(
     hw: &mut dyn AoHardware,
-    c: &DmCommand,
+    header: &CommandHeader,
+    actuators_nm: &[f32],
     stuck: Option<usize>,
     applied: &mut MirrorCommand,
 ) -> anyhow::Result<()> {
-    applied.assign_wire(c);
+    if !applied.assign_wire(header, actuators_nm) {
+        anyhow::bail!(
+            "a DM command for {} actuators: this DM has {} (is the daemon configured for another geometry?)",
+            actuators_nm.len(),
+            applied.actuators_nm.len()
+        );
+    }
     if let Some(a) = stuck {
         applied.actuators_nm[a] = 0.0;
     }
@@ -352,7 +369,7 @@ fn notify(n: &Notifier<ipc::Service>) {
 pub struct RemoteHardware {
     _node: Node<ipc::Service>,
     frames: Sub<CameraFrame, FrameInfo>,
-    commands: Pub<DmCommand>,
+    commands: Pub<[f32], CommandHeader>,
     control: Pub<HardwareControl>,
     geometry: WfsGeometry,
     settle_frames: usize,
@@ -413,7 +430,14 @@ impl RemoteHardware {
             Qos::camera(&cfg.service),
         )?;
         let frames = iox::subscriber(&frames_f, cfg.service.camera_buffer_frames as usize, 0)?;
-        let commands_f = iox::pubsub::<DmCommand, ()>(&node, &names.dm_commands(), Qos::control())?;
+        let actuators = geometry.actuator_positions_m.len();
+        let commands_f = iox::pubsub_slice::<f32, CommandHeader>(
+            &node,
+            &names.dm_commands(),
+            Qos::control(),
+            actuators,
+        )?;
+        let commands = iox::slice_publisher(&commands_f, actuators)?;
         let control_f =
             iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
         tracing::info!(
@@ -422,7 +446,7 @@ impl RemoteHardware {
         );
         Ok(RemoteHardware {
             frames,
-            commands: iox::publisher(&commands_f)?,
+            commands,
             control: iox::publisher(&control_f)?,
             geometry,
             settle_frames: announced.settle_frames as usize,
@@ -493,16 +517,15 @@ impl AoHardware for RemoteHardware {
     /// exposed before it and would make calibration attribute the previous
     /// poke's slopes to this one. (The settle frames then cover the latency.)
     fn apply_command(&mut self, command: &MirrorCommand) -> Result<(), HardwareError> {
-        let wire = command.to_wire().ok_or_else(|| {
-            HardwareError(format!(
-                "a command for {} actuators: the DM commands service carries {}",
-                command.actuators_nm.len(),
-                protocol::N_ACTUATORS
-            ))
-        })?;
-        self.commands
-            .send_copy(wire)
-            .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:?}")))?;
+        let m = self.geometry.actuator_positions_m.len();
+        if command.actuators_nm.len() != m {
+            return Err(HardwareError(format!(
+                "a command for {} actuators: the DM announced {m}",
+                command.actuators_nm.len()
+            )));
+        }
+        iox::send_slice(&self.commands, command.header(), &command.actuators_nm)
+            .map_err(|e| HardwareError(format!("cannot publish a DM command: {e:#}")))?;
         while let Ok(Some(_)) = self.frames.receive() {}
         Ok(())
     }

@@ -3,7 +3,7 @@
 //! take out of service and keeps what status shows (rtc::supervisor has the
 //! rules).
 
-use super::rt::{RtCounters, Telemetry};
+use super::rt::{RtCounters, Telemetry, TelemetryValues};
 use protocol::control::SupervisorStatus;
 use protocol::services::ControllerMode;
 use rtc::supervisor::{Observation, Supervisor};
@@ -22,6 +22,7 @@ pub struct Watch {
 impl Watch {
     pub fn new(
         cfg: &config::Config,
+        actuators: usize,
         stroke_nm: f32,
         vetoes: rtrb::Producer<u64>,
         status: Arc<Mutex<SupervisorStatus>>,
@@ -29,7 +30,7 @@ impl Watch {
         Watch {
             supervisor: Supervisor::new(
                 &cfg.supervisor,
-                protocol::N_ACTUATORS,
+                actuators,
                 stroke_nm,
                 cfg.control.latency_frames,
             ),
@@ -41,7 +42,7 @@ impl Watch {
     }
 
     /// One frame's telemetry.
-    pub fn observe(&mut self, t: &Telemetry, counters: &RtCounters) {
+    pub fn observe(&mut self, t: &Telemetry, v: &TelemetryValues, counters: &RtCounters) {
         let m = &t.metrics;
         let verdict = self.supervisor.observe(&Observation {
             frame_counter: m.header.frame_counter,
@@ -50,9 +51,9 @@ impl Watch {
             filter_id: counters.state.filter_id.load(Ordering::Relaxed),
             gain: m.loop_gain,
             leak: m.loop_leak,
-            pol_nm: &t.pol_nm,
-            residual_nm: &t.residual_nm,
-            command_nm: &t.command.actuators_nm,
+            pol_nm: v.pol_nm,
+            residual_nm: v.residual_nm,
+            command_nm: v.command_nm,
             clipped: m.step.clipped_actuators,
             disturbed: m.deadline_missed != 0 || m.frames_lost_before > 0,
         });

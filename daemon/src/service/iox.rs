@@ -3,7 +3,7 @@
 //! shared memory of a crashed run, a second daemon on the same prefix).
 
 use anyhow::anyhow;
-use config::ServiceConfig;
+use config::{Config, ServiceConfig};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -173,17 +173,33 @@ impl Qos {
 const BORROWED: usize = 2;
 const LOANED: usize = 2;
 
-/// Open or create a publish-subscribe service with safe overflow: a slow
+/// The widths of the slices the services carry: the geometry's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Widths {
+    pub actuators: usize,
+    pub slopes: usize,
+}
+
+impl Widths {
+    /// The most the configuration's geometry can have: its valid actuators,
+    /// and both slopes of every subaperture of its grid (calibration finds
+    /// which are lit): for sizing shared memory before calibration.
+    pub fn bound(cfg: &Config) -> Widths {
+        let n = cfg.sim.geometry.subapertures as usize;
+        Widths {
+            actuators: cfg.sim.geometry.valid_actuators().len(),
+            slopes: 2 * n * n,
+        }
+    }
+}
+
+/// pwfc's quality of service on a publish-subscribe builder: a slow
 /// subscriber loses its oldest samples, the publisher never waits.
-pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
-    node: &Node<ipc::Service>,
-    name: &str,
+fn with_qos<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>,
     qos: Qos,
-) -> anyhow::Result<Factory<T, H>> {
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<T>()
-        .user_header::<H>()
-        .enable_safe_overflow(true)
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service> {
+    b.enable_safe_overflow(true)
         .subscriber_max_buffer_size(qos.buffer.max(1))
         .subscriber_max_borrowed_samples(BORROWED)
         .history_size(qos.history)
@@ -192,8 +208,79 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         // camera. A second one (a rogue or a second camera) is refused.
         .max_publishers(1)
         .max_nodes(qos.max_subscribers + 4)
+}
+
+fn open_error(name: &str, e: impl Debug) -> anyhow::Error {
+    anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (a service of that name with other settings exists: stop whatever uses it, or choose another service.prefix)")
+}
+
+/// Open or create a publish-subscribe service of fixed-size samples.
+pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    qos: Qos,
+) -> anyhow::Result<Factory<T, H>> {
+    let b = node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .user_header::<H>();
+    with_qos(b, qos)
         .open_or_create()
-        .map_err(|e| anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (a service of that name with other settings exists: stop whatever uses it, or choose another service.prefix)"))
+        .map_err(|e| open_error(name, e))
+}
+
+/// The service attribute that gives the length of every slice a slice
+/// service carries, in decimal: a subscriber knows the width of its rows
+/// before the first sample (`pwfcd record` sizes its files by it).
+pub const SLICE_LEN: &str = "pwfc.slice_len";
+
+/// Open or create a publish-subscribe service whose samples are a header
+/// `H` and a slice of `len` elements `E` (the geometry's count). The
+/// length is the service's attribute [`SLICE_LEN`]: a service of that name
+/// made for another length (another geometry) is refused.
+pub fn pubsub_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    qos: Qos,
+    len: usize,
+) -> anyhow::Result<Factory<[E], H>> {
+    use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
+    let bad = |e: &dyn Debug| anyhow!("the attribute {SLICE_LEN} = {len}: {e:?}");
+    let key = AttributeKey::try_from(SLICE_LEN).map_err(|e| bad(&e))?;
+    let value = AttributeValue::try_from(len.to_string().as_str()).map_err(|e| bad(&e))?;
+    let required = AttributeVerifier::new()
+        .require(&key, &value)
+        .map_err(|e| bad(&e))?;
+    let b = node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<[E]>()
+        .user_header::<H>();
+    with_qos(b, qos)
+        .open_or_create_with_attributes(&required)
+        .map_err(|e| {
+            anyhow!("cannot open the iceoryx2 service {name:?} for slices of {len}: {e:?} (a service of that name for another geometry or with other settings exists: stop whatever uses it, or choose another service.prefix)")
+        })
+}
+
+/// The slice length a slice service announces ([`SLICE_LEN`]).
+pub fn slice_len<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+    f: &Factory<[E], H>,
+) -> anyhow::Result<usize> {
+    use iceoryx2::service::attribute::AttributeKey;
+    let name = f.name().as_str().to_string();
+    let key = AttributeKey::try_from(SLICE_LEN)
+        .map_err(|e| anyhow!("the attribute key {SLICE_LEN}: {e:?}"))?;
+    let value = f
+        .attributes()
+        .key_value(&key, 0)
+        .ok_or_else(|| anyhow!("the iceoryx2 service {name:?} does not say its slice length ({SLICE_LEN}): was it made by another pwfc version?"))?;
+    value.to_string().parse().map_err(|_| {
+        anyhow!("the iceoryx2 service {name:?} gives {SLICE_LEN} = {value:?}, not a count")
+    })
+}
+
+fn open_existing_error(name: &str, e: impl Debug) -> anyhow::Error {
+    anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")
 }
 
 /// Open an existing service as a subscriber would, whatever its settings.
@@ -210,7 +297,37 @@ pub fn open_existing<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
     {
         Ok(f) => Ok(Some(f)),
         Err(E::DoesNotExist) => Ok(None),
-        Err(e) => Err(anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")),
+        Err(e) => Err(open_existing_error(name, e)),
+    }
+}
+
+/// [`open_existing`] for a service of slices.
+pub fn open_existing_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> anyhow::Result<Option<Factory<[E], H>>> {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as OpenError;
+    match node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<[E]>()
+        .user_header::<H>()
+        .open()
+    {
+        Ok(f) => Ok(Some(f)),
+        Err(OpenError::DoesNotExist) => Ok(None),
+        Err(e) => Err(open_existing_error(name, e)),
+    }
+}
+
+fn publisher_error(
+    f_name: &str,
+    e: iceoryx2::port::publisher::PublisherCreateError,
+) -> anyhow::Error {
+    match e {
+        iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => anyhow!(
+            "refused: the iceoryx2 service {f_name:?} already has its publisher (each pwfc service has one: the daemon's, or one camera); is another pwfcd or camera process running on this prefix?"
+        ),
+        e => anyhow!("cannot create a publisher on {f_name:?}: {e:?}"),
     }
 }
 
@@ -221,16 +338,44 @@ pub fn publisher<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .max_loaned_samples(LOANED)
         .backpressure_strategy(BackpressureStrategy::DiscardData)
         .create()
-        .map_err(|e| match e {
-            iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => anyhow!(
-                "refused: the iceoryx2 service {:?} already has its publisher (each pwfc service has one: the daemon's, or one camera); is another pwfcd or camera process running on this prefix?",
-                f.name().as_str()
-            ),
-            e => anyhow!("cannot create a publisher on {:?}: {e:?}", f.name().as_str()),
-        })
+        .map_err(|e| publisher_error(f.name().as_str(), e))
 }
 
-pub fn subscriber<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+/// A publisher of slices of `len` elements: its shared memory holds samples
+/// of exactly that length (iceoryx2's static allocation; a longer loan fails).
+pub fn slice_publisher<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
+    f: &Factory<[E], H>,
+    len: usize,
+) -> anyhow::Result<Pub<[E], H>> {
+    f.publisher_builder()
+        .initial_max_slice_len(len.max(1))
+        .max_loaned_samples(LOANED)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(|e| publisher_error(f.name().as_str(), e))
+}
+
+/// Send `header` and `values` on a slice service (copied straight into the
+/// loaned sample). iceoryx2 0.10 allocates a small object per loan
+/// (upstream issue #101), so this is the TRS's and the external DM's path,
+/// not the embedded RT loop's.
+pub fn send_slice<E: Debug + ZeroCopySend + Copy, H: Debug + ZeroCopySend + Default>(
+    p: &Pub<[E], H>,
+    header: H,
+    values: &[E],
+) -> anyhow::Result<()> {
+    let mut sample = p
+        .loan_slice_uninit(values.len())
+        .map_err(|e| anyhow!("cannot loan a sample of {} values: {e:?}", values.len()))?;
+    *sample.user_header_mut() = header;
+    sample
+        .write_from_slice(values)
+        .send()
+        .map_err(|e| anyhow!("cannot send: {e:?}"))?;
+    Ok(())
+}
+
+pub fn subscriber<T: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
     f: &Factory<T, H>,
     buffer: usize,
     history: usize,
@@ -330,13 +475,21 @@ fn remove_dead(dead: Vec<iceoryx2::node::DeadNodeView<ipc::Service>>) -> usize {
     removed
 }
 
-/// Log the preallocated shared memory of a publisher, so that it is sized
-/// deliberately (see service.* in the config).
-pub fn report_footprint<T>(name: &str, qos: Qos) -> usize {
-    let bytes = qos.preallocated_samples() * std::mem::size_of::<T>();
+/// Bytes of one sample of a slice service: the header, then the slice,
+/// each at its alignment.
+pub fn slice_sample_bytes<E, H>(len: usize) -> usize {
+    std::mem::size_of::<H>().next_multiple_of(std::mem::align_of::<E>())
+        + len * std::mem::size_of::<E>()
+}
+
+/// Log the preallocated shared memory of a publisher of samples of
+/// `sample_bytes`, so that it is sized deliberately (see service.* in the
+/// config); returns it.
+pub fn report_footprint(name: &str, qos: Qos, sample_bytes: usize) -> usize {
+    let bytes = qos.preallocated_samples() * sample_bytes;
     tracing::info!(
         service = name,
-        sample_bytes = std::mem::size_of::<T>(),
+        sample_bytes,
         samples = qos.preallocated_samples(),
         mebibytes = format!("{:.1}", bytes as f64 / (1u64 << 20) as f64),
         "publisher shared memory"
@@ -345,25 +498,31 @@ pub fn report_footprint<T>(name: &str, qos: Qos) -> usize {
 }
 
 /// The shared memory the daemon's publishers preallocate (camera frames,
-/// the five telemetry services, DM commands and hardware control), bytes.
-pub fn daemon_footprint(s: &config::ServiceConfig) -> usize {
-    use protocol::services::{FrameMetrics, PolFrame, ResidualFrame, SlopesFrame};
-    use protocol::{CameraFrame, DmCommand};
+/// the five telemetry services, DM commands and hardware control), bytes,
+/// for slices of `w`.
+pub fn daemon_footprint(s: &config::ServiceConfig, w: Widths) -> usize {
+    use protocol::services::{FrameMetrics, TelemetryHeader};
+    use protocol::{CameraFrame, CommandHeader};
     let t = Qos::telemetry(s).preallocated_samples();
+    let values = slice_sample_bytes::<f32, TelemetryHeader>(w.actuators);
+    let command = slice_sample_bytes::<f32, CommandHeader>(w.actuators);
     Qos::camera(s).preallocated_samples() * std::mem::size_of::<CameraFrame>()
-        + t * (std::mem::size_of::<PolFrame>()
-            + std::mem::size_of::<ResidualFrame>()
-            + std::mem::size_of::<SlopesFrame>()
-            + std::mem::size_of::<DmCommand>()
+        + t * (2 * values
+            + slice_sample_bytes::<f32, TelemetryHeader>(w.slopes)
+            + command
             + std::mem::size_of::<FrameMetrics>())
-        + Qos::control().preallocated_samples() * 2 * std::mem::size_of::<DmCommand>()
+        + Qos::control().preallocated_samples() * 2 * command
 }
 
 /// Refuse a configuration whose publishers need more shared memory than
 /// `dir` (/dev/shm, where iceoryx2 keeps the data) has free: without this
 /// iceoryx2 fails, or the kernel kills the daemon, partway through start-up.
-pub fn check_shared_memory(s: &config::ServiceConfig, dir: &std::path::Path) -> anyhow::Result<()> {
-    let need = daemon_footprint(s) as u64;
+pub fn check_shared_memory(
+    s: &config::ServiceConfig,
+    w: Widths,
+    dir: &std::path::Path,
+) -> anyhow::Result<()> {
+    let need = daemon_footprint(s, w) as u64;
     let Some(free) = free_bytes(dir) else {
         return Ok(()); // Nothing to measure against: iceoryx2 reports its own error.
     };

@@ -15,6 +15,7 @@ pub mod gains;
 pub mod health;
 pub mod iox;
 pub mod rt;
+pub mod slab;
 pub mod trs;
 pub mod worker;
 
@@ -83,9 +84,6 @@ pub enum Hardware {
 /// Run the service until SIGINT/SIGTERM (or `opts.max_frames`) on the
 /// hardware `service.hardware` names.
 pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
-    if cfg.service.hardware == HardwarePlacement::Embedded {
-        check_wire_geometry(cfg)?;
-    }
     run_with(cfg, opts, |stop| match cfg.service.hardware {
         HardwarePlacement::Embedded => {
             let (mut hw, pipeline) = crate::summary::build_until(cfg, Some(stop))?;
@@ -96,20 +94,6 @@ pub fn run(cfg: &Config, opts: Options) -> anyhow::Result<ServiceReport> {
     })
 }
 
-/// The iceoryx2 services carry [`protocol::N_ACTUATORS`] actuators in each
-/// DM command and telemetry frame: a simulated geometry with another count
-/// runs in process only, for now.
-pub fn check_wire_geometry(cfg: &Config) -> anyhow::Result<()> {
-    let m = cfg.sim.geometry.valid_actuators().len();
-    if m != protocol::N_ACTUATORS {
-        anyhow::bail!(
-            "sim.geometry drives {m} actuators, but the iceoryx2 services (DM commands and telemetry) carry {}: the service runs Keck-II's geometry only, for now. Run this geometry in process with `pwfcd simulate` or `pwfcd experiment onoff` (README, \"HAKA scale\")",
-            protocol::N_ACTUATORS
-        );
-    }
-    Ok(())
-}
-
 /// Run the service on the hardware `make` sets up, once the single-daemon
 /// check has passed and this daemon holds its prefix (so a second daemon is
 /// refused even while this one calibrates).
@@ -118,7 +102,11 @@ pub fn run_with(
     opts: Options,
     make: impl FnOnce(&AtomicBool) -> anyhow::Result<Hardware>,
 ) -> anyhow::Result<ServiceReport> {
-    iox::check_shared_memory(&cfg.service, std::path::Path::new("/dev/shm"))?;
+    iox::check_shared_memory(
+        &cfg.service,
+        iox::Widths::bound(cfg),
+        std::path::Path::new("/dev/shm"),
+    )?;
     iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
@@ -150,11 +138,11 @@ pub fn run_with(
             return Err(e);
         }
     };
-    let (dm_tx, dm_rx) = rtrb::RingBuffer::new(64);
     let camera_counters = Arc::new(camera::CameraCounters::default());
     let embedded_camera = matches!(hardware, Hardware::Embedded(..));
     let (pipeline, camera, sink) = match hardware {
         Hardware::Embedded(mut hw, pipeline) => {
+            let (dm_tx, dm_rx) = slab::slab(64, pipeline.actuators());
             let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
             let counters = camera_counters.clone();
             let camera = std::thread::Builder::new()
@@ -182,7 +170,14 @@ pub fn run_with(
     let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;
 
     // The rings between the threads, preallocated here.
-    let (tel_tx, tel_rx) = rtrb::RingBuffer::new(cfg.service.telemetry_ring_frames as usize);
+    let widths = iox::Widths {
+        actuators: pipeline.actuators(),
+        slopes: pipeline.slopes_px().len(),
+    };
+    let (tel_tx, tel_rx) = slab::slab(
+        cfg.service.telemetry_ring_frames as usize,
+        rt::telemetry_width(widths),
+    );
     let (filters_tx, filters_rx) = rtrb::RingBuffer::new(2);
     let (retired_tx, retired_rx) = rtrb::RingBuffer::new(4);
     let (requests_tx, requests_rx) = rtrb::RingBuffer::new(64);
@@ -213,6 +208,7 @@ pub fn run_with(
     let watch = cfg.supervisor.enabled.then(|| {
         health::Watch::new(
             cfg,
+            pipeline.actuators(),
             pipeline.calibration().stroke_nm,
             vetoes_tx,
             supervisor_status.clone(),
@@ -237,6 +233,7 @@ pub fn run_with(
                     &names,
                     trs::Links {
                         ring: tel_rx,
+                        widths,
                         counters,
                         worker: ws,
                         live,
@@ -426,7 +423,6 @@ pub fn wait_for_stop(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
 
 /// `pwfcd hardware`: the simulated camera and DM as their own process.
 pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
-    check_wire_geometry(cfg)?;
     iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     // A crashed camera's publisher would hold the camera service's one slot.

@@ -5,36 +5,61 @@
 //! need the next frame (so a frame's critical path holds only F_0 x_k). Nothing here allocates, frees, locks, logs or touches a disk
 //! (the allocation test in daemon/tests/rt_no_alloc.rs watches this thread).
 
-use super::iox::{self, Pub, Qos, Sub};
+use super::iox::{self, Pub, Qos, Sub, Widths};
+use super::slab::SlabProducer;
 use anyhow::anyhow;
 use config::Config;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
-use protocol::services::{
-    ControllerMode, FrameInfo, FrameMetrics, ServiceNames, TelemetryHeader, MAX_SLOPES,
-};
-use protocol::{monotonic_ns, CameraFrame, DmCommand, MirrorCommand, StepMetrics, N_ACTUATORS};
+use protocol::services::{ControllerMode, FrameInfo, FrameMetrics, ServiceNames, TelemetryHeader};
+use protocol::{monotonic_ns, CameraFrame, CommandHeader, MirrorCommand, StepMetrics};
 use rtc::filter::Filter;
 use rtc::{ControlLaw, Pipeline};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// One frame of telemetry, from the RT thread to the TRS thread.
+/// The fixed part of one frame's telemetry, from the RT thread to the TRS
+/// thread; its values follow in the slab ([`TelemetryValues`]).
 #[derive(Clone, Copy)]
 pub struct Telemetry {
     pub metrics: FrameMetrics,
-    pub pol_nm: [f32; N_ACTUATORS],
-    pub residual_nm: [f32; N_ACTUATORS],
-    pub slopes: u32,
-    pub slopes_px: [f32; MAX_SLOPES],
-    pub command: DmCommand,
+    pub command: CommandHeader,
+}
+
+/// Values a telemetry record carries: the POL, the residual, the slopes
+/// and the command's actuators, one after another.
+pub fn telemetry_width(w: Widths) -> usize {
+    3 * w.actuators + w.slopes
+}
+
+/// A telemetry record's values, split.
+pub struct TelemetryValues<'a> {
+    pub pol_nm: &'a [f32],
+    pub residual_nm: &'a [f32],
+    pub slopes_px: &'a [f32],
+    pub command_nm: &'a [f32],
+}
+
+impl<'a> TelemetryValues<'a> {
+    /// The parts of `values` (of [`telemetry_width`]).
+    pub fn split(values: &'a [f32], w: Widths) -> TelemetryValues<'a> {
+        let (pol_nm, rest) = values.split_at(w.actuators);
+        let (residual_nm, rest) = rest.split_at(w.actuators);
+        let (slopes_px, command_nm) = rest.split_at(w.slopes);
+        TelemetryValues {
+            pol_nm,
+            residual_nm,
+            slopes_px,
+            command_nm,
+        }
+    }
 }
 
 /// Where the RT thread sends its commands.
 pub enum CommandSink {
     /// To the embedded simulator's thread, through a lock-free ring.
-    Ring(rtrb::Producer<DmCommand>),
+    Ring(SlabProducer<CommandHeader>),
     /// To `PREFIX/dm/commands` for a DM in another process. iceoryx2 0.10
     /// allocates a small object per loan (upstream issue #101): this path is
     /// not allocation-free; the embedded default is.
@@ -211,7 +236,7 @@ impl RtState {
 
 pub struct RtContext {
     pub pipeline: Pipeline,
-    pub telemetry: rtrb::Producer<Telemetry>,
+    pub telemetry: SlabProducer<Telemetry>,
     /// New filters from the worker.
     pub filters_in: rtrb::Consumer<Box<Filter>>,
     /// Filters taken out of service, to be freed by the worker.
@@ -245,10 +270,14 @@ struct Ports {
     _node: Node<ipc::Service>,
     frames: Sub<CameraFrame, FrameInfo>,
     listener: Option<Listener<ipc::Service>>,
-    dm: Option<Pub<DmCommand>>,
+    dm: Option<Pub<[f32], CommandHeader>>,
 }
 
-fn open_ports(cfg: &Config, names: &ServiceNames, external_dm: bool) -> anyhow::Result<Ports> {
+fn open_ports(
+    cfg: &Config,
+    names: &ServiceNames,
+    external_dm: Option<usize>,
+) -> anyhow::Result<Ports> {
     let node = iox::node(&format!("pwfc-rt:{}", names.prefix))?;
     let f = iox::pubsub::<CameraFrame, FrameInfo>(
         &node,
@@ -266,11 +295,17 @@ fn open_ports(cfg: &Config, names: &ServiceNames, external_dm: bool) -> anyhow::
                 .map_err(|e| anyhow!("cannot listen for camera frames: {e:?}"))?,
         )
     };
-    let dm = if external_dm {
-        let f = iox::pubsub::<DmCommand, ()>(&node, &names.dm_commands(), Qos::control())?;
-        Some(iox::publisher(&f)?)
-    } else {
-        None
+    let dm = match external_dm {
+        Some(actuators) => {
+            let f = iox::pubsub_slice::<f32, CommandHeader>(
+                &node,
+                &names.dm_commands(),
+                Qos::control(),
+                actuators,
+            )?;
+            Some(iox::slice_publisher(&f, actuators)?)
+        }
+        None => None,
     };
     Ok(Ports {
         _node: node,
@@ -292,7 +327,8 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     if ctx.gains.is_some() {
         ctx.pipeline.prepare_gains_elsewhere();
     }
-    let ports = open_ports(cfg, names, matches!(ctx.commands, CommandSink::Service))?;
+    let external = matches!(ctx.commands, CommandSink::Service);
+    let ports = open_ports(cfg, names, external.then(|| ctx.pipeline.actuators()))?;
     let hooks = ctx.hooks;
     // The pipeline's command: made (and freed) outside the watched loop.
     let mut command = MirrorCommand::flat(ctx.pipeline.actuators());
@@ -310,12 +346,15 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
-            let flat = DmCommand {
-                timestamp_ns: monotonic_ns(),
-                frame_counter: ctx.counters.frames.load(Ordering::Relaxed),
-                ..DmCommand::default()
-            };
-            send(&mut ctx.commands, &ports, flat);
+            command.flatten();
+            command.timestamp_ns = monotonic_ns();
+            command.frame_counter = ctx.counters.frames.load(Ordering::Relaxed);
+            send(
+                &mut ctx.commands,
+                &ports,
+                &command.header(),
+                &command.actuators_nm,
+            );
             ctx.stop.store(true, Ordering::Relaxed);
             Err(anyhow!(
                 "the real-time thread panicked ({what}); the mirrors were flattened"
@@ -324,14 +363,14 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     }
 }
 
-fn send(sink: &mut CommandSink, ports: &Ports, command: DmCommand) {
+fn send(sink: &mut CommandSink, ports: &Ports, header: &CommandHeader, actuators_nm: &[f32]) {
     match sink {
         CommandSink::Ring(ring) => {
-            let _ = ring.push(command);
+            let _ = ring.push(*header, &[actuators_nm]);
         }
         CommandSink::Service => {
             if let Some(dm) = &ports.dm {
-                let _ = dm.send_copy(command);
+                let _ = iox::send_slice(dm, *header, actuators_nm);
             }
         }
     }
@@ -350,9 +389,6 @@ fn run_loop(
     let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
     let mut paused = false;
     let full_scale = cfg.sim.camera.full_scale_adu();
-    // The command's wire form (the services carry N_ACTUATORS:
-    // service::run refused any other geometry).
-    let mut wire = DmCommand::default();
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
     // The subscriber connects to the camera's publisher on its first
@@ -471,11 +507,19 @@ fn run_loop(
             // command recorded for it is the one in force (its timestamp the
             // time that one was sent).
             let metrics = frame_metrics(ctx, &counters, &admitted, &info, step, 0, true, 0);
-            let in_force = DmCommand {
+            let in_force = CommandHeader {
                 frame_counter: admitted.k,
-                ..wire
+                ..command.header()
             };
-            if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &in_force).is_err() {
+            if push_telemetry(
+                &mut ctx.telemetry,
+                &ctx.pipeline,
+                &metrics,
+                &in_force,
+                command,
+            )
+            .is_err()
+            {
                 counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -498,9 +542,12 @@ fn run_loop(
         // 3. The command out; then what it did not need (the residual, the
         //    POL and the history, the frame's saturated pixels).
         command.timestamp_ns = monotonic_ns();
-        let written = command.write_wire(&mut wire);
-        debug_assert!(written, "service::run admits only N_ACTUATORS");
-        send(&mut ctx.commands, ports, wire);
+        send(
+            &mut ctx.commands,
+            ports,
+            &command.header(),
+            &command.actuators_nm,
+        );
         let published = monotonic_ns();
         count_saturated(&ctx.pipeline, frame, full_scale, &counters);
         drop(sample);
@@ -533,7 +580,8 @@ fn run_loop(
             missed,
             compute_cpu_ns,
         );
-        if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &wire).is_err() {
+        let sent = command.header();
+        if push_telemetry(&mut ctx.telemetry, &ctx.pipeline, &metrics, &sent, command).is_err() {
             counters.telemetry_dropped.fetch_add(1, Ordering::Relaxed);
         }
 
@@ -781,33 +829,26 @@ fn first_frame(ports: &Ports, stop: &AtomicBool) -> Option<FrameSample> {
     None
 }
 
-/// Write one record straight into the ring's memory (no 7 kB copy on the stack).
+/// Write one record straight into the ring's memory: `header`, and the
+/// actuators of `command` (the one sent, or for a frame observed without
+/// one, the one in force).
 fn push_telemetry(
-    ring: &mut rtrb::Producer<Telemetry>,
+    ring: &mut SlabProducer<Telemetry>,
     p: &Pipeline,
     metrics: &FrameMetrics,
-    command: &DmCommand,
-) -> Result<(), ()> {
-    let mut chunk = ring.write_chunk_uninit(1).map_err(|_| ())?;
-    let (first, _) = chunk.as_mut_slices();
-    let t = first[0].as_mut_ptr();
-    let slopes = p.slopes_px();
-    // SAFETY: `t` points at one slot of the ring that we own until commit;
-    // every field is written through raw pointers before the commit makes
-    // the slot visible, and all fields are plain data.
-    unsafe {
-        std::ptr::addr_of_mut!((*t).metrics).write(*metrics);
-        std::ptr::addr_of_mut!((*t).command).write(*command);
-        std::ptr::addr_of_mut!((*t).slopes).write(slopes.len().min(MAX_SLOPES) as u32);
-        let pol = std::ptr::addr_of_mut!((*t).pol_nm) as *mut f32;
-        std::ptr::copy_nonoverlapping(p.pol_nm().as_ptr(), pol, N_ACTUATORS);
-        let res = std::ptr::addr_of_mut!((*t).residual_nm) as *mut f32;
-        std::ptr::copy_nonoverlapping(p.residual_nm().as_ptr(), res, N_ACTUATORS);
-        let s = std::ptr::addr_of_mut!((*t).slopes_px) as *mut f32;
-        let n = slopes.len().min(MAX_SLOPES);
-        std::ptr::copy_nonoverlapping(slopes.as_ptr(), s, n);
-        std::ptr::write_bytes(s.add(n), 0, MAX_SLOPES - n);
-        chunk.commit_all();
-    }
-    Ok(())
+    header: &CommandHeader,
+    command: &MirrorCommand,
+) -> Result<(), super::slab::Full> {
+    ring.push(
+        Telemetry {
+            metrics: *metrics,
+            command: *header,
+        },
+        &[
+            p.pol_nm(),
+            p.residual_nm(),
+            p.slopes_px(),
+            &command.actuators_nm,
+        ],
+    )
 }

@@ -4,18 +4,17 @@
 //! histograms and writes the status line; cleans up after subscribers that
 //! died (SIGKILL) so their slots are free for new ones.
 
-use super::iox::{self, Qos};
-use super::rt::{RtCounters, Telemetry};
+use super::iox::{self, Qos, Widths};
+use super::rt::{RtCounters, Telemetry, TelemetryValues};
+use super::slab::SlabConsumer;
 use super::worker::WorkerStatus;
 use crate::summary::Stat;
 use anyhow::anyhow;
 use config::Config;
 use hdrhistogram::Histogram;
 use protocol::control::{LoopWindow, Percentiles};
-use protocol::services::{
-    ControllerMode, FrameMetrics, PolFrame, ResidualFrame, ServiceNames, SlopesFrame,
-};
-use protocol::{monotonic_ns, DmCommand};
+use protocol::services::{ControllerMode, FrameMetrics, ServiceNames, TelemetryHeader};
+use protocol::{monotonic_ns, CommandHeader};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -144,7 +143,9 @@ pub struct TrsReport {
 /// What the TRS thread reads from and writes to.
 pub struct Links {
     /// Every frame's telemetry from the RT thread.
-    pub ring: rtrb::Consumer<Telemetry>,
+    pub ring: SlabConsumer<Telemetry>,
+    /// The widths of its values (and of the services' slices).
+    pub widths: Widths,
     pub counters: Arc<RtCounters>,
     pub worker: Arc<super::worker::WorkerControl>,
     /// The last second's figures, for status.
@@ -157,6 +158,7 @@ pub struct Links {
 pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<TrsReport> {
     let Links {
         mut ring,
+        widths,
         counters,
         worker,
         live,
@@ -165,32 +167,39 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
     } = links;
     let node = iox::node(&format!("pwfc-trs:{}", names.prefix))?;
     let qos = Qos::telemetry(&cfg.service);
-    let pol = iox::publisher(&iox::pubsub::<PolFrame, ()>(&node, &names.pol(), qos)?)?;
-    let residual = iox::publisher(&iox::pubsub::<ResidualFrame, ()>(
-        &node,
-        &names.residual(),
-        qos,
-    )?)?;
-    let slopes = iox::publisher(&iox::pubsub::<SlopesFrame, ()>(
-        &node,
-        &names.slopes(),
-        qos,
-    )?)?;
-    let commands = iox::publisher(&iox::pubsub::<DmCommand, ()>(
-        &node,
-        &names.commands(),
-        qos,
-    )?)?;
-    let metrics = iox::publisher(&iox::pubsub::<FrameMetrics, ()>(
-        &node,
-        &names.metrics(),
-        qos,
-    )?)?;
-    let total = iox::report_footprint::<PolFrame>(&names.pol(), qos)
-        + iox::report_footprint::<ResidualFrame>(&names.residual(), qos)
-        + iox::report_footprint::<SlopesFrame>(&names.slopes(), qos)
-        + iox::report_footprint::<DmCommand>(&names.commands(), qos)
-        + iox::report_footprint::<FrameMetrics>(&names.metrics(), qos);
+    let values = |name: &str, len: usize| -> anyhow::Result<_> {
+        let f = iox::pubsub_slice::<f32, TelemetryHeader>(&node, name, qos, len)?;
+        iox::slice_publisher(&f, len)
+    };
+    let ports = Ports {
+        pol: values(&names.pol(), widths.actuators)?,
+        residual: values(&names.residual(), widths.actuators)?,
+        slopes: values(&names.slopes(), widths.slopes)?,
+        commands: iox::slice_publisher(
+            &iox::pubsub_slice::<f32, CommandHeader>(
+                &node,
+                &names.commands(),
+                qos,
+                widths.actuators,
+            )?,
+            widths.actuators,
+        )?,
+        metrics: iox::publisher(&iox::pubsub::<FrameMetrics, ()>(
+            &node,
+            &names.metrics(),
+            qos,
+        )?)?,
+    };
+    let values_bytes = iox::slice_sample_bytes::<f32, TelemetryHeader>;
+    let total = iox::report_footprint(&names.pol(), qos, values_bytes(widths.actuators))
+        + iox::report_footprint(&names.residual(), qos, values_bytes(widths.actuators))
+        + iox::report_footprint(&names.slopes(), qos, values_bytes(widths.slopes))
+        + iox::report_footprint(
+            &names.commands(),
+            qos,
+            iox::slice_sample_bytes::<f32, CommandHeader>(widths.actuators),
+        )
+        + iox::report_footprint(&names.metrics(), qos, std::mem::size_of::<FrameMetrics>());
     tracing::info!(
         mebibytes = format!("{:.1}", total as f64 / (1u64 << 20) as f64),
         "telemetry publishers ready (size them with service.max_subscribers, subscriber_buffer_frames, history_frames)"
@@ -209,15 +218,19 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
     loop {
         let finished = stop.load(Ordering::Relaxed);
         let mut any = false;
-        while let Ok(t) = ring.pop() {
+        while let Some(r) = ring.pop(|t, values| {
+            let v = TelemetryValues::split(values, widths);
+            let published = ports.publish(t, &v);
+            if let Some(w) = watch.as_mut() {
+                w.observe(t, &v, &counters);
+            }
+            published.map(|()| *t)
+        }) {
+            let t = r?;
             any = true;
-            publish(&t, &pol, &residual, &slopes, &commands, &metrics)?;
             let m = &t.metrics;
             window.record(m);
             second.record(m);
-            if let Some(w) = watch.as_mut() {
-                w.observe(&t, &counters);
-            }
             if m.header.filter_id != filter_in_service {
                 // Logged at most once a second: after lost or overtaken
                 // frames the integrator makes a few commands and the
@@ -284,42 +297,30 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
     Ok(report)
 }
 
-fn publish(
-    t: &Telemetry,
-    pol: &iox::Pub<PolFrame>,
-    residual: &iox::Pub<ResidualFrame>,
-    slopes: &iox::Pub<SlopesFrame>,
-    commands: &iox::Pub<DmCommand>,
-    metrics: &iox::Pub<FrameMetrics>,
-) -> anyhow::Result<()> {
-    let header = t.metrics.header;
-    let err = |what: &str, e: &dyn std::fmt::Debug| anyhow!("cannot publish {what}: {e:?}");
-    pol.send_copy(PolFrame {
-        header,
-        values_nm: t.pol_nm,
-    })
-    .map_err(|e| err("POL", &e))?;
-    residual
-        .send_copy(ResidualFrame {
-            header,
-            values_nm: t.residual_nm,
-        })
-        .map_err(|e| err("the residual", &e))?;
-    slopes
-        .send_copy(SlopesFrame {
-            header,
-            count: t.slopes,
-            _reserved: 0,
-            values_px: t.slopes_px,
-        })
-        .map_err(|e| err("the slopes", &e))?;
-    commands
-        .send_copy(t.command)
-        .map_err(|e| err("the command", &e))?;
-    metrics
-        .send_copy(t.metrics)
-        .map_err(|e| err("the metrics", &e))?;
-    Ok(())
+/// The TRS's publishers.
+struct Ports {
+    pol: iox::Pub<[f32], TelemetryHeader>,
+    residual: iox::Pub<[f32], TelemetryHeader>,
+    slopes: iox::Pub<[f32], TelemetryHeader>,
+    commands: iox::Pub<[f32], CommandHeader>,
+    metrics: iox::Pub<FrameMetrics>,
+}
+
+impl Ports {
+    fn publish(&self, t: &Telemetry, v: &TelemetryValues) -> anyhow::Result<()> {
+        let header = t.metrics.header;
+        let err = |what: &'static str| {
+            move |e: anyhow::Error| e.context(format!("cannot publish {what}"))
+        };
+        iox::send_slice(&self.pol, header, v.pol_nm).map_err(err("POL"))?;
+        iox::send_slice(&self.residual, header, v.residual_nm).map_err(err("the residual"))?;
+        iox::send_slice(&self.slopes, header, v.slopes_px).map_err(err("the slopes"))?;
+        iox::send_slice(&self.commands, t.command, v.command_nm).map_err(err("the command"))?;
+        self.metrics
+            .send_copy(t.metrics)
+            .map_err(|e| anyhow!("cannot publish the metrics: {e:?}"))?;
+        Ok(())
+    }
 }
 
 fn status_line(

@@ -11,8 +11,7 @@
 use super::iox::{self, Qos};
 use anyhow::anyhow;
 use config::Config;
-use protocol::services::{PolFrame, ServiceNames};
-use protocol::N_ACTUATORS;
+use protocol::services::{ServiceNames, TelemetryHeader};
 use rtc::filter::{self, Filter, PolRecord};
 use rtc::predictor::TrainingParams;
 use rtc::ControlLaw;
@@ -131,6 +130,8 @@ impl WorkerControl {
 /// reallocating, with their frame counters: a gap (lost frames) splits it
 /// into contiguous segments, and training adds over them.
 struct PolWindow {
+    /// Values a frame (the actuators).
+    m: usize,
     data: Vec<f32>,
     counters: Vec<u64>,
     capacity: usize,
@@ -144,9 +145,10 @@ struct PolWindow {
 }
 
 impl PolWindow {
-    fn new(capacity: usize) -> PolWindow {
+    fn new(capacity: usize, m: usize) -> PolWindow {
         PolWindow {
-            data: vec![0.0; capacity * N_ACTUATORS],
+            m,
+            data: vec![0.0; capacity * m],
             counters: vec![0; capacity],
             capacity,
             next: 0,
@@ -159,7 +161,8 @@ impl PolWindow {
     /// Append a frame; returns whether frames were lost before it (a new
     /// segment starts). A counter that goes backwards (a restarted camera)
     /// starts the window again: the older frames cannot be ordered with it.
-    fn push(&mut self, counter: u64, values: &[f32; N_ACTUATORS]) -> bool {
+    /// `values` has the window's width (the collector checks it).
+    fn push(&mut self, counter: u64, values: &[f32]) -> bool {
         let gap = self.newest.is_some_and(|n| counter != n + 1);
         if self.newest.is_some_and(|n| counter <= n) {
             self.len = 0;
@@ -170,7 +173,7 @@ impl PolWindow {
             (self.contiguous + 1).min(self.capacity)
         };
         self.newest = Some(counter);
-        let m = N_ACTUATORS;
+        let m = self.m;
         self.data[self.next * m..(self.next + 1) * m].copy_from_slice(values);
         self.counters[self.next] = counter;
         self.next = (self.next + 1) % self.capacity;
@@ -190,9 +193,9 @@ impl PolWindow {
         }
         let keep = self.len.min(capacity);
         let order: Vec<usize> = self.order(keep).collect();
-        let mut new = PolWindow::new(capacity);
+        let mut new = PolWindow::new(capacity, self.m);
         for (i, j) in order.into_iter().enumerate() {
-            let m = N_ACTUATORS;
+            let m = self.m;
             new.data[i * m..(i + 1) * m].copy_from_slice(&self.data[j * m..(j + 1) * m]);
             new.counters[i] = self.counters[j];
         }
@@ -213,7 +216,7 @@ impl PolWindow {
     /// The newest `frames` frames (or all there are), in time order, as
     /// contiguous segments (oldest first).
     fn segments(&self, frames: usize) -> Vec<PolRecord> {
-        let m = N_ACTUATORS;
+        let m = self.m;
         let mut out: Vec<PolRecord> = Vec::new();
         let mut previous: Option<u64> = None;
         for j in self.order(frames) {
@@ -291,13 +294,14 @@ pub fn spawn(
         model,
     } = links;
     let (to_trainer, from_collector) = mpsc::sync_channel::<Job>(1);
+    let actuators = model.seen_modes.nrows();
     let collector = {
         let (cfg, names, control, stop) =
             (cfg.clone(), names.clone(), control.clone(), stop.clone());
         std::thread::Builder::new()
             .name("pwfc-pol-in".into())
             .spawn(move || {
-                if let Err(e) = collect(&cfg, &names, to_trainer, &control, &stop) {
+                if let Err(e) = collect(&cfg, &names, actuators, to_trainer, &control, &stop) {
                     tracing::error!(error = %e, "the filter worker's POL subscriber stopped; no new filters will be built");
                 }
             })?
@@ -324,14 +328,20 @@ pub fn spawn(
 fn collect(
     cfg: &Config,
     names: &ServiceNames,
+    actuators: usize,
     to_trainer: mpsc::SyncSender<Job>,
     control: &WorkerControl,
     stop: &AtomicBool,
 ) -> anyhow::Result<()> {
     let node = iox::node(&format!("pwfc-filter-worker:{}", names.prefix))?;
-    let f = iox::pubsub::<PolFrame, ()>(&node, &names.pol(), Qos::telemetry(&cfg.service))?;
+    let f = iox::pubsub_slice::<f32, TelemetryHeader>(
+        &node,
+        &names.pol(),
+        Qos::telemetry(&cfg.service),
+        actuators,
+    )?;
     let sub = iox::subscriber(&f, cfg.service.subscriber_buffer_frames as usize, 0)?;
-    let mut window = PolWindow::new(control.settings.lock().unwrap().capacity());
+    let mut window = PolWindow::new(control.settings.lock().unwrap().capacity(), actuators);
     let mut last_build: Option<Instant> = None;
     let mut unreported_gaps = 0u64;
     let pol_gap = super::rt::Faults::from_env().pol_gap;
@@ -341,13 +351,20 @@ fn collect(
         window.resize(settings.capacity());
         let mut gaps = 0;
         while let Some(s) = sub.receive().map_err(|e| anyhow!("POL: {e:?}"))? {
-            let pol = s.payload();
+            let (header, pol) = (s.user_header(), s.payload());
+            if pol.len() != actuators {
+                anyhow::bail!(
+                    "{} carries {} values a frame: the loop has {actuators} actuators (another daemon's service?)",
+                    names.pol(),
+                    pol.len()
+                );
+            }
             if let Some(every) = pol_gap {
-                if pol.header.frame_counter % every == 0 {
+                if header.frame_counter % every == 0 {
                     continue;
                 }
             }
-            if window.push(pol.header.frame_counter, &pol.values_nm) {
+            if window.push(header.frame_counter, pol) {
                 gaps += 1;
             }
         }
@@ -595,6 +612,7 @@ fn validate_loaded(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use protocol::N_ACTUATORS;
 
     fn frame(v: f32) -> [f32; N_ACTUATORS] {
         [v; N_ACTUATORS]
@@ -606,7 +624,7 @@ mod tests {
 
     #[test]
     fn window_keeps_the_newest_frames_in_order() {
-        let mut w = PolWindow::new(3);
+        let mut w = PolWindow::new(3, N_ACTUATORS);
         for k in 0..5u64 {
             assert!(!w.push(10 + k, &frame(k as f32)));
         }
@@ -620,7 +638,7 @@ mod tests {
     /// goes on filling from there; segments(f) takes the tail.
     #[test]
     fn resizing_keeps_the_newest_frames_in_order() {
-        let mut w = PolWindow::new(4);
+        let mut w = PolWindow::new(4, N_ACTUATORS);
         for k in 0..6u64 {
             w.push(k, &frame(k as f32));
         }
@@ -644,7 +662,7 @@ mod tests {
     /// segments that never reach across the gap.
     #[test]
     fn a_gap_splits_the_window_into_segments() {
-        let mut w = PolWindow::new(6);
+        let mut w = PolWindow::new(6, N_ACTUATORS);
         w.push(1, &frame(1.0));
         w.push(2, &frame(2.0));
         assert!(w.push(4, &frame(4.0)), "frame 3 lost");
