@@ -9,9 +9,10 @@ minute and recorders coming and going, then a check that nothing was lost.
     python3 scripts/soak.py --haka --minutes 6 --out /tmp/haka      # at HAKA's order
 
 With --haka it runs deploy/haka.toml (2 724 actuators, 4 300 slopes) at
---rate Hz (default 200: the simulator makes about 300 frames a second at that
-size on two cores), with the filter trained open loop in 800 modes and mixed
-in at the paper's m = 0.4 (closed-loop training is for the actuators' space).
+--rate Hz (default 150: the simulator makes about 300 frames a second at that
+size on two cores, and the loop, the telemetry and the filter build share
+them), with the filter trained open loop in 800 modes and mixed in at the
+paper's m = 0.4 (closed-loop training is for the actuators' space).
 
 With --steady it is the plain service run instead (README, "The service for
 10 minutes"): the same daemon, one recorder on pol + metrics, no toggles and no
@@ -298,7 +299,7 @@ def main():
     ap.add_argument("--set", action="append", default=[], help="another KEY=VALUE for the daemon and recorders")
     ap.add_argument("--haka", action="store_true",
                     help="deploy/haka.toml (HAKA's order), trained open loop in modes, m = 0.4, at --rate Hz")
-    ap.add_argument("--rate", type=float, default=200.0, help="with --haka: the frame rate, Hz")
+    ap.add_argument("--rate", type=float, default=150.0, help="with --haka: the frame rate, Hz")
     ap.add_argument("--steady", action="store_true",
                     help="the plain service run: a recorder on pol + metrics, no toggles, no short recordings")
     a = ap.parse_args()

@@ -162,7 +162,9 @@ pub fn read_npy(path: &Path) -> anyhow::Result<(Vec<u64>, Vec<f32>)> {
     Ok((shape, data))
 }
 
-pub fn load(path: &Path) -> anyhow::Result<Filter> {
+/// A filter `pwfcd train` (or the control socket's `save-filter`) wrote, for
+/// a mirror of `actuators`.
+pub fn load(path: &Path, actuators: usize) -> anyhow::Result<Filter> {
     let prefix = prefix_of(path);
     let json_path = with_suffix(&prefix, ".json");
     let FileMeta {
@@ -178,12 +180,11 @@ pub fn load(path: &Path) -> anyhow::Result<Filter> {
             json_path.display()
         )
     })?;
-    if meta.actuators != protocol::N_ACTUATORS {
+    if meta.actuators != actuators {
         bail!(
-            "{}: \"actuators\": {} but this system has {} actuators: the filter was built for another mirror",
+            "{}: \"actuators\": {} but this system has {actuators} actuators: the filter was built for another mirror",
             json_path.display(),
             meta.actuators,
-            protocol::N_ACTUATORS
         );
     }
     if meta.history == 0 || meta.history > config::MAX_HISTORY as usize {
@@ -310,7 +311,7 @@ mod tests {
     }
 
     fn load_error(prefix: &Path) -> String {
-        match load(prefix) {
+        match load(prefix, protocol::N_ACTUATORS) {
             Ok(_) => panic!("{} loaded", prefix.display()),
             Err(e) => format!("{e:#}"),
         }
@@ -322,7 +323,16 @@ mod tests {
         let prefix = dir.path().join("f");
         let f = sample(3);
         save(&f, &prefix).unwrap();
-        let g = load(&prefix).unwrap();
+        let g = load(&prefix, protocol::N_ACTUATORS).unwrap();
+        // A mirror of another count (HAKA's) refuses it, saying both counts.
+        let e = match load(&prefix, 2724) {
+            Ok(_) => panic!("a 349-actuator filter loaded for 2 724 actuators"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(
+            e.contains("\"actuators\": 349 but this system has 2724 actuators"),
+            "{e}"
+        );
         // As JSON: NaN ≠ NaN, and JSON has neither (the persistence filter's
         // α = ∞ comes back as NaN: both are null in the file).
         let json = |m: &FilterMeta| serde_json::to_string(m).unwrap();
@@ -361,7 +371,7 @@ mod tests {
         w.extend(column_major.iter().copied()).unwrap();
         w.finish().unwrap();
         // The checksum still holds: the same values, stored the other way.
-        let g = load(&prefix).unwrap();
+        let g = load(&prefix, protocol::N_ACTUATORS).unwrap();
         assert!(g.matrix == f.matrix, "Fortran order read as C order");
     }
 
@@ -416,7 +426,7 @@ mod tests {
         let e = save(&new, &prefix).unwrap_err();
         assert!(format!("{e:#}").contains("unchanged"), "{e:#}");
         std::fs::remove_dir(&temp_json).unwrap();
-        let back = load(&prefix).unwrap();
+        let back = load(&prefix, protocol::N_ACTUATORS).unwrap();
         assert!(back.matrix == old.matrix, "the old matrix was overwritten");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
     }
@@ -450,7 +460,7 @@ mod tests {
             assert_read(
                 &format!("case {case}"),
                 &format!("c{case}"),
-                || load(&prefix),
+                || load(&prefix, protocol::N_ACTUATORS),
                 |f| {
                     let (m, n) = (f.meta.actuators, f.meta.history);
                     assert!(

@@ -338,7 +338,7 @@ pub fn train_command(
     // comes without one (the daemon that loads the filter restricts it).
     let mut seen: Option<faer::Mat<f64>> = None;
     let segments = match pol {
-        Some(path) => crate::filter_file::load_pol(path, protocol::N_ACTUATORS)?,
+        Some(path) => crate::filter_file::load_pol(path, cfg.sim.geometry.valid_actuators().len())?,
         None => {
             let (mut hw, mut pipeline) = build(cfg)?;
             pipeline.set_mode(protocol::services::ControllerMode::Integrator);
@@ -405,7 +405,7 @@ pub fn configured_filter(cfg: &Config) -> anyhow::Result<Option<rtc::filter::Fil
         return Ok(None);
     }
     let path = std::path::Path::new(&cfg.predictor.filter_file);
-    let filter = crate::filter_file::load(path)
+    let filter = crate::filter_file::load(path, cfg.sim.geometry.valid_actuators().len())
         .with_context(|| format!("predictor.filter_file = {}", path.display()))?;
     rtc::filter::accept(
         &filter.meta.validation,

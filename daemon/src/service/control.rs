@@ -113,6 +113,8 @@ fn groups_of(uid: u32, gid: u32) -> Vec<u32> {
 pub struct Shared {
     /// The running settings: the start-up configuration with every `set` applied.
     pub cfg: Mutex<Config>,
+    /// The loop's actuators (a filter file for another count is refused).
+    pub actuators: usize,
     pub requests: Mutex<rtrb::Producer<Request>>,
     pub counters: Arc<RtCounters>,
     pub worker: Arc<WorkerControl>,
@@ -544,7 +546,7 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             }
         }
         Command::LoadFilter { path } => {
-            let f = match crate::filter_file::load(Path::new(&path)) {
+            let f = match crate::filter_file::load(Path::new(&path), s.actuators) {
                 Ok(f) => f,
                 Err(e) => return refuse(ErrorCode::Failed, format!("{e:#}")),
             };

@@ -293,6 +293,7 @@ pub fn run_with(
         Ok(listener) => {
             let shared = Arc::new(control::Shared {
                 cfg: Mutex::new(cfg.clone()),
+                actuators: widths.actuators,
                 requests: Mutex::new(requests_tx),
                 counters: counters.clone(),
                 worker: worker_control.clone(),
