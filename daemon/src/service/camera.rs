@@ -89,13 +89,11 @@ pub fn serve(
         .map_err(|e| anyhow!("cannot create the frame notifier: {e:?}"))?;
     let actuators = hw.geometry().actuator_positions_m.len();
     let dm: Option<Sub<[f32], CommandHeader>> = if external {
-        let f = iox::pubsub_slice::<f32, CommandHeader>(
-            &node,
-            &names.dm_commands(),
-            Qos::control(),
-            actuators,
-        )?;
-        Some(iox::subscriber(&f, 16, 0)?)
+        Some(iox::subscriber(
+            &iox::dm_commands(&node, names, actuators)?,
+            16,
+            0,
+        )?)
     } else {
         None
     };
@@ -431,13 +429,8 @@ impl RemoteHardware {
         )?;
         let frames = iox::subscriber(&frames_f, cfg.service.camera_buffer_frames as usize, 0)?;
         let actuators = geometry.actuator_positions_m.len();
-        let commands_f = iox::pubsub_slice::<f32, CommandHeader>(
-            &node,
-            &names.dm_commands(),
-            Qos::control(),
-            actuators,
-        )?;
-        let commands = iox::slice_publisher(&commands_f, actuators)?;
+        let commands =
+            iox::slice_publisher(&iox::dm_commands(&node, names, actuators)?, actuators)?;
         let control_f =
             iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
         tracing::info!(

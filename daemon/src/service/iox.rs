@@ -262,6 +262,16 @@ pub fn pubsub_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         })
 }
 
+/// `PREFIX/dm/commands` for a mirror of `actuators`: the daemon's RT thread
+/// and calibration publish on it, an external DM subscribes.
+pub fn dm_commands(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+    actuators: usize,
+) -> anyhow::Result<Factory<[f32], protocol::CommandHeader>> {
+    pubsub_slice(node, &names.dm_commands(), Qos::control(), actuators)
+}
+
 /// The slice length a slice service announces ([`SLICE_LEN`]).
 pub fn slice_len<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
     f: &Factory<[E], H>,

@@ -296,15 +296,10 @@ fn open_ports(
         )
     };
     let dm = match external_dm {
-        Some(actuators) => {
-            let f = iox::pubsub_slice::<f32, CommandHeader>(
-                &node,
-                &names.dm_commands(),
-                Qos::control(),
-                actuators,
-            )?;
-            Some(iox::slice_publisher(&f, actuators)?)
-        }
+        Some(actuators) => Some(iox::slice_publisher(
+            &iox::dm_commands(&node, names, actuators)?,
+            actuators,
+        )?),
         None => None,
     };
     Ok(Ports {
