@@ -96,12 +96,20 @@ for path in sorted(glob.glob(os.path.join(sys.argv[1], "*.fits"))):
                     "first": int(fc[0]) if n else None, "last": int(fc[-1]) if n else None,
                     "gaps": int(np.sum(np.diff(fc) != 1)) if n else 0,
                     "extname": hd["EXTNAME"], "bunit": hd.get("BUNIT", "")}
+            # The geometry's widths (argv: actuators, slopes; Keck-II's by default).
+            actuators = int(sys.argv[2]) if len(sys.argv) > 2 else 349
             for col in ("values_nm", "actuators_nm"):
                 if col in d.columns.names:
                     v = np.asarray(d[col][:n])
-                    assert v.shape == (n, 349), (path, v.shape)
+                    assert v.shape == (n, actuators), (path, v.shape)
                     assert np.all(np.isfinite(v)), path
                     assert t.columns[col].unit == "nm", path
+            if "values_px" in d.columns.names and len(sys.argv) > 3:
+                v = np.asarray(d["values_px"][:n])
+                assert v.shape == (n, int(sys.argv[3])), (path, v.shape)
+                assert np.all(d["count"][:n] == int(sys.argv[3])), path
+            modes = np.unique(d["mode"][:n]) if "mode" in d.columns.names else []
+            info["modes"] = sorted(int(m) for m in modes)
             if hd["COMPLETE"]:
                 f = h["FILTERS"].data
                 ids = np.asarray(d["filter_id"]) if "filter_id" in d.columns.names else None
@@ -114,7 +122,14 @@ print(json.dumps(out))
 "#;
 
 fn files(dir: &Path) -> serde_json::Value {
-    let text = python(CHECK_FILES, &[dir.to_str().unwrap()]);
+    files_of_width(dir, &[])
+}
+
+/// [`files`] for a geometry of `widths` (actuators, slopes).
+fn files_of_width(dir: &Path, widths: &[&str]) -> serde_json::Value {
+    let mut argv = vec![dir.to_str().unwrap()];
+    argv.extend_from_slice(widths);
+    let text = python(CHECK_FILES, &argv);
     serde_json::from_str(text.lines().last().unwrap()).unwrap()
 }
 
@@ -470,6 +485,94 @@ fn a_full_disk_stops_the_recorder_with_the_file_named_and_the_rows_readable() {
     assert!(
         rows.iter().all(|r| r.frames_lost_before == 0),
         "the daemon lost frames while the recorder's disk filled"
+    );
+}
+
+/// The wire and the recorder take the geometry's width: a 16 × 16 lenslet
+/// geometry (197 actuators, 164 lit subapertures: neither Keck-II's nor
+/// HAKA's) runs as the service; its worker builds a filter that the loop
+/// mixes in; the recordings hold 197 actuators and 328 slopes a frame, every
+/// frame, and the Python subscriber reads the width from the service.
+#[test]
+fn another_geometry_runs_as_the_service_and_is_recorded_at_its_width() {
+    let _one = serial();
+    let prefix = unique_prefix("geometry");
+    let dir = tempfile::tempdir().unwrap();
+    let geometry = [
+        "--set",
+        "sim.geometry.subapertures=16",
+        "--set",
+        "sim.geometry.pitch_m=0.684375",
+        "--set",
+        "sim.geometry.actuator_radius_pitches=8",
+    ];
+    let mut daemon = Process::start(&args(&prefix, &[&geometry[..], &["run"]].concat()));
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    daemon.wait_for_log("new filter validated", Duration::from_secs(90));
+    let mut recorder = record(
+        &prefix,
+        dir.path(),
+        &[
+            "--service",
+            "pol",
+            "--service",
+            "slopes",
+            "--service",
+            "commands",
+            "--service",
+            "metrics",
+            "--frames",
+            "2000",
+        ],
+    );
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/python/subscribe_pol.py"
+    );
+    let out = Command::new("python3")
+        .args([script, "--prefix", &prefix, "--frames", "500", "--json"])
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "the Python subscriber failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (code, log) = recorder.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{log}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("actuators=197"), "{log}");
+
+    let f = files_of_width(dir.path(), &["197", "328"]);
+    for name in ["pol.fits", "slopes.fits", "commands.fits", "metrics.fits"] {
+        assert_eq!(f[name]["rows"], 2000, "{name}: {}", f[name]);
+        assert_eq!(f[name]["gaps"], 0, "{name}: {}", f[name]);
+        assert_eq!(f[name]["complete"], true, "{name}: {}", f[name]);
+    }
+    // The predictor (mode 1) made commands: the filter fits the loop's 197
+    // actuators (the integrator's frames are those after a filter swap,
+    // until the new filter's history is whole).
+    assert!(
+        f["pol.fits"]["modes"]
+            .as_array()
+            .unwrap()
+            .contains(&serde_json::json!(1)),
+        "{}",
+        f["pol.fits"]
+    );
+    let counters: Vec<u64> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["frame_counter"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(counters.len(), 500);
+    assert!(
+        counters.windows(2).all(|w| w[1] == w[0] + 1),
+        "gaps in the Python subscriber's frames"
     );
 }
 
