@@ -509,7 +509,7 @@ fn another_geometry_runs_as_the_service_and_is_recorded_at_its_width() {
     let mut daemon = Process::start(&args(&prefix, &[&geometry[..], &["run"]].concat()));
     daemon.wait_for_log("loop closed", Duration::from_secs(60));
     daemon.wait_for_log("new filter validated", Duration::from_secs(90));
-    let mut recorder = record(
+    let recorder = record(
         &prefix,
         dir.path(),
         &[
@@ -530,7 +530,12 @@ fn another_geometry_runs_as_the_service_and_is_recorded_at_its_width() {
         "/../examples/python/subscribe_pol.py"
     );
     let out = Command::new("python3")
-        .args([script, "--prefix", &prefix, "--frames", "500", "--json"])
+        // The buffer the daemon allows here (subscriber_buffer_frames): with
+        // the example's default second, a CI run saw this subscriber (not
+        // the loop: the recordings had no gap) fall behind on 2026-12-21.
+        .args([
+            script, "--prefix", &prefix, "--frames", "500", "--buffer", "3000", "--json",
+        ])
         .output()
         .expect("python3 runs");
     assert!(
@@ -570,9 +575,14 @@ fn another_geometry_runs_as_the_service_and_is_recorded_at_its_width() {
         })
         .collect();
     assert_eq!(counters.len(), 500);
+    let gaps: Vec<(u64, u64)> = counters
+        .windows(2)
+        .filter(|w| w[1] != w[0] + 1)
+        .map(|w| (w[0], w[1]))
+        .collect();
     assert!(
-        counters.windows(2).all(|w| w[1] == w[0] + 1),
-        "gaps in the Python subscriber's frames"
+        gaps.is_empty(),
+        "gaps in the Python subscriber's frames (before, after): {gaps:?}"
     );
 }
 
