@@ -318,14 +318,38 @@ fn a_subscriber_killed_with_sigkill_does_not_slow_the_pipeline() {
 
 #[test]
 fn the_simulated_hardware_runs_as_its_own_process() {
+    external_hardware_closes_the_loop("external", &[]);
+}
+
+/// The same at another geometry (16 × 16 lenslets, 197 actuators): the
+/// camera announces it on PREFIX/hardware/geometry, the daemon calibrates
+/// through shared memory and commands the DM with slices of its width.
+#[test]
+fn the_simulated_hardware_runs_as_its_own_process_at_another_geometry() {
+    external_hardware_closes_the_loop(
+        "external-geometry",
+        &[
+            "--set",
+            "sim.geometry.subapertures=16",
+            "--set",
+            "sim.geometry.pitch_m=0.684375",
+            "--set",
+            "sim.geometry.actuator_radius_pitches=8",
+        ],
+    );
+}
+
+/// `pwfcd hardware` and a daemon with `service.hardware = "external"`,
+/// both with `geometry` (--set pairs), closing the loop.
+fn external_hardware_closes_the_loop(name: &str, geometry: &[&str]) {
     let _one = serial();
-    let prefix = unique_prefix("external");
+    let prefix = unique_prefix(name);
     let dir = tempfile::tempdir().unwrap();
-    let mut hardware = Process::start(&args(&prefix, &["hardware"]));
+    let mut hardware = Process::start(&args(&prefix, &[geometry, &["hardware"]].concat()));
     hardware.wait_for_log("publishing", Duration::from_secs(30));
     let mut daemon = Process::start(&args(
         &prefix,
-        &["--set", "service.hardware=external", "run"],
+        &[geometry, &["--set", "service.hardware=external", "run"]].concat(),
     ));
     daemon.wait_for_log("external camera and DM found", Duration::from_secs(60));
     let recorder = record(
@@ -360,7 +384,7 @@ fn the_simulated_hardware_runs_as_its_own_process() {
     let open = median(m.iter().map(|r| r.open_loop_rms_no_tt_nm as f64).collect());
     let measured = median(m.iter().map(|r| r.residual_rms_nm as f64).collect());
     println!(
-        "external hardware: true {truth:.1} nm, open loop {open:.1} nm, measured {measured:.1} nm"
+        "external hardware ({name}): true {truth:.1} nm, open loop {open:.1} nm, measured {measured:.1} nm"
     );
     assert!(
         truth < 0.4 * open,
