@@ -67,7 +67,7 @@ pub fn serve(
     hw: &mut dyn AoHardware,
     cfg: &Config,
     names: &ServiceNames,
-    mut commands: Commands,
+    commands: Commands,
     stop: &AtomicBool,
     counters: &CameraCounters,
 ) -> anyhow::Result<ServeReport> {
@@ -88,21 +88,20 @@ pub fn serve(
         .create()
         .map_err(|e| anyhow!("cannot create the frame notifier: {e:?}"))?;
     let actuators = hw.geometry().actuator_positions_m.len();
-    let dm: Option<Sub<[f32], CommandHeader>> = if external {
-        Some(iox::subscriber(
-            &iox::dm_commands(&node, names, actuators)?,
-            16,
-            0,
-        )?)
-    } else {
-        None
-    };
-    let control: Option<Sub<HardwareControl>> = if external {
-        let f =
-            iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
-        Some(iox::subscriber(&f, 16, 1)?)
-    } else {
-        None
+    let mut inputs = match commands {
+        Commands::Ring(ring) => Inputs::Ring(ring),
+        Commands::Service => Inputs::Service {
+            dm: iox::subscriber(&iox::dm_commands(&node, names, actuators)?, 16, 0)?,
+            control: iox::subscriber(
+                &iox::pubsub::<HardwareControl, ()>(
+                    &node,
+                    &names.hardware_control(),
+                    Qos::control(),
+                )?,
+                16,
+                1,
+            )?,
+        },
     };
     let geometry: Option<(Pub<HardwareGeometry>, HardwareGeometry)> = if external {
         let f =
@@ -114,13 +113,15 @@ pub fn serve(
         None
     };
 
-    let mut source = if external {
-        LightSource::Dark
-    } else {
-        LightSource::Science
+    let mut requested = Requested {
+        source: if external {
+            LightSource::Dark
+        } else {
+            LightSource::Science
+        },
+        control_sequence: 0,
     };
-    hw.set_light_source(source);
-    let mut control_sequence = 0u64;
+    hw.set_light_source(requested.source);
     let mut pacer = Pacer::new(cfg.frame_period_ns());
     let mut published = 0u64;
     let ring = u64::from(cfg.sim.grabber_ring_frames);
@@ -173,43 +174,7 @@ pub fn serve(
                 // first. Through a backlog the mirror holds the command it had
                 // when the stall began, as it did while those exposures were
                 // made; the loop's commands for them land before this slot's.
-                match &mut commands {
-                    Commands::Ring(ring) => {
-                        while let Some(r) =
-                            ring.pop(|h, values| apply(hw, h, values, stuck, &mut applied))
-                        {
-                            r?;
-                        }
-                    }
-                    Commands::Service => {
-                        if let Some(dm) = &dm {
-                            while let Some(s) =
-                                dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))?
-                            {
-                                apply(hw, s.user_header(), s.payload(), stuck, &mut applied)?;
-                            }
-                        }
-                    }
-                }
-                if let Some(control) = &control {
-                    while let Some(s) = control
-                        .receive()
-                        .map_err(|e| anyhow!("hardware control: {e:?}"))?
-                    {
-                        let c = *s.payload();
-                        match light_source_from_code(c.light_source) {
-                            Some(l) => {
-                                source = l;
-                                hw.set_light_source(l);
-                                control_sequence = c.sequence;
-                            }
-                            None => tracing::warn!(
-                                code = c.light_source,
-                                "ignored a hardware control request with an unknown light source"
-                            ),
-                        }
-                    }
-                }
+                inputs.take(hw, stuck, &mut applied, &mut requested)?;
             }
             let mut sample = publisher
                 .loan_uninit()
@@ -245,8 +210,8 @@ pub fn serve(
             *sample.user_header_mut() = FrameInfo {
                 truth: truth.unwrap_or_default(),
                 has_truth: truth.is_some() as u32,
-                light_source: light_source_code(source),
-                control_sequence,
+                light_source: light_source_code(requested.source),
+                control_sequence: requested.control_sequence,
                 mirror_command_frame: encode_mirror_report(hw.mirror_command_frame()),
             };
             // SAFETY: every byte was initialised above.
@@ -297,6 +262,68 @@ pub fn serve(
         counts: counters.status(),
         wake_late,
     })
+}
+
+/// Where the mirror commands and light-source requests come from, opened.
+enum Inputs {
+    /// The pipeline in this process (no light-source requests).
+    Ring(SlabConsumer<CommandHeader>),
+    /// Another process: `PREFIX/dm/commands` and `PREFIX/hardware/control`.
+    Service {
+        dm: Sub<[f32], CommandHeader>,
+        control: Sub<HardwareControl>,
+    },
+}
+
+/// What the light-source requests set, kept across frames (each frame's
+/// header says it).
+struct Requested {
+    source: LightSource,
+    /// Sequence number of the last request obeyed.
+    control_sequence: u64,
+}
+
+impl Inputs {
+    /// Apply every command and light-source request waiting: commands
+    /// reach the mirror model before the next exposure.
+    fn take(
+        &mut self,
+        hw: &mut dyn AoHardware,
+        stuck: Option<usize>,
+        applied: &mut MirrorCommand,
+        requested: &mut Requested,
+    ) -> anyhow::Result<()> {
+        match self {
+            Inputs::Ring(ring) => {
+                while let Some(r) = ring.pop(|h, values| apply(hw, h, values, stuck, applied)) {
+                    r?;
+                }
+            }
+            Inputs::Service { dm, control } => {
+                while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
+                    apply(hw, s.user_header(), s.payload(), stuck, applied)?;
+                }
+                while let Some(s) = control
+                    .receive()
+                    .map_err(|e| anyhow!("hardware control: {e:?}"))?
+                {
+                    let c = *s.payload();
+                    match light_source_from_code(c.light_source) {
+                        Some(l) => {
+                            requested.source = l;
+                            hw.set_light_source(l);
+                            requested.control_sequence = c.sequence;
+                        }
+                        None => tracing::warn!(
+                            code = c.light_source,
+                            "ignored a hardware control request with an unknown light source"
+                        ),
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Of `missed` slots after a stall: how many exposures are made now

@@ -210,8 +210,9 @@ fn with_qos<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
         .max_nodes(qos.max_subscribers + 4)
 }
 
-fn open_error(name: &str, e: impl Debug) -> anyhow::Error {
-    anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (a service of that name with other settings exists: stop whatever uses it, or choose another service.prefix)")
+/// `what`: the service's name, quoted, and what it was opened for.
+fn open_error(what: &str, e: impl Debug) -> anyhow::Error {
+    anyhow!("cannot open the iceoryx2 service {what}: {e:?} (a service of that name with other settings, or for another geometry, exists: stop whatever uses it, or choose another service.prefix)")
 }
 
 /// Open or create a publish-subscribe service of fixed-size samples.
@@ -226,7 +227,7 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .user_header::<H>();
     with_qos(b, qos)
         .open_or_create()
-        .map_err(|e| open_error(name, e))
+        .map_err(|e| open_error(&format!("{name:?}"), e))
 }
 
 /// The service attribute that gives the length of every slice a slice
@@ -257,9 +258,7 @@ pub fn pubsub_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .user_header::<H>();
     with_qos(b, qos)
         .open_or_create_with_attributes(&required)
-        .map_err(|e| {
-            anyhow!("cannot open the iceoryx2 service {name:?} for slices of {len}: {e:?} (a service of that name for another geometry or with other settings exists: stop whatever uses it, or choose another service.prefix)")
-        })
+        .map_err(|e| open_error(&format!("{name:?} for slices of {len}"), e))
 }
 
 /// `PREFIX/dm/commands` for a mirror of `actuators`: the daemon's RT thread
@@ -289,8 +288,17 @@ pub fn slice_len<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
     })
 }
 
-fn open_existing_error(name: &str, e: impl Debug) -> anyhow::Error {
-    anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")
+/// An existing service as [`open_existing`] reports it: None when there is none.
+fn existing<F>(
+    name: &str,
+    opened: Result<F, iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError>,
+) -> anyhow::Result<Option<F>> {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as OpenError;
+    match opened {
+        Ok(f) => Ok(Some(f)),
+        Err(OpenError::DoesNotExist) => Ok(None),
+        Err(e) => Err(anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")),
+    }
 }
 
 /// Open an existing service as a subscriber would, whatever its settings.
@@ -298,17 +306,12 @@ pub fn open_existing<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
     node: &Node<ipc::Service>,
     name: &str,
 ) -> anyhow::Result<Option<Factory<T, H>>> {
-    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
-    match node
+    let opened = node
         .service_builder(&service_name(name)?)
         .publish_subscribe::<T>()
         .user_header::<H>()
-        .open()
-    {
-        Ok(f) => Ok(Some(f)),
-        Err(E::DoesNotExist) => Ok(None),
-        Err(e) => Err(open_existing_error(name, e)),
-    }
+        .open();
+    existing(name, opened)
 }
 
 /// [`open_existing`] for a service of slices.
@@ -316,17 +319,12 @@ pub fn open_existing_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
     node: &Node<ipc::Service>,
     name: &str,
 ) -> anyhow::Result<Option<Factory<[E], H>>> {
-    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as OpenError;
-    match node
+    let opened = node
         .service_builder(&service_name(name)?)
         .publish_subscribe::<[E]>()
         .user_header::<H>()
-        .open()
-    {
-        Ok(f) => Ok(Some(f)),
-        Err(OpenError::DoesNotExist) => Ok(None),
-        Err(e) => Err(open_existing_error(name, e)),
-    }
+        .open();
+    existing(name, opened)
 }
 
 fn publisher_error(
