@@ -14,13 +14,13 @@ size on two cores, and the loop, the telemetry and the filter build share
 them), with the filter trained open loop in 800 modes and mixed in at the
 paper's m = 0.4 (closed-loop training is for the actuators' space).
 
-With --steady it is the plain service run instead (README, "The service for
+With --steady it is the plain service run instead (docs/performance.md, "The service for
 10 minutes"): the same daemon, one recorder on pol + metrics, no toggles and no
 short recordings, so the predictor runs from the first filter to the end.
 
 What it runs (a daemon of its own, on its own prefix and socket):
 - `pwfcd run` with the predictor at m = 1, trained in closed loop, rebuilt
-  every 120 s (README, "The service for 10 minutes");
+  every 120 s (docs/performance.md, "The service for 10 minutes");
 - a recorder on metrics for the whole run, rotating its FITS file every
   10 minutes;
 - from the first filter on, every minute a mode toggle (integrator,

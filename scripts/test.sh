@@ -12,5 +12,6 @@ if ! python3 -c "import astropy, numpy, iceoryx2, aotpy" 2>/dev/null; then
     echo "installing the tests' Python packages (tests/python/requirements.txt)" >&2
     python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 fi
+python3 scripts/module_graph.py --check
 cargo build --release --workspace --bins
 cargo test --release --workspace -- --test-threads 2 "$@"

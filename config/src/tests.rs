@@ -135,7 +135,7 @@ fn overrides_set_nested_keys_and_bare_words() {
         "sim.turbulence.profile=single".into(),
     ])
     .unwrap();
-    assert_eq!(c.control.gain, 0.3);
+    assert_eq!(c.r#loop.gain, 0.3);
     assert_eq!(c.sim.mode, SimMode::Bench);
     assert_eq!(c.sim.turbulence.profile, Profile::Single);
     assert!(Config::embedded(&["loop.gian=0.3".into()]).is_err());
@@ -167,7 +167,7 @@ fn run_time_settings_are_validated_like_the_file() {
     // … but only the integrator share g·(1−m) is bound: fine at m = 0.6 …
     let c2 = c.with_setting("predictor.mix", f(0.6)).unwrap();
     let c3 = c2.with_setting("loop.gain", f(1.5)).unwrap();
-    assert_eq!((c3.control.gain, c3.predictor.mix), (1.5, 0.6));
+    assert_eq!((c3.r#loop.gain, c3.predictor.mix), (1.5, 0.6));
     // … and going back to m = 0 at that gain is refused again.
     let e = c3
         .with_setting("predictor.mix", f(0.0))
@@ -468,4 +468,56 @@ fn after_stall_policies_and_the_grabber_ring_are_validated() {
         e.contains("sim.drop_frames_after_stall was replaced") && e.contains("\"drop\""),
         "{e}"
     );
+}
+
+/// deploy/pwfcd.toml is the default configuration with the deployment's
+/// changes, word for word, so the two cannot drift apart: regenerate it with
+/// `pwfcd config default --deploy > deploy/pwfcd.toml`.
+#[test]
+fn the_deployed_config_is_the_default_with_its_changes() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/pwfcd.toml");
+    let file = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        file == deploy_toml(),
+        "{} differs from `pwfcd config default --deploy`: regenerate it",
+        path.display()
+    );
+    let deployed = Config::parse(&file, "deploy/pwfcd.toml", &[]).unwrap();
+    let mut expected = Config::default();
+    expected.control.socket_group = "pwfc-operators".into();
+    expected.control.operator_groups = vec!["pwfc-operators".into()];
+    assert_eq!(deployed, expected);
+}
+
+/// docs/configuration.md holds every key with its default and meaning, as
+/// `pwfcd config reference` generates them from the default file's
+/// comments; and the generated tables name every key the schema has.
+#[test]
+fn the_configuration_page_is_generated_from_the_default() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/configuration.md");
+    let page = std::fs::read_to_string(&path).unwrap();
+    let generated = reference_markdown();
+    assert!(
+        page.contains(&generated),
+        "{} does not hold `pwfcd config reference`: regenerate its tables",
+        path.display()
+    );
+    let table = toml::Table::try_from(Config::default()).unwrap();
+    fn keys(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+        for (k, v) in t {
+            match v {
+                toml::Value::Table(sub) => keys(sub, &format!("{prefix}{k}."), out),
+                _ => out.push(format!("{prefix}{k}")),
+            }
+        }
+    }
+    let mut all = Vec::new();
+    keys(&table, "", &mut all);
+    for k in &all {
+        assert!(
+            generated.contains(&format!("| `{k}` |")),
+            "{k} is not in the reference"
+        );
+    }
+    assert!(all.len() > 100, "{} keys", all.len());
 }

@@ -1,11 +1,14 @@
-//! pwfcd: the pwfc daemon. With no command it runs the service (the loop at
-//! the frame rate on the embedded simulated Keck-II, the TRS on iceoryx2,
-//! the filter worker). `hardware` runs the simulated camera and DM as their
-//! own process; `record` subscribes to the TRS and writes numpy files;
-//! `simulate`, `train` and `experiment` run the step unpaced; `config`
-//! prints or checks configurations.
+//! pwfcd: the pwfc daemon's command line, and nothing else: each command
+//! parses its arguments and calls the crate that does the work. With no
+//! command it runs the service (`service`: the loop at the frame rate on the
+//! embedded simulated Keck-II, the TRS on iceoryx2, the filter worker).
+//! `hardware` runs the simulated camera and DM as their own process;
+//! `record` subscribes to the TRS and writes FITS tables or numpy files
+//! (`telemetry`); `simulate`, `train`, `experiment` and `benchmark` are the
+//! laboratory (`lab`); `config` prints or checks configurations.
 
-use pwfcd::{benchmark, experiment, record, service, summary};
+use lab::{benchmark, experiment, simulate};
+use telemetry::record;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -63,7 +66,7 @@ enum Command {
         out: PathBuf,
         /// A service to record (repeatable): pol, residual, slopes, commands, metrics, camera (raw frames).
         #[arg(long = "service", value_enum, required = true)]
-        services: Vec<record::TrsService>,
+        services: Vec<record::Source>,
         /// File format: fits (flushed every second, readable after a crash) or npy.
         #[arg(long, value_enum, default_value_t = record::Format::Fits)]
         format: record::Format,
@@ -193,7 +196,14 @@ enum ExperimentKind {
 #[derive(Subcommand)]
 enum ConfigAction {
     /// Print the complete default configuration with comments.
-    Default,
+    Default {
+        /// The systemd deployment's copy instead (deploy/pwfcd.toml): the
+        /// socket and the operators belong to the group pwfc-operators.
+        #[arg(long)]
+        deploy: bool,
+    },
+    /// Every key with its default and meaning, as Markdown (docs/configuration.md's tables).
+    Reference,
     /// Validate a configuration file; exit status 0 when it is usable.
     Check { file: PathBuf },
 }
@@ -235,25 +245,35 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match &cli.command {
         Some(Command::Config {
-            action: ConfigAction::Default,
+            action: ConfigAction::Default { deploy },
         }) => {
-            print!("{}", config::DEFAULT_TOML);
+            if *deploy {
+                print!("{}", config::deploy_toml());
+            } else {
+                print!("{}", config::DEFAULT_TOML);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Config {
+            action: ConfigAction::Reference,
+        }) => {
+            print!("{}", config::reference_markdown());
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Config {
             action: ConfigAction::Check { file },
         }) => match Config::load(file, &cli.overrides) {
             Ok(cfg) => {
-                if let Err(e) = pwfcd::service::iox::check_shared_memory(
+                if let Err(e) = plumbing::iox::check_shared_memory(
                     &cfg.service,
-                    pwfcd::service::iox::Widths::bound(&cfg),
+                    plumbing::iox::bound_widths(&cfg),
                     std::path::Path::new("/dev/shm"),
                 ) {
                     eprintln!("{}: {e:#}", file.display());
                     return Ok(ExitCode::from(2));
                 }
                 // The files the config names, as the daemon will read them.
-                match summary::configured_filter(&cfg) {
+                match service::startup::configured_filter(&cfg) {
                     Ok(Some(f)) => println!(
                         "predictor.filter_file = {}: ok (filter {}, n = {}, score {:.3})",
                         cfg.predictor.filter_file,
@@ -274,9 +294,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         config::SimMode::Sky => "sky",
                         config::SimMode::Bench => "bench",
                     },
-                    cfg.control.frame_rate_hz,
-                    cfg.control.gain,
-                    cfg.control.latency_frames
+                    cfg.r#loop.frame_rate_hz,
+                    cfg.r#loop.gain,
+                    cfg.r#loop.latency_frames
                 );
                 Ok(ExitCode::SUCCESS)
             }
@@ -293,7 +313,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
-            summary::simulate(&cfg, *frames, *settle, *json, csv.as_deref())
+            simulate::simulate(&cfg, *frames, *settle, *json, csv.as_deref())
                 .context("simulation failed")?;
             Ok(ExitCode::SUCCESS)
         }
@@ -313,11 +333,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Some(Command::Train { out, pol, save_pol }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
-            pwfcd::outputs::file(out, "--out")?;
+            telemetry::outputs::file(out, "--out")?;
             if let Some(p) = save_pol {
-                pwfcd::outputs::file(p, "--save-pol")?;
+                telemetry::outputs::file(p, "--save-pol")?;
             }
-            summary::train_command(&cfg, out, pol.as_deref(), save_pol.as_deref())?;
+            simulate::train_command(&cfg, out, pol.as_deref(), save_pol.as_deref())?;
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Experiment { kind }) => {
@@ -332,7 +352,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     discard,
                     integrator,
                 } => {
-                    pwfcd::outputs::directory(out, "--out")?;
+                    telemetry::outputs::directory(out, "--out")?;
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
@@ -355,7 +375,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     discard,
                     integrator,
                 } => {
-                    pwfcd::outputs::directory(out, "--out")?;
+                    telemetry::outputs::directory(out, "--out")?;
                     let args = experiment::ScanArgs {
                         integrator: *integrator,
                         out: out.clone(),
@@ -385,7 +405,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             if let Some(path) = json {
-                pwfcd::outputs::file(path, "--json")?;
+                telemetry::outputs::file(path, "--json")?;
             }
             let args = benchmark::BenchmarkArgs {
                 seconds: *seconds,

@@ -5,13 +5,18 @@ and print each frame's counter, controller mode and POL RMS.
     python3 -m pip install iceoryx2==0.10.0 numpy
     python3 examples/python/subscribe_pol.py --prefix pwfc --frames 1000
 
-Run it as the daemon's user (see README, "Installing as a service"). Each
-sample is a TelemetryHeader (the user header) and a slice of float32, one per
-actuator (349 on Keck-II, 2 724 at HAKA's order; the service's attribute
+Run it as the daemon's user (docs/operations.md, "Installing as a service").
+Each sample is a TelemetryHeader (the user header) and a slice of float32, one
+per actuator (349 on Keck-II, 2 724 at HAKA's order; the service's attribute
 pwfc.slice_len says how many before the first sample). The header below
 mirrors protocol/src/services.rs (#[repr(C)] with the same #[type_name]):
 iceoryx2 refuses to connect when the name, size or alignment differ, so a
 changed layout fails loudly rather than misreads.
+
+Every TRS service, with its header, payload and width, is in the table of
+docs/telemetry.md, generated from the one list in protocol/src/services.rs
+(Trs::ALL): PREFIX/trs/residual and PREFIX/trs/slopes carry the same header
+and a slice, as PREFIX/trs/pol does here.
 """
 
 import argparse

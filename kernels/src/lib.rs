@@ -5,6 +5,9 @@
 //! x86-64 and for AVX2+FMA, chosen at run time. The mat-vec works on four
 //! rows at a time with AVX2+FMA intrinsics (one load of x serves four rows),
 //! 4.6× the row-by-row dot products on the 349 × 488 reconstructor here.
+//!
+//! What it must never do: allocate or lock (the real-time step calls it),
+//! or be compiled for `target-cpu=native` (the binary runs on any x86-64).
 
 use std::sync::OnceLock;
 

@@ -404,6 +404,12 @@ pub struct Status {
     #[serde(default)]
     pub frames_saturated: u64,
     pub telemetry_dropped: u64,
+    /// Samples the RT thread could not read from the camera service.
+    #[serde(default)]
+    pub receive_errors: u64,
+    /// Filters the pipeline refused (they did not fit it).
+    #[serde(default)]
+    pub filters_refused: u64,
     /// The embedded simulated camera's own counts (None for a camera in
     /// another process).
     #[serde(default)]
@@ -442,6 +448,9 @@ pub struct LoopWindow {
     pub strehl_k_median: Option<f64>,
     pub compute_us: Percentiles,
     pub wake_up_us: Percentiles,
+    /// The longest interval between consecutive camera frames, ms.
+    #[serde(default)]
+    pub interval_max_ms: f64,
     /// In the newest frame: subapertures without light (their slopes are
     /// taken as zero) and actuators at the stroke limit.
     #[serde(default)]
@@ -479,6 +488,7 @@ pub struct FilterStatus {
     pub validation: String,
 }
 
+/// The filter worker: its POL window, its builds and rejections.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct WorkerStatus {
     pub frames_held: usize,
@@ -600,7 +610,7 @@ mod tests {
     /// (flips, cuts, insertions, splices). It never panics, every error
     /// reply serialises, and whatever parses round-trips through its line.
     /// `PWFC_FUZZ_CASES=10000000 cargo test --release -p pwfc-protocol fuzz`
-    /// runs longer (README, "Testing").
+    /// runs longer (README, "Tests, benchmarks and long runs").
     #[test]
     fn fuzz_the_request_parser() {
         let cases: u64 = std::env::var("PWFC_FUZZ_CASES")

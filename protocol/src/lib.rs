@@ -8,10 +8,15 @@
 //! after a fixed header, so one wire serves Keck-II's 349 actuators and
 //! HAKA's 2 724 (see [`services`] for the service names and the telemetry
 //! types).
+//!
+//! What it must never do: I/O, allocation inside the wire types, or know of
+//! any backend (the simulator, a camera driver): every process links it.
 
 pub mod control;
 pub mod hardware;
+pub mod render;
 pub mod services;
+pub mod stat;
 
 use iceoryx2::prelude::ZeroCopySend;
 

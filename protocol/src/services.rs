@@ -203,12 +203,216 @@ pub fn light_source_from_code(c: u32) -> Option<crate::hardware::LightSource> {
     }
 }
 
-/// Most valid subapertures a camera can announce: a 60 × 60 grid (the
-/// largest `sim.geometry.subapertures`).
-pub const MAX_SUBAPERTURES: usize = 60 * 60;
+/// What the samples of a TRS service carry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Payload {
+    /// A [`TelemetryHeader`] and a `[f32]` slice of the service's [`Width`].
+    Values,
+    /// A [`crate::CommandHeader`] and a `[f32]` slice of the actuators.
+    Command,
+    /// One [`FrameMetrics`] (fixed size, no slice).
+    Metrics,
+}
 
-/// Most actuators a DM can announce: the 61 × 61 Fried grid over those.
-pub const MAX_ACTUATORS: usize = 61 * 61;
+/// What sets the length of a service's slice.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Width {
+    /// The DM's actuators (349 on Keck-II, 2 724 at HAKA's order).
+    Actuators,
+    /// Two slopes of every valid subaperture (x of each, then y).
+    Slopes,
+    /// A fixed-size sample.
+    Fixed,
+}
+
+/// The quality of service a service is created with (the settings behind
+/// each are `service.*` in the config; the plumbing maps them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum QosClass {
+    /// `PREFIX/trs/*`: service.max_subscribers, subscriber_buffer_frames,
+    /// history_frames.
+    Telemetry,
+    /// `PREFIX/wfs/frames`: the pipeline and one viewer, no history.
+    Camera,
+    /// DM commands and hardware control: one consumer, a short buffer.
+    Control,
+}
+
+/// The widths of the slices the services carry: the geometry's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Widths {
+    pub actuators: usize,
+    pub slopes: usize,
+}
+
+impl Widths {
+    /// The slice length of `w` (0 for a fixed-size sample).
+    pub fn of(self, w: Width) -> usize {
+        match w {
+            Width::Actuators => self.actuators,
+            Width::Slopes => self.slopes,
+            Width::Fixed => 0,
+        }
+    }
+}
+
+/// The Telemetry Recording Server's services, the one list of them: the
+/// TRS publishes each, the recorder subscribes to any, the shared-memory
+/// footprint adds them up and docs/telemetry.md tabulates them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trs {
+    Pol,
+    Residual,
+    Slopes,
+    Commands,
+    Metrics,
+}
+
+impl Trs {
+    /// Every TRS service, in the order the TRS publishes a frame's samples.
+    pub const ALL: [Trs; 5] = [
+        Trs::Pol,
+        Trs::Residual,
+        Trs::Slopes,
+        Trs::Commands,
+        Trs::Metrics,
+    ];
+
+    /// The short name (`pwfcd record --service pol`, the file `pol.fits`).
+    pub fn key(self) -> &'static str {
+        match self {
+            Trs::Pol => "pol",
+            Trs::Residual => "residual",
+            Trs::Slopes => "slopes",
+            Trs::Commands => "commands",
+            Trs::Metrics => "metrics",
+        }
+    }
+
+    /// The service's name after the prefix.
+    pub fn tail(self) -> &'static str {
+        match self {
+            Trs::Pol => "trs/pol",
+            Trs::Residual => "trs/residual",
+            Trs::Slopes => "trs/slopes",
+            Trs::Commands => "trs/commands",
+            Trs::Metrics => "trs/metrics",
+        }
+    }
+
+    /// The service of a short name.
+    pub fn from_key(key: &str) -> Option<Trs> {
+        Trs::ALL.into_iter().find(|t| t.key() == key)
+    }
+
+    pub fn payload(self) -> Payload {
+        match self {
+            Trs::Pol | Trs::Residual | Trs::Slopes => Payload::Values,
+            Trs::Commands => Payload::Command,
+            Trs::Metrics => Payload::Metrics,
+        }
+    }
+
+    pub fn width(self) -> Width {
+        match self {
+            Trs::Pol | Trs::Residual | Trs::Commands => Width::Actuators,
+            Trs::Slopes => Width::Slopes,
+            Trs::Metrics => Width::Fixed,
+        }
+    }
+
+    pub fn qos(self) -> QosClass {
+        QosClass::Telemetry
+    }
+
+    /// What one sample holds, in words (for the docs and `--help`).
+    pub fn carries(self) -> &'static str {
+        match self {
+            Trs::Pol => "the pseudo-open-loop wavefront at each actuator, nm",
+            Trs::Residual => "the reconstructed residual at each actuator, nm",
+            Trs::Slopes => "the slopes, px: x of every valid subaperture, then y",
+            Trs::Commands => "the DM command as applied (for a frame observed without a command, the one in force), nm, and tip/tilt",
+            Trs::Metrics => "everything measured about the frame: residual RMS, latencies, deadline, lost frames, the simulator's truth",
+        }
+    }
+
+    /// Bytes of one sample for slices of `w`: the header, then the slice,
+    /// each at its alignment.
+    pub fn sample_bytes(self, w: Widths) -> usize {
+        let slice = |header: usize, len: usize| {
+            header.next_multiple_of(std::mem::align_of::<f32>()) + len * std::mem::size_of::<f32>()
+        };
+        match self.payload() {
+            Payload::Values => slice(std::mem::size_of::<TelemetryHeader>(), w.of(self.width())),
+            Payload::Command => slice(
+                std::mem::size_of::<crate::CommandHeader>(),
+                w.of(self.width()),
+            ),
+            Payload::Metrics => std::mem::size_of::<FrameMetrics>(),
+        }
+    }
+}
+
+/// The TRS services as a Markdown table (docs/telemetry.md holds it; a test
+/// checks that it does): service, payload, width and quality of service,
+/// from [`Trs::ALL`].
+pub fn trs_table_markdown() -> String {
+    let mut t = String::from(
+        "| `--service` | iceoryx2 service | user header | payload | slice length | QoS | one sample |\n|---|---|---|---|---|---|---|\n",
+    );
+    for s in Trs::ALL {
+        let (header, payload) = match s.payload() {
+            Payload::Values => (
+                format!(
+                    "`TelemetryHeader` ({} B)",
+                    std::mem::size_of::<TelemetryHeader>()
+                ),
+                "`[f32]`".to_string(),
+            ),
+            Payload::Command => (
+                format!(
+                    "`CommandHeader` ({} B)",
+                    std::mem::size_of::<crate::CommandHeader>()
+                ),
+                "`[f32]`".to_string(),
+            ),
+            Payload::Metrics => (
+                "none".to_string(),
+                format!("`FrameMetrics` ({} B)", std::mem::size_of::<FrameMetrics>()),
+            ),
+        };
+        let width = match s.width() {
+            Width::Actuators => "the actuators (`pwfc.slice_len`)",
+            Width::Slopes => "2 × the valid subapertures (`pwfc.slice_len`)",
+            Width::Fixed => "fixed size",
+        };
+        let qos = match s.qos() {
+            QosClass::Telemetry => {
+                "telemetry: `service.max_subscribers`, `subscriber_buffer_frames`, `history_frames`"
+            }
+            QosClass::Camera => "camera",
+            QosClass::Control => "control",
+        };
+        t += &format!(
+            "| `{}` | `PREFIX/{}` | {header} | {payload} | {width} | {qos} | {} |\n",
+            s.key(),
+            s.tail(),
+            s.carries()
+        );
+    }
+    t
+}
+
+/// Most lenslets across a SHWFS pwfc drives: 4 pixels each on the
+/// 240-pixel OCAM2k frame (the limit of `sim.geometry.subapertures`).
+pub const MAX_LENSLETS_ACROSS: usize = 60;
+
+/// Most valid subapertures a camera can announce: the full grid.
+pub const MAX_SUBAPERTURES: usize = MAX_LENSLETS_ACROSS * MAX_LENSLETS_ACROSS;
+
+/// Most actuators a DM can announce: the Fried grid over those, one more across.
+pub const MAX_ACTUATORS: usize = (MAX_LENSLETS_ACROSS + 1) * (MAX_LENSLETS_ACROSS + 1);
 
 /// What a camera and DM driver announce about themselves on
 /// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets
@@ -383,20 +587,9 @@ impl ServiceNames {
     pub fn hardware_geometry(&self) -> String {
         self.name("hardware/geometry")
     }
-    pub fn pol(&self) -> String {
-        self.name("trs/pol")
-    }
-    pub fn residual(&self) -> String {
-        self.name("trs/residual")
-    }
-    pub fn slopes(&self) -> String {
-        self.name("trs/slopes")
-    }
-    pub fn commands(&self) -> String {
-        self.name("trs/commands")
-    }
-    pub fn metrics(&self) -> String {
-        self.name("trs/metrics")
+    /// A TRS service's full name (`PREFIX/trs/pol`, …).
+    pub fn trs(&self, service: Trs) -> String {
+        self.name(service.tail())
     }
 
     /// The node name of the daemon: a second daemon with the same prefix finds it.
@@ -441,6 +634,39 @@ mod tests {
         refused(&|g| g.stroke_nm = -1.0, "stroke");
         refused(&|g| g.settle_frames = 0, "0 settle frames");
         refused(&|g| g.settle_frames = 1_000_000, "1000000 settle frames");
+    }
+
+    /// The list's names are the services' names, each once, and a short
+    /// name finds its service.
+    #[test]
+    fn the_trs_list_names_each_service_once() {
+        let names = ServiceNames::new("p");
+        let all: std::collections::HashSet<String> =
+            Trs::ALL.iter().map(|t| names.trs(*t)).collect();
+        assert_eq!(all.len(), Trs::ALL.len());
+        for t in Trs::ALL {
+            assert_eq!(names.trs(t), format!("p/trs/{}", t.key()));
+            assert_eq!(Trs::from_key(t.key()), Some(t));
+        }
+        let w = Widths {
+            actuators: 349,
+            slopes: 616,
+        };
+        assert_eq!(Trs::Pol.sample_bytes(w), 32 + 349 * 4);
+        assert_eq!(Trs::Slopes.sample_bytes(w), 32 + 616 * 4);
+        assert_eq!(Trs::Commands.sample_bytes(w), 24 + 349 * 4);
+    }
+
+    /// docs/telemetry.md tabulates the one list of TRS services.
+    #[test]
+    fn the_telemetry_page_holds_the_trs_list() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/telemetry.md");
+        let page = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            page.contains(&trs_table_markdown()),
+            "{} does not hold protocol::services::trs_table_markdown(): regenerate it",
+            path.display()
+        );
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Diagnostic: training and held-out prediction error against α on bench POL.
 use protocol::hardware::AoHardware;
 use rtc::filter::{train, PolRecord};
-use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::predictor::TrainingParams;
 use rtc::{Calibration, ControlLaw, Pipeline};
 fn main() {
     let cfg =
@@ -21,17 +21,7 @@ fn main() {
         }
     }
     for a in [1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0] {
-        let params = TrainingParams {
-            history: 2,
-            horizon: 2.0,
-            alpha_relative: a,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
-            law: None,
-            max_score: 1.0,
-            modes: 0,
-            block_modes: 0,
-        };
+        let params = TrainingParams::open_loop(2, 2.0, a);
         let f = match train(&rec, &params, 1000, 1) {
             Ok(f) => f,
             Err(e) => {

@@ -1,7 +1,7 @@
 //! Bench mode: integrator g = 0.5 against the pure predictor trained on POL
 //! gathered while the integrator ran. `cargo run --release -p pwfc-rtc --example bench_predictor -- [frames_train] [alpha]`
 use rtc::filter::{train, PolRecord};
-use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::predictor::TrainingParams;
 use rtc::runner::run_unpaced;
 use rtc::{Calibration, ControlLaw, Pipeline};
 
@@ -33,17 +33,7 @@ fn main() {
         rec.frames(),
         t.elapsed().as_secs_f64()
     );
-    let params = TrainingParams {
-        history: 10,
-        horizon: 2.0,
-        alpha_relative: alpha,
-        regularisation: Regularisation::Persistence,
-        remove_mean: false,
-        law: None,
-        max_score: 1.0,
-        modes: 0,
-        block_modes: 0,
-    };
+    let params = TrainingParams::open_loop(10, 2.0, alpha);
     let f = train(&rec, &params, 5000, 1).unwrap();
     println!(
         "filter built in {:.2} s, validation {:?}",

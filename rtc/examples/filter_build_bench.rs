@@ -18,9 +18,7 @@ use faer::{Mat, Par};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rtc::lags::LagMethod;
-use rtc::predictor::{
-    normal_direct, normal_fast, normal_law, solve, ControlLaw, Regularisation, TrainingParams,
-};
+use rtc::predictor::{normal_direct, normal_fast, normal_law, solve, ControlLaw, TrainingParams};
 use std::time::Instant;
 
 #[path = "common/mod.rs"]
@@ -36,17 +34,7 @@ fn main() {
         std::process::exit(2);
     }
     let (m, n, l) = (349, 10, 60_000);
-    let p = TrainingParams {
-        history: n,
-        horizon: 2.0,
-        alpha_relative: 1e-3,
-        regularisation: Regularisation::Persistence,
-        remove_mean: false,
-        law: None,
-        max_score: 1.0,
-        modes: 0,
-        block_modes: 0,
-    };
+    let p = TrainingParams::open_loop(n, 2.0, 1e-3);
     let frames = l + n - 1 + p.lookahead();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
     // A slowly varying random walk, like POL data.

@@ -124,7 +124,7 @@ fn main() {
         &cfg.sim.turbulence,
         grid,
         pitch,
-        cfg.control.frame_rate_hz,
+        cfg.r#loop.frame_rate_hz,
         7,
     );
     let mut opd = vec![0.0f32; grid * grid];

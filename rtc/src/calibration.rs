@@ -60,7 +60,7 @@ impl Calibration {
         let mut centroider = Centroider::new(
             &geometry.subaperture_origins,
             geometry.pixels_per_subaperture,
-            cfg.control.centroid_threshold_adu as f32,
+            cfg.r#loop.centroid_threshold_adu as f32,
         );
         let n = centroider.subapertures();
         let mut frame = CameraFrame::new_boxed();

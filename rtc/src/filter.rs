@@ -4,7 +4,9 @@
 
 use crate::factored::Factored;
 use crate::law::ControlLaw;
-use crate::predictor::{normal_fast, normal_law, solve, Normal, Regularisation, TrainingParams};
+use crate::predictor::{
+    normal_fast, normal_law, solve, sum_over_pieces, Normal, Regularisation, TrainingParams,
+};
 use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
 
@@ -622,36 +624,6 @@ pub fn normal_over_pieces(
     )
 }
 
-/// The normal equations of `p` summed over `pieces` of `frames(piece)`
-/// frames each, `normal(piece, window)` giving one piece's over its full
-/// window; pieces too short for a sample are skipped. Returns the sum, the
-/// samples and the pieces used.
-pub fn sum_over_pieces<T>(
-    pieces: &[T],
-    frames: impl Fn(&T) -> usize,
-    p: &TrainingParams,
-    normal: impl Fn(&T, crate::predictor::Window) -> Normal,
-) -> Option<(Normal, usize, usize)> {
-    let mut sum: Option<Normal> = None;
-    let (mut samples, mut used) = (0, 0);
-    for piece in pieces {
-        let Some(window) = p.full_window(frames(piece)) else {
-            continue;
-        };
-        let n = normal(piece, window);
-        samples += window.count;
-        used += 1;
-        sum = Some(match sum {
-            None => n,
-            Some(s) => Normal {
-                ddt: s.ddt + n.ddt,
-                pdt: s.pdt + n.pdt,
-            },
-        });
-    }
-    sum.map(|n| (n, samples, used))
-}
-
 /// [`train_with`] on POL that arrived in contiguous `segments` (oldest
 /// first; the frames between them were lost): the normal equations add
 /// over the segments, so a lost frame costs the few samples whose history
@@ -819,7 +791,7 @@ pub fn accept(v: &Validation, p: &TrainingParams, closed_loop: bool) -> Result<(
         let beats_integrator = v.filter_rms_nm < integrator;
         if !beats_integrator {
             // From about 1e-2 of the mean diagonal the prior, not the data, sets
-            // the filter (README: the α scans); below, the data are too few.
+            // the filter (docs/science.md: the α scans); below, the data are too few.
             let hint = if p.alpha_relative >= 1e-2 {
                 format!(
                     "α = {:e} of the mean diagonal pulls the filter toward its prior: a smaller predictor.alpha_relative usually helps",
@@ -868,17 +840,7 @@ mod tests {
     fn normal_equations_over_pieces_are_the_samples_that_do_not_cross_a_gap() {
         let (m, n, frames) = (4, 3, 300);
         let x = sequence(m, frames);
-        let p = TrainingParams {
-            history: n,
-            horizon: 1.5,
-            alpha_relative: 1e-3,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
-            law: None,
-            max_score: 1.0,
-            modes: 0,
-            block_modes: 0,
-        };
+        let p = TrainingParams::open_loop(n, 1.5, 1e-3);
         // Frames 120..123 and 200 lost.
         let ranges = [0..120, 123..200, 201..300];
         let pieces: Vec<&[f32]> = ranges.iter().map(|r| &x[r.start * m..r.end * m]).collect();
@@ -947,15 +909,9 @@ mod tests {
             tip_tilt: Default::default(),
         };
         let p = TrainingParams {
-            history: 2,
-            horizon: 2.0,
-            alpha_relative: 1e-3,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
             law: Some(law),
             max_score: 10.0,
-            modes: 0,
-            block_modes: 0,
+            ..TrainingParams::open_loop(2, 2.0, 1e-3)
         };
         let record = |r: std::ops::Range<usize>| PolRecord {
             actuators: m,
@@ -1094,15 +1050,10 @@ mod tests {
                 tip_tilt: Default::default(),
             };
             let p = TrainingParams {
-                history: n,
-                horizon: 2.0,
-                alpha_relative: 1e-9,
                 regularisation: Regularisation::Zero,
                 remove_mean: true,
                 law: Some(law),
-                max_score: 1.0,
-                modes: 0,
-                block_modes: 0,
+                ..TrainingParams::open_loop(n, 2.0, 1e-9)
             };
             let filter = train(&record, &p, 20_000, 1).unwrap();
             let (a, b, gm) = (leak - g * mix, g * (1.0 - mix), g * mix);
@@ -1155,15 +1106,8 @@ mod tests {
             tip_tilt: Default::default(),
         };
         let p = TrainingParams {
-            history: 2,
-            horizon: 2.0,
-            alpha_relative: 1e-6,
-            regularisation: Regularisation::Persistence,
-            remove_mean: false,
             law: Some(law),
-            max_score: 1.0,
-            modes: 0,
-            block_modes: 0,
+            ..TrainingParams::open_loop(2, 2.0, 1e-6)
         };
         let filter = train(&record, &p, 5_000, 1).expect("a stable law's filter is kept");
         let v = filter.meta.validation;
@@ -1227,5 +1171,213 @@ mod tests {
             }
         }
         (sum_c / count, sum_r / count)
+    }
+}
+
+/// Training in modes through the filter's own training (`crate::modal`).
+#[cfg(test)]
+mod modal_training {
+    use crate::filter::{train_segments, PolRecord};
+    use crate::modal::tests::{params, structured};
+    use crate::modal::train_pieces;
+    use crate::predictor::TrainingParams;
+    use faer::Par;
+
+    /// Training in modes through [`crate::filter::train_segments`]
+    /// (predictor.modes): with every mode it is the actuators' space filter
+    /// (B·Bᵀ = I: no persistence term); with fewer, a wavefront outside the
+    /// modes is held as it is (persistence) and one inside them predicted as
+    /// the modal filter F_y predicts it, all within f32 storage.
+    #[test]
+    fn modal_training_gives_a_filter_in_the_actuators_space() {
+        let (m, n, frames, held_out) = (12, 3, 1200, 200);
+        let x = structured(m, frames, 3);
+        let record = PolRecord {
+            actuators: m,
+            first_frame: 0,
+            data: (0..frames)
+                .flat_map(|c| (0..m).map(move |r| (r, c)))
+                .map(|(r, c)| x[(r, c)] as f32)
+                .collect(),
+        };
+        let p = params(n, 1e-3);
+        let train = |modes: usize| {
+            let p = TrainingParams { modes, ..p };
+            train_segments(
+                std::slice::from_ref(&record),
+                &p,
+                held_out,
+                1,
+                Par::Seq,
+                None,
+            )
+            .unwrap()
+        };
+        let (full, all) = (train(0), train(m));
+        let scale = full.matrix.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+        let diff = full
+            .matrix
+            .iter()
+            .zip(&all.matrix)
+            .fold(0.0f32, |a, (u, v)| a.max((u - v).abs()));
+        assert!(diff < 1e-4 * scale, "all modes {diff} against {scale}");
+
+        let k = 4;
+        let few = train(k);
+        let p = TrainingParams { modes: k, ..p };
+        let trained = &record.data[..(frames - held_out) * m];
+        let (modal, _, _) = train_pieces(&[trained], m, &vec![0.0; m], &p, Par::Seq).unwrap();
+        let b = &modal.basis.modes;
+        let apply = |v: &[f64]| -> Vec<f64> {
+            let mut h = vec![0.0f32; n * m];
+            for (h, v) in h.iter_mut().zip(v) {
+                *h = *v as f32;
+            }
+            let mut out = vec![0.0f32; m];
+            few.predict(&h, &mut out);
+            out.iter()
+                .zip(&few.bias)
+                .map(|(o, b)| (o - b) as f64)
+                .collect()
+        };
+        // Outside the modes: (I − B Bᵀ) e₀, held.
+        let mut outside: Vec<f64> = (0..m).map(|r| -b[(r, 0)] * b[(0, 0)]).collect();
+        for j in 1..k {
+            for (r, o) in outside.iter_mut().enumerate() {
+                *o -= b[(r, j)] * b[(0, j)];
+            }
+        }
+        outside[0] += 1.0;
+        for (got, want) in apply(&outside).iter().zip(&outside) {
+            assert!(
+                (got - want).abs() < 1e-5,
+                "outside the modes: {got} vs {want}"
+            );
+        }
+        // Mode 0 at lag 0: B·F_y[:, 0].
+        let mode0: Vec<f64> = (0..m).map(|r| b[(r, 0)]).collect();
+        for (r, got) in apply(&mode0).iter().enumerate() {
+            let want: f64 = (0..k).map(|i| b[(r, i)] * modal.f[(i, 0)]).sum();
+            assert!(
+                (got - want).abs() < 1e-5,
+                "mode 0, actuator {r}: {got} vs {want}"
+            );
+        }
+    }
+}
+
+/// The factored real-time form against the dense filter it stands for
+/// (`crate::factored`).
+#[cfg(test)]
+mod factored_form {
+    use crate::factored::*;
+    use crate::filter::Filter;
+    use crate::modal::ModalBasis;
+    use faer::Mat;
+    use faer::Par;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    fn gaussian(rows: usize, cols: usize, rng: &mut rand::rngs::SmallRng) -> Mat<f64> {
+        Mat::from_fn(rows, cols, |_, _| StandardNormal.sample(rng))
+    }
+
+    /// A filter trained in K modes, dense (`matrix`) and factored, from an
+    /// orthonormal B (M × K) and an F_y that is zero off blocks of `block`.
+    fn modal_filter(m: usize, k: usize, n: usize, block: usize, seed: u64) -> Filter {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let modes = gaussian(m, k, &mut rng).qr().compute_thin_Q();
+        let b = if block == 0 { k } else { block };
+        let f_y = Mat::from_fn(k, n * k, |r, c| {
+            let (j, col) = (c / k, c % k);
+            if r / b != col / b {
+                return 0.0;
+            }
+            let v: f64 = StandardNormal.sample(&mut rng);
+            0.1 * v + if j == 0 && r == col { 0.8 } else { 0.0 }
+        });
+        let basis = ModalBasis {
+            modes,
+            variance: vec![1.0; k],
+            total_variance: k as f64,
+        };
+        let dense = basis.expand_with_persistence(f_y.as_ref(), Par::Seq);
+        let mut f = Filter::persistence(m, n);
+        for r in 0..m {
+            for c in 0..n * m {
+                f.matrix[r * n * m + c] = dense[(r, c)] as f32;
+            }
+        }
+        for (i, b) in f.bias.iter_mut().enumerate() {
+            *b = (i as f32 * 0.37).sin();
+        }
+        f.factored = Some(Factored::new(basis.modes.as_ref(), f_y.as_ref(), block));
+        f
+    }
+
+    /// Largest difference over the largest value.
+    fn relative(a: &[f32], b: &[f32]) -> f32 {
+        let scale = b.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+        a.iter()
+            .zip(b)
+            .fold(0.0f32, |s, (x, y)| s.max((x - y).abs()))
+            / scale
+    }
+
+    /// Each per-frame method of the factored form gives the dense
+    /// filter's product to f32 rounding, before and after the outputs are
+    /// restricted to a subspace (P ≠ I), for blocks of modes and for one
+    /// block of all of them, over a history that moves frame by frame
+    /// (push) and one put in at once (prime).
+    #[test]
+    fn the_factored_form_is_the_dense_filter() {
+        let (m, k, n) = (60, 18, 4);
+        for block in [0, 5] {
+            let mut fac = modal_filter(m, k, n, block, 3 + block as u64);
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(11);
+            let frames: Vec<Vec<f32>> = (0..12)
+                .map(|_| (0..m).map(|_| StandardNormal.sample(&mut rng)).collect())
+                .collect();
+            for restricted in [false, true] {
+                if restricted {
+                    let seen = gaussian(m, 45, &mut rng);
+                    fac.restrict_outputs(seen.as_ref());
+                }
+                let mut dense = fac.clone();
+                dense.factored = None;
+                // History h_k, newest first, after frame `k`.
+                let history =
+                    |k: usize| -> Vec<f32> { (0..n).flat_map(|j| frames[k - j].clone()).collect() };
+                fac.prime_history(&history(n - 1));
+                let (mut a, mut b) = (vec![0.0f32; m], vec![0.0f32; m]);
+                for kk in n..frames.len() {
+                    let h = history(kk);
+                    fac.push_history(&frames[kk]);
+                    fac.predict_newest(&h, &mut a);
+                    dense.predict_newest(&h, &mut b);
+                    assert!(
+                        relative(&a, &b) < 1e-5,
+                        "ŷ, block {block}, restricted {restricted}: {}",
+                        relative(&a, &b)
+                    );
+                    fac.predict_rest(&h, &mut a);
+                    dense.predict_rest(&h, &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "rest: {}", relative(&a, &b));
+                    let rest = b.clone();
+                    fac.lag0(&frames[kk - 1], &mut a);
+                    dense.lag0(&frames[kk - 1], &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "F₀: {}", relative(&a, &b));
+                    fac.predict_head(&frames[kk], &rest, &mut a);
+                    dense.predict_head(&frames[kk], &rest, &mut b);
+                    assert!(relative(&a, &b) < 1e-5, "head: {}", relative(&a, &b));
+                }
+            }
+            let f = fac.factored.as_ref().unwrap();
+            // 2MK projections, 2M(M − 45) for P·x, the blocks' n·b² each.
+            let b = if block == 0 { k } else { block };
+            let blocks: usize = (0..k).step_by(b).map(|a| n * b.min(k - a).pow(2)).sum();
+            let perp = 2 * m * (m - 45);
+            assert_eq!(f.multiply_adds(), 2 * m * k + perp + blocks);
+        }
     }
 }

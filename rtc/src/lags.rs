@@ -87,7 +87,7 @@ impl LagMethod {
     /// The cheaper of the two for these sizes by their flop counts
     /// ([`LagMethod::flops`]), the FFT by a margin of 1.5 (its transforms run
     /// slower than GEMMs). The FFT needs windows of a few tiles, and memory
-    /// for thick enough spectral GEMMs ([`MIN_GROUP`] tiles at a time):
+    /// for thick enough spectral GEMMs (`MIN_GROUP` tiles at a time):
     /// otherwise, GEMMs.
     pub fn choose(my: usize, mx: usize, count: usize, max_lag: usize) -> LagMethod {
         let size = (16 * (max_lag + 1)).next_power_of_two().max(64);

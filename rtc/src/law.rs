@@ -58,7 +58,7 @@ impl std::fmt::Display for ControlLaw {
 impl ControlLaw {
     /// The law the configuration runs (`[loop]` and predictor.mix).
     pub fn from_config(cfg: &config::Config) -> ControlLaw {
-        let l = &cfg.control;
+        let l = &cfg.r#loop;
         ControlLaw {
             gain: l.gain,
             leak: l.leak,

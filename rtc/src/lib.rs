@@ -2,6 +2,10 @@
 //! hard-real-time step. The step is a pure function of its preallocated
 //! state, so the same code runs paced (the service), unpaced (batch runs)
 //! and in tests.
+//!
+//! What it must never do: allocate, lock, log, format or do I/O inside
+//! `Pipeline::command`, `complete`, `prepare_next`, `install_gains` or
+//! `Gains::prepare`; put a filter in service that failed validation.
 
 pub mod calibration;
 pub mod centroid;

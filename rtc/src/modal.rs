@@ -163,7 +163,7 @@ pub struct ModalFilter {
 
 /// Open-loop training of `p` in the `p.modes` leading EOFs of POL `pieces`
 /// (each frames × M, row-major by frame; `mean` removed first), for
-/// [`crate::filter::train_segments`]: the basis from all their frames, the
+/// `crate::filter::train_segments`: the basis from all their frames, the
 /// normal equations over the pieces in the modes, the whole modal solve or
 /// `p.block_modes` blocks of it ([`solve_blocks`], at the whole solve's α),
 /// F_y (K × nK; zeros off the blocks). Its filter in the actuators' space is
@@ -198,7 +198,7 @@ pub fn train_pieces(
         spans.push((c, piece.len() / m));
         c += piece.len() / m;
     }
-    let (normal, samples, used) = crate::filter::sum_over_pieces(
+    let (normal, samples, used) = crate::predictor::sum_over_pieces(
         &spans,
         |&(_, t)| t,
         p,
@@ -291,7 +291,7 @@ pub fn solve_blocks(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::predictor::{normal_direct, Window};
     use rand::SeedableRng;
@@ -300,7 +300,7 @@ mod tests {
     /// A POL with spatial and temporal structure: M actuators on a line,
     /// a few smooth modes with AR(2) dynamics each (their own frequency),
     /// and white noise.
-    fn structured(m: usize, t: usize, seed: u64) -> Mat<f64> {
+    pub(crate) fn structured(m: usize, t: usize, seed: u64) -> Mat<f64> {
         let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
         let modes = 6;
         let mut state = vec![[0.0f64; 2]; modes];
@@ -326,7 +326,7 @@ mod tests {
         Mat::from_fn(m, t, |r, c| x[(r, c)] as f32 as f64)
     }
 
-    fn params(history: usize, alpha_relative: f64) -> TrainingParams {
+    pub(crate) fn params(history: usize, alpha_relative: f64) -> TrainingParams {
         TrainingParams::open_loop(history, 2.0, alpha_relative)
     }
 
@@ -491,88 +491,5 @@ mod tests {
             }
         }
         assert!(b.variance.windows(2).all(|v| v[0] >= v[1]));
-    }
-
-    /// Training in modes through [`crate::filter::train_segments`]
-    /// (predictor.modes): with every mode it is the actuators' space filter
-    /// (B·Bᵀ = I: no persistence term); with fewer, a wavefront outside the
-    /// modes is held as it is (persistence) and one inside them predicted as
-    /// the modal filter F_y predicts it, all within f32 storage.
-    #[test]
-    fn modal_training_gives_a_filter_in_the_actuators_space() {
-        use crate::filter::{train_segments, PolRecord};
-        let (m, n, frames, held_out) = (12, 3, 1200, 200);
-        let x = structured(m, frames, 3);
-        let record = PolRecord {
-            actuators: m,
-            first_frame: 0,
-            data: (0..frames)
-                .flat_map(|c| (0..m).map(move |r| (r, c)))
-                .map(|(r, c)| x[(r, c)] as f32)
-                .collect(),
-        };
-        let p = params(n, 1e-3);
-        let train = |modes: usize| {
-            let p = TrainingParams { modes, ..p };
-            train_segments(
-                std::slice::from_ref(&record),
-                &p,
-                held_out,
-                1,
-                Par::Seq,
-                None,
-            )
-            .unwrap()
-        };
-        let (full, all) = (train(0), train(m));
-        let scale = full.matrix.iter().fold(0.0f32, |a, v| a.max(v.abs()));
-        let diff = full
-            .matrix
-            .iter()
-            .zip(&all.matrix)
-            .fold(0.0f32, |a, (u, v)| a.max((u - v).abs()));
-        assert!(diff < 1e-4 * scale, "all modes {diff} against {scale}");
-
-        let k = 4;
-        let few = train(k);
-        let p = TrainingParams { modes: k, ..p };
-        let trained = &record.data[..(frames - held_out) * m];
-        let (modal, _, _) = train_pieces(&[trained], m, &vec![0.0; m], &p, Par::Seq).unwrap();
-        let b = &modal.basis.modes;
-        let apply = |v: &[f64]| -> Vec<f64> {
-            let mut h = vec![0.0f32; n * m];
-            for (h, v) in h.iter_mut().zip(v) {
-                *h = *v as f32;
-            }
-            let mut out = vec![0.0f32; m];
-            few.predict(&h, &mut out);
-            out.iter()
-                .zip(&few.bias)
-                .map(|(o, b)| (o - b) as f64)
-                .collect()
-        };
-        // Outside the modes: (I − B Bᵀ) e₀, held.
-        let mut outside: Vec<f64> = (0..m).map(|r| -b[(r, 0)] * b[(0, 0)]).collect();
-        for j in 1..k {
-            for (r, o) in outside.iter_mut().enumerate() {
-                *o -= b[(r, j)] * b[(0, j)];
-            }
-        }
-        outside[0] += 1.0;
-        for (got, want) in apply(&outside).iter().zip(&outside) {
-            assert!(
-                (got - want).abs() < 1e-5,
-                "outside the modes: {got} vs {want}"
-            );
-        }
-        // Mode 0 at lag 0: B·F_y[:, 0].
-        let mode0: Vec<f64> = (0..m).map(|r| b[(r, 0)]).collect();
-        for (r, got) in apply(&mode0).iter().enumerate() {
-            let want: f64 = (0..k).map(|i| b[(r, i)] * modal.f[(i, 0)]).sum();
-            assert!(
-                (got - want).abs() < 1e-5,
-                "mode 0, actuator {r}: {got} vs {want}"
-            );
-        }
     }
 }

@@ -2,7 +2,7 @@
 //! regularised toward persistence) from a pseudo-open-loop (POL) sequence,
 //! by the fast exact lag-covariance formation and a Cholesky solve in f64.
 //!
-//! Notation (DESIGN.md §3): x_k ∈ ℝ^M the POL at frame k; history
+//! Notation (Fowler et al. 2025, Appendix; docs/science.md): x_k ∈ ℝ^M the POL at frame k; history
 //! h_k = [x_k; x_{k−1}; …; x_{k−n+1}] (newest first); horizon τ; target
 //! y_k = x_{k+τ}, with fractional τ interpolating x_{k+⌊τ⌋} and x_{k+⌊τ⌋+1}.
 //!
@@ -226,15 +226,17 @@ impl TrainingParams {
     pub fn from_config(cfg: &config::Config) -> TrainingParams {
         let p = &cfg.predictor;
         TrainingParams {
-            history: p.history as usize,
-            horizon: p.horizon(cfg.control.latency_frames),
-            alpha_relative: p.alpha_relative,
             regularisation: p.regularisation,
             remove_mean: p.remove_mean,
             law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
             max_score: p.max_validation_score,
             modes: p.modes as usize,
             block_modes: p.block_modes as usize,
+            ..TrainingParams::open_loop(
+                p.history as usize,
+                p.horizon(cfg.r#loop.latency_frames),
+                p.alpha_relative,
+            )
         }
     }
 
@@ -630,6 +632,36 @@ pub fn solve_regularised(
         pdt_t.as_mut(),
     );
     Ok(pdt_t.transpose().to_owned())
+}
+
+/// The normal equations of `p` summed over `pieces` of `frames(piece)`
+/// frames each, `normal(piece, window)` giving one piece's over its full
+/// window; pieces too short for a sample are skipped. Returns the sum, the
+/// samples and the pieces used.
+pub fn sum_over_pieces<T>(
+    pieces: &[T],
+    frames: impl Fn(&T) -> usize,
+    p: &TrainingParams,
+    normal: impl Fn(&T, Window) -> Normal,
+) -> Option<(Normal, usize, usize)> {
+    let mut sum: Option<Normal> = None;
+    let (mut samples, mut used) = (0, 0);
+    for piece in pieces {
+        let Some(window) = p.full_window(frames(piece)) else {
+            continue;
+        };
+        let n = normal(piece, window);
+        samples += window.count;
+        used += 1;
+        sum = Some(match sum {
+            None => n,
+            Some(s) => Normal {
+                ddt: s.ddt + n.ddt,
+                pdt: s.pdt + n.pdt,
+            },
+        });
+    }
+    sum.map(|n| (n, samples, used))
 }
 
 #[cfg(test)]

@@ -32,7 +32,7 @@
 //! Allocation-free after [`Supervisor::new`]: it could run on the real-time
 //! thread; the service runs it on the telemetry thread.
 
-use crate::law::fractional_offsets;
+use crate::law::{fractional_offsets, Coefficients};
 use config::SupervisorConfig;
 use serde::{Deserialize, Serialize};
 
@@ -415,7 +415,15 @@ impl Supervisor {
     fn shadow_step(&mut self, pol: &[f32]) -> (f64, f64) {
         let m = self.actuators;
         let rows = self.shadow_commands.len() / m;
-        let (g, leak, stroke) = (self.gain, self.leak, self.stroke_nm);
+        // The shadow is the integrator: the control law's one update at m = 0.
+        let law = Coefficients {
+            gain: self.gain,
+            leak: self.leak,
+            mix: 0.0,
+            tt_gain: 0.0,
+            tt_leak: 0.0,
+        };
+        let stroke = self.stroke_nm;
         let [(d0, w0), (d1, w1)] = self.latency;
         // Row d − 1 holds c̃_{k−d}; a zero weight's delay reads nothing.
         let at = |c: &[f32], d: usize, a: usize| {
@@ -436,7 +444,7 @@ impl Supervisor {
         let (top, older) = self.shadow_commands.split_at_mut(m);
         let mut cmd_sq = 0.0f64;
         for ((c, prev), r) in top.iter_mut().zip(&older[..m]).zip(&self.shadow_residual) {
-            let next = leak * prev + g * r;
+            let next = law.next(*prev, *r, 0.0);
             *c = if next.is_finite() {
                 next.clamp(-stroke, stroke)
             } else {

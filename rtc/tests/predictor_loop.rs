@@ -7,7 +7,7 @@ use protocol::hardware::AoHardware;
 use protocol::{CameraFrame, MirrorCommand};
 use rtc::filter::{train, Filter, PolRecord};
 use rtc::pipeline::GainPrecision;
-use rtc::predictor::{Regularisation, TrainingParams};
+use rtc::predictor::TrainingParams;
 use rtc::runner::run_unpaced;
 use rtc::{Calibration, ControlLaw, Pipeline};
 use sim::SimulatedAo;
@@ -166,17 +166,7 @@ fn bench_ratio(profile: &str) -> f64 {
     let l = 15_000;
     let mut rec = PolRecord::new(349, 0, l + 3000);
     let integrator = run(&mut hw, &mut p, l + 3000, Some(&mut rec));
-    let params = TrainingParams {
-        history: 10,
-        horizon: 2.0,
-        alpha_relative: 1e-4,
-        regularisation: Regularisation::Persistence,
-        remove_mean: false,
-        law: None,
-        max_score: 1.0,
-        modes: 0,
-        block_modes: 0,
-    };
+    let params = TrainingParams::open_loop(10, 2.0, 1e-4);
     let filter = train(&rec, &params, 3000, 1).expect("a filter that beats the pure delay");
     println!(
         "{profile}: filter built in {:.1} s, validation score {:.3}",

@@ -60,7 +60,7 @@ fn run(
         &cfg.supervisor,
         protocol::N_ACTUATORS,
         stroke,
-        cfg.control.latency_frames,
+        cfg.r#loop.latency_frames,
     );
     let mut step = LoopStep::new(protocol::N_ACTUATORS);
     let mut residual = Vec::with_capacity(frames);

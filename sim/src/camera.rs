@@ -135,10 +135,10 @@ impl Ocam2k {
     /// Expose: `photons` per ROI pixel (row-major over the ROI) into `frame`.
     ///
     /// A chunk of pixels at a time, in arrays the vector units fill
-    /// ([`vector_pass`]): above [`NORMAL_LIMIT_E`] the normal limit of
+    /// (`vector_pass`): above `NORMAL_LIMIT_E` the normal limit of
     /// Poisson × EM register, below it the Poisson count by inversion and the
     /// EM register's Gamma as a sum of exponentials; the few draws that need
-    /// more (a larger Gamma, a count beyond [`POISSON_STEPS`]) are finished
+    /// more (a larger Gamma, a count beyond `POISSON_STEPS`) are finished
     /// one by one.
     pub fn expose(&mut self, photons: &[f32], frame: &mut CameraFrame) {
         assert_eq!(photons.len(), self.roi.pixels());

@@ -8,7 +8,7 @@ use config::{DmConfig, GeometryConfig};
 use protocol::MirrorCommand;
 
 /// Separable influence: the surface of actuator (i, j) at grid sample (x, y)
-/// is g[x][i]·g[y][j]. Weights below 1e-4 are dropped.
+/// is `g[x][i]·g[y][j]`. Weights below 1e-4 are dropped.
 #[derive(Clone, Debug)]
 pub struct Influence {
     pub n: usize,

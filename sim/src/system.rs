@@ -205,7 +205,7 @@ impl SimulatedAo {
         let s = &cfg.sim;
         let sps = s.samples_per_subaperture as usize;
         let grid = PupilGrid::new(&s.pupil, &s.geometry, sps);
-        let rate = cfg.control.frame_rate_hz;
+        let rate = cfg.r#loop.frame_rate_hz;
         let atmosphere = Atmosphere::new(&s.turbulence, grid.n, grid.dx, rate, s.seed);
         let influence = Influence::gaussian(&grid, s.dm.coupling);
         let bench = (s.mode == SimMode::Bench).then(|| BenchFit::new(&influence));
@@ -243,7 +243,7 @@ impl SimulatedAo {
             );
         }
         let n = grid.n;
-        let latency = s.true_latency_frames(cfg.control.latency_frames);
+        let latency = s.true_latency_frames(cfg.r#loop.latency_frames);
         let grid_x = (0..n).map(|i| grid.x(i) as f32).collect();
         let mirrors = DelayedMirrors::new(&s.dm, &s.geometry, latency);
         let actuators = mirrors.actuators();

@@ -1,5 +1,9 @@
 //! Helpers for the end-to-end tests: find the built `pwfcd` next to the test
 //! executable (cargo builds every workspace binary before it runs tests).
+//! Also the test support the crates share: the counting global allocator
+//! (`alloc_count`) and the damage of files for property tests (`damage`).
+//!
+//! What it must never do: be linked into a binary that ships.
 
 pub mod alloc_count;
 pub mod damage;
@@ -7,7 +11,7 @@ pub mod damage;
 /// The settings the service tests run with: a cheaper simulator and a filter
 /// worker that trains on short windows (l = 3000), so that several rebuilds
 /// fit in a test. Filters that short do not beat the pure delay on this
-/// atmosphere (README, "Filter worker"), so they are accepted up to 3× the
+/// atmosphere (docs/operations.md, "The filter worker"), so they are accepted up to 3× the
 /// delay's error and mixed in at m = 0.3: the tests exercise the machinery,
 /// not the optics.
 pub const SHORT_TRAINING: &[&str] = &[

@@ -218,7 +218,7 @@ fn fits_recordings_survive_sigterm_sigkill_rotation_and_their_daemon_stopping() 
     assert_eq!(json["services"][0]["files"][0]["complete"], true);
     assert!(d.join("metrics.fits").exists() && files(&d)["metrics.fits"]["complete"] == true);
 
-    // The README's service figures come from scripts/service_figures.py:
+    // docs/performance.md's service figures come from scripts/service_figures.py:
     // on this recording it counts the rows astropy counted, no loss, a rate.
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/service_figures.py");
     let o = Command::new("python3")

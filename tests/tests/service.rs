@@ -5,7 +5,7 @@
 //!
 //! The filter worker trains on short windows here (l = 3000) so that five
 //! rebuilds fit in a test. Filters that short do not beat the pure delay on
-//! this atmosphere (see README, "Filter worker"), so these tests accept
+//! this atmosphere (see docs/operations.md, "The filter worker"), so these tests accept
 //! filters up to 3× the delay's error (predictor.max_validation_score = 3)
 //! and mix them in at m = 0.3: they exercise the machinery, not the optics.
 

@@ -1,0 +1,3 @@
+fn main() {
+    print!("{}", protocol::services::trs_table_markdown());
+}

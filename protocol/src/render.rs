@@ -1,0 +1,379 @@
+//! [`Status`] as text: the one model, rendered for each place a person
+//! reads it. The daemon's log line and systemd's `STATUS=`, `pwfcctl
+//! status` and `pwfcctl watch` all come from here, so they cannot disagree.
+
+use crate::control::{Percentiles, Status, SupervisorStatus};
+use crate::services::ControllerMode;
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("n/a".into(), |v| format!("{v:.digits$}"))
+}
+
+fn mode_name(m: Option<ControllerMode>) -> &'static str {
+    m.map_or("-", |m| m.name())
+}
+
+/// The mixing factor m in force, as the settings give it.
+fn mix(s: &Status) -> Option<f64> {
+    s.settings.get("predictor.mix").and_then(|v| v.as_f64())
+}
+
+/// The filter in one phrase: its id, age, build time and score, or what the
+/// worker still needs.
+fn filter_phrase(s: &Status) -> String {
+    match &s.filter {
+        Some(f) => format!(
+            "filter {} ({:.0} s old, built in {:.1} s, score {:.3})",
+            f.id, f.age_s, f.build_seconds, f.score
+        ),
+        None => format!(
+            "no filter yet ({} of {} POL frames)",
+            s.worker.frames_held, s.worker.frames_needed
+        ),
+    }
+}
+
+/// One line for systemd's `STATUS=` and pwfcctl's headline.
+pub fn headline(s: &Status) -> String {
+    let mode = s.mode_running.map_or("starting", |m| m.name());
+    format!(
+        "frame {} | {:.0} Hz | {} | residual {:.1} nm | filter {} | misses {} | lost {}",
+        s.window.frame,
+        s.window.frame_rate_hz,
+        mode,
+        s.window.residual_median_nm,
+        s.filter
+            .as_ref()
+            .map_or("none".to_string(), |f| f.id.to_string()),
+        s.deadline_misses,
+        s.frames_lost
+    )
+}
+
+/// The daemon's periodic log line (every realtime.status_interval_s, over
+/// that window).
+pub fn log_line(s: &Status) -> String {
+    let w = &s.window;
+    format!(
+        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {} | POL gaps {} | receive errors {} | filters refused {}",
+        w.frame,
+        w.frame_rate_hz,
+        mode_name(s.mode_running),
+        mix(s).unwrap_or(f64::NAN),
+        w.residual_median_nm,
+        opt(w.true_residual_median_nm, 1),
+        opt(w.strehl_k_median, 3),
+        w.compute_us.p50,
+        w.compute_us.p99,
+        w.compute_us.p999,
+        w.compute_us.max,
+        w.wake_up_us.p50,
+        w.wake_up_us.max,
+        w.interval_max_ms,
+        s.deadline_misses,
+        s.frames_lost,
+        s.telemetry_dropped,
+        filter_phrase(s),
+        s.worker.builds,
+        s.worker.rejected,
+        s.worker.pol_gaps,
+        s.receive_errors,
+        s.filters_refused,
+    )
+}
+
+fn percentiles(x: &Percentiles) -> String {
+    format!(
+        "p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0}",
+        x.p50, x.p99, x.p999, x.max
+    )
+}
+
+/// `pwfcctl status`: a table a person reads at a glance.
+pub fn table(s: &Status) -> String {
+    let mut t = String::new();
+    let mut row = |k: &str, v: String| t.push_str(&format!("{k:<16} {v}\n"));
+    row(
+        "prefix",
+        format!("{} (pwfcd {}, up {:.0} s)", s.prefix, s.version, s.uptime_s),
+    );
+    let mode = if s.mode_requested == s.mode_running {
+        mode_name(s.mode_running).to_string()
+    } else {
+        format!(
+            "{} (requested {}{})",
+            mode_name(s.mode_running),
+            mode_name(s.mode_requested),
+            s.mode_reason
+                .as_ref()
+                .map_or(String::new(), |r| format!(": {r}"))
+        )
+    };
+    row("mode", mode);
+    row(
+        "loop",
+        if s.loop_closed {
+            "closed".into()
+        } else {
+            "open (mirrors flat)".into()
+        },
+    );
+    row(
+        "frame rate",
+        format!(
+            "{:.1} Hz of {} (frame {})",
+            s.window.frame_rate_hz, s.nominal_rate_hz, s.window.frame
+        ),
+    );
+    row(
+        "residual",
+        format!(
+            "{:.1} nm median, {:.1} nm std (last {:.1} s)",
+            s.window.residual_median_nm, s.window.residual_std_nm, s.window.window_s
+        ),
+    );
+    row(
+        "true residual",
+        format!(
+            "{} nm, Strehl(K) {}",
+            opt(s.window.true_residual_median_nm, 1),
+            opt(s.window.strehl_k_median, 3)
+        ),
+    );
+    row("compute µs", percentiles(&s.window.compute_us));
+    row("wake-up µs", percentiles(&s.window.wake_up_us));
+    row(
+        "counters",
+        format!(
+            "misses {} | lost frames {} ({} skipped after stalls) | overtaken {} | late commands {} | telemetry dropped {} | one-matrix commands {}",
+            s.deadline_misses,
+            s.frames_lost,
+            s.frames_skipped,
+            s.frames_overtaken,
+            s.late_commands,
+            s.telemetry_dropped,
+            s.one_matrix_frames
+        ),
+    );
+    row(
+        "faults",
+        format!(
+            "{} dark subapertures | {} saturated pixels ({} frames with any) | {} clipped actuators | {} repeated frames | {} bad timestamps",
+            s.window.dark_subapertures,
+            s.saturated_pixels,
+            s.frames_saturated,
+            s.window.clipped_actuators,
+            s.frames_repeated,
+            s.timestamp_faults
+        ),
+    );
+    if let Some(c) = &s.camera {
+        row(
+            "camera",
+            format!(
+                "{} frames | {} made late after its thread stalled, delivered in bursts | {} lost to its stalls",
+                c.frames, c.frames_burst, c.frames_lost
+            ),
+        );
+    }
+    row(
+        "filter",
+        match &s.filter {
+            Some(f) => format!(
+                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}{}{}{})",
+                f.id,
+                f.age_s,
+                f.build_seconds,
+                f.score,
+                f.history,
+                f.training_frames,
+                if f.training_segments > 1 {
+                    format!(" samples from {} gap-free segments", f.training_segments)
+                } else {
+                    String::new()
+                },
+                f.trained_for_mix
+                    .map_or(String::new(), |m| format!(", trained for m = {m}")),
+                if f.fits {
+                    ""
+                } else {
+                    "; does not fit the law in force"
+                }
+            ),
+            None => "none yet".into(),
+        },
+    );
+    let w = &s.worker;
+    row(
+        "worker",
+        format!(
+            "{} of {} POL frames{} | builds {} rejected {}{}{}",
+            w.frames_held,
+            w.frames_needed,
+            if w.pol_gaps > 0 {
+                format!(
+                    " ({} gaps so far, {} frames since the last)",
+                    w.pol_gaps, w.frames_contiguous
+                )
+            } else {
+                String::new()
+            },
+            w.builds,
+            w.rejected,
+            if w.frozen { " | frozen" } else { "" },
+            if w.building { " | building" } else { "" }
+        ),
+    );
+    row("supervisor", supervisor_line(s.supervisor.as_ref()));
+    for (k, v) in &s.settings {
+        row(k, v.to_string());
+    }
+    t
+}
+
+/// The loop-health supervisor in one line.
+pub fn supervisor_line(v: Option<&SupervisorStatus>) -> String {
+    let Some(v) = v else {
+        return "off (supervisor.enabled = false): nothing reverts a predictor that degrades the loop".into();
+    };
+    let now = match (v.vetoed_filter, v.residual_ratio) {
+        (Some(id), _) => format!("filter {id} out of service"),
+        (None, _) if !v.settled => "shadow integrator settling".into(),
+        (None, Some(r)) => format!(
+            "watching: residual {r:.2}×, commands {:.2}× the shadow integrator's over {} of {} frames",
+            v.command_ratio.unwrap_or(f64::NAN),
+            v.window_fill,
+            v.window_frames
+        ),
+        (None, None) => "watching (no predictor frames yet)".into(),
+    };
+    format!(
+        "{now} | {} predictor frames skipped after missed deadlines | reverts {}{}",
+        v.frames_skipped,
+        v.reverts,
+        v.last_revert
+            .as_ref()
+            .map_or(String::new(), |r| format!(" | last: {r}"))
+    )
+}
+
+/// `pwfcctl watch`: the screen it redraws in place, like top; `clock` is
+/// the time to show in its title.
+pub fn watch_screen(s: &Status, clock: &str) -> String {
+    let f = s.filter.as_ref();
+    let mut t = format!("pwfcd {} — {clock} (Ctrl-C quits)\n\n", s.prefix);
+    t += &format!(
+        "  mode {:<11} m = {:<5} loop {}\n",
+        s.mode_running.map_or("-", |m| m.name()),
+        s.settings
+            .get("predictor.mix")
+            .map_or("?".into(), |v| v.to_string()),
+        if s.loop_closed { "closed" } else { "OPEN" }
+    );
+    t += &format!(
+        "  residual     {:>7.1} nm (std {:.1})\n",
+        s.window.residual_median_nm, s.window.residual_std_nm
+    );
+    t += &format!(
+        "  true         {:>7} nm   Strehl(K) {}\n",
+        opt(s.window.true_residual_median_nm, 1),
+        opt(s.window.strehl_k_median, 3)
+    );
+    t += &format!(
+        "  rate         {:>7.1} Hz of {}\n",
+        s.window.frame_rate_hz, s.nominal_rate_hz
+    );
+    t += &format!(
+        "  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs\n",
+        s.window.compute_us.p99, s.window.wake_up_us.p99
+    );
+    t += &format!(
+        "  misses       {:>7}      lost frames {}\n",
+        s.deadline_misses, s.frames_lost
+    );
+    t += &format!(
+        "  filter       {:>7}      {}\n",
+        f.map_or("none".into(), |f| f.id.to_string()),
+        f.map_or(
+            format!(
+                "{} of {} POL frames",
+                s.worker.frames_held, s.worker.frames_needed
+            ),
+            |f| format!("{:.0} s old, score {:.3}", f.age_s, f.score)
+        )
+    );
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{FilterStatus, LoopWindow};
+
+    fn status() -> Status {
+        let mut settings = serde_json::Map::new();
+        settings.insert("predictor.mix".into(), 0.4.into());
+        Status {
+            prefix: "pwfc".into(),
+            mode_requested: Some(ControllerMode::Predictor),
+            mode_running: Some(ControllerMode::Integrator),
+            mode_reason: Some("the loop is open".into()),
+            window: LoopWindow {
+                frame: 1234,
+                frame_rate_hz: 999.5,
+                residual_median_nm: 28.7,
+                interval_max_ms: 1.25,
+                ..Default::default()
+            },
+            deadline_misses: 3,
+            frames_lost: 2,
+            filter: Some(FilterStatus {
+                id: 7,
+                age_s: 12.0,
+                score: 0.5,
+                ..Default::default()
+            }),
+            settings,
+            ..Default::default()
+        }
+    }
+
+    /// Every rendering reads the same figures from the one model.
+    #[test]
+    fn every_rendering_shows_the_models_figures() {
+        let s = status();
+        let head = headline(&s);
+        assert_eq!(
+            head,
+            "frame 1234 | 1000 Hz | integrator | residual 28.7 nm | filter 7 | misses 3 | lost 2"
+        );
+        let log = log_line(&s);
+        for part in [
+            "frame 1234 |",
+            "integrator m=0.40",
+            "residual 28.7 nm",
+            "interval max 1.25 ms",
+            "misses 3 | lost frames 2",
+            "filter 7 (12 s old",
+            "true n/a nm",
+        ] {
+            assert!(log.contains(part), "{part:?} not in {log}");
+        }
+        let t = table(&s);
+        assert!(
+            t.contains("integrator (requested predictor: the loop is open)"),
+            "{t}"
+        );
+        assert!(t.contains("predictor.mix    0.4"), "{t}");
+        let w = watch_screen(&s, "12:00:00 UTC");
+        assert!(
+            w.contains("filter             7      12 s old, score 0.500"),
+            "{w}"
+        );
+        let none = Status {
+            filter: None,
+            ..status()
+        };
+        assert!(log_line(&none).contains("no filter yet (0 of 0 POL frames)"));
+    }
+}
