@@ -636,3 +636,40 @@ fn shared_memory_larger_than_dev_shm_is_refused() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// `pwfcd experiment` answers SIGINT through the one signal module: it
+/// stops at the next frame with a message that says so, exit 1, and writes
+/// no report of a half-run experiment.
+#[test]
+fn an_experiment_stops_at_a_signal_and_says_so() {
+    use pwfc_e2e_tests::Process;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("onoff");
+    let mut p = Process::start(&[
+        "--set",
+        "sim.samples_per_subaperture=4",
+        "experiment",
+        "onoff",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    p.wait_for_log("calibrated", std::time::Duration::from_secs(60));
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let t0 = std::time::Instant::now();
+    let (code, log) = p.stop();
+    assert!(
+        t0.elapsed() < std::time::Duration::from_secs(10),
+        "stopped in {:?}",
+        t0.elapsed()
+    );
+    assert_eq!(code, Some(1), "{log}");
+    assert!(log.contains("SIGINT: stopping"), "{log}");
+    assert!(
+        log.contains("stopped by SIGINT or SIGTERM at frame"),
+        "{log}"
+    );
+    assert!(
+        !out.join("summary.md").exists(),
+        "no report of a half-run experiment"
+    );
+}
