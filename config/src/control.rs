@@ -22,6 +22,13 @@ pub struct ControlConfig {
     pub operator_groups: Vec<String>,
     /// Connections served at once; more are told so and closed.
     pub max_clients: u32,
+    /// Of those, kept for operators: a peer that may only read cannot hold
+    /// more than `max_clients − operator_slots`, so it cannot lock the
+    /// operators out.
+    pub operator_slots: u32,
+    /// A connection that sends no request for this long is closed (a
+    /// `subscribe` stream, which the daemon writes to, is not idle).
+    pub idle_timeout_s: f64,
 }
 
 impl Default for ControlConfig {
@@ -33,6 +40,8 @@ impl Default for ControlConfig {
             operators: Vec::new(),
             operator_groups: Vec::new(),
             max_clients: 128,
+            operator_slots: 16,
+            idle_timeout_s: 60.0,
         }
     }
 }
@@ -45,7 +54,18 @@ impl ControlConfig {
             .filter(|m| *m <= 0o777)
     }
 
+    /// The longest socket path a Unix socket takes (sun_path, less its NUL).
+    pub const MAX_SOCKET_PATH: usize = 107;
+
     pub(crate) fn validate(&self, v: &mut Validator) {
+        if self.socket.len() > Self::MAX_SOCKET_PATH {
+            v.push_str(
+                "control.socket",
+                &self.socket,
+                &format!("a path of at most {} bytes", Self::MAX_SOCKET_PATH),
+                "a Unix socket's path is limited by the kernel (sun_path)",
+            );
+        }
         if self.socket_mode_bits().is_none() {
             v.push_str(
                 "control.socket_mode",
@@ -60,6 +80,22 @@ impl ControlConfig {
             1.0,
             4096.0,
             "each connection is a task in the control server",
+        );
+        if self.max_clients >= 2 {
+            v.range(
+                "control.operator_slots",
+                self.operator_slots as f64,
+                1.0,
+                self.max_clients as f64 - 1.0,
+                "connections kept for operators: at least 1, and fewer than control.max_clients so that readers may connect",
+            );
+        }
+        v.range(
+            "control.idle_timeout_s",
+            self.idle_timeout_s,
+            1.0,
+            86400.0,
+            "seconds a connection may stay open without a request",
         );
         for (key, list) in [
             ("control.operators", &self.operators),

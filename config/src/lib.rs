@@ -48,6 +48,9 @@ use error::{syntax_error, with_retired_hint};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// The largest configuration file read (the commented default is 20 KB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
 /// The longest POL history n a filter may have (predictor.history); the
 /// pipeline's history buffer is sized for it, so n can change at run time.
 pub const MAX_HISTORY: u32 = 16;
@@ -147,10 +150,31 @@ pub struct Config {
 impl Config {
     /// Read, parse and validate a config file.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Io {
+        use std::io::Read;
+        use std::os::unix::fs::OpenOptionsExt;
+        let io = |error| ConfigError::Io {
             path: path.display().to_string(),
             error,
-        })?;
+        };
+        // A regular file only, opened without blocking (a FIFO would hang
+        // the start), and no larger than a configuration can be.
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .custom_flags(libc::O_NONBLOCK)
+            .open(path)
+            .map_err(io)?;
+        let meta = file.metadata().map_err(io)?;
+        if !meta.is_file() || meta.len() > MAX_CONFIG_BYTES {
+            return Err(io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!(
+                    "not a configuration file: {} (a configuration is a regular file of at most {MAX_CONFIG_BYTES} bytes)",
+                    if meta.is_file() { format!("{} bytes", meta.len()) } else { "not a regular file".into() }
+                ),
+            )));
+        }
+        let mut text = String::new();
+        file.read_to_string(&mut text).map_err(io)?;
         Self::parse(&text, &path.display().to_string(), overrides)
     }
 

@@ -40,9 +40,9 @@ impl Default for RealtimeConfig {
         RealtimeConfig {
             cpu: -1,
             spin_wait: false,
-            sched_fifo_priority: 0,
-            camera_sched_fifo_priority: 0,
-            mlockall: false,
+            sched_fifo_priority: 80,
+            camera_sched_fifo_priority: 70,
+            mlockall: true,
             status_interval_s: 5.0,
             measure_cpu_time: false,
             gain_precision: GainPrecision::Bf16,

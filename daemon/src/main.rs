@@ -94,6 +94,9 @@ enum Command {
         /// Seconds to wait for the daemon's services to appear.
         #[arg(long, default_value_t = 60.0)]
         wait: f64,
+        /// Replace a recording already in --out (without it, one is refused).
+        #[arg(long)]
+        force: bool,
     },
     /// Write DIR/aot.fits (AOT 2.0.0) from a FITS recording in DIR, complete or cut short.
     Aot {
@@ -272,6 +275,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     eprintln!("{}: {e:#}", file.display());
                     return Ok(ExitCode::from(2));
                 }
+                // The operators and groups it names exist on this machine.
+                if let Err(e) = service::control::Access::from_config(&cfg.control) {
+                    eprintln!("{}: {e:#}", file.display());
+                    return Ok(ExitCode::from(2));
+                }
                 // The files the config names, as the daemon will read them.
                 match service::startup::configured_filter(&cfg) {
                     Ok(Some(f)) => println!(
@@ -434,6 +442,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             seconds,
             no_history,
             wait,
+            force,
         }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
@@ -449,6 +458,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 out: out.clone(),
                 history: !no_history,
                 wait_s: *wait,
+                force: *force,
             };
             record::record(&cfg, &args)?;
             Ok(ExitCode::SUCCESS)

@@ -197,14 +197,18 @@ pub fn parse_request(line: &[u8]) -> Result<Request, Reply> {
             ),
         ));
     }
-    let value: serde_json::Value = serde_json::from_slice(line).map_err(|e| {
+    let value: UniqueKeys = serde_json::from_slice(line).map_err(|e| {
+        let message = e.to_string();
+        if message.contains(DUPLICATE) {
+            return Reply::error(0, ErrorCode::Malformed, message);
+        }
         Reply::error(
             0,
             ErrorCode::Malformed,
             format!("not a JSON object: {e} (one JSON object per line, e.g. {{\"v\":1,\"id\":1,\"cmd\":\"status\"}})"),
         )
     })?;
-    let serde_json::Value::Object(mut map) = value else {
+    let UniqueKeys(Some(mut map)) = value else {
         return Err(Reply::error(
             0,
             ErrorCode::Malformed,
@@ -269,6 +273,68 @@ pub fn parse_request(line: &[u8]) -> Result<Request, Reply> {
         }
     }
     Ok(Request { id, command })
+}
+
+/// What a duplicate key's error says.
+const DUPLICATE: &str = "is given twice";
+
+/// A request line's top level: an object whose keys are each given once
+/// (serde_json would keep the last of two, so `{"cmd":"status","cmd":
+/// "shutdown"}` would run the second), or None for any other JSON value.
+struct UniqueKeys(Option<serde_json::Map<String, serde_json::Value>>);
+
+impl<'de> Deserialize<'de> for UniqueKeys {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = UniqueKeys;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut a: A,
+            ) -> Result<UniqueKeys, A::Error> {
+                let mut map = serde_json::Map::new();
+                while let Some(key) = a.next_key::<String>()? {
+                    let value: serde_json::Value = a.next_value()?;
+                    if map.contains_key(&key) {
+                        return Err(serde::de::Error::custom(format!(
+                            "the key \"{key}\" {DUPLICATE}: give each key once"
+                        )));
+                    }
+                    map.insert(key, value);
+                }
+                Ok(UniqueKeys(Some(map)))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut a: A,
+            ) -> Result<UniqueKeys, A::Error> {
+                while a.next_element::<serde::de::IgnoredAny>()?.is_some() {}
+                Ok(UniqueKeys(None))
+            }
+            fn visit_bool<E>(self, _: bool) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+            fn visit_i64<E>(self, _: i64) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+            fn visit_u64<E>(self, _: u64) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+            fn visit_f64<E>(self, _: f64) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+            fn visit_str<E>(self, _: &str) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+            fn visit_unit<E>(self) -> Result<UniqueKeys, E> {
+                Ok(UniqueKeys(None))
+            }
+        }
+        d.deserialize_any(Visit)
+    }
 }
 
 /// The request as the line a client sends, newline included.
@@ -572,6 +638,15 @@ mod tests {
         assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
         let r = code(r#"{"v":1,"id":8,"cmd":"status","extra":1}"#);
         assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
+        // A key given twice is refused, whichever value would have won.
+        let r = code(r#"{"v":1,"id":10,"cmd":"status","cmd":"shutdown"}"#);
+        let e = r.error.unwrap();
+        assert_eq!(e.code, ErrorCode::Malformed);
+        assert!(
+            e.message.contains("\"cmd\" is given twice"),
+            "{}",
+            e.message
+        );
         let r = code(r#"{"v":1,"id":-1,"cmd":"status"}"#);
         assert_eq!(r.error.unwrap().code, ErrorCode::BadRequest);
         let r = code(r#"{"v":1,"id":9,"cmd":"subscribe","rate_hz":1e9}"#);

@@ -592,6 +592,20 @@ impl ServiceNames {
         self.name(service.tail())
     }
 
+    /// Every service under this prefix: the camera's, the DM's, the
+    /// hardware's and the TRS's (each also has an event service of the
+    /// same name where it notifies: the camera frames).
+    pub fn all(&self) -> Vec<String> {
+        let mut v = vec![
+            self.camera_frames(),
+            self.dm_commands(),
+            self.hardware_control(),
+            self.hardware_geometry(),
+        ];
+        v.extend(Trs::ALL.iter().map(|t| self.trs(*t)));
+        v
+    }
+
     /// The node name of the daemon: a second daemon with the same prefix finds it.
     pub fn daemon_node(&self) -> String {
         format!("pwfcd:{}", self.prefix)

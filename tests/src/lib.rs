@@ -200,6 +200,13 @@ impl Process {
         }
     }
 
+    /// Its exit status, if it has exited (without waiting).
+    pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        self.child
+            .as_mut()
+            .and_then(|c| c.try_wait().ok().flatten())
+    }
+
     pub fn signal(&self, signal: i32) {
         // SAFETY: kill has no memory effects; the pid is our child's.
         unsafe { libc::kill(self.pid(), signal) };

@@ -673,3 +673,73 @@ fn an_experiment_stops_at_a_signal_and_says_so() {
         "no report of a half-run experiment"
     );
 }
+
+/// Inputs that used to panic, hang or pass `config check` are refused with
+/// what to fix: a wait of 1e300 s, rotation every 1e-300 s, an operator who
+/// does not exist, a socket path longer than a Unix socket takes, a FIFO as
+/// the configuration, `pwfcd aot` on a directory with no recording.
+#[test]
+fn hostile_arguments_are_refused_with_what_to_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r");
+    let run = |args: &[&str]| {
+        let o = pwfcd().args(args).output().unwrap();
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run(&[
+        "record",
+        "--service",
+        "pol",
+        "--wait",
+        "1e300",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("--wait 1e300"), "{err}");
+    assert!(
+        err.len() < 400,
+        "the value is not echoed digit by digit: {err}"
+    );
+    let (code, err) = run(&[
+        "record",
+        "--service",
+        "pol",
+        "--rotate-seconds",
+        "1e-300",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("--rotate-seconds"), "{err}");
+    let f = write_temp("[control]\noperators = [\"nosuchuser\"]\n");
+    let (code, err) = run(&["config", "check", f.path().to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("no user \"nosuchuser\""), "{err}");
+    let long = format!("[control]\nsocket = \"/run/{}\"\n", "x".repeat(200));
+    let f = write_temp(&long);
+    let (code, err) = run(&["config", "check", f.path().to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("control.socket"), "{err}");
+    let fifo = dir.path().join("fifo.toml");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: mkfifo on a path in our own temporary directory.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let t0 = Instant::now();
+    let (code, err) = run(&["config", "check", fifo.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("not a regular file"), "{err}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(5),
+        "a FIFO must not hang the check"
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let (code, err) = run(&["aot", empty.to_str().unwrap()]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("holds no FITS recording"), "{err}");
+    assert!(!empty.join("aot.fits").exists());
+}

@@ -847,6 +847,23 @@ fn the_systemd_unit_verifies() {
         })
         .collect();
     assert!(problems.is_empty(), "{err}");
+    // The unit's hardening: systemd's own exposure score, at most 2.0 ("OK";
+    // 9.5 "UNSAFE" without the hardening lines).
+    let out = std::process::Command::new("systemd-analyze")
+        .args(["security", "--offline=true"])
+        .arg(&unit)
+        .output()
+        .expect("systemd-analyze runs");
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    let score: f64 = text
+        .lines()
+        .find_map(|l| l.split("exposure level for pwfcd.service:").nth(1))
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no exposure level in:\n{text}"));
+    println!("systemd-analyze security: {score}");
+    assert!(score <= 2.0, "exposure {score}:\n{text}");
 }
 
 /// `pwfcctl experiment onoff` on the running daemon: the paper's report
@@ -1038,4 +1055,146 @@ fn injected_faults_get_their_defined_responses() {
     let (code, log) = daemon.stop();
     assert_eq!(code, Some(0), "{log}");
     assert!(!log.contains("does not know"), "{log}");
+}
+
+/// A connection that sends nothing is closed after control.idle_timeout_s
+/// with the reason; and peers that may only read cannot take the slots kept
+/// for operators (control.operator_slots): with 8 of them held by nobody,
+/// root's pwfcctl still gets its status. The second part needs another uid:
+/// it runs when the suite runs as root and says why it skipped otherwise.
+#[test]
+fn idle_connections_time_out_and_readers_cannot_lock_the_operators_out() {
+    let _one = serial();
+    let site = Site::new("ctl-slots");
+    let socket = &site.socket;
+    let mut daemon = site.start(
+        &[
+            "control.socket_mode=\"0666\"",
+            "control.max_clients=8",
+            "control.operator_slots=4",
+            "control.idle_timeout_s=2",
+        ],
+        &[],
+    );
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    let mut idle = UnixStream::connect(socket).unwrap();
+    idle.set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let t0 = Instant::now();
+    let mut said = String::new();
+    let _ = idle.read_to_string(&mut said);
+    assert!(said.contains("no request for 2 s"), "{said:?}");
+    assert!(t0.elapsed() < Duration::from_secs(6), "{:?}", t0.elapsed());
+    // SAFETY: getuid has no failure mode.
+    if unsafe { libc::getuid() } != 0 || !Path::new("/usr/bin/python3").exists() {
+        println!("skipped the operator slots: holding connections as another uid needs root and /usr/bin/python3");
+        let _ = daemon.stop();
+        return;
+    }
+    use std::os::unix::process::CommandExt;
+    // nobody opens 8 connections and holds them: 4 are served, 4 refused.
+    let mut holder = std::process::Command::new("/usr/bin/python3")
+        .arg("-c")
+        .arg(
+            "import socket,sys,time\n\
+             s=[socket.socket(socket.AF_UNIX) for _ in range(8)]\n\
+             [x.connect(sys.argv[1]) for x in s]\n\
+             time.sleep(0.5)\n\
+             refused=0\n\
+             for x in s:\n\
+             \x20   x.setblocking(False)\n\
+             \x20   try:\n\
+             \x20       refused+=b'kept for operators' in x.recv(4096)\n\
+             \x20   except BlockingIOError:\n\
+             \x20       pass\n\
+             print('refused', refused, flush=True)\n\
+             time.sleep(1.2)\n",
+        )
+        .arg(socket)
+        .uid(65534)
+        .gid(65534)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3 runs as nobody");
+    std::thread::sleep(Duration::from_millis(800));
+    let (code, out, err) = ctl(socket, &["status"]);
+    assert_eq!(
+        code, 0,
+        "root's status while nobody holds the readers' slots: {err}"
+    );
+    assert!(out.contains("prefix"), "{out}");
+    let mut printed = String::new();
+    holder
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut printed)
+        .unwrap();
+    let _ = holder.wait();
+    assert!(printed.contains("refused 4"), "{printed}");
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(
+        log.contains("refused a connection (the clients' slots are full)"),
+        "{log}"
+    );
+}
+
+/// SIGHUP and SIGUSR2 are logged and ignored (the loop runs on), and
+/// `pwfcctl shutdown` gets its reply before the daemon stops cleanly.
+#[test]
+fn sighup_and_sigusr2_are_ignored_and_shutdown_replies_first() {
+    let _one = serial();
+    let site = Site::new("ctl-signals");
+    let mut daemon = site.start(&[], &[]);
+    daemon.wait_for_log("control socket ready", Duration::from_secs(60));
+    daemon.signal(libc::SIGHUP);
+    daemon.signal(libc::SIGUSR2);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(daemon.exited().is_none(), "{}", daemon.log_so_far());
+    let log = daemon.log_so_far();
+    assert!(log.contains("SIGHUP: ignored"), "{log}");
+    assert!(log.contains("SIGUSR2: ignored"), "{log}");
+    let (code, out, err) = ctl(&site.socket, &["shutdown"]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(
+        out.contains("stopping"),
+        "the reply came before the stop: {out}{err}"
+    );
+    let (code, log) = daemon.wait(Duration::from_secs(30));
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("stopped cleanly"), "{log}");
+}
+
+/// The control socket's directory must be the daemon user's and not
+/// writable by every user: one another user prepared (as /tmp/pwfc-UID can
+/// be, before the daemon starts) is refused with the reason, so nobody can
+/// put a server of their own where pwfcctl connects.
+#[test]
+fn a_socket_directory_another_user_prepared_is_refused() {
+    use std::os::unix::fs::PermissionsExt;
+    let _one = serial();
+    let site = Site::new("ctl-sockdir");
+    let open = site.dir.path().join("open");
+    std::fs::create_dir(&open).unwrap();
+    std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let socket = format!("control.socket={}", open.join("x.sock").display());
+    let daemon = site.start(&[socket.as_str()], &[]);
+    let (code, log) = daemon.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert!(log.contains("is writable by every user"), "{log}");
+    // SAFETY: getuid has no failure mode.
+    if unsafe { libc::getuid() } != 0 {
+        println!("skipped the other user's directory: chown needs root");
+        return;
+    }
+    let theirs = site.dir.path().join("theirs");
+    std::fs::create_dir(&theirs).unwrap();
+    std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o755)).unwrap();
+    std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+    let socket = format!("control.socket={}", theirs.join("x.sock").display());
+    let daemon = site.start(&[socket.as_str()], &[]);
+    let (code, log) = daemon.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert!(log.contains("belongs to uid 65534"), "{log}");
 }

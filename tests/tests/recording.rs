@@ -676,3 +676,63 @@ print(f"{len(both)} frames: the Python subscriber's POL RMS equals the recording
     );
     println!("{report}");
 }
+
+/// A recording is never lost or mixed silently: a second recording into
+/// the same directory is refused (npy as FITS) unless --force; two
+/// recorders on one directory are refused by its lock; and a link planted
+/// where a file will be written is refused, never followed.
+#[test]
+fn a_recording_is_never_overwritten_interleaved_or_redirected() {
+    let _one = serial();
+    let prefix = unique_prefix("rec-safe");
+    let dir = tempfile::tempdir().unwrap();
+    let mut daemon = Process::start(&args(&prefix, &["run"]));
+    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    let rec =
+        |out: &Path, extra: &[&str]| record(&prefix, out, &[&["--service", "pol"], extra].concat());
+    let a = dir.path().join("a");
+    for format in ["npy", "fits"] {
+        let out = a.join(format);
+        let (code, log) =
+            rec(&out, &["--format", format, "--frames", "200"]).wait(Duration::from_secs(60));
+        assert_eq!(code, Some(0), "{log}");
+        let (code, log) =
+            rec(&out, &["--format", format, "--frames", "200"]).wait(Duration::from_secs(60));
+        assert_eq!(code, Some(1), "{format} twice: {log}");
+        assert!(log.contains("already holds a recording"), "{log}");
+        let (code, log) = rec(&out, &["--format", format, "--frames", "300", "--force"])
+            .wait(Duration::from_secs(60));
+        assert_eq!(code, Some(0), "{log}");
+    }
+    // Two recorders on one directory: the second is refused by the lock.
+    let b = dir.path().join("b");
+    let mut first = rec(&b, &["--format", "npy", "--seconds", "8"]);
+    first.wait_for_log("recording", Duration::from_secs(30));
+    let (code, log) = rec(&b, &["--format", "npy", "--seconds", "2"]).wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert!(log.contains("in use by another writer"), "{log}");
+    let (code, log) = first.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{log}");
+    // Links planted where the recorder writes: refused, the victim intact,
+    // nothing created through a dangling one.
+    let c = dir.path().join("c");
+    std::fs::create_dir(&c).unwrap();
+    let victim = dir.path().join("victim");
+    std::fs::write(&victim, "precious").unwrap();
+    std::os::unix::fs::symlink(&victim, c.join("pol.npy")).unwrap();
+    let (code, log) =
+        rec(&c, &["--format", "npy", "--frames", "100"]).wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+    let d = dir.path().join("d");
+    std::fs::create_dir(&d).unwrap();
+    std::os::unix::fs::symlink(dir.path().join("elsewhere.fits"), d.join("pol.fits")).unwrap();
+    let (code, log) = rec(&d, &["--frames", "100"]).wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert!(
+        !dir.path().join("elsewhere.fits").exists(),
+        "created through a link: {log}"
+    );
+    let (code, log) = daemon.stop();
+    assert_eq!(code, Some(0), "{log}");
+}

@@ -592,3 +592,115 @@ fn the_iceoryx2_root_is_pwfcs_own_and_a_shared_one_is_refused() {
         println!("not root: the other user's root directory is not tried");
     }
 }
+
+/// A crash at any point of start-up never leaves the prefix unusable: 50
+/// SIGKILLs at random moments (half of them in the 30 ms after calibration,
+/// where the services are created, the rest anywhere up to the loop
+/// closing), every start before its kill running (none exits by itself with
+/// `HangsInCreation` on a service the last one left half-created), and the
+/// start after them closes the loop, serves a recorder and stops cleanly.
+/// A small geometry (8 × 8 lenslets, 49 actuators) makes a start 0.4 s.
+#[test]
+fn sigkills_at_random_points_of_start_up_never_leave_the_prefix_unusable() {
+    let _one = serial();
+    let prefix = unique_prefix("crash");
+    let dir = tempfile::tempdir().unwrap();
+    let small = [
+        "--set",
+        "sim.geometry.subapertures=8",
+        "--set",
+        "sim.geometry.pitch_m=1.40625",
+        "--set",
+        "sim.geometry.actuator_radius_pitches=4",
+    ];
+    let run = args(&prefix, &[&small[..], &["run"]].concat());
+    let seed = monotonic_ns() | 1;
+    println!("seed {seed}");
+    let mut x = seed;
+    let mut next = move |below: u64| {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x % below
+    };
+    let (mut after_calibration, mut closed) = (0, 0);
+    for i in 0..50 {
+        let mut p = Process::start(&run);
+        let delay = if i % 2 == 0 {
+            p.wait_for_log("calibrated", Duration::from_secs(60));
+            after_calibration += 1;
+            next(30)
+        } else {
+            next(800)
+        };
+        std::thread::sleep(Duration::from_millis(delay));
+        if let Some(status) = p.exited() {
+            panic!(
+                "start {i} exited by itself ({status}) {delay} ms in:\n{}",
+                p.log_so_far()
+            );
+        }
+        if p.log_so_far().contains("loop closed") {
+            closed += 1;
+        }
+        p.signal(libc::SIGKILL);
+        let _ = p.wait(Duration::from_secs(10));
+    }
+    println!("50 SIGKILLs: {after_calibration} in the 30 ms after calibration, {closed} after the loop had closed");
+    let mut last = Process::start(&run);
+    last.wait_for_log("loop closed", Duration::from_secs(60));
+    let r = record(
+        &prefix,
+        &dir.path().join("after"),
+        &[
+            "--service",
+            "pol",
+            "--service",
+            "metrics",
+            "--no-history",
+            "--frames",
+            "300",
+        ],
+    );
+    let (code, rlog) = r.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{rlog}");
+    let (code, log) = last.stop();
+    assert_eq!(code, Some(0), "{log}");
+    let metrics: Vec<MetricsRow> = read(&dir.path().join("after/metrics.npy"));
+    assert_eq!(metrics.len(), 300);
+    assert!(dir.path().join("after/pol.npy").exists());
+}
+
+/// A camera service another process made before the daemon started, allowing
+/// 4 publishers, never feeds the loop: the daemon refuses to start and names
+/// the service's file (every pwfc service allows one publisher).
+#[test]
+fn a_camera_service_made_by_another_program_is_refused() {
+    use plumbing::iox;
+    use protocol::services::{FrameInfo, ServiceNames};
+    use protocol::CameraFrame;
+    let _one = serial();
+    let prefix = unique_prefix("rogue");
+    let names = ServiceNames::new(&prefix);
+    iox::init(&config::ServiceConfig::default(), iox::Role::Owner).unwrap();
+    let node = iox::node(&format!("rogue-{}", std::process::id())).unwrap();
+    let rogue = node
+        .service_builder(&iox::service_name(&names.camera_frames()).unwrap())
+        .publish_subscribe::<CameraFrame>()
+        .user_header::<FrameInfo>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(4096)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        .max_subscribers(2)
+        .max_publishers(4)
+        .max_nodes(16)
+        .create()
+        .expect("the rogue service is made first");
+    let daemon = Process::start(&args(&prefix, &["run"]));
+    let (code, log) = daemon.wait(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{log}");
+    assert!(log.contains("allows 4 publishers"), "{log}");
+    assert!(log.contains(".service"), "the file is named: {log}");
+    drop(rogue);
+}

@@ -219,6 +219,38 @@ fn open_error(what: &str, e: impl Debug) -> anyhow::Error {
     anyhow!("cannot open the iceoryx2 service {what}: {e:?} (a service of that name with other settings, or for another geometry, exists: stop whatever uses it, or choose another service.prefix)")
 }
 
+/// A service this process opened or created must be pwfc's: one publisher
+/// allowed (the rule of every pwfc service), and its record in the root
+/// owned by this user. A service another process made first, allowing more
+/// publishers or owned by another user, would let it feed the loop: it is
+/// refused, naming its file.
+fn ours<T: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    name: &str,
+    f: &Factory<T, H>,
+) -> anyhow::Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    let file = static_config_path(name, MessagingPattern::PublishSubscribe)?;
+    let publishers = f.static_config().max_publishers();
+    if publishers != 1 {
+        return Err(anyhow!(
+            "the iceoryx2 service {name:?} exists and allows {publishers} publishers: pwfc's services allow one, so another program made it ({}); stop whatever made it and remove that file, or choose another service.prefix",
+            file.display()
+        ));
+    }
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    if let Ok(meta) = std::fs::metadata(&file) {
+        if meta.uid() != me {
+            return Err(anyhow!(
+                "the iceoryx2 service {name:?} was made by uid {}, not by this user (uid {me}): it is not this daemon's ({}); stop whatever made it, or choose another service.prefix",
+                meta.uid(),
+                file.display()
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Open or create a publish-subscribe service of fixed-size samples.
 pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
     node: &Node<ipc::Service>,
@@ -229,9 +261,11 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .service_builder(&service_name(name)?)
         .publish_subscribe::<T>()
         .user_header::<H>();
-    with_qos(b, qos)
+    let f = with_qos(b, qos)
         .open_or_create()
-        .map_err(|e| open_error(&format!("{name:?}"), e))
+        .map_err(|e| open_error(&format!("{name:?}"), e))?;
+    ours(name, &f)?;
+    Ok(f)
 }
 
 /// The service attribute that gives the length of every slice a slice
@@ -260,9 +294,11 @@ pub fn pubsub_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .service_builder(&service_name(name)?)
         .publish_subscribe::<[E]>()
         .user_header::<H>();
-    with_qos(b, qos)
+    let f = with_qos(b, qos)
         .open_or_create_with_attributes(&required)
-        .map_err(|e| open_error(&format!("{name:?} for slices of {len}"), e))
+        .map_err(|e| open_error(&format!("{name:?} for slices of {len}"), e))?;
+    ours(name, &f)?;
+    Ok(f)
 }
 
 /// `PREFIX/dm/commands` for a mirror of `actuators`: the daemon's RT thread
@@ -418,6 +454,80 @@ pub fn event(
 pub struct Preflight {
     /// Stale nodes of crashed processes whose shared memory was removed.
     pub removed_stale: usize,
+    /// Services of this prefix a crashed process left half-created.
+    pub removed_hung: usize,
+}
+
+/// The file iceoryx2 keeps a service's static configuration in: the root's
+/// service directory, iceoryx2's prefix, the hash of the messaging pattern
+/// and the name, the static-config suffix.
+fn static_config_path(name: &str, pattern: MessagingPattern) -> anyhow::Result<std::path::PathBuf> {
+    use iceoryx2::service::service_hash::ServiceHash;
+    let c = config();
+    let hash = ServiceHash::new::<<ipc::Service as iceoryx2::service::Service>::ServiceNameHasher>(
+        &service_name(name)?,
+        pattern,
+    );
+    let dir = std::path::PathBuf::from(c.global.service_dir().to_string());
+    Ok(dir.join(format!(
+        "{}{}{}",
+        c.global.prefix,
+        hash.as_str(),
+        c.global.service.static_config_storage_suffix
+    )))
+}
+
+/// Remove the services of `names` that a crashed process left in creation.
+///
+/// iceoryx2 creates a service's static configuration file writable by its
+/// owner and makes it read-only when the service is complete; a process
+/// killed in between leaves a writable file, and every later open or create
+/// of that name fails with `HangsInCreation` for ever. A file is removed only
+/// when it is one of this prefix's services (its name is the hash of one of
+/// `names`), in the root pwfc owns (checked by [`init`]), owned by this
+/// user, still writable (in creation), and older than iceoryx2's creation
+/// timeout (so nothing alive is creating it). Call it after the
+/// single-daemon check. Returns how many were removed.
+pub fn remove_hung_services(names: &[String]) -> anyhow::Result<usize> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let timeout = config().global.creation_timeout;
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    let mut removed = 0;
+    for name in names {
+        for pattern in [MessagingPattern::PublishSubscribe, MessagingPattern::Event] {
+            let path = static_config_path(name, pattern)?;
+            let Ok(meta) = std::fs::symlink_metadata(&path) else {
+                continue;
+            };
+            let in_creation = meta.permissions().mode() & 0o200 != 0;
+            let old = meta
+                .modified()
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_some_and(|age| age > timeout);
+            if !(meta.is_file() && meta.uid() == me && in_creation && old) {
+                continue;
+            }
+            match std::fs::remove_file(&path) {
+                Ok(()) => {
+                    removed += 1;
+                    tracing::warn!(
+                        service = %name,
+                        file = %path.display(),
+                        "removed a service a crashed process left half-created"
+                    );
+                }
+                Err(e) => {
+                    return Err(anyhow!(
+                        "the iceoryx2 service {name:?} was left half-created by a crashed process and {} cannot be removed: {e}; remove it by hand",
+                        path.display()
+                    ))
+                }
+            }
+        }
+    }
+    Ok(removed)
 }
 
 /// Before a daemon starts: remove what crashed processes left in shared
@@ -448,8 +558,10 @@ pub fn preflight(names: &ServiceNames) -> anyhow::Result<Preflight> {
             names.prefix
         ));
     }
+    let removed_stale = remove_dead(dead);
     Ok(Preflight {
-        removed_stale: remove_dead(dead),
+        removed_stale,
+        removed_hung: remove_hung_services(&names.all())?,
     })
 }
 

@@ -1,7 +1,11 @@
 //! The one answer to signals for every long-running pwfc command (`run`,
-//! `record`, `hardware`, the experiments): SIGTERM and SIGINT stop it,
-//! SIGUSR1 asks for a rebuild where there is something to rebuild, and
-//! another thread may stop it by setting the shared flag.
+//! `record`, `hardware`, the experiments): SIGTERM and SIGINT stop it
+//! cleanly (the mirrors flattened, the files completed), SIGUSR1 asks for a
+//! rebuild where there is something to rebuild, and another thread may stop
+//! it by setting the shared flag. SIGHUP and SIGUSR2 are logged and
+//! ignored: pwfc does not reload its configuration (`pwfcctl set` changes
+//! the run-time settings), and a terminal that hangs up must not stop a
+//! loop; their default action would kill the process without a clean stop.
 //!
 //! The handlers are installed by [`Signals::install`] (on the caller's tokio
 //! runtime), so a command installs them before the work that a signal must
@@ -21,11 +25,13 @@ pub enum Stopped {
     Flag,
 }
 
-/// SIGTERM, SIGINT and SIGUSR1, installed.
+/// SIGTERM, SIGINT, SIGUSR1, SIGHUP and SIGUSR2, installed.
 pub struct Signals {
     term: Signal,
     int: Signal,
     usr1: Signal,
+    hup: Signal,
+    usr2: Signal,
 }
 
 impl Signals {
@@ -35,6 +41,8 @@ impl Signals {
             term: signal(SignalKind::terminate())?,
             int: signal(SignalKind::interrupt())?,
             usr1: signal(SignalKind::user_defined1())?,
+            hup: signal(SignalKind::hangup())?,
+            usr2: signal(SignalKind::user_defined2())?,
         })
     }
 
@@ -57,6 +65,8 @@ impl Signals {
                 _ = self.term.recv() => { tracing::info!("SIGTERM: stopping"); break Stopped::Term }
                 _ = self.int.recv() => { tracing::info!("SIGINT: stopping"); break Stopped::Int }
                 _ = self.usr1.recv() => on_usr1(),
+                _ = self.hup.recv() => tracing::info!("SIGHUP: ignored (pwfc does not reload its configuration: change run-time settings with pwfcctl set, or restart it)"),
+                _ = self.usr2.recv() => tracing::info!("SIGUSR2: ignored (SIGUSR1 asks for a filter rebuild; SIGTERM stops)"),
                 _ = &mut flagged => break Stopped::Flag,
             }
         };

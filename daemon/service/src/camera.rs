@@ -73,7 +73,11 @@ pub fn serve(
 ) -> anyhow::Result<ServeReport> {
     let external = matches!(commands, Commands::Service);
     // The simulator stands in for camera hardware, which never waits for a CPU.
-    crate::realtime::sched_fifo(cfg.realtime.camera_sched_fifo_priority, "simulated camera");
+    crate::realtime::sched_fifo(
+        cfg.realtime.camera_sched_fifo_priority,
+        "simulated camera",
+        "realtime.camera_sched_fifo_priority",
+    );
     let node = iox::node(&format!("pwfc-camera:{}", names.prefix))?;
     let camera_qos = Qos::camera(&cfg.service);
     let frames = iox::pubsub::<CameraFrame, FrameInfo>(&node, &names.camera_frames(), camera_qos)?;

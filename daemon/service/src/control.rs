@@ -121,6 +121,9 @@ pub struct Shared {
     pub stop: Arc<AtomicBool>,
     pub access: Access,
     pub clients: AtomicUsize,
+    /// Of the clients, those that may only read (control.operator_slots
+    /// are kept for the others).
+    pub readers: AtomicUsize,
 }
 
 /// Where the worker is once the service runs (SIGUSR1 needs it; it does not
@@ -208,6 +211,7 @@ pub fn bind(
                 std::fs::Permissions::from_mode(if private { 0o700 } else { 0o770 }),
             );
         }
+        socket_dir_is_ours(dir)?;
     }
     if path.exists() {
         if std::os::unix::net::UnixStream::connect(path).is_ok() {
@@ -242,22 +246,89 @@ pub fn bind(
     Ok(std_listener)
 }
 
+/// The socket's directory must be one no other user can change: owned by
+/// this user (or root, as /run is), and not writable by every user. Otherwise
+/// another user could replace the socket with a server of their own, and
+/// pwfcctl would obey it (a directory that user made before the daemon
+/// started, such as /tmp/pwfc-UID, is refused for the same reason).
+fn socket_dir_is_ours(dir: &Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    let meta = std::fs::symlink_metadata(dir).map_err(|e| {
+        anyhow::anyhow!(
+            "cannot inspect the control socket's directory {}: {e}",
+            dir.display()
+        )
+    })?;
+    let mode = meta.permissions().mode() & 0o7777;
+    let fix =
+        "remove it (it is not pwfc's) or set control.socket to a path in a directory of your own";
+    if !meta.is_dir() {
+        anyhow::bail!(
+            "the control socket's directory {} is not a directory (a link or a file): {fix}",
+            dir.display()
+        );
+    }
+    if meta.uid() != me && meta.uid() != 0 {
+        anyhow::bail!(
+            "the control socket's directory {} belongs to uid {}, not to this user (uid {me}): another user could replace the socket; {fix}",
+            dir.display(),
+            meta.uid()
+        );
+    }
+    // Writable by every user: refused, but for a sticky directory of this
+    // user's own (only the owner of an entry may remove it there).
+    let sticky_and_ours = mode & 0o1000 != 0 && meta.uid() == me;
+    if mode & 0o002 != 0 && !sticky_and_ours {
+        anyhow::bail!(
+            "the control socket's directory {} is writable by every user (mode {mode:o}): another user could replace the socket; {fix}",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 async fn accept_loop(listener: tokio::net::UnixListener, shared: Arc<Shared>) {
-    let max = shared.sources.cfg.lock().unwrap().control.max_clients as usize;
+    let (max, operator_slots) = {
+        let cfg = shared.sources.cfg.lock().unwrap();
+        (
+            cfg.control.max_clients as usize,
+            cfg.control.operator_slots as usize,
+        )
+    };
     loop {
         let Ok((mut stream, _)) = listener.accept().await else {
             tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
         };
-        if shared.clients.load(Ordering::Relaxed) >= max {
-            let line = Reply::error(
-                0,
-                ErrorCode::Refused,
-                format!(
-                    "{max} clients are connected already (control.max_clients); try again later"
-                ),
-            )
-            .to_line();
+        let Ok(cred) = stream.peer_cred() else {
+            continue;
+        };
+        let operator = shared.access.allows(cred.uid(), cred.gid());
+        let clients = shared.clients.load(Ordering::Relaxed);
+        let readers = shared.readers.load(Ordering::Relaxed);
+        let refusal = if clients >= max {
+            Some(format!(
+                "{max} clients are connected already (control.max_clients); try again later"
+            ))
+        } else if !operator && readers >= max.saturating_sub(operator_slots) {
+            Some(format!(
+                "{readers} read-only clients are connected already: the other {operator_slots} of control.max_clients = {max} are kept for operators (control.operator_slots); try again later"
+            ))
+        } else {
+            None
+        };
+        if let Some(message) = refusal {
+            if !operator {
+                tracing::warn!(
+                    uid = cred.uid(),
+                    clients,
+                    readers,
+                    "control socket: refused a connection (the clients' slots are full)"
+                );
+            }
+            let line = Reply::error(0, ErrorCode::Refused, message).to_line();
             tokio::spawn(async move {
                 let _ =
                     tokio::time::timeout(WRITE_TIMEOUT, stream.write_all(line.as_bytes())).await;
@@ -265,10 +336,16 @@ async fn accept_loop(listener: tokio::net::UnixListener, shared: Arc<Shared>) {
             continue;
         }
         shared.clients.fetch_add(1, Ordering::Relaxed);
+        if !operator {
+            shared.readers.fetch_add(1, Ordering::Relaxed);
+        }
         let s = shared.clone();
         tokio::spawn(async move {
             connection(stream, &s).await;
             s.clients.fetch_sub(1, Ordering::Relaxed);
+            if !operator {
+                s.readers.fetch_sub(1, Ordering::Relaxed);
+            }
         });
     }
 }
@@ -327,11 +404,24 @@ async fn connection(stream: UnixStream, shared: &Arc<Shared>) {
         Err(_) => return,
     };
     let operator = shared.access.allows(uid, gid);
+    let idle = Duration::from_secs_f64(shared.sources.cfg.lock().unwrap().control.idle_timeout_s);
     let (r, mut w) = stream.into_split();
     let mut r = BufReader::new(r);
     let mut line = Vec::new();
     loop {
-        match read_line(&mut r, &mut line).await {
+        let Ok(read) = tokio::time::timeout(idle, read_line(&mut r, &mut line)).await else {
+            let reply = Reply::error(
+                0,
+                ErrorCode::Refused,
+                format!(
+                    "no request for {} s (control.idle_timeout_s): closing the connection",
+                    idle.as_secs_f64()
+                ),
+            );
+            let _ = write(&mut w, &reply).await;
+            return;
+        };
+        match read {
             Ok(None) => return,
             Err(reply) => {
                 let _ = write(&mut w, &reply).await;
@@ -377,6 +467,7 @@ async fn connection(stream: UnixStream, shared: &Arc<Shared>) {
         let s = shared.clone();
         let id = request.id;
         let command = request.command;
+        let shutdown = matches!(command, Command::Shutdown);
         // Changes the telemetry marks (settings_generation in every frame's metrics).
         let marks = !matches!(
             command,
@@ -393,7 +484,15 @@ async fn connection(stream: UnixStream, shared: &Arc<Shared>) {
                 .settings_generation
                 .fetch_add(1, Ordering::Relaxed);
         }
-        if !write(&mut w, &reply).await {
+        let written = write(&mut w, &reply).await;
+        if shutdown && reply.ok {
+            // Stop only once the reply is on its way: stopping first would
+            // end this runtime, and the connection, before the client read it.
+            let _ = w.shutdown().await;
+            shared.stop.store(true, Ordering::Relaxed);
+            return;
+        }
+        if !written {
             return;
         }
     }
@@ -569,7 +668,7 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
         }
         Command::Shutdown => {
             tracing::info!(uid, "control socket: shutdown requested");
-            s.stop.store(true, Ordering::Relaxed);
+            // The connection sets `stop` once this reply is written.
             Reply::ok(id, serde_json::json!({ "stopping": true }))
         }
         Command::Subscribe { .. } => refuse(

@@ -15,6 +15,7 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
     let names = ServiceNames::new(&cfg.service.prefix);
     // A crashed camera's publisher would hold the camera service's one slot.
     iox::remove_stale_nodes()?;
+    iox::remove_hung_services(&[names.camera_frames(), names.hardware_geometry()])?;
     let mut hw = sim::SimulatedAo::new(cfg);
     tracing::info!(
         prefix = %names.prefix,

@@ -132,6 +132,9 @@ pub fn run_with(
         iox::bound_widths(cfg),
         std::path::Path::new("/dev/shm"),
     )?;
+    // Who may change the loop, resolved before the long calibration: an
+    // operator or group that does not exist fails now.
+    let access = control::Access::from_config(&cfg.control)?;
     iox::init(&cfg.service, iox::Role::Owner)?;
     let names = ServiceNames::new(&cfg.service.prefix);
     let preflight = iox::preflight(&names)?;
@@ -141,6 +144,7 @@ pub fn run_with(
         prefix = %names.prefix,
         hardware = ?cfg.service.hardware,
         stale_removed = preflight.removed_stale,
+        half_created_removed = preflight.removed_hung,
         "pwfcd starting"
     );
     let stop = Arc::new(AtomicBool::new(false));
@@ -323,8 +327,9 @@ pub fn run_with(
                 actuators: widths.actuators,
                 requests: Mutex::new(requests_tx),
                 stop: stop.clone(),
-                access: control::Access::from_config(&cfg.control)?,
+                access,
                 clients: Default::default(),
+                readers: Default::default(),
             });
             let _ = serve_tx.send((shared, listener, socket.clone()));
             tracing::info!(socket = %socket.display(), "control socket ready (pwfcctl status)");

@@ -5,8 +5,9 @@
 use config::RealtimeConfig;
 
 /// SCHED_FIFO at `priority` for the calling thread (`what` names it in the
-/// log); 0 leaves it under normal scheduling. A refusal is a warning.
-pub fn sched_fifo(priority: u32, what: &str) {
+/// log, `key` is the setting); 0 leaves it under normal scheduling. A
+/// refusal is one warning that names the setting.
+pub fn sched_fifo(priority: u32, what: &str, key: &str) {
     if priority == 0 {
         return;
     }
@@ -19,7 +20,7 @@ pub fn sched_fifo(priority: u32, what: &str) {
         tracing::info!(priority, thread = what, "SCHED_FIFO enabled");
     } else {
         tracing::warn!(priority, thread = what, error = %std::io::Error::from_raw_os_error(rc),
-            "SCHED_FIFO refused; running with normal scheduling (grant CAP_SYS_NICE or LimitRTPRIO in the systemd unit)");
+            "{key} = {priority}: SCHED_FIFO refused; running with normal scheduling (run as root, grant CAP_SYS_NICE or LimitRTPRIO as deploy/pwfcd.service does, or set {key} = 0)");
     }
 }
 
@@ -37,7 +38,11 @@ pub fn apply(cfg: &RealtimeConfig) {
             tracing::warn!(cpu = cfg.cpu, error = %std::io::Error::last_os_error(), "could not pin the hard-real-time thread; running unpinned (check realtime.cpu)");
         }
     }
-    sched_fifo(cfg.sched_fifo_priority, "hard-real-time");
+    sched_fifo(
+        cfg.sched_fifo_priority,
+        "hard-real-time",
+        "realtime.sched_fifo_priority",
+    );
     if cfg.mlockall {
         // SAFETY: mlockall has no memory-safety preconditions.
         let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
@@ -45,7 +50,7 @@ pub fn apply(cfg: &RealtimeConfig) {
             tracing::info!("memory locked (mlockall)");
         } else {
             tracing::warn!(error = %std::io::Error::last_os_error(),
-                "mlockall refused; pages may be swapped (grant CAP_IPC_LOCK or raise LimitMEMLOCK)");
+                "realtime.mlockall = true: mlockall refused; pages may be swapped (run as root, grant CAP_IPC_LOCK or LimitMEMLOCK=infinity as deploy/pwfcd.service does, or set realtime.mlockall = false)");
         }
     }
 }

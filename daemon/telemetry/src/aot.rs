@@ -501,7 +501,9 @@ pub fn write(path: &Path, sys: &AotSystem) -> anyhow::Result<()> {
     assert_eq!(sys.timestamps_s.len(), frames);
     assert_eq!(sys.slopes_px.len(), frames * 2 * sys.subapertures);
     assert_eq!(sys.commands_nm.len(), frames * sys.actuators);
-    if path.exists() {
+    // Not exists(), which follows links: a dangling link planted here
+    // would have cfitsio create its target.
+    if std::fs::symlink_metadata(path).is_ok() {
         return Err(anyhow!("{} exists", path.display()));
     }
     {

@@ -58,7 +58,13 @@ fn checksum(matrix: &[f32], bias: &[f32]) -> String {
 /// all three are complete, so a failure (disk full, a bad directory) leaves
 /// the previous filter as it was; the checksum in the .json ties it to the
 /// matrices it was written with.
+///
+/// The directory must be one another user cannot prepare
+/// ([`crate::outputs::trusted_dir`]), and the temporaries are new files
+/// ([`crate::outputs::create_new`]): a link planted at any of the names is
+/// refused, never written through.
 pub fn save(filter: &Filter, prefix: &Path) -> anyhow::Result<()> {
+    crate::outputs::trusted_dir(crate::outputs::parent_of(prefix), "the filter's directory")?;
     let m = filter.meta.actuators as u64;
     let n = filter.meta.history as u64;
     let finals = [".npy", ".bias.npy", ".json"].map(|ext| with_suffix(prefix, ext));
@@ -72,8 +78,11 @@ pub fn save(filter: &Filter, prefix: &Path) -> anyhow::Result<()> {
             meta: filter.meta.clone(),
             data_checksum: Some(checksum(&filter.matrix, &filter.bias)),
         };
-        std::fs::write(&temps[2], serde_json::to_string_pretty(&file_meta)?)
-            .with_context(|| format!("cannot write {}", temps[2].display()))?;
+        std::io::Write::write_all(
+            &mut crate::outputs::create_new(&temps[2])?,
+            serde_json::to_string_pretty(&file_meta)?.as_bytes(),
+        )
+        .with_context(|| format!("cannot write {}", temps[2].display()))?;
         for t in &temps {
             File::open(t)?.sync_all()?;
         }
@@ -95,16 +104,22 @@ pub fn save(filter: &Filter, prefix: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The largest filter metadata file read (a filter's .json is a few KiB).
+const MAX_JSON_BYTES: u64 = 16 << 20;
+/// Room for an .npy header beyond its data.
+const NPY_HEADER_BYTES: u64 = 64 << 10;
+
 /// A filter `pwfcd train` (or the control socket's `save-filter`) wrote, for
-/// a mirror of `actuators`.
+/// a mirror of `actuators`. Every file is read as a regular file within the
+/// size its metadata implies ([`crate::inputs`]).
 pub fn load(path: &Path, actuators: usize) -> anyhow::Result<Filter> {
     let prefix = prefix_of(path);
     let json_path = with_suffix(&prefix, ".json");
     let FileMeta {
         meta,
         data_checksum,
-    } = serde_json::from_str(
-        &std::fs::read_to_string(&json_path)
+    } = serde_json::from_slice(
+        &crate::inputs::read_regular(&json_path, MAX_JSON_BYTES)
             .with_context(|| format!("cannot read the filter metadata {}", json_path.display()))?,
     )
     .with_context(|| {
@@ -128,8 +143,10 @@ pub fn load(path: &Path, actuators: usize) -> anyhow::Result<Filter> {
             config::MAX_HISTORY
         );
     }
-    let (shape, matrix) = read_npy(&with_suffix(&prefix, ".npy"))?;
     let (m, n) = (meta.actuators as u64, meta.history as u64);
+    // At most float64 values of the shape the metadata gives, and a header.
+    let npy_bytes = |values: u64| values * 8 + NPY_HEADER_BYTES;
+    let (shape, matrix) = read_npy(&with_suffix(&prefix, ".npy"), npy_bytes(m * m * n))?;
     if shape != [m, m * n] {
         bail!(
             "{}.npy has shape {shape:?}; its metadata says ({m}, {})",
@@ -137,7 +154,7 @@ pub fn load(path: &Path, actuators: usize) -> anyhow::Result<Filter> {
             m * n
         );
     }
-    let (bshape, bias) = read_npy(&with_suffix(&prefix, ".bias.npy"))?;
+    let (bshape, bias) = read_npy(&with_suffix(&prefix, ".bias.npy"), npy_bytes(m))?;
     if bshape != [m] {
         bail!(
             "{}.bias.npy has shape {bshape:?}, expected ({m},)",
@@ -356,5 +373,33 @@ mod tests {
                 },
             );
         }
+    }
+
+    /// A filter is saved only into a directory another user cannot prepare,
+    /// and a link planted at one of its temporary names is refused, never
+    /// written through (the victim keeps its contents).
+    #[test]
+    fn a_filter_is_never_saved_through_a_planted_link() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim");
+        std::fs::write(&victim, "precious").unwrap();
+        let prefix = dir.path().join("f");
+        let planted = with_suffix(
+            &with_suffix(&prefix, ".json"),
+            &format!(".tmp{}", std::process::id()),
+        );
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+        let e = save(&sample(2), &prefix).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("something is there already"),
+            "{e:#}"
+        );
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+        let open = dir.path().join("shared");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o1777)).unwrap();
+        let e = save(&sample(2), &open.join("f")).unwrap_err();
+        assert!(format!("{e:#}").contains("writable by every user"), "{e:#}");
     }
 }

@@ -298,7 +298,9 @@ impl TableFile {
         primary: &[Card],
         header: &[Card],
     ) -> anyhow::Result<TableFile> {
-        if path.exists() {
+        // Not exists(), which follows links: a dangling link planted here
+        // would have cfitsio create its target.
+        if std::fs::symlink_metadata(path).is_ok() {
             return Err(anyhow!(
                 "{} exists: record into a new directory, or remove it",
                 path.display()
@@ -532,8 +534,10 @@ fn set_card(file: &mut FitsFile, path: &Path, card: &Card) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Open `path` at table `extname`, with errors that name the file.
+/// Open `path` at table `extname`, with errors that name the file: a
+/// regular file only ([`crate::inputs::open_regular`]).
 fn open_table(path: &Path, extname: &str) -> anyhow::Result<(FitsFile, FitsHdu)> {
+    crate::inputs::regular_len(path)?;
     let mut f =
         FitsFile::open(path).map_err(|e| anyhow!("cannot open {} as FITS: {e}", path.display()))?;
     let hdu = f
@@ -560,6 +564,19 @@ fn column_repeat(hdu: &FitsHdu, path: &Path, name: &str) -> anyhow::Result<(usiz
         .iter()
         .find(|c| c.name == name)
         .ok_or_else(|| anyhow!("{}: no column {name}", path.display()))?;
+    // The header's row count against what the file can hold (a value is at
+    // least a byte): a forged NAXIS2 must not size an allocation.
+    let len = crate::inputs::regular_len(path)?;
+    if num_rows
+        .checked_mul(c.data_type.repeat.max(1))
+        .is_none_or(|values| values as u64 > len)
+    {
+        return Err(anyhow!(
+            "{}: table claims {num_rows} rows of {} values in a file of {len} bytes (a damaged or forged header)",
+            path.display(),
+            c.data_type.repeat
+        ));
+    }
     Ok((*num_rows, c.data_type.repeat))
 }
 

@@ -5,10 +5,10 @@
 //! its data from.
 //!
 //! Modules, each importing only those listed before it: [`fits`] (growing
-//! FITS tables over cfitsio), [`aot`], [`npy`], [`rows`] (the row types),
+//! FITS tables over cfitsio), [`aot`], [`outputs`] (where and how files are
+//! written), [`inputs`] (how given files are read), [`npy`], [`rows`] (the row types),
 //! [`pol`] (POL recordings as training records), [`filter_file`],
-//! [`record`] (the recorder), [`outputs`] (output paths checked before a
-//! long run).
+//! [`record`] (the recorder).
 //!
 //! It must never lose a frame it was given without saying so (gaps are
 //! counted in recording.json and the GAPS tables), never leave a file a
@@ -18,6 +18,7 @@
 pub mod aot;
 pub mod filter_file;
 pub mod fits;
+pub mod inputs;
 pub mod npy;
 pub mod outputs;
 pub mod pol;

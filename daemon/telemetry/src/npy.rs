@@ -4,11 +4,10 @@ use anyhow::{bail, Context};
 use npyz::WriterBuilder;
 use std::path::Path;
 
-/// Write `data` (C order) as a float32 array of `shape`.
+/// Write `data` (C order) as a float32 array of `shape` into a new file
+/// (never over one, never through a link: [`crate::outputs::create_new`]).
 pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> anyhow::Result<()> {
-    let file = std::io::BufWriter::new(
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
-    );
+    let file = std::io::BufWriter::new(crate::outputs::create_new(path)?);
     let mut w = npyz::WriteOptions::new()
         .default_dtype()
         .shape(shape)
@@ -20,12 +19,25 @@ pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> anyhow::Result<()>
 }
 
 /// Read a float array (f4 or f8) and its shape, in C order whatever order
-/// the file was written in.
-pub fn read_npy(path: &Path) -> anyhow::Result<(Vec<u64>, Vec<f32>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+/// the file was written in: a regular file of at most `max_bytes`
+/// ([`crate::inputs::read_regular`]), whose shape's element count fits the
+/// data it holds.
+pub fn read_npy(path: &Path, max_bytes: u64) -> anyhow::Result<(Vec<u64>, Vec<f32>)> {
+    let bytes = crate::inputs::read_regular(path, max_bytes)?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .with_context(|| format!("{} is not an .npy file", path.display()))?;
     let shape = npy.shape().to_vec();
+    shape
+        .iter()
+        .try_fold(1u64, |n, &d| n.checked_mul(d))
+        .filter(|&n| n <= bytes.len() as u64)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: its header's shape {shape:?} holds more values than the file's {} bytes (a damaged or forged file)",
+                path.display(),
+                bytes.len()
+            )
+        })?;
     let fortran = npy.order() == npyz::Order::Fortran;
     if fortran && shape.len() > 2 {
         bail!(
@@ -70,4 +82,33 @@ pub fn read_npy(path: &Path) -> anyhow::Result<(Vec<u64>, Vec<f32>)> {
         return Ok((shape, c));
     }
     Ok((shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A header whose shape's element count wraps around u64, or exceeds
+    /// the file, is an error naming the file, never a panic or an allocation.
+    #[test]
+    fn a_forged_shape_is_refused_before_anything_is_allocated() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pol.npy");
+        for (shape, order) in [
+            ("(4611686018427387904, 4)", "True"),
+            ("(1000000000, 349)", "False"),
+        ] {
+            let header =
+                format!("{{'descr': '<f4', 'fortran_order': {order}, 'shape': {shape}, }}");
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            let pad = 64 - (10 + header.len() + 1) % 64;
+            let h = format!("{header}{}\n", " ".repeat(pad));
+            bytes.extend_from_slice(&(h.len() as u16).to_le_bytes());
+            bytes.extend_from_slice(h.as_bytes());
+            bytes.extend_from_slice(&[0u8; 64]);
+            std::fs::write(&path, &bytes).unwrap();
+            let e = read_npy(&path, 1 << 20).unwrap_err();
+            assert!(format!("{e:#}").contains("pol.npy"), "{e:#}");
+        }
+    }
 }

@@ -7,7 +7,6 @@ use crate::npy::{read_npy, write_npy};
 use crate::rows::ValuesRow;
 use anyhow::{bail, Context};
 use rtc::filter::PolRecord;
-use std::fs::File;
 use std::path::Path;
 
 /// A `pol.npy` this recorder wrote, as training records of `actuators`:
@@ -58,6 +57,10 @@ pub fn read_pol_fits(path: &Path, actuators: usize) -> anyhow::Result<Vec<rtc::f
     pol_segments(&counters, &values, actuators, path)
 }
 
+/// The largest POL file read whole (a day at 1 kHz of 349 actuators is
+/// 120 GB; a training window is well under this).
+const MAX_POL_BYTES: u64 = 64 << 30;
+
 /// A recording's frames as contiguous segments (one row of `values`, of
 /// `width`, per counter, in order; a new segment at each gap in the
 /// counters): training adds over them, so a lost frame costs the samples
@@ -101,22 +104,19 @@ fn pol_segments(
 /// segments, oldest first).
 pub fn load_pol(path: &Path, actuators: usize) -> anyhow::Result<Vec<PolRecord>> {
     let mut magic = [0u8; 9];
-    let fits = std::io::Read::read_exact(
-        &mut File::open(path).with_context(|| format!("cannot read {}", path.display()))?,
-        &mut magic,
-    )
-    .is_ok()
+    let fits = std::io::Read::read_exact(&mut crate::inputs::open_regular(path)?, &mut magic)
+        .is_ok()
         && &magic == b"SIMPLE  =";
     if fits {
         return read_pol_fits(path, actuators);
     }
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let bytes = crate::inputs::read_regular(path, MAX_POL_BYTES)?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .with_context(|| format!("{} is not an .npy file", path.display()))?;
     if matches!(npy.dtype(), npyz::DType::Record(_)) {
         return read_pol_recording(&bytes, path, actuators);
     }
-    let (shape, data) = read_npy(path)?;
+    let (shape, data) = read_npy(path, MAX_POL_BYTES)?;
     if shape.len() != 2 || shape[1] != actuators as u64 {
         bail!(
             "{}: POL must have shape (frames, {actuators}), found {shape:?}",

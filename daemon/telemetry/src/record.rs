@@ -113,7 +113,14 @@ pub struct RecordArgs {
     pub history: bool,
     /// Seconds to wait for the daemon's services to appear.
     pub wait_s: f64,
+    /// Replace a recording already in `out` (its files are removed first).
+    pub force: bool,
 }
+
+/// The longest wait, recording or idle timeout the recorder takes: a year.
+const MAX_SECONDS: f64 = 365.0 * 86400.0;
+/// The shortest rotation period: one file a second.
+const MIN_ROTATE_SECONDS: f64 = 1.0;
 
 impl RecordArgs {
     /// Every argument that cannot work, with what to give instead.
@@ -123,7 +130,7 @@ impl RecordArgs {
             if let Some(v) = v {
                 if !(v.is_finite() && v > 0.0) {
                     problems.push(format!(
-                        "{name} {v}: give a finite number of seconds above 0"
+                        "{name} {v:?}: give a finite number of seconds above 0"
                     ));
                 }
             }
@@ -131,11 +138,29 @@ impl RecordArgs {
         positive("--seconds", self.seconds);
         positive("--rotate-seconds", self.rotate_seconds);
         positive("--idle-timeout", Some(self.idle_timeout_s));
-        if !(self.wait_s.is_finite() && self.wait_s >= 0.0) {
+        if !(self.wait_s.is_finite() && (0.0..=MAX_SECONDS).contains(&self.wait_s)) {
             problems.push(format!(
-                "--wait {}: give a finite number of seconds, 0 or more",
+                "--wait {:?}: give a number of seconds from 0 to {MAX_SECONDS} (a year)",
                 self.wait_s
             ));
+        }
+        for (name, v) in [
+            ("--seconds", self.seconds),
+            ("--idle-timeout", Some(self.idle_timeout_s)),
+        ] {
+            if v.is_some_and(|v| v > MAX_SECONDS) {
+                problems.push(format!(
+                    "{name} {:?}: at most {MAX_SECONDS} s (a year)",
+                    v.unwrap_or(0.0)
+                ));
+            }
+        }
+        if let Some(r) = self.rotate_seconds {
+            if r.is_finite() && !(MIN_ROTATE_SECONDS..=MAX_SECONDS).contains(&r) {
+                problems.push(format!(
+                    "--rotate-seconds {r:?}: give {MIN_ROTATE_SECONDS} to {MAX_SECONDS} s (a new file every second at most)"
+                ));
+            }
         }
         if self.frames == Some(0) {
             problems.push(
@@ -324,8 +349,15 @@ fn service_files(dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
 /// system and the first `max` frames that both the slopes and the commands
 /// files hold (none where either is missing); the frames written.
 pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> {
+    crate::outputs::trusted_dir(dir, "pwfcd aot")?;
     let slopes = service_files(dir, Source::Trs(Trs::Slopes).name())?;
     let commands = service_files(dir, Source::Trs(Trs::Commands).name())?;
+    if slopes.is_empty() && commands.is_empty() && !dir.join("recording.json").exists() {
+        anyhow::bail!(
+            "{} holds no FITS recording (no slopes.fits, commands.fits or recording.json): give the directory `pwfcd record` wrote",
+            dir.display()
+        );
+    }
     // Slopes: x of every valid subaperture, then y (the count of the first row).
     let width = match slopes.first() {
         Some(path) => {
@@ -394,10 +426,31 @@ pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> 
 /// Write DIR/recording.json whole or not at all (a temporary file renamed).
 fn write_json(dir: &Path, json: &RecordingJson) -> anyhow::Result<()> {
     let path = dir.join("recording.json");
-    let tmp = dir.join(".recording.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(json)? + "\n")
-        .and_then(|_| std::fs::rename(&tmp, &path))
-        .with_context(|| format!("cannot write {}", path.display()))
+    crate::outputs::replace(
+        &path,
+        (serde_json::to_string_pretty(json)? + "\n").as_bytes(),
+    )
+    .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// What a recording in `dir` is made of: recording.json, aot.fits, and each
+/// service's files (NAME.fits, NAME.NNNN.fits, NAME.npy).
+fn recording_files(dir: &Path, services: &[Source]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    for name in ["recording.json", "aot.fits"] {
+        let p = dir.join(name);
+        if std::fs::symlink_metadata(&p).is_ok() {
+            found.push(p);
+        }
+    }
+    for s in services {
+        found.extend(service_files(dir, s.name())?);
+        let npy = dir.join(format!("{}.npy", s.name()));
+        if std::fs::symlink_metadata(&npy).is_ok() {
+            found.push(npy);
+        }
+    }
+    Ok(found)
 }
 
 /// The UTC time of a monotonic timestamp, as FITS writes dates.
@@ -1128,6 +1181,30 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     iox::init(&cfg.service, iox::Role::Reader)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
+    crate::outputs::trusted_dir(&args.out, "record --out")?;
+    // One recorder per directory, held until this process ends.
+    let _lock = crate::outputs::lock_dir(&args.out, "record --out")?;
+    let existing = recording_files(&args.out, &args.services)?;
+    if !existing.is_empty() {
+        let names: Vec<String> = existing
+            .iter()
+            .map(|p| {
+                p.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            })
+            .collect();
+        if !args.force {
+            anyhow::bail!(
+                "{} already holds a recording ({}): give a new --out, or --force to replace it",
+                args.out.display(),
+                names.join(", ")
+            );
+        }
+        for p in &existing {
+            crate::outputs::remove_own(p)?;
+        }
+        tracing::warn!(out = %args.out.display(), files = %names.join(", "), "--force: the recording that was there is removed");
+    }
     let names = ServiceNames::new(&cfg.service.prefix);
     let node = iox::node(&format!(
         "pwfc-recorder:{}:{}",

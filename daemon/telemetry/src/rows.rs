@@ -266,7 +266,7 @@ pub type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
 
 pub fn writer<R: npyz::Serialize>(path: &Path, dtype: &npyz::DType) -> anyhow::Result<Writer<R>> {
     use npyz::WriterBuilder;
-    let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let file = crate::outputs::create_new(path)?;
     npyz::WriteOptions::new()
         .dtype(dtype.clone())
         .writer(BufWriter::new(file))
