@@ -275,10 +275,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     eprintln!("{}: {e:#}", file.display());
                     return Ok(ExitCode::from(2));
                 }
-                // The operators and groups it names exist on this machine.
+                // The operators and groups it names, on this machine: a file
+                // is often checked on another machine than the one it runs
+                // on, so a name missing here is a warning; pwfcd refuses to
+                // start with it (before calibration).
                 if let Err(e) = service::control::Access::from_config(&cfg.control) {
-                    eprintln!("{}: {e:#}", file.display());
-                    return Ok(ExitCode::from(2));
+                    eprintln!(
+                        "{}: warning: {e:#}: pwfcd will refuse to start on this machine until it exists (deploy/pwfcd.sysusers creates pwfc-operators)",
+                        file.display()
+                    );
                 }
                 // The files the config names, as the daemon will read them.
                 match service::startup::configured_filter(&cfg) {

@@ -715,10 +715,33 @@ fn hostile_arguments_are_refused_with_what_to_fix() {
     ]);
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("--rotate-seconds"), "{err}");
+    // An operator who does not exist here: a warning from config check
+    // (the file may be for another machine), and the daemon refuses to
+    // start at once, before calibration.
     let f = write_temp("[control]\noperators = [\"nosuchuser\"]\n");
     let (code, err) = run(&["config", "check", f.path().to_str().unwrap()]);
-    assert_eq!(code, Some(2), "{err}");
-    assert!(err.contains("no user \"nosuchuser\""), "{err}");
+    assert_eq!(code, Some(0), "{err}");
+    assert!(
+        err.contains("warning") && err.contains("no user \"nosuchuser\""),
+        "{err}"
+    );
+    let t0 = Instant::now();
+    let (code, err) = run(&[
+        "--config",
+        f.path().to_str().unwrap(),
+        "--set",
+        "service.prefix=nosuchop",
+        "run",
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("no user \"nosuchuser\"") && !err.contains("calibrated"),
+        "{err}"
+    );
+    assert!(
+        t0.elapsed() < Duration::from_secs(10),
+        "refused before calibration"
+    );
     let long = format!("[control]\nsocket = \"/run/{}\"\n", "x".repeat(200));
     let f = write_temp(&long);
     let (code, err) = run(&["config", "check", f.path().to_str().unwrap()]);
