@@ -170,8 +170,16 @@ enum ExperimentKind {
         discard: u64,
         #[command(flatten)]
         integrator: experiment::IntegratorArgs,
+        /// The integrator compared with: as given, or the best of a gain
+        /// scan (then a tip/tilt-gain scan) run first on the same atmosphere.
+        #[arg(long, value_enum, default_value_t = experiment::Baseline::Given)]
+        baseline: experiment::Baseline,
+        /// Frames per point of the --baseline best search.
+        #[arg(long, default_value_t = 10000)]
+        baseline_frames: u64,
     },
-    /// Sweep m, α, n, l or τ; each point runs the predictor and then the integrator.
+    /// Sweep m, α, n, l or τ (each point runs the predictor and then the
+    /// integrator), or the integrator's gain or tip/tilt gain alone.
     Scan {
         /// Output directory (frames.csv, scan.md, scan.json, scan.png).
         #[arg(long)]
@@ -346,9 +354,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Some(Command::Train { out, pol, save_pol }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
-            telemetry::outputs::file(out, "--out")?;
+            plumbing::outputs::file(out, "--out")?;
             if let Some(p) = save_pol {
-                telemetry::outputs::file(p, "--save-pol")?;
+                plumbing::outputs::file(p, "--save-pol")?;
             }
             simulate::train_command(&cfg, out, pol.as_deref(), save_pol.as_deref())?;
             Ok(ExitCode::SUCCESS)
@@ -364,13 +372,17 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     block_frames,
                     discard,
                     integrator,
+                    baseline,
+                    baseline_frames,
                 } => {
-                    telemetry::outputs::directory(out, "--out")?;
+                    plumbing::outputs::directory(out, "--out")?;
                     let defaults = config::PredictorConfig::default();
                     let user_mix = cfg.predictor.mix != defaults.mix;
                     let user_alpha = cfg.predictor.alpha_relative != defaults.alpha_relative;
                     let args = experiment::OnOffArgs {
                         integrator: *integrator,
+                        baseline: *baseline,
+                        baseline_frames: *baseline_frames,
                         out: out.clone(),
                         paper: *paper,
                         blocks: *blocks,
@@ -388,7 +400,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     discard,
                     integrator,
                 } => {
-                    telemetry::outputs::directory(out, "--out")?;
+                    plumbing::outputs::directory(out, "--out")?;
                     let args = experiment::ScanArgs {
                         integrator: *integrator,
                         out: out.clone(),
@@ -418,7 +430,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             if let Some(path) = json {
-                telemetry::outputs::file(path, "--json")?;
+                plumbing::outputs::file(path, "--json")?;
             }
             let args = benchmark::BenchmarkArgs {
                 seconds: *seconds,

@@ -30,6 +30,17 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// the connection closed.
 pub const MAX_LINE_BYTES: usize = 64 * 1024;
 
+/// A real-time thread silent for longer than this is stalled (it turns at
+/// least every 20 ms, waiting for a frame or not).
+pub const RT_STALL_S: f64 = 0.5;
+
+impl Status {
+    /// The real-time thread has stopped turning (hung, or dead).
+    pub fn rt_stalled(&self) -> bool {
+        self.rt_silent_s > RT_STALL_S
+    }
+}
+
 /// Environment variable naming the socket, for pwfcctl and the daemon alike.
 pub const SOCKET_ENV: &str = "PWFC_SOCKET";
 
@@ -431,6 +442,10 @@ pub struct Status {
     /// Why the running mode differs from the requested one, if it does.
     pub mode_reason: Option<String>,
     pub loop_closed: bool,
+    /// Seconds since the real-time thread last turned (it turns at least
+    /// every 20 ms, frame or no frame): over [`RT_STALL_S`], it is hung.
+    #[serde(default)]
+    pub rt_silent_s: f64,
     pub nominal_rate_hz: f64,
     /// The loop over the last second (its fields appear at the top level).
     #[serde(flatten)]
@@ -497,6 +512,16 @@ pub struct CameraStatus {
     pub frames: u64,
     pub frames_burst: u64,
     pub frames_lost: u64,
+    /// Times the mirror was flattened because the loop's commands stopped
+    /// for the camera side's command timeout (a hung or killed pwfcd).
+    #[serde(default)]
+    pub mirror_flattened_idle: u64,
+}
+
+/// A number that JSON carries as null when it is NaN (serde_json writes
+/// NaN as null), read back as NaN.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// The loop over a window of frames, as the telemetry thread measures it.
@@ -507,10 +532,18 @@ pub struct LoopWindow {
     pub frame_rate_hz: f64,
     /// Over the last `window_s` seconds.
     pub window_s: f64,
+    /// NaN (JSON null) over a window without frames.
+    #[serde(deserialize_with = "nan_if_null")]
     pub residual_median_nm: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub residual_std_nm: f64,
     /// The simulator's truth (absent on real hardware).
     pub true_residual_median_nm: Option<f64>,
+    /// The WFS measurement noise in the residual: the white part of the
+    /// POL (protocol::stat::WhiteNoise), RMS over the actuators like the
+    /// residual. None before enough frames.
+    #[serde(default)]
+    pub noise_nm: Option<f64>,
     pub strehl_k_median: Option<f64>,
     pub compute_us: Percentiles,
     pub wake_up_us: Percentiles,

@@ -117,6 +117,11 @@ impl MirrorCommand {
         self.tip_tilt_nm_per_m = other.tip_tilt_nm_per_m;
     }
 
+    /// Every actuator and the tip/tilt at zero.
+    pub fn is_flat(&self) -> bool {
+        self.actuators_nm.iter().all(|&a| a == 0.0) && self.tip_tilt_nm_per_m == [0.0; 2]
+    }
+
     /// Both mirrors flat, keeping the frame counter and timestamp.
     pub fn flatten(&mut self) {
         self.actuators_nm.fill(0.0);

@@ -36,8 +36,13 @@ fn filter_phrase(s: &Status) -> String {
 /// One line for systemd's `STATUS=` and pwfcctl's headline.
 pub fn headline(s: &Status) -> String {
     let mode = s.mode_running.map_or("starting", |m| m.name());
+    let stalled = if s.rt_stalled() {
+        format!("STALLED {:.1} s | ", s.rt_silent_s)
+    } else {
+        String::new()
+    };
     format!(
-        "frame {} | {:.0} Hz | {} | residual {:.1} nm | filter {} | misses {} | lost {}",
+        "{stalled}frame {} | {:.0} Hz | {} | residual {:.1} nm | filter {} | misses {} | lost {}",
         s.window.frame,
         s.window.frame_rate_hz,
         mode,
@@ -55,12 +60,13 @@ pub fn headline(s: &Status) -> String {
 pub fn log_line(s: &Status) -> String {
     let w = &s.window;
     format!(
-        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {} | POL gaps {} | receive errors {} | filters refused {}",
+        "frame {} | {:.1} Hz | {} m={:.2} | residual {:.1} nm (noise {} nm) | true {} nm | Strehl(K) {} | compute µs p50 {:.0} p99 {:.0} p99.9 {:.0} max {:.0} | wake-up µs p50 {:.0} max {:.0} | interval max {:.2} ms | misses {} | lost frames {} | telemetry dropped {} | {} | rebuilds {} rejected {} | POL gaps {} | receive errors {} | filters refused {}",
         w.frame,
         w.frame_rate_hz,
         mode_name(s.mode_running),
         mix(s).unwrap_or(f64::NAN),
         w.residual_median_nm,
+        opt(w.noise_nm, 1),
         opt(w.true_residual_median_nm, 1),
         opt(w.strehl_k_median, 3),
         w.compute_us.p50,
@@ -89,6 +95,42 @@ fn percentiles(x: &Percentiles) -> String {
     )
 }
 
+/// The loop's state in a few words: a stalled real-time thread first (the
+/// loop is neither closed nor open then: the mirrors hold what they were
+/// last sent), then a camera that sends nothing, then closed or open.
+pub fn loop_state(s: &Status) -> String {
+    let state = if s.loop_closed {
+        "closed"
+    } else {
+        "open (mirrors flat)"
+    };
+    if s.rt_stalled() {
+        format!(
+            "STALLED: the real-time thread has not run for {:.1} s (hung); the mirrors hold their last command; under systemd its watchdog restarts pwfcd, otherwise restart it",
+            s.rt_silent_s
+        )
+    } else if s.window.frame_rate_hz == 0.0 {
+        format!(
+            "{state}, but no frames from the camera in the last {:.1} s",
+            s.window.window_s
+        )
+    } else {
+        state.into()
+    }
+}
+
+/// What of the residual is measurement noise: "; of which ≈ N nm is WFS
+/// noise: M nm left to gain" (the residual and the noise add in quadrature).
+pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
+    match w.noise_nm {
+        Some(n) if w.residual_median_nm.is_finite() => format!(
+            "; of which ≈ {n:.1} nm is WFS noise: {:.1} nm left to gain",
+            (w.residual_median_nm.powi(2) - n * n).max(0.0).sqrt()
+        ),
+        _ => String::new(),
+    }
+}
+
 /// `pwfcctl status`: a table a person reads at a glance.
 pub fn table(s: &Status) -> String {
     let mut t = String::new();
@@ -110,14 +152,7 @@ pub fn table(s: &Status) -> String {
         )
     };
     row("mode", mode);
-    row(
-        "loop",
-        if s.loop_closed {
-            "closed".into()
-        } else {
-            "open (mirrors flat)".into()
-        },
-    );
+    row("loop", loop_state(s));
     row(
         "frame rate",
         format!(
@@ -128,8 +163,11 @@ pub fn table(s: &Status) -> String {
     row(
         "residual",
         format!(
-            "{:.1} nm median, {:.1} nm std (last {:.1} s)",
-            s.window.residual_median_nm, s.window.residual_std_nm, s.window.window_s
+            "{:.1} nm median, {:.1} nm std (last {:.1} s){}",
+            s.window.residual_median_nm,
+            s.window.residual_std_nm,
+            s.window.window_s,
+            noise_phrase(&s.window)
         ),
     );
     row(
@@ -171,8 +209,8 @@ pub fn table(s: &Status) -> String {
         row(
             "camera",
             format!(
-                "{} frames | {} made late after its thread stalled, delivered in bursts | {} lost to its stalls",
-                c.frames, c.frames_burst, c.frames_lost
+                "{} frames | {} made late after its thread stalled, delivered in bursts | {} lost to its stalls | mirror flattened {} times for want of commands",
+                c.frames, c.frames_burst, c.frames_lost, c.mirror_flattened_idle
             ),
         );
     }
@@ -268,11 +306,19 @@ pub fn watch_screen(s: &Status, clock: &str) -> String {
         s.settings
             .get("predictor.mix")
             .map_or("?".into(), |v| v.to_string()),
-        if s.loop_closed { "closed" } else { "OPEN" }
+        if s.rt_stalled() {
+            "STALLED"
+        } else if s.loop_closed {
+            "closed"
+        } else {
+            "OPEN"
+        }
     );
     t += &format!(
-        "  residual     {:>7.1} nm (std {:.1})\n",
-        s.window.residual_median_nm, s.window.residual_std_nm
+        "  residual     {:>7.1} nm (std {:.1}){}\n",
+        s.window.residual_median_nm,
+        s.window.residual_std_nm,
+        noise_phrase(&s.window)
     );
     t += &format!(
         "  true         {:>7} nm   Strehl(K) {}\n",
@@ -356,6 +402,7 @@ mod tests {
             "misses 3 | lost frames 2",
             "filter 7 (12 s old",
             "true n/a nm",
+            "residual 28.7 nm (noise n/a nm)",
         ] {
             assert!(log.contains(part), "{part:?} not in {log}");
         }
@@ -370,10 +417,80 @@ mod tests {
             w.contains("filter             7      12 s old, score 0.500"),
             "{w}"
         );
+        let noisy = Status {
+            window: LoopWindow {
+                noise_nm: Some(12.0),
+                ..status().window
+            },
+            ..status()
+        };
+        // 28.7² − 12² = 26.1²: the residual and the noise add in quadrature.
+        assert!(
+            table(&noisy).contains("of which ≈ 12.0 nm is WFS noise: 26.1 nm left to gain"),
+            "{}",
+            table(&noisy)
+        );
+        assert!(log_line(&noisy).contains("residual 28.7 nm (noise 12.0 nm)"));
         let none = Status {
             filter: None,
             ..status()
         };
         assert!(log_line(&none).contains("no filter yet (0 of 0 POL frames)"));
+    }
+
+    /// A hung real-time thread reads as stalled everywhere, never as a
+    /// closed loop at 0 Hz; a window without frames (NaN residuals, which
+    /// JSON carries as null) still reads back and renders.
+    #[test]
+    fn a_stalled_loop_says_so_and_a_window_without_frames_renders() {
+        let quiet = Status {
+            loop_closed: true,
+            window: LoopWindow {
+                frame_rate_hz: 0.0,
+                window_s: 1.0,
+                residual_median_nm: f64::NAN,
+                residual_std_nm: f64::NAN,
+                ..Default::default()
+            },
+            ..status()
+        };
+        let back: Status = serde_json::from_str(&serde_json::to_string(&quiet).unwrap())
+            .expect("null reads as NaN");
+        assert!(back.window.residual_median_nm.is_nan());
+        assert_eq!(
+            loop_state(&back),
+            "closed, but no frames from the camera in the last 1.0 s"
+        );
+        let stalled = Status {
+            rt_silent_s: 3.25,
+            ..back
+        };
+        assert!(stalled.rt_stalled());
+        assert!(
+            loop_state(&stalled).starts_with("STALLED: the real-time thread has not run for 3.2 s")
+        );
+        assert!(
+            headline(&stalled).starts_with("STALLED 3.2 s | frame 0 | 0 Hz"),
+            "{}",
+            headline(&stalled)
+        );
+        assert!(
+            table(&stalled).contains("loop             STALLED"),
+            "{}",
+            table(&stalled)
+        );
+        assert!(watch_screen(&stalled, "now").contains("loop STALLED"));
+        // 20 ms between turns, the longest wait for a frame, is not a stall.
+        assert!(!Status {
+            rt_silent_s: 0.02,
+            ..status()
+        }
+        .rt_stalled());
+        assert_eq!(loop_state(&status()), "open (mirrors flat)");
+        let closed = Status {
+            loop_closed: true,
+            ..status()
+        };
+        assert_eq!(loop_state(&closed), "closed");
     }
 }

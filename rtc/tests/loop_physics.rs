@@ -366,3 +366,109 @@ fn the_overlapped_runner_gives_the_frames_of_one_at_a_time() {
         );
     }
 }
+
+/// The POL of `frames` frames of `hw` (after 200 to settle), in open loop
+/// (`closed` false: the POL is then the sensed open-loop wavefront) or
+/// closed with the configuration's integrator.
+fn pol_series(
+    hw: &mut SimulatedAo,
+    cal: &Calibration,
+    cfg: &Config,
+    closed: bool,
+    frames: u64,
+) -> Vec<Vec<f32>> {
+    let mut p = Pipeline::new(cal.clone(), ControlLaw::from_config(cfg), 10);
+    if !closed {
+        p.open_loop();
+    }
+    let mut out = Vec::new();
+    let mut k = 0;
+    run_unpaced(hw, &mut p, frames + 200, |_, p| {
+        if k >= 200 {
+            out.push(p.pol_nm().to_vec());
+        }
+        k += 1;
+    })
+    .unwrap();
+    out
+}
+
+/// The noise floor against the simulator's truth. With the same seed the
+/// atmosphere is the same with `sim.noise` on and off; in open loop the
+/// mirror is flat in both, so the POL's difference frame by frame is the
+/// measurement noise itself (photon, EMCCD excess and read noise through the
+/// centroids and the reconstructor). The estimate from the noisy POL alone
+/// (`protocol::stat::WhiteNoise`: its white part, from the autocovariance
+/// at lags 0 to 3) matches that truth's variance within 12 %, at two
+/// guide-star magnitudes (measured 2026-12-22: 7.5 % low at V = 6.5, 0.7 %
+/// at V = 10). In closed loop the spots sit centred, where the centroid
+/// noise is not quite the open loop's (thresholding, pixel phase), so the
+/// closed-loop estimate is held to 25 % of the open-loop truth (measured
+/// +3 % and +20 %).
+#[test]
+fn the_noise_estimate_matches_the_simulators_noise() {
+    use protocol::stat::WhiteNoise;
+    for magnitude in ["6.5", "10"] {
+        let set = format!("sim.star.magnitude_v={magnitude}");
+        let noisy_cfg = config(&[&set]);
+        let clean_cfg = config(&[&set, "sim.noise=false"]);
+        let mut hw = SimulatedAo::new(&noisy_cfg);
+        let cal = Calibration::measure(&mut hw, &noisy_cfg).unwrap();
+        let frames = 4000;
+        let noisy = pol_series(
+            &mut SimulatedAo::new(&noisy_cfg),
+            &cal,
+            &noisy_cfg,
+            false,
+            frames,
+        );
+        let clean = pol_series(
+            &mut SimulatedAo::new(&clean_cfg),
+            &cal,
+            &clean_cfg,
+            false,
+            frames,
+        );
+        let (mut sum, mut count, mut pol2) = (0.0, 0usize, 0.0);
+        for (a, b) in noisy.iter().zip(&clean) {
+            for (x, y) in a.iter().zip(b) {
+                sum += ((x - y) as f64).powi(2);
+                pol2 += (*y as f64).powi(2);
+                count += 1;
+            }
+        }
+        let truth = sum / count as f64;
+        let mut w = WhiteNoise::new(noisy[0].len());
+        for f in &noisy {
+            w.push(f);
+        }
+        let estimate = w.variance().unwrap();
+        let closed = pol_series(
+            &mut SimulatedAo::new(&noisy_cfg),
+            &cal,
+            &noisy_cfg,
+            true,
+            frames,
+        );
+        let mut wc = WhiteNoise::new(closed[0].len());
+        for f in &closed {
+            wc.push(f);
+        }
+        let in_closed_loop = wc.variance().unwrap();
+        println!(
+            "V = {magnitude}: noise {:.2} nm RMS (truth), {:.2} nm estimated open loop, {:.2} nm closed loop; open-loop POL {:.0} nm RMS",
+            truth.sqrt(),
+            estimate.max(0.0).sqrt(),
+            in_closed_loop.max(0.0).sqrt(),
+            (pol2 / count as f64).sqrt()
+        );
+        assert!(
+            (estimate / truth - 1.0).abs() < 0.12,
+            "V = {magnitude}: estimated {estimate:.1} nm² against {truth:.1} nm²"
+        );
+        assert!(
+            (in_closed_loop / truth - 1.0).abs() < 0.25,
+            "V = {magnitude}: closed loop {in_closed_loop:.1} nm² against {truth:.1} nm²"
+        );
+    }
+}

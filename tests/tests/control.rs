@@ -576,8 +576,34 @@ fn systemd_sees_ready_status_and_a_watchdog_that_stops_with_the_loop() {
         t0.elapsed().as_secs_f64() - last > 2.5,
         "the pings stopped with the loop"
     );
+    // Stalled, not "closed at 0 Hz": systemd's STATUS=, the status table
+    // and the log line all say the real-time thread stopped.
+    assert!(
+        messages.iter().any(|m| m.1.starts_with("STATUS=STALLED")),
+        "no STATUS= says STALLED: {messages:?}"
+    );
+    let (code, table, err) = ctl(&site.socket, &["status"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        table.contains("loop             STALLED: the real-time thread has not run"),
+        "{table}"
+    );
+    // The hung thread sends nothing more: the camera side flattens the
+    // mirror after its command timeout, once.
+    let s = self::status(&site.socket);
+    assert_eq!(s["camera"]["mirror_flattened_idle"], 1, "{s:#}");
+    std::thread::sleep(Duration::from_millis(1200));
     let (code, log) = daemon.stop();
     assert!(log.contains("heartbeat stopped"), "{log}");
+    assert!(
+        log.contains("no DM command for 500 ms (the loop's pwfcd hung or was killed): the mirror is flattened"),
+        "{log}"
+    );
+    assert!(
+        log.contains("the real-time thread has not run for")
+            && !log.contains("no frames from the camera"),
+        "the log blames the camera for a hung real-time thread: {log}"
+    );
     assert_eq!(code, Some(0), "a stop request still ends it cleanly: {log}");
 }
 

@@ -475,6 +475,28 @@ fn a_full_disk_stops_the_recorder_with_the_file_named_and_the_rows_readable() {
     assert_eq!(code, Some(0), "{wlog}");
     let (code, dlog) = daemon.stop();
     assert_eq!(code, Some(0), "{dlog}");
+    // recording.json says why it ended (rewritten in the room the first
+    // one kept), and no temporary is left on the full disk.
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(disk.join("rec/recording.json")).unwrap()).unwrap();
+    let ended = json["ended"].as_str().unwrap();
+    assert!(
+        ended.starts_with("an error") && ended.contains("pol.fits"),
+        "recording.json after a full disk: {ended}"
+    );
+    assert!(
+        json["services"][0]["frames"].as_u64().unwrap() > 100,
+        "{json}"
+    );
+    let left: Vec<String> = std::fs::read_dir(disk.join("rec"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect();
+    assert!(
+        left.is_empty(),
+        "temporaries left on the full disk: {left:?}"
+    );
     let f = files(&disk.join("rec"));
     let pol = &f["pol.fits"];
     assert!(pol["rows"].as_u64().unwrap() > 100, "{pol}");

@@ -318,7 +318,7 @@ fn a_subscriber_killed_with_sigkill_does_not_slow_the_pipeline() {
 
 #[test]
 fn the_simulated_hardware_runs_as_its_own_process() {
-    external_hardware_closes_the_loop("external", &[]);
+    external_hardware_closes_the_loop("external", &[], Ending::Stopped);
 }
 
 /// The same at another geometry (16 × 16 lenslets, 197 actuators): the
@@ -336,12 +336,22 @@ fn the_simulated_hardware_runs_as_its_own_process_at_another_geometry() {
             "--set",
             "sim.geometry.actuator_radius_pitches=8",
         ],
+        Ending::Killed,
     );
 }
 
+/// How the daemon ends in [`external_hardware_closes_the_loop`].
+enum Ending {
+    /// SIGTERM: its real-time thread sends a flat command as it stops.
+    Stopped,
+    /// SIGKILL: the hardware flattens the mirror when the commands stop.
+    Killed,
+}
+
 /// `pwfcd hardware` and a daemon with `service.hardware = "external"`,
-/// both with `geometry` (--set pairs), closing the loop.
-fn external_hardware_closes_the_loop(name: &str, geometry: &[&str]) {
+/// both with `geometry` (--set pairs), closing the loop; the daemon then
+/// ends as `ending` says, and the mirror is left flat either way.
+fn external_hardware_closes_the_loop(name: &str, geometry: &[&str], ending: Ending) {
     let _one = serial();
     let prefix = unique_prefix(name);
     let dir = tempfile::tempdir().unwrap();
@@ -359,10 +369,33 @@ fn external_hardware_closes_the_loop(name: &str, geometry: &[&str]) {
     );
     let (code, rec_log) = recorder.wait(Duration::from_secs(120));
     assert_eq!(code, Some(0), "{rec_log}");
-    let (code, log) = daemon.stop();
-    assert_eq!(code, Some(0), "{log}");
+    match ending {
+        Ending::Stopped => {
+            let (code, log) = daemon.stop();
+            assert_eq!(code, Some(0), "{log}");
+            assert!(
+                log.contains("the real-time loop stopped: mirrors flattened"),
+                "{log}"
+            );
+        }
+        Ending::Killed => {
+            daemon.signal(libc::SIGKILL);
+            let _ = daemon.wait(Duration::from_secs(10));
+            hardware.wait_for_log("the mirror is flattened", Duration::from_secs(5));
+        }
+    }
     let (code, hw_log) = hardware.stop();
     assert_eq!(code, Some(0), "{hw_log}");
+    let stopped = hw_log
+        .lines()
+        .find(|l| l.contains("hardware stopped"))
+        .unwrap_or_else(|| panic!("{hw_log}"));
+    assert!(stopped.contains("mirror=\"flat\""), "{stopped}");
+    let by_silence = match ending {
+        Ending::Stopped => "flattened_after_silence=0",
+        Ending::Killed => "flattened_after_silence=1",
+    };
+    assert!(stopped.contains(by_silence), "{stopped}");
 
     let m: Vec<MetricsRow> = read(&dir.path().join("metrics.npy"));
     assert_eq!(m.len(), 3000);

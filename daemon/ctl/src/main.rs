@@ -254,7 +254,10 @@ fn print_result(cli: &Cli, command: &Command, result: &serde_json::Value) {
     match command {
         Command::Status => match serde_json::from_value::<Status>(result.clone()) {
             Ok(s) => print!("{}", protocol::render::table(&s)),
-            Err(_) => println!("{result}"),
+            Err(e) => {
+                eprintln!("pwfcctl: this status cannot be shown as a table ({e}): a pwfcd of another version? Its reply as it came:");
+                println!("{result}");
+            }
         },
         Command::Get { key: None } => {
             if let Some(map) = result.as_object() {

@@ -1,7 +1,7 @@
 //! `pwfcctl experiment onoff`: the paper's on-sky experiment against the
 //! running daemon, through its control socket and PREFIX/trs/metrics.
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use plumbing::client::Client;
 use protocol::services::ControllerMode as Controller;
 use report::{write_onoff, OnOff, Row};
@@ -47,8 +47,7 @@ pub fn onoff_live(client: &mut Client, prefix: &str, a: &LiveOnOffArgs) -> anyho
     if !(a.wait_filter_s.is_finite() && a.wait_filter_s >= 0.0) {
         bail!("--wait-filter {}: a number of seconds ≥ 0", a.wait_filter_s);
     }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    plumbing::outputs::directory(&a.out, "--out")?;
     // SIGINT or SIGTERM end the blocks early; the daemon still gets its
     // mode and rebuild setting back.
     let signals = plumbing::signals::Watch::start()?;
@@ -279,6 +278,8 @@ pub fn onoff_live(client: &mut Client, prefix: &str, a: &LiveOnOffArgs) -> anyho
                 "filter": filter,
                 "settings": status.settings,
             }),
+            // The daemon's own estimate over its last second.
+            noise_nm: client.status().ok().and_then(|s| s.window.noise_nm),
         },
         &rows,
     )

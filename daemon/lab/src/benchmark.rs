@@ -9,7 +9,6 @@
 //! the OS's wake-up delays (camera published → frame in hand, and the camera's
 //! own clock wake-ups), which on a shared VM are not ours to fix.
 
-use anyhow::Context;
 use config::{Config, PupilShape};
 use hdrhistogram::Histogram;
 use protocol::hardware::{AoHardware, HardwareError, LightSource, WfsGeometry};
@@ -388,8 +387,7 @@ pub fn run(base: &Config, args: &BenchmarkArgs) -> anyhow::Result<()> {
     );
     let json = serde_json::to_string_pretty(&out)?;
     if let Some(path) = &args.json {
-        std::fs::write(path, json.clone() + "\n")
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        plumbing::outputs::replace(path, (json.clone() + "\n").as_bytes())?;
     }
     println!("{}", serde_json::to_string(&out)?);
     Ok(())

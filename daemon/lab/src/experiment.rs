@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use config::{Config, Regularisation};
 use indicatif::{ProgressBar, ProgressStyle};
 use protocol::services::ControllerMode as Controller;
-use protocol::stat::Stat;
+use protocol::stat::{Stat, WhiteNoise};
 use report::{plots, write_csv, write_onoff, OnOff, Row};
 use rtc::filter::{train_with, Filter, PolRecord};
 use rtc::predictor::TrainingParams;
@@ -76,6 +76,8 @@ struct Lab {
     integrator: ControlLaw,
     /// SIGINT and SIGTERM end the experiment at the next frame.
     signals: plumbing::signals::Watch,
+    /// The measurement noise in the on/off blocks' POL.
+    noise: WhiteNoise,
 }
 
 impl Lab {
@@ -84,6 +86,7 @@ impl Lab {
         cfg.predictor.history = config::MAX_HISTORY; // room for any n a scan asks for
         let integrator = ControlLaw::from_config(&cfg).with_mix(0.0);
         let (hw, pipeline) = build(&cfg)?;
+        let pipeline_actuators = pipeline.actuators();
         let loop_step = LoopStep::new(pipeline.actuators());
         let progress = ProgressBar::new(total_frames);
         progress.set_style(
@@ -100,6 +103,7 @@ impl Lab {
             next_filter_id: 1,
             integrator,
             signals: plumbing::signals::Watch::start()?,
+            noise: WhiteNoise::new(pipeline_actuators),
         })
     }
 
@@ -139,6 +143,9 @@ impl Lab {
             let step = frame_record.step;
             if let Some(r) = record.as_deref_mut() {
                 r.push(self.pipeline.pol_nm());
+            }
+            if phase == "onoff" {
+                self.noise.push(self.pipeline.pol_nm());
             }
             let truth = frame_record.truth.unwrap_or_default();
             let discarded = i < discard;
@@ -246,6 +253,9 @@ pub struct IntegratorArgs {
     /// Leak of the comparison integrator (default loop.leak).
     #[arg(long = "integrator-leak")]
     pub leak: Option<f64>,
+    /// Tip/tilt gain of the comparison integrator (default loop.tt_gain).
+    #[arg(long = "integrator-tt-gain")]
+    pub tt_gain: Option<f64>,
 }
 
 impl IntegratorArgs {
@@ -255,19 +265,21 @@ impl IntegratorArgs {
         let mut c = cfg.clone();
         c.r#loop.gain = self.gain.unwrap_or(cfg.r#loop.gain);
         c.r#loop.leak = self.leak.unwrap_or(cfg.r#loop.leak);
+        c.r#loop.tt_gain = self.tt_gain.unwrap_or(cfg.r#loop.tt_gain);
         c.r#loop.allow_unstable = false;
         c.predictor.mix = 0.0;
         let problems: Vec<String> = c
             .validate()
             .into_iter()
-            .filter(|p| p.key == "loop.gain" || p.key == "loop.leak")
+            .filter(|p| ["loop.gain", "loop.leak", "loop.tt_gain"].contains(&p.key.as_str()))
             .map(|p| p.to_string())
             .collect();
         if !problems.is_empty() {
             bail!(
-                "--integrator-gain {} with --integrator-leak {} is not a stable integrator: {}",
+                "--integrator-gain {} with --integrator-leak {} and --integrator-tt-gain {} is not a stable integrator: {}",
                 c.r#loop.gain,
                 c.r#loop.leak,
+                c.r#loop.tt_gain,
                 problems.join("; ")
             );
         }
@@ -275,8 +287,215 @@ impl IntegratorArgs {
     }
 }
 
+/// The integrator the predictor is compared with.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default, clap::ValueEnum)]
+pub enum Baseline {
+    /// loop.gain, loop.tt_gain and loop.leak, or the --integrator-* values.
+    #[default]
+    Given,
+    /// The best integrator of a gain scan, then a tip/tilt-gain scan, run
+    /// on the same atmosphere just before the on/off blocks.
+    Best,
+}
+
+/// The integrator gains the best-baseline search tries (those beyond the
+/// configuration's stability limit are skipped), then the tip/tilt gains.
+pub const BASELINE_GAINS: [f64; 7] = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
+pub const BASELINE_TT_GAINS: [f64; 5] = [0.2, 0.3, 0.4, 0.5, 0.6];
+
+/// One integrator of a gain scan, on its stretch of the atmosphere.
+#[derive(Clone, Debug, Serialize)]
+pub struct IntegratorPoint {
+    pub gain: f64,
+    pub tt_gain: f64,
+    pub leak: f64,
+    pub median_nm: f64,
+    pub std_nm: f64,
+    /// Median true residual over the pupil, tip/tilt removed.
+    pub true_no_tt_nm: f64,
+    pub stable: bool,
+    pub note: String,
+}
+
+impl Lab {
+    /// Run the integrator with `law` for `frames` (the first `discard`
+    /// left out) and measure it. A point that diverged (clipped actuators,
+    /// or a median over twice `reference_nm`) is marked unstable and the
+    /// integrators are zeroed after it.
+    fn integrator_point(
+        &mut self,
+        law: ControlLaw,
+        base: Setting,
+        frames: u64,
+        discard: u64,
+        reference_nm: f64,
+    ) -> anyhow::Result<IntegratorPoint> {
+        self.integrator = law;
+        let start = self.rows.len();
+        let (mut kept, clipped) = self.block(
+            frames,
+            "baseline",
+            Controller::Integrator,
+            base,
+            discard,
+            None,
+        )?;
+        let s = Stat::of(&mut kept);
+        let true_no_tt = Stat::of(
+            &mut self.rows[start..]
+                .iter()
+                .filter(|r| !r.discarded)
+                .map(|r| r.true_no_tt_nm)
+                .collect::<Vec<_>>(),
+        )
+        .median;
+        let stable = s.median.is_finite() && s.median < 2.0 * reference_nm && clipped == 0;
+        if !stable {
+            self.pipeline.reset();
+        }
+        Ok(IntegratorPoint {
+            gain: law.gain,
+            tt_gain: law.tip_tilt.gain,
+            leak: law.leak,
+            median_nm: s.median,
+            std_nm: s.std,
+            true_no_tt_nm: true_no_tt,
+            stable,
+            note: if stable {
+                String::new()
+            } else {
+                format!(
+                    "diverged: median {:.0} nm, {clipped} actuators clipped",
+                    s.median
+                )
+            },
+        })
+    }
+
+    /// Scan the integrator's `values` of gain (`tt` false) or tip/tilt gain,
+    /// the other settings as `around`; values beyond the stability limit
+    /// the configuration states are skipped with a note.
+    fn integrator_scan(
+        &mut self,
+        cfg: &Config,
+        around: IntegratorArgs,
+        (tt, values): (bool, &[f64]),
+        base: Setting,
+        frames: u64,
+        discard: u64,
+    ) -> anyhow::Result<Vec<IntegratorPoint>> {
+        let mut points: Vec<IntegratorPoint> = Vec::new();
+        for &v in values {
+            let args = if tt {
+                IntegratorArgs {
+                    tt_gain: Some(v),
+                    ..around
+                }
+            } else {
+                IntegratorArgs {
+                    gain: Some(v),
+                    ..around
+                }
+            };
+            let law = match args.resolve(cfg) {
+                Ok(l) => l,
+                Err(e) => {
+                    tracing::info!("integrator scan: {v} skipped: {e:#}");
+                    continue;
+                }
+            };
+            let reference = points
+                .iter()
+                .filter(|p| p.stable)
+                .map(|p| p.median_nm)
+                .fold(f64::INFINITY, f64::min);
+            let p = self.integrator_point(law, base, frames, discard, reference)?;
+            tracing::info!(
+                "integrator g = {}, tip/tilt g = {}: median {:.1} nm{}",
+                p.gain,
+                p.tt_gain,
+                p.median_nm,
+                if p.stable { "" } else { " (diverged)" }
+            );
+            points.push(p);
+        }
+        Ok(points)
+    }
+
+    /// The best integrator on this atmosphere: the gain of lowest median
+    /// residual, then at that gain the tip/tilt gain of lowest median.
+    fn best_integrator(
+        &mut self,
+        cfg: &Config,
+        given: IntegratorArgs,
+        base: Setting,
+        frames: u64,
+        discard: u64,
+    ) -> anyhow::Result<(ControlLaw, Vec<IntegratorPoint>)> {
+        let mut points =
+            self.integrator_scan(cfg, given, (false, &BASELINE_GAINS), base, frames, discard)?;
+        let gain = best_point(&points)?.gain;
+        let at_gain = IntegratorArgs {
+            gain: Some(gain),
+            ..given
+        };
+        let tt = self.integrator_scan(
+            cfg,
+            at_gain,
+            (true, &BASELINE_TT_GAINS),
+            base,
+            frames,
+            discard,
+        )?;
+        points.extend(tt.iter().cloned());
+        let best = best_point(&tt)?;
+        let law = IntegratorArgs {
+            tt_gain: Some(best.tt_gain),
+            ..at_gain
+        }
+        .resolve(cfg)?;
+        Ok((law, points))
+    }
+}
+
+/// The stable point of lowest median residual.
+fn best_point(points: &[IntegratorPoint]) -> anyhow::Result<&IntegratorPoint> {
+    points
+        .iter()
+        .filter(|p| p.stable)
+        .min_by(|a, b| a.median_nm.total_cmp(&b.median_nm))
+        .ok_or_else(|| {
+            anyhow::anyhow!("no integrator of the scan held the loop: check the configuration")
+        })
+}
+
+/// The baseline scan as a Markdown table.
+fn integrator_table(points: &[IntegratorPoint], best: Option<&ControlLaw>) -> String {
+    let mut md = String::from(
+        "| gain | tip/tilt gain | leak | median (nm) | STD | true, tip/tilt removed (nm) | stable |\n|---|---|---|---|---|---|---|\n",
+    );
+    for p in points {
+        let chosen = best.is_some_and(|b| b.gain == p.gain && b.tip_tilt.gain == p.tt_gain);
+        md += &format!(
+            "| {}{} | {} | {} | {:.1} | {:.1} | {:.1} | {} |\n",
+            p.gain,
+            if chosen { " (chosen)" } else { "" },
+            p.tt_gain,
+            p.leak,
+            p.median_nm,
+            p.std_nm,
+            p.true_no_tt_nm,
+            if p.stable { "yes" } else { p.note.as_str() }
+        );
+    }
+    md
+}
+
 pub struct OnOffArgs {
     pub integrator: IntegratorArgs,
+    pub baseline: Baseline,
+    /// Frames per point of the best-baseline search.
+    pub baseline_frames: u64,
     pub out: PathBuf,
     pub paper: bool,
     pub blocks: u32,
@@ -322,13 +541,51 @@ pub fn onoff(
     let p = Setting::from_config(&cfg);
     let settle = 1000;
     let gather = p.training_frames as u64 + cfg.predictor.validation_frames as u64;
-    let total = settle + gather + a.blocks as u64 * a.block_frames;
+    let search = match a.baseline {
+        Baseline::Given => 0,
+        Baseline::Best => {
+            (BASELINE_GAINS.len() + BASELINE_TT_GAINS.len()) as u64 * a.baseline_frames
+        }
+    };
+    let total = settle + gather + search + a.blocks as u64 * a.block_frames;
     let mut lab = Lab::new(&cfg, total)?;
-    lab.integrator = a.integrator.resolve(&cfg)?;
+    let given = a.integrator.resolve(&cfg)?;
+    lab.integrator = given;
     let record = lab.close_and_gather(settle, gather, p)?;
     let filter = lab.train(&record, p)?;
     let meta = filter.meta.clone();
     lab.install(filter)?;
+    let (baseline_name, baseline_json) = match a.baseline {
+        Baseline::Given => {
+            lab.integrator = given;
+            (
+                "the integrator given (loop.gain, loop.tt_gain, loop.leak or --integrator-*)"
+                    .to_string(),
+                serde_json::json!({ "kind": "given", "gain": given.gain, "tt_gain": given.tip_tilt.gain, "leak": given.leak }),
+            )
+        }
+        Baseline::Best => {
+            let (best, points) =
+                lab.best_integrator(&cfg, a.integrator, p, a.baseline_frames, a.discard)?;
+            lab.integrator = best;
+            let table = integrator_table(&points, Some(&best));
+            plumbing::outputs::replace(
+                &a.out.join("baseline.md"),
+                format!(
+                    "# The best integrator before the on/off blocks\n\nA gain scan, then a tip/tilt-gain scan at the best gain, {} frames a point ({} left out after each change), on the atmosphere just before the blocks.\n\n{table}",
+                    a.baseline_frames, a.discard
+                )
+                .as_bytes(),
+            )?;
+            (
+                format!(
+                    "the best integrator of a gain scan on the same atmosphere before the blocks (baseline.md): g = {}, tip/tilt g = {}, leak {}",
+                    best.gain, best.tip_tilt.gain, best.leak
+                ),
+                serde_json::json!({ "kind": "best", "gain": best.gain, "tt_gain": best.tip_tilt.gain, "leak": best.leak, "scan": points }),
+            )
+        }
+    };
     for b in 0..a.blocks {
         let c = if b % 2 == 0 {
             Controller::Predictor
@@ -339,14 +596,19 @@ pub fn onoff(
     }
     lab.progress.finish_with_message("done");
     let title = format!(
-        "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, leak {}; integrator gain {}, leak {}",
+        "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, leak {}; integrator gain {}, tip/tilt gain {}, leak {} ({})",
         format!("{:?}", cfg.sim.mode).to_lowercase(),
         a.blocks,
         a.block_frames,
         cfg.r#loop.gain,
         cfg.r#loop.leak,
         lab.integrator.gain,
-        lab.integrator.leak
+        lab.integrator.tip_tilt.gain,
+        lab.integrator.leak,
+        match a.baseline {
+            Baseline::Given => "as given",
+            Baseline::Best => "the best of a scan",
+        }
     );
     let filter = format!(
         "Filter {}: horizon τ = {} frames, {}, validation {}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.",
@@ -381,8 +643,9 @@ pub fn onoff(
             l: p.training_frames,
             alpha_relative: p.training.alpha_relative,
             discard_per_switch: a.discard,
-            notes: filter,
-            json: serde_json::json!({ "filter": meta }),
+            notes: format!("{filter} The integrator is {baseline_name}."),
+            json: serde_json::json!({ "filter": meta, "baseline": baseline_json }),
+            noise_nm: lab.noise.rms(),
         },
         &lab.rows,
     )?;
@@ -401,6 +664,10 @@ pub enum ScanParam {
     L,
     /// The prediction horizon τ in frames.
     Tau,
+    /// The integrator's gain g (integrator only: no predictor is trained).
+    Gain,
+    /// The integrator's tip/tilt gain (integrator only).
+    TtGain,
 }
 
 pub struct ScanArgs {
@@ -411,6 +678,64 @@ pub struct ScanArgs {
     pub both_regularisations: bool,
     pub point_frames: u64,
     pub discard: u64,
+}
+
+/// `scan --param gain | tt-gain`: the integrator alone at each value (the
+/// other settings as configured or given), on one continuous atmosphere.
+fn scan_integrator(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
+    let tt = a.param == ScanParam::TtGain;
+    let base = Setting::from_config(cfg);
+    let total = 1000 + a.values.len() as u64 * a.point_frames;
+    let mut lab = Lab::new(cfg, total)?;
+    lab.integrator = a.integrator.resolve(cfg)?;
+    lab.block(1000, "settle", Controller::Integrator, base, 1000, None)?;
+    let points = lab.integrator_scan(
+        cfg,
+        a.integrator,
+        (tt, &a.values),
+        base,
+        a.point_frames,
+        a.discard,
+    )?;
+    lab.progress.finish_with_message("done");
+    let best = best_point(&points).ok();
+    let label = if tt { "tip/tilt gain" } else { "gain" };
+    let md = format!(
+        "# Scan of the integrator's {label} ({} mode, {} frames a point, {} left out after each change)\n\n{}\n{}\n",
+        format!("{:?}", cfg.sim.mode).to_lowercase(),
+        a.point_frames,
+        a.discard,
+        integrator_table(&points, None),
+        match best {
+            Some(b) => format!("Best: g = {}, tip/tilt g = {}: {:.1} nm median.", b.gain, b.tt_gain, b.median_nm),
+            None => "No value held the loop.".into(),
+        }
+    );
+    plumbing::outputs::replace(&a.out.join("scan.md"), md.as_bytes())?;
+    plumbing::outputs::replace(
+        &a.out.join("scan.json"),
+        serde_json::to_string_pretty(&points)?.as_bytes(),
+    )?;
+    write_csv(&a.out.join("frames.csv"), &lab.rows)?;
+    let series = vec![(
+        "integrator",
+        points
+            .iter()
+            .filter(|p| p.stable)
+            .map(|p| (if tt { p.tt_gain } else { p.gain }, p.median_nm))
+            .collect::<Vec<_>>(),
+    )];
+    plots::scan(
+        &a.out.join("scan.png"),
+        &format!("Scan of the integrator's {label}"),
+        label,
+        false,
+        &series,
+    )
+    .map_err(|e| anyhow::anyhow!("scan plot: {e}"))?;
+    print!("{md}");
+    println!("wrote {}", a.out.display());
+    Ok(())
 }
 
 #[derive(Serialize)]
@@ -440,8 +765,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if a.values.is_empty() {
         bail!("--values needs at least one value");
     }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    plumbing::outputs::directory(&a.out, "--out")?;
+    if matches!(a.param, ScanParam::Gain | ScanParam::TtGain) {
+        return scan_integrator(cfg, a);
+    }
     let regs: Vec<Regularisation> = if a.both_regularisations {
         vec![Regularisation::Persistence, Regularisation::Zero]
     } else {
@@ -474,6 +801,7 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
                 ScanParam::N => p.training.history = value as usize,
                 ScanParam::L => p.training_frames = value as u32,
                 ScanParam::Tau => p.training.horizon = value,
+                ScanParam::Gain | ScanParam::TtGain => unreachable!("scanned by scan_integrator"),
             }
             let mut note = String::new();
             let score = match trained {
@@ -594,10 +922,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
             if r.note.is_empty() { "yes" } else { r.note.as_str() }
         );
     }
-    std::fs::write(a.out.join("scan.md"), &md)?;
-    std::fs::write(
-        a.out.join("scan.json"),
-        serde_json::to_string_pretty(&results)?,
+    plumbing::outputs::replace(&a.out.join("scan.md"), md.as_bytes())?;
+    plumbing::outputs::replace(
+        &a.out.join("scan.json"),
+        serde_json::to_string_pretty(&results)?.as_bytes(),
     )?;
     let mut series: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
     for reg in &regs {

@@ -8,7 +8,6 @@ use protocol::stat::Stat;
 use rtc::runner::{run_unpaced, FrameRecord};
 use serde::Serialize;
 use service::startup::build;
-use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
@@ -57,7 +56,7 @@ pub fn simulate(
         }
     }
     if let Some(path) = csv {
-        telemetry::outputs::file(path, "--csv").context("cannot write the CSV file")?;
+        plumbing::outputs::file(path, "--csv").context("cannot write the CSV file")?;
     }
     let (mut hw, mut pipeline) = build(cfg)?;
     let mut records: Vec<FrameRecord> = Vec::with_capacity(frames as usize);
@@ -148,29 +147,30 @@ fn print_table(s: &Summary) {
     );
 }
 
-fn write_csv(path: &Path, records: &[FrameRecord]) -> std::io::Result<()> {
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(
+fn write_csv(path: &Path, records: &[FrameRecord]) -> anyhow::Result<()> {
+    plumbing::outputs::write_with(path, |w| {
+        writeln!(
         w,
         "frame,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,open_loop_rms_nm,strehl_k,clipped_actuators,dark_subapertures,compute_ns"
     )?;
-    for r in records {
-        let t = r.truth.unwrap_or_default();
-        writeln!(
-            w,
-            "{},{},{},{},{},{},{},{},{}",
-            r.step.frame_counter,
-            r.step.residual_rms_nm,
-            t.residual_rms_nm,
-            t.residual_rms_no_tt_nm,
-            t.open_loop_rms_nm,
-            t.strehl_k,
-            r.step.clipped_actuators,
-            r.step.dark_subapertures,
-            r.step.compute_ns
-        )?;
-    }
-    w.flush()
+        for r in records {
+            let t = r.truth.unwrap_or_default();
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{},{},{}",
+                r.step.frame_counter,
+                r.step.residual_rms_nm,
+                t.residual_rms_nm,
+                t.residual_rms_no_tt_nm,
+                t.open_loop_rms_nm,
+                t.strehl_k,
+                r.step.clipped_actuators,
+                r.step.dark_subapertures,
+                r.step.compute_ns
+            )?;
+        }
+        Ok(())
+    })
 }
 
 /// `pwfcd train`: a filter from recorded or simulated POL, written to disk.

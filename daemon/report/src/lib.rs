@@ -9,11 +9,9 @@
 
 pub mod plots;
 
-use anyhow::Context;
 use protocol::services::ControllerMode as Controller;
 use protocol::stat::Stat;
 use serde::Serialize;
-use std::io::Write;
 use std::path::Path;
 
 /// One frame as the CSV records it (unpaced here, or from the live TRS
@@ -38,32 +36,30 @@ pub struct Row {
 
 /// Every frame as CSV (frames.csv).
 pub fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
-    let mut w = std::io::BufWriter::new(
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
-    );
-    writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
-    for r in rows {
-        writeln!(
-            w,
-            "{},{},{},{},{},{},{:e},{},{:.4},{:.4},{:.4},{:.5},{},{}",
-            r.frame,
-            r.phase,
-            r.controller.name(),
-            r.mix,
-            r.history,
-            r.training_frames,
-            r.alpha_relative,
-            r.filter_id,
-            r.residual_nm,
-            r.true_nm,
-            r.true_no_tt_nm,
-            r.strehl,
-            r.clipped,
-            u8::from(r.discarded)
-        )?;
-    }
-    w.flush()?;
-    Ok(())
+    plumbing::outputs::write_with(path, |w| {
+        writeln!(w, "frame,phase,controller,m,n,l,alpha_relative,filter_id,residual_rms_nm,true_residual_rms_nm,true_residual_rms_no_tt_nm,strehl_k,clipped_actuators,discarded")?;
+        for r in rows {
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{:e},{},{:.4},{:.4},{:.4},{:.5},{},{}",
+                r.frame,
+                r.phase,
+                r.controller.name(),
+                r.mix,
+                r.history,
+                r.training_frames,
+                r.alpha_relative,
+                r.filter_id,
+                r.residual_nm,
+                r.true_nm,
+                r.true_no_tt_nm,
+                r.strehl,
+                r.clipped,
+                u8::from(r.discarded)
+            )?;
+        }
+        Ok(())
+    })
 }
 
 /// One line of the paper's Table 1.
@@ -122,6 +118,9 @@ pub struct OnOff<'a> {
     pub notes: String,
     /// Fields merged into summary.json.
     pub json: serde_json::Value,
+    /// The WFS measurement noise in the residual (nm RMS over the
+    /// actuators, `protocol::stat::WhiteNoise`), where it was measured.
+    pub noise_nm: Option<f64>,
 }
 
 /// The on/off experiment's outputs from its frames (phase "onoff"): frames.csv,
@@ -171,17 +170,26 @@ pub fn write_onoff(r: &OnOff, rows: &[Row]) -> anyhow::Result<f64> {
         },
         r.notes
     );
-    std::fs::write(r.out.join("summary.md"), &md)?;
+    if let Some(n) = r.noise_nm {
+        let left = |m: f64| (m * m - n * n).max(0.0).sqrt();
+        md += &format!(
+            "\nThe WFS measurement noise in the residual is ≈ {n:.1} nm (the white part of the POL). Above it, the predictor leaves {:.1} nm and the integrator {:.1} nm: {:.1}% less.\n",
+            left(table[0].median_nm),
+            left(table[1].median_nm),
+            100.0 * (1.0 - left(table[0].median_nm) / left(table[1].median_nm))
+        );
+    }
+    plumbing::outputs::replace(&r.out.join("summary.md"), md.as_bytes())?;
     let mut json = serde_json::json!({
         "title": r.title, "table": table, "discarded_frames": discarded,
-        "improvement": improvement,
+        "improvement": improvement, "noise_nm": r.noise_nm,
     });
     if let (Some(j), serde_json::Value::Object(extra)) = (json.as_object_mut(), &r.json) {
         j.extend(extra.clone());
     }
-    std::fs::write(
-        r.out.join("summary.json"),
-        serde_json::to_string_pretty(&json)?,
+    plumbing::outputs::replace(
+        &r.out.join("summary.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
     )?;
     let residuals = |c: Controller| -> Vec<f64> { kept(c).iter().map(|r| r.residual_nm).collect() };
     plots::histograms(
@@ -207,4 +215,87 @@ pub fn write_onoff(r: &OnOff, rows: &[Row]) -> anyhow::Result<f64> {
     print!("{md}");
     println!("wrote {}", r.out.display());
     Ok(improvement)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report_font_found() -> bool {
+        plots::font_ready()
+    }
+
+    /// Every file of a report is written new and renamed into place: a link
+    /// another user planted at any of the names is replaced, its target
+    /// untouched; the figures are PNG files of the size drawn.
+    #[test]
+    fn a_report_never_writes_through_a_planted_link() {
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim");
+        std::fs::write(&victim, "precious").unwrap();
+        let names = [
+            "frames.csv",
+            "summary.md",
+            "summary.json",
+            "histogram.png",
+            "timeseries.png",
+        ];
+        for n in names {
+            std::os::unix::fs::symlink(&victim, dir.path().join(n)).unwrap();
+        }
+        let rows: Vec<Row> = (0..400)
+            .map(|i| Row {
+                frame: i,
+                phase: "onoff",
+                controller: if (i / 100) % 2 == 0 {
+                    Controller::Predictor
+                } else {
+                    Controller::Integrator
+                },
+                mix: 0.4,
+                history: 10,
+                training_frames: 1000,
+                alpha_relative: 1e-3,
+                filter_id: 1,
+                residual_nm: 30.0 + (i % 7) as f64,
+                true_nm: 120.0,
+                true_no_tt_nm: 110.0,
+                strehl: 0.8,
+                clipped: 0,
+                discarded: i % 100 < 10,
+            })
+            .collect();
+        let report = OnOff {
+            out: dir.path(),
+            title: "test".into(),
+            m: 0.4,
+            n: 10,
+            l: 1000,
+            alpha_relative: 1e-3,
+            discard_per_switch: 10,
+            notes: String::new(),
+            json: serde_json::json!({}),
+            noise_nm: Some(10.0),
+        };
+        write_onoff(&report, &rows).unwrap();
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+        // Plots are skipped without a font (their links then stay, not
+        // followed); the CSV and the tables are always written.
+        let drawn = report_font_found();
+        for n in names {
+            let meta = std::fs::symlink_metadata(dir.path().join(n)).unwrap();
+            if n.ends_with(".png") && !drawn {
+                continue;
+            }
+            assert!(meta.is_file(), "{n} is still a link");
+        }
+        if drawn {
+            // The PNG carries the size drawn (IHDR: width, height big-endian).
+            let png = std::fs::read(dir.path().join("histogram.png")).unwrap();
+            assert!(png.starts_with(b"\x89PNG"));
+            assert_eq!(&png[16..24], &[0, 0, 3, 132, 0, 0, 2, 48]);
+        } else {
+            println!("no TrueType font here: the figures were skipped, not checked");
+        }
+    }
 }

@@ -34,12 +34,20 @@ pub enum Commands {
     Service,
 }
 
+/// How long the mirror holds a command once the commands stop: then it is
+/// flattened. The loop commands every frame (1 ms at 1 kHz), open or closed;
+/// silence this long means its pwfcd hung or was killed, which it cannot
+/// answer itself (on every other ending its real-time thread sends a flat
+/// command, `rt::run`). Longer than this VM's worst stalls (tens of ms).
+pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
+
 /// The camera's counts as it runs, for status (read from other threads).
 #[derive(Default, Debug)]
 pub struct CameraCounters {
     pub frames: AtomicU64,
     pub frames_burst: AtomicU64,
     pub frames_lost: AtomicU64,
+    pub mirror_flattened_idle: AtomicU64,
 }
 
 impl CameraCounters {
@@ -48,6 +56,7 @@ impl CameraCounters {
             frames: self.frames.load(Ordering::Relaxed),
             frames_burst: self.frames_burst.load(Ordering::Relaxed),
             frames_lost: self.frames_lost.load(Ordering::Relaxed),
+            mirror_flattened_idle: self.mirror_flattened_idle.load(Ordering::Relaxed),
         }
     }
 }
@@ -60,6 +69,8 @@ pub struct ServeReport {
     pub counts: protocol::control::CameraStatus,
     /// How late the camera's clock wake-ups were, ns: the OS's jitter.
     pub wake_late: hdrhistogram::Histogram<u64>,
+    /// The mirror was flat when the camera stopped.
+    pub mirror_flat: bool,
 }
 
 /// Publish camera frames from `hw` at the frame rate until `stop`.
@@ -151,6 +162,9 @@ pub fn serve(
     };
     // The wire's commands as the hardware takes them (reused: no allocation per frame).
     let mut applied = MirrorCommand::flat(actuators);
+    // When the last command came (None: none yet), and the newest exposure.
+    let mut last_command: Option<std::time::Instant> = None;
+    let mut last_frame = 0u64;
     while !stop.load(Ordering::Relaxed) {
         if let Some(n) = faults.camera_panic {
             assert!(published < n, "test fault: camera-panic after {n} frames");
@@ -178,7 +192,24 @@ pub fn serve(
                 // first. Through a backlog the mirror holds the command it had
                 // when the stall began, as it did while those exposures were
                 // made; the loop's commands for them land before this slot's.
-                inputs.take(hw, stuck, &mut applied, &mut requested)?;
+                if inputs.take(hw, stuck, &mut applied, &mut requested)? > 0 {
+                    last_command = Some(std::time::Instant::now());
+                } else if last_command.is_some_and(|t| t.elapsed() > COMMAND_TIMEOUT)
+                    && !applied.is_flat()
+                {
+                    applied.flatten();
+                    applied.frame_counter = last_frame;
+                    applied.timestamp_ns = monotonic_ns();
+                    hw.apply_command(&applied)
+                        .map_err(|e| anyhow!("the mirrors refused a flat command: {e}"))?;
+                    counters
+                        .mirror_flattened_idle
+                        .fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        "no DM command for {} ms (the loop's pwfcd hung or was killed): the mirror is flattened",
+                        COMMAND_TIMEOUT.as_millis()
+                    );
+                }
             }
             let mut sample = publisher
                 .loan_uninit()
@@ -192,6 +223,7 @@ pub fn serve(
             };
             hw.read_frame(frame)
                 .map_err(|e| anyhow!("camera read-out failed: {e}"))?;
+            last_frame = frame.frame_counter;
             // A backlog's frames carry their slots' times, as a grabber stamps
             // a frame when it lands in the ring.
             frame.timestamp_ns = if back > 0 {
@@ -265,6 +297,7 @@ pub fn serve(
     Ok(ServeReport {
         counts: counters.status(),
         wake_late,
+        mirror_flat: applied.is_flat(),
     })
 }
 
@@ -289,23 +322,27 @@ struct Requested {
 
 impl Inputs {
     /// Apply every command and light-source request waiting: commands
-    /// reach the mirror model before the next exposure.
+    /// reach the mirror model before the next exposure. Returns how many
+    /// commands came.
     fn take(
         &mut self,
         hw: &mut dyn AoHardware,
         stuck: Option<usize>,
         applied: &mut MirrorCommand,
         requested: &mut Requested,
-    ) -> anyhow::Result<()> {
+    ) -> anyhow::Result<usize> {
+        let mut commands = 0;
         match self {
             Inputs::Ring(ring) => {
                 while let Some(r) = ring.pop(|h, values| apply(hw, h, values, stuck, applied)) {
                     r?;
+                    commands += 1;
                 }
             }
             Inputs::Service { dm, control } => {
                 while let Some(s) = dm.receive().map_err(|e| anyhow!("DM commands: {e:?}"))? {
                     apply(hw, s.user_header(), s.payload(), stuck, applied)?;
+                    commands += 1;
                 }
                 while let Some(s) = control
                     .receive()
@@ -326,7 +363,7 @@ impl Inputs {
                 }
             }
         }
-        Ok(())
+        Ok(commands)
     }
 }
 

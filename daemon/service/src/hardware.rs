@@ -43,6 +43,15 @@ pub fn run_hardware(cfg: &Config) -> anyhow::Result<()> {
     plumbing::signals::wait_for_stop(&stop)?;
     stop.store(true, Ordering::Relaxed);
     let report = join(serving, "camera")?;
-    tracing::info!(frames = report.counts.frames, "hardware stopped");
+    tracing::info!(
+        frames = report.counts.frames,
+        mirror = if report.mirror_flat {
+            "flat"
+        } else {
+            "not flat"
+        },
+        flattened_after_silence = report.counts.mirror_flattened_idle,
+        "hardware stopped"
+    );
     Ok(())
 }

@@ -168,7 +168,9 @@ impl Faults {
 /// Counters the RT thread keeps and the status line reads.
 #[derive(Default)]
 pub struct RtCounters {
-    /// Advances every turn of the RT loop, frame or no frame: the watchdog's pulse.
+    /// The monotonic time (ns) of the RT loop's last turn, frame or no
+    /// frame (it waits at most 20 ms for one): the watchdog's pulse, and
+    /// status's `rt_silent_s`.
     pub heartbeat: AtomicU64,
     /// Requests from the control server applied so far.
     pub requests_applied: AtomicU64,
@@ -325,11 +327,14 @@ fn open_ports(
 
 /// Run the hard-real-time loop on this thread until `stop` (or `max_frames`).
 ///
-/// A panic in the loop is caught here: it is logged, the mirrors are
+/// However the loop ends — a stop (signal, shutdown, another thread's
+/// failure), an error, or a panic, which is caught here — the mirrors are
 /// flattened (a zero command: the frozen last command would keep correcting
 /// an atmosphere that has moved on, a flat mirror is the state the optics
-/// are aligned for) and an error is returned, so the daemon exits non-zero
-/// and systemd's `Restart=on-failure` acts.
+/// are aligned for) and the log says why. An error or a panic is returned,
+/// so the daemon exits non-zero and systemd's `Restart=on-failure` acts. (A
+/// process killed outright cannot do this: the camera side flattens the
+/// mirror when the commands stop, `camera::COMMAND_TIMEOUT`.)
 pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Result<()> {
     crate::realtime::apply(&cfg.realtime);
     if ctx.gains.is_some() {
@@ -346,24 +351,33 @@ pub fn run(cfg: &Config, names: &ServiceNames, mut ctx: RtContext) -> anyhow::Re
     if let Some(h) = hooks {
         (h.end)();
     }
+    // The frame after the last one commanded, so that the mirror takes it
+    // as the newest command.
+    command.flatten();
+    command.timestamp_ns = monotonic_ns();
+    command.frame_counter = command.frame_counter.wrapping_add(1);
+    send(
+        &mut ctx.commands,
+        &ports,
+        &command.header(),
+        &command.actuators_nm,
+    );
+    ctx.stop.store(true, Ordering::Relaxed);
     match result {
-        Ok(r) => r,
+        Ok(Ok(())) => {
+            tracing::info!("the real-time loop stopped: mirrors flattened");
+            Ok(())
+        }
+        Ok(Err(e)) => {
+            tracing::error!("the real-time loop failed: mirrors flattened");
+            Err(e.context("the real-time loop failed; the mirrors were flattened"))
+        }
         Err(panic) => {
             let what = panic
                 .downcast_ref::<&str>()
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
-            command.flatten();
-            command.timestamp_ns = monotonic_ns();
-            command.frame_counter = ctx.counters.frames.load(Ordering::Relaxed);
-            send(
-                &mut ctx.commands,
-                &ports,
-                &command.header(),
-                &command.actuators_nm,
-            );
-            ctx.stop.store(true, Ordering::Relaxed);
             Err(anyhow!(
                 "the real-time thread panicked ({what}); the mirrors were flattened"
             ))
@@ -409,7 +423,7 @@ fn run_loop(
         (h.start)();
     }
     loop {
-        counters.heartbeat.fetch_add(1, Ordering::Relaxed);
+        counters.heartbeat.store(monotonic_ns(), Ordering::Relaxed);
         let frames_so_far = counters.frames.load(Ordering::Relaxed);
         match faults {
             Faults {

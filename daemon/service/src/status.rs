@@ -83,6 +83,7 @@ impl Sources {
             mode_running: running,
             mode_reason,
             loop_closed: st.loop_closed.load(Ordering::Relaxed),
+            rt_silent_s: self.rt_silent_s(),
             nominal_rate_hz: cfg.r#loop.frame_rate_hz,
             window,
             deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
@@ -103,6 +104,14 @@ impl Sources {
             worker,
             supervisor: self.supervisor.as_ref().map(|v| v.lock().unwrap().clone()),
             settings: settings(&cfg),
+        }
+    }
+
+    /// Seconds since the RT loop last turned (0 before its first turn).
+    pub fn rt_silent_s(&self) -> f64 {
+        match self.counters.heartbeat.load(Ordering::Relaxed) {
+            0 => 0.0,
+            beat => protocol::monotonic_ns().saturating_sub(beat) as f64 * 1e-9,
         }
     }
 

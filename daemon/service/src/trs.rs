@@ -16,7 +16,7 @@ use protocol::control::{LoopWindow, Percentiles};
 use protocol::services::{
     ControllerMode, FrameMetrics, Payload, ServiceNames, TelemetryHeader, Trs,
 };
-use protocol::stat::Stat;
+use protocol::stat::{Stat, WhiteNoise};
 use protocol::{monotonic_ns, CommandHeader};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -78,9 +78,10 @@ impl Latencies {
 
 /// Per-frame values over a window: the status line's, and the last second's
 /// that the control socket and systemd's STATUS= read.
-#[derive(Default)]
 struct Window {
     lat: Latencies,
+    /// The measurement noise in the POL (protocol::stat::WhiteNoise).
+    noise: WhiteNoise,
     residuals: Vec<f64>,
     truths: Vec<f64>,
     strehls: Vec<f64>,
@@ -90,6 +91,18 @@ struct Window {
 }
 
 impl Window {
+    fn new(actuators: usize) -> Window {
+        Window {
+            lat: Latencies::default(),
+            noise: WhiteNoise::new(actuators),
+            residuals: Vec::new(),
+            truths: Vec::new(),
+            strehls: Vec::new(),
+            frames: 0,
+            previous_camera: None,
+        }
+    }
+
     fn record(&mut self, m: &FrameMetrics) {
         self.lat.record(m, self.previous_camera);
         self.previous_camera = Some(m.header.timestamp_ns);
@@ -106,6 +119,7 @@ impl Window {
         self.residuals.clear();
         self.truths.clear();
         self.strehls.clear();
+        self.noise.clear();
         self.frames = 0;
     }
 
@@ -127,6 +141,7 @@ impl Window {
             residual_median_nm: r.median,
             residual_std_nm: r.std,
             true_residual_median_nm: finite(Stat::of(&mut self.truths).median),
+            noise_nm: self.noise.rms(),
             strehl_k_median: finite(Stat::of(&mut self.strehls).median),
             compute_us: us(&self.lat.compute),
             wake_up_us: us(&self.lat.wake),
@@ -176,19 +191,21 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
 
     let interval_ns = (cfg.realtime.status_interval_s * 1e9) as u64;
     let mut report = TrsReport::default();
-    let mut window = Window::default();
+    let mut window = Window::new(widths.actuators);
     let mut last_status = monotonic_ns();
     let mut last_cleanup = last_status;
     let mut filter_in_service = 0u64;
     let (mut last_change_logged, mut changes_unlogged) = (0u64, 0u64);
     let mut last: Option<FrameMetrics> = None;
-    let mut second = Window::default();
+    let mut second = Window::new(widths.actuators);
     let mut last_live = last_status;
     loop {
         let finished = stop.load(Ordering::Relaxed);
         let mut any = false;
         while let Some(r) = ring.pop(|t, values| {
             let v = TelemetryValues::split(values, widths);
+            window.noise.push(v.pol_nm);
+            second.noise.push(v.pol_nm);
             let published = ports.publish(t, &v);
             if let Some(w) = watch.as_mut() {
                 w.observe(t, &v, counters);
@@ -331,7 +348,12 @@ impl Ports {
 /// that window, rendered (protocol::render::log_line).
 fn status_line(seconds: f64, window: &mut Window, last: Option<&FrameMetrics>, sources: &Sources) {
     let (Some(last), true) = (last, window.frames > 0) else {
-        tracing::warn!("no frames from the camera in the last {seconds:.1} s");
+        let silent = sources.rt_silent_s();
+        if silent > protocol::control::RT_STALL_S {
+            tracing::error!("no frames in the last {seconds:.1} s: the real-time thread has not run for {silent:.1} s (hung), so the camera's frames are not read; under systemd its watchdog restarts pwfcd, otherwise restart it");
+        } else {
+            tracing::warn!("no frames from the camera in the last {seconds:.1} s");
+        }
         return;
     };
     let status = sources.status_over(window.summary(seconds, Some(last)));

@@ -60,11 +60,14 @@ fn checksum(matrix: &[f32], bias: &[f32]) -> String {
 /// matrices it was written with.
 ///
 /// The directory must be one another user cannot prepare
-/// ([`crate::outputs::trusted_dir`]), and the temporaries are new files
-/// ([`crate::outputs::create_new`]): a link planted at any of the names is
+/// ([`plumbing::outputs::trusted_dir`]), and the temporaries are new files
+/// ([`plumbing::outputs::create_new`]): a link planted at any of the names is
 /// refused, never written through.
 pub fn save(filter: &Filter, prefix: &Path) -> anyhow::Result<()> {
-    crate::outputs::trusted_dir(crate::outputs::parent_of(prefix), "the filter's directory")?;
+    plumbing::outputs::trusted_dir(
+        plumbing::outputs::parent_of(prefix),
+        "the filter's directory",
+    )?;
     let m = filter.meta.actuators as u64;
     let n = filter.meta.history as u64;
     let finals = [".npy", ".bias.npy", ".json"].map(|ext| with_suffix(prefix, ext));
@@ -79,7 +82,7 @@ pub fn save(filter: &Filter, prefix: &Path) -> anyhow::Result<()> {
             data_checksum: Some(checksum(&filter.matrix, &filter.bias)),
         };
         std::io::Write::write_all(
-            &mut crate::outputs::create_new(&temps[2])?,
+            &mut plumbing::outputs::create_new(&temps[2])?,
             serde_json::to_string_pretty(&file_meta)?.as_bytes(),
         )
         .with_context(|| format!("cannot write {}", temps[2].display()))?;

@@ -5,8 +5,8 @@
 //! its data from.
 //!
 //! Modules, each importing only those listed before it: [`fits`] (growing
-//! FITS tables over cfitsio), [`aot`], [`outputs`] (where and how files are
-//! written), [`inputs`] (how given files are read), [`npy`], [`rows`] (the row types),
+//! FITS tables over cfitsio), [`aot`], [`inputs`] (how given files are
+//! read; how they are written is `plumbing::outputs`), [`npy`], [`rows`] (the row types),
 //! [`pol`] (POL recordings as training records), [`filter_file`],
 //! [`record`] (the recorder).
 //!
@@ -20,7 +20,6 @@ pub mod filter_file;
 pub mod fits;
 pub mod inputs;
 pub mod npy;
-pub mod outputs;
 pub mod pol;
 pub mod record;
 pub mod rows;

@@ -5,9 +5,9 @@ use npyz::WriterBuilder;
 use std::path::Path;
 
 /// Write `data` (C order) as a float32 array of `shape` into a new file
-/// (never over one, never through a link: [`crate::outputs::create_new`]).
+/// (never over one, never through a link: [`plumbing::outputs::create_new`]).
 pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> anyhow::Result<()> {
-    let file = std::io::BufWriter::new(crate::outputs::create_new(path)?);
+    let file = std::io::BufWriter::new(plumbing::outputs::create_new(path)?);
     let mut w = npyz::WriteOptions::new()
         .default_dtype()
         .shape(shape)

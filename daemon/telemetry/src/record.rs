@@ -349,7 +349,7 @@ fn service_files(dir: &Path, stem: &str) -> anyhow::Result<Vec<PathBuf>> {
 /// system and the first `max` frames that both the slopes and the commands
 /// files hold (none where either is missing); the frames written.
 pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> {
-    crate::outputs::trusted_dir(dir, "pwfcd aot")?;
+    plumbing::outputs::trusted_dir(dir, "pwfcd aot")?;
     let slopes = service_files(dir, Source::Trs(Trs::Slopes).name())?;
     let commands = service_files(dir, Source::Trs(Trs::Commands).name())?;
     if slopes.is_empty() && commands.is_empty() && !dir.join("recording.json").exists() {
@@ -423,14 +423,38 @@ pub fn write_aot(cfg: &Config, dir: &Path, max: usize) -> anyhow::Result<usize> 
     Ok(sys.frame_numbers.len())
 }
 
-/// Write DIR/recording.json whole or not at all (a temporary file renamed).
-fn write_json(dir: &Path, json: &RecordingJson) -> anyhow::Result<()> {
+/// Room kept at the end of the first recording.json (spaces, which JSON
+/// ignores), so that the last one fits in place when the disk is full.
+const JSON_ROOM: usize = 64 * 1024;
+
+/// Write DIR/recording.json whole or not at all (a temporary file renamed),
+/// with `room` bytes of spaces after it.
+fn write_json(dir: &Path, json: &RecordingJson, room: usize) -> anyhow::Result<()> {
     let path = dir.join("recording.json");
-    crate::outputs::replace(
-        &path,
-        (serde_json::to_string_pretty(json)? + "\n").as_bytes(),
-    )
-    .with_context(|| format!("cannot write {}", path.display()))
+    let mut bytes = (serde_json::to_string_pretty(json)? + "\n").into_bytes();
+    if room > 0 {
+        bytes.resize(bytes.len() + room - 1, b' ');
+        bytes.push(b'\n');
+    }
+    plumbing::outputs::replace(&path, &bytes)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The last recording.json: written new, or, where that fails (a full
+/// disk), over the first one in the room it kept (compact if need be).
+fn write_last_json(dir: &Path, json: &RecordingJson) -> anyhow::Result<()> {
+    let Err(new) = write_json(dir, json, 0) else {
+        return Ok(());
+    };
+    let path = dir.join("recording.json");
+    let pretty = serde_json::to_string_pretty(json)? + "\n";
+    let compact = serde_json::to_string(json)? + "\n";
+    plumbing::outputs::overwrite_in_place(&path, pretty.as_bytes())
+        .or_else(|_| plumbing::outputs::overwrite_in_place(&path, compact.as_bytes()))
+        .map(|()| {
+            tracing::warn!(file = %path.display(), "{new:#}: recording.json rewritten in place instead");
+        })
+        .with_context(|| format!("{new:#}"))
 }
 
 /// What a recording in `dir` is made of: recording.json, aot.fits, and each
@@ -1181,9 +1205,9 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
     iox::init(&cfg.service, iox::Role::Reader)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    crate::outputs::trusted_dir(&args.out, "record --out")?;
+    plumbing::outputs::trusted_dir(&args.out, "record --out")?;
     // One recorder per directory, held until this process ends.
-    let _lock = crate::outputs::lock_dir(&args.out, "record --out")?;
+    let _lock = plumbing::outputs::lock_dir(&args.out, "record --out")?;
     let existing = recording_files(&args.out, &args.services)?;
     if !existing.is_empty() {
         let names: Vec<String> = existing
@@ -1201,7 +1225,7 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
             );
         }
         for p in &existing {
-            crate::outputs::remove_own(p)?;
+            plumbing::outputs::remove_own(p)?;
         }
         tracing::warn!(out = %args.out.display(), files = %names.join(", "), "--force: the recording that was there is removed");
     }
@@ -1270,6 +1294,7 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
             services: &started,
             ..json_base
         },
+        JSON_ROOM,
     )?;
     let limit = args.frames.unwrap_or(u64::MAX);
     let t0 = Instant::now();
@@ -1350,13 +1375,17 @@ pub fn record(cfg: &Config, args: &RecordArgs) -> anyhow::Result<Vec<ServiceReco
         }
         records.push(c.record);
     }
+    let ended = match &failure {
+        Some(e) => format!("{ended}: {e:#}"),
+        None => ended,
+    };
     let json = RecordingJson {
         ended: &ended,
         seconds: t0.elapsed().as_secs_f64(),
         services: &records,
         ..json_base
     };
-    if let Err(e) = write_json(&args.out, &json) {
+    if let Err(e) = write_last_json(&args.out, &json) {
         failure.get_or_insert(e);
     }
     // After a signal the recorder stops at once: `pwfcd aot DIR` writes it.

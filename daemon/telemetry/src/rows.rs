@@ -266,7 +266,7 @@ pub type Writer<R> = npyz::NpyWriter<R, BufWriter<File>>;
 
 pub fn writer<R: npyz::Serialize>(path: &Path, dtype: &npyz::DType) -> anyhow::Result<Writer<R>> {
     use npyz::WriterBuilder;
-    let file = crate::outputs::create_new(path)?;
+    let file = plumbing::outputs::create_new(path)?;
     npyz::WriteOptions::new()
         .dtype(dtype.clone())
         .writer(BufWriter::new(file))

@@ -109,12 +109,24 @@ pub fn temporary_beside(path: &Path) -> PathBuf {
 /// beside it ([`create_new`]), synced, then renamed over `path`. A stale
 /// temporary of this process's name (a crash) is removed first.
 pub fn replace(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    use std::io::Write;
+    write_with(path, |w| Ok(w.write_all(bytes)?))
+}
+
+/// [`replace`], streaming: `write` fills a buffered new temporary beside
+/// `path`, which is synced and renamed over it only if `write` succeeds
+/// (otherwise removed): a report or CSV is there whole or not at all.
+pub fn write_with(
+    path: &Path,
+    write: impl FnOnce(&mut dyn std::io::Write) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let tmp = temporary_beside(path);
     let _ = remove_own(&tmp);
     let written = (|| -> anyhow::Result<()> {
-        let mut f = create_new(&tmp)?;
-        f.write_all(bytes)
+        let mut w = std::io::BufWriter::new(create_new(&tmp)?);
+        write(&mut w).with_context(|| format!("cannot write {}", tmp.display()))?;
+        let f = w
+            .into_inner()
+            .map_err(|e| e.into_error())
             .with_context(|| format!("cannot write {}", tmp.display()))?;
         f.sync_all()
             .with_context(|| format!("cannot write {}", tmp.display()))?;
@@ -128,6 +140,41 @@ pub fn replace(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(&tmp);
         format!("cannot rename {} to {}", tmp.display(), path.display())
     })
+}
+
+/// Rewrite `path`, a regular file this process wrote, in place: `bytes`
+/// then spaces to its present length, synced. It needs no new block, so it
+/// works on a full disk where [`replace`] cannot; `bytes` must fit in the
+/// file (give it room when it is first written). Never through a link.
+pub fn overwrite_in_place(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .open(path)
+        .with_context(|| format!("cannot open {} to rewrite it", path.display()))?;
+    let meta = f
+        .metadata()
+        .with_context(|| format!("cannot inspect {}", path.display()))?;
+    if !meta.is_file() || meta.uid() != euid() {
+        bail!("{} is not a regular file of this user's", path.display());
+    }
+    let room = meta.len() as usize;
+    if bytes.len() > room {
+        bail!(
+            "{} has room for {room} bytes in place, not {}",
+            path.display(),
+            bytes.len()
+        );
+    }
+    let mut whole = bytes.to_vec();
+    if room > bytes.len() {
+        whole.resize(room - 1, b' ');
+        whole.push(b'\n');
+    }
+    f.write_all(&whole)
+        .and_then(|()| f.sync_all())
+        .with_context(|| format!("cannot rewrite {} in place", path.display()))
 }
 
 /// Remove `path` if it is a plain file or a link (never a directory);
@@ -289,5 +336,28 @@ mod tests {
         );
         drop(held);
         lock_dir(dir.path(), "record").unwrap();
+    }
+
+    /// An in-place rewrite keeps the file's length (spaces, then a newline),
+    /// never follows a link and refuses what does not fit.
+    #[test]
+    fn an_in_place_rewrite_fits_in_the_room_it_was_given() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("recording.json");
+        let mut first = b"{\"ended\": \"not yet\"}\n".to_vec();
+        first.resize(first.len() + 100, b' ');
+        replace(&path, &first).unwrap();
+        overwrite_in_place(&path, b"{\"ended\": \"an error\"}\n").unwrap();
+        let back = std::fs::read(&path).unwrap();
+        assert_eq!(back.len(), first.len());
+        let v: serde_json::Value = serde_json::from_slice(&back).unwrap();
+        assert_eq!(v["ended"], "an error");
+        assert!(overwrite_in_place(&path, &vec![b' '; first.len() + 1]).is_err());
+        let victim = dir.path().join("victim");
+        std::fs::write(&victim, "precious").unwrap();
+        let planted = dir.path().join("planted.json");
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+        assert!(overwrite_in_place(&planted, b"{}").is_err());
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
     }
 }
