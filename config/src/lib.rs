@@ -185,7 +185,7 @@ impl Config {
 
     /// Parse TOML text named `source` (for messages), apply overrides, validate.
     pub fn parse(text: &str, source: &str, overrides: &[String]) -> Result<Config, ConfigError> {
-        let config: Config = if overrides.is_empty() {
+        let mut config: Config = if overrides.is_empty() {
             toml::from_str(text).map_err(|e| syntax_error(text, source, &e))?
         } else {
             // The file on its own first: its own errors keep its name, line
@@ -203,6 +203,13 @@ impl Config {
                 message: with_retired_hint(e.message()),
             })?
         };
+        // An α given is a fixed α (the rule `with_setting` applies too),
+        // unless the same file or --set asks for the choice explicitly.
+        if gives(text, overrides, "predictor.alpha_relative")
+            && !gives(text, overrides, "predictor.choose_alpha")
+        {
+            config.predictor.choose_alpha = false;
+        }
         let problems = config.validate();
         if problems.is_empty() {
             Ok(config)
@@ -264,9 +271,13 @@ impl Config {
             .and_then(|t| t.as_table_mut())
             .expect("a section")
             .insert(name.to_string(), value);
-        let config: Config = table
+        let mut config: Config = table
             .try_into()
             .map_err(|e: toml::de::Error| refuse(e.message().to_string()))?;
+        // An α given is a fixed α: the worker stops choosing it.
+        if key == "predictor.alpha_relative" {
+            config.predictor.choose_alpha = false;
+        }
         let problems = config.validate();
         if problems.is_empty() {
             Ok(config)
@@ -340,6 +351,18 @@ impl Validator {
             why: why.into(),
         });
     }
+}
+
+/// Whether the file `text` or one of `overrides` sets `key` (`section.name`).
+fn gives(text: &str, overrides: &[String], key: &str) -> bool {
+    let in_file = text
+        .parse::<toml::Table>()
+        .ok()
+        .is_some_and(|t| lookup(&t, key).is_some());
+    in_file
+        || overrides
+            .iter()
+            .any(|o| o.split_once('=').is_some_and(|(k, _)| k.trim() == key))
 }
 
 /// `section.key` in a serialised configuration.

@@ -21,6 +21,9 @@ pub struct PredictorConfig {
     pub history: u32,
     pub training_frames: u32,
     pub alpha_relative: f64,
+    /// The worker chooses α itself by held-out validation among
+    /// `rtc::predictor::ALPHA_CHOICES` (`alpha_relative` is then unused).
+    pub choose_alpha: bool,
     pub horizon_frames: f64,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
@@ -45,6 +48,7 @@ impl Default for PredictorConfig {
             history: 10,
             training_frames: 60000,
             alpha_relative: 1e-3,
+            choose_alpha: true,
             horizon_frames: 0.0,
             regularisation: Regularisation::Persistence,
             remove_mean: false,

@@ -217,6 +217,8 @@ pub struct TurbulenceConfig {
     pub l0_m: f64,
     pub single_layer_wind_m_s: f64,
     pub wind_directions_deg: Vec<f64>,
+    /// Every layer's wind speed times this (the grid's ×0.5, ×1, ×2).
+    pub wind_scale: f64,
 }
 
 impl Default for TurbulenceConfig {
@@ -227,6 +229,7 @@ impl Default for TurbulenceConfig {
             l0_m: 20.0,
             single_layer_wind_m_s: 10.0,
             wind_directions_deg: Vec::new(),
+            wind_scale: 1.0,
         }
     }
 }
@@ -402,6 +405,13 @@ impl SimConfig {
             0.0,
             100.0,
             "wind speed of the single layer",
+        );
+        v.range(
+            "sim.turbulence.wind_scale",
+            t.wind_scale,
+            0.05,
+            10.0,
+            "every layer's wind speed is multiplied by it",
         );
         let layers = match t.profile {
             Profile::Kaon303 => 7,

@@ -521,3 +521,46 @@ fn the_configuration_page_is_generated_from_the_default() {
     }
     assert!(all.len() > 100, "{} keys", all.len());
 }
+
+/// The worker chooses α by default; an α an operator sets is fixed, and
+/// turning the choice back on is one setting.
+#[test]
+fn an_alpha_given_is_fixed_and_the_choice_comes_back_on_request() {
+    let cfg = Config::default();
+    assert!(cfg.predictor.choose_alpha);
+    let fixed = cfg
+        .with_setting("predictor.alpha_relative", toml::Value::Float(1e-4))
+        .unwrap();
+    assert!(!fixed.predictor.choose_alpha);
+    assert_eq!(fixed.predictor.alpha_relative, 1e-4);
+    let back = fixed
+        .with_setting("predictor.choose_alpha", toml::Value::Boolean(true))
+        .unwrap();
+    assert!(back.predictor.choose_alpha);
+    assert_eq!(back.predictor.alpha_relative, 1e-4);
+    // In a file or a --set, the same rule, unless the choice is asked for too.
+    let set = |o: &[&str]| {
+        Config::embedded(&o.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    };
+    assert!(
+        !set(&["predictor.alpha_relative=1e-4"])
+            .predictor
+            .choose_alpha
+    );
+    assert!(
+        set(&[
+            "predictor.alpha_relative=1e-4",
+            "predictor.choose_alpha=true"
+        ])
+        .predictor
+        .choose_alpha
+    );
+    let file = Config::parse("[predictor]\nalpha_relative = 1e-4\n", "f.toml", &[]).unwrap();
+    assert!(!file.predictor.choose_alpha);
+    assert!(
+        Config::parse("", "f.toml", &[])
+            .unwrap()
+            .predictor
+            .choose_alpha
+    );
+}

@@ -178,6 +178,32 @@ enum ExperimentKind {
         #[arg(long, default_value_t = 10000)]
         baseline_frames: u64,
     },
+    /// `onoff --baseline best` at each guide-star magnitude × wind scale:
+    /// one table (grid.md, grid.json) and one figure (grid.png). Long: about
+    /// a minute a cell at the defaults here.
+    Grid {
+        /// Output directory (one sub-directory a cell, grid.md, grid.json, grid.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// Guide-star V magnitudes.
+        #[arg(long, value_delimiter = ',', default_value = "6.5,8,10,12")]
+        magnitudes: Vec<f64>,
+        /// Wind speed factors (sim.turbulence.wind_scale).
+        #[arg(long, value_delimiter = ',', default_value = "0.5,1,2")]
+        wind_scales: Vec<f64>,
+        /// Blocks of each cell's on/off, starting with the predictor.
+        #[arg(long, default_value_t = 4)]
+        blocks: u32,
+        /// Frames per block.
+        #[arg(long, default_value_t = 10000)]
+        block_frames: u64,
+        /// Frames left out of the statistics after each switch.
+        #[arg(long, default_value_t = 500)]
+        discard: u64,
+        /// Frames per point of each cell's best-integrator search.
+        #[arg(long, default_value_t = 5000)]
+        baseline_frames: u64,
+    },
     /// Sweep m, α, n, l or τ (each point runs the predictor and then the
     /// integrator), or the integrator's gain or tip/tilt gain alone.
     Scan {
@@ -390,6 +416,33 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         discard: *discard,
                     };
                     experiment::onoff(&cfg, &args, user_mix, user_alpha)?;
+                }
+                ExperimentKind::Grid {
+                    out,
+                    magnitudes,
+                    wind_scales,
+                    blocks,
+                    block_frames,
+                    discard,
+                    baseline_frames,
+                } => {
+                    plumbing::outputs::directory(out, "--out")?;
+                    let defaults = config::PredictorConfig::default();
+                    let args = experiment::GridArgs {
+                        out: out.clone(),
+                        magnitudes: magnitudes.clone(),
+                        wind_scales: wind_scales.clone(),
+                        blocks: *blocks,
+                        block_frames: *block_frames,
+                        discard: *discard,
+                        baseline_frames: *baseline_frames,
+                    };
+                    experiment::grid(
+                        &cfg,
+                        &args,
+                        cfg.predictor.mix != defaults.mix,
+                        cfg.predictor.alpha_relative != defaults.alpha_relative,
+                    )?;
                 }
                 ExperimentKind::Scan {
                     out,

@@ -579,6 +579,10 @@ pub struct FilterStatus {
     #[serde(default)]
     pub training_segments: usize,
     pub alpha_relative: f64,
+    /// Where the build chose α itself (predictor.choose_alpha): each
+    /// relative α tried and its validation score; empty for an α given.
+    #[serde(default)]
+    pub alpha_curve: Vec<(f64, f64)>,
     /// The m the filter was trained for in closed loop (None: for x_{k+τ}).
     pub trained_for_mix: Option<f64>,
     /// Whether it is right for the law in force.

@@ -119,6 +119,22 @@ pub fn loop_state(s: &Status) -> String {
     }
 }
 
+/// How a filter's α came: "α = 1e-4 chosen by validation (1e-5: 0.612,
+/// …)" from the curve its build tried, or "α = 1e-3 as set" without one.
+pub fn alpha_choice(alpha_relative: f64, curve: &[(f64, f64)]) -> String {
+    if curve.is_empty() {
+        return format!("α = {alpha_relative:e} as set");
+    }
+    let tried: Vec<String> = curve
+        .iter()
+        .map(|(a, s)| format!("{a:e}: {s:.3}"))
+        .collect();
+    format!(
+        "α = {alpha_relative:e} chosen by validation ({})",
+        tried.join(", ")
+    )
+}
+
 /// What of the residual is measurement noise: "; of which ≈ N nm is WFS
 /// noise: M nm left to gain" (the residual and the noise add in quadrature).
 pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
@@ -218,13 +234,14 @@ pub fn table(s: &Status) -> String {
         "filter",
         match &s.filter {
             Some(f) => format!(
-                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}{}{}{})",
+                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}, {}{}{}{})",
                 f.id,
                 f.age_s,
                 f.build_seconds,
                 f.score,
                 f.history,
                 f.training_frames,
+                alpha_choice(f.alpha_relative, &f.alpha_curve),
                 if f.training_segments > 1 {
                     format!(" samples from {} gap-free segments", f.training_segments)
                 } else {

@@ -117,6 +117,10 @@ pub struct FilterMeta {
     /// α in nm² summed over the training frames (α_relative × mean diagonal of D Dᵀ).
     #[serde(deserialize_with = "nan_from_null")]
     pub alpha: f64,
+    /// Where the build chose α (predictor.choose_alpha): each relative α
+    /// that solved and its held-out validation score; empty for an α given.
+    #[serde(default)]
+    pub alpha_curve: Vec<(f64, f64)>,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
     /// The control law the filter was trained for, if any (closed-loop
@@ -146,6 +150,11 @@ fn one() -> usize {
 }
 
 impl FilterMeta {
+    /// How α came, in words (protocol::render::alpha_choice).
+    pub fn alpha_choice(&self) -> String {
+        protocol::render::alpha_choice(self.alpha_relative, &self.alpha_curve)
+    }
+
     /// Whether the filter is right for the loop running `law`: one trained
     /// for x_{k+τ} fits any law; one trained in closed loop only the loop it
     /// was trained (and validated) for.
@@ -339,6 +348,7 @@ impl Filter {
                 training_frames: 0,
                 horizon_frames: 0.0,
                 alpha_relative: f64::INFINITY,
+                alpha_curve: Vec::new(),
                 alpha: f64::INFINITY,
                 regularisation: Regularisation::Persistence,
                 remove_mean: false,
@@ -679,76 +689,131 @@ pub fn train_segments(
             }
         }
     }
-    let (f, factored, alpha, samples, segments_used) = if p.modes > 0 {
-        let (modal, samples, used) = crate::modal::train_pieces(&pieces, m, &mean, p, par)?;
-        let f = modal.basis.expand_with_persistence(modal.f.as_ref(), par);
-        let factored = Factored::new(modal.basis.modes.as_ref(), modal.f.as_ref(), p.block_modes);
-        (f, Some(factored), modal.alpha, samples, used)
-    } else {
-        let (normal, samples, used) =
-            normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
-        let (f, alpha) = solve(&normal, p)?;
-        (f, None, alpha, samples, used)
-    };
+    // One formation of the normal equations; with `choose_alpha` one
+    // factorisation and one validation per α of ALPHA_CHOICES, and the
+    // filter of the lowest held-out score is kept.
     let last_trained = match split_frame {
         0 => segments[split_segment - 1].last_frame(),
         o => segments[split_segment].first_frame + o as u64 - 1,
     };
-    let mn = m * p.history;
-    let matrix: Vec<f32> = (0..m)
-        .flat_map(|r| (0..mn).map(move |c| (r, c)))
-        .map(|(r, c)| f[(r, c)] as f32)
-        .collect();
-    if matrix.iter().any(|v| !v.is_finite()) {
-        return Err("the trained filter is not finite: raise the regularisation α".into());
-    }
-    // ŷ = F(h − 1⊗μ) + μ = F h + (μ − F(1⊗μ)); through a control law the
-    // mean needs (1 − a)/(g·m)·μ in place of μ (ControlLaw::mean_gain).
-    let mean_gain = p.law.map_or(1.0, |l| l.mean_gain());
-    let bias: Vec<f32> = (0..m)
-        .map(|r| {
-            (mean_gain * mean[r] - (0..mn).map(|c| f[(r, c)] * mean[c % m]).sum::<f64>()) as f32
-        })
-        .collect();
-    let mut filter = Filter {
-        meta: FilterMeta {
-            id,
-            built_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0.0, |d| d.as_secs_f64()),
-            build_seconds: 0.0,
-            actuators: m,
-            history: p.history,
-            training_frames: samples,
-            horizon_frames: p.law.map_or(p.horizon, |l| l.latency_frames),
-            alpha_relative: p.alpha_relative,
-            alpha,
-            regularisation: p.regularisation,
-            remove_mean: p.remove_mean,
-            law: p.law,
-            outputs_restricted: false,
-            trained_on: [segments[0].first_frame, last_trained],
-            training_segments: segments_used,
-            modes: p.modes,
-            block_modes: if p.modes > 0 { p.block_modes } else { 0 },
-            validation: Validation {
-                frames: 0,
-                filter_rms_nm: f64::NAN,
-                delay_rms_nm: f64::NAN,
-                score: f64::NAN,
-                integrator_rms_nm: None,
+    let built = |f: Mat<f64>,
+                 factored: Option<Factored>,
+                 alpha: f64,
+                 alpha_relative: f64,
+                 samples: usize,
+                 segments_used: usize|
+     -> Result<Filter, String> {
+        let mn = m * p.history;
+        let matrix: Vec<f32> = (0..m)
+            .flat_map(|r| (0..mn).map(move |c| (r, c)))
+            .map(|(r, c)| f[(r, c)] as f32)
+            .collect();
+        if matrix.iter().any(|v| !v.is_finite()) {
+            return Err("the trained filter is not finite: raise the regularisation α".into());
+        }
+        // ŷ = F(h − 1⊗μ) + μ = F h + (μ − F(1⊗μ)); through a control law the
+        // mean needs (1 − a)/(g·m)·μ in place of μ (ControlLaw::mean_gain).
+        let mean_gain = p.law.map_or(1.0, |l| l.mean_gain());
+        let bias: Vec<f32> = (0..m)
+            .map(|r| {
+                (mean_gain * mean[r] - (0..mn).map(|c| f[(r, c)] * mean[c % m]).sum::<f64>()) as f32
+            })
+            .collect();
+        let mut filter = Filter {
+            meta: FilterMeta {
+                id,
+                built_unix_s: 0.0,
+                build_seconds: 0.0,
+                actuators: m,
+                history: p.history,
+                training_frames: samples,
+                horizon_frames: p.law.map_or(p.horizon, |l| l.latency_frames),
+                alpha_relative,
+                alpha,
+                alpha_curve: Vec::new(),
+                regularisation: p.regularisation,
+                remove_mean: p.remove_mean,
+                law: p.law,
+                outputs_restricted: false,
+                trained_on: [segments[0].first_frame, last_trained],
+                training_segments: segments_used,
+                modes: p.modes,
+                block_modes: if p.modes > 0 { p.block_modes } else { 0 },
+                validation: Validation {
+                    frames: 0,
+                    filter_rms_nm: f64::NAN,
+                    delay_rms_nm: f64::NAN,
+                    score: f64::NAN,
+                    integrator_rms_nm: None,
+                },
             },
-        },
-        matrix,
-        bias,
-        head_reconstructor: Vec::new(),
-        factored,
+            matrix,
+            bias,
+            head_reconstructor: Vec::new(),
+            factored,
+        };
+        // Held-out frames: history may reach back into the training frames, targets may not.
+        if let Some(modes) = seen {
+            filter.restrict_outputs(modes);
+        }
+        filter.meta.validation = filter.validate_segments(segments, validation_frames, p.horizon);
+        Ok(filter)
     };
-    // Held-out frames: history may reach back into the training frames, targets may not.
-    if let Some(modes) = seen {
-        filter.restrict_outputs(modes);
-    }
-    filter.meta.validation = filter.validate_segments(segments, validation_frames, p.horizon);
+    let mut filter = if p.modes > 0 {
+        let (modal, samples, used) = crate::modal::train_pieces(&pieces, m, &mean, p, par)?;
+        let f = modal.basis.expand_with_persistence(modal.f.as_ref(), par);
+        let factored = Factored::new(modal.basis.modes.as_ref(), modal.f.as_ref(), p.block_modes);
+        built(
+            f,
+            Some(factored),
+            modal.alpha,
+            p.alpha_relative,
+            samples,
+            used,
+        )?
+    } else {
+        let (normal, samples, used) =
+            normal_over_pieces(&pieces, m, &mean, p, par).ok_or("no complete training sample")?;
+        let choices: &[f64] = if p.choose_alpha && validation_frames > 0 {
+            &crate::predictor::ALPHA_CHOICES
+        } else {
+            std::slice::from_ref(&p.alpha_relative)
+        };
+        let mut best: Option<Filter> = None;
+        let mut curve = Vec::with_capacity(choices.len());
+        let mut last_error = None;
+        for &alpha_relative in choices {
+            let pa = TrainingParams {
+                alpha_relative,
+                ..*p
+            };
+            let candidate = solve(&normal, &pa)
+                .and_then(|(f, alpha)| built(f, None, alpha, alpha_relative, samples, used));
+            match candidate {
+                Ok(c) => {
+                    let score = c.meta.validation.score;
+                    curve.push((alpha_relative, score));
+                    // NaN never wins (total_cmp puts it above every number).
+                    if best
+                        .as_ref()
+                        .is_none_or(|b| score.total_cmp(&b.meta.validation.score).is_lt())
+                    {
+                        best = Some(c);
+                    }
+                }
+                Err(e) => last_error = Some(e),
+            }
+        }
+        let mut f =
+            best.ok_or_else(|| last_error.unwrap_or_else(|| "no α to train with".into()))?;
+        if p.choose_alpha && validation_frames > 0 {
+            f.meta.alpha_curve = curve;
+        }
+        f
+    };
+    filter.meta.built_unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
     filter.meta.build_seconds = t0.elapsed().as_secs_f64();
     if validation_frames > 0 {
         let judged = filter.meta.validation.frames;
@@ -892,6 +957,69 @@ mod tests {
         // A piece too short for one sample adds nothing.
         let short = [&x[..4 * m]];
         assert!(normal_over_pieces(&short, m, &mean, &p, Par::Seq).is_none());
+    }
+
+    /// With `choose_alpha` a build keeps the α of lowest held-out score:
+    /// its curve equals the scores of separate builds at each α (each its
+    /// own formation, the slow way), its choice is their minimum, and the
+    /// filter it keeps is that build's, matrix and all.
+    #[test]
+    fn the_alpha_chosen_is_the_minimum_of_the_validation_curve() {
+        let m = 8;
+        // An AR(2) signal under strong white noise, 300 frames to train 128
+        // coefficients an output: unregularised, F fits the noise.
+        let mut x = sequence(m, 800);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for v in x.iter_mut() {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            *v += 20.0 * ((state % 2001) as f32 / 1000.0 - 1.0);
+        }
+        let segments = [PolRecord {
+            actuators: m,
+            first_frame: 0,
+            data: x,
+        }];
+        let fixed = |alpha: f64| TrainingParams {
+            max_score: 10.0,
+            ..TrainingParams::open_loop(16, 2.0, alpha)
+        };
+        let slow: Vec<(f64, f64, Vec<f32>)> = crate::predictor::ALPHA_CHOICES
+            .iter()
+            .map(|&a| {
+                let f = train_segments(&segments, &fixed(a), 500, 1, Par::Seq, None).unwrap();
+                assert!(f.meta.alpha_curve.is_empty(), "a given α has no curve");
+                (a, f.meta.validation.score, f.matrix)
+            })
+            .collect();
+        let chosen = train_segments(
+            &segments,
+            &TrainingParams {
+                choose_alpha: true,
+                ..fixed(f64::NAN)
+            },
+            500,
+            2,
+            Par::Seq,
+            None,
+        )
+        .unwrap();
+        println!("{}", chosen.meta.alpha_choice());
+        assert_eq!(chosen.meta.alpha_curve.len(), slow.len());
+        for ((a, s), (sa, ss, _)) in chosen.meta.alpha_curve.iter().zip(&slow) {
+            assert_eq!(a, sa);
+            assert!(
+                (s - ss).abs() < 1e-9 * ss.abs().max(1.0),
+                "α {a}: {s} vs {ss}"
+            );
+        }
+        let best = slow.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+        assert_eq!(chosen.meta.alpha_relative, best.0);
+        assert_eq!(chosen.matrix, best.2);
+        // The curve is not flat here: the choice mattered.
+        let worst = slow.iter().map(|s| s.1).fold(0.0, f64::max);
+        assert!(worst > best.1 * 1.01, "{:?}", chosen.meta.alpha_curve);
     }
 
     /// Closed-loop training over segments: each segment's lead-in (the

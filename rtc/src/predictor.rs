@@ -32,6 +32,9 @@ pub struct TrainingParams {
     pub horizon: f64,
     /// α relative to the mean diagonal of D Dᵀ.
     pub alpha_relative: f64,
+    /// Choose α among [`ALPHA_CHOICES`] by held-out validation instead
+    /// (`alpha_relative` is then unused; training in modes ignores it).
+    pub choose_alpha: bool,
     pub regularisation: Regularisation,
     /// Train on x − mean(x) and add the mean back (ŷ = F h + b).
     pub remove_mean: bool,
@@ -48,6 +51,11 @@ pub struct TrainingParams {
     /// its own modes' history ([`crate::modal::solve_blocks`]); 0: all together.
     pub block_modes: usize,
 }
+
+/// The relative α a build chooses among with `choose_alpha` (the scans of
+/// docs/science.md found the best between 1e-4 and 1e-3 on the simulated
+/// sky): one normal-equation formation, one factorisation each.
+pub const ALPHA_CHOICES: [f64; 4] = [1e-5, 1e-4, 1e-3, 1e-2];
 
 /// A causal rational filter y = (num/den)·x, den[0] = 1.
 struct Rational {
@@ -213,6 +221,7 @@ impl TrainingParams {
             history,
             horizon,
             alpha_relative,
+            choose_alpha: false,
             regularisation: Regularisation::Persistence,
             remove_mean: false,
             law: None,
@@ -230,6 +239,7 @@ impl TrainingParams {
             remove_mean: p.remove_mean,
             law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
             max_score: p.max_validation_score,
+            choose_alpha: p.choose_alpha && p.modes == 0,
             modes: p.modes as usize,
             block_modes: p.block_modes as usize,
             ..TrainingParams::open_loop(

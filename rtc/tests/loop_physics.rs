@@ -367,23 +367,18 @@ fn the_overlapped_runner_gives_the_frames_of_one_at_a_time() {
     }
 }
 
-/// The POL of `frames` frames of `hw` (after 200 to settle), in open loop
-/// (`closed` false: the POL is then the sensed open-loop wavefront) or
-/// closed with the configuration's integrator.
-fn pol_series(
-    hw: &mut SimulatedAo,
-    cal: &Calibration,
-    cfg: &Config,
-    closed: bool,
-    frames: u64,
-) -> Vec<Vec<f32>> {
+/// The POL of `frames` frames of a fresh simulator for `cfg` (after 200
+/// to settle), in open loop (`closed` false: the POL is then the sensed
+/// open-loop wavefront) or closed with the configuration's integrator.
+fn pol_series(cal: &Calibration, cfg: &Config, closed: bool, frames: u64) -> Vec<Vec<f32>> {
+    let mut hw = SimulatedAo::new(cfg);
     let mut p = Pipeline::new(cal.clone(), ControlLaw::from_config(cfg), 10);
     if !closed {
         p.open_loop();
     }
     let mut out = Vec::new();
     let mut k = 0;
-    run_unpaced(hw, &mut p, frames + 200, |_, p| {
+    run_unpaced(&mut hw, &mut p, frames + 200, |_, p| {
         if k >= 200 {
             out.push(p.pol_nm().to_vec());
         }
@@ -391,6 +386,15 @@ fn pol_series(
     })
     .unwrap();
     out
+}
+
+/// The noise variance `protocol::stat::WhiteNoise` estimates from `pol`.
+fn white_noise(pol: &[Vec<f32>]) -> f64 {
+    let mut w = protocol::stat::WhiteNoise::new(pol[0].len());
+    for f in pol {
+        w.push(f);
+    }
+    w.variance().unwrap()
 }
 
 /// The noise floor against the simulator's truth. With the same seed the
@@ -407,28 +411,14 @@ fn pol_series(
 /// +3 % and +20 %).
 #[test]
 fn the_noise_estimate_matches_the_simulators_noise() {
-    use protocol::stat::WhiteNoise;
     for magnitude in ["6.5", "10"] {
         let set = format!("sim.star.magnitude_v={magnitude}");
         let noisy_cfg = config(&[&set]);
         let clean_cfg = config(&[&set, "sim.noise=false"]);
-        let mut hw = SimulatedAo::new(&noisy_cfg);
-        let cal = Calibration::measure(&mut hw, &noisy_cfg).unwrap();
+        let cal = Calibration::measure(&mut SimulatedAo::new(&noisy_cfg), &noisy_cfg).unwrap();
         let frames = 4000;
-        let noisy = pol_series(
-            &mut SimulatedAo::new(&noisy_cfg),
-            &cal,
-            &noisy_cfg,
-            false,
-            frames,
-        );
-        let clean = pol_series(
-            &mut SimulatedAo::new(&clean_cfg),
-            &cal,
-            &clean_cfg,
-            false,
-            frames,
-        );
+        let noisy = pol_series(&cal, &noisy_cfg, false, frames);
+        let clean = pol_series(&cal, &clean_cfg, false, frames);
         let (mut sum, mut count, mut pol2) = (0.0, 0usize, 0.0);
         for (a, b) in noisy.iter().zip(&clean) {
             for (x, y) in a.iter().zip(b) {
@@ -438,23 +428,8 @@ fn the_noise_estimate_matches_the_simulators_noise() {
             }
         }
         let truth = sum / count as f64;
-        let mut w = WhiteNoise::new(noisy[0].len());
-        for f in &noisy {
-            w.push(f);
-        }
-        let estimate = w.variance().unwrap();
-        let closed = pol_series(
-            &mut SimulatedAo::new(&noisy_cfg),
-            &cal,
-            &noisy_cfg,
-            true,
-            frames,
-        );
-        let mut wc = WhiteNoise::new(closed[0].len());
-        for f in &closed {
-            wc.push(f);
-        }
-        let in_closed_loop = wc.variance().unwrap();
+        let estimate = white_noise(&noisy);
+        let in_closed_loop = white_noise(&pol_series(&cal, &noisy_cfg, true, frames));
         println!(
             "V = {magnitude}: noise {:.2} nm RMS (truth), {:.2} nm estimated open loop, {:.2} nm closed loop; open-loop POL {:.0} nm RMS",
             truth.sqrt(),

@@ -169,7 +169,7 @@ pub fn layers(cfg: &TurbulenceConfig, mut random_direction: impl FnMut() -> f64)
         .map(|(i, &(alt_km, w, v))| Layer {
             altitude_m: alt_km * 1e3,
             cn2_fraction: w,
-            wind_speed_m_s: v,
+            wind_speed_m_s: v * cfg.wind_scale,
             wind_direction_rad: match cfg.wind_directions_deg.get(i) {
                 Some(deg) => deg.to_radians(),
                 None => random_direction(),

@@ -226,10 +226,10 @@ impl Lab {
         let filter = train_with(&window, p, validation, id, faer::Par::rayon(0), Some(seen))
             .map_err(|e| anyhow::anyhow!(e))?;
         tracing::info!(
-            "filter {id}: n = {}, l = {}, α = {:e} ({:.3e} nm²), built in {:.1} s, validation {}",
+            "filter {id}: n = {}, l = {}, {} ({:.3e} nm²), built in {:.1} s, validation {}",
             p.history,
             filter.meta.training_frames,
-            p.alpha_relative,
+            filter.meta.alpha_choice(),
             filter.meta.alpha,
             filter.meta.build_seconds,
             filter.meta.validation.describe()
@@ -521,7 +521,16 @@ pub fn onoff(
     if !user_set_mix {
         cfg.predictor.mix = if paper { PAPER_MIX } else { BEST_MIX };
     }
-    if !user_set_alpha {
+    if user_set_alpha {
+        // An α given is a fixed α (as pwfcctl set predictor.alpha_relative).
+        if cfg.predictor.choose_alpha {
+            tracing::info!(
+                alpha_relative = cfg.predictor.alpha_relative,
+                "α given: the build uses it instead of choosing (predictor.choose_alpha off)"
+            );
+        }
+        cfg.predictor.choose_alpha = false;
+    } else {
         cfg.predictor.alpha_relative = if paper {
             PAPER_ALPHA_RELATIVE
         } else {
@@ -633,7 +642,7 @@ pub fn onoff(
         meta.alpha,
         meta.alpha_relative,
         meta.build_seconds
-    );
+    ) + &format!(" {}.", meta.alpha_choice());
     write_onoff(
         &OnOff {
             out: &a.out,
@@ -641,7 +650,7 @@ pub fn onoff(
             m: cfg.predictor.mix,
             n: p.training.history as u32,
             l: p.training_frames,
-            alpha_relative: p.training.alpha_relative,
+            alpha_relative: meta.alpha_relative,
             discard_per_switch: a.discard,
             notes: format!("{filter} The integrator is {baseline_name}."),
             json: serde_json::json!({ "filter": meta, "baseline": baseline_json }),
@@ -650,6 +659,201 @@ pub fn onoff(
         &lab.rows,
     )?;
     Ok(())
+}
+
+pub struct GridArgs {
+    pub out: PathBuf,
+    pub magnitudes: Vec<f64>,
+    pub wind_scales: Vec<f64>,
+    /// Each cell's on/off: blocks, frames a block, frames left out after a
+    /// switch, frames a point of the best-baseline search.
+    pub blocks: u32,
+    pub block_frames: u64,
+    pub discard: u64,
+    pub baseline_frames: u64,
+}
+
+/// One cell of the grid, read back from its on/off report.
+#[derive(Serialize)]
+struct GridCell {
+    magnitude_v: f64,
+    wind_scale: f64,
+    predictor_nm: f64,
+    integrator_nm: f64,
+    /// The best integrator of the cell's own scan.
+    integrator_gain: f64,
+    integrator_tt_gain: f64,
+    gain_percent: f64,
+    noise_nm: Option<f64>,
+    predictor_true_nm: f64,
+    integrator_true_nm: f64,
+    alpha_relative: f64,
+    validation_score: f64,
+    note: String,
+}
+
+/// `pwfcd experiment grid`: `onoff --baseline best` at every guide-star
+/// magnitude × wind scale, each in its own directory, then one table
+/// (grid.md, grid.json) and one figure (grid.png).
+pub fn grid(
+    cfg: &Config,
+    a: &GridArgs,
+    user_set_mix: bool,
+    user_set_alpha: bool,
+) -> anyhow::Result<()> {
+    if a.magnitudes.is_empty() || a.wind_scales.is_empty() {
+        bail!("--magnitudes and --wind-scales need at least one value each");
+    }
+    plumbing::outputs::directory(&a.out, "--out")?;
+    // SIGINT or SIGTERM stop the cell that runs (its Lab sees them too) and the grid.
+    let watch = plumbing::signals::Watch::start()?;
+    let t0 = std::time::Instant::now();
+    let mut cells = Vec::new();
+    for &v in &a.magnitudes {
+        for &w in &a.wind_scales {
+            let mut c = cfg.clone();
+            c.sim.star.magnitude_v = v;
+            c.sim.turbulence.wind_scale = w;
+            let problems = c.validate();
+            if !problems.is_empty() {
+                let why: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
+                bail!("V = {v}, wind ×{w}: {}", why.join("; "));
+            }
+            let dir = a.out.join(format!("V{v}-wind{w}"));
+            plumbing::outputs::directory(&dir, "--out")?;
+            tracing::info!(magnitude_v = v, wind_scale = w, dir = %dir.display(), "grid cell");
+            let args = OnOffArgs {
+                integrator: IntegratorArgs::default(),
+                baseline: Baseline::Best,
+                baseline_frames: a.baseline_frames,
+                out: dir.clone(),
+                paper: false,
+                blocks: a.blocks,
+                block_frames: a.block_frames,
+                discard: a.discard,
+            };
+            let cell = match onoff(&c, &args, user_set_mix, user_set_alpha) {
+                Ok(()) => read_cell(&dir, v, w)?,
+                Err(e) => {
+                    // A signal ends the grid; anything else is the cell's result.
+                    if watch.stopping() {
+                        return Err(e);
+                    }
+                    GridCell {
+                        magnitude_v: v,
+                        wind_scale: w,
+                        predictor_nm: f64::NAN,
+                        integrator_nm: f64::NAN,
+                        integrator_gain: f64::NAN,
+                        integrator_tt_gain: f64::NAN,
+                        gain_percent: f64::NAN,
+                        noise_nm: None,
+                        predictor_true_nm: f64::NAN,
+                        integrator_true_nm: f64::NAN,
+                        alpha_relative: f64::NAN,
+                        validation_score: f64::NAN,
+                        note: format!("{e:#}"),
+                    }
+                }
+            };
+            cells.push(cell);
+        }
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let mut md = format!(
+        "# The grid: the predictor against the best integrator\n\n`pwfcd experiment grid` in {:.0} s ({:.1} min): each cell is `experiment onoff --baseline best` ({} blocks of {} frames, {} left out after each switch, {} frames a point of the integrator's scan) in its own directory. Residuals are medians of the per-frame SHWFS residual RMS; *true* is the simulator's, tip/tilt removed; *noise* the WFS measurement noise in the residual (the POL's white part).\n\n| V | wind | best integrator (g, tt g) | integrator (nm) | predictor (nm) | gain | noise (nm) | true pred. / integ. (nm) | α chosen (score) | note |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        seconds,
+        seconds / 60.0,
+        a.blocks,
+        a.block_frames,
+        a.discard,
+        a.baseline_frames
+    );
+    for c in &cells {
+        md += &format!(
+            "| {} | ×{} | {}, {} | {:.1} | {:.1} | {:+.1}% | {} | {:.1} / {:.1} | {:e} ({:.3}) | {} |\n",
+            c.magnitude_v,
+            c.wind_scale,
+            c.integrator_gain,
+            c.integrator_tt_gain,
+            c.integrator_nm,
+            c.predictor_nm,
+            -c.gain_percent,
+            c.noise_nm.map_or("n/a".into(), |n| format!("{n:.1}")),
+            c.predictor_true_nm,
+            c.integrator_true_nm,
+            c.alpha_relative,
+            c.validation_score,
+            c.note
+        );
+    }
+    md += "\n*gain*: the predictor's median against the best integrator's (negative: lower). A cell where it is positive is a cell where this predictor loses: the daemon's supervisor would put the integrator back there (the lab runs no supervisor).\n";
+    plumbing::outputs::replace(&a.out.join("grid.md"), md.as_bytes())?;
+    plumbing::outputs::replace(
+        &a.out.join("grid.json"),
+        serde_json::to_string_pretty(&serde_json::json!({ "seconds": seconds, "cells": cells }))?
+            .as_bytes(),
+    )?;
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for &w in &a.wind_scales {
+        let of = |f: &dyn Fn(&GridCell) -> f64| -> Vec<(f64, f64)> {
+            cells
+                .iter()
+                .filter(|c| c.wind_scale == w && f(c).is_finite())
+                .map(|c| (c.magnitude_v, f(c)))
+                .collect()
+        };
+        series.push((format!("predictor, wind ×{w}"), of(&|c| c.predictor_nm)));
+        series.push((
+            format!("best integrator, wind ×{w}"),
+            of(&|c| c.integrator_nm),
+        ));
+        series.push((
+            format!("noise, wind ×{w}"),
+            of(&|c| c.noise_nm.unwrap_or(f64::NAN)),
+        ));
+    }
+    let borrowed: Vec<(&str, Vec<(f64, f64)>)> = series
+        .iter()
+        .map(|(n, s)| (n.as_str(), s.clone()))
+        .collect();
+    plots::scan(
+        &a.out.join("grid.png"),
+        "The predictor and the best integrator by guide-star magnitude",
+        "guide star V magnitude",
+        false,
+        &borrowed,
+    )
+    .map_err(|e| anyhow::anyhow!("grid plot: {e}"))?;
+    print!("{md}");
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// A grid cell from its on/off directory's summary.json.
+fn read_cell(dir: &std::path::Path, v: f64, w: f64) -> anyhow::Result<GridCell> {
+    let path = dir.join("summary.json");
+    let j: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?,
+    )
+    .with_context(|| format!("{} is not JSON", path.display()))?;
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let table = &j["table"];
+    Ok(GridCell {
+        magnitude_v: v,
+        wind_scale: w,
+        predictor_nm: f(&table[0]["median_nm"]),
+        integrator_nm: f(&table[1]["median_nm"]),
+        integrator_gain: f(&j["baseline"]["gain"]),
+        integrator_tt_gain: f(&j["baseline"]["tt_gain"]),
+        gain_percent: 100.0 * f(&j["improvement"]),
+        noise_nm: j["noise_nm"].as_f64(),
+        predictor_true_nm: f(&table[0]["true_median_no_tt_nm"]),
+        integrator_true_nm: f(&table[1]["true_median_no_tt_nm"]),
+        alpha_relative: f(&j["filter"]["alpha_relative"]),
+        validation_score: f(&j["filter"]["validation"]["score"]),
+        note: String::new(),
+    })
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
@@ -769,6 +973,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if matches!(a.param, ScanParam::Gain | ScanParam::TtGain) {
         return scan_integrator(cfg, a);
     }
+    // A scan studies the settings it is given: α stays as configured.
+    let mut cfg = cfg.clone();
+    cfg.predictor.choose_alpha = false;
+    let cfg = &cfg;
     let regs: Vec<Regularisation> = if a.both_regularisations {
         vec![Regularisation::Persistence, Regularisation::Zero]
     } else {

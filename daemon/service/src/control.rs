@@ -740,6 +740,12 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
                 "the loop runs the new law from the next frame; the filter in service (trained for x_{k+τ}) still fits"
             }
         }
+        RuntimeEffect::Filter
+            if key == "predictor.alpha_relative" && cfg.predictor.choose_alpha =>
+        {
+            s.sources.worker.update(&new, true);
+            "α is fixed from now on (predictor.choose_alpha is now false: pwfcctl set predictor.choose_alpha true gives the choice back); a rebuild with it started, the filter in service stays until the new one validates"
+        }
         RuntimeEffect::Filter => {
             s.sources.worker.update(&new, true);
             "a rebuild with the new training settings started; the filter in service stays until the new one validates"

@@ -63,6 +63,7 @@ impl Sources {
                 training_frames: m.training_frames,
                 training_segments: m.training_segments,
                 alpha_relative: m.alpha_relative,
+                alpha_curve: m.alpha_curve.clone(),
                 trained_for_mix: m.law.map(|l| l.mix),
                 fits: m.fits(&law),
                 validation: m.validation.describe(),

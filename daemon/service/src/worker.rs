@@ -499,14 +499,15 @@ fn train_loop(
                     String::new()
                 } else {
                     format!(
-                        ", trained on {} samples from {} gap-free segment{}",
+                        ", trained on {} samples from {} gap-free segment{}, {}",
                         f.meta.training_frames,
                         f.meta.training_segments,
                         if f.meta.training_segments == 1 {
                             ""
                         } else {
                             "s"
-                        }
+                        },
+                        f.meta.alpha_choice()
                     )
                 };
                 let message = format!(
