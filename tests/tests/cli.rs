@@ -396,6 +396,71 @@ fn onoff_experiment_writes_its_outputs() {
 /// per-frame CSV; on the noise-free bench the closed-loop-trained predictor
 /// (n = 2, l = 20 000) beats the integrator at m = 0.5 and 1, and nothing is
 /// called unstable.
+/// `experiment grid`: one on/off against the best integrator a cell, in its
+/// own directory, and one table. On the noise-free bench the servo lag is
+/// the whole residual, so the integrator's grows with the wind (×0.5 to
+/// ×2), and each cell's baseline is one of the gains the search tries.
+#[test]
+fn the_grid_runs_a_cell_per_wind_and_its_table_names_the_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    succeed(
+        pwfcd()
+            .args(sets(&BENCH))
+            .args(sets(&SHORT_TRAINING))
+            .args(sets(&["predictor.training_frames=20000"]))
+            .args([
+                "experiment",
+                "grid",
+                "--magnitudes",
+                "6.5",
+                "--wind-scales",
+                "0.5,2",
+                "--blocks",
+                "2",
+                "--block-frames",
+                "1500",
+                "--discard",
+                "100",
+                "--baseline-frames",
+                "600",
+                "--out",
+            ])
+            .arg(dir.path()),
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("grid.json")).unwrap())
+            .unwrap();
+    let cells = json["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 2, "{json}");
+    let tried = [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
+    for c in cells {
+        assert!(
+            tried.contains(&c["integrator_gain"].as_f64().unwrap()),
+            "{c}"
+        );
+        assert!(c["predictor_nm"].as_f64().unwrap() > 0.0, "{c}");
+        let w = c["wind_scale"].as_f64().unwrap();
+        assert!(dir
+            .path()
+            .join(format!("V6.5-wind{w}/summary.md"))
+            .is_file());
+        assert!(dir
+            .path()
+            .join(format!("V6.5-wind{w}/baseline.md"))
+            .is_file());
+    }
+    let (slow, fast) = (&cells[0], &cells[1]);
+    assert!(
+        fast["integrator_nm"].as_f64() > slow["integrator_nm"].as_f64(),
+        "wind ×2 against ×0.5: {fast} vs {slow}"
+    );
+    let md = std::fs::read_to_string(dir.path().join("grid.md")).unwrap();
+    assert!(
+        md.contains("| 6.5 | ×0.5 |") && md.contains("| 6.5 | ×2 |"),
+        "{md}"
+    );
+}
+
 #[test]
 fn scan_experiment_writes_its_outputs() {
     let dir = tempfile::tempdir().unwrap();

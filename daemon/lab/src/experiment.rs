@@ -319,9 +319,10 @@ pub struct IntegratorPoint {
 
 impl Lab {
     /// Run the integrator with `law` for `frames` (the first `discard`
-    /// left out) and measure it. A point that diverged (clipped actuators,
-    /// or a median over twice `reference_nm`) is marked unstable and the
-    /// integrators are zeroed after it.
+    /// left out) and measure it. A point that diverged (a median over twice
+    /// `reference_nm`, the best so far) is marked unstable and the
+    /// integrators are zeroed after it; actuators at their stroke in a loop
+    /// that holds (a faint star's noise) are noted, as `scan` notes them.
     fn integrator_point(
         &mut self,
         law: ControlLaw,
@@ -349,8 +350,8 @@ impl Lab {
                 .collect::<Vec<_>>(),
         )
         .median;
-        let stable = s.median.is_finite() && s.median < 2.0 * reference_nm && clipped == 0;
-        if !stable {
+        let stable = s.median.is_finite() && s.median < 2.0 * reference_nm;
+        if !stable || clipped > 0 {
             self.pipeline.reset();
         }
         Ok(IntegratorPoint {
@@ -361,13 +362,15 @@ impl Lab {
             std_nm: s.std,
             true_no_tt_nm: true_no_tt,
             stable,
-            note: if stable {
-                String::new()
-            } else {
+            note: if !stable {
                 format!(
                     "diverged: median {:.0} nm, {clipped} actuators clipped",
                     s.median
                 )
+            } else if clipped > 0 {
+                format!("yes ({clipped} actuators touched the stroke limit)")
+            } else {
+                String::new()
             },
         })
     }
@@ -485,7 +488,11 @@ fn integrator_table(points: &[IntegratorPoint], best: Option<&ControlLaw>) -> St
             p.median_nm,
             p.std_nm,
             p.true_no_tt_nm,
-            if p.stable { "yes" } else { p.note.as_str() }
+            if p.note.is_empty() {
+                "yes"
+            } else {
+                p.note.as_str()
+            }
         );
     }
     md
@@ -752,7 +759,7 @@ pub fn grid(
                         integrator_true_nm: f64::NAN,
                         alpha_relative: f64::NAN,
                         validation_score: f64::NAN,
-                        note: format!("{e:#}"),
+                        note: format!("no on/off here: {e:#}"),
                     }
                 }
             };
