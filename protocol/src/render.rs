@@ -141,7 +141,7 @@ pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
     match w.noise_nm {
         Some(n) if w.residual_median_nm.is_finite() => format!(
             "; of which ≈ {n:.1} nm is WFS noise: {:.1} nm left to gain",
-            (w.residual_median_nm.powi(2) - n * n).max(0.0).sqrt()
+            crate::stat::above_noise(w.residual_median_nm, n)
         ),
         _ => String::new(),
     }

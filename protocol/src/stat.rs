@@ -31,6 +31,12 @@ impl Stat {
     }
 }
 
+/// What of a residual of `residual` RMS is left above a noise of `noise`
+/// RMS (the two add in quadrature): what a controller could still gain.
+pub fn above_noise(residual: f64, noise: f64) -> f64 {
+    (residual * residual - noise * noise).max(0.0).sqrt()
+}
+
 /// The white-noise part of many time series at once (the POL's actuators),
 /// from each one's autocovariance at lags 0 to 3.
 ///

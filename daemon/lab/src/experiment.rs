@@ -699,6 +699,27 @@ struct GridCell {
     note: String,
 }
 
+impl GridCell {
+    /// A cell whose on/off did not run to its report: only why.
+    fn failed(magnitude_v: f64, wind_scale: f64, note: String) -> GridCell {
+        GridCell {
+            magnitude_v,
+            wind_scale,
+            predictor_nm: f64::NAN,
+            integrator_nm: f64::NAN,
+            integrator_gain: f64::NAN,
+            integrator_tt_gain: f64::NAN,
+            gain_percent: f64::NAN,
+            noise_nm: None,
+            predictor_true_nm: f64::NAN,
+            integrator_true_nm: f64::NAN,
+            alpha_relative: f64::NAN,
+            validation_score: f64::NAN,
+            note,
+        }
+    }
+}
+
 /// `pwfcd experiment grid`: `onoff --baseline best` at every guide-star
 /// magnitude × wind scale, each in its own directory, then one table
 /// (grid.md, grid.json) and one figure (grid.png).
@@ -746,21 +767,7 @@ pub fn grid(
                     if watch.stopping() {
                         return Err(e);
                     }
-                    GridCell {
-                        magnitude_v: v,
-                        wind_scale: w,
-                        predictor_nm: f64::NAN,
-                        integrator_nm: f64::NAN,
-                        integrator_gain: f64::NAN,
-                        integrator_tt_gain: f64::NAN,
-                        gain_percent: f64::NAN,
-                        noise_nm: None,
-                        predictor_true_nm: f64::NAN,
-                        integrator_true_nm: f64::NAN,
-                        alpha_relative: f64::NAN,
-                        validation_score: f64::NAN,
-                        note: format!("no on/off here: {e:#}"),
-                    }
+                    GridCell::failed(v, w, format!("no on/off here: {e:#}"))
                 }
             };
             cells.push(cell);

@@ -171,7 +171,7 @@ pub fn write_onoff(r: &OnOff, rows: &[Row]) -> anyhow::Result<f64> {
         r.notes
     );
     if let Some(n) = r.noise_nm {
-        let left = |m: f64| (m * m - n * n).max(0.0).sqrt();
+        let left = |m: f64| protocol::stat::above_noise(m, n);
         md += &format!(
             "\nThe WFS measurement noise in the residual is ≈ {n:.1} nm (the white part of the POL). Above it, the predictor leaves {:.1} nm and the integrator {:.1} nm: {:.1}% less.\n",
             left(table[0].median_nm),
