@@ -536,6 +536,9 @@ fn a_second_camera_on_a_live_prefix_is_refused_and_the_loop_never_sees_it() {
     );
     watcher.wait_for_log("recording", Duration::from_secs(30));
     std::thread::sleep(Duration::from_secs(1));
+    // The loop has converged long before the rogue camera starts; on a
+    // loaded machine the recording may begin while it still converges.
+    let rogue_start_ns = protocol::monotonic_ns();
     let rogue = Process::start(&args(&prefix, &["hardware"]));
     let (code, rogue_log) = rogue.wait(Duration::from_secs(30));
     assert_ne!(code, Some(0), "a second camera was accepted:\n{rogue_log}");
@@ -554,15 +557,24 @@ fn a_second_camera_on_a_live_prefix_is_refused_and_the_loop_never_sees_it() {
         "metrics",
     );
     assert!(m.iter().all(|r| r.frames_lost_before == 0));
-    // One camera's atmosphere: the true residual stays where the loop holds it.
-    let worst = m
+    // One camera's atmosphere: from the rogue's start on, the true residual
+    // stays where the loop holds it.
+    let after: Vec<&MetricsRow> = m
         .iter()
-        .filter(|r| r.has_truth != 0)
+        .filter(|r| r.has_truth != 0 && r.timestamp_ns >= rogue_start_ns)
+        .collect();
+    assert!(
+        after.len() > 1000,
+        "{} frames after the rogue started",
+        after.len()
+    );
+    let worst = after
+        .iter()
         .map(|r| r.true_residual_rms_nm)
         .fold(0.0f32, f32::max);
     assert!(
         worst > 0.0 && worst < 1000.0,
-        "true residual up to {worst} nm"
+        "true residual up to {worst} nm after the rogue camera started\n{log}"
     );
 }
 

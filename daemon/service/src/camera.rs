@@ -38,7 +38,9 @@ pub enum Commands {
 /// flattened. The loop commands every frame (1 ms at 1 kHz), open or closed;
 /// silence this long means its pwfcd hung or was killed, which it cannot
 /// answer itself (on every other ending its real-time thread sends a flat
-/// command, `rt::run`). Longer than this VM's worst stalls (tens of ms).
+/// command, `rt::run`). Longer than this VM's worst stalls (tens of ms), and
+/// counted only while the camera runs: a stall of the camera's own thread,
+/// or of the whole machine, restarts it, as the loop had no frames to answer.
 pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// The camera's counts as it runs, for status (read from other threads).
@@ -144,6 +146,7 @@ pub fn serve(
     let mut wake_late = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let faults = Faults::from_env();
     let mut stall = faults.camera_stall;
+    let mut freeze = faults.camera_freeze;
     let stuck = match faults.stuck_actuator {
         Some(a) if a as usize >= actuators => {
             anyhow::bail!("test fault stuck-actuator@{a}: there are {actuators} actuators")
@@ -162,7 +165,8 @@ pub fn serve(
     };
     // The wire's commands as the hardware takes them (reused: no allocation per frame).
     let mut applied = MirrorCommand::flat(actuators);
-    // When the last command came (None: none yet), and the newest exposure.
+    // When the last command came or this thread last woke from a stall of
+    // its own (None: no command yet), and the newest exposure.
     let mut last_command: Option<std::time::Instant> = None;
     let mut last_frame = 0u64;
     while !stop.load(Ordering::Relaxed) {
@@ -173,8 +177,17 @@ pub fn serve(
             stall = None;
             std::thread::sleep(Duration::from_millis(20));
         }
+        if freeze.is_some_and(|n| published >= n) {
+            freeze = None;
+            std::thread::sleep(Duration::from_millis(700));
+        }
         let (late, skipped) = pacer.wait();
         let _ = wake_late.record(late.clamp(1, 10_000_000_000));
+        // This thread stalled (or the whole machine did): the loop had no
+        // frames to answer meanwhile, so its silence counts from now.
+        if skipped > 0 && last_command.is_some() {
+            last_command = Some(std::time::Instant::now());
+        }
         // This thread stalled past `skipped` slots (sim.after_stall).
         let (backlog, lost) = after_stall(cfg.sim.after_stall, skipped, ring);
         if lost > 0 {

@@ -37,6 +37,9 @@ pub mod status;
 pub mod trs;
 pub mod worker;
 
+/// How long a stopping daemon waits for the filter worker to finish a build.
+const WORKER_STOP_WAIT: Duration = Duration::from_secs(1);
+
 pub use hardware::run_hardware;
 
 use anyhow::{anyhow, Context};
@@ -385,7 +388,19 @@ pub fn run_with(
             return Err(e);
         }
     };
+    // A build in progress is not waited for beyond WORKER_STOP_WAIT: it
+    // holds nothing the process must release, and a stop should not take a
+    // build's time (seconds at Keck size, a minute at HAKA's, more on a
+    // loaded machine).
+    let t = std::time::Instant::now();
+    while workers.iter().any(|w| !w.is_finished()) && t.elapsed() < WORKER_STOP_WAIT {
+        std::thread::sleep(Duration::from_millis(10));
+    }
     for w in workers {
+        if !w.is_finished() {
+            tracing::info!("the filter worker is mid-build: its filter is abandoned");
+            continue;
+        }
         w.join()
             .map_err(|_| anyhow!("a filter worker thread panicked"))?;
     }

@@ -107,6 +107,10 @@ pub struct Faults {
     /// `camera-stall@N`: the camera thread stalls for 20 ms once, after it
     /// published N frames (sim.after_stall says what becomes of the slots).
     pub camera_stall: Option<u64>,
+    /// `camera-freeze@N`: the camera thread stalls for 700 ms once, after it
+    /// published N frames: longer than the mirror's command timeout, which
+    /// must not take the camera's own silence for the loop's.
+    pub camera_freeze: Option<u64>,
     /// `pol-gap@N`: the filter worker loses every POL frame whose counter is
     /// a multiple of N (gaps in the stream it trains on).
     pub pol_gap: Option<u64>,
@@ -144,6 +148,7 @@ impl Faults {
                 Some(("rt-pause", _)) => &mut f.rt_pause,
                 Some(("camera-panic", _)) => &mut f.camera_panic,
                 Some(("camera-stall", _)) => &mut f.camera_stall,
+                Some(("camera-freeze", _)) => &mut f.camera_freeze,
                 Some(("pol-gap", n)) if n > 0 => &mut f.pol_gap,
                 Some(("repeat-frame", n)) if n > 0 => &mut f.repeat_frame,
                 Some(("timestamp-jump", _)) => &mut f.timestamp_jump,
