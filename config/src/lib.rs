@@ -210,6 +210,12 @@ impl Config {
         {
             config.predictor.choose_alpha = false;
         }
+        // And a history given is a fixed history.
+        if gives(text, overrides, "predictor.history")
+            && !gives(text, overrides, "predictor.choose_history")
+        {
+            config.predictor.choose_history = false;
+        }
         let problems = config.validate();
         if problems.is_empty() {
             Ok(config)
@@ -277,6 +283,9 @@ impl Config {
         // An α given is a fixed α: the worker stops choosing it.
         if key == "predictor.alpha_relative" {
             config.predictor.choose_alpha = false;
+        }
+        if key == "predictor.history" {
+            config.predictor.choose_history = false;
         }
         let problems = config.validate();
         if problems.is_empty() {

@@ -24,6 +24,9 @@ pub struct PredictorConfig {
     /// The worker chooses α itself by held-out validation among
     /// `rtc::predictor::ALPHA_CHOICES` (`alpha_relative` is then unused).
     pub choose_alpha: bool,
+    /// The worker chooses n itself by held-out validation among
+    /// `rtc::predictor::HISTORY_CHOICES` below `history`, and `history`.
+    pub choose_history: bool,
     pub horizon_frames: f64,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
@@ -49,6 +52,7 @@ impl Default for PredictorConfig {
             training_frames: 60000,
             alpha_relative: 1e-3,
             choose_alpha: true,
+            choose_history: true,
             horizon_frames: 0.0,
             regularisation: Regularisation::Persistence,
             remove_mean: false,

@@ -12,6 +12,7 @@ pub const RUNTIME_KEYS: &[(&str, RuntimeEffect)] = &[
     ("predictor.training_frames", RuntimeEffect::Filter),
     ("predictor.alpha_relative", RuntimeEffect::Filter),
     ("predictor.choose_alpha", RuntimeEffect::Filter),
+    ("predictor.choose_history", RuntimeEffect::Filter),
     ("predictor.horizon_frames", RuntimeEffect::Filter),
     ("predictor.regularisation", RuntimeEffect::Filter),
     ("predictor.remove_mean", RuntimeEffect::Filter),

@@ -564,3 +564,34 @@ fn an_alpha_given_is_fixed_and_the_choice_comes_back_on_request() {
             .choose_alpha
     );
 }
+
+/// The same rule for the history n: chosen by default, fixed once given.
+#[test]
+fn a_history_given_is_fixed_and_the_choice_comes_back_on_request() {
+    let cfg = Config::default();
+    assert!(cfg.predictor.choose_history);
+    let fixed = cfg
+        .with_setting("predictor.history", toml::Value::Integer(6))
+        .unwrap();
+    assert!(!fixed.predictor.choose_history);
+    assert!(
+        fixed.predictor.choose_alpha,
+        "a history given leaves α's choice alone"
+    );
+    let back = fixed
+        .with_setting("predictor.choose_history", toml::Value::Boolean(true))
+        .unwrap();
+    assert!(back.predictor.choose_history);
+    assert_eq!(back.predictor.history, 6);
+    let set = |o: &[&str]| {
+        Config::embedded(&o.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    };
+    assert!(!set(&["predictor.history=6"]).predictor.choose_history);
+    assert!(
+        set(&["predictor.history=6", "predictor.choose_history=true"])
+            .predictor
+            .choose_history
+    );
+    let file = Config::parse("[predictor]\nhistory = 6\n", "f.toml", &[]).unwrap();
+    assert!(!file.predictor.choose_history);
+}

@@ -583,6 +583,10 @@ pub struct FilterStatus {
     /// relative α tried and its validation score; empty for an α given.
     #[serde(default)]
     pub alpha_curve: Vec<(f64, f64)>,
+    /// Where the build chose n itself (predictor.choose_history): each n
+    /// tried at the chosen α and its validation score; empty for an n given.
+    #[serde(default)]
+    pub history_curve: Vec<(usize, f64)>,
     /// The m the filter was trained for in closed loop (None: for x_{k+τ}).
     pub trained_for_mix: Option<f64>,
     /// Whether it is right for the law in force.

@@ -135,6 +135,16 @@ pub fn alpha_choice(alpha_relative: f64, curve: &[(f64, f64)]) -> String {
     )
 }
 
+/// How a filter's n came: "n = 6 chosen by validation (2: 0.61, 4: 0.55,
+/// 6: 0.54, 10: 0.55)", or "n = 10 as set".
+pub fn history_choice(history: usize, curve: &[(usize, f64)]) -> String {
+    if curve.is_empty() {
+        return format!("n = {history} as set");
+    }
+    let tried: Vec<String> = curve.iter().map(|(n, s)| format!("{n}: {s:.3}")).collect();
+    format!("n = {history} chosen by validation ({})", tried.join(", "))
+}
+
 /// What of the residual is measurement noise: "; of which ≈ N nm is WFS
 /// noise: M nm left to gain" (the residual and the noise add in quadrature).
 pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
@@ -234,12 +244,12 @@ pub fn table(s: &Status) -> String {
         "filter",
         match &s.filter {
             Some(f) => format!(
-                "{} ({:.0} s old, built in {:.1} s, score {:.3}, n = {}, l = {}, {}{}{}{})",
+                "{} ({:.0} s old, built in {:.1} s, score {:.3}, {}, l = {}, {}{}{}{})",
                 f.id,
                 f.age_s,
                 f.build_seconds,
                 f.score,
-                f.history,
+                history_choice(f.history, &f.history_curve),
                 f.training_frames,
                 alpha_choice(f.alpha_relative, &f.alpha_curve),
                 if f.training_segments > 1 {

@@ -112,6 +112,12 @@ pub struct FrameMetrics {
     /// The control law's gain and leak for this frame (m is in the header).
     pub loop_gain: f32,
     pub loop_leak: f32,
+    /// The WFS measurement noise in the residual, nm RMS over the
+    /// actuators, as the TRS estimated it over the last whole second from
+    /// the POL's white part (`protocol::stat::WhiteNoise`); NaN before the
+    /// first second.
+    pub wfs_noise_nm: f32,
+    pub reserved: u32,
 }
 
 impl FrameMetrics {

@@ -6,6 +6,7 @@ use crate::factored::Factored;
 use crate::law::ControlLaw;
 use crate::predictor::{
     normal_fast, normal_law, solve, sum_over_pieces, Normal, Regularisation, TrainingParams,
+    HISTORY_CHOICES,
 };
 use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
@@ -121,6 +122,10 @@ pub struct FilterMeta {
     /// that solved and its held-out validation score; empty for an α given.
     #[serde(default)]
     pub alpha_curve: Vec<(f64, f64)>,
+    /// Where the build chose n (predictor.choose_history): each n tried at
+    /// the chosen α and its held-out validation score; empty for an n given.
+    #[serde(default)]
+    pub history_curve: Vec<(usize, f64)>,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
     /// The control law the filter was trained for, if any (closed-loop
@@ -153,6 +158,11 @@ impl FilterMeta {
     /// How α came, in words (protocol::render::alpha_choice).
     pub fn alpha_choice(&self) -> String {
         protocol::render::alpha_choice(self.alpha_relative, &self.alpha_curve)
+    }
+
+    /// How n came, in words (protocol::render::history_choice).
+    pub fn history_choice(&self) -> String {
+        protocol::render::history_choice(self.history, &self.history_curve)
     }
 
     /// Whether the filter is right for the loop running `law`: one trained
@@ -349,6 +359,7 @@ impl Filter {
                 horizon_frames: 0.0,
                 alpha_relative: f64::INFINITY,
                 alpha_curve: Vec::new(),
+                history_curve: Vec::new(),
                 alpha: f64::INFINITY,
                 regularisation: Regularisation::Persistence,
                 remove_mean: false,
@@ -698,12 +709,12 @@ pub fn train_segments(
     };
     let built = |f: Mat<f64>,
                  factored: Option<Factored>,
-                 alpha: f64,
-                 alpha_relative: f64,
+                 (alpha, alpha_relative): (f64, f64),
+                 history: usize,
                  samples: usize,
                  segments_used: usize|
      -> Result<Filter, String> {
-        let mn = m * p.history;
+        let mn = m * history;
         let matrix: Vec<f32> = (0..m)
             .flat_map(|r| (0..mn).map(move |c| (r, c)))
             .map(|(r, c)| f[(r, c)] as f32)
@@ -725,12 +736,13 @@ pub fn train_segments(
                 built_unix_s: 0.0,
                 build_seconds: 0.0,
                 actuators: m,
-                history: p.history,
+                history,
                 training_frames: samples,
                 horizon_frames: p.law.map_or(p.horizon, |l| l.latency_frames),
                 alpha_relative,
                 alpha,
                 alpha_curve: Vec::new(),
+                history_curve: Vec::new(),
                 regularisation: p.regularisation,
                 remove_mean: p.remove_mean,
                 law: p.law,
@@ -766,8 +778,8 @@ pub fn train_segments(
         built(
             f,
             Some(factored),
-            modal.alpha,
-            p.alpha_relative,
+            (modal.alpha, p.alpha_relative),
+            p.history,
             samples,
             used,
         )?
@@ -787,8 +799,9 @@ pub fn train_segments(
                 alpha_relative,
                 ..*p
             };
-            let candidate = solve(&normal, &pa)
-                .and_then(|(f, alpha)| built(f, None, alpha, alpha_relative, samples, used));
+            let candidate = solve(&normal, &pa).and_then(|(f, alpha)| {
+                built(f, None, (alpha, alpha_relative), p.history, samples, used)
+            });
             match candidate {
                 Ok(c) => {
                     let score = c.meta.validation.score;
@@ -807,7 +820,39 @@ pub fn train_segments(
         let mut f =
             best.ok_or_else(|| last_error.unwrap_or_else(|| "no α to train with".into()))?;
         if p.choose_alpha && validation_frames > 0 {
-            f.meta.alpha_curve = curve;
+            f.meta.alpha_curve = curve.clone();
+        }
+        // The shorter histories at the α chosen: the same samples, the
+        // leading blocks of the same normal equations.
+        if p.choose_history && validation_frames > 0 {
+            let alpha_relative = f.meta.alpha_relative;
+            let mut history_curve = vec![(p.history, f.meta.validation.score)];
+            for &n in HISTORY_CHOICES.iter().filter(|&&n| n < p.history) {
+                let pa = TrainingParams {
+                    history: n,
+                    alpha_relative,
+                    ..*p
+                };
+                let candidate = solve(&normal.leading(m, n), &pa).and_then(|(g, alpha)| {
+                    built(g, None, (alpha, alpha_relative), n, samples, used)
+                });
+                if let Ok(c) = candidate {
+                    history_curve.push((n, c.meta.validation.score));
+                    if c.meta
+                        .validation
+                        .score
+                        .total_cmp(&f.meta.validation.score)
+                        .is_lt()
+                    {
+                        f = c;
+                        if p.choose_alpha {
+                            f.meta.alpha_curve = curve.clone();
+                        }
+                    }
+                }
+            }
+            history_curve.sort_by_key(|h| h.0);
+            f.meta.history_curve = history_curve;
         }
         f
     };
@@ -1020,6 +1065,73 @@ mod tests {
         // The curve is not flat here: the choice mattered.
         let worst = slow.iter().map(|s| s.1).fold(0.0, f64::max);
         assert!(worst > best.1 * 1.01, "{:?}", chosen.meta.alpha_curve);
+    }
+
+    /// With `choose_history` a build also tries the shorter n of
+    /// HISTORY_CHOICES at the α chosen and keeps the n of lowest held-out
+    /// score: its curve matches separate builds at each n (each its own
+    /// formation over its own, slightly longer, window: to 2%), and its
+    /// choice is their minimum.
+    #[test]
+    fn the_history_chosen_is_the_minimum_of_its_validation_curve() {
+        let m = 8;
+        let mut x = sequence(m, 800);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for v in x.iter_mut() {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            *v += 20.0 * ((state % 2001) as f32 / 1000.0 - 1.0);
+        }
+        let segments = [PolRecord {
+            actuators: m,
+            first_frame: 0,
+            data: x,
+        }];
+        let fixed = |n: usize| TrainingParams {
+            max_score: 10.0,
+            ..TrainingParams::open_loop(n, 2.0, 1e-3)
+        };
+        let chosen = train_segments(
+            &segments,
+            &TrainingParams {
+                choose_history: true,
+                ..fixed(16)
+            },
+            500,
+            1,
+            Par::Seq,
+            None,
+        )
+        .unwrap();
+        println!("{}", chosen.meta.history_choice());
+        let tried: Vec<usize> = chosen.meta.history_curve.iter().map(|h| h.0).collect();
+        assert_eq!(tried, vec![2, 4, 6, 16]);
+        for &(n, score) in &chosen.meta.history_curve {
+            let slow = train_segments(&segments, &fixed(n), 500, 2, Par::Seq, None).unwrap();
+            assert!(slow.meta.history_curve.is_empty(), "a given n has no curve");
+            let s = slow.meta.validation.score;
+            assert!(
+                (score / s - 1.0).abs() < 0.02,
+                "n = {n}: {score} against {s}"
+            );
+        }
+        let best = chosen
+            .meta
+            .history_curve
+            .iter()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        assert_eq!(chosen.meta.history, best.0);
+        assert_eq!(chosen.matrix.len(), m * m * best.0);
+        // Not flat: 300 frames cannot fit 16 frames of history through this noise.
+        let worst = chosen
+            .meta
+            .history_curve
+            .iter()
+            .map(|h| h.1)
+            .fold(0.0, f64::max);
+        assert!(worst > best.1 * 1.02, "{:?}", chosen.meta.history_curve);
     }
 
     /// Closed-loop training over segments: each segment's lead-in (the

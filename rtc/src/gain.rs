@@ -20,6 +20,9 @@ pub struct GainRequest {
     pub gain: f32,
     pub mix: f32,
     pub filter: Option<u64>,
+    /// The modal gains whose G·R the integrator's K holds instead of g·R
+    /// ([`crate::modal_gain`]; none: the scalar gain).
+    pub modal: Option<u64>,
 }
 
 impl GainRequest {
@@ -28,6 +31,7 @@ impl GainRequest {
         self.gain.to_bits() == other.gain.to_bits()
             && self.mix.to_bits() == other.mix.to_bits()
             && self.filter == other.filter
+            && self.modal == other.modal
     }
 }
 
@@ -59,13 +63,15 @@ impl Gains {
     /// Make K for `request` from the reconstructor R (M × 2N, row-major) and,
     /// for the predictor, F₀R of the filter `request.filter` names
     /// (`head_reconstructor`, the same shape; None or another shape: the
-    /// request is made for the integrator alone, `filter` None).
-    /// Allocation-free.
+    /// request is made for the integrator alone, `filter` None). The
+    /// integrator's K is the modal gains' G·R (`modal`, the same shape) when
+    /// the request names them, g·R otherwise. Allocation-free.
     pub fn prepare(
         &mut self,
         request: GainRequest,
         reconstructor: &[f32],
         head_reconstructor: Option<&[f32]>,
+        modal: Option<&[f32]>,
     ) {
         assert_eq!(
             reconstructor.len(),
@@ -73,8 +79,14 @@ impl Gains {
             "R must be M × 2N"
         );
         let GainRequest { gain, mix, .. } = request;
-        for (k, r) in self.integrator.full.iter_mut().zip(reconstructor) {
-            *k = gain * r;
+        let modal = modal.filter(|k| k.len() == reconstructor.len() && request.modal.is_some());
+        match modal {
+            Some(k) => self.integrator.full.copy_from_slice(k),
+            None => {
+                for (k, r) in self.integrator.full.iter_mut().zip(reconstructor) {
+                    *k = gain * r;
+                }
+            }
         }
         self.integrator.round();
         let head = head_reconstructor
@@ -88,6 +100,7 @@ impl Gains {
         }
         self.made_for = Some(GainRequest {
             filter: head.and(request.filter),
+            modal: modal.and(request.modal),
             ..request
         });
     }
@@ -102,10 +115,10 @@ impl Gains {
         self.made_for.is_some_and(|m| m.same(request))
     }
 
-    /// The integrator's K, if made for gain `gain`.
-    pub(crate) fn integrator(&self, gain: f32) -> Option<&Gain> {
+    /// The integrator's K, if made for `request`'s gain and modal gains.
+    pub(crate) fn integrator(&self, request: &GainRequest) -> Option<&Gain> {
         self.made_for
-            .filter(|m| m.gain.to_bits() == gain.to_bits())
+            .filter(|m| m.gain.to_bits() == request.gain.to_bits() && m.modal == request.modal)
             .map(|_| &self.integrator)
     }
 

@@ -15,6 +15,7 @@ pub mod gain;
 pub mod lags;
 pub mod law;
 pub mod modal;
+pub mod modal_gain;
 pub mod pipeline;
 pub mod predictor;
 pub mod runner;

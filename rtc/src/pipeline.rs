@@ -90,6 +90,9 @@ pub struct Pipeline {
     gains: Box<Gains>,
     /// The request the law and the filter in service make.
     gains_wanted: GainRequest,
+    /// The modal-gain integrator in service ([`Pipeline::set_modal_gains`]):
+    /// its id and its K = G·R (M × 2N, row-major). None: the scalar gain.
+    modal: Option<(u64, Vec<f32>)>,
     /// Prepare K here on every change ([`Pipeline::new`]'s default), or
     /// leave it to another thread ([`Pipeline::prepare_gains_elsewhere`]).
     gains_here: bool,
@@ -188,7 +191,9 @@ impl Pipeline {
                 gain: f32::NAN,
                 mix: f32::NAN,
                 filter: None,
+                modal: None,
             },
+            modal: None,
             gains_here: true,
             gains_requested: None,
             offset_nm: vec![0.0; m],
@@ -227,14 +232,47 @@ impl Pipeline {
             gain: c.gain,
             mix: c.mix,
             filter: head.map(|f| f.meta.id),
+            modal: self.modal.as_ref().map(|m| m.0),
         };
         if self.gains_here && !self.gains.fit(&self.gains_wanted) {
             self.gains.prepare(
                 self.gains_wanted,
                 &self.calibration.reconstructor,
                 head.map(|f| &f.head_reconstructor[..]),
+                self.modal.as_ref().map(|m| &m.1[..]),
             );
         }
+    }
+
+    /// Run the integrator with modal gains from the next frame: c_k =
+    /// leak·c_{k−1} + G·r_k with `integrator_k` = G·R (M × 2N, row-major,
+    /// [`crate::modal_gain::ModalGains::integrator_reconstructor`]) under
+    /// the id `id`; None puts the law's scalar gain back. The predictor's
+    /// share (1 − m) and the anti-windup term keep the scalar gain. With K
+    /// prepared elsewhere ([`Pipeline::prepare_gains_elsewhere`]) that
+    /// preparer must be given the same G·R. Off the real-time thread (it
+    /// prepares K here).
+    pub fn set_modal_gains(&mut self, modal: Option<(u64, Vec<f32>)>) -> Result<(), String> {
+        if let Some((_, k)) = &modal {
+            if k.len() != self.calibration.reconstructor.len() {
+                return Err(format!(
+                    "modal gains' K has {} values; this loop's is M × 2N = {}",
+                    k.len(),
+                    self.calibration.reconstructor.len()
+                ));
+            }
+            if k.iter().any(|v| !v.is_finite()) {
+                return Err("modal gains' K is not finite".into());
+            }
+        }
+        self.modal = modal;
+        self.gains_changed();
+        Ok(())
+    }
+
+    /// The id of the modal gains in service, if any.
+    pub fn modal_gains(&self) -> Option<u64> {
+        self.modal.as_ref().map(|m| m.0)
     }
 
     /// From now on K is prepared by another thread: the pipeline asks for
@@ -574,7 +612,7 @@ impl Pipeline {
             // back what the next frame's critical path reads.
             gain.prefetch();
         } else {
-            let Some(gain) = self.gains.integrator(self.integrator.gain) else {
+            let Some(gain) = self.gains.integrator(&self.gains_wanted) else {
                 return;
             };
             let leak = self.integrator.leak;
@@ -741,7 +779,7 @@ impl Pipeline {
         let gain = if predicting {
             self.gains.predictor(&self.gains_wanted)
         } else {
-            self.gains.integrator(self.integrator.gain)
+            self.gains.integrator(&self.gains_wanted)
         };
         let one_matrix = self.closed
             && prepared == Some(k)
@@ -790,8 +828,28 @@ impl Pipeline {
             } else {
                 self.integrator
             };
+            // The modal-gain integrator's G·r_k, as the one-matrix path's K·s.
+            let modal = match (&self.modal, predicting) {
+                (Some((_, k)), false) if self.closed => {
+                    kernels::matvec(k, &self.slopes_px, &mut self.gain_product_nm);
+                    true
+                }
+                _ => false,
+            };
             // An open loop holds the mirrors flat.
-            if self.closed {
+            if modal {
+                for a in 0..m {
+                    let mut next =
+                        self.integrator.leak * self.command_nm[a] + self.gain_product_nm[a];
+                    if windup {
+                        next += self.integrator.gain
+                            * (self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]);
+                    }
+                    let (next, was_clipped) = clip(next, stroke_nm);
+                    self.command_nm[a] = next;
+                    clipped += was_clipped as u32;
+                }
+            } else if self.closed {
                 for a in 0..m {
                     let residual = if windup {
                         self.residual_nm[a] + self.on_mirror_nm[a] - self.assumed_on_mirror_nm[a]

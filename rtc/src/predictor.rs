@@ -35,6 +35,11 @@ pub struct TrainingParams {
     /// Choose α among [`ALPHA_CHOICES`] by held-out validation instead
     /// (`alpha_relative` is then unused; training in modes ignores it).
     pub choose_alpha: bool,
+    /// Choose n among the [`HISTORY_CHOICES`] shorter than `history`, and
+    /// `history` itself, by held-out validation at the α chosen for
+    /// `history` (each shorter n reads the leading block of the same
+    /// normal equations: one factorisation and one validation each).
+    pub choose_history: bool,
     pub regularisation: Regularisation,
     /// Train on x − mean(x) and add the mean back (ŷ = F h + b).
     pub remove_mean: bool,
@@ -56,6 +61,11 @@ pub struct TrainingParams {
 /// docs/science.md found the best between 1e-4 and 1e-3 on the simulated
 /// sky): one normal-equation formation, one factorisation each.
 pub const ALPHA_CHOICES: [f64; 4] = [1e-5, 1e-4, 1e-3, 1e-2];
+
+/// The histories n a build with `choose_history` tries besides the
+/// configured one (those below it): a shorter history reads less noise,
+/// a longer one more of the wind's motion.
+pub const HISTORY_CHOICES: [usize; 3] = [2, 4, 6];
 
 /// A causal rational filter y = (num/den)·x, den[0] = 1.
 struct Rational {
@@ -222,6 +232,7 @@ impl TrainingParams {
             horizon,
             alpha_relative,
             choose_alpha: false,
+            choose_history: false,
             regularisation: Regularisation::Persistence,
             remove_mean: false,
             law: None,
@@ -240,6 +251,7 @@ impl TrainingParams {
             law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
             max_score: p.max_validation_score,
             choose_alpha: p.choose_alpha && p.modes == 0,
+            choose_history: p.choose_history && p.modes == 0,
             modes: p.modes as usize,
             block_modes: p.block_modes as usize,
             ..TrainingParams::open_loop(
@@ -289,6 +301,23 @@ pub struct Normal {
 }
 
 impl Normal {
+    /// The normal equations of the first `n` frames of each history (n no
+    /// more than this one's), over the same samples: the leading nM × nM
+    /// block of D Dᵀ and the leading nM columns of P Dᵀ, since a history's
+    /// newest n frames are the first nM rows of D (test: equal to
+    /// [`normal_direct`] at n on the same window).
+    pub fn leading(&self, m: usize, n: usize) -> Normal {
+        let mn = m * n;
+        assert!(
+            mn <= self.ddt.nrows(),
+            "a leading block no larger than the whole"
+        );
+        Normal {
+            ddt: self.ddt.submatrix(0, 0, mn, mn).to_owned(),
+            pdt: self.pdt.submatrix(0, 0, self.pdt.nrows(), mn).to_owned(),
+        }
+    }
+
     /// D Dᵀ (nM × nM) and P Dᵀ (M × nM) of zeros, for M actuators and history n.
     fn zeros(m: usize, n: usize) -> Normal {
         Normal {
@@ -714,6 +743,57 @@ mod tests {
         let f = normal_fast(x.as_ref(), target, p, w, Par::Seq);
         let (e1, e2) = (rel_diff(&f.ddt, &d.ddt), rel_diff(&f.pdt, &d.pdt));
         assert!(e1 < 1e-10 && e2 < 1e-10, "{what}: {e1:e} {e2:e}");
+    }
+
+    /// A shorter history's normal equations are the leading block of a
+    /// longer one's over the same samples: `leading` of the fast formation
+    /// at n = 6 against the direct formation at n = 2 and 4 on the same
+    /// window, to 1e-10 relative; open loop and through a control law.
+    #[test]
+    fn the_leading_block_is_the_normal_equations_of_a_shorter_history() {
+        let (m, t) = (5, 400);
+        let x = random(m, t, 21);
+        let long = params(6, 2.0);
+        let w = long.full_window(t).unwrap();
+        let whole = normal_fast(x.as_ref(), x.as_ref(), &long, w, Par::Seq);
+        for n in [2, 4] {
+            let short = params(n, 2.0);
+            let direct = normal_direct(x.as_ref(), x.as_ref(), &short, w);
+            let lead = whole.leading(m, n);
+            let (e1, e2) = (
+                rel_diff(&lead.ddt, &direct.ddt),
+                rel_diff(&lead.pdt, &direct.pdt),
+            );
+            assert!(e1 < 1e-10 && e2 < 1e-10, "n = {n}: {e1:e} {e2:e}");
+        }
+        // Closed-loop training: the law's sequences, the same rule.
+        let law = ControlLaw {
+            gain: 0.5,
+            leak: 0.99,
+            mix: 0.4,
+            latency_frames: 2.0,
+            tip_tilt: Default::default(),
+        };
+        let pl = |n: usize| TrainingParams {
+            law: Some(law),
+            ..params(n, 2.0)
+        };
+        let record = record_of(&x);
+        let mean = vec![0.0; m];
+        let w = pl(6).full_window(t).unwrap();
+        let seq = law.common_sequence(&record, m, &mean);
+        let whole = normal_law(seq.as_ref(), &law, &pl(6), w, Par::Seq);
+        let (xt, u) = law.sequences(&record, m, &mean);
+        let direct = normal_direct(xt.as_ref(), u.as_ref(), &pl(4), w);
+        let lead = whole.leading(m, 4);
+        let (e1, e2) = (
+            rel_diff(&lead.ddt, &direct.ddt),
+            rel_diff(&lead.pdt, &direct.pdt),
+        );
+        assert!(
+            e1 < 1e-10 && e2 < 1e-10,
+            "closed loop, n = 4: {e1:e} {e2:e}"
+        );
     }
 
     /// x as a POL record: frame after frame, f32, as the worker stores it.

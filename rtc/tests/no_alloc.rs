@@ -71,7 +71,7 @@ fn steps_allocate_nothing(precision: GainPrecision, elsewhere: bool) {
         next.as_ref().unwrap().head_reconstructor.clone(),
     ];
     if let Some(request) = p.take_gain_request() {
-        spare.prepare(request, &p_reconstructor, Some(&heads[0]));
+        spare.prepare(request, &p_reconstructor, Some(&heads[0]), None);
         spare = p.install_gains(spare);
     }
     let mut retired = None;
@@ -105,7 +105,7 @@ fn steps_allocate_nothing(precision: GainPrecision, elsewhere: bool) {
                 } else {
                     &heads[0]
                 };
-                spare.prepare(request, &p_reconstructor, Some(head));
+                spare.prepare(request, &p_reconstructor, Some(head), None);
                 spare = p.install_gains(spare);
             }
             p.step(f, &mut cmd);

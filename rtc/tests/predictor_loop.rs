@@ -894,12 +894,12 @@ fn k_prepared_elsewhere_is_installed_between_frames() {
             if at == 300 {
                 // Without the F₀R the request names: made for the
                 // integrator alone, and refused.
-                g.prepare(request, &r, None);
+                g.prepare(request, &r, None, None);
                 assert_eq!(g.made_for().unwrap().filter, None);
                 g = b.install_gains(g);
                 assert!(!b.gains_fit(), "frame {k}");
             }
-            g.prepare(request, &r, Some(&heads[id - 1]));
+            g.prepare(request, &r, Some(&heads[id - 1]), None);
             let back = b.install_gains(g);
             if at == 450 {
                 // Made for gain 0.35, replaced by 0.45 a frame later.

@@ -73,6 +73,84 @@ impl BenchFit {
     }
 }
 
+/// The DM's fitting error: the least-squares fit of a phase over the pupil
+/// by the valid actuators' influence functions, c = (AᵀA)⁻¹Aᵀφ with A the
+/// influences on the pupil's samples (P × M). What is left, φ − A·c, no
+/// command of this DM can correct.
+struct DmFit {
+    /// The pupil's samples (indices into the n × n grid).
+    pixels: Vec<usize>,
+    /// A, by actuator: influence of actuator a at pupil sample p is `a[a * P + p]`.
+    a: Vec<f32>,
+    llt: faer::linalg::solvers::Llt<f64>,
+    /// φ − A·c on the grid (zero outside the pupil).
+    left: Vec<f32>,
+}
+
+impl DmFit {
+    fn new(grid: &PupilGrid, shapes: &mut ShapeBuilder, grid_index: &[usize]) -> DmFit {
+        let n = grid.n;
+        let pixels: Vec<usize> = (0..n * n).filter(|&i| grid.mask[i]).collect();
+        let (p, m) = (pixels.len(), grid_index.len());
+        let across = shapes.influence().across;
+        let mut poke = vec![0.0f32; across * across];
+        let mut surface = vec![0.0f32; n * n];
+        let mut a = vec![0.0f32; m * p];
+        for (k, &g) in grid_index.iter().enumerate() {
+            poke.fill(0.0);
+            poke[g] = 1.0;
+            shapes.build(&poke, &mut surface);
+            for (dst, &i) in a[k * p..(k + 1) * p].iter_mut().zip(&pixels) {
+                *dst = surface[i];
+            }
+        }
+        let am = faer::MatRef::from_column_major_slice(&a, p, m);
+        let am64 = faer::Mat::<f64>::from_fn(p, m, |i, j| am[(i, j)] as f64);
+        let mut ata = am64.transpose() * &am64;
+        // A whisper of ridge for actuators that barely reach the pupil.
+        let ridge = 1e-9 * (0..m).map(|j| ata[(j, j)]).fold(0.0, f64::max);
+        for j in 0..m {
+            ata[(j, j)] += ridge;
+        }
+        let llt = ata
+            .llt(faer::Side::Lower)
+            .expect("the influences' Gram matrix is positive definite");
+        DmFit {
+            pixels,
+            a,
+            llt,
+            left: vec![0.0; n * n],
+        }
+    }
+
+    /// φ − A·c for the least-squares c, on the grid.
+    fn fit(&mut self, phase: &[f32]) -> &[f32] {
+        let p = self.pixels.len();
+        let m = self.a.len() / p;
+        let values: Vec<f64> = self.pixels.iter().map(|&i| phase[i] as f64).collect();
+        let b = faer::Mat::<f64>::from_fn(m, 1, |j, _| {
+            self.a[j * p..(j + 1) * p]
+                .iter()
+                .zip(&values)
+                .map(|(x, y)| *x as f64 * y)
+                .sum()
+        });
+        let c = faer::linalg::solvers::Solve::solve(&self.llt, &b);
+        let mut fitted = vec![0.0f64; p];
+        for j in 0..m {
+            let cj = c[(j, 0)];
+            for (f, x) in fitted.iter_mut().zip(&self.a[j * p..(j + 1) * p]) {
+                *f += cj * *x as f64;
+            }
+        }
+        self.left.fill(0.0);
+        for ((&i, v), f) in self.pixels.iter().zip(&values).zip(&fitted) {
+            self.left[i] = (v - f) as f32;
+        }
+        &self.left
+    }
+}
+
 /// Piston and tip/tilt removal over the pupil: the mask and centred
 /// coordinates are laid out on the whole grid so the sums vectorise.
 struct PupilStatistics {
@@ -176,6 +254,8 @@ pub struct SimulatedAo {
     shwfs: Shwfs,
     camera: Ocam2k,
     bench: Option<BenchFit>,
+    /// The fitting error's fit, made at its first use ([`SimulatedAo::fitting_error_nm`]).
+    dm_fit: Option<Box<DmFit>>,
     pupil: PupilStatistics,
     source: LightSource,
     /// sim.dm.observing_gain: the DM's response to commands under science light.
@@ -250,6 +330,7 @@ impl SimulatedAo {
         let grid_len = influence.across * influence.across;
         SimulatedAo {
             pupil: PupilStatistics::new(&grid),
+            dm_fit: None,
             atmosphere,
             shapes: ShapeBuilder::new(influence),
             mirrors,
@@ -296,6 +377,66 @@ impl SimulatedAo {
     /// Bench mode: the turbulence injected on the valid actuators in the last frame, nm.
     pub fn bench_command_nm(&self) -> &[f32] {
         &self.bench_command_nm
+    }
+
+    /// The DM's fitting error on the last exposure's turbulence: the RMS
+    /// over the pupil (piston and tip/tilt removed, as the truth's
+    /// `residual_rms_no_tt_nm`) of what is left after the least-squares fit
+    /// of the turbulent phase by the valid actuators' influence functions,
+    /// nm. No controller does better on this DM; the true residual less it
+    /// in quadrature is the part a controller can act on. The first call
+    /// builds the fit (M pokes and an M × M Gram matrix: about a second at
+    /// Keck size); each costs 2·M·P multiply-adds (P pupil samples). Sky
+    /// mode; the bench's turbulence is a DM shape (no fitting error): 0.
+    pub fn fitting_error_nm(&mut self) -> f64 {
+        if self.bench.is_some() {
+            return 0.0;
+        }
+        let phase = std::mem::take(&mut self.atmosphere_opd);
+        let e = self.fitting_error_of(&phase);
+        self.atmosphere_opd = phase;
+        e
+    }
+
+    /// The same for a phase of one's own (n × n, nm): the fit's residual RMS,
+    /// piston and tip/tilt removed.
+    pub fn fitting_error_of(&mut self, phase: &[f32]) -> f64 {
+        assert_eq!(
+            phase.len(),
+            self.grid.n * self.grid.n,
+            "a phase of n × n samples"
+        );
+        if self.dm_fit.is_none() {
+            let index = self.mirrors.grid_index().to_vec();
+            self.dm_fit = Some(Box::new(DmFit::new(&self.grid, &mut self.shapes, &index)));
+        }
+        let fit = self.dm_fit.as_mut().expect("made above");
+        let left = fit.fit(phase);
+        self.pupil.rms(left).1
+    }
+
+    /// The mirror's surface (n × n, nm) for `command_nm` on the valid
+    /// actuators, tip/tilt mirror flat.
+    pub fn dm_surface(&mut self, command_nm: &[f32]) -> Vec<f32> {
+        let index = self.mirrors.grid_index();
+        assert_eq!(
+            command_nm.len(),
+            index.len(),
+            "one value per valid actuator"
+        );
+        let across = self.shapes.influence().across;
+        let mut grid = vec![0.0f32; across * across];
+        for (&g, &c) in index.iter().zip(command_nm) {
+            grid[g] = c;
+        }
+        let mut out = vec![0.0f32; self.grid.n * self.grid.n];
+        self.shapes.build(&grid, &mut out);
+        out
+    }
+
+    /// Piston and tip/tilt removed RMS over the pupil of a phase (n × n, nm).
+    pub fn pupil_rms_no_tt(&self, phase: &[f32]) -> f64 {
+        self.pupil.rms(phase).1
     }
 
     /// The command that was on the mirrors during the last exposure.

@@ -78,6 +78,7 @@ pub mod rows {
         pub settings_generation: u64,
         pub loop_gain: f32,
         pub loop_leak: f32,
+        pub wfs_noise_nm: f32,
     }
 
     /// Every row of an .npy file.

@@ -187,6 +187,17 @@ fn mode_switches_are_bumpless_and_marked_at_one_frame() {
     assert!(metrics
         .iter()
         .all(|m| m.loop_gain == 0.5 && m.loop_leak == 0.99));
+    // Each frame carries the WFS noise the TRS estimated over its last
+    // whole second (the loop has run for seconds before the recording):
+    // the simulator's 13–15 nm at V = 6.5 (rtc's loop_physics test checks
+    // the estimator against the simulator's noise-free slopes).
+    let noise: Vec<f32> = metrics.iter().map(|m| m.wfs_noise_nm).collect();
+    assert!(
+        noise.iter().all(|n| (5.0..40.0).contains(n)),
+        "WFS noise in the metrics from {:?} to {:?} nm",
+        noise.iter().cloned().fold(f32::INFINITY, f32::min),
+        noise.iter().cloned().fold(f32::NEG_INFINITY, f32::max)
+    );
     // Transitions of the mode field, as (frame, new mode).
     let transitions: Vec<(u64, u32)> = pol
         .windows(2)

@@ -280,6 +280,9 @@ pub fn onoff_live(client: &mut Client, prefix: &str, a: &LiveOnOffArgs) -> anyho
             }),
             // The daemon's own estimate over its last second.
             noise_nm: client.status().ok().and_then(|s| s.window.noise_nm),
+            // The live daemon's hardware does not say its fitting error.
+            fitting_nm: None,
+            fitting_every: 0,
         },
         &rows,
     )

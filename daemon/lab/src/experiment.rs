@@ -78,7 +78,23 @@ struct Lab {
     signals: plumbing::signals::Watch,
     /// The measurement noise in the on/off blocks' POL.
     noise: WhiteNoise,
+    /// The DM's fitting error, sampled every FITTING_EVERY frames of the
+    /// on/off blocks (nm, tip/tilt removed: `SimulatedAo::fitting_error_nm`).
+    fitting: Vec<f64>,
+    /// The loop-health supervisor as the daemon runs it (supervisor.*;
+    /// None when disabled): it watches every frame, and a revert vetoes the
+    /// filter for the rest of the experiment, as in service.
+    supervisor: Option<rtc::supervisor::Supervisor>,
+    /// Its reverts, in order.
+    reverts: Vec<rtc::supervisor::Revert>,
+    /// The filter was refused: the predictor's blocks run the comparison
+    /// integrator's law (with no filter the pipeline runs its law at m = 0).
+    no_filter: bool,
 }
+
+/// Frames between two samples of the fitting error (each about 8 M
+/// multiply-adds at Keck size, the fit built at the first).
+const FITTING_EVERY: u64 = 100;
 
 impl Lab {
     fn new(cfg: &Config, total_frames: u64) -> anyhow::Result<Lab> {
@@ -87,6 +103,7 @@ impl Lab {
         let integrator = ControlLaw::from_config(&cfg).with_mix(0.0);
         let (hw, pipeline) = build(&cfg)?;
         let pipeline_actuators = pipeline.actuators();
+
         let loop_step = LoopStep::new(pipeline.actuators());
         let progress = ProgressBar::new(total_frames);
         progress.set_style(
@@ -104,6 +121,10 @@ impl Lab {
             integrator,
             signals: plumbing::signals::Watch::start()?,
             noise: WhiteNoise::new(pipeline_actuators),
+            fitting: Vec::new(),
+            supervisor: None,
+            reverts: Vec::new(),
+            no_filter: false,
         })
     }
 
@@ -120,7 +141,7 @@ impl Lab {
         mut record: Option<&mut PolRecord>,
     ) -> anyhow::Result<(Vec<f64>, u32)> {
         let law = match controller {
-            Controller::Predictor => setting.law,
+            Controller::Predictor if !self.no_filter => setting.law,
             _ => self.integrator,
         };
         self.pipeline
@@ -141,11 +162,36 @@ impl Lab {
             }
             let frame_record = self.loop_step.run(&mut self.hw, &mut self.pipeline)?;
             let step = frame_record.step;
+            if let Some(sup) = &mut self.supervisor {
+                // The shadow is the comparison integrator's law.
+                let verdict = sup.observe(&rtc::supervisor::Observation {
+                    frame_counter: step.frame_counter,
+                    predicting: self.pipeline.running() == Controller::Predictor,
+                    filter_id: self.pipeline.filter().map_or(0, |f| f.meta.id),
+                    gain: self.integrator.gain as f32,
+                    leak: self.integrator.leak as f32,
+                    pol_nm: self.pipeline.pol_nm(),
+                    residual_nm: self.pipeline.residual_nm(),
+                    command_nm: self.pipeline.command_nm(),
+                    clipped: step.clipped_actuators,
+                    disturbed: false,
+                });
+                if let Some(v) = verdict {
+                    tracing::warn!(
+                        "supervisor: {v}; the integrator runs in the predictor's blocks from here"
+                    );
+                    self.pipeline.veto_filter(v.filter_id);
+                    self.reverts.push(v);
+                }
+            }
             if let Some(r) = record.as_deref_mut() {
                 r.push(self.pipeline.pol_nm());
             }
             if phase == "onoff" {
                 self.noise.push(self.pipeline.pol_nm());
+                if i % FITTING_EVERY == 0 {
+                    self.fitting.push(self.hw.fitting_error_nm());
+                }
             }
             let truth = frame_record.truth.unwrap_or_default();
             let discarded = i < discard;
@@ -226,8 +272,8 @@ impl Lab {
         let filter = train_with(&window, p, validation, id, faer::Par::rayon(0), Some(seen))
             .map_err(|e| anyhow::anyhow!(e))?;
         tracing::info!(
-            "filter {id}: n = {}, l = {}, {} ({:.3e} nm²), built in {:.1} s, validation {}",
-            p.history,
+            "filter {id}: {}, l = {}, {} ({:.3e} nm²), built in {:.1} s, validation {}",
+            filter.meta.history_choice(),
             filter.meta.training_frames,
             filter.meta.alpha_choice(),
             filter.meta.alpha,
@@ -235,6 +281,27 @@ impl Lab {
             filter.meta.validation.describe()
         );
         Ok(filter)
+    }
+
+    /// Run the loop-health supervisor from here on, as the daemon does
+    /// (supervisor.*; nothing when supervisor.enabled is false).
+    fn supervise(&mut self) {
+        let cfg = &self.cfg;
+        self.supervisor = cfg.supervisor.enabled.then(|| {
+            rtc::supervisor::Supervisor::new(
+                &cfg.supervisor,
+                self.pipeline.actuators(),
+                self.pipeline.calibration().stroke_nm,
+                cfg.r#loop.latency_frames,
+            )
+        });
+    }
+
+    /// The RMS of the fitting error's samples (None: none taken).
+    fn fitting_rms(&self) -> Option<f64> {
+        (!self.fitting.is_empty()).then(|| {
+            (self.fitting.iter().map(|f| f * f).sum::<f64>() / self.fitting.len() as f64).sqrt()
+        })
     }
 
     fn install(&mut self, filter: Filter) -> anyhow::Result<()> {
@@ -461,6 +528,93 @@ impl Lab {
     }
 }
 
+/// The modal-gain integrator an on/off's best baseline tried.
+#[derive(Clone, Debug, Serialize)]
+pub struct ModalBaseline {
+    /// One gain per controlled mode, by decreasing singular value.
+    pub gains: Vec<f64>,
+    pub description: String,
+    /// The replay on held-out POL (nm): modal gains against the scalar gain.
+    pub validation_modal_nm: f64,
+    pub validation_scalar_nm: f64,
+    /// Measured in the loop (None: refused at validation, not run).
+    pub point: Option<IntegratorPoint>,
+    /// Whether it beat the best scalar integrator in the loop and is the baseline.
+    pub chosen: bool,
+}
+
+impl Lab {
+    /// The optimised modal-gain integrator (rtc::modal_gain) at the law
+    /// `scalar` (its leak, latency and tip/tilt), chosen on `record`'s POL
+    /// for the calibration's controlled modes, validated on its last
+    /// frames, then measured in the loop like a scan's point. Kept in the
+    /// pipeline when it beats `scalar_nm`, the best scalar integrator's
+    /// median; taken out otherwise.
+    fn modal_baseline(
+        &mut self,
+        record: &PolRecord,
+        scalar: ControlLaw,
+        scalar_nm: f64,
+        (base, frames, discard): (Setting, u64, u64),
+    ) -> anyhow::Result<ModalBaseline> {
+        // The largest gain a mode may have: inside the integrator's
+        // stability limit at this latency and leak, with a margin.
+        let max_gain = 0.95 * config::integrator_gain_limit(scalar.latency_frames, scalar.leak);
+        let validation = self.cfg.predictor.validation_frames as usize;
+        self.progress
+            .set_message("choosing the modal gains (Gendron & Léna)");
+        let modes = self.pipeline.calibration().controlled_modes.clone();
+        let mg = rtc::modal_gain::ModalGains::optimise(
+            record,
+            &scalar,
+            max_gain,
+            validation,
+            Some(modes.as_ref()),
+            faer::Par::rayon(0),
+        )
+        .map_err(|e| anyhow::anyhow!("modal gains: {e}"))?;
+        let description = mg.describe();
+        tracing::info!("{description}");
+        let mut out = ModalBaseline {
+            gains: mg.gains.clone(),
+            description,
+            validation_modal_nm: mg.validation.modal_rms_nm,
+            validation_scalar_nm: mg.validation.integrator_rms_nm,
+            point: None,
+            chosen: false,
+        };
+        if !mg.validated() {
+            tracing::info!(
+                "the modal gains do no better than g = {} on held-out POL: not run",
+                scalar.gain
+            );
+            return Ok(out);
+        }
+        let k = mg.integrator_reconstructor(&self.pipeline.calibration().reconstructor);
+        self.pipeline
+            .set_modal_gains(Some((1, k)))
+            .map_err(|e| anyhow::anyhow!(e))?;
+        let mut point = self.integrator_point(scalar, base, frames, discard, scalar_nm)?;
+        point.note = if point.note.is_empty() {
+            "modal gains".into()
+        } else {
+            format!("modal gains; {}", point.note)
+        };
+        tracing::info!(
+            "modal-gain integrator: median {:.1} nm against the best scalar integrator's {scalar_nm:.1} nm",
+            point.median_nm
+        );
+        out.chosen = point.stable && point.median_nm < scalar_nm;
+        if !out.chosen {
+            self.pipeline
+                .set_modal_gains(None)
+                .map_err(|e| anyhow::anyhow!(e))?;
+        }
+        out.point = Some(point);
+        Ok(out)
+    }
+}
+
 /// The stable point of lowest median residual.
 fn best_point(points: &[IntegratorPoint]) -> anyhow::Result<&IntegratorPoint> {
     points
@@ -560,7 +714,7 @@ pub fn onoff(
     let search = match a.baseline {
         Baseline::Given => 0,
         Baseline::Best => {
-            (BASELINE_GAINS.len() + BASELINE_TT_GAINS.len()) as u64 * a.baseline_frames
+            (BASELINE_GAINS.len() + BASELINE_TT_GAINS.len() + 1) as u64 * a.baseline_frames
         }
     };
     let total = settle + gather + search + a.blocks as u64 * a.block_frames;
@@ -568,9 +722,20 @@ pub fn onoff(
     let given = a.integrator.resolve(&cfg)?;
     lab.integrator = given;
     let record = lab.close_and_gather(settle, gather, p)?;
-    let filter = lab.train(&record, p)?;
-    let meta = filter.meta.clone();
-    lab.install(filter)?;
+    // A filter refused at validation never runs in service: the daemon's
+    // predictor mode then runs the integrator, and so do these blocks.
+    let (meta, refused) = match lab.train(&record, p) {
+        Ok(filter) => {
+            let meta = filter.meta.clone();
+            lab.install(filter)?;
+            (Some(meta), None)
+        }
+        Err(e) => {
+            tracing::warn!("no filter: {e:#}; the predictor's blocks run the integrator, as the daemon does without a filter");
+            (None, Some(format!("{e:#}")))
+        }
+    };
+    lab.no_filter = refused.is_some();
     let (baseline_name, baseline_json) = match a.baseline {
         Baseline::Given => {
             lab.integrator = given;
@@ -584,24 +749,55 @@ pub fn onoff(
             let (best, points) =
                 lab.best_integrator(&cfg, a.integrator, p, a.baseline_frames, a.discard)?;
             lab.integrator = best;
-            let table = integrator_table(&points, Some(&best));
+            let best_nm = points
+                .iter()
+                .filter(|q| q.stable && q.gain == best.gain && q.tt_gain == best.tip_tilt.gain)
+                .map(|q| q.median_nm)
+                .fold(f64::INFINITY, f64::min);
+            let modal =
+                lab.modal_baseline(&record, best, best_nm, (p, a.baseline_frames, a.discard))?;
+            let table = integrator_table(&points, (!modal.chosen).then_some(&best));
+            let modal_md = match &modal.point {
+                Some(q) => format!(
+                    "\n## The modal-gain integrator\n\nOne gain per controlled mode, each the gain of least residual in a replay of that mode's POL through the law (Gendron & Léna 1994, in the time domain: rtc::modal_gain), at the best scalar integrator's leak, latency and tip/tilt gain: {}.\n\nIn the loop, {} frames ({} left out): median {:.1} nm (STD {:.1}), true {:.1} nm with tip/tilt removed, against the best scalar integrator's {best_nm:.1} nm: {}.\n",
+                    modal.description,
+                    a.baseline_frames,
+                    a.discard,
+                    q.median_nm,
+                    q.std_nm,
+                    q.true_no_tt_nm,
+                    if modal.chosen { "**chosen as the baseline**" } else { "not better, so the scalar integrator is the baseline" }
+                ),
+                None => format!(
+                    "\n## The modal-gain integrator\n\n{}: no better than the scalar gain on held-out POL, so not run.\n",
+                    modal.description
+                ),
+            };
             plumbing::outputs::replace(
                 &a.out.join("baseline.md"),
                 format!(
-                    "# The best integrator before the on/off blocks\n\nA gain scan, then a tip/tilt-gain scan at the best gain, {} frames a point ({} left out after each change), on the atmosphere just before the blocks.\n\n{table}",
+                    "# The best classical controller before the on/off blocks\n\nA gain scan, then a tip/tilt-gain scan at the best gain, {} frames a point ({} left out after each change), on the atmosphere just before the blocks; then the modal-gain integrator at the best scalar integrator's settings.\n\n{table}{modal_md}",
                     a.baseline_frames, a.discard
                 )
                 .as_bytes(),
             )?;
             (
-                format!(
-                    "the best integrator of a gain scan on the same atmosphere before the blocks (baseline.md): g = {}, tip/tilt g = {}, leak {}",
-                    best.gain, best.tip_tilt.gain, best.leak
-                ),
-                serde_json::json!({ "kind": "best", "gain": best.gain, "tt_gain": best.tip_tilt.gain, "leak": best.leak, "scan": points }),
+                if modal.chosen {
+                    format!(
+                        "the modal-gain integrator, optimised on the same atmosphere before the blocks (baseline.md): {}; tip/tilt g = {}, leak {}; it beat the best scalar integrator (g = {}: {best_nm:.1} nm)",
+                        modal.description, best.tip_tilt.gain, best.leak, best.gain
+                    )
+                } else {
+                    format!(
+                        "the best integrator of a gain scan on the same atmosphere before the blocks (baseline.md): g = {}, tip/tilt g = {}, leak {}; the modal-gain integrator did not beat it",
+                        best.gain, best.tip_tilt.gain, best.leak
+                    )
+                },
+                serde_json::json!({ "kind": if modal.chosen { "modal" } else { "best" }, "gain": best.gain, "tt_gain": best.tip_tilt.gain, "leak": best.leak, "scan": points, "modal": modal }),
             )
         }
     };
+    lab.supervise();
     for b in 0..a.blocks {
         let c = if b % 2 == 0 {
             Controller::Predictor
@@ -621,12 +817,52 @@ pub fn onoff(
         lab.integrator.gain,
         lab.integrator.tip_tilt.gain,
         lab.integrator.leak,
-        match a.baseline {
-            Baseline::Given => "as given",
-            Baseline::Best => "the best of a scan",
+        match (a.baseline, lab.pipeline.modal_gains().is_some()) {
+            (Baseline::Given, _) => "as given",
+            (Baseline::Best, false) => "the best of a scan",
+            (Baseline::Best, true) => "with optimised modal gains, which beat the best scalar gain",
         }
     );
-    let filter = format!(
+    let filter = match &meta {
+        Some(meta) => describe_filter(meta),
+        None => format!(
+            "No filter: {}. The predictor's blocks ran the integrator, as the daemon does without a filter, so the loop is never worse for it.",
+            refused.as_deref().unwrap_or("refused")
+        ),
+    };
+    let supervised = if lab.reverts.is_empty() {
+        String::new()
+    } else {
+        format!(
+            " The loop-health supervisor (supervisor.*) reverted: {}; from then on the predictor's blocks ran the integrator.",
+            lab.reverts.iter().map(|r| r.to_string()).collect::<Vec<_>>().join("; ")
+        )
+    };
+    write_onoff(
+        &OnOff {
+            out: &a.out,
+            title,
+            m: cfg.predictor.mix,
+            n: meta.as_ref().map_or(p.training.history, |m| m.history) as u32,
+            l: p.training_frames,
+            alpha_relative: meta
+                .as_ref()
+                .map_or(p.training.alpha_relative, |m| m.alpha_relative),
+            discard_per_switch: a.discard,
+            notes: format!("{filter}{supervised} The integrator is {baseline_name}."),
+            json: serde_json::json!({ "filter": meta, "refused": refused, "reverts": lab.reverts, "baseline": baseline_json }),
+            noise_nm: lab.noise.rms(),
+            fitting_nm: lab.fitting_rms(),
+            fitting_every: FITTING_EVERY,
+        },
+        &lab.rows,
+    )?;
+    Ok(())
+}
+
+/// A filter's one-paragraph description for the reports.
+fn describe_filter(meta: &rtc::filter::FilterMeta) -> String {
+    format!(
         "Filter {}: horizon τ = {} frames, {}, validation {}, α = {:.3e} nm² ({:e} of the mean diagonal of D Dᵀ), built in {:.1} s.",
         meta.id,
         meta.horizon_frames,
@@ -649,23 +885,7 @@ pub fn onoff(
         meta.alpha,
         meta.alpha_relative,
         meta.build_seconds
-    ) + &format!(" {}.", meta.alpha_choice());
-    write_onoff(
-        &OnOff {
-            out: &a.out,
-            title,
-            m: cfg.predictor.mix,
-            n: p.training.history as u32,
-            l: p.training_frames,
-            alpha_relative: meta.alpha_relative,
-            discard_per_switch: a.discard,
-            notes: format!("{filter} The integrator is {baseline_name}."),
-            json: serde_json::json!({ "filter": meta, "baseline": baseline_json }),
-            noise_nm: lab.noise.rms(),
-        },
-        &lab.rows,
-    )?;
-    Ok(())
+    ) + &format!(" {}; {}.", meta.alpha_choice(), meta.history_choice())
 }
 
 pub struct GridArgs {
@@ -696,6 +916,14 @@ struct GridCell {
     integrator_true_nm: f64,
     alpha_relative: f64,
     validation_score: f64,
+    /// The filter's history n (chosen by validation unless given).
+    history: f64,
+    /// The DM's fitting error and, without it, the true residual's
+    /// controllable part: predictor, integrator (nm).
+    fitting_nm: Option<f64>,
+    controllable_nm: Option<[f64; 2]>,
+    /// "modal" when the modal-gain integrator was the baseline, else "best".
+    baseline_kind: String,
     note: String,
 }
 
@@ -715,6 +943,10 @@ impl GridCell {
             integrator_true_nm: f64::NAN,
             alpha_relative: f64::NAN,
             validation_score: f64::NAN,
+            history: f64::NAN,
+            fitting_nm: None,
+            controllable_nm: None,
+            baseline_kind: String::new(),
             note,
         }
     }
@@ -775,7 +1007,7 @@ pub fn grid(
     }
     let seconds = t0.elapsed().as_secs_f64();
     let mut md = format!(
-        "# The grid: the predictor against the best integrator\n\n`pwfcd experiment grid` in {:.0} s ({:.1} min): each cell is `experiment onoff --baseline best` ({} blocks of {} frames, {} left out after each switch, {} frames a point of the integrator's scan) in its own directory. Residuals are medians of the per-frame SHWFS residual RMS; *true* is the simulator's, tip/tilt removed; *noise* the WFS measurement noise in the residual (the POL's white part).\n\n| V | wind | best integrator (g, tt g) | integrator (nm) | predictor (nm) | gain | noise (nm) | true pred. / integ. (nm) | α chosen (score) | note |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "# The grid: the predictor against the best integrator\n\n`pwfcd experiment grid` in {:.0} s ({:.1} min): each cell is `experiment onoff --baseline best` ({} blocks of {} frames, {} left out after each switch, {} frames a point of the integrator's scan) in its own directory. Residuals are medians of the per-frame SHWFS residual RMS; *true* is the simulator's, tip/tilt removed; *noise* the WFS measurement noise in the residual (the POL's white part); *fitting* the DM's fitting error (the least-squares fit of the turbulence by the valid actuators' influence functions); *controllable* the true residual less the DM's fitting error in quadrature. The predictor runs under the loop-health supervisor, as in service.\n\n| V | wind | best classical (g, tt g) | integrator (nm) | predictor (nm) | gain | noise (nm) | true pred. / integ. (nm) | fitting (nm) | controllable pred. / integ. (nm) | n, α chosen (score) | note |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         seconds,
         seconds / 60.0,
         a.blocks,
@@ -785,9 +1017,10 @@ pub fn grid(
     );
     for c in &cells {
         md += &format!(
-            "| {} | ×{} | {}, {} | {:.1} | {:.1} | {:+.1}% | {} | {:.1} / {:.1} | {:e} ({:.3}) | {} |\n",
+            "| {} | ×{} | {}{}, {} | {:.1} | {:.1} | {:+.1}% | {} | {:.1} / {:.1} | {} | {} | {} | {} |\n",
             c.magnitude_v,
             c.wind_scale,
+            if c.baseline_kind == "modal" { "modal gains at " } else { "" },
             c.integrator_gain,
             c.integrator_tt_gain,
             c.integrator_nm,
@@ -796,12 +1029,17 @@ pub fn grid(
             c.noise_nm.map_or("n/a".into(), |n| format!("{n:.1}")),
             c.predictor_true_nm,
             c.integrator_true_nm,
-            c.alpha_relative,
-            c.validation_score,
+            c.fitting_nm.map_or("n/a".into(), |n| format!("{n:.1}")),
+            c.controllable_nm.map_or("n/a".into(), |[p, i]| format!("{p:.1} / {i:.1} ({:+.1}%)", 100.0 * (p / i - 1.0))),
+            if c.alpha_relative.is_finite() {
+                format!("{}, {:e} ({:.3})", c.history, c.alpha_relative, c.validation_score)
+            } else {
+                "—".into()
+            },
             c.note
         );
     }
-    md += "\n*gain*: the predictor's median against the best integrator's (negative: lower). A cell where it is positive is a cell where this predictor loses: the daemon's supervisor would put the integrator back there (the lab runs no supervisor).\n";
+    md += "\n*gain*: the predictor's median against the best classical controller's (negative: lower). *best classical*: the best scalar integrator of the cell's gain scan, or the modal-gain integrator at its settings where that did better in the loop. A cell with no filter, or one where the supervisor put the integrator back, says so: there the loop ran the integrator in the predictor's blocks.\n";
     plumbing::outputs::replace(&a.out.join("grid.md"), md.as_bytes())?;
     plumbing::outputs::replace(
         &a.out.join("grid.json"),
@@ -866,7 +1104,31 @@ fn read_cell(dir: &std::path::Path, v: f64, w: f64) -> anyhow::Result<GridCell> 
         integrator_true_nm: f(&table[1]["true_median_no_tt_nm"]),
         alpha_relative: f(&j["filter"]["alpha_relative"]),
         validation_score: f(&j["filter"]["validation"]["score"]),
-        note: String::new(),
+        history: f(&j["filter"]["history"]),
+        fitting_nm: j["fitting_error_nm"].as_f64(),
+        controllable_nm: match (
+            j["controllable_nm"][0].as_f64(),
+            j["controllable_nm"][1].as_f64(),
+        ) {
+            (Some(p), Some(i)) => Some([p, i]),
+            _ => None,
+        },
+        baseline_kind: j["baseline"]["kind"].as_str().unwrap_or("").to_string(),
+        note: {
+            let mut notes = Vec::new();
+            if let Some(why) = j["refused"].as_str() {
+                notes.push(format!(
+                    "no filter ({why}): the integrator ran in the predictor's blocks"
+                ));
+            }
+            if let Some(r) = j["reverts"].as_array().and_then(|r| r.first()) {
+                notes.push(format!(
+                    "the supervisor put the integrator back after {} frames of the predictor",
+                    r["frames_predicting"]
+                ));
+            }
+            notes.join("; ")
+        },
     })
 }
 
@@ -987,9 +1249,10 @@ pub fn scan(cfg: &Config, a: &ScanArgs) -> anyhow::Result<()> {
     if matches!(a.param, ScanParam::Gain | ScanParam::TtGain) {
         return scan_integrator(cfg, a);
     }
-    // A scan studies the settings it is given: α stays as configured.
+    // A scan studies the settings it is given: α and n stay as configured.
     let mut cfg = cfg.clone();
     cfg.predictor.choose_alpha = false;
+    cfg.predictor.choose_history = false;
     let cfg = &cfg;
     let regs: Vec<Regularisation> = if a.both_regularisations {
         vec![Regularisation::Persistence, Regularisation::Zero]

@@ -121,6 +121,20 @@ pub struct OnOff<'a> {
     /// The WFS measurement noise in the residual (nm RMS over the
     /// actuators, `protocol::stat::WhiteNoise`), where it was measured.
     pub noise_nm: Option<f64>,
+    /// The DM's fitting error in the true residual (nm RMS over the pupil,
+    /// tip/tilt removed), where the simulator measured it.
+    pub fitting_nm: Option<f64>,
+    /// Frames between its samples.
+    pub fitting_every: u64,
+}
+
+/// What is left of a true residual `true_nm` when the fitting error
+/// `fitting_nm` is taken out in quadrature: the part a controller can act
+/// on (0 where the fitting error is the larger).
+pub fn controllable(true_nm: f64, fitting_nm: f64) -> f64 {
+    (true_nm * true_nm - fitting_nm * fitting_nm)
+        .max(0.0)
+        .sqrt()
 }
 
 /// The on/off experiment's outputs from its frames (phase "onoff"): frames.csv,
@@ -179,10 +193,23 @@ pub fn write_onoff(r: &OnOff, rows: &[Row]) -> anyhow::Result<f64> {
             100.0 * (1.0 - left(table[0].median_nm) / left(table[1].median_nm))
         );
     }
+    let controllable_nm = r.fitting_nm.map(|f| {
+        let (p, i) = (
+            controllable(table[0].true_median_no_tt_nm, f),
+            controllable(table[1].true_median_no_tt_nm, f),
+        );
+        md += &format!(
+            "\nThe DM's fitting error is ≈ {f:.1} nm (the least-squares fit of the turbulence by the valid actuators' influence functions over the pupil, tip/tilt removed, sampled every {} frames). Without it, in quadrature, the true residual's controllable part is {p:.1} nm with the predictor and {i:.1} nm with the integrator: {:.1}% less.\n",
+            r.fitting_every,
+            100.0 * (1.0 - p / i)
+        );
+        [p, i]
+    });
     plumbing::outputs::replace(&r.out.join("summary.md"), md.as_bytes())?;
     let mut json = serde_json::json!({
         "title": r.title, "table": table, "discarded_frames": discarded,
         "improvement": improvement, "noise_nm": r.noise_nm,
+        "fitting_error_nm": r.fitting_nm, "controllable_nm": controllable_nm,
     });
     if let (Some(j), serde_json::Value::Object(extra)) = (json.as_object_mut(), &r.json) {
         j.extend(extra.clone());
@@ -276,6 +303,8 @@ mod tests {
             notes: String::new(),
             json: serde_json::json!({}),
             noise_nm: Some(10.0),
+            fitting_nm: Some(80.0),
+            fitting_every: 100,
         };
         write_onoff(&report, &rows).unwrap();
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");

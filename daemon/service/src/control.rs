@@ -746,6 +746,10 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
             s.sources.worker.update(&new, true);
             "α is fixed from now on (predictor.choose_alpha is now false: pwfcctl set predictor.choose_alpha true gives the choice back); a rebuild with it started, the filter in service stays until the new one validates"
         }
+        RuntimeEffect::Filter if key == "predictor.history" && cfg.predictor.choose_history => {
+            s.sources.worker.update(&new, true);
+            "n is fixed from now on (predictor.choose_history is now false: pwfcctl set predictor.choose_history true gives the choice back); a rebuild with it started, the filter in service stays until the new one validates"
+        }
         RuntimeEffect::Filter => {
             s.sources.worker.update(&new, true);
             "a rebuild with the new training settings started; the filter in service stays until the new one validates"

@@ -150,7 +150,7 @@ fn run(mut p: Preparer) {
             }
             if let Some(mut g) = p.spares.pop() {
                 let t0 = Instant::now();
-                g.prepare(request, &p.reconstructor, head);
+                g.prepare(request, &p.reconstructor, head, None);
                 match p.to_rt.push(g) {
                     Ok(()) => {
                         tracing::debug!(

@@ -762,6 +762,9 @@ fn frame_metrics(
         settings_generation: counters.settings_generation.load(Ordering::Relaxed),
         loop_gain: ctx.pipeline.law().gain as f32,
         loop_leak: ctx.pipeline.law().leak as f32,
+        // Filled in by the TRS, which estimates it.
+        wfs_noise_nm: f32::NAN,
+        reserved: 0,
     }
 }
 

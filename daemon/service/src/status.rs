@@ -64,6 +64,7 @@ impl Sources {
                 training_segments: m.training_segments,
                 alpha_relative: m.alpha_relative,
                 alpha_curve: m.alpha_curve.clone(),
+                history_curve: m.history_curve.clone(),
                 trained_for_mix: m.law.map(|l| l.mix),
                 fits: m.fits(&law),
                 validation: m.validation.describe(),

@@ -198,6 +198,8 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
     let (mut last_change_logged, mut changes_unlogged) = (0u64, 0u64);
     let mut last: Option<FrameMetrics> = None;
     let mut second = Window::new(widths.actuators);
+    // The last whole second's noise estimate, carried by each metrics frame.
+    let mut noise_nm = f32::NAN;
     let mut last_live = last_status;
     loop {
         let finished = stop.load(Ordering::Relaxed);
@@ -206,7 +208,7 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
             let v = TelemetryValues::split(values, widths);
             window.noise.push(v.pol_nm);
             second.noise.push(v.pol_nm);
-            let published = ports.publish(t, &v);
+            let published = ports.publish(t, &v, noise_nm);
             if let Some(w) = watch.as_mut() {
                 w.observe(t, &v, counters);
             }
@@ -246,7 +248,9 @@ pub fn run(cfg: &Config, names: &ServiceNames, links: Links) -> anyhow::Result<T
         let now = monotonic_ns();
         if now - last_live >= 1_000_000_000 {
             let seconds = (now - last_live) as f64 * 1e-9;
-            *sources.live.lock().unwrap() = second.summary(seconds, last.as_ref());
+            let live = second.summary(seconds, last.as_ref());
+            noise_nm = live.noise_nm.map_or(f32::NAN, |n| n as f32);
+            *sources.live.lock().unwrap() = live;
             if let Some(w) = &watch {
                 w.publish();
             }
@@ -329,7 +333,9 @@ impl Ports {
         Ok((ports, total))
     }
 
-    fn publish(&self, t: &Telemetry, v: &TelemetryValues) -> anyhow::Result<()> {
+    /// Publish one frame's telemetry; its metrics carry `noise_nm`, the
+    /// WFS noise the TRS estimated over the last whole second.
+    fn publish(&self, t: &Telemetry, v: &TelemetryValues, noise_nm: f32) -> anyhow::Result<()> {
         let header = t.metrics.header;
         for (service, p) in &self.values {
             iox::send_slice(p, header, v.of(*service))
@@ -337,8 +343,12 @@ impl Ports {
         }
         iox::send_slice(&self.commands, t.command, v.command_nm)
             .map_err(|e| e.context("cannot publish the command"))?;
+        let metrics = FrameMetrics {
+            wfs_noise_nm: noise_nm,
+            ..t.metrics
+        };
         self.metrics
-            .send_copy(t.metrics)
+            .send_copy(metrics)
             .map_err(|e| anyhow!("cannot publish the metrics: {e:?}"))?;
         Ok(())
     }

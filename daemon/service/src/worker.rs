@@ -499,7 +499,7 @@ fn train_loop(
                     String::new()
                 } else {
                     format!(
-                        ", trained on {} samples from {} gap-free segment{}, {}",
+                        ", trained on {} samples from {} gap-free segment{}, {}, {}",
                         f.meta.training_frames,
                         f.meta.training_segments,
                         if f.meta.training_segments == 1 {
@@ -507,7 +507,8 @@ fn train_loop(
                         } else {
                             "s"
                         },
-                        f.meta.alpha_choice()
+                        f.meta.alpha_choice(),
+                        f.meta.history_choice()
                     )
                 };
                 let message = format!(

@@ -1189,6 +1189,7 @@ fn open_channel(
                         settings_generation: m.settings_generation,
                         loop_gain: m.loop_gain,
                         loop_leak: m.loop_leak,
+                        wfs_noise_nm: m.wfs_noise_nm,
                     },
                 }
             })?

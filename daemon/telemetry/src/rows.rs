@@ -259,6 +259,7 @@ telemetry_row! {
         settings_generation: u64,
         loop_gain: f32,
         loop_leak: f32,
+        wfs_noise_nm: f32,
     }
 }
 
