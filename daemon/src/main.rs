@@ -203,6 +203,11 @@ enum ExperimentKind {
         /// Frames per point of each cell's best-integrator search.
         #[arg(long, default_value_t = 5000)]
         baseline_frames: u64,
+        /// Read the cells an earlier run finished (their summary.json in
+        /// --out) instead of running them again: an interrupted grid goes
+        /// on, a finished one is tabled and drawn again.
+        #[arg(long)]
+        resume: bool,
     },
     /// Sweep m, α, n, l or τ (each point runs the predictor and then the
     /// integrator), or the integrator's gain or tip/tilt gain alone.
@@ -425,6 +430,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     block_frames,
                     discard,
                     baseline_frames,
+                    resume,
                 } => {
                     plumbing::outputs::directory(out, "--out")?;
                     let defaults = config::PredictorConfig::default();
@@ -436,6 +442,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         block_frames: *block_frames,
                         discard: *discard,
                         baseline_frames: *baseline_frames,
+                        resume: *resume,
                     };
                     experiment::grid(
                         &cfg,

@@ -459,6 +459,47 @@ fn the_grid_runs_a_cell_per_wind_and_its_table_names_the_baseline() {
         md.contains("| 6.5 | ×0.5 |") && md.contains("| 6.5 | ×2 |"),
         "{md}"
     );
+    for c in cells {
+        // The baseline is the best scalar integrator or the modal gains, and
+        // the fitting error is measured (0 on the bench: its turbulence is a
+        // DM shape).
+        assert!(
+            ["best", "modal"].contains(&c["baseline_kind"].as_str().unwrap()),
+            "{c}"
+        );
+        assert_eq!(c["fitting_nm"].as_f64(), Some(0.0), "{c}");
+    }
+    // --resume reads the finished cells back instead of running them.
+    std::fs::remove_file(dir.path().join("grid.md")).unwrap();
+    succeed(
+        pwfcd()
+            .args(sets(&BENCH))
+            .args([
+                "experiment",
+                "grid",
+                "--magnitudes",
+                "6.5",
+                "--wind-scales",
+                "0.5,2",
+                "--resume",
+                "--out",
+            ])
+            .arg(dir.path()),
+    );
+    let again = std::fs::read_to_string(dir.path().join("grid.md")).unwrap();
+    assert!(
+        again.contains("the 2 cells of an earlier run, tabled again"),
+        "{again}"
+    );
+    assert_eq!(
+        again
+            .lines()
+            .filter(|l| l.starts_with("| 6.5 |"))
+            .collect::<Vec<_>>(),
+        md.lines()
+            .filter(|l| l.starts_with("| 6.5 |"))
+            .collect::<Vec<_>>()
+    );
 }
 
 #[test]

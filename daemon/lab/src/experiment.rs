@@ -898,6 +898,8 @@ pub struct GridArgs {
     pub block_frames: u64,
     pub discard: u64,
     pub baseline_frames: u64,
+    /// Read the cells whose summary.json is already in `out`.
+    pub resume: bool,
 }
 
 /// One cell of the grid, read back from its on/off report.
@@ -969,6 +971,7 @@ pub fn grid(
     let watch = plumbing::signals::Watch::start()?;
     let t0 = std::time::Instant::now();
     let mut cells = Vec::new();
+    let mut resumed = 0usize;
     for &v in &a.magnitudes {
         for &w in &a.wind_scales {
             let mut c = cfg.clone();
@@ -981,6 +984,16 @@ pub fn grid(
             }
             let dir = a.out.join(format!("V{v}-wind{w}"));
             plumbing::outputs::directory(&dir, "--out")?;
+            if a.resume && dir.join("summary.json").is_file() {
+                tracing::info!(
+                    magnitude_v = v,
+                    wind_scale = w,
+                    "grid cell read from the earlier run"
+                );
+                cells.push(read_cell(&dir, v, w)?);
+                resumed += 1;
+                continue;
+            }
             tracing::info!(magnitude_v = v, wind_scale = w, dir = %dir.display(), "grid cell");
             let args = OnOffArgs {
                 integrator: IntegratorArgs::default(),
@@ -1007,9 +1020,18 @@ pub fn grid(
     }
     let seconds = t0.elapsed().as_secs_f64();
     let mut md = format!(
-        "# The grid: the predictor against the best integrator\n\n`pwfcd experiment grid` in {:.0} s ({:.1} min): each cell is `experiment onoff --baseline best` ({} blocks of {} frames, {} left out after each switch, {} frames a point of the integrator's scan) in its own directory. Residuals are medians of the per-frame SHWFS residual RMS; *true* is the simulator's, tip/tilt removed; *noise* the WFS measurement noise in the residual (the POL's white part); *fitting* the DM's fitting error (the least-squares fit of the turbulence by the valid actuators' influence functions); *controllable* the true residual less the DM's fitting error in quadrature. The predictor runs under the loop-health supervisor, as in service.\n\n| V | wind | best classical (g, tt g) | integrator (nm) | predictor (nm) | gain | noise (nm) | true pred. / integ. (nm) | fitting (nm) | controllable pred. / integ. (nm) | n, α chosen (score) | note |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
-        seconds,
-        seconds / 60.0,
+        "# The grid: the predictor against the best classical controller\n\n{}: each cell is `experiment onoff --baseline best` ({} blocks of {} frames, {} left out after each switch, {} frames a point of the integrator's scan) in its own directory. Residuals are medians of the per-frame SHWFS residual RMS; *true* is the simulator's, tip/tilt removed; *noise* the WFS measurement noise in the residual (the POL's white part); *fitting* the DM's fitting error (the least-squares fit of the turbulence by the valid actuators' influence functions); *controllable* the true residual less the DM's fitting error in quadrature. The predictor runs under the loop-health supervisor, as in service.\n\n| V | wind | best classical (g, tt g) | integrator (nm) | predictor (nm) | gain | noise (nm) | true pred. / integ. (nm) | fitting (nm) | controllable pred. / integ. (nm) | n, α chosen (score) | note |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        match resumed {
+            0 => format!("`pwfcd experiment grid` in {seconds:.0} s ({:.1} min)", seconds / 60.0),
+            r if r == cells.len() => format!(
+                "`pwfcd experiment grid --resume`: the {r} cells of an earlier run, tabled again (its time is in its log)"
+            ),
+            r => format!(
+                "`pwfcd experiment grid --resume` in {seconds:.0} s ({:.1} min) for {} cells, {r} more read from an earlier run",
+                seconds / 60.0,
+                cells.len() - r
+            ),
+        },
         a.blocks,
         a.block_frames,
         a.discard,
@@ -1046,33 +1068,38 @@ pub fn grid(
         serde_json::to_string_pretty(&serde_json::json!({ "seconds": seconds, "cells": cells }))?
             .as_bytes(),
     )?;
-    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
-    for &w in &a.wind_scales {
-        let of = |f: &dyn Fn(&GridCell) -> f64| -> Vec<(f64, f64)> {
-            cells
+    // One line a wind: the predictor's median as a percentage of the best
+    // classical controller's, and 100% (no gain) for reference.
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = a
+        .wind_scales
+        .iter()
+        .map(|&w| {
+            let pts = cells
                 .iter()
-                .filter(|c| c.wind_scale == w && f(c).is_finite())
-                .map(|c| (c.magnitude_v, f(c)))
-                .collect()
-        };
-        series.push((format!("predictor, wind ×{w}"), of(&|c| c.predictor_nm)));
-        series.push((
-            format!("best integrator, wind ×{w}"),
-            of(&|c| c.integrator_nm),
-        ));
-        series.push((
-            format!("noise, wind ×{w}"),
-            of(&|c| c.noise_nm.unwrap_or(f64::NAN)),
-        ));
-    }
+                .filter(|c| c.wind_scale == w && (c.predictor_nm / c.integrator_nm).is_finite())
+                .map(|c| (c.magnitude_v, 100.0 * c.predictor_nm / c.integrator_nm))
+                .collect();
+            (format!("wind ×{w}"), pts)
+        })
+        .collect();
+    let (v0, v1) = a
+        .magnitudes
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    series.push(("100%: no gain".into(), vec![(v0, 100.0), (v1, 100.0)]));
     let borrowed: Vec<(&str, Vec<(f64, f64)>)> = series
         .iter()
         .map(|(n, s)| (n.as_str(), s.clone()))
         .collect();
-    plots::scan(
+    plots::lines(
         &a.out.join("grid.png"),
-        "The predictor and the best integrator by guide-star magnitude",
-        "guide star V magnitude",
+        "The predictor against the best classical controller",
+        (
+            "guide star V magnitude",
+            "predictor's median residual, % of the best classical's",
+        ),
         false,
         &borrowed,
     )

@@ -210,6 +210,23 @@ pub fn scan(
     log_x: bool,
     series: &[(&str, Vec<(f64, f64)>)],
 ) -> PlotResult {
+    lines(
+        path,
+        title,
+        (x_label, "median SHWFS residual RMS (nm)"),
+        log_x,
+        series,
+    )
+}
+
+/// Lines through points, y from 0, with the axes' labels `(x, y)`.
+pub fn lines(
+    path: &Path,
+    title: &str,
+    (x_label, y_label): (&str, &str),
+    log_x: bool,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> PlotResult {
     if !font_ready() {
         return Ok(());
     }
@@ -247,7 +264,7 @@ pub fn scan(
         chart
             .configure_mesh()
             .x_desc(xdesc)
-            .y_desc("median SHWFS residual RMS (nm)")
+            .y_desc(y_label)
             .draw()?;
         let colours = [
             RGBColor(0, 160, 190),
