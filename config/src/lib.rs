@@ -28,6 +28,7 @@ mod service;
 mod sim;
 mod stability;
 mod supervisor;
+mod web;
 
 pub use control::ControlConfig;
 pub use cpus::{online_cpus, parse_cpu_list};
@@ -43,6 +44,7 @@ pub use service::{HardwarePlacement, ServiceConfig};
 pub use sim::*;
 pub use stability::{integrator_gain_limit, integrator_is_stable};
 pub use supervisor::SupervisorConfig;
+pub use web::WebConfig;
 
 use error::{syntax_error, with_retired_hint};
 use serde::{Deserialize, Serialize};
@@ -144,6 +146,8 @@ pub struct Config {
     pub logging: LoggingConfig,
     pub hardware: HardwareConfig,
     pub supervisor: SupervisorConfig,
+    /// `[web]`: the browser view (`pwfcd web`).
+    pub web: WebConfig,
     pub sim: SimConfig,
 }
 
@@ -332,6 +336,7 @@ impl Config {
         self.realtime.validate(&mut v);
         self.control.validate(&mut v);
         self.logging.validate(&mut v);
+        self.web.validate(&mut v);
         self.sim.validate(&mut v);
         self.validate_grabber_ring(&mut v);
         v.problems

@@ -59,6 +59,19 @@ enum Command {
         #[arg(long, default_value_t = 256)]
         replay_frames: usize,
     },
+    /// A browser view of a running daemon (its own process): live traces,
+    /// status and the mode switch, on web.bind (loopback by default).
+    Web {
+        /// Listen here instead of web.bind (port 0: a free port, logged).
+        #[arg(long)]
+        bind: Option<std::net::SocketAddr>,
+        /// The daemon's control socket (default: the prefix's).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        /// Stop after this many seconds (default: at SIGINT or SIGTERM).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
     /// Record telemetry from a running daemon to FITS tables or numpy files (DIR/NAME.fits + recording.json).
     Record {
         /// Output directory.
@@ -505,6 +518,28 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             service::run_hardware(&cfg)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Web {
+            bind,
+            socket,
+            seconds,
+        }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            if let Some(s) = seconds {
+                if !(s.is_finite() && *s > 0.0 && *s < 1e9) {
+                    anyhow::bail!("--seconds {s}: give a positive number of seconds");
+                }
+            }
+            web::serve(
+                &cfg,
+                &web::WebArgs {
+                    bind: *bind,
+                    socket: socket.clone(),
+                    seconds: *seconds,
+                },
+            )?;
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Record {

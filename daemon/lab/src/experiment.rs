@@ -148,6 +148,15 @@ impl Lab {
             .set_law(law)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         self.pipeline.set_mode(controller);
+        // The predictor's rows carry the n and α of the filter in the
+        // pipeline (chosen by validation unless given), the others the setting's.
+        let (history, alpha_relative) = match (controller, self.pipeline.filter()) {
+            (Controller::Predictor, Some(f)) => (f.meta.history as u32, f.meta.alpha_relative),
+            _ => (
+                setting.training.history as u32,
+                setting.training.alpha_relative,
+            ),
+        };
         let mut kept = Vec::with_capacity(frames as usize);
         let mut clipped_max = 0;
         self.progress
@@ -204,9 +213,9 @@ impl Lab {
                 } else {
                     0.0
                 },
-                history: setting.training.history as u32,
+                history,
                 training_frames: setting.training_frames,
-                alpha_relative: setting.training.alpha_relative,
+                alpha_relative,
                 filter_id: step.filter_id,
                 residual_nm: step.residual_rms_nm as f64,
                 true_nm: truth.residual_rms_nm as f64,

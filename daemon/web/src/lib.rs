@@ -1,0 +1,626 @@
+//! `pwfcd web`: a browser view of a running pwfcd.
+//!
+//! A process of its own, like `pwfcd record`, and for the same reason: what
+//! it does (HTTP, JSON, many clients, slow readers) must never share a core
+//! or an allocator lock with the real-time thread, and a crash of the view
+//! must not touch the loop. Its data comes only from what exists already:
+//! the TRS's `PREFIX/trs/metrics` stream (every frame, aggregated here into
+//! 100 ms intervals: median and max of the residual from the full stream,
+//! not a sample) and the control socket (status once a second, and the
+//! operator's mode switch). There is no new path into the real-time thread.
+//!
+//! Security: it listens on loopback unless `web.bind` says otherwise (then
+//! the log warns). Everything is readable without a credential; a change
+//! needs the operator credential of `web.token_file` as the `X-Pwfc-Token`
+//! header, is a POST (no state changes by GET), and is refused when its
+//! Origin is not this server. The change then goes through the control
+//! socket, whose own rules (operators, validation) apply to this process's
+//! user: the credential decides who may ask the view, the socket what the
+//! view may do.
+
+use anyhow::{anyhow, bail, Context};
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use config::Config;
+use plumbing::client::Client;
+use protocol::control::Command;
+use protocol::services::{ControllerMode, FrameMetrics, ServiceNames, Trs};
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::broadcast;
+
+/// The page and its script, in the binary: the view works offline.
+const INDEX_HTML: &str = include_str!("../assets/index.html");
+const APP_JS: &str = include_str!("../assets/app.js");
+
+/// Aggregation interval of the traces.
+pub const INTERVAL_MS: u64 = 100;
+/// Intervals kept for a page that opens (10 minutes).
+pub const KEPT_INTERVALS: usize = 6000;
+/// The largest request body taken (a mode switch is a few bytes).
+pub const MAX_BODY_BYTES: usize = 1024;
+
+/// What `pwfcd web` is given besides the configuration.
+#[derive(Clone, Debug, Default)]
+pub struct WebArgs {
+    /// Listen here instead of `web.bind` (port 0: any free port, logged).
+    pub bind: Option<SocketAddr>,
+    /// The control socket (default: the prefix's).
+    pub socket: Option<PathBuf>,
+    /// Stop after this many seconds (tests); None: until SIGINT/SIGTERM.
+    pub seconds: Option<f64>,
+}
+
+/// One 100 ms interval of the metrics stream.
+#[derive(Clone, Debug, Serialize)]
+pub struct Interval {
+    /// The newest frame counter in it.
+    pub frame: u64,
+    /// CLOCK_MONOTONIC ns of its newest frame's camera timestamp.
+    pub t_ns: u64,
+    pub frames: u32,
+    pub residual_median_nm: f32,
+    pub residual_max_nm: f32,
+    /// Simulated hardware only (NaN otherwise, null in JSON).
+    pub true_median_nm: Option<f32>,
+    pub strehl_median: Option<f32>,
+    /// The share of its frames the predictor commanded.
+    pub predictor_fraction: f32,
+    pub compute_p50_us: f32,
+    pub compute_p99_us: f32,
+    pub deadline_misses: u32,
+    pub frames_lost: u64,
+    pub wfs_noise_nm: Option<f32>,
+}
+
+/// Aggregates frames into [`Interval`]s by their camera timestamps.
+#[derive(Default)]
+pub struct Aggregator {
+    start_ns: Option<u64>,
+    residuals: Vec<f32>,
+    truths: Vec<f32>,
+    strehls: Vec<f32>,
+    compute: Vec<f32>,
+    predictor: u32,
+    misses: u32,
+    lost: u64,
+    last: Option<FrameMetrics>,
+}
+
+fn median(v: &mut [f32]) -> Option<f32> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+fn quantile(v: &mut [f32], q: f64) -> f32 {
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    v.sort_by(f32::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+impl Aggregator {
+    /// Add a frame; returns the interval it closed, if it began a new one.
+    pub fn push(&mut self, m: &FrameMetrics) -> Option<Interval> {
+        let t = m.header.timestamp_ns;
+        let closed = match self.start_ns {
+            Some(s) if t >= s + INTERVAL_MS * 1_000_000 || t < s => self.close(),
+            _ => None,
+        };
+        if self.start_ns.is_none() {
+            self.start_ns = Some(t);
+        }
+        self.residuals.push(m.step.residual_rms_nm);
+        if m.has_truth != 0 {
+            self.truths.push(m.truth.residual_rms_no_tt_nm);
+            self.strehls.push(m.truth.strehl_k);
+        }
+        self.compute.push(m.compute_latency_ns() as f32 / 1e3);
+        self.predictor += (m.header.mode == ControllerMode::Predictor as u32) as u32;
+        self.misses += m.deadline_missed;
+        self.lost += m.frames_lost_before;
+        self.last = Some(*m);
+        closed
+    }
+
+    fn close(&mut self) -> Option<Interval> {
+        let last = self.last.take()?;
+        let frames = self.residuals.len() as u32;
+        let finite = |v: f32| v.is_finite().then_some(v);
+        let interval = Interval {
+            frame: last.header.frame_counter,
+            t_ns: last.header.timestamp_ns,
+            frames,
+            residual_median_nm: median(&mut self.residuals).unwrap_or(f32::NAN),
+            residual_max_nm: self.residuals.iter().cloned().fold(f32::NAN, f32::max),
+            true_median_nm: median(&mut self.truths),
+            strehl_median: median(&mut self.strehls),
+            predictor_fraction: self.predictor as f32 / frames.max(1) as f32,
+            compute_p50_us: quantile(&mut self.compute, 0.5),
+            compute_p99_us: quantile(&mut self.compute, 0.99),
+            deadline_misses: self.misses,
+            frames_lost: self.lost,
+            wfs_noise_nm: finite(last.wfs_noise_nm),
+        };
+        self.start_ns = None;
+        self.residuals.clear();
+        self.truths.clear();
+        self.strehls.clear();
+        self.compute.clear();
+        self.predictor = 0;
+        self.misses = 0;
+        self.lost = 0;
+        Some(interval)
+    }
+}
+
+/// What the handlers share.
+struct Shared {
+    intervals: Mutex<VecDeque<Interval>>,
+    /// The last status as JSON, or why there is none.
+    status: Mutex<Result<serde_json::Value, String>>,
+    events: broadcast::Sender<String>,
+    token: Option<String>,
+    prefix: String,
+    socket: Option<PathBuf>,
+    bound: SocketAddr,
+}
+
+/// Read the operator credential: a regular file of ours (not a link), not
+/// readable by others, holding 16 characters or more.
+pub fn read_token(path: &std::path::Path) -> anyhow::Result<String> {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    let f = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+        .open(path)
+        .with_context(|| {
+            format!(
+                "web.token_file {}: cannot open it (a link is refused)",
+                path.display()
+            )
+        })?;
+    let meta = f.metadata()?;
+    if !meta.is_file() {
+        bail!("web.token_file {} is not a regular file", path.display());
+    }
+    if meta.mode() & 0o004 != 0 {
+        bail!(
+            "web.token_file {} is readable by every user (mode {:o}): chmod o-r it",
+            path.display(),
+            meta.mode() & 0o777
+        );
+    }
+    if meta.len() > 4096 {
+        bail!(
+            "web.token_file {} is larger than a credential",
+            path.display()
+        );
+    }
+    let mut text = String::new();
+    use std::io::Read;
+    (&f).read_to_string(&mut text)
+        .with_context(|| format!("web.token_file {} is not text", path.display()))?;
+    let token = text.trim().to_string();
+    if token.len() < 16 || token.chars().any(|c| c.is_whitespace() || c.is_control()) {
+        bail!(
+            "web.token_file {} must hold one credential of 16 characters or more (e.g. `openssl rand -hex 16`)",
+            path.display()
+        );
+    }
+    Ok(token)
+}
+
+/// Equal in time independent of where they differ.
+fn same_secret(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
+}
+
+/// `pwfcd web`: serve until a signal (or `seconds`).
+pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
+    let bind = match a.bind {
+        Some(b) => b,
+        None => cfg
+            .web
+            .bind_addr()
+            .ok_or_else(|| anyhow!("web.bind {:?} is not an address", cfg.web.bind))?,
+    };
+    if !bind.ip().is_loopback() {
+        tracing::warn!(%bind, "the web view listens beyond this host: anyone who reaches {bind} reads the loop (changes still need the credential)");
+    }
+    let token = match cfg.web.token_file.as_str() {
+        "" => {
+            tracing::info!("no web.token_file: the view is read-only");
+            None
+        }
+        p => Some(read_token(std::path::Path::new(p))?),
+    };
+    plumbing::iox::init(&cfg.service, plumbing::iox::Role::Reader)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let (events, _) = broadcast::channel(256);
+    let listener = std::net::TcpListener::bind(bind)
+        .with_context(|| format!("cannot listen on {bind} (web.bind): is another view running?"))?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    let shared = Arc::new(Shared {
+        intervals: Mutex::new(VecDeque::with_capacity(KEPT_INTERVALS)),
+        status: Mutex::new(Err("no status yet".into())),
+        events,
+        token,
+        prefix: cfg.service.prefix.clone(),
+        // --socket, else control.socket, else the prefix's default paths.
+        socket: a.socket.clone().or_else(|| {
+            (!cfg.control.socket.is_empty()).then(|| PathBuf::from(&cfg.control.socket))
+        }),
+        bound,
+    });
+    let metrics = {
+        let (cfg, shared, stop) = (cfg.clone(), shared.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("pwfc-web-metrics".into())
+            .spawn(move || {
+                if let Err(e) = follow_metrics(&cfg, &shared, &stop) {
+                    tracing::error!(error = %format!("{e:#}"), "the metrics stream stopped: the traces stop");
+                }
+            })?
+    };
+    let status = {
+        let (shared, stop) = (shared.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("pwfc-web-status".into())
+            .spawn(move || follow_status(&shared, &stop))?
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    tracing::info!(url = %format!("http://{bound}/"), prefix = %shared.prefix, "web view serving; SIGINT or SIGTERM stops it");
+    let result = runtime.block_on(async {
+        let listener = tokio::net::TcpListener::from_std(listener)?;
+        let app = router(shared.clone());
+        let seconds = a.seconds;
+        let until = async move {
+            match seconds {
+                Some(s) => tokio::time::sleep(Duration::from_secs_f64(s)).await,
+                None => {
+                    let mut term =
+                        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                            .expect("a SIGTERM handler");
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {},
+                        _ = term.recv() => {},
+                    }
+                }
+            }
+        };
+        // Event streams never end by themselves: a second after the stop,
+        // the connections still open are closed.
+        let stopping = Arc::new(tokio::sync::Notify::new());
+        let told = stopping.clone();
+        let server = axum::serve(listener, app).with_graceful_shutdown(async move {
+            until.await;
+            told.notify_one();
+        });
+        tokio::select! {
+            r = server => r.map_err(|e| anyhow!("the web server failed: {e}")),
+            _ = async {
+                stopping.notified().await;
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            } => {
+                tracing::info!("event streams still open closed");
+                Ok(())
+            }
+        }
+    });
+    stop.store(true, Ordering::Relaxed);
+    let _ = metrics.join();
+    let _ = status.join();
+    tracing::info!("web view stopped");
+    result
+}
+
+fn router(shared: Arc<Shared>) -> Router {
+    Router::new()
+        .route("/", get(index))
+        .route("/app.js", get(app_js))
+        .route("/api/status", get(status))
+        .route("/api/trace", get(trace))
+        .route("/api/events", get(events))
+        .route("/api/mode", post(set_mode))
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .with_state(shared)
+}
+
+/// Headers every page and answer carries: no framing, no sniffing, the
+/// page's own scripts only.
+fn hardened(mut r: Response) -> Response {
+    let h = r.headers_mut();
+    h.insert(header::X_FRAME_OPTIONS, "DENY".parse().unwrap());
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, "nosniff".parse().unwrap());
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; frame-ancestors 'none'"
+            .parse()
+            .unwrap(),
+    );
+    h.insert(header::CACHE_CONTROL, "no-store".parse().unwrap());
+    r
+}
+
+async fn index() -> Response {
+    hardened(
+        (
+            [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+            INDEX_HTML,
+        )
+            .into_response(),
+    )
+}
+
+async fn app_js() -> Response {
+    hardened(
+        (
+            [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
+            APP_JS,
+        )
+            .into_response(),
+    )
+}
+
+/// An error answer: status and a sentence that says what to fix.
+fn refuse(code: StatusCode, why: impl Into<String>) -> Response {
+    hardened(
+        (
+            code,
+            Json(serde_json::json!({ "ok": false, "error": why.into() })),
+        )
+            .into_response(),
+    )
+}
+
+async fn status(State(s): State<Arc<Shared>>) -> Response {
+    match &*s.status.lock().unwrap() {
+        Ok(v) => hardened(Json(v.clone()).into_response()),
+        Err(e) => refuse(StatusCode::SERVICE_UNAVAILABLE, e.clone()),
+    }
+}
+
+async fn trace(State(s): State<Arc<Shared>>) -> Response {
+    let all: Vec<Interval> = s.intervals.lock().unwrap().iter().cloned().collect();
+    hardened(Json(all).into_response())
+}
+
+async fn events(
+    State(s): State<Arc<Shared>>,
+) -> Sse<impl futures_util::Stream<Item = Result<Event, std::convert::Infallible>>> {
+    use futures_util::StreamExt;
+    // A slow reader lags and skips events (counted by the channel); it
+    // never holds the aggregation back.
+    let rx = tokio_stream::wrappers::BroadcastStream::new(s.events.subscribe());
+    let stream = rx.filter_map(|m| async move {
+        m.ok().map(|line| {
+            let (kind, data) = line.split_once('\n').unwrap_or(("interval", &line));
+            Ok(Event::default().event(kind).data(data))
+        })
+    });
+    Sse::new(stream).keep_alive(KeepAlive::default())
+}
+
+/// POST /api/mode {"mode": "predictor" | "integrator"} with X-Pwfc-Token.
+async fn set_mode(
+    State(s): State<Arc<Shared>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    // Same origin: a page of another site cannot make a browser ask.
+    if let Some(origin) = headers.get(header::ORIGIN) {
+        let own = [
+            format!("http://{}", s.bound),
+            format!("http://localhost:{}", s.bound.port()),
+        ];
+        let host = headers
+            .get(header::HOST)
+            .and_then(|h| h.to_str().ok())
+            .map(|h| format!("http://{h}"));
+        let o = origin.to_str().unwrap_or("");
+        if !own.iter().any(|x| x == o) && host.as_deref() != Some(o) {
+            return refuse(
+                StatusCode::FORBIDDEN,
+                format!("a request from origin {o:?} is not this view's"),
+            );
+        }
+    }
+    let Some(token) = &s.token else {
+        return refuse(
+            StatusCode::FORBIDDEN,
+            "this view is read-only: set web.token_file to let operators change the loop",
+        );
+    };
+    let given = headers.get("x-pwfc-token").and_then(|v| v.to_str().ok());
+    if !given.is_some_and(|g| same_secret(g, token)) {
+        return refuse(
+            StatusCode::FORBIDDEN,
+            "changes need the operator credential (web.token_file) as the X-Pwfc-Token header",
+        );
+    }
+    let v: serde_json::Value = match serde_json::from_slice(&body) {
+        Ok(v) => v,
+        Err(e) => {
+            return refuse(
+                StatusCode::BAD_REQUEST,
+                format!("the body is not JSON: {e}"),
+            )
+        }
+    };
+    let mode = match v.get("mode").and_then(|m| m.as_str()) {
+        Some("predictor") => ControllerMode::Predictor,
+        Some("integrator") => ControllerMode::Integrator,
+        Some(other) => {
+            return refuse(
+                StatusCode::BAD_REQUEST,
+                format!("mode {other:?} is not one: \"predictor\" or \"integrator\""),
+            )
+        }
+        None => {
+            return refuse(
+                StatusCode::BAD_REQUEST,
+                "the body needs {\"mode\": \"predictor\" | \"integrator\"}",
+            )
+        }
+    };
+    let (prefix, socket) = (s.prefix.clone(), s.socket.clone());
+    let reply = tokio::task::spawn_blocking(move || {
+        let mut c = Client::connect(socket.as_deref(), &prefix, 5.0)?;
+        c.call(&Command::Mode { mode })
+    })
+    .await;
+    match reply {
+        Ok(Ok(result)) => {
+            hardened(Json(serde_json::json!({ "ok": true, "result": result })).into_response())
+        }
+        Ok(Err(e)) => refuse(StatusCode::CONFLICT, e.to_string()),
+        Err(e) => refuse(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
+}
+
+/// Subscribe to the metrics stream (waiting for the daemon) and aggregate.
+fn follow_metrics(cfg: &Config, shared: &Shared, stop: &AtomicBool) -> anyhow::Result<()> {
+    let names = ServiceNames::new(&cfg.service.prefix);
+    let node = plumbing::iox::node(&format!("pwfc-web:{}:{}", names.prefix, std::process::id()))?;
+    let name = names.trs(Trs::Metrics);
+    let factory = loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        match plumbing::iox::open_existing::<FrameMetrics, ()>(&node, &name)? {
+            Some(f) => break f,
+            None => std::thread::sleep(Duration::from_millis(200)),
+        }
+    };
+    let sub =
+        plumbing::iox::subscriber(&factory, cfg.service.subscriber_buffer_frames as usize, 0)?;
+    tracing::info!(service = %name, "following the metrics");
+    let mut agg = Aggregator::default();
+    while !stop.load(Ordering::Relaxed) {
+        let mut any = false;
+        while let Some(sample) = sub.receive().map_err(|e| anyhow!("metrics: {e:?}"))? {
+            any = true;
+            if let Some(i) = agg.push(sample.payload()) {
+                let line = format!("interval\n{}", serde_json::to_string(&i)?);
+                {
+                    let mut kept = shared.intervals.lock().unwrap();
+                    if kept.len() == KEPT_INTERVALS {
+                        kept.pop_front();
+                    }
+                    kept.push_back(i);
+                }
+                let _ = shared.events.send(line);
+            }
+        }
+        if !any {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    Ok(())
+}
+
+/// The daemon's status once a second, through its control socket.
+fn follow_status(shared: &Shared, stop: &AtomicBool) {
+    let mut client: Option<Client> = None;
+    while !stop.load(Ordering::Relaxed) {
+        let got = (|| -> Result<serde_json::Value, String> {
+            if client.is_none() {
+                client = Some(
+                    Client::connect(shared.socket.as_deref(), &shared.prefix, 2.0)
+                        .map_err(|e| e.to_string())?,
+                );
+            }
+            let c = client.as_mut().expect("connected above");
+            let status = c.status().map_err(|e| e.to_string())?;
+            let mut v = serde_json::to_value(&status).map_err(|e| e.to_string())?;
+            v["text"] = serde_json::Value::String(protocol::render::table(&status));
+            Ok(v)
+        })();
+        if got.is_err() {
+            client = None;
+        }
+        if let Ok(v) = &got {
+            let _ = shared.events.send(format!("status\n{v}"));
+        }
+        *shared.status.lock().unwrap() = got;
+        std::thread::sleep(Duration::from_millis(1000));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(k: u64, t_ns: u64, residual: f32, mode: ControllerMode) -> FrameMetrics {
+        let mut m = FrameMetrics::default();
+        m.header.frame_counter = k;
+        m.header.timestamp_ns = t_ns;
+        m.header.mode = mode as u32;
+        m.step.residual_rms_nm = residual;
+        m.frame_available_ns = t_ns + 1_000;
+        m.command_published_ns = t_ns + 21_000;
+        m.wfs_noise_nm = f32::NAN;
+        m
+    }
+
+    /// 1 kHz frames into 100 ms intervals: each holds its 100 frames, its
+    /// median and max are those of the frames themselves (sorted the slow
+    /// way), and the predictor's share counts its frames.
+    #[test]
+    fn intervals_hold_every_frame_and_their_true_median_and_max() {
+        let mut agg = Aggregator::default();
+        let residual = |k: u64| ((k * 7919) % 97) as f32 + 10.0;
+        let mut out = Vec::new();
+        for k in 0..1001u64 {
+            let mode = if k % 100 < 25 {
+                ControllerMode::Predictor
+            } else {
+                ControllerMode::Integrator
+            };
+            if let Some(i) = agg.push(&frame(k, 5_000_000_000 + k * 1_000_000, residual(k), mode)) {
+                out.push(i);
+            }
+        }
+        assert_eq!(out.len(), 10);
+        for (n, i) in out.iter().enumerate() {
+            assert_eq!(i.frames, 100);
+            let mut v: Vec<f32> = (n as u64 * 100..(n as u64 + 1) * 100)
+                .map(residual)
+                .collect();
+            v.sort_by(f32::total_cmp);
+            assert_eq!(i.residual_median_nm, v[50]);
+            assert_eq!(i.residual_max_nm, v[99]);
+            assert_eq!(i.frame, n as u64 * 100 + 99);
+            assert!((i.predictor_fraction - 0.25).abs() < 1e-6);
+            assert!((i.compute_p50_us - 20.0).abs() < 1e-3);
+            assert_eq!(i.true_median_nm, None);
+            assert_eq!(i.wfs_noise_nm, None);
+        }
+    }
+
+    #[test]
+    fn secrets_compare_whole() {
+        assert!(same_secret("abcdefghijklmnop", "abcdefghijklmnop"));
+        assert!(!same_secret("abcdefghijklmnop", "abcdefghijklmnoq"));
+        assert!(!same_secret("abcdefghijklmnop", "abcdefghijklmno"));
+        assert!(!same_secret("", "a"));
+    }
+}
