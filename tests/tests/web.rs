@@ -102,6 +102,10 @@ fn get(addr: &str, path: &str) -> (u16, String) {
 }
 
 fn post(addr: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+    post_to(addr, "/api/mode", headers, body)
+}
+
+fn post_to(addr: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
     let extra: String = headers
         .iter()
         .map(|(k, v)| format!("{k}: {v}\r\n"))
@@ -109,7 +113,7 @@ fn post(addr: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
     http(
         addr,
         &format!(
-            "POST /api/mode HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}\r\n{body}",
+            "POST {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}\r\n{body}",
             body.len()
         ),
     )
@@ -314,6 +318,35 @@ fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
     }
     let (code, body) = post(&addr, &token, r#"{"mode":"integrator"}"#);
     assert_eq!(code, 200, "{body}");
+
+    // Settings and actions, validated by the daemon as pwfcctl's are.
+    let set = |body: &str, with: &[(&str, &str)]| post_to(&addr, "/api/set", with, body);
+    let (code, body) = set(r#"{"key":"predictor.mix","value":0.4}"#, &token);
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(
+        ctl_status(&socket)["settings"]["predictor.mix"].as_f64(),
+        Some(0.4)
+    );
+    let (code, body) = set(r#"{"key":"loop.gain","value":5}"#, &token);
+    assert_eq!(code, 409, "{body}");
+    assert!(
+        body.contains("loop.gain"),
+        "the refusal names the key: {body}"
+    );
+    assert_eq!(set(r#"{"key":"predictor.mix","value":0.3}"#, &[]).0, 403);
+    let (code, body) = set(r#"{"value":1}"#, &token);
+    assert_eq!(code, 400, "{body}");
+    let act = |body: &str| post_to(&addr, "/api/action", &token, body);
+    let (code, body) = act(r#"{"action":"freeze"}"#);
+    assert_eq!(code, 200, "{body}");
+    let (code, body) = act(r#"{"action":"thaw"}"#);
+    assert_eq!(code, 200, "{body}");
+    let (code, body) = act(r#"{"action":"explode"}"#);
+    assert_eq!(code, 400, "{body}");
+    assert!(
+        body.contains("explode") && body.contains("rebuild"),
+        "{body}"
+    );
 
     // The loop never noticed any of it.
     let s = ctl_status(&socket);

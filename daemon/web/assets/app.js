@@ -81,18 +81,28 @@ async function start() {
   requestAnimationFrame(draw);
 }
 
-async function setMode(mode) {
+// A change: POST with the operator credential; the answer says what happened.
+async function change(path, body, what) {
   $("reply").textContent = "…";
-  const r = await fetch("/api/mode", {
+  const r = await fetch(path, {
     method: "POST",
     headers: { "Content-Type": "application/json", "X-Pwfc-Token": $("token").value },
-    body: JSON.stringify({ mode }),
+    body: JSON.stringify(body),
   });
   const j = await r.json().catch(() => ({ error: r.statusText }));
-  $("reply").textContent = r.ok ? "done: " + mode : "refused: " + (j.error || r.status);
+  $("reply").textContent = r.ok ? "done: " + what : "refused: " + (j.error || r.status);
   document.body.dataset.reply = r.ok ? "ok" : "refused";
 }
 
-$("predictor").addEventListener("click", () => setMode("predictor"));
-$("integrator").addEventListener("click", () => setMode("integrator"));
+$("predictor").addEventListener("click", () => change("/api/mode", { mode: "predictor" }, "predictor"));
+$("integrator").addEventListener("click", () => change("/api/mode", { mode: "integrator" }, "integrator"));
+for (const b of document.querySelectorAll("[data-action]")) {
+  b.addEventListener("click", () => change("/api/action", { action: b.dataset.action }, b.dataset.action));
+}
+for (const b of document.querySelectorAll("[data-set]")) {
+  b.addEventListener("click", () => {
+    const value = Number($(b.dataset.from).value);
+    change("/api/set", { key: b.dataset.set, value }, b.dataset.set + " = " + value);
+  });
+}
 start();

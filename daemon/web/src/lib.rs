@@ -340,6 +340,8 @@ fn router(shared: Arc<Shared>) -> Router {
         .route("/api/trace", get(trace))
         .route("/api/events", get(events))
         .route("/api/mode", post(set_mode))
+        .route("/api/action", post(action))
+        .route("/api/set", post(set))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .with_state(shared)
 }
@@ -419,12 +421,10 @@ async fn events(
     Sse::new(stream).keep_alive(KeepAlive::default())
 }
 
-/// POST /api/mode {"mode": "predictor" | "integrator"} with X-Pwfc-Token.
-async fn set_mode(
-    State(s): State<Arc<Shared>>,
-    headers: HeaderMap,
-    body: axum::body::Bytes,
-) -> Response {
+/// What every change must carry: this view's origin (when the browser
+/// says one) and the operator credential; then its JSON body.
+#[allow(clippy::result_large_err)]
+fn guard(s: &Shared, headers: &HeaderMap, body: &[u8]) -> Result<serde_json::Value, Response> {
     // Same origin: a page of another site cannot make a browser ask.
     if let Some(origin) = headers.get(header::ORIGIN) {
         let own = [
@@ -437,33 +437,60 @@ async fn set_mode(
             .map(|h| format!("http://{h}"));
         let o = origin.to_str().unwrap_or("");
         if !own.iter().any(|x| x == o) && host.as_deref() != Some(o) {
-            return refuse(
+            return Err(refuse(
                 StatusCode::FORBIDDEN,
                 format!("a request from origin {o:?} is not this view's"),
-            );
+            ));
         }
     }
     let Some(token) = &s.token else {
-        return refuse(
+        return Err(refuse(
             StatusCode::FORBIDDEN,
             "this view is read-only: set web.token_file to let operators change the loop",
-        );
+        ));
     };
     let given = headers.get("x-pwfc-token").and_then(|v| v.to_str().ok());
     if !given.is_some_and(|g| same_secret(g, token)) {
-        return refuse(
+        return Err(refuse(
             StatusCode::FORBIDDEN,
             "changes need the operator credential (web.token_file) as the X-Pwfc-Token header",
-        );
+        ));
     }
-    let v: serde_json::Value = match serde_json::from_slice(&body) {
-        Ok(v) => v,
-        Err(e) => {
-            return refuse(
-                StatusCode::BAD_REQUEST,
-                format!("the body is not JSON: {e}"),
-            )
+    serde_json::from_slice(body).map_err(|e| {
+        refuse(
+            StatusCode::BAD_REQUEST,
+            format!("the body is not JSON: {e}"),
+        )
+    })
+}
+
+/// Send one command through the control socket; the daemon's refusal
+/// (its validation, said as pwfcctl says it) is a 409.
+async fn forward(s: &Shared, command: Command) -> Response {
+    let (prefix, socket) = (s.prefix.clone(), s.socket.clone());
+    let reply = tokio::task::spawn_blocking(move || {
+        let mut c = Client::connect(socket.as_deref(), &prefix, 5.0)?;
+        c.call(&command)
+    })
+    .await;
+    match reply {
+        Ok(Ok(result)) => {
+            hardened(Json(serde_json::json!({ "ok": true, "result": result })).into_response())
         }
+        Ok(Err(e)) => refuse(StatusCode::CONFLICT, e.to_string()),
+        Err(e) => refuse(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
+}
+
+/// POST /api/mode {"mode": "predictor" | "integrator"} with X-Pwfc-Token.
+async fn set_mode(
+    State(s): State<Arc<Shared>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    let v = match guard(&s, &headers, &body) {
+        Ok(v) => v,
+        Err(r) => return r,
     };
     let mode = match v.get("mode").and_then(|m| m.as_str()) {
         Some("predictor") => ControllerMode::Predictor,
@@ -481,19 +508,79 @@ async fn set_mode(
             )
         }
     };
-    let (prefix, socket) = (s.prefix.clone(), s.socket.clone());
-    let reply = tokio::task::spawn_blocking(move || {
-        let mut c = Client::connect(socket.as_deref(), &prefix, 5.0)?;
-        c.call(&Command::Mode { mode })
-    })
-    .await;
-    match reply {
-        Ok(Ok(result)) => {
-            hardened(Json(serde_json::json!({ "ok": true, "result": result })).into_response())
+    forward(&s, Command::Mode { mode }).await
+}
+
+/// The actions of POST /api/action, as pwfcctl names them.
+const ACTIONS: [&str; 6] = [
+    "rebuild",
+    "freeze",
+    "thaw",
+    "open-loop",
+    "close-loop",
+    "flatten",
+];
+
+/// POST /api/action {"action": "rebuild" | "freeze" | "thaw" | "open-loop"
+/// | "close-loop" | "flatten"} with X-Pwfc-Token.
+async fn action(
+    State(s): State<Arc<Shared>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    let v = match guard(&s, &headers, &body) {
+        Ok(v) => v,
+        Err(r) => return r,
+    };
+    let command = match v.get("action").and_then(|a| a.as_str()) {
+        Some("rebuild") => Command::Rebuild,
+        Some("freeze") => Command::Freeze,
+        Some("thaw") => Command::Thaw,
+        Some("open-loop") => Command::OpenLoop,
+        Some("close-loop") => Command::CloseLoop,
+        Some("flatten") => Command::Flatten,
+        other => {
+            return refuse(
+                StatusCode::BAD_REQUEST,
+                format!(
+                    "action {:?} is not one of {}",
+                    other.unwrap_or(""),
+                    ACTIONS.join(", ")
+                ),
+            )
         }
-        Ok(Err(e)) => refuse(StatusCode::CONFLICT, e.to_string()),
-        Err(e) => refuse(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    };
+    forward(&s, command).await
+}
+
+/// POST /api/set {"key": "predictor.mix", "value": 0.4} with X-Pwfc-Token:
+/// any run-time setting, validated by the daemon as `pwfcctl set` is.
+async fn set(
+    State(s): State<Arc<Shared>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    let v = match guard(&s, &headers, &body) {
+        Ok(v) => v,
+        Err(r) => return r,
+    };
+    let (Some(key), Some(value)) = (v.get("key").and_then(|k| k.as_str()), v.get("value")) else {
+        return refuse(
+            StatusCode::BAD_REQUEST,
+            "the body needs {\"key\": \"section.name\", \"value\": …}",
+        );
+    };
+    if key.len() > 64 {
+        return refuse(StatusCode::BAD_REQUEST, "that is not a setting's name");
     }
+    forward(
+        &s,
+        Command::Set {
+            key: key.to_string(),
+            value: value.clone(),
+        },
+    )
+    .await
 }
 
 /// Subscribe to the metrics stream (waiting for the daemon) and aggregate.
