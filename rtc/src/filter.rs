@@ -1004,15 +1004,9 @@ mod tests {
         assert!(normal_over_pieces(&short, m, &mean, &p, Par::Seq).is_none());
     }
 
-    /// With `choose_alpha` a build keeps the α of lowest held-out score:
-    /// its curve equals the scores of separate builds at each α (each its
-    /// own formation, the slow way), its choice is their minimum, and the
-    /// filter it keeps is that build's, matrix and all.
-    #[test]
-    fn the_alpha_chosen_is_the_minimum_of_the_validation_curve() {
-        let m = 8;
-        // An AR(2) signal under strong white noise, 300 frames to train 128
-        // coefficients an output: unregularised, F fits the noise.
+    /// An AR(2) signal under strong white noise, 800 frames (300 to train
+    /// 128 coefficients an output at n = 16: unregularised, F fits the noise).
+    fn noisy_ar2(m: usize) -> PolRecord {
         let mut x = sequence(m, 800);
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
         for v in x.iter_mut() {
@@ -1021,11 +1015,21 @@ mod tests {
             state ^= state << 17;
             *v += 20.0 * ((state % 2001) as f32 / 1000.0 - 1.0);
         }
-        let segments = [PolRecord {
+        PolRecord {
             actuators: m,
             first_frame: 0,
             data: x,
-        }];
+        }
+    }
+
+    /// With `choose_alpha` a build keeps the α of lowest held-out score:
+    /// its curve equals the scores of separate builds at each α (each its
+    /// own formation, the slow way), its choice is their minimum, and the
+    /// filter it keeps is that build's, matrix and all.
+    #[test]
+    fn the_alpha_chosen_is_the_minimum_of_the_validation_curve() {
+        let m = 8;
+        let segments = [noisy_ar2(m)];
         let fixed = |alpha: f64| TrainingParams {
             max_score: 10.0,
             ..TrainingParams::open_loop(16, 2.0, alpha)
@@ -1075,19 +1079,7 @@ mod tests {
     #[test]
     fn the_history_chosen_is_the_minimum_of_its_validation_curve() {
         let m = 8;
-        let mut x = sequence(m, 800);
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        for v in x.iter_mut() {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            *v += 20.0 * ((state % 2001) as f32 / 1000.0 - 1.0);
-        }
-        let segments = [PolRecord {
-            actuators: m,
-            first_frame: 0,
-            data: x,
-        }];
+        let segments = [noisy_ar2(m)];
         let fixed = |n: usize| TrainingParams {
             max_score: 10.0,
             ..TrainingParams::open_loop(n, 2.0, 1e-3)

@@ -51,15 +51,24 @@ try:
     wait("the status", lambda: data("status-frame") not in (None, "", "undefined"))
     first = int(data("last-frame"))
     wait("the trace to move on", lambda: int(data("last-frame")) > first + 500)
-    # The page against pwfcctl, within a second's window.
-    page_mode = driver.find_element(By.ID, "mode").text
-    page_residual = float(driver.find_element(By.ID, "residual").text)
-    page_rate = float(driver.find_element(By.ID, "rate").text)
-    s = status()
-    assert page_mode == s["mode_running"], (page_mode, s["mode_running"])
-    assert abs(page_rate - s["frame_rate_hz"]) < 0.1 * s["frame_rate_hz"], (page_rate, s["frame_rate_hz"])
-    assert abs(page_residual - s["residual_median_nm"]) < 0.25 * s["residual_median_nm"], (
-        page_residual, s["residual_median_nm"])
+    # The page against pwfcctl, within a second's window: the page shows the
+    # status of the last second, so a second that held a catch-up burst (a
+    # loaded machine) is followed by another comparison, five at most.
+    pairs = []
+    for _ in range(5):
+        page_mode = driver.find_element(By.ID, "mode").text
+        page_residual = float(driver.find_element(By.ID, "residual").text)
+        page_rate = float(driver.find_element(By.ID, "rate").text)
+        s = status()
+        pairs.append((page_mode, s["mode_running"], page_rate, s["frame_rate_hz"],
+                      page_residual, s["residual_median_nm"]))
+        if (page_mode == s["mode_running"]
+                and abs(page_rate - s["frame_rate_hz"]) < 0.1 * s["frame_rate_hz"]
+                and abs(page_residual - s["residual_median_nm"]) < 0.25 * s["residual_median_nm"]):
+            break
+        time.sleep(1.0)
+    else:
+        raise AssertionError(f"the page and pwfcctl disagree: {pairs}")
     # The predictor button without the credential: refused, nothing changes.
     driver.find_element(By.ID, "predictor").click()
     wait("the refusal", lambda: data("reply") == "refused")

@@ -18,17 +18,19 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A daemon and its web view with the test's credential: (daemon, view,
-/// the view's address, the socket, the directory they live in).
-fn daemon_and_view(
-    test: &str,
-) -> (
-    Process,
-    Process,
-    String,
-    std::path::PathBuf,
-    tempfile::TempDir,
-) {
+/// A daemon and its web view with the test's credential.
+struct Site {
+    daemon: Process,
+    web: Process,
+    /// The view's address.
+    addr: String,
+    socket: std::path::PathBuf,
+    /// The daemon's settings (as --set pairs).
+    base: Vec<String>,
+    dir: tempfile::TempDir,
+}
+
+fn daemon_and_view(test: &str) -> Site {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("pwfcd.sock");
@@ -41,7 +43,7 @@ fn daemon_and_view(
     daemon.wait_for_log("loop closed", Duration::from_secs(60));
     let mut web = Process::start(
         &[
-            base,
+            base.clone(),
             vec![
                 "--set".into(),
                 format!("web.token_file={}", token_file.display()),
@@ -61,7 +63,14 @@ fn daemon_and_view(
         .unwrap()
         .to_string();
     web.wait_for_log("following the metrics", Duration::from_secs(20));
-    (daemon, web, addr, socket, dir)
+    Site {
+        daemon,
+        web,
+        addr,
+        socket,
+        base,
+        dir,
+    }
 }
 
 fn settings(prefix: &str, socket: &Path) -> Vec<String> {
@@ -136,15 +145,14 @@ fn ctl_status(socket: &Path) -> serde_json::Value {
 fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
     use std::os::unix::fs::PermissionsExt;
     let _one = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let socket = dir.path().join("pwfcd.sock");
-    let prefix = unique_prefix("web");
-    let token_file = dir.path().join("token");
-    std::fs::write(&token_file, format!("{TOKEN}\n")).unwrap();
-    std::fs::set_permissions(&token_file, std::fs::Permissions::from_mode(0o640)).unwrap();
-    let base = settings(&prefix, &socket);
-    let mut daemon = Process::start(&[base.clone(), vec!["run".into()]].concat());
-    daemon.wait_for_log("loop closed", Duration::from_secs(60));
+    let Site {
+        mut daemon,
+        web,
+        addr,
+        socket,
+        base,
+        dir,
+    } = daemon_and_view("web");
 
     // A world-readable credential is refused, naming the fix.
     let open = dir.path().join("open-token");
@@ -170,29 +178,6 @@ fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
         "{log}"
     );
 
-    let mut web = Process::start(
-        &[
-            base.clone(),
-            vec![
-                "--set".into(),
-                format!("web.token_file={}", token_file.display()),
-                "web".into(),
-                "--bind".into(),
-                "127.0.0.1:0".into(),
-            ],
-        ]
-        .concat(),
-    );
-    web.wait_for_log("web view serving", Duration::from_secs(20));
-    let log = web.log_so_far();
-    let addr = log
-        .split("http://")
-        .nth(1)
-        .and_then(|r| r.split('/').next())
-        .unwrap()
-        .to_string();
-    web.wait_for_log("following the metrics", Duration::from_secs(20));
-
     // The page and its script, from the binary, with the hardening headers.
     let (code, page) = get(&addr, "/");
     assert_eq!(code, 200);
@@ -205,31 +190,44 @@ fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
     );
     assert_eq!(raw.0, 200);
 
-    // Status as pwfcctl sees it, within a second's window.
+    // Status as pwfcctl sees it, within a second's window: the view's copy
+    // is at most a second old, so the two agree unless that second held a
+    // catch-up burst (a loaded machine): then the next pair is compared.
     std::thread::sleep(Duration::from_millis(2500));
-    let (code, body) = get(&addr, "/api/status");
-    assert_eq!(code, 200, "{body}");
-    let web_status: serde_json::Value = serde_json::from_str(&body).unwrap();
-    let ctl = ctl_status(&socket);
-    assert_eq!(web_status["mode_running"], ctl["mode_running"]);
-    assert_eq!(web_status["prefix"], ctl["prefix"]);
-    let (fw, fc) = (
-        web_status["frame"].as_u64().unwrap(),
-        ctl["frame"].as_u64().unwrap(),
-    );
+    let mut pairs = Vec::new();
+    let agreed = (0..5).any(|_| {
+        let (code, body) = get(&addr, "/api/status");
+        assert_eq!(code, 200, "{body}");
+        let w: serde_json::Value = serde_json::from_str(&body).unwrap();
+        let c = ctl_status(&socket);
+        assert_eq!(w["prefix"], c["prefix"]);
+        assert!(w["text"].as_str().unwrap().contains("residual"));
+        let (fw, fc) = (w["frame"].as_u64().unwrap(), c["frame"].as_u64().unwrap());
+        let (rw, rc) = (
+            w["frame_rate_hz"].as_f64().unwrap(),
+            c["frame_rate_hz"].as_f64().unwrap(),
+        );
+        pairs.push((
+            w["mode_running"].clone(),
+            c["mode_running"].clone(),
+            fw,
+            fc,
+            rw,
+            rc,
+        ));
+        let ok = w["mode_running"] == c["mode_running"]
+            && fc >= fw
+            && fc - fw <= 2500
+            && (rw - rc).abs() < 0.1 * rc;
+        if !ok {
+            std::thread::sleep(Duration::from_secs(1));
+        }
+        ok
+    });
     assert!(
-        fc >= fw && fc - fw <= 2500,
-        "frames {fw} (web) and {fc} (pwfcctl)"
+        agreed,
+        "the view and pwfcctl (mode, mode, frame, frame, rate, rate): {pairs:?}"
     );
-    let (rw, rc) = (
-        web_status["frame_rate_hz"].as_f64().unwrap(),
-        ctl["frame_rate_hz"].as_f64().unwrap(),
-    );
-    assert!(
-        (rw - rc).abs() < 100.0,
-        "frame rate {rw} (web) and {rc} (pwfcctl)"
-    );
-    assert!(web_status["text"].as_str().unwrap().contains("residual"));
 
     // The traces: 100 ms intervals of the full 1 kHz stream (about 100
     // frames each), their medians below their maxima.
@@ -371,7 +369,14 @@ fn the_page_in_chromium_matches_pwfcctl_and_switches_with_the_credential() {
         Path::new("/usr/bin/chromium").exists() && Path::new("/usr/bin/chromedriver").exists(),
         "the browser test needs Debian's chromium and chromium-driver (scripts/test.sh installs them)"
     );
-    let (mut daemon, web, addr, socket, dir) = daemon_and_view("browser");
+    let Site {
+        mut daemon,
+        web,
+        addr,
+        socket,
+        dir,
+        ..
+    } = daemon_and_view("browser");
     daemon.wait_for_log("new filter validated", Duration::from_secs(90));
     // The integrator runs when the page opens (m > 0 starts the predictor).
     let out = std::process::Command::new(pwfcctl_path())
