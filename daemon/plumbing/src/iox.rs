@@ -578,7 +578,41 @@ pub fn remove_stale_nodes() -> anyhow::Result<usize> {
     Ok(remove_dead(dead))
 }
 
+/// How long start-up waits for iceoryx2 to clean up after crashed processes.
+pub const CLEANUP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// [`remove_dead_now`] with a deadline: iceoryx2 0.10 waits without end on a
+/// connection that a process killed while making it left half-made (seen
+/// after SIGKILLing a whole test run: every later start of any prefix hung
+/// there). Past [`CLEANUP_DEADLINE`] start-up goes on without it, saying so;
+/// the clean-up thread is left to its wait.
 fn remove_dead(dead: Vec<iceoryx2::node::DeadNodeView<ipc::Service>>) -> usize {
+    if dead.is_empty() {
+        return 0;
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    let spawned = std::thread::Builder::new()
+        .name("pwfc-iox-cleanup".into())
+        .spawn(move || {
+            let _ = tx.send(remove_dead_now(dead));
+        });
+    if let Err(e) = spawned {
+        tracing::warn!(error = %e, "cannot start the clean-up of crashed processes' shared memory: skipped");
+        return 0;
+    }
+    match rx.recv_timeout(CLEANUP_DEADLINE) {
+        Ok(n) => n,
+        Err(_) => {
+            tracing::warn!(
+                "iceoryx2's clean-up after crashed processes did not finish in {} s (a connection a killed process left half-made, on which iceoryx2 waits): going on without it; with no pwfc process running, removing the iceoryx2 root's files (service.iceoryx2_root) clears it",
+                CLEANUP_DEADLINE.as_secs()
+            );
+            0
+        }
+    }
+}
+
+fn remove_dead_now(dead: Vec<iceoryx2::node::DeadNodeView<ipc::Service>>) -> usize {
     let mut removed = 0;
     for view in dead {
         let name = view
