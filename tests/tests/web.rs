@@ -30,6 +30,19 @@ struct Site {
     dir: tempfile::TempDir,
 }
 
+/// `pwfcd web` on a free loopback port with the daemon's settings and
+/// `token_file` as its credential.
+fn start_view(base: &[String], token_file: &Path) -> Process {
+    let tail = [
+        "--set".to_string(),
+        format!("web.token_file={}", token_file.display()),
+        "web".into(),
+        "--bind".into(),
+        "127.0.0.1:0".into(),
+    ];
+    Process::start(&[base, &tail[..]].concat())
+}
+
 fn daemon_and_view(test: &str) -> Site {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
@@ -41,19 +54,7 @@ fn daemon_and_view(test: &str) -> Site {
     let base = settings(&prefix, &socket);
     let mut daemon = Process::start(&[base.clone(), vec!["run".into()]].concat());
     daemon.wait_for_log("loop closed", Duration::from_secs(60));
-    let mut web = Process::start(
-        &[
-            base.clone(),
-            vec![
-                "--set".into(),
-                format!("web.token_file={}", token_file.display()),
-                "web".into(),
-                "--bind".into(),
-                "127.0.0.1:0".into(),
-            ],
-        ]
-        .concat(),
-    );
+    let mut web = start_view(&base, &token_file);
     web.wait_for_log("web view serving", Duration::from_secs(20));
     let addr = web
         .log_so_far()
@@ -158,19 +159,7 @@ fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
     let open = dir.path().join("open-token");
     std::fs::write(&open, TOKEN).unwrap();
     std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o644)).unwrap();
-    let refused = Process::start(
-        &[
-            base.clone(),
-            vec![
-                "--set".into(),
-                format!("web.token_file={}", open.display()),
-                "web".into(),
-                "--bind".into(),
-                "127.0.0.1:0".into(),
-            ],
-        ]
-        .concat(),
-    );
+    let refused = start_view(&base, &open);
     let (code, log) = refused.wait(Duration::from_secs(20));
     assert_ne!(code, Some(0), "{log}");
     assert!(

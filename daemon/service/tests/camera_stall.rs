@@ -4,12 +4,9 @@
 //! a 20 ms stall at 1 kHz passes about 20 slots, and a camera on its own
 //! clock keeps one frame per slot.
 
-use plumbing::iox;
-use protocol::services::{FrameInfo, ServiceNames};
-use protocol::CameraFrame;
+mod common;
+
 use service::camera;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 const PERIOD: u64 = 1_000_000;
@@ -48,43 +45,14 @@ impl Delivered {
 }
 
 fn deliver(policy: &str, ring: u32) -> Delivered {
-    let prefix = format!("stall-{}-{policy}-{ring}", std::process::id());
-    let cfg = config::Config::embedded(&[
-        format!("service.prefix={prefix}"),
-        // The test's reader may be held back too: room for all its frames.
-        "service.camera_buffer_frames=1000".into(),
-        format!("sim.after_stall={policy}"),
-        format!("sim.grabber_ring_frames={ring}"),
-    ])
-    .unwrap();
-    iox::init(&cfg.service, iox::Role::Owner).unwrap();
-    let names = ServiceNames::new(&prefix);
-    let node = iox::node(&format!("stall-test-{policy}-{ring}")).unwrap();
-    let factory = iox::pubsub::<CameraFrame, FrameInfo>(
-        &node,
-        &names.camera_frames(),
-        iox::Qos::camera(&cfg.service),
-    )
-    .unwrap();
-    let frames = iox::subscriber(&factory, 1000, 0).unwrap();
-    let stop = Arc::new(AtomicBool::new(false));
-    let camera = {
-        let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
-        std::thread::spawn(move || {
-            let mut hw = sim::SimulatedAo::new(&cfg);
-            let (_commands, rx) = service::slab::slab(4, cfg.sim.geometry.valid_actuators().len());
-            let counters = camera::CameraCounters::default();
-            camera::serve(
-                &mut hw,
-                &cfg,
-                &names,
-                camera::Commands::Ring(rx),
-                &stop,
-                &counters,
-            )
-            .unwrap()
-        })
-    };
+    let camera = common::Camera::start(
+        &format!("stall-{policy}-{ring}"),
+        &[
+            format!("sim.after_stall={policy}"),
+            format!("sim.grabber_ring_frames={ring}"),
+        ],
+        4,
+    );
     let (mut counters, mut stamps) = (Vec::new(), Vec::new());
     let t0 = Instant::now();
     while counters.len() < FRAMES {
@@ -92,7 +60,7 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
             t0.elapsed() < Duration::from_secs(60),
             "{policy}: frames stopped"
         );
-        match frames.receive().unwrap() {
+        match camera.frames.receive().unwrap() {
             Some(s) => {
                 counters.push(s.payload().frame_counter);
                 stamps.push(s.payload().timestamp_ns);
@@ -100,8 +68,7 @@ fn deliver(policy: &str, ring: u32) -> Delivered {
             None => std::thread::sleep(Duration::from_micros(200)),
         }
     }
-    stop.store(true, Ordering::Relaxed);
-    let report = camera.join().unwrap();
+    let report = camera.stop();
     Delivered {
         counters,
         stamps,

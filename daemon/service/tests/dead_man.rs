@@ -6,12 +6,9 @@
 //! keep its mirror. The control case: the same loop falling silent for
 //! 800 ms while the camera runs has its mirror flattened, once.
 
-use plumbing::iox;
-use protocol::services::{FrameInfo, ServiceNames};
-use protocol::{CameraFrame, CommandHeader};
-use service::camera;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+mod common;
+
+use protocol::CommandHeader;
 use std::time::{Duration, Instant};
 
 const FREEZE_AFTER: u64 = 300;
@@ -21,41 +18,8 @@ const FREEZE_AFTER: u64 = 300;
 /// Returns how often the camera flattened the mirror, and the slots it
 /// missed (delivered in a burst or lost: the freeze shows there).
 fn answered(name: &str, frames: usize, silent_from: usize, silent: f64) -> (u64, u64) {
-    let prefix = format!("deadman-{}-{name}", std::process::id());
-    let cfg = config::Config::embedded(&[
-        format!("service.prefix={prefix}"),
-        "service.camera_buffer_frames=1000".into(),
-    ])
-    .unwrap();
-    iox::init(&cfg.service, iox::Role::Owner).unwrap();
-    let names = ServiceNames::new(&prefix);
-    let node = iox::node(&format!("deadman-test-{name}")).unwrap();
-    let factory = iox::pubsub::<CameraFrame, FrameInfo>(
-        &node,
-        &names.camera_frames(),
-        iox::Qos::camera(&cfg.service),
-    )
-    .unwrap();
-    let subscriber = iox::subscriber(&factory, 1000, 0).unwrap();
-    let actuators = cfg.sim.geometry.valid_actuators().len();
-    let (mut commands, rx) = service::slab::slab::<CommandHeader>(2048, actuators);
-    let stop = Arc::new(AtomicBool::new(false));
-    let camera = {
-        let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
-        std::thread::spawn(move || {
-            let mut hw = sim::SimulatedAo::new(&cfg);
-            let counters = camera::CameraCounters::default();
-            camera::serve(
-                &mut hw,
-                &cfg,
-                &names,
-                camera::Commands::Ring(rx),
-                &stop,
-                &counters,
-            )
-            .unwrap()
-        })
-    };
+    let mut camera = common::Camera::start(&format!("deadman-{name}"), &[], 2048);
+    let actuators = camera.actuators;
     let shape = vec![5.0f32; actuators];
     let mut received = 0usize;
     let mut quiet_until: Option<Instant> = None;
@@ -66,7 +30,7 @@ fn answered(name: &str, frames: usize, silent_from: usize, silent: f64) -> (u64,
             t0.elapsed() < Duration::from_secs(60),
             "{name}: frames stopped"
         );
-        let Some(sample) = subscriber.receive().unwrap() else {
+        let Some(sample) = camera.frames.receive().unwrap() else {
             std::thread::sleep(Duration::from_micros(100));
             continue;
         };
@@ -91,14 +55,13 @@ fn answered(name: &str, frames: usize, silent_from: usize, silent: f64) -> (u64,
                 timestamp_ns: protocol::monotonic_ns(),
                 tip_tilt_nm_per_m: [0.0; 2],
             };
-            commands
+            camera
+                .commands
                 .push(header, &[&shape])
                 .expect("the camera takes every command");
         }
     }
-    stop.store(true, Ordering::Relaxed);
-    let report = camera.join().unwrap();
-    let c = report.counts;
+    let c = camera.stop().counts;
     (c.mirror_flattened_idle, c.frames_burst + c.frames_lost)
 }
 

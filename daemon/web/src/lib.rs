@@ -482,33 +482,45 @@ async fn forward(s: &Shared, command: Command) -> Response {
     }
 }
 
+/// A change: the guard, the body read into one control command by
+/// `parse` (its refusal a 400 naming what is wrong), and the command sent.
+async fn change(
+    s: &Shared,
+    headers: &HeaderMap,
+    body: &[u8],
+    parse: fn(&serde_json::Value) -> Result<Command, String>,
+) -> Response {
+    let v = match guard(s, headers, body) {
+        Ok(v) => v,
+        Err(r) => return r,
+    };
+    match parse(&v) {
+        Ok(command) => forward(s, command).await,
+        Err(why) => refuse(StatusCode::BAD_REQUEST, why),
+    }
+}
+
 /// POST /api/mode {"mode": "predictor" | "integrator"} with X-Pwfc-Token.
 async fn set_mode(
     State(s): State<Arc<Shared>>,
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    let v = match guard(&s, &headers, &body) {
-        Ok(v) => v,
-        Err(r) => return r,
-    };
+    change(&s, &headers, &body, mode_command).await
+}
+
+fn mode_command(v: &serde_json::Value) -> Result<Command, String> {
     let mode = match v.get("mode").and_then(|m| m.as_str()) {
         Some("predictor") => ControllerMode::Predictor,
         Some("integrator") => ControllerMode::Integrator,
         Some(other) => {
-            return refuse(
-                StatusCode::BAD_REQUEST,
-                format!("mode {other:?} is not one: \"predictor\" or \"integrator\""),
-            )
+            return Err(format!(
+                "mode {other:?} is not one: \"predictor\" or \"integrator\""
+            ))
         }
-        None => {
-            return refuse(
-                StatusCode::BAD_REQUEST,
-                "the body needs {\"mode\": \"predictor\" | \"integrator\"}",
-            )
-        }
+        None => return Err("the body needs {\"mode\": \"predictor\" | \"integrator\"}".into()),
     };
-    forward(&s, Command::Mode { mode }).await
+    Ok(Command::Mode { mode })
 }
 
 /// The actions of POST /api/action, as pwfcctl names them.
@@ -528,11 +540,11 @@ async fn action(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    let v = match guard(&s, &headers, &body) {
-        Ok(v) => v,
-        Err(r) => return r,
-    };
-    let command = match v.get("action").and_then(|a| a.as_str()) {
+    change(&s, &headers, &body, action_command).await
+}
+
+fn action_command(v: &serde_json::Value) -> Result<Command, String> {
+    Ok(match v.get("action").and_then(|a| a.as_str()) {
         Some("rebuild") => Command::Rebuild,
         Some("freeze") => Command::Freeze,
         Some("thaw") => Command::Thaw,
@@ -540,17 +552,13 @@ async fn action(
         Some("close-loop") => Command::CloseLoop,
         Some("flatten") => Command::Flatten,
         other => {
-            return refuse(
-                StatusCode::BAD_REQUEST,
-                format!(
-                    "action {:?} is not one of {}",
-                    other.unwrap_or(""),
-                    ACTIONS.join(", ")
-                ),
-            )
+            return Err(format!(
+                "action {:?} is not one of {}",
+                other.unwrap_or(""),
+                ACTIONS.join(", ")
+            ))
         }
-    };
-    forward(&s, command).await
+    })
 }
 
 /// POST /api/set {"key": "predictor.mix", "value": 0.4} with X-Pwfc-Token:
@@ -560,27 +568,20 @@ async fn set(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    let v = match guard(&s, &headers, &body) {
-        Ok(v) => v,
-        Err(r) => return r,
-    };
+    change(&s, &headers, &body, set_command).await
+}
+
+fn set_command(v: &serde_json::Value) -> Result<Command, String> {
     let (Some(key), Some(value)) = (v.get("key").and_then(|k| k.as_str()), v.get("value")) else {
-        return refuse(
-            StatusCode::BAD_REQUEST,
-            "the body needs {\"key\": \"section.name\", \"value\": …}",
-        );
+        return Err("the body needs {\"key\": \"section.name\", \"value\": …}".into());
     };
     if key.len() > 64 {
-        return refuse(StatusCode::BAD_REQUEST, "that is not a setting's name");
+        return Err("that is not a setting's name".into());
     }
-    forward(
-        &s,
-        Command::Set {
-            key: key.to_string(),
-            value: value.clone(),
-        },
-    )
-    .await
+    Ok(Command::Set {
+        key: key.to_string(),
+        value: value.clone(),
+    })
 }
 
 /// Subscribe to the metrics stream (waiting for the daemon) and aggregate.
