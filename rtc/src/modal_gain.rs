@@ -73,7 +73,7 @@ pub fn replay_rms(x: &[f64], law: &ControlLaw, gain: f64, skip: usize) -> f64 {
 }
 
 /// The gain in (0, `max_gain`] of least replayed residual on `x`, and that
-/// residual: a grid of [`GRID_STEP`], then a golden-section search in the
+/// residual: a grid of `GRID_STEP` (0.02), then a golden-section search in the
 /// grid cells either side of its best point.
 pub fn best_gain(x: &[f64], law: &ControlLaw, max_gain: f64, skip: usize) -> (f64, f64) {
     let f = |g: f64| replay_rms(x, law, g, skip);
