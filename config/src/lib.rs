@@ -207,18 +207,13 @@ impl Config {
                 message: with_retired_hint(e.message()),
             })?
         };
-        // An α given is a fixed α (the rule `with_setting` applies too),
-        // unless the same file or --set asks for the choice explicitly.
-        if gives(text, overrides, "predictor.alpha_relative")
-            && !gives(text, overrides, "predictor.choose_alpha")
-        {
-            config.predictor.choose_alpha = false;
-        }
-        // And a history given is a fixed history.
-        if gives(text, overrides, "predictor.history")
-            && !gives(text, overrides, "predictor.choose_history")
-        {
-            config.predictor.choose_history = false;
+        // A setting given fixes what the worker would choose (the rule
+        // `with_setting` applies too), unless the same file or --set asks
+        // for the choice explicitly.
+        for (setting, choice) in FIXED_BY {
+            if gives(text, overrides, setting) && !gives(text, overrides, choice) {
+                *config.choice_mut(choice) = false;
+            }
         }
         let problems = config.validate();
         if problems.is_empty() {
@@ -284,12 +279,9 @@ impl Config {
         let mut config: Config = table
             .try_into()
             .map_err(|e: toml::de::Error| refuse(e.message().to_string()))?;
-        // An α given is a fixed α: the worker stops choosing it.
-        if key == "predictor.alpha_relative" {
-            config.predictor.choose_alpha = false;
-        }
-        if key == "predictor.history" {
-            config.predictor.choose_history = false;
+        // A setting given fixes what the worker would choose.
+        if let Some(choice) = fixed_choice(key) {
+            *config.choice_mut(choice) = false;
         }
         let problems = config.validate();
         if problems.is_empty() {
@@ -364,6 +356,33 @@ impl Validator {
             allowed: allowed.into(),
             why: why.into(),
         });
+    }
+}
+
+/// The settings that, once given (in the file, by --set or through the
+/// control socket), fix what the worker would otherwise choose: (the
+/// setting, the choice it turns off). The choice comes back by setting it
+/// to true.
+pub const FIXED_BY: [(&str, &str); 3] = [
+    ("predictor.alpha_relative", "predictor.choose_alpha"),
+    ("predictor.history", "predictor.choose_history"),
+    ("predictor.mix", "predictor.choose_law"),
+];
+
+/// The choice `key` fixes when given ([`FIXED_BY`]).
+pub fn fixed_choice(key: &str) -> Option<&'static str> {
+    FIXED_BY.iter().find(|(s, _)| *s == key).map(|(_, c)| *c)
+}
+
+impl Config {
+    /// The switch of a choice [`FIXED_BY`] names.
+    fn choice_mut(&mut self, choice: &str) -> &mut bool {
+        match choice {
+            "predictor.choose_alpha" => &mut self.predictor.choose_alpha,
+            "predictor.choose_history" => &mut self.predictor.choose_history,
+            "predictor.choose_law" => &mut self.predictor.choose_law,
+            other => unreachable!("{other} is not a choice of FIXED_BY"),
+        }
     }
 }
 

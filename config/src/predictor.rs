@@ -27,6 +27,17 @@ pub struct PredictorConfig {
     /// The worker chooses n itself by held-out validation among
     /// `rtc::predictor::HISTORY_CHOICES` below `history`, and `history`.
     pub choose_history: bool,
+    /// The worker chooses the predictor's g and m itself, by replaying the
+    /// loop on the held-out frames for each law of `rtc::law::LAW_GAINS` ×
+    /// `rtc::law::LAW_MIXES` up to `max_gain` that is stable; the predictor
+    /// then runs at them (the integrator keeps loop.gain). Setting
+    /// predictor.mix fixes the law (the predictor then runs at loop.gain
+    /// and predictor.mix).
+    pub choose_law: bool,
+    /// The largest g the law choice tries (the stability limit it stays
+    /// within besides each law's own: the integrator share g·(1−m) stable
+    /// behind the latency).
+    pub max_gain: f64,
     pub horizon_frames: f64,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
@@ -53,6 +64,8 @@ impl Default for PredictorConfig {
             alpha_relative: 1e-3,
             choose_alpha: true,
             choose_history: true,
+            choose_law: true,
+            max_gain: 1.0,
             horizon_frames: 0.0,
             regularisation: Regularisation::Persistence,
             remove_mean: false,
@@ -109,6 +122,13 @@ impl PredictorConfig {
             0.0,
             1e6,
             "α as a fraction of the mean diagonal of D Dᵀ",
+        );
+        v.range(
+            "predictor.max_gain",
+            p.max_gain,
+            0.1,
+            1.0,
+            "the largest predictor gain g the law choice tries (g = 1, m = 1 is the pure predictor)",
         );
         v.range(
             "predictor.horizon_frames",

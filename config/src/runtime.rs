@@ -13,6 +13,8 @@ pub const RUNTIME_KEYS: &[(&str, RuntimeEffect)] = &[
     ("predictor.alpha_relative", RuntimeEffect::Filter),
     ("predictor.choose_alpha", RuntimeEffect::Filter),
     ("predictor.choose_history", RuntimeEffect::Filter),
+    ("predictor.choose_law", RuntimeEffect::Law),
+    ("predictor.max_gain", RuntimeEffect::Filter),
     ("predictor.horizon_frames", RuntimeEffect::Filter),
     ("predictor.regularisation", RuntimeEffect::Filter),
     ("predictor.remove_mean", RuntimeEffect::Filter),

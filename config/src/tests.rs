@@ -595,3 +595,36 @@ fn a_history_given_is_fixed_and_the_choice_comes_back_on_request() {
     let file = Config::parse("[predictor]\nhistory = 6\n", "f.toml", &[]).unwrap();
     assert!(!file.predictor.choose_history);
 }
+
+/// The predictor's law (g, m) is chosen by default; a mix given fixes it,
+/// by every route, and the choice comes back on request.
+#[test]
+fn a_mix_given_fixes_the_law_and_the_choice_comes_back_on_request() {
+    let cfg = Config::default();
+    assert!(cfg.predictor.choose_law);
+    let fixed = cfg
+        .with_setting("predictor.mix", toml::Value::Float(0.4))
+        .unwrap();
+    assert!(!fixed.predictor.choose_law);
+    assert!(fixed.predictor.choose_alpha && fixed.predictor.choose_history);
+    let back = fixed
+        .with_setting("predictor.choose_law", toml::Value::Boolean(true))
+        .unwrap();
+    assert!(back.predictor.choose_law);
+    assert_eq!(back.predictor.mix, 0.4);
+    let set = |o: &[&str]| {
+        Config::embedded(&o.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    };
+    assert!(!set(&["predictor.mix=0.4"]).predictor.choose_law);
+    assert!(
+        set(&["predictor.mix=0.4", "predictor.choose_law=true"])
+            .predictor
+            .choose_law
+    );
+    let file = Config::parse("[predictor]\nmix = 0.4\n", "f.toml", &[]).unwrap();
+    assert!(!file.predictor.choose_law);
+    // loop.gain is the integrator's: giving it leaves the choice alone.
+    assert!(set(&["loop.gain=0.6"]).predictor.choose_law);
+    // max_gain is checked against its range.
+    assert!(Config::embedded(&["predictor.max_gain=1.5".to_string()]).is_err());
+}

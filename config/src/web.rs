@@ -12,6 +12,10 @@ pub struct WebConfig {
     /// A file holding the operator credential (at least 16 characters,
     /// sent as the `X-Pwfc-Token` header); empty: the view is read-only.
     pub token_file: String,
+    /// The directory of the on/off experiment the page shows (the `--out`
+    /// of `pwfcctl experiment onoff` or `pwfcd experiment onoff`: its
+    /// summary.md, timeseries.png and histogram.png); empty: none.
+    pub onoff_dir: String,
 }
 
 impl Default for WebConfig {
@@ -19,6 +23,7 @@ impl Default for WebConfig {
         WebConfig {
             bind: "127.0.0.1:8740".into(),
             token_file: String::new(),
+            onoff_dir: String::new(),
         }
     }
 }

@@ -80,6 +80,9 @@ pub enum Command {
     Flatten,
     /// Status replies at `rate_hz` until the client disconnects.
     Subscribe { rate_hz: f64 },
+    /// Where the subapertures and actuators are ([`crate::hardware::WfsGeometry`]):
+    /// what a viewer draws the TRS's slices on.
+    Geometry,
     /// Stop the daemon (exit status 0).
     Shutdown,
 }
@@ -89,7 +92,7 @@ impl Command {
     pub fn changes_the_loop(&self) -> bool {
         !matches!(
             self,
-            Command::Status | Command::Get { .. } | Command::Subscribe { .. }
+            Command::Status | Command::Get { .. } | Command::Subscribe { .. } | Command::Geometry
         )
     }
 
@@ -108,6 +111,7 @@ impl Command {
             Command::CloseLoop => "close-loop",
             Command::Flatten => "flatten",
             Command::Subscribe { .. } => "subscribe",
+            Command::Geometry => "geometry",
             Command::Shutdown => "shutdown",
         }
     }
@@ -442,6 +446,9 @@ pub struct Status {
     /// Why the running mode differs from the requested one, if it does.
     pub mode_reason: Option<String>,
     pub loop_closed: bool,
+    /// The integrator's and the predictor's laws.
+    #[serde(default)]
+    pub law: LawStatus,
     /// Seconds since the real-time thread last turned (it turns at least
     /// every 20 ms, frame or no frame): over [`RT_STALL_S`], it is hung.
     #[serde(default)]
@@ -593,6 +600,48 @@ pub struct FilterStatus {
     pub fits: bool,
     /// Its validation as one sentence.
     pub validation: String,
+}
+
+/// The predictor's g and m a filter's build chose by replaying the loop on
+/// its held-out POL (predictor.choose_law), and what it chose among.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LawChoice {
+    pub gain: f64,
+    pub mix: f64,
+    /// The RMS residual the loop would measure with it, nm.
+    pub rms_nm: f64,
+    /// The integrator (the configured law at m = 0) on the same frames, nm.
+    pub integrator_rms_nm: f64,
+    /// Every law tried: (g, m, RMS residual nm), in the order tried.
+    pub curve: Vec<(f64, f64, f64)>,
+}
+
+impl std::fmt::Display for LawChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "g = {}, m = {} chosen by replay on the held-out POL ({:.1} nm against {:.1} nm for the integrator; {} laws tried)",
+            self.gain,
+            self.mix,
+            self.rms_nm,
+            self.integrator_rms_nm,
+            self.curve.len()
+        )
+    }
+}
+
+/// The laws the loop runs: the integrator's gain, and the predictor's g and
+/// m with where they came from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LawStatus {
+    /// loop.gain: the integrator's g.
+    pub integrator_gain: f64,
+    pub predictor_gain: f64,
+    pub predictor_mix: f64,
+    /// predictor.choose_law: the predictor runs at what its filter chose.
+    pub choose: bool,
+    /// The choice of the filter in service, when it made one.
+    pub chosen: Option<LawChoice>,
 }
 
 /// The filter worker: its POL window, its builds and rejections.

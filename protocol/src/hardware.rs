@@ -27,8 +27,9 @@ impl std::fmt::Display for HardwareError {
 impl std::error::Error for HardwareError {}
 
 /// Geometry the pipeline needs to read the camera: where each valid
-/// subaperture's pixels are.
-#[derive(Clone, Debug, PartialEq)]
+/// subaperture's pixels are. The control socket's `geometry` answers with it
+/// (the browser view draws its maps on it).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct WfsGeometry {
     /// Pixels on a side of one subaperture.
     pub pixels_per_subaperture: usize,

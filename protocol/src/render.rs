@@ -145,6 +145,26 @@ pub fn history_choice(history: usize, curve: &[(usize, f64)]) -> String {
     format!("n = {history} chosen by validation ({})", tried.join(", "))
 }
 
+/// The laws in words: "integrator g = 0.5 | predictor g = 0.6, m = 1
+/// chosen by replay …", "… m = 0.4 as set (loop.gain, predictor.mix)".
+pub fn law(l: &crate::control::LawStatus) -> String {
+    let predictor = match (&l.chosen, l.choose) {
+        (Some(c), true) => c.to_string(),
+        (None, true) => format!(
+            "g = {}, m = {} until a filter's build chooses (predictor.choose_law)",
+            l.predictor_gain, l.predictor_mix
+        ),
+        (_, false) => format!(
+            "g = {}, m = {} as set (loop.gain, predictor.mix)",
+            l.predictor_gain, l.predictor_mix
+        ),
+    };
+    format!(
+        "integrator g = {} | predictor {predictor}",
+        l.integrator_gain
+    )
+}
+
 /// What of the residual is measurement noise: "; of which ≈ N nm is WFS
 /// noise: M nm left to gain" (the residual and the noise add in quadrature).
 pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
@@ -179,6 +199,7 @@ pub fn table(s: &Status) -> String {
     };
     row("mode", mode);
     row("loop", loop_state(s));
+    row("law", law(&s.law));
     row(
         "frame rate",
         format!(

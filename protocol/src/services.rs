@@ -109,7 +109,8 @@ pub struct FrameMetrics {
     /// setting, the mode, the loop opened or closed, a filter loaded): a
     /// recording shows when the settings changed; the log says what.
     pub settings_generation: u64,
-    /// The control law's gain and leak for this frame (m is in the header).
+    /// The integrator's gain and leak for this frame (loop.gain, loop.leak; the
+    /// predictor may run at its own g, and m is in the header).
     pub loop_gain: f32,
     pub loop_leak: f32,
     /// The WFS measurement noise in the residual, nm RMS over the

@@ -3,7 +3,7 @@
 //! held-out frames, and training from a recorded POL sequence.
 
 use crate::factored::Factored;
-use crate::law::ControlLaw;
+use crate::law::{ControlLaw, LawChoice, LawSearch};
 use crate::predictor::{
     normal_fast, normal_law, solve, sum_over_pieces, Normal, Regularisation, TrainingParams,
     HISTORY_CHOICES,
@@ -126,6 +126,10 @@ pub struct FilterMeta {
     /// the chosen α and its held-out validation score; empty for an n given.
     #[serde(default)]
     pub history_curve: Vec<(usize, f64)>,
+    /// Where the build chose the predictor's g and m (predictor.choose_law,
+    /// [`Filter::choose_law`]): the pipeline then runs the predictor at them.
+    #[serde(default)]
+    pub law_choice: Option<LawChoice>,
     pub regularisation: Regularisation,
     pub remove_mean: bool,
     /// The control law the filter was trained for, if any (closed-loop
@@ -360,6 +364,7 @@ impl Filter {
                 alpha_relative: f64::INFINITY,
                 alpha_curve: Vec::new(),
                 history_curve: Vec::new(),
+                law_choice: None,
                 alpha: f64::INFINITY,
                 regularisation: Regularisation::Persistence,
                 remove_mean: false,
@@ -441,61 +446,21 @@ impl Filter {
         to: usize,
         law: &ControlLaw,
     ) -> Validation {
-        let (m, n) = (self.meta.actuators, self.meta.history);
         let settle = law.settling_frames().unwrap_or(0);
-        let start = from.saturating_sub(settle).max(n - 1);
+        let start = from.saturating_sub(settle).max(self.meta.history - 1);
         let end = to.min(record.frames());
-        let latency = law.latency();
-        let ring = latency.iter().map(|l| l.0).max().unwrap_or(1) + 1;
-        // Commands of the three loops, by frame modulo `ring`.
-        let mut c = vec![vec![0.0f64; m]; 3 * ring];
-        let mut h = vec![0.0f32; m * n];
-        let mut y_hat = vec![0.0f32; m];
-        let mut next = vec![0.0f64; m];
-        let mut err = [0.0f64; 3];
-        let mut count = 0usize;
-        // The loop with this filter and with the pure delay run `law`; the
-        // integrator the same law at m = 0: the pipeline's own update.
-        let laws = [
-            law.coefficients::<f64>(),
-            law.coefficients::<f64>(),
-            law.with_mix(0.0).coefficients::<f64>(),
-        ];
-        for k in start..end {
-            record.history(k, n, &mut h);
-            self.predict(&h, &mut y_hat);
-            let x = record.frame(k);
-            for (which, coefficients) in laws.iter().enumerate() {
-                let cmd = |d: usize| -> &Vec<f64> { &c[which * ring + (k + ring - d) % ring] };
-                for i in 0..m {
-                    let at = |d: usize| if k >= start + d { cmd(d)[i] } else { 0.0 };
-                    let on_mirror: f64 = latency.iter().map(|&(d, w)| w * at(d)).sum();
-                    let r = x[i] as f64 - on_mirror;
-                    let pred = if which == 0 {
-                        y_hat[i] as f64
-                    } else {
-                        x[i] as f64
-                    };
-                    next[i] = coefficients.next(at(1), r, pred);
-                    if k >= from {
-                        err[which] += r * r;
-                    }
-                }
-                // The slot's old command (frame k − ring) is no longer needed.
-                std::mem::swap(&mut c[which * ring + k % ring], &mut next);
-            }
-            if k >= from {
-                count += m;
-            }
-        }
-        let rms = |e: f64| (e / count.max(1) as f64).sqrt();
+        let predicted = self.predictions(record, start, end);
+        let judged = end.saturating_sub(from.max(start));
+        let rms = |e: f64| (e / (judged * self.meta.actuators).max(1) as f64).sqrt();
+        let filter = rms(replay(record, start, from, end, law, Some(&predicted)));
+        let delay = rms(replay(record, start, from, end, law, None));
         // An integrator unstable at this g and latency grows without bound.
-        let integrator = rms(err[2]);
+        let integrator = rms(replay(record, start, from, end, &law.with_mix(0.0), None));
         Validation {
-            frames: end.saturating_sub(from.max(start)),
-            filter_rms_nm: rms(err[0]),
-            delay_rms_nm: rms(err[1]),
-            score: rms(err[0]) / rms(err[1]),
+            frames: judged,
+            filter_rms_nm: filter,
+            delay_rms_nm: delay,
+            score: filter / delay,
             integrator_rms_nm: Some(if integrator.is_finite() {
                 integrator
             } else {
@@ -503,6 +468,127 @@ impl Filter {
             }),
         }
     }
+
+    /// ŷ_k = F·h_k for the frames [start, end) of `record` (start ≥ n − 1),
+    /// frame after frame (M values each).
+    fn predictions(&self, record: &PolRecord, start: usize, end: usize) -> Vec<f32> {
+        let (m, n) = (self.meta.actuators, self.meta.history);
+        let mut h = vec![0.0f32; m * n];
+        let mut out = vec![0.0f32; m * end.saturating_sub(start)];
+        for (k, y) in (start..end).zip(out.chunks_exact_mut(m)) {
+            record.history(k, n, &mut h);
+            self.predict(&h, y);
+        }
+        out
+    }
+
+    /// Choose the predictor's g and m by replaying the loop on the newest
+    /// `frames` frames of POL (in contiguous `segments`, oldest first) for
+    /// every law `search` offers, with this filter's predictions (made once:
+    /// only the law's cheap recursion runs per law). The law of least RMS
+    /// residual wins; None when no law could be judged.
+    pub fn choose_law(
+        &self,
+        segments: &[PolRecord],
+        frames: usize,
+        search: &LawSearch,
+    ) -> Option<LawChoice> {
+        let laws = search.candidates();
+        let integrator = search.base.with_mix(0.0);
+        let settle = laws
+            .iter()
+            .chain([&integrator])
+            .filter_map(|l| l.settling_frames().ok())
+            .max()?;
+        let lead_in = self.meta.history.saturating_sub(1) + settle;
+        let (first, from) = split_newest(segments, frames);
+        // Sums of squares per law, the integrator last; values judged.
+        let mut sq = vec![0.0f64; laws.len() + 1];
+        let mut judged = 0usize;
+        for (i, s) in segments.iter().enumerate().skip(first) {
+            let from = if i == first { from } else { 0 }.max(lead_in);
+            let end = s.frames();
+            if from >= end {
+                continue;
+            }
+            let start = from - settle;
+            let predicted = self.predictions(s, start, end);
+            for (e, law) in sq.iter_mut().zip(&laws) {
+                *e += replay(s, start, from, end, law, Some(&predicted));
+            }
+            *sq.last_mut().expect("the integrator's") +=
+                replay(s, start, from, end, &integrator, None);
+            judged += (end - from) * self.meta.actuators;
+        }
+        if judged == 0 {
+            return None;
+        }
+        let rms: Vec<f64> = sq.iter().map(|e| (e / judged as f64).sqrt()).collect();
+        let curve: Vec<(f64, f64, f64)> = laws
+            .iter()
+            .zip(&rms)
+            .map(|(l, &r)| (l.gain, l.mix, r))
+            .collect();
+        // NaN and a diverging replay never win (total_cmp puts NaN last).
+        let best = curve
+            .iter()
+            .filter(|c| c.2.is_finite())
+            .min_by(|a, b| a.2.total_cmp(&b.2))?;
+        Some(LawChoice {
+            gain: best.0,
+            mix: best.1,
+            rms_nm: best.2,
+            integrator_rms_nm: *rms.last().expect("the integrator's"),
+            curve,
+        })
+    }
+}
+
+/// The sum of squared residuals r_k = x_k − c̄_k that a loop running `law`
+/// would measure on frames [from, end) of `record`, started from a flat
+/// mirror at `start` (the frames before `from` settle it): the pipeline's
+/// own update ([`crate::law::Coefficients::next`]) on the recorded POL, linear (no
+/// clipping). `predicted` holds ŷ_k for the frames [start, end); None runs
+/// the pure delay ŷ_k = x_k.
+fn replay(
+    record: &PolRecord,
+    start: usize,
+    from: usize,
+    end: usize,
+    law: &ControlLaw,
+    predicted: Option<&[f32]>,
+) -> f64 {
+    let m = record.actuators;
+    let latency = law.latency();
+    let ring = latency.iter().map(|l| l.0).max().unwrap_or(1) + 1;
+    let coefficients = law.coefficients::<f64>();
+    // The commands by frame modulo `ring`.
+    let mut c = vec![vec![0.0f64; m]; ring];
+    let mut next = vec![0.0f64; m];
+    let mut err = 0.0f64;
+    for k in start..end {
+        let x = record.frame(k);
+        let y_hat = predicted.map(|p| &p[(k - start) * m..(k - start + 1) * m]);
+        for i in 0..m {
+            let at = |d: usize| {
+                if k >= start + d {
+                    c[(k + ring - d) % ring][i]
+                } else {
+                    0.0
+                }
+            };
+            let on_mirror: f64 = latency.iter().map(|&(d, w)| w * at(d)).sum();
+            let r = x[i] as f64 - on_mirror;
+            let pred = y_hat.map_or(x[i] as f64, |y| y[i] as f64);
+            next[i] = coefficients.next(at(1), r, pred);
+            if k >= from {
+                err += r * r;
+            }
+        }
+        // The slot's old command (frame k − ring) is no longer needed.
+        std::mem::swap(&mut c[k % ring], &mut next);
+    }
+    err
 }
 
 impl Filter {
@@ -743,6 +829,7 @@ pub fn train_segments(
                 alpha,
                 alpha_curve: Vec::new(),
                 history_curve: Vec::new(),
+                law_choice: None,
                 regularisation: p.regularisation,
                 remove_mean: p.remove_mean,
                 law: p.law,
@@ -856,10 +943,6 @@ pub fn train_segments(
         }
         f
     };
-    filter.meta.built_unix_s = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64());
-    filter.meta.build_seconds = t0.elapsed().as_secs_f64();
     if validation_frames > 0 {
         let judged = filter.meta.validation.frames;
         if judged * 2 < validation_frames {
@@ -869,7 +952,15 @@ pub fn train_segments(
             ));
         }
         accept(&filter.meta.validation, p, p.law.is_some())?;
+        // The law it runs in: the same held-out frames, replayed per law.
+        if let Some(search) = &p.choose_law {
+            filter.meta.law_choice = filter.choose_law(segments, validation_frames, search);
+        }
     }
+    filter.meta.built_unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    filter.meta.build_seconds = t0.elapsed().as_secs_f64();
     Ok(filter)
 }
 
@@ -1124,6 +1215,104 @@ mod tests {
             .map(|h| h.1)
             .fold(0.0, f64::max);
         assert!(worst > best.1 * 1.02, "{:?}", chosen.meta.history_curve);
+    }
+
+    /// With `choose_law` a build replays the loop for each (g, m) it may
+    /// try: its curve equals the loop written out here law by law (the
+    /// paper's update on the recorded POL, each law predicting anew, the
+    /// slow way), every law tried is within predictor.max_gain and its own
+    /// recursion settles, its choice is the curve's minimum, and on a
+    /// predictable signal it beats the integrator it is compared with.
+    #[test]
+    fn the_law_chosen_is_the_minimum_of_the_replayed_loop() {
+        let m = 4;
+        let frames = 2000;
+        let record = PolRecord {
+            actuators: m,
+            first_frame: 0,
+            data: sequence(m, frames),
+        };
+        let base = ControlLaw {
+            gain: 0.5,
+            leak: 0.99,
+            mix: 0.0,
+            latency_frames: 2.0,
+            tip_tilt: Default::default(),
+        };
+        let search = LawSearch {
+            base,
+            max_gain: 0.8,
+        };
+        let p = TrainingParams {
+            choose_law: Some(search),
+            ..TrainingParams::open_loop(4, 2.0, 1e-3)
+        };
+        let validation_frames = 500;
+        let f = train(&record, &p, validation_frames, 1).unwrap();
+        let choice = f.meta.law_choice.clone().expect("a law chosen");
+        let laws = search.candidates();
+        assert_eq!(choice.curve.len(), laws.len());
+        assert!(laws.len() >= 20, "{} laws", laws.len());
+        let settle = laws
+            .iter()
+            .chain([&base.with_mix(0.0)])
+            .map(|l| l.settling_frames().expect("candidates settle"))
+            .max()
+            .unwrap();
+        let from = frames - validation_frames;
+        let start = from - settle;
+        // The loop the slow way: c_k = leak·c_{k−1} + g[(1−m)r_k + m(ŷ_k − c_{k−1})],
+        // r_k = x_k − c_{k−2}, from a flat mirror at `start`.
+        let slow = |law: &ControlLaw, predict: bool| -> f64 {
+            let mut c: Vec<Vec<f64>> = vec![vec![0.0; m]; frames + 1];
+            let (mut sq, mut count) = (0.0, 0usize);
+            let mut h = vec![0.0f32; m * f.meta.history];
+            let mut y = vec![0.0f32; m];
+            for k in start..frames {
+                record.history(k, f.meta.history, &mut h);
+                f.predict(&h, &mut y);
+                for i in 0..m {
+                    let before = |d: usize| if k >= start + d { c[k - d][i] } else { 0.0 };
+                    let r = record.frame(k)[i] as f64 - before(2);
+                    let y_hat = if predict { y[i] as f64 } else { 0.0 };
+                    c[k][i] = law.leak * before(1)
+                        + law.gain * ((1.0 - law.mix) * r + law.mix * (y_hat - before(1)));
+                    if k >= from {
+                        sq += r * r;
+                        count += 1;
+                    }
+                }
+            }
+            (sq / count as f64).sqrt()
+        };
+        for (law, &(g, mix, rms)) in laws.iter().zip(&choice.curve) {
+            assert_eq!((law.gain, law.mix), (g, mix));
+            assert!(g <= 0.8, "g = {g} above max_gain");
+            let want = slow(law, true);
+            assert!(
+                (rms - want).abs() < 1e-9 * want,
+                "g {g} m {mix}: {rms} against {want}"
+            );
+        }
+        let integrator = slow(&base.with_mix(0.0), false);
+        assert!((choice.integrator_rms_nm - integrator).abs() < 1e-9 * integrator);
+        let best = choice
+            .curve
+            .iter()
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .unwrap();
+        assert_eq!((choice.gain, choice.mix, choice.rms_nm), *best);
+        assert!(
+            choice.rms_nm < 0.8 * integrator,
+            "chosen {} nm against the integrator's {integrator} nm",
+            choice.rms_nm
+        );
+        let worst = choice.curve.iter().map(|c| c.2).fold(0.0, f64::max);
+        assert!(
+            worst > 1.05 * best.2,
+            "a flat curve chooses nothing: {:?}",
+            choice.curve
+        );
     }
 
     /// Closed-loop training over segments: each segment's lead-in (the

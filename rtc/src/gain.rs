@@ -1,6 +1,6 @@
 //! The one matrix of the critical path, c_k = K·s_k + b_k: K = g·R for the
 //! integrator and K = g·((1−m)·I + m·F₀)·R = g(1−m)·R + g·m·(F₀R) for the
-//! predictor, in the precision the product reads (config
+//! predictor (at the predictor law's own g), in the precision the product reads (config
 //! realtime.gain_precision).
 //!
 //! Both are made for one control law and one filter ([`GainRequest`]). The
@@ -12,12 +12,14 @@
 
 pub use config::GainPrecision;
 
-/// What a [`Gains`] is made for: the law's gain g and mix m as the step
-/// reads them (f32), and the filter whose F₀R the predictor's K holds (none:
-/// the integrator's K only).
+/// What a [`Gains`] is made for: the integrator's gain g, the predictor
+/// law's gain and mix m as the step reads them (f32; the predictor's may
+/// be its filter's choice, [`crate::law::LawChoice`]), and the filter whose
+/// F₀R the predictor's K holds (none: the integrator's K only).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GainRequest {
     pub gain: f32,
+    pub predictor_gain: f32,
     pub mix: f32,
     pub filter: Option<u64>,
     /// The modal gains whose G·R the integrator's K holds instead of g·R
@@ -29,6 +31,7 @@ impl GainRequest {
     /// The same request, bit for bit (a NaN never matches).
     pub fn same(&self, other: &GainRequest) -> bool {
         self.gain.to_bits() == other.gain.to_bits()
+            && self.predictor_gain.to_bits() == other.predictor_gain.to_bits()
             && self.mix.to_bits() == other.mix.to_bits()
             && self.filter == other.filter
             && self.modal == other.modal
@@ -78,7 +81,12 @@ impl Gains {
             self.integrator.full.len(),
             "R must be M × 2N"
         );
-        let GainRequest { gain, mix, .. } = request;
+        let GainRequest {
+            gain,
+            predictor_gain,
+            mix,
+            ..
+        } = request;
         let modal = modal.filter(|k| k.len() == reconstructor.len() && request.modal.is_some());
         match modal {
             Some(k) => self.integrator.full.copy_from_slice(k),
@@ -92,7 +100,7 @@ impl Gains {
         let head = head_reconstructor
             .filter(|h| h.len() == reconstructor.len() && request.filter.is_some());
         if let Some(head) = head {
-            let (direct, predicted) = (gain * (1.0 - mix), gain * mix);
+            let (direct, predicted) = (predictor_gain * (1.0 - mix), predictor_gain * mix);
             for ((k, r), h) in self.predictor.full.iter_mut().zip(reconstructor).zip(head) {
                 *k = direct * r + predicted * h;
             }

@@ -111,6 +111,68 @@ impl ControlLaw {
     }
 }
 
+/// The gains g a build with predictor.choose_law tries for the predictor's
+/// law (each with every m of [`LAW_MIXES`], within the stability limits,
+/// [`LawSearch::candidates`]).
+pub const LAW_GAINS: [f64; 9] = [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+
+/// The mixing factors m a build with predictor.choose_law tries.
+pub const LAW_MIXES: [f64; 4] = [0.25, 0.5, 0.75, 1.0];
+
+/// What a build searches for the predictor's law (predictor.choose_law):
+/// g and m of [`LAW_GAINS`] × [`LAW_MIXES`] on the configured law (its
+/// leak, latency and tip/tilt), up to `max_gain` and stable.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LawSearch {
+    /// The law the configuration runs: its m = 0 is the integrator the
+    /// choice is compared with, and its leak, latency and tip/tilt stay.
+    pub base: ControlLaw,
+    /// predictor.max_gain: no g above it is tried.
+    pub max_gain: f64,
+}
+
+impl LawSearch {
+    /// The laws tried: every (g, m) up to `max_gain` whose own recursion
+    /// settles ([`ControlLaw::settling_frames`]: the integrator share
+    /// g·(1−m) stable behind the latency with the leak less g·m), and the
+    /// configured law itself when it mixes a prediction in.
+    pub fn candidates(&self) -> Vec<ControlLaw> {
+        let mut laws: Vec<ControlLaw> = LAW_GAINS
+            .iter()
+            .filter(|&&g| g <= self.max_gain)
+            .flat_map(|&gain| {
+                LAW_MIXES.iter().map(move |&mix| ControlLaw {
+                    gain,
+                    mix,
+                    ..self.base
+                })
+            })
+            .collect();
+        if self.base.mix > 0.0 && !laws.iter().any(|l| l.same_loop(&self.base)) {
+            laws.push(self.base);
+        }
+        laws.retain(|l| l.settling_frames().is_ok());
+        laws
+    }
+}
+
+/// The predictor's g and m a build chose by replaying the loop on its
+/// held-out POL ([`crate::filter::Filter::choose_law`]): the status
+/// model's type, one for the filter's metadata, status and the web view.
+pub use protocol::control::LawChoice;
+
+impl ControlLaw {
+    /// This law run at the g and m of `choice` (its leak, latency and
+    /// tip/tilt kept).
+    pub fn with_choice(self, choice: &LawChoice) -> ControlLaw {
+        ControlLaw {
+            gain: choice.gain,
+            mix: choice.mix,
+            ..self
+        }
+    }
+}
+
 /// [`ControlLaw`] converted once to the precision of the loop that runs it
 /// (f32 in the step, f64 in validation), so a frame converts nothing.
 #[derive(Clone, Copy, Debug, PartialEq)]

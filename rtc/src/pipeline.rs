@@ -37,9 +37,13 @@ impl std::fmt::Display for LawRefused {
 pub struct Pipeline {
     calibration: Calibration,
     /// The control law as configured, and its coefficients for the step:
-    /// with the prediction mixed in, and the same law at m = 0.
+    /// the predictor's law (with the prediction mixed in; its g and m the
+    /// filter's choice when `follow_law_choice`), and the law at m = 0.
     law: ControlLaw,
     mixed: Coefficients<f32>,
+    /// Run the predictor at the g and m its filter's build chose
+    /// (predictor.choose_law), when it chose any.
+    follow_law_choice: bool,
     integrator: Coefficients<f32>,
     /// The controller the operator asked for.
     mode: ControllerMode,
@@ -159,6 +163,7 @@ impl Pipeline {
             calibration,
             law,
             mixed: law.coefficients(),
+            follow_law_choice: false,
             integrator: law.with_mix(0.0).coefficients(),
             mode: if law.mix > 0.0 {
                 ControllerMode::Predictor
@@ -189,6 +194,7 @@ impl Pipeline {
             gains: Box::new(Gains::new(m, n2, GainPrecision::F32)),
             gains_wanted: GainRequest {
                 gain: f32::NAN,
+                predictor_gain: f32::NAN,
                 mix: f32::NAN,
                 filter: None,
                 modal: None,
@@ -222,7 +228,10 @@ impl Pipeline {
     /// products. Allocation-free.
     fn gains_changed(&mut self) {
         self.prepared = None;
-        let c = self.law.coefficients::<f32>();
+        // The coefficients the step reads follow the law and the filter.
+        self.mixed = self.predictor_law().coefficients();
+        self.integrator = self.law.with_mix(0.0).coefficients();
+        let (c, p) = (self.integrator, self.mixed);
         let len = self.calibration.reconstructor.len();
         let head = self
             .filter
@@ -230,7 +239,8 @@ impl Pipeline {
             .filter(|f| f.has_head_reconstructor(len));
         self.gains_wanted = GainRequest {
             gain: c.gain,
-            mix: c.mix,
+            predictor_gain: p.gain,
+            mix: p.mix,
             filter: head.map(|f| f.meta.id),
             modal: self.modal.as_ref().map(|m| m.0),
         };
@@ -390,9 +400,36 @@ impl Pipeline {
         self.filter.as_deref()
     }
 
-    /// The control law in force.
+    /// The control law in force (as configured: the integrator runs it at m = 0).
     pub fn law(&self) -> &ControlLaw {
         &self.law
+    }
+
+    /// The law the predictor runs: the configured one at the g and m its
+    /// filter's build chose when following the choice
+    /// ([`Pipeline::set_follow_law_choice`]) and the filter made one.
+    pub fn predictor_law(&self) -> ControlLaw {
+        match self
+            .filter
+            .as_ref()
+            .and_then(|f| f.meta.law_choice.as_ref())
+        {
+            Some(choice) if self.follow_law_choice => self.law.with_choice(choice),
+            _ => self.law,
+        }
+    }
+
+    /// Whether the predictor runs at its filter's chosen g and m
+    /// (predictor.choose_law) or at the configured law. Allocation-free.
+    pub fn set_follow_law_choice(&mut self, on: bool) {
+        self.follow_law_choice = on;
+        self.gains_changed();
+        self.update_predicting();
+    }
+
+    /// Whether the predictor follows its filter's chosen law.
+    pub fn follows_law_choice(&self) -> bool {
+        self.follow_law_choice
     }
 
     /// A new control law from the next frame on (allocation-free). The
@@ -412,8 +449,6 @@ impl Pipeline {
             return Err(LawRefused::NotFinite);
         }
         self.law = law;
-        self.mixed = law.coefficients();
-        self.integrator = law.with_mix(0.0).coefficients();
         self.gains_changed();
         self.update_predicting();
         Ok(())
@@ -482,7 +517,7 @@ impl Pipeline {
         self.prepared = None;
         self.predicting = self.closed
             && self.mode == ControllerMode::Predictor
-            && self.law.mix > 0.0
+            && self.mixed.mix > 0.0
             && self.filter_fits()
             && !self.filter_vetoed();
     }

@@ -15,8 +15,8 @@
 //! them all together by FFT over tiles of the window, ≈ 4.2·M²N flops.
 
 use crate::lags::lag_products;
-use crate::law::fractional_offsets;
 pub use crate::law::ControlLaw;
+use crate::law::{fractional_offsets, LawSearch};
 use faer::{Mat, MatRef, Par};
 
 /// Toward what a large α pulls the filter: the configuration's type, one for
@@ -46,6 +46,9 @@ pub struct TrainingParams {
     /// Train for the residual of this control law instead of for x_{k+τ}
     /// (see [`ControlLaw`]); the horizon is then the law's latency.
     pub law: Option<ControlLaw>,
+    /// Choose the predictor's g and m by replaying the loop on the held-out
+    /// frames ([`crate::filter::Filter::choose_law`]; predictor.choose_law).
+    pub choose_law: Option<LawSearch>,
     /// A filter is accepted only if its held-out error is below this
     /// fraction of the pure delay's (1: it must beat the delay).
     pub max_score: f64,
@@ -236,6 +239,7 @@ impl TrainingParams {
             regularisation: Regularisation::Persistence,
             remove_mean: false,
             law: None,
+            choose_law: None,
             max_score: 1.0,
             modes: 0,
             block_modes: 0,
@@ -249,6 +253,10 @@ impl TrainingParams {
             regularisation: p.regularisation,
             remove_mean: p.remove_mean,
             law: ControlLaw::from_config(cfg).training_target(p.compensate_control_law),
+            choose_law: p.choose_law.then(|| LawSearch {
+                base: ControlLaw::from_config(cfg),
+                max_gain: p.max_gain,
+            }),
             max_score: p.max_validation_score,
             choose_alpha: p.choose_alpha && p.modes == 0,
             choose_history: p.choose_history && p.modes == 0,

@@ -152,6 +152,88 @@ fn mix_zero_is_the_integrator_bit_for_bit() {
     }
 }
 
+/// With predictor.choose_law the predictor runs at its filter's chosen g
+/// and m, bit for bit as a loop configured with them, while the integrator
+/// keeps the configured gain; not following the choice runs the configured law.
+#[test]
+fn the_predictor_runs_at_its_filters_chosen_law_and_the_integrator_at_loop_gain() {
+    let cfg = config(&[]);
+    let configured = ControlLaw {
+        gain: 0.5,
+        mix: 0.0,
+        ..ControlLaw::from_config(&cfg)
+    };
+    let chosen = ControlLaw {
+        gain: 0.7,
+        mix: 0.5,
+        ..configured
+    };
+    let mut filter = Filter::persistence(349, 10);
+    filter.meta.law_choice = Some(rtc::law::LawChoice {
+        gain: 0.7,
+        mix: 0.5,
+        rms_nm: 1.0,
+        integrator_rms_nm: 2.0,
+        curve: vec![(0.7, 0.5, 1.0)],
+    });
+    let mut hw: Vec<SimulatedAo> = (0..3).map(|_| SimulatedAo::new(&cfg)).collect();
+    let cal = Calibration::measure(&mut hw[0], &cfg).unwrap();
+    for h in &mut hw[1..] {
+        Calibration::measure(h, &cfg).unwrap();
+    }
+    // a follows the choice; b is configured with the chosen law; c is the integrator.
+    let mut a = Pipeline::new(cal.clone(), configured, 10);
+    let mut b = Pipeline::new(cal.clone(), chosen, 10);
+    let mut c = Pipeline::new(cal, configured, 10);
+    a.set_follow_law_choice(true);
+    for p in [&mut a, &mut b] {
+        p.swap_filter(Some(Box::new(filter.clone()))).ok().unwrap();
+        p.set_mode(protocol::services::ControllerMode::Predictor);
+    }
+    assert_eq!(a.predictor_law(), chosen);
+    assert_eq!(*a.law(), configured);
+    let mut frames: Vec<_> = (0..3).map(|_| CameraFrame::new_boxed()).collect();
+    let mut commands: Vec<_> = (0..3)
+        .map(|_| MirrorCommand::flat(protocol::N_ACTUATORS))
+        .collect();
+    let same = |x: &MirrorCommand, y: &MirrorCommand| {
+        x.actuators_nm
+            .iter()
+            .zip(&y.actuators_nm)
+            .all(|(u, v)| u.to_bits() == v.to_bits())
+    };
+    for k in 0..600 {
+        if k == 300 {
+            // The integrator mode runs loop.gain, not the predictor's g.
+            a.set_mode(protocol::services::ControllerMode::Integrator);
+            b.set_law(configured).unwrap();
+            b.set_mode(protocol::services::ControllerMode::Integrator);
+        }
+        let pipelines = [&mut a, &mut b, &mut c];
+        for (i, p) in pipelines.into_iter().enumerate() {
+            hw[i].read_frame(&mut frames[i]).unwrap();
+            p.step(&frames[i], &mut commands[i]);
+            hw[i].apply_command(&commands[i]).unwrap();
+        }
+        assert!(
+            same(&commands[0], &commands[1]),
+            "frame {k}: a and b differ"
+        );
+        if k < 300 {
+            assert!(
+                a.last_predicted() || k < 10,
+                "frame {k}: a does not predict"
+            );
+            assert!(!same(&commands[0], &commands[2]) || k == 0, "frame {k}");
+        }
+    }
+    // Not following the choice: the configured m = 0, so no prediction.
+    a.set_mode(protocol::services::ControllerMode::Predictor);
+    a.set_follow_law_choice(false);
+    assert_eq!(a.predictor_law(), configured);
+    assert!(!a.predicting());
+}
+
 fn bench_ratio(profile: &str) -> f64 {
     let cfg = config(&[
         "sim.mode=bench",

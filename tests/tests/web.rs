@@ -33,7 +33,20 @@ struct Site {
 /// `pwfcd web` on a free loopback port with the daemon's settings and
 /// `token_file` as its credential.
 fn start_view(base: &[String], token_file: &Path) -> Process {
+    // The on/off experiment the page shows: one of docs/results, copied
+    // beside the credential (a directory of this user's own).
+    let onoff = token_file.parent().unwrap().join("onoff");
+    if !onoff.exists() {
+        let from = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../docs/results/onoff-vs-best-classical-2026-12-22");
+        std::fs::create_dir(&onoff).unwrap();
+        for f in ["summary.md", "timeseries.png", "histogram.png"] {
+            std::fs::copy(from.join(f), onoff.join(f)).unwrap();
+        }
+    }
     let tail = [
+        "--set".to_string(),
+        format!("web.onoff_dir={}", onoff.display()),
         "--set".to_string(),
         format!("web.token_file={}", token_file.display()),
         "web".into(),
@@ -93,8 +106,10 @@ fn http(addr: &str, request: &str) -> (u16, String) {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
     s.write_all(request.as_bytes()).unwrap();
-    let mut text = String::new();
-    let _ = s.read_to_string(&mut text);
+    let mut bytes = Vec::new();
+    let _ = s.read_to_end(&mut bytes);
+    // A PNG's bytes come back lossily: its length and status are what count.
+    let text = String::from_utf8_lossy(&bytes).into_owned();
     let code = text
         .split_whitespace()
         .nth(1)
@@ -178,6 +193,18 @@ fn the_web_view_shows_the_loop_and_changes_it_only_for_an_operator() {
         &format!("GET / HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"),
     );
     assert_eq!(raw.0, 200);
+
+    // The on/off experiment of web.onoff_dir: its three files and nothing else.
+    let (code, summary) = get(&addr, "/api/onoff/summary.md");
+    assert_eq!(code, 200, "{summary}");
+    assert!(summary.starts_with("# Predictor on/off"), "{summary}");
+    let (code, png) = get(&addr, "/api/onoff/timeseries.png");
+    assert_eq!(code, 200);
+    assert!(png.len() > 10_000, "{} bytes", png.len());
+    for other in ["frames.csv", "..", "%2E%2E%2Fsummary.md", "token"] {
+        let (code, body) = get(&addr, &format!("/api/onoff/{other}"));
+        assert_eq!(code, 404, "{other}: {body}");
+    }
 
     // Status as pwfcctl sees it, within a second's window: the view's copy
     // is at most a second old, so the two agree unless that second held a

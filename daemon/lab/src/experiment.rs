@@ -209,7 +209,7 @@ impl Lab {
                 phase,
                 controller,
                 mix: if controller == Controller::Predictor {
-                    setting.law.mix
+                    self.pipeline.predictor_law().mix
                 } else {
                     0.0
                 },
@@ -816,13 +816,19 @@ pub fn onoff(
         lab.block(a.block_frames, "onoff", c, p, a.discard, None)?;
     }
     lab.progress.finish_with_message("done");
+    // The predictor's law: its filter's choice (predictor.choose_law) or as set.
+    lab.pipeline
+        .set_law(p.law)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let predictor_law = lab.pipeline.predictor_law();
     let title = format!(
-        "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, leak {}; integrator gain {}, tip/tilt gain {}, leak {} ({})",
+        "Predictor on/off: {} mode, {} blocks of {} frames; predictor gain {}, m = {}, leak {}; integrator gain {}, tip/tilt gain {}, leak {} ({})",
         format!("{:?}", cfg.sim.mode).to_lowercase(),
         a.blocks,
         a.block_frames,
-        cfg.r#loop.gain,
-        cfg.r#loop.leak,
+        predictor_law.gain,
+        predictor_law.mix,
+        predictor_law.leak,
         lab.integrator.gain,
         lab.integrator.tip_tilt.gain,
         lab.integrator.leak,
@@ -851,7 +857,7 @@ pub fn onoff(
         &OnOff {
             out: &a.out,
             title,
-            m: cfg.predictor.mix,
+            m: predictor_law.mix,
             n: meta.as_ref().map_or(p.training.history, |m| m.history) as u32,
             l: p.training_frames,
             alpha_relative: meta
@@ -894,7 +900,14 @@ fn describe_filter(meta: &rtc::filter::FilterMeta) -> String {
         meta.alpha,
         meta.alpha_relative,
         meta.build_seconds
-    ) + &format!(" {}; {}.", meta.alpha_choice(), meta.history_choice())
+    ) + &format!(
+        " {}; {}{}.",
+        meta.alpha_choice(),
+        meta.history_choice(),
+        meta.law_choice
+            .as_ref()
+            .map_or(String::new(), |c| format!("; the predictor's law {c}"))
+    )
 }
 
 pub struct GridArgs {

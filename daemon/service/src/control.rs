@@ -531,6 +531,14 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             id,
             serde_json::to_value(s.sources.status()).unwrap_or_default(),
         ),
+        Command::Geometry => Reply::ok(
+            id,
+            serde_json::json!({
+                "geometry": s.sources.geometry,
+                "frame_width": protocol::FRAME_WIDTH,
+                "frame_height": protocol::FRAME_HEIGHT,
+            }),
+        ),
         Command::Get { key } => {
             let cfg = s.sources.cfg.lock().unwrap();
             match key {
@@ -726,29 +734,23 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
     let note = match effect {
         RuntimeEffect::Law => {
             let law = ControlLaw::from_config(&new);
-            if let Err(e) = send(s, Request::Law(law)) {
+            if let Err(e) = send(s, Request::Law(law, new.predictor.choose_law)) {
                 return Reply::error(id, ErrorCode::Failed, e);
             }
             // A closed-loop filter is right only for the law it was trained
             // for: the pipeline stops mixing it in (it no longer fits) and
-            // the worker builds one for the new law.
-            let retrain = new.predictor.compensate_control_law && new.predictor.mix > 0.0;
+            // the worker builds one for the new law. A law choice turned on
+            // needs a build that makes one.
+            let retrain = (new.predictor.compensate_control_law && new.predictor.mix > 0.0)
+                || (key == "predictor.choose_law" && new.predictor.choose_law);
             s.sources.worker.update(&new, retrain);
-            if retrain {
+            if key == "predictor.choose_law" && new.predictor.choose_law {
+                "a rebuild started: the predictor runs at the g and m it chooses once it validates (until then at loop.gain and predictor.mix)"
+            } else if retrain {
                 "the loop runs the new law from the next frame; the closed-loop filter was trained for the old one, so the integrator runs until a filter for the new law validates (rebuild started)"
             } else {
                 "the loop runs the new law from the next frame; the filter in service (trained for x_{k+τ}) still fits"
             }
-        }
-        RuntimeEffect::Filter
-            if key == "predictor.alpha_relative" && cfg.predictor.choose_alpha =>
-        {
-            s.sources.worker.update(&new, true);
-            "α is fixed from now on (predictor.choose_alpha is now false: pwfcctl set predictor.choose_alpha true gives the choice back); a rebuild with it started, the filter in service stays until the new one validates"
-        }
-        RuntimeEffect::Filter if key == "predictor.history" && cfg.predictor.choose_history => {
-            s.sources.worker.update(&new, true);
-            "n is fixed from now on (predictor.choose_history is now false: pwfcctl set predictor.choose_history true gives the choice back); a rebuild with it started, the filter in service stays until the new one validates"
         }
         RuntimeEffect::Filter => {
             s.sources.worker.update(&new, true);
@@ -758,6 +760,13 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
             s.sources.worker.update(&new, false);
             "the worker uses it from its next build"
         }
+    };
+    // A setting given fixes what the worker chose (config::FIXED_BY): say so.
+    let note = match config::fixed_choice(key) {
+        Some(choice) if cfg.get(choice) == Some(toml::Value::Boolean(true)) => format!(
+            "{key} is fixed from now on ({choice} is now false: pwfcctl set {choice} true gives the choice back); {note}"
+        ),
+        _ => note.to_string(),
     };
     tracing::info!(uid, key, old = ?old_value, new = ?new_value, "control socket: setting changed");
     *cfg = new;

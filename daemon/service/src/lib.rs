@@ -172,8 +172,9 @@ pub fn run_with(
     };
     let camera_counters = Arc::new(camera::CameraCounters::default());
     let embedded_camera = matches!(hardware, Hardware::Embedded(..));
-    let (pipeline, camera, sink) = match hardware {
+    let (pipeline, camera, sink, geometry) = match hardware {
         Hardware::Embedded(mut hw, pipeline) => {
+            let geometry = hw.geometry();
             let (dm_tx, dm_rx) = slab::slab(64, pipeline.actuators());
             let (cfg, names, stop) = (cfg.clone(), names.clone(), stop.clone());
             let counters = camera_counters.clone();
@@ -190,13 +191,13 @@ pub fn run_with(
                         &counters,
                     )
                 })?;
-            (*pipeline, Some(camera), CommandSink::Ring(dm_tx))
+            (*pipeline, Some(camera), CommandSink::Ring(dm_tx), geometry)
         }
         Hardware::External => {
             let mut remote = camera::RemoteHardware::connect(cfg, &names, Duration::from_secs(30))?;
             let pipeline = crate::startup::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
             remote.set_light_source(LightSource::Science);
-            (pipeline, None, CommandSink::Service)
+            (pipeline, None, CommandSink::Service, remote.geometry())
         }
     };
     let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;
@@ -256,6 +257,7 @@ pub fn run_with(
         supervisor: cfg.supervisor.enabled.then(|| supervisor_status.clone()),
         camera: embedded_camera.then(|| camera_counters.clone()),
         started: std::time::Instant::now(),
+        geometry,
     });
     let trs = {
         let (cfg, names, sources, stop) =

@@ -83,7 +83,9 @@ pub enum CommandSink {
 /// Plain data: nothing to allocate or free on the RT thread.
 #[derive(Clone, Copy, Debug)]
 pub enum Request {
-    Law(ControlLaw),
+    /// The configured law, and whether the predictor follows its filter's
+    /// chosen g and m (predictor.choose_law).
+    Law(ControlLaw, bool),
     Mode(ControllerMode),
     OpenLoop,
     CloseLoop,
@@ -744,7 +746,7 @@ fn frame_metrics(
         filter_id: step.filter_id,
         mode: running as u32,
         mix: if running == ControllerMode::Predictor {
-            ctx.pipeline.law().mix as f32
+            ctx.pipeline.predictor_law().mix as f32
         } else {
             0.0
         },
@@ -778,8 +780,9 @@ fn apply_requests(ctx: &mut RtContext) {
         match r {
             // The server checked the law against the configuration's rules;
             // the only refusal left (a latency change) it never sends.
-            Request::Law(law) => {
+            Request::Law(law, follow) => {
                 let _ = ctx.pipeline.set_law(law);
+                ctx.pipeline.set_follow_law_choice(follow);
             }
             Request::Mode(m) => {
                 // Asking for the predictor re-admits a filter the

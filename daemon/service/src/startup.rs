@@ -65,6 +65,7 @@ pub fn calibrated_pipeline(
     );
     pipeline.set_gain_precision(cfg.realtime.gain_precision);
     pipeline.set_anti_windup(cfg.r#loop.anti_windup);
+    pipeline.set_follow_law_choice(cfg.predictor.choose_law);
     if let Some(mut filter) = configured {
         if !filter.meta.outputs_restricted {
             filter.restrict_outputs(pipeline.calibration().controlled_modes.as_ref());

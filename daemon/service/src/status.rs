@@ -7,7 +7,9 @@ use crate::camera::CameraCounters;
 use crate::rt::RtCounters;
 use crate::worker::WorkerControl;
 use config::Config;
-use protocol::control::{FilterStatus, LoopWindow, Status, SupervisorStatus, WorkerStatus};
+use protocol::control::{
+    FilterStatus, LawStatus, LoopWindow, Status, SupervisorStatus, WorkerStatus,
+};
 use protocol::services::ControllerMode;
 use rtc::ControlLaw;
 use std::sync::atomic::Ordering;
@@ -27,6 +29,8 @@ pub struct Sources {
     /// The embedded camera's counts (None: the camera is another process).
     pub camera: Option<Arc<CameraCounters>>,
     pub started: Instant,
+    /// The hardware's geometry as calibrated (the socket's `geometry`).
+    pub geometry: protocol::hardware::WfsGeometry,
 }
 
 impl Sources {
@@ -52,7 +56,20 @@ impl Sources {
         let now_unix_s = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0.0, |d| d.as_secs_f64());
-        let filter = self.worker.in_service.lock().unwrap().as_ref().map(|f| {
+        let in_service = self.worker.in_service.lock().unwrap();
+        let chosen = in_service
+            .as_ref()
+            .and_then(|f| f.meta.law_choice.clone())
+            .filter(|_| cfg.predictor.choose_law);
+        let predictor = chosen.as_ref().map_or(law, |c| law.with_choice(c));
+        let law_status = LawStatus {
+            integrator_gain: law.gain,
+            predictor_gain: predictor.gain,
+            predictor_mix: predictor.mix,
+            choose: cfg.predictor.choose_law,
+            chosen,
+        };
+        let filter = in_service.as_ref().map(|f| {
             let m = &f.meta;
             FilterStatus {
                 id: m.id,
@@ -70,6 +87,8 @@ impl Sources {
                 validation: m.validation.describe(),
             }
         });
+        // predictor_unavailable_for locks it again.
+        drop(in_service);
         let mode_reason = match (requested, running) {
             (Some(ControllerMode::Predictor), Some(ControllerMode::Integrator)) => self
                 .predictor_unavailable_for(&cfg, &worker)
@@ -85,6 +104,7 @@ impl Sources {
             mode_running: running,
             mode_reason,
             loop_closed: st.loop_closed.load(Ordering::Relaxed),
+            law: law_status,
             rt_silent_s: self.rt_silent_s(),
             nominal_rate_hz: cfg.r#loop.frame_rate_hz,
             window,
@@ -127,8 +147,22 @@ impl Sources {
 
     fn predictor_unavailable_for(&self, cfg: &Config, w: &WorkerStatus) -> Option<String> {
         let st = &self.counters.state;
-        if cfg.predictor.mix <= 0.0 {
-            return Some("predictor.mix is 0, so the predictor would be the integrator: set it first (pwfcctl set predictor.mix 0.4)".into());
+        // With predictor.choose_law the filter's build chooses m; a filter
+        // without a choice (built before, or loaded) runs predictor.mix.
+        let filter_chooses = cfg.predictor.choose_law
+            && self
+                .worker
+                .in_service
+                .lock()
+                .unwrap()
+                .as_ref()
+                .is_none_or(|f| f.meta.law_choice.is_some());
+        if cfg.predictor.mix <= 0.0 && !filter_chooses {
+            return Some(if cfg.predictor.choose_law {
+                "predictor.mix is 0 and the filter in service chose no law, so the predictor would be the integrator: rebuild (pwfcctl rebuild) or set it (pwfcctl set predictor.mix 0.4)".into()
+            } else {
+                "predictor.mix is 0, so the predictor would be the integrator: set it first (pwfcctl set predictor.mix 0.4)".into()
+            });
         }
         if !st.loop_closed.load(Ordering::Relaxed) {
             return Some("the loop is open: close it first (pwfcctl close-loop)".into());

@@ -509,7 +509,11 @@ fn train_loop(
                         },
                         f.meta.alpha_choice(),
                         f.meta.history_choice()
-                    )
+                    ) + &f
+                        .meta
+                        .law_choice
+                        .as_ref()
+                        .map_or(String::new(), |c| format!(", the predictor's law {c}"))
                 };
                 let message = format!(
                     "{what} validated: id {id}, on live POL ({}){trained}, in {:.2} s; the pipeline adopts it at the next frame",
@@ -587,6 +591,11 @@ fn validate_loaded(
     );
     f.meta.id = id;
     f.meta.validation = v;
+    // Its law is chosen on live POL too (the file's choice is not trusted).
+    f.meta.law_choice = settings
+        .training
+        .choose_law
+        .and_then(|search| f.choose_law(segments, settings.validation_frames, &search));
     Ok(f)
 }
 

@@ -48,6 +48,13 @@ pub const INTERVAL_MS: u64 = 100;
 pub const KEPT_INTERVALS: usize = 6000;
 /// The largest request body taken (a mode switch is a few bytes).
 pub const MAX_BODY_BYTES: usize = 1024;
+/// Period of the live maps (10 Hz): the newest slice of each TRS service.
+pub const MAP_INTERVAL_MS: u64 = 100;
+/// The camera frame is cropped to the subapertures and binned to at most
+/// this many pixels across for the page.
+pub const CAMERA_MAX_ACROSS: usize = 64;
+/// Entries kept on the filter's timeline.
+pub const TIMELINE_ENTRIES: usize = 200;
 
 /// What `pwfcd web` is given besides the configuration.
 #[derive(Clone, Debug, Default)]
@@ -167,9 +174,230 @@ impl Aggregator {
     }
 }
 
+/// The newest slices of the TRS services, as the page draws them: nm at
+/// each actuator (POL, residual, command), px at each slope, and the camera
+/// frame binned [`CAMERA_BIN`] × [`CAMERA_BIN`] (ADU, mean).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Maps {
+    /// The frame counter of each slice (they may differ by a frame).
+    pub frames: MapFrames,
+    pub pol_nm: Vec<f32>,
+    pub residual_nm: Vec<f32>,
+    pub command_nm: Vec<f32>,
+    pub slopes_px: Vec<f32>,
+    pub camera: Option<BinnedFrame>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MapFrames {
+    pub pol: Option<u64>,
+    pub residual: Option<u64>,
+    pub command: Option<u64>,
+    pub slopes: Option<u64>,
+    pub camera: Option<u64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BinnedFrame {
+    pub width: usize,
+    pub height: usize,
+    pub bin: usize,
+    /// The region of the frame it shows: its top-left pixel (x, y).
+    pub origin: [usize; 2],
+    pub pixels: Vec<u16>,
+}
+
+/// A region of the camera frame (row-major, `stride` pixels a row):
+/// top-left (x, y) and size, in pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Region {
+    pub x: usize,
+    pub y: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Region {
+    /// The subapertures' bounding box (`pixels` a side each), within the
+    /// frame; the whole frame without any.
+    pub fn of_subapertures(
+        origins: &[(usize, usize)],
+        pixels: usize,
+        frame: (usize, usize),
+    ) -> Region {
+        let whole = Region {
+            x: 0,
+            y: 0,
+            width: frame.0,
+            height: frame.1,
+        };
+        let (Some(x0), Some(y0)) = (
+            origins.iter().map(|o| o.0).min(),
+            origins.iter().map(|o| o.1).min(),
+        ) else {
+            return whole;
+        };
+        let x1 = origins
+            .iter()
+            .map(|o| o.0 + pixels)
+            .max()
+            .unwrap_or(frame.0)
+            .min(frame.0);
+        let y1 = origins
+            .iter()
+            .map(|o| o.1 + pixels)
+            .max()
+            .unwrap_or(frame.1)
+            .min(frame.1);
+        if x1 <= x0 || y1 <= y0 {
+            return whole;
+        }
+        Region {
+            x: x0,
+            y: y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        }
+    }
+
+    /// The bin that brings it to at most `across` pixels on its longer side.
+    pub fn bin_for(&self, across: usize) -> usize {
+        self.width.max(self.height).div_ceil(across.max(1)).max(1)
+    }
+}
+
+/// A region of a camera frame binned `bin` × `bin`: the mean of each whole
+/// block, row-major (a last partial block is left out).
+pub fn bin_frame(pixels: &[u16], stride: usize, r: Region, bin: usize) -> BinnedFrame {
+    let (w, h) = (r.width / bin, r.height / bin);
+    let mut out = vec![0u16; w * h];
+    for (i, o) in out.iter_mut().enumerate() {
+        let (bx, by) = (i % w, i / w);
+        let mut sum = 0u32;
+        for y in r.y + by * bin..r.y + (by + 1) * bin {
+            for x in r.x + bx * bin..r.x + (bx + 1) * bin {
+                sum += pixels[y * stride + x] as u32;
+            }
+        }
+        *o = (sum / (bin * bin) as u32) as u16;
+    }
+    BinnedFrame {
+        width: w,
+        height: h,
+        bin,
+        origin: [r.x, r.y],
+        pixels: out,
+    }
+}
+
+/// Values rounded for the page (`step` apart: 0.1 nm, 0.001 px): a third
+/// of the bytes of full f32 text, below anything a colour shows.
+fn rounded(v: &[f32], step: f64) -> Vec<f32> {
+    // In f64, so the result is the float nearest the rounded decimal (whose
+    // shortest text is that decimal).
+    v.iter()
+        .map(|&x| ((x as f64 / step).round() * step) as f32)
+        .collect()
+}
+
+/// One line of the filter's life, from successive statuses.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TimelineEntry {
+    /// Seconds since the Unix epoch when this view saw it.
+    pub unix_s: f64,
+    /// "swap", "rejected", "revert", "frozen", "thawed", "first".
+    pub kind: &'static str,
+    pub text: String,
+    /// The filter's validation score (swaps).
+    pub score: Option<f64>,
+    pub build_seconds: Option<f64>,
+}
+
+/// What changed in the filter's life between two statuses.
+pub fn timeline_entries(
+    old: Option<&protocol::control::Status>,
+    new: &protocol::control::Status,
+    unix_s: f64,
+) -> Vec<TimelineEntry> {
+    let mut out = Vec::new();
+    let entry = |kind, text: String| TimelineEntry {
+        unix_s,
+        kind,
+        text,
+        score: None,
+        build_seconds: None,
+    };
+    let old_id = old.and_then(|o| o.filter.as_ref().map(|f| f.id));
+    if let Some(f) = &new.filter {
+        if old_id != Some(f.id) {
+            let kind = if old.is_none() { "first" } else { "swap" };
+            let what = if old.is_none() {
+                format!("filter {} in service (seen at start)", f.id)
+            } else {
+                format!("filter {} in service", f.id)
+            };
+            out.push(TimelineEntry {
+                score: Some(f.score),
+                build_seconds: Some(f.build_seconds),
+                ..entry(
+                    kind,
+                    format!(
+                        "{what}: built in {:.1} s, {}, n = {}, α = {:e}{}",
+                        f.build_seconds,
+                        f.validation,
+                        f.history,
+                        f.alpha_relative,
+                        new.law.chosen.as_ref().map_or(String::new(), |c| format!(
+                            ", predictor g = {}, m = {}",
+                            c.gain, c.mix
+                        ))
+                    ),
+                )
+            });
+        }
+    }
+    if let Some(o) = old {
+        if new.worker.rejected > o.worker.rejected {
+            out.push(entry(
+                "rejected",
+                new.worker
+                    .last_rejection
+                    .clone()
+                    .unwrap_or_else(|| "a build was rejected".into()),
+            ));
+        }
+        let reverts =
+            |s: &protocol::control::Status| s.supervisor.as_ref().map_or(0, |v| v.reverts);
+        if reverts(new) > reverts(o) {
+            out.push(entry(
+                "revert",
+                new.supervisor
+                    .as_ref()
+                    .and_then(|v| v.last_revert.clone())
+                    .unwrap_or_else(|| "the supervisor put the integrator back".into()),
+            ));
+        }
+        if new.worker.frozen != o.worker.frozen {
+            out.push(if new.worker.frozen {
+                entry("frozen", "rebuilds frozen".into())
+            } else {
+                entry("thawed", "rebuilds thawed".into())
+            });
+        }
+    }
+    out
+}
+
 /// What the handlers share.
 struct Shared {
     intervals: Mutex<VecDeque<Interval>>,
+    /// The newest maps as JSON (None before the first slices).
+    maps: Mutex<Option<String>>,
+    /// The geometry from the control socket's `geometry`, as JSON.
+    geometry: Mutex<Option<serde_json::Value>>,
+    timeline: Mutex<VecDeque<TimelineEntry>>,
+    /// The camera frame's part the subapertures cover (from the geometry).
+    camera_region: Mutex<Option<Region>>,
     /// The last status as JSON, or why there is none.
     status: Mutex<Result<serde_json::Value, String>>,
     events: broadcast::Sender<String>,
@@ -177,7 +405,16 @@ struct Shared {
     prefix: String,
     socket: Option<PathBuf>,
     bound: SocketAddr,
+    /// web.onoff_dir, checked at start (None: no experiment on the page).
+    onoff_dir: Option<PathBuf>,
 }
+
+/// The files of an on/off experiment the page may show, and their limits.
+pub const ONOFF_FILES: [(&str, &str, u64); 3] = [
+    ("summary.md", "text/markdown; charset=utf-8", 256 * 1024),
+    ("timeseries.png", "image/png", 8 * 1024 * 1024),
+    ("histogram.png", "image/png", 8 * 1024 * 1024),
+];
 
 /// Read the operator credential: a regular file of ours (not a link), not
 /// readable by others, holding 16 characters or more.
@@ -248,6 +485,14 @@ pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
         }
         p => Some(read_token(std::path::Path::new(p))?),
     };
+    let onoff_dir = match cfg.web.onoff_dir.as_str() {
+        "" => None,
+        d => {
+            // Its files are served as they are: no other user may prepare them.
+            plumbing::outputs::trusted_dir(std::path::Path::new(d), "web.onoff_dir")?;
+            Some(PathBuf::from(d))
+        }
+    };
     plumbing::iox::init(&cfg.service, plumbing::iox::Role::Reader)?;
     let stop = Arc::new(AtomicBool::new(false));
     let (events, _) = broadcast::channel(256);
@@ -257,6 +502,10 @@ pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
     let bound = listener.local_addr()?;
     let shared = Arc::new(Shared {
         intervals: Mutex::new(VecDeque::with_capacity(KEPT_INTERVALS)),
+        maps: Mutex::new(None),
+        geometry: Mutex::new(None),
+        timeline: Mutex::new(VecDeque::with_capacity(TIMELINE_ENTRIES)),
+        camera_region: Mutex::new(None),
         status: Mutex::new(Err("no status yet".into())),
         events,
         token,
@@ -266,6 +515,7 @@ pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
             (!cfg.control.socket.is_empty()).then(|| PathBuf::from(&cfg.control.socket))
         }),
         bound,
+        onoff_dir,
     });
     let metrics = {
         let (cfg, shared, stop) = (cfg.clone(), shared.clone(), stop.clone());
@@ -274,6 +524,16 @@ pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
             .spawn(move || {
                 if let Err(e) = follow_metrics(&cfg, &shared, &stop) {
                     tracing::error!(error = %format!("{e:#}"), "the metrics stream stopped: the traces stop");
+                }
+            })?
+    };
+    let maps = {
+        let (cfg, shared, stop) = (cfg.clone(), shared.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("pwfc-web-maps".into())
+            .spawn(move || {
+                if let Err(e) = follow_maps(&cfg, &shared, &stop) {
+                    tracing::error!(error = %format!("{e:#}"), "the TRS slices stopped: the maps stop");
                 }
             })?
     };
@@ -327,6 +587,7 @@ pub fn serve(cfg: &Config, a: &WebArgs) -> anyhow::Result<()> {
     });
     stop.store(true, Ordering::Relaxed);
     let _ = metrics.join();
+    let _ = maps.join();
     let _ = status.join();
     tracing::info!("web view stopped");
     result
@@ -339,6 +600,10 @@ fn router(shared: Arc<Shared>) -> Router {
         .route("/api/status", get(status))
         .route("/api/trace", get(trace))
         .route("/api/events", get(events))
+        .route("/api/maps", get(maps))
+        .route("/api/geometry", get(geometry))
+        .route("/api/timeline", get(timeline))
+        .route("/api/onoff/{file}", get(onoff))
         .route("/api/mode", post(set_mode))
         .route("/api/action", post(action))
         .route("/api/set", post(set))
@@ -403,6 +668,60 @@ async fn status(State(s): State<Arc<Shared>>) -> Response {
 async fn trace(State(s): State<Arc<Shared>>) -> Response {
     let all: Vec<Interval> = s.intervals.lock().unwrap().iter().cloned().collect();
     hardened(Json(all).into_response())
+}
+
+async fn maps(State(s): State<Arc<Shared>>) -> Response {
+    match s.maps.lock().unwrap().clone() {
+        Some(m) => hardened(([(header::CONTENT_TYPE, "application/json")], m).into_response()),
+        None => refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "no TRS slices yet: is the daemon running?",
+        ),
+    }
+}
+
+async fn geometry(State(s): State<Arc<Shared>>) -> Response {
+    match s.geometry.lock().unwrap().clone() {
+        Some(g) => hardened(Json(g).into_response()),
+        None => refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "no geometry yet: is the daemon running?",
+        ),
+    }
+}
+
+async fn timeline(State(s): State<Arc<Shared>>) -> Response {
+    let all: Vec<TimelineEntry> = s.timeline.lock().unwrap().iter().cloned().collect();
+    hardened(Json(all).into_response())
+}
+
+/// A file of the on/off experiment of web.onoff_dir, read now: only the
+/// names of [`ONOFF_FILES`], regular files within their limits.
+async fn onoff(
+    State(s): State<Arc<Shared>>,
+    axum::extract::Path(file): axum::extract::Path<String>,
+) -> Response {
+    let Some(dir) = &s.onoff_dir else {
+        return refuse(
+            StatusCode::NOT_FOUND,
+            "no on/off experiment: set web.onoff_dir to the --out of one",
+        );
+    };
+    let Some(&(name, kind, limit)) = ONOFF_FILES.iter().find(|f| f.0 == file) else {
+        return refuse(
+            StatusCode::NOT_FOUND,
+            format!(
+                "{file:?} is not a file of an on/off experiment (one of {})",
+                ONOFF_FILES.map(|f| f.0).join(", ")
+            ),
+        );
+    };
+    let path = dir.join(name);
+    match tokio::task::spawn_blocking(move || telemetry::inputs::read_regular(&path, limit)).await {
+        Ok(Ok(bytes)) => hardened(([(header::CONTENT_TYPE, kind)], bytes).into_response()),
+        Ok(Err(e)) => refuse(StatusCode::NOT_FOUND, format!("{e:#}")),
+        Err(e) => refuse(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
 }
 
 async fn events(
@@ -625,21 +944,185 @@ fn follow_metrics(cfg: &Config, shared: &Shared, stop: &AtomicBool) -> anyhow::R
     Ok(())
 }
 
-/// The daemon's status once a second, through its control socket.
+/// The newest slice of pol, residual, slopes and commands, and the camera
+/// frame, every [`MAP_INTERVAL_MS`]: each subscriber keeps two samples
+/// (the TRS overwrites the oldest: this view never holds the loop back)
+/// and only the newest is read. The camera's one viewer slot may be taken:
+/// the maps then go on without it.
+fn follow_maps(cfg: &Config, shared: &Shared, stop: &AtomicBool) -> anyhow::Result<()> {
+    use protocol::services::FrameInfo;
+    use protocol::services::TelemetryHeader;
+    use protocol::{CameraFrame, CommandHeader};
+    let names = ServiceNames::new(&cfg.service.prefix);
+    let node = plumbing::iox::node(&format!(
+        "pwfc-web-maps:{}:{}",
+        names.prefix,
+        std::process::id()
+    ))?;
+    // The TRS makes its services one after another: wait for all four.
+    let (pol, residual, slopes, commands) = loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        let values = |t: Trs| {
+            plumbing::iox::open_existing_slice::<f32, TelemetryHeader>(&node, &names.trs(t))
+        };
+        let opened = (
+            values(Trs::Pol)?,
+            values(Trs::Residual)?,
+            values(Trs::Slopes)?,
+            plumbing::iox::open_existing_slice::<f32, CommandHeader>(
+                &node,
+                &names.trs(Trs::Commands),
+            )?,
+        );
+        if let (Some(p), Some(r), Some(s), Some(c)) = opened {
+            break (
+                plumbing::iox::subscriber(&p, 2, 0)?,
+                plumbing::iox::subscriber(&r, 2, 0)?,
+                plumbing::iox::subscriber(&s, 2, 0)?,
+                plumbing::iox::subscriber(&c, 2, 0)?,
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let camera = match plumbing::iox::open_existing::<CameraFrame, FrameInfo>(
+        &node,
+        &names.camera_frames(),
+    ) {
+        Ok(Some(f)) => match plumbing::iox::subscriber(&f, 2, 0) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                tracing::warn!(error = %format!("{e:#}"), "no camera map: the camera's viewer slot is taken");
+                None
+            }
+        },
+        _ => None,
+    };
+    tracing::info!(
+        camera = camera.is_some(),
+        "following the TRS slices for the maps"
+    );
+    let mut maps = Maps::default();
+    while !stop.load(Ordering::Relaxed) {
+        // Drain each, keeping the newest.
+        macro_rules! newest {
+            ($sub:expr, $frames:expr, $values:expr, $step:expr, $counter:expr) => {
+                let mut last = None;
+                while let Some(sample) = $sub.receive().map_err(|e| anyhow!("TRS: {e:?}"))? {
+                    last = Some(sample);
+                }
+                if let Some(sample) = last {
+                    $frames = Some($counter(sample.user_header()));
+                    $values = rounded(sample.payload(), $step);
+                }
+            };
+        }
+        newest!(
+            pol,
+            maps.frames.pol,
+            maps.pol_nm,
+            0.1,
+            |h: &TelemetryHeader| h.frame_counter
+        );
+        newest!(
+            residual,
+            maps.frames.residual,
+            maps.residual_nm,
+            0.1,
+            |h: &TelemetryHeader| h.frame_counter
+        );
+        newest!(
+            slopes,
+            maps.frames.slopes,
+            maps.slopes_px,
+            0.001,
+            |h: &TelemetryHeader| h.frame_counter
+        );
+        newest!(
+            commands,
+            maps.frames.command,
+            maps.command_nm,
+            0.1,
+            |h: &CommandHeader| h.frame_counter
+        );
+        if let Some(cam) = &camera {
+            let mut last = None;
+            while let Some(sample) = cam.receive().map_err(|e| anyhow!("camera: {e:?}"))? {
+                last = Some(sample);
+            }
+            if let Some(f) = last {
+                let frame = f.payload();
+                // The subapertures' part of the frame, once the geometry is known.
+                let frame_size = (protocol::FRAME_WIDTH, protocol::FRAME_HEIGHT);
+                let region = shared.camera_region.lock().unwrap().unwrap_or(Region {
+                    x: 0,
+                    y: 0,
+                    width: frame_size.0,
+                    height: frame_size.1,
+                });
+                maps.frames.camera = Some(frame.frame_counter);
+                maps.camera = Some(bin_frame(
+                    &frame.pixels,
+                    protocol::FRAME_WIDTH,
+                    region,
+                    region.bin_for(CAMERA_MAX_ACROSS),
+                ));
+            }
+        }
+        if maps.frames.pol.is_some() {
+            let json = serde_json::to_string(&maps)?;
+            let _ = shared.events.send(format!("maps\n{json}"));
+            *shared.maps.lock().unwrap() = Some(json);
+        }
+        std::thread::sleep(Duration::from_millis(MAP_INTERVAL_MS));
+    }
+    Ok(())
+}
+
+/// The daemon's status once a second, through its control socket; the
+/// geometry once a connection; the filter's timeline from their differences.
 fn follow_status(shared: &Shared, stop: &AtomicBool) {
     let mut client: Option<Client> = None;
+    let mut previous: Option<protocol::control::Status> = None;
     while !stop.load(Ordering::Relaxed) {
         let got = (|| -> Result<serde_json::Value, String> {
             if client.is_none() {
-                client = Some(
-                    Client::connect(shared.socket.as_deref(), &shared.prefix, 2.0)
-                        .map_err(|e| e.to_string())?,
-                );
+                let mut c = Client::connect(shared.socket.as_deref(), &shared.prefix, 2.0)
+                    .map_err(|e| e.to_string())?;
+                let g = c.call(&Command::Geometry).map_err(|e| e.to_string())?;
+                if let Ok(w) =
+                    serde_json::from_value::<protocol::hardware::WfsGeometry>(g["geometry"].clone())
+                {
+                    *shared.camera_region.lock().unwrap() = Some(Region::of_subapertures(
+                        &w.subaperture_origins,
+                        w.pixels_per_subaperture,
+                        (protocol::FRAME_WIDTH, protocol::FRAME_HEIGHT),
+                    ));
+                }
+                *shared.geometry.lock().unwrap() = Some(g);
+                client = Some(c);
             }
             let c = client.as_mut().expect("connected above");
             let status = c.status().map_err(|e| e.to_string())?;
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64());
+            let entries = timeline_entries(previous.as_ref(), &status, now);
+            if !entries.is_empty() {
+                let mut kept = shared.timeline.lock().unwrap();
+                for e in entries {
+                    if kept.len() == TIMELINE_ENTRIES {
+                        kept.pop_front();
+                    }
+                    kept.push_back(e);
+                }
+            }
             let mut v = serde_json::to_value(&status).map_err(|e| e.to_string())?;
             v["text"] = serde_json::Value::String(protocol::render::table(&status));
+            v["timeline"] = serde_json::to_value(&*shared.timeline.lock().unwrap())
+                .map_err(|e| e.to_string())?;
+            previous = Some(status);
             Ok(v)
         })();
         if got.is_err() {
@@ -702,6 +1185,95 @@ mod tests {
             assert_eq!(i.true_median_nm, None);
             assert_eq!(i.wfs_noise_nm, None);
         }
+    }
+
+    /// Binning: each output pixel is the mean of its block, here of a
+    /// frame whose pixel is x + 10·y (a block's mean is its centre's value).
+    #[test]
+    fn a_binned_frame_holds_the_mean_of_each_block() {
+        let (w, h) = (240usize, 240usize);
+        let pixels: Vec<u16> = (0..w * h).map(|i| (i % w + 10 * (i / w)) as u16).collect();
+        let whole = Region {
+            x: 0,
+            y: 0,
+            width: w,
+            height: h,
+        };
+        assert_eq!(whole.bin_for(64), 4);
+        let b = bin_frame(&pixels, w, whole, 4);
+        assert_eq!((b.width, b.height, b.pixels.len()), (60, 60, 3600));
+        for (i, &v) in b.pixels.iter().enumerate() {
+            let (bx, by) = (i % 60, i / 60);
+            // Mean of x over 4bx..4bx+4 is 4bx + 1.5; of 10y likewise: floor of the sum / 16.
+            let want = ((4 * bx) as f64 + 1.5 + 10.0 * ((4 * by) as f64 + 1.5)).floor() as u16;
+            assert_eq!(v, want, "block ({bx}, {by})");
+        }
+        // A region: the subapertures' box, its blocks from its own corner.
+        let r = Region::of_subapertures(&[(80, 40), (92, 40), (80, 52)], 12, (w, h));
+        assert_eq!(
+            r,
+            Region {
+                x: 80,
+                y: 40,
+                width: 24,
+                height: 24
+            }
+        );
+        assert_eq!(r.bin_for(64), 1);
+        let b = bin_frame(&pixels, w, r, 2);
+        assert_eq!((b.width, b.height, b.origin), (12, 12, [80, 40]));
+        assert_eq!(
+            b.pixels[0],
+            (80.0f64 + 0.5 + 10.0 * (40.0 + 0.5)).floor() as u16
+        );
+        assert_eq!(Region::of_subapertures(&[], 12, (w, h)), whole);
+    }
+
+    /// The timeline from successive statuses: the first filter seen, a
+    /// swap, a rejection with its reason, a revert with its sentence, a
+    /// freeze; nothing when nothing changed.
+    #[test]
+    fn the_timeline_says_what_changed_in_the_filters_life() {
+        use protocol::control::{FilterStatus, Status, SupervisorStatus};
+        let with = |id: u64, rejected: u64, reverts: u64, frozen: bool| Status {
+            filter: Some(FilterStatus {
+                id,
+                score: 0.5,
+                build_seconds: 2.0,
+                validation: "fine".into(),
+                ..Default::default()
+            }),
+            worker: protocol::control::WorkerStatus {
+                rejected,
+                last_rejection: Some("too noisy".into()),
+                frozen,
+                ..Default::default()
+            },
+            supervisor: Some(SupervisorStatus {
+                reverts,
+                last_revert: Some("residual ratio 1.3".into()),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let a = with(1, 0, 0, false);
+        let first = timeline_entries(None, &a, 1.0);
+        assert_eq!(first.len(), 1);
+        assert_eq!((first[0].kind, first[0].score), ("first", Some(0.5)));
+        assert!(timeline_entries(Some(&a), &a, 2.0).is_empty());
+        let b = with(2, 1, 1, true);
+        let kinds: Vec<&str> = timeline_entries(Some(&a), &b, 3.0)
+            .iter()
+            .map(|e| e.kind)
+            .collect();
+        assert_eq!(kinds, ["swap", "rejected", "revert", "frozen"]);
+        let texts: Vec<String> = timeline_entries(Some(&a), &b, 3.0)
+            .into_iter()
+            .map(|e| e.text)
+            .collect();
+        assert!(texts[0].starts_with("filter 2 in service"), "{}", texts[0]);
+        assert_eq!(texts[1], "too noisy");
+        assert_eq!(texts[2], "residual ratio 1.3");
     }
 
     #[test]
