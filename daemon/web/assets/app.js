@@ -54,7 +54,9 @@ function showTimeline(s) {
   document.body.dataset.timeline = (s.timeline || []).length;
 }
 
+let tracesDirty = true;
 function addInterval(i) {
+  tracesDirty = true;
   intervals.push(i);
   if (intervals.length > KEEP) intervals.shift();
   document.body.dataset.intervals = intervals.length;
@@ -111,7 +113,11 @@ function drawTrace(id, series, right) {
   $("span").textContent = (span / 1e9).toFixed(0);
 }
 
+// The traces are drawn again only when an interval arrived (10 Hz), not at
+// every animation frame: a busy machine keeps its CPU for the loop.
 function drawTraces() {
+  if (!tracesDirty) { requestAnimationFrame(drawTraces); return; }
+  tracesDirty = false;
   drawTrace("trace", [
     { key: "residual_max_nm", colour: "#c8501e" },
     { key: "residual_median_nm", colour: "#0a8fb0" },
