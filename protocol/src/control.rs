@@ -659,6 +659,11 @@ pub struct WorkerStatus {
     #[serde(default)]
     pub frames_contiguous: usize,
     pub last_rejection: Option<String>,
+    /// Seconds until the window holds what a build needs, at the frame rate
+    /// measured (None once it does, or before a rate is known): when the
+    /// first filter is due on a slow system.
+    #[serde(default)]
+    pub window_full_in_s: Option<f64>,
 }
 
 /// What the loop-health supervisor sees (rtc::supervisor).

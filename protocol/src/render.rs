@@ -165,6 +165,24 @@ pub fn law(l: &crate::control::LawStatus) -> String {
     )
 }
 
+/// When the worker's window is full: " | first filter in ≈ 18 min" while
+/// no filter is in service, " | window full in ≈ 40 s" after.
+pub fn window_due(seconds: Option<f64>, first: bool) -> String {
+    let Some(s) = seconds else {
+        return String::new();
+    };
+    let what = if first {
+        "first filter in"
+    } else {
+        "window full in"
+    };
+    if s >= 120.0 {
+        format!(" | {what} ≈ {:.0} min", s / 60.0)
+    } else {
+        format!(" | {what} ≈ {s:.0} s")
+    }
+}
+
 /// What of the residual is measurement noise: "; of which ≈ N nm is WFS
 /// noise: M nm left to gain" (the residual and the noise add in quadrature).
 pub fn noise_phrase(w: &crate::control::LoopWindow) -> String {
@@ -306,7 +324,8 @@ pub fn table(s: &Status) -> String {
             },
             w.builds,
             w.rejected,
-            if w.frozen { " | frozen" } else { "" },
+            window_due(w.window_full_in_s, s.filter.is_none())
+                + if w.frozen { " | frozen" } else { "" },
             if w.building { " | building" } else { "" }
         ),
     );
@@ -403,6 +422,18 @@ pub fn watch_screen(s: &Status, clock: &str) -> String {
 mod tests {
     use super::*;
     use crate::control::{FilterStatus, LoopWindow};
+
+    /// A slow system says when its first filter is due (65 000 frames at
+    /// 60 Hz is 18 minutes), and nothing once the window is full.
+    #[test]
+    fn the_worker_row_says_when_the_first_filter_is_due() {
+        assert_eq!(
+            window_due(Some(65_000.0 / 60.0), true),
+            " | first filter in ≈ 18 min"
+        );
+        assert_eq!(window_due(Some(40.2), false), " | window full in ≈ 40 s");
+        assert_eq!(window_due(None, true), "");
+    }
 
     fn status() -> Status {
         let mut settings = serde_json::Map::new();

@@ -423,7 +423,9 @@ pub const MAX_ACTUATORS: usize = (MAX_LENSLETS_ACROSS + 1) * (MAX_LENSLETS_ACROS
 
 /// What a camera and DM driver announce about themselves on
 /// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets
-/// it). Sized for the largest geometry (75 KiB), sent once.
+/// it). Sized for the largest geometry (75 KiB). `pwfcd hardware` sends it
+/// at start and again every 0.5 s (a daemon that joins later, or after a
+/// restart of the service, gets it either way); the daemon reads the first.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("pwfc::HardwareGeometry")]

@@ -426,6 +426,61 @@ fn external_hardware_closes_the_loop(name: &str, geometry: &[&str], ending: Endi
     assert!(measured > 10.0 && measured < 100.0, "{measured}");
 }
 
+/// Hardware that obeys the light-source request but never echoes its
+/// sequence (`PWFC_TEST_FAULT=no-echo@0`): calibration stops within the
+/// handshake's timeout with a message that names the field and the fix,
+/// however many frames keep arriving; and a daemon told to stop while it
+/// waits for the hardware stops.
+#[test]
+fn hardware_that_never_answers_the_handshake_is_named_and_sigterm_stops_the_wait() {
+    let _one = serial();
+    let prefix = unique_prefix("no-echo");
+    let mut hardware = Process::start_with_env(
+        &args(&prefix, &["hardware"]),
+        &[("PWFC_TEST_FAULT", "no-echo@0")],
+    );
+    hardware.wait_for_log("publishing", Duration::from_secs(30));
+    let t0 = std::time::Instant::now();
+    let daemon = Process::start(&args(
+        &prefix,
+        &["--set", "service.hardware=external", "run"],
+    ));
+    let (code, log) = daemon.wait(Duration::from_secs(60));
+    let took = t0.elapsed();
+    assert_ne!(code, Some(0), "{log}");
+    assert!(
+        log.contains("did not answer the light-source request")
+            && log.contains("control_sequence")
+            && log.contains("must copy its `sequence`"),
+        "{log}"
+    );
+    assert!(
+        took < Duration::from_secs(30),
+        "it took {took:?} to give up"
+    );
+    // SIGTERM while the daemon waits for frames that answer: it stops at once.
+    let mut daemon = Process::start(&args(
+        &prefix,
+        &["--set", "service.hardware=external", "run"],
+    ));
+    daemon.wait_for_log("external camera and DM found", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(500));
+    let t1 = std::time::Instant::now();
+    let (code, log) = daemon.stop();
+    assert!(
+        t1.elapsed() < Duration::from_secs(5),
+        "{:?}\n{log}",
+        t1.elapsed()
+    );
+    assert_eq!(
+        code,
+        Some(0),
+        "a stop during calibration is a clean stop: {log}"
+    );
+    let (code, hw_log) = hardware.stop();
+    assert_eq!(code, Some(0), "{hw_log}");
+}
+
 #[test]
 fn one_daemon_per_prefix_and_a_crashed_daemon_is_cleaned_up() {
     let _one = serial();

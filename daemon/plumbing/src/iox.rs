@@ -133,6 +133,17 @@ pub struct Qos {
     pub max_subscribers: usize,
     pub buffer: usize,
     pub history: usize,
+    /// The settings these come from, for the errors when the two sides of
+    /// a service disagree (None: fixed by pwfc).
+    pub settings: Option<QosSettings>,
+}
+
+/// The configuration keys of a [`Qos`]'s sizes.
+#[derive(Clone, Copy, Debug)]
+pub struct QosSettings {
+    pub buffer: &'static str,
+    pub history: &'static str,
+    pub subscribers: &'static str,
 }
 
 impl Qos {
@@ -144,18 +155,29 @@ impl Qos {
                 max_subscribers: s.max_subscribers as usize,
                 buffer: s.subscriber_buffer_frames as usize,
                 history: s.history_frames as usize,
+                settings: Some(QosSettings {
+                    buffer: "service.subscriber_buffer_frames",
+                    history: "service.history_frames",
+                    subscribers: "service.max_subscribers",
+                }),
             },
             // The camera frames: the pipeline and one viewer, no history.
             QosClass::Camera => Qos {
                 max_subscribers: 2,
                 buffer: s.camera_buffer_frames as usize,
                 history: 0,
+                settings: Some(QosSettings {
+                    buffer: "service.camera_buffer_frames",
+                    history: "(none: the camera keeps no history)",
+                    subscribers: "(none: the loop and one viewer)",
+                }),
             },
             // DM commands and hardware control: one consumer, a short buffer.
             QosClass::Control => Qos {
                 max_subscribers: 2,
                 buffer: 16,
                 history: 1,
+                settings: None,
             },
         }
     }
@@ -215,7 +237,32 @@ fn with_qos<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
 }
 
 /// `what`: the service's name, quoted, and what it was opened for.
-fn open_error(what: &str, e: impl Debug) -> anyhow::Error {
+fn open_error(what: &str, e: impl Debug, qos: Qos) -> anyhow::Error {
+    // The two sides of a service sized differently: name the setting.
+    let text = format!("{e:?}");
+    let disagree = |size: &str, mine: usize, key: &str| {
+        anyhow!(
+            "cannot open the iceoryx2 service {what}: it exists with a smaller {size} than this process asks for ({mine}, from {key}): every process on the prefix (the daemon, `pwfcd hardware`, a camera of your own) must use the same {key}; set it alike on both sides, or stop the process that made the service ({text})"
+        )
+    };
+    let keys = qos.settings.unwrap_or(QosSettings {
+        buffer: "pwfc's fixed buffer",
+        history: "pwfc's fixed history",
+        subscribers: "pwfc's fixed subscriber count",
+    });
+    if text.contains("MinBufferSize") {
+        return disagree("subscriber buffer", qos.buffer, keys.buffer);
+    }
+    if text.contains("MinHistorySize") {
+        return disagree("history", qos.history, keys.history);
+    }
+    if text.contains("AmountOfSubscribers") {
+        return disagree("subscriber count", qos.max_subscribers, keys.subscribers);
+    }
+    open_error_generic(what, e)
+}
+
+fn open_error_generic(what: &str, e: impl Debug) -> anyhow::Error {
     anyhow!("cannot open the iceoryx2 service {what}: {e:?} (a service of that name with other settings, or for another geometry, exists: stop whatever uses it, or choose another service.prefix)")
 }
 
@@ -263,7 +310,7 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .user_header::<H>();
     let f = with_qos(b, qos)
         .open_or_create()
-        .map_err(|e| open_error(&format!("{name:?}"), e))?;
+        .map_err(|e| open_error(&format!("{name:?}"), e, qos))?;
     ours(name, &f)?;
     Ok(f)
 }
@@ -296,7 +343,7 @@ pub fn pubsub_slice<E: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
         .user_header::<H>();
     let f = with_qos(b, qos)
         .open_or_create_with_attributes(&required)
-        .map_err(|e| open_error(&format!("{name:?} for slices of {len}"), e))?;
+        .map_err(|e| open_error(&format!("{name:?} for slices of {len}"), e, qos))?;
     ours(name, &f)?;
     Ok(f)
 }

@@ -12,7 +12,7 @@
 use crate::clock::Pacer;
 use crate::rt::Faults;
 use crate::slab::SlabConsumer;
-use anyhow::anyhow;
+use anyhow::{anyhow, bail};
 use config::{AfterStall, Config};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -260,7 +260,11 @@ pub fn serve(
                 truth: truth.unwrap_or_default(),
                 has_truth: truth.is_some() as u32,
                 light_source: light_source_code(requested.source),
-                control_sequence: requested.control_sequence,
+                control_sequence: if faults.no_echo.is_some() {
+                    0
+                } else {
+                    requested.control_sequence
+                },
                 mirror_command_frame: encode_mirror_report(hw.mirror_command_frame()),
             };
             // SAFETY: every byte was initialised above.
@@ -456,16 +460,27 @@ pub struct RemoteHardware {
     truth: Option<protocol::TruthMetrics>,
     mirror: Option<Option<u64>>,
     timeout: Duration,
+    /// Set by SIGTERM or SIGINT: every wait ends.
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    /// Why the hardware cannot be used (a handshake it did not answer):
+    /// every later read fails with it.
+    failed: Option<String>,
 }
+
+/// How long a light-source request waits for a frame that echoes it.
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl RemoteHardware {
     /// Connect to the camera and DM on `names`; waits up to `timeout` for
-    /// the hardware to announce itself.
+    /// the hardware to announce itself, or until `stop` is set (then every
+    /// later wait ends too).
     pub fn connect(
         cfg: &Config,
         names: &ServiceNames,
         timeout: Duration,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     ) -> anyhow::Result<RemoteHardware> {
+        let stopped = || stop.load(std::sync::atomic::Ordering::Relaxed);
         let node = iox::node(&format!("pwfcd-calibration:{}", names.prefix))?;
         let deadline = monotonic_ns() + timeout.as_nanos() as u64;
         let missing = || {
@@ -485,6 +500,9 @@ impl RemoteHardware {
             if monotonic_ns() > deadline {
                 return Err(missing());
             }
+            if stopped() {
+                bail!("stopped by a signal while waiting for the hardware");
+            }
             std::thread::sleep(Duration::from_millis(50));
         };
         let geometry_sub = iox::subscriber(&geometry_factory, 1, 1)?;
@@ -497,6 +515,9 @@ impl RemoteHardware {
             }
             if monotonic_ns() > deadline {
                 return Err(missing());
+            }
+            if stopped() {
+                bail!("stopped by a signal while waiting for the hardware");
             }
             std::thread::sleep(Duration::from_millis(20));
         };
@@ -528,13 +549,35 @@ impl RemoteHardware {
             truth: None,
             mirror: None,
             timeout,
+            stop: Some(stop),
+            failed: None,
             _node: node,
         })
     }
 
+    /// Whether the hardware answered every handshake so far; why not.
+    pub fn healthy(&self) -> anyhow::Result<()> {
+        match &self.failed {
+            Some(why) => bail!("{why}"),
+            None => Ok(()),
+        }
+    }
+
+    fn stopping(&self) -> bool {
+        self.stop
+            .as_ref()
+            .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
+    }
+
     fn next_frame(&mut self, frame: &mut CameraFrame) -> Result<FrameInfo, HardwareError> {
+        if let Some(why) = &self.failed {
+            return Err(HardwareError(why.clone()));
+        }
         let deadline = monotonic_ns() + self.timeout.as_nanos() as u64;
         loop {
+            if self.stopping() {
+                return Err(HardwareError("stopped by a signal".into()));
+            }
             match self.frames.receive() {
                 Ok(Some(s)) => {
                     *frame = s.payload().clone();
@@ -571,13 +614,34 @@ impl AoHardware for RemoteHardware {
             tracing::error!(error = ?e, "cannot send the light-source request");
             return;
         }
+        // Frames keep coming whether or not the hardware obeyed: the wait
+        // has its own deadline, and a hardware that never echoes the request
+        // fails every read after it, with what to fix.
         let mut scratch = CameraFrame::new_boxed();
-        while let Ok(info) = self.next_frame(&mut scratch) {
-            if info.control_sequence >= self.sequence {
+        let deadline = monotonic_ns() + HANDSHAKE_TIMEOUT.as_nanos() as u64;
+        let mut last_echo;
+        loop {
+            match self.next_frame(&mut scratch) {
+                Ok(info) if info.control_sequence >= self.sequence => return,
+                Ok(info) => last_echo = info.control_sequence,
+                Err(e) => {
+                    tracing::error!(error = %e.0, "the camera never confirmed the light-source change");
+                    self.failed.get_or_insert(e.0);
+                    return;
+                }
+            }
+            if monotonic_ns() > deadline {
+                let why = format!(
+                    "the hardware did not answer the light-source request {} ({source:?}) within {:.0} s: its frames' FrameInfo.control_sequence stayed at {} — after applying a HardwareControl sample, the hardware must copy its `sequence` into control_sequence of every frame it exposes from then on (protocol::services::FrameInfo; docs/operations.md, \"External hardware: the handshake\")",
+                    self.sequence,
+                    HANDSHAKE_TIMEOUT.as_secs_f64(),
+                    last_echo
+                );
+                tracing::error!("{why}");
+                self.failed = Some(why);
                 return;
             }
         }
-        tracing::error!("the camera never confirmed the light-source change");
     }
 
     fn read_frame(&mut self, frame: &mut CameraFrame) -> Result<(), HardwareError> {

@@ -194,10 +194,31 @@ pub fn run_with(
             (*pipeline, Some(camera), CommandSink::Ring(dm_tx), geometry)
         }
         Hardware::External => {
-            let mut remote = camera::RemoteHardware::connect(cfg, &names, Duration::from_secs(30))?;
-            let pipeline = crate::startup::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
-            remote.set_light_source(LightSource::Science);
-            (pipeline, None, CommandSink::Service, remote.geometry())
+            let calibrated = (|| -> anyhow::Result<_> {
+                let mut remote = camera::RemoteHardware::connect(
+                    cfg,
+                    &names,
+                    Duration::from_secs(30),
+                    stop.clone(),
+                )?;
+                let pipeline = crate::startup::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
+                remote.set_light_source(LightSource::Science);
+                remote.healthy()?;
+                Ok((pipeline, remote.geometry()))
+            })();
+            match calibrated {
+                Ok((pipeline, geometry)) => (pipeline, None, CommandSink::Service, geometry),
+                Err(_) if stop.load(Ordering::Relaxed) => {
+                    tracing::info!("stopped during calibration");
+                    let _ = control_thread.join();
+                    return Ok(ServiceReport::default());
+                }
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    let _ = control_thread.join();
+                    return Err(e);
+                }
+            }
         }
     };
     let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;

@@ -128,6 +128,10 @@ pub struct Faults {
     pub stuck_actuator: Option<u64>,
     /// `hot-pixel@S`: the first pixel of subaperture S reads full scale.
     pub hot_pixel: Option<u64>,
+    /// `no-echo@0`: the camera obeys light-source requests but never echoes
+    /// their sequence in `FrameInfo::control_sequence` (a hardware
+    /// integration that forgot the handshake).
+    pub no_echo: Option<u64>,
 }
 
 impl Faults {
@@ -157,6 +161,7 @@ impl Faults {
                 Some(("dead-subaperture", _)) => &mut f.dead_subaperture,
                 Some(("stuck-actuator", _)) => &mut f.stuck_actuator,
                 Some(("hot-pixel", _)) => &mut f.hot_pixel,
+                Some(("no-echo", _)) => &mut f.no_echo,
                 _ => {
                     tracing::error!(
                         fault = item,

@@ -48,10 +48,13 @@ impl Sources {
         let st = &c.state;
         let requested = ControllerMode::from_u32(st.mode_requested.load(Ordering::Relaxed));
         let running = ControllerMode::from_u32(st.mode_running.load(Ordering::Relaxed));
-        let worker = WorkerStatus {
+        let mut worker = WorkerStatus {
             frozen: self.worker.frozen.load(Ordering::Relaxed),
             ..self.worker.status.lock().unwrap().clone()
         };
+        worker.window_full_in_s = (worker.frames_held < worker.frames_needed
+            && window.frame_rate_hz > 0.0)
+            .then(|| (worker.frames_needed - worker.frames_held) as f64 / window.frame_rate_hz);
         let law = ControlLaw::from_config(&cfg);
         let now_unix_s = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
