@@ -41,7 +41,12 @@ enum Command {
     Run,
     /// Run the simulated camera and DM as their own process on PREFIX/wfs/frames
     /// and PREFIX/dm/commands, for a daemon with service.hardware = "external".
-    Hardware,
+    Hardware {
+        /// Print the hardware interface's services and byte layouts as
+        /// Markdown (docs/hardware.md holds them) and exit.
+        #[arg(long)]
+        describe: bool,
+    },
     /// Benchmark the service at Keck size (M = 349, 616 slopes, n = 10) on a
     /// replayed camera: compute latency apart from OS wake-up jitter, dropped
     /// frames, deadline misses, unpaced throughput. Prints a table and JSON.
@@ -514,7 +519,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             benchmark::run(&cfg, &args)?;
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Hardware) => {
+        Some(Command::Hardware { describe: true }) => {
+            print!("{}", protocol::spec::hardware_markdown());
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Hardware { describe: false }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             service::run_hardware(&cfg)?;

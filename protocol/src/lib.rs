@@ -16,6 +16,7 @@ pub mod control;
 pub mod hardware;
 pub mod render;
 pub mod services;
+pub mod spec;
 pub mod stat;
 
 use iceoryx2::prelude::ZeroCopySend;

@@ -415,6 +415,9 @@ pub fn trs_table_markdown() -> String {
 /// 240-pixel OCAM2k frame (the limit of `sim.geometry.subapertures`).
 pub const MAX_LENSLETS_ACROSS: usize = 60;
 
+/// Most pixels on a side of one subaperture a camera can announce.
+pub const MAX_PIXELS_PER_SUBAPERTURE: usize = 32;
+
 /// Most valid subapertures a camera can announce: the full grid.
 pub const MAX_SUBAPERTURES: usize = MAX_LENSLETS_ACROSS * MAX_LENSLETS_ACROSS;
 
@@ -498,7 +501,7 @@ impl HardwareGeometry {
     pub fn to_geometry(&self) -> Result<WfsGeometry, String> {
         let n = self.subapertures as usize;
         let p = self.pixels_per_subaperture as usize;
-        if n == 0 || n > MAX_SUBAPERTURES || p == 0 || p > 32 {
+        if n == 0 || n > MAX_SUBAPERTURES || p == 0 || p > MAX_PIXELS_PER_SUBAPERTURE {
             return Err(format!(
                 "the camera announced {n} subapertures of {p} pixels: not a usable SHWFS"
             ));

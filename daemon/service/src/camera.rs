@@ -467,8 +467,9 @@ pub struct RemoteHardware {
     failed: Option<String>,
 }
 
-/// How long a light-source request waits for a frame that echoes it.
-pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long a light-source request waits for a frame that echoes it
+/// (the interface's, [`protocol::spec::HANDSHAKE_TIMEOUT_MS`]).
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_millis(protocol::spec::HANDSHAKE_TIMEOUT_MS);
 
 impl RemoteHardware {
     /// Connect to the camera and DM on `names`; waits up to `timeout` for
