@@ -48,13 +48,7 @@ impl Sources {
         let st = &c.state;
         let requested = ControllerMode::from_u32(st.mode_requested.load(Ordering::Relaxed));
         let running = ControllerMode::from_u32(st.mode_running.load(Ordering::Relaxed));
-        let mut worker = WorkerStatus {
-            frozen: self.worker.frozen.load(Ordering::Relaxed),
-            ..self.worker.status.lock().unwrap().clone()
-        };
-        worker.window_full_in_s = (worker.frames_held < worker.frames_needed
-            && window.frame_rate_hz > 0.0)
-            .then(|| (worker.frames_needed - worker.frames_held) as f64 / window.frame_rate_hz);
+        let worker = self.worker_status(window.frame_rate_hz);
         let law = ControlLaw::from_config(&cfg);
         let now_unix_s = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -144,8 +138,20 @@ impl Sources {
     /// predictor` with it; status gives it as the mode's reason).
     pub fn predictor_unavailable(&self) -> Option<String> {
         let cfg = self.cfg.lock().unwrap().clone();
-        let worker = self.worker.status.lock().unwrap().clone();
+        let rate = self.live.lock().unwrap().frame_rate_hz;
+        let worker = self.worker_status(rate);
         self.predictor_unavailable_for(&cfg, &worker)
+    }
+
+    /// The worker's status, with when its window is full at `rate_hz`.
+    fn worker_status(&self, rate_hz: f64) -> WorkerStatus {
+        let mut w = WorkerStatus {
+            frozen: self.worker.frozen.load(Ordering::Relaxed),
+            ..self.worker.status.lock().unwrap().clone()
+        };
+        w.window_full_in_s = (w.frames_held < w.frames_needed && rate_hz > 0.0)
+            .then(|| (w.frames_needed - w.frames_held) as f64 / rate_hz);
+        w
     }
 
     fn predictor_unavailable_for(&self, cfg: &Config, w: &WorkerStatus) -> Option<String> {
@@ -172,9 +178,11 @@ impl Sources {
         }
         if st.filter_id.load(Ordering::Relaxed) == 0 {
             return Some(format!(
-                "no validated filter yet (the worker holds {} of the {} POL frames a build needs{})",
+                "no validated filter yet (the worker holds {} of the {} POL frames a build needs{}{})",
                 w.frames_held,
                 w.frames_needed,
+                w.window_full_in_s
+                    .map_or(String::new(), |t| format!(": full in ≈ {t:.0} s at this frame rate")),
                 w.last_rejection.as_ref().map_or(String::new(), |r| format!(
                     "; the last build was rejected: {r}"
                 ))
