@@ -20,14 +20,10 @@ until grep -q "following the TRS slices" "$DIR/web.log"; do sleep 0.2; done
 URL=$(grep -o 'http://127.0.0.1:[0-9]*/' "$DIR/web.log" | head -1)
 python3 - "$URL" "$SECONDS_EACH" <<'PY'
 import json, sys, time
-from selenium import webdriver
-from selenium.webdriver.chrome.service import Service
+sys.path.insert(0, "tests/python")
+import chromium
 url, seconds = sys.argv[1], float(sys.argv[2])
-o = webdriver.ChromeOptions()
-o.binary_location = "/usr/bin/chromium"
-for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1300,1900"):
-    o.add_argument(a)
-d = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=o)
+d = chromium.driver()
 try:
     d.get(url)
     t0 = time.monotonic()

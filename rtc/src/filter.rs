@@ -501,12 +501,10 @@ impl Filter {
             .filter_map(|l| l.settling_frames().ok())
             .max()?;
         let lead_in = self.meta.history.saturating_sub(1) + settle;
-        let (first, from) = split_newest(segments, frames);
         // Sums of squares per law, the integrator last; values judged.
         let mut sq = vec![0.0f64; laws.len() + 1];
         let mut judged = 0usize;
-        for (i, s) in segments.iter().enumerate().skip(first) {
-            let from = if i == first { from } else { 0 }.max(lead_in);
+        for (s, from) in newest_spans(segments, frames, lead_in) {
             let end = s.frames();
             if from >= end {
                 continue;
@@ -613,13 +611,10 @@ impl Filter {
         frames: usize,
         horizon: f64,
     ) -> Validation {
-        let (first, from) = split_newest(segments, frames);
-        let lead_in = self.validation_lead_in();
         let (mut judged, mut filter_sq, mut delay_sq) = (0usize, 0.0f64, 0.0f64);
         let mut integrator_sq: Option<f64> = None;
-        for (i, s) in segments.iter().enumerate().skip(first) {
-            let from = if i == first { from } else { 0 };
-            let v = self.validate(s, from.max(lead_in), s.frames(), horizon);
+        for (s, from) in newest_spans(segments, frames, self.validation_lead_in()) {
+            let v = self.validate(s, from, s.frames(), horizon);
             if v.frames == 0 {
                 continue;
             }
@@ -641,6 +636,22 @@ impl Filter {
             integrator_rms_nm: integrator_sq.map(rms),
         }
     }
+}
+
+/// The segments the newest `frames` frames of `segments` reach, each with
+/// the first frame judged in it: where those frames begin (in the first)
+/// or 0, and never before `lead_in` (its own history and settling).
+fn newest_spans(
+    segments: &[PolRecord],
+    frames: usize,
+    lead_in: usize,
+) -> impl Iterator<Item = (&PolRecord, usize)> {
+    let (first, from) = split_newest(segments, frames);
+    segments
+        .iter()
+        .enumerate()
+        .skip(first)
+        .map(move |(i, s)| (s, if i == first { from } else { 0 }.max(lead_in)))
 }
 
 /// Where the newest `frames` frames of `segments` begin: (segment, frame

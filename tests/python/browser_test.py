@@ -15,9 +15,9 @@ import subprocess
 import sys
 import time
 
-from selenium import webdriver
-from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
+
+import chromium
 
 url, pwfcctl, socket, token, screenshot = sys.argv[1:6]
 
@@ -40,11 +40,7 @@ def wait(what, predicate, seconds=20.0):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-options = webdriver.ChromeOptions()
-options.binary_location = "/usr/bin/chromium"
-for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1300,1900"):
-    options.add_argument(a)
-driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=options)
+driver = chromium.driver()
 try:
     driver.get(url)
     body = driver.find_element(By.TAG_NAME, "body")

@@ -156,23 +156,10 @@ pub fn run_with(
     let (serve_tx, serve_rx) = tokio::sync::oneshot::channel();
     let control_thread = control::spawn(stop.clone(), worker_slot.clone(), serve_rx)?;
 
-    // The hardware, calibrated.
-    let hardware = match make(&stop) {
-        Ok(h) => h,
-        Err(_) if stop.load(Ordering::Relaxed) => {
-            tracing::info!("stopped during calibration");
-            let _ = control_thread.join();
-            return Ok(ServiceReport::default());
-        }
-        Err(e) => {
-            stop.store(true, Ordering::Relaxed);
-            let _ = control_thread.join();
-            return Err(e);
-        }
-    };
+    // The hardware, calibrated, and what serves it: one start for both
+    // placements, so a stop or a failure during calibration ends alike.
     let camera_counters = Arc::new(camera::CameraCounters::default());
-    let embedded_camera = matches!(hardware, Hardware::Embedded(..));
-    let (pipeline, camera, sink, geometry) = match hardware {
+    let started = make(&stop).and_then(|hardware| match hardware {
         Hardware::Embedded(mut hw, pipeline) => {
             let geometry = hw.geometry();
             let (dm_tx, dm_rx) = slab::slab(64, pipeline.actuators());
@@ -191,36 +178,35 @@ pub fn run_with(
                         &counters,
                     )
                 })?;
-            (*pipeline, Some(camera), CommandSink::Ring(dm_tx), geometry)
+            Ok((*pipeline, Some(camera), CommandSink::Ring(dm_tx), geometry))
         }
         Hardware::External => {
-            let calibrated = (|| -> anyhow::Result<_> {
-                let mut remote = camera::RemoteHardware::connect(
-                    cfg,
-                    &names,
-                    Duration::from_secs(30),
-                    stop.clone(),
-                )?;
-                let pipeline = crate::startup::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
-                remote.set_light_source(LightSource::Science);
-                remote.healthy()?;
-                Ok((pipeline, remote.geometry()))
-            })();
-            match calibrated {
-                Ok((pipeline, geometry)) => (pipeline, None, CommandSink::Service, geometry),
-                Err(_) if stop.load(Ordering::Relaxed) => {
-                    tracing::info!("stopped during calibration");
-                    let _ = control_thread.join();
-                    return Ok(ServiceReport::default());
-                }
-                Err(e) => {
-                    stop.store(true, Ordering::Relaxed);
-                    let _ = control_thread.join();
-                    return Err(e);
-                }
-            }
+            let mut remote = camera::RemoteHardware::connect(
+                cfg,
+                &names,
+                Duration::from_secs(30),
+                stop.clone(),
+            )?;
+            let pipeline = crate::startup::calibrated_pipeline(&mut remote, cfg, Some(&stop))?;
+            remote.set_light_source(LightSource::Science);
+            remote.healthy()?;
+            Ok((pipeline, None, CommandSink::Service, remote.geometry()))
+        }
+    });
+    let (pipeline, camera, sink, geometry) = match started {
+        Ok(s) => s,
+        Err(_) if stop.load(Ordering::Relaxed) => {
+            tracing::info!("stopped during calibration");
+            let _ = control_thread.join();
+            return Ok(ServiceReport::default());
+        }
+        Err(e) => {
+            stop.store(true, Ordering::Relaxed);
+            let _ = control_thread.join();
+            return Err(e);
         }
     };
+    let embedded_camera = camera.is_some();
     let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;
 
     // The rings between the threads, preallocated here.

@@ -218,6 +218,16 @@ pub struct Region {
 }
 
 impl Region {
+    /// The whole of a frame of `(width, height)`.
+    pub fn whole(frame: (usize, usize)) -> Region {
+        Region {
+            x: 0,
+            y: 0,
+            width: frame.0,
+            height: frame.1,
+        }
+    }
+
     /// The subapertures' bounding box (`pixels` a side each), within the
     /// frame; the whole frame without any.
     pub fn of_subapertures(
@@ -225,12 +235,7 @@ impl Region {
         pixels: usize,
         frame: (usize, usize),
     ) -> Region {
-        let whole = Region {
-            x: 0,
-            y: 0,
-            width: frame.0,
-            height: frame.1,
-        };
+        let whole = Region::whole(frame);
         let (Some(x0), Some(y0)) = (
             origins.iter().map(|o| o.0).min(),
             origins.iter().map(|o| o.1).min(),
@@ -1055,12 +1060,11 @@ fn follow_maps(cfg: &Config, shared: &Shared, stop: &AtomicBool) -> anyhow::Resu
                 let frame = f.payload();
                 // The subapertures' part of the frame, once the geometry is known.
                 let frame_size = (protocol::FRAME_WIDTH, protocol::FRAME_HEIGHT);
-                let region = shared.camera_region.lock().unwrap().unwrap_or(Region {
-                    x: 0,
-                    y: 0,
-                    width: frame_size.0,
-                    height: frame_size.1,
-                });
+                let region = shared
+                    .camera_region
+                    .lock()
+                    .unwrap()
+                    .unwrap_or(Region::whole(frame_size));
                 maps.frames.camera = Some(frame.frame_counter);
                 maps.camera = Some(bin_frame(
                     &frame.pixels,
@@ -1193,12 +1197,7 @@ mod tests {
     fn a_binned_frame_holds_the_mean_of_each_block() {
         let (w, h) = (240usize, 240usize);
         let pixels: Vec<u16> = (0..w * h).map(|i| (i % w + 10 * (i / w)) as u16).collect();
-        let whole = Region {
-            x: 0,
-            y: 0,
-            width: w,
-            height: h,
-        };
+        let whole = Region::whole((w, h));
         assert_eq!(whole.bin_for(64), 4);
         let b = bin_frame(&pixels, w, whole, 4);
         assert_eq!((b.width, b.height, b.pixels.len()), (60, 60, 3600));
