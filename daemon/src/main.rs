@@ -46,6 +46,23 @@ enum Command {
         /// Markdown (docs/hardware.md holds them) and exit.
         #[arg(long)]
         describe: bool,
+        /// With --describe: the same as JSON (version, layouts, limits), for
+        /// a program in another language to check its structures against.
+        #[arg(long, requires = "describe")]
+        json: bool,
+    },
+    /// Check a camera and DM process of your own against the hardware
+    /// interface (docs/hardware.md), rule by rule: the announcement, the
+    /// frame service and its buffer, the frame event, the clock, the frame
+    /// counter, the light-source handshake, the commands, the rate. Run it
+    /// instead of the daemon, with the daemon's config. Exits 1 if a rule fails.
+    HardwareCheck {
+        /// Seconds of frames to watch.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// The findings as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Benchmark the service at Keck size (M = 349, 616 slopes, n = 10) on a
     /// replayed camera: compute latency apart from OS wake-up jitter, dropped
@@ -519,11 +536,37 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             benchmark::run(&cfg, &args)?;
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Hardware { describe: true }) => {
-            print!("{}", protocol::spec::hardware_markdown());
+        Some(Command::Hardware {
+            describe: true,
+            json,
+        }) => {
+            if *json {
+                println!("{}", protocol::spec::interface_json());
+            } else {
+                print!("{}", protocol::spec::hardware_markdown());
+            }
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Hardware { describe: false }) => {
+        Some(Command::HardwareCheck { seconds, json }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            if !(*seconds > 0.0 && *seconds <= 3600.0) {
+                anyhow::bail!("--seconds {seconds}: give 0 < seconds ≤ 3600");
+            }
+            let findings = service::conformance::check(&cfg, *seconds)?;
+            if *json {
+                println!("{}", service::conformance::render_json(&findings));
+            } else {
+                print!("{}", service::conformance::render(&findings));
+            }
+            Ok(if findings.iter().all(|f| f.pass) {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
+        Some(Command::Hardware {
+            describe: false, ..
+        }) => {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             service::run_hardware(&cfg)?;

@@ -454,6 +454,11 @@ pub struct Status {
     #[serde(default)]
     pub rt_silent_s: f64,
     pub nominal_rate_hz: f64,
+    /// The hardware runs in lock-step (a frame only after the command for
+    /// the one before): no deadlines, no stale frames; the rate is the
+    /// hardware's pace.
+    #[serde(default)]
+    pub lock_step: bool,
     /// The loop over the last second (its fields appear at the top level).
     #[serde(flatten)]
     pub window: LoopWindow,

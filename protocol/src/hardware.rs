@@ -26,11 +26,57 @@ impl std::fmt::Display for HardwareError {
 
 impl std::error::Error for HardwareError {}
 
-/// Geometry the pipeline needs to read the camera: where each valid
-/// subaperture's pixels are. The control socket's `geometry` answers with it
-/// (the browser view draws its maps on it).
+/// What a camera says about itself: the frame, the pixels, the rate; and
+/// whether a separate tip/tilt mirror sits beside the DM. pwfc takes these
+/// from the hardware (the simulator's from `sim.*`), never assumes them.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraDescription {
+    /// Pixels across one frame.
+    pub width: usize,
+    /// Rows of one frame.
+    pub height: usize,
+    /// Bits per pixel the camera delivers (1 to 16; pixels are u16).
+    pub bits: u32,
+    /// The value at and above which a pixel is saturated, ADU.
+    pub saturation_adu: u16,
+    /// Photo-electrons per ADU (the conversion gain, EM gain included);
+    /// 0 when the camera does not know.
+    pub electrons_per_adu: f32,
+    /// Frames per second the camera runs at; 0 when it does not keep a
+    /// rate of its own (lock-step).
+    pub frame_rate_hz: f64,
+    /// A separate tip/tilt mirror takes `CommandHeader::tip_tilt_nm_per_m`;
+    /// without one the DM corrects tip/tilt too.
+    pub tip_tilt_mirror: bool,
+    /// The hardware exposes a frame only after the command for the one
+    /// before (a simulator slower than real time): the loop waits for each
+    /// frame, and the deadline and stale-frame rules are off.
+    pub lock_step: bool,
+}
+
+impl CameraDescription {
+    /// The OCAM2k behind the simulator: 240 × 240 at `bits` and the rate.
+    pub fn ocam2k(bits: u32, saturation_adu: u16, electrons_per_adu: f32, rate_hz: f64) -> Self {
+        CameraDescription {
+            width: crate::FRAME_WIDTH,
+            height: crate::FRAME_HEIGHT,
+            bits,
+            saturation_adu,
+            electrons_per_adu,
+            frame_rate_hz: rate_hz,
+            tip_tilt_mirror: true,
+            lock_step: false,
+        }
+    }
+}
+
+/// Geometry the pipeline needs to read the camera: the camera itself, where
+/// each valid subaperture's pixels are, where the actuators are. The control
+/// socket's `geometry` answers with it (the browser view draws its maps on it).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct WfsGeometry {
+    /// The camera and what it is paired with.
+    pub camera: CameraDescription,
     /// Pixels on a side of one subaperture.
     pub pixels_per_subaperture: usize,
     /// Top-left pixel (x, y) in the frame of each valid subaperture.

@@ -21,18 +21,26 @@ pub mod stat;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// OCAM2k full frame width in pixels.
+/// OCAM2k full frame width in pixels (the simulated camera's).
 pub const FRAME_WIDTH: usize = 240;
-/// OCAM2k full frame height in pixels.
+/// OCAM2k full frame height in pixels (the simulated camera's).
 pub const FRAME_HEIGHT: usize = 240;
 /// Pixels in one OCAM2k frame.
 pub const FRAME_PIXELS: usize = FRAME_WIDTH * FRAME_HEIGHT;
+/// Most pixels a camera frame may have (256 × 256, 320 × 204, …): the
+/// size of [`CameraFrame::pixels`], whatever the camera's own size.
+pub const MAX_FRAME_PIXELS: usize = 256 * 256;
+/// Most pixels on either side of a camera frame.
+pub const MAX_FRAME_SIDE: usize = 1024;
 /// Actuators of the Keck-II Xinetics DM, i² + j² ≤ 112 on its 21×21 grid:
 /// the default geometry's. Every command, in process and on the wire
 /// (a [`CommandHeader`] and a slice), has the geometry's own count.
 pub const N_ACTUATORS: usize = 349;
 
-/// One camera read-out: 240×240 unsigned 16-bit pixels (14 bits used).
+/// One camera read-out: `width` × `height` unsigned 16-bit pixels (the
+/// OCAM2k's 240 × 240, 14 bits used), packed row after row at the start of
+/// `pixels` (no padding: row y starts at `y * width`); the rest of the
+/// array is unused.
 #[repr(C)]
 #[derive(Clone, ZeroCopySend)]
 #[type_name("pwfc::CameraFrame")]
@@ -41,8 +49,12 @@ pub struct CameraFrame {
     pub frame_counter: u64,
     /// CLOCK_MONOTONIC nanoseconds when the frame became available.
     pub timestamp_ns: u64,
-    /// Row-major pixels, `pixels[y * FRAME_WIDTH + x]`, in ADU.
-    pub pixels: [u16; FRAME_PIXELS],
+    /// Pixels across, as the camera announced them.
+    pub width: u32,
+    /// Rows, as the camera announced them.
+    pub height: u32,
+    /// Row-major pixels, `pixels[y * width + x]`, in ADU.
+    pub pixels: [u16; MAX_FRAME_PIXELS],
 }
 
 impl std::fmt::Debug for CameraFrame {
@@ -56,13 +68,44 @@ impl std::fmt::Debug for CameraFrame {
 }
 
 impl CameraFrame {
-    /// A zeroed frame on the heap (the frame is 115 kB: never put it on a small stack).
+    /// A zeroed OCAM2k-sized frame on the heap (the frame is 128 kB: never
+    /// put it on a small stack).
     pub fn new_boxed() -> Box<CameraFrame> {
-        Box::new(CameraFrame {
-            frame_counter: 0,
-            timestamp_ns: 0,
-            pixels: [0; FRAME_PIXELS],
-        })
+        Self::new_boxed_sized(FRAME_WIDTH, FRAME_HEIGHT)
+    }
+
+    /// A zeroed frame of `width` × `height` on the heap (at most
+    /// [`MAX_FRAME_PIXELS`]).
+    pub fn new_boxed_sized(width: usize, height: usize) -> Box<CameraFrame> {
+        assert!(
+            width * height <= MAX_FRAME_PIXELS,
+            "a {width} × {height} frame"
+        );
+        // Built in place: a 128 kB array on the stack first would overflow small stacks.
+        let mut f: Box<std::mem::MaybeUninit<CameraFrame>> = Box::new_uninit();
+        // SAFETY: every field is plain data, for which all zeros is a value.
+        let mut f = unsafe {
+            std::ptr::write_bytes(f.as_mut_ptr(), 0, 1);
+            f.assume_init()
+        };
+        f.width = width as u32;
+        f.height = height as u32;
+        f
+    }
+
+    /// The frame's own pixels, `width × height` of them.
+    pub fn image(&self) -> &[u16] {
+        &self.pixels[..(self.width as usize * self.height as usize).min(MAX_FRAME_PIXELS)]
+    }
+
+    /// Become a copy of `other` (its header and its own pixels only).
+    pub fn copy_from(&mut self, other: &CameraFrame) {
+        self.frame_counter = other.frame_counter;
+        self.timestamp_ns = other.timestamp_ns;
+        self.width = other.width;
+        self.height = other.height;
+        let n = other.image().len();
+        self.pixels[..n].copy_from_slice(&other.pixels[..n]);
     }
 }
 

@@ -220,10 +220,17 @@ pub fn table(s: &Status) -> String {
     row("law", law(&s.law));
     row(
         "frame rate",
-        format!(
-            "{:.1} Hz of {} (frame {})",
-            s.window.frame_rate_hz, s.nominal_rate_hz, s.window.frame
-        ),
+        if s.lock_step {
+            format!(
+                "{:.1} Hz in lock-step with the hardware (frame {}): the loop waits for each frame; deadlines and stale frames are not counted",
+                s.window.frame_rate_hz, s.window.frame
+            )
+        } else {
+            format!(
+                "{:.1} Hz of {} (frame {})",
+                s.window.frame_rate_hz, s.nominal_rate_hz, s.window.frame
+            )
+        },
     );
     row(
         "residual",
@@ -392,10 +399,17 @@ pub fn watch_screen(s: &Status, clock: &str) -> String {
         opt(s.window.true_residual_median_nm, 1),
         opt(s.window.strehl_k_median, 3)
     );
-    t += &format!(
-        "  rate         {:>7.1} Hz of {}\n",
-        s.window.frame_rate_hz, s.nominal_rate_hz
-    );
+    t += &if s.lock_step {
+        format!(
+            "  rate         {:>7.1} Hz, lock-step\n",
+            s.window.frame_rate_hz
+        )
+    } else {
+        format!(
+            "  rate         {:>7.1} Hz of {}\n",
+            s.window.frame_rate_hz, s.nominal_rate_hz
+        )
+    };
     t += &format!(
         "  compute p99  {:>7.0} µs   wake-up p99 {:.0} µs\n",
         s.window.compute_us.p99, s.window.wake_up_us.p99

@@ -21,7 +21,7 @@
 //! carries the frame counter of the camera frame it came from, so a
 //! subscriber detects a lost sample as a gap.
 
-use crate::hardware::WfsGeometry;
+use crate::hardware::{CameraDescription, WfsGeometry};
 use crate::{StepMetrics, TruthMetrics};
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -424,6 +424,19 @@ pub const MAX_SUBAPERTURES: usize = MAX_LENSLETS_ACROSS * MAX_LENSLETS_ACROSS;
 /// Most actuators a DM can announce: the Fried grid over those, one more across.
 pub const MAX_ACTUATORS: usize = (MAX_LENSLETS_ACROSS + 1) * (MAX_LENSLETS_ACROSS + 1);
 
+/// The version of the hardware interface (the types on `PREFIX/wfs/frames`,
+/// `PREFIX/dm/commands`, `PREFIX/hardware/*`): [`HardwareGeometry::version`]
+/// carries it, and a peer of another version is refused by name. Version 1
+/// had a fixed 240 × 240 frame and no camera description.
+pub const INTERFACE_VERSION: u32 = 2;
+
+/// [`HardwareGeometry::flags`]: a separate tip/tilt mirror takes the
+/// commands' `tip_tilt_nm_per_m` (without it the DM corrects tip/tilt).
+pub const FLAG_TIP_TILT_MIRROR: u32 = 1;
+/// [`HardwareGeometry::flags`]: lock-step hardware (a frame only after the
+/// command for the one before): no deadlines, no stale frames.
+pub const FLAG_LOCK_STEP: u32 = 2;
+
 /// What a camera and DM driver announce about themselves on
 /// `PREFIX/hardware/geometry` (history 1: a daemon that starts later gets
 /// it). Sized for the largest geometry (75 KiB). `pwfcd hardware` sends it
@@ -433,6 +446,19 @@ pub const MAX_ACTUATORS: usize = (MAX_LENSLETS_ACROSS + 1) * (MAX_LENSLETS_ACROS
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("pwfc::HardwareGeometry")]
 pub struct HardwareGeometry {
+    /// [`INTERFACE_VERSION`] of the hardware's build.
+    pub version: u32,
+    /// [`FLAG_TIP_TILT_MIRROR`] | [`FLAG_LOCK_STEP`].
+    pub flags: u32,
+    pub frame_width: u32,
+    pub frame_height: u32,
+    pub bits_per_pixel: u32,
+    pub saturation_adu: u32,
+    /// 0: no rate of its own (lock-step).
+    pub frame_rate_hz: f64,
+    /// 0: not known.
+    pub electrons_per_adu: f32,
+    pub _reserved_c: u32,
     pub pixels_per_subaperture: u32,
     pub subapertures: u32,
     /// Top-left pixel (x, y) of each valid subaperture; `subapertures` used.
@@ -465,7 +491,21 @@ impl HardwareGeometry {
                 g.actuator_positions_m.len()
             ));
         }
+        let c = &g.camera;
         let mut out = HardwareGeometry {
+            version: INTERFACE_VERSION,
+            flags: if c.tip_tilt_mirror {
+                FLAG_TIP_TILT_MIRROR
+            } else {
+                0
+            } | if c.lock_step { FLAG_LOCK_STEP } else { 0 },
+            frame_width: c.width as u32,
+            frame_height: c.height as u32,
+            bits_per_pixel: c.bits,
+            saturation_adu: u32::from(c.saturation_adu),
+            frame_rate_hz: c.frame_rate_hz,
+            electrons_per_adu: c.electrons_per_adu,
+            _reserved_c: 0,
             pixels_per_subaperture: g.pixels_per_subaperture as u32,
             subapertures: g.subaperture_origins.len() as u32,
             origins: [[0; 2]; MAX_SUBAPERTURES],
@@ -494,11 +534,82 @@ impl HardwareGeometry {
     /// calibration waits this long after each of its ≈ 1 400 pokes.
     pub const MAX_SETTLE_FRAMES: u32 = 1000;
 
-    /// Back to the pipeline's form, checking what another process sent: a
-    /// usable number of subapertures inside the frame and not overlapping,
-    /// finite actuator positions, positive strokes, and 1 to
-    /// [`Self::MAX_SETTLE_FRAMES`] settle frames.
+    /// The camera the announcement describes, checked: this interface's
+    /// version, a frame of 1 to [`crate::MAX_FRAME_SIDE`] on a side and at
+    /// most [`crate::MAX_FRAME_PIXELS`], 1 to 16 bits, a saturation level
+    /// the bits can reach, a rate of 0 (lock-step only) to 100 kHz.
+    pub fn to_camera(&self) -> Result<CameraDescription, String> {
+        if self.version != INTERFACE_VERSION {
+            return Err(format!(
+                "the hardware speaks version {} of the pwfc hardware interface, this pwfc version {INTERFACE_VERSION}: update the hardware's side (docs/hardware.md; HardwareGeometry.version)",
+                self.version
+            ));
+        }
+        let (w, h) = (self.frame_width as usize, self.frame_height as usize);
+        if !(1..=crate::MAX_FRAME_SIDE).contains(&w)
+            || !(1..=crate::MAX_FRAME_SIDE).contains(&h)
+            || w * h > crate::MAX_FRAME_PIXELS
+        {
+            return Err(format!(
+                "the camera announced a {w} × {h} frame (frame_width, frame_height): pwfc takes 1 to {} pixels a side and at most {} pixels",
+                crate::MAX_FRAME_SIDE,
+                crate::MAX_FRAME_PIXELS
+            ));
+        }
+        if !(1..=16).contains(&self.bits_per_pixel) {
+            return Err(format!(
+                "the camera announced {} bits per pixel (bits_per_pixel): pixels are u16, 1 to 16 bits",
+                self.bits_per_pixel
+            ));
+        }
+        let top = (1u64 << self.bits_per_pixel) - 1;
+        if self.saturation_adu == 0 || u64::from(self.saturation_adu) > top {
+            return Err(format!(
+                "the camera announced saturation at {} ADU (saturation_adu): with {} bits it must be 1 to {top}",
+                self.saturation_adu, self.bits_per_pixel
+            ));
+        }
+        let lock_step = self.flags & FLAG_LOCK_STEP != 0;
+        let rate_ok = self.frame_rate_hz.is_finite()
+            && (self.frame_rate_hz > 0.0 && self.frame_rate_hz <= 100_000.0
+                || self.frame_rate_hz == 0.0 && lock_step);
+        if !rate_ok {
+            return Err(format!(
+                "the camera announced {} frames per second (frame_rate_hz): give its rate, 0 < rate ≤ 100 000, or 0 with the lock-step flag",
+                self.frame_rate_hz
+            ));
+        }
+        if !(self.electrons_per_adu.is_finite() && self.electrons_per_adu >= 0.0) {
+            return Err(format!(
+                "the camera announced {} electrons per ADU (electrons_per_adu): give its conversion gain, or 0 when not known",
+                self.electrons_per_adu
+            ));
+        }
+        let unknown = self.flags & !(FLAG_TIP_TILT_MIRROR | FLAG_LOCK_STEP);
+        if unknown != 0 {
+            return Err(format!(
+                "the hardware announced flags {unknown:#x} this pwfc does not know (flags): 1 is a tip/tilt mirror, 2 lock-step"
+            ));
+        }
+        Ok(CameraDescription {
+            width: w,
+            height: h,
+            bits: self.bits_per_pixel,
+            saturation_adu: self.saturation_adu as u16,
+            electrons_per_adu: self.electrons_per_adu,
+            frame_rate_hz: self.frame_rate_hz,
+            tip_tilt_mirror: self.flags & FLAG_TIP_TILT_MIRROR != 0,
+            lock_step,
+        })
+    }
+
+    /// Back to the pipeline's form, checking what another process sent: the
+    /// camera ([`Self::to_camera`]), a usable number of subapertures inside
+    /// the frame and not overlapping, finite actuator positions, positive
+    /// strokes, and 1 to [`Self::MAX_SETTLE_FRAMES`] settle frames.
     pub fn to_geometry(&self) -> Result<WfsGeometry, String> {
+        let camera = self.to_camera()?;
+        let (fw, fh) = (camera.width, camera.height);
         let n = self.subapertures as usize;
         let p = self.pixels_per_subaperture as usize;
         if n == 0 || n > MAX_SUBAPERTURES || p == 0 || p > MAX_PIXELS_PER_SUBAPERTURE {
@@ -510,18 +621,20 @@ impl HardwareGeometry {
             .iter()
             .map(|o| (o[0] as usize, o[1] as usize))
             .collect();
-        if origins
+        if let Some((s, &(x, y))) = origins
             .iter()
-            .any(|&(x, y)| x + p > crate::FRAME_WIDTH || y + p > crate::FRAME_HEIGHT)
+            .enumerate()
+            .find(|(_, &(x, y))| x + p > fw || y + p > fh)
         {
-            return Err("the camera announced a subaperture outside the 240 × 240 frame".into());
+            return Err(format!(
+                "the camera announced subaperture {s} at ({x}, {y}), {p} pixels a side: outside the {fw} × {fh} frame"
+            ));
         }
         // Each pixel belongs to one subaperture at most.
-        let mut owner = vec![u32::MAX; crate::FRAME_PIXELS];
+        let mut owner = vec![u32::MAX; fw * fh];
         for (s, &(x, y)) in origins.iter().enumerate() {
             for row in y..y + p {
-                for px in &mut owner[row * crate::FRAME_WIDTH + x..row * crate::FRAME_WIDTH + x + p]
-                {
+                for px in &mut owner[row * fw + x..row * fw + x + p] {
                     if *px != u32::MAX {
                         return Err(format!(
                             "the camera announced overlapping subapertures: {} and {s} share pixels (origins {:?} and {:?})",
@@ -557,15 +670,21 @@ impl HardwareGeometry {
             ));
         }
         let positive = |v: f32| v.is_finite() && v > 0.0;
-        if !(positive(self.stroke_nm) && positive(self.tt_stroke_nm_per_m)) {
+        if !positive(self.stroke_nm) || camera.tip_tilt_mirror && !positive(self.tt_stroke_nm_per_m)
+        {
             return Err("the DM announced a stroke that is not a positive number".into());
         }
         Ok(WfsGeometry {
+            camera,
             pixels_per_subaperture: p,
             subaperture_origins: origins,
             actuator_positions_m: positions.iter().map(|a| (a[0], a[1])).collect(),
             stroke_nm: self.stroke_nm,
-            tt_stroke_nm_per_m: self.tt_stroke_nm_per_m,
+            tt_stroke_nm_per_m: if camera.tip_tilt_mirror {
+                self.tt_stroke_nm_per_m
+            } else {
+                0.0
+            },
         })
     }
 }
@@ -633,6 +752,7 @@ mod tests {
     #[test]
     fn a_bad_geometry_announcement_is_refused_with_its_reason() {
         let good = WfsGeometry {
+            camera: CameraDescription::ocam2k(14, 16383, 0.1, 1000.0),
             pixels_per_subaperture: 4,
             subaperture_origins: vec![(0, 0), (4, 0), (100, 200)],
             actuator_positions_m: vec![(0.5, -0.5); crate::N_ACTUATORS],
@@ -652,6 +772,24 @@ mod tests {
             "overlapping subapertures: 0 and 1",
         );
         refused(&|g| g.origins[2] = [238, 0], "outside the 240 × 240 frame");
+        refused(
+            &|g| g.version = 1,
+            "version 1 of the pwfc hardware interface",
+        );
+        refused(&|g| g.frame_width = 2000, "2000 × 240 frame");
+        refused(
+            &|g| g.frame_height = 200,
+            "subaperture 2 at (100, 200), 4 pixels a side: outside the 240 × 200 frame",
+        );
+        refused(&|g| g.bits_per_pixel = 0, "0 bits per pixel");
+        refused(
+            &|g| g.saturation_adu = 20_000,
+            "with 14 bits it must be 1 to 16383",
+        );
+        refused(&|g| g.frame_rate_hz = 0.0, "0 frames per second");
+        refused(&|g| g.frame_rate_hz = f64::NAN, "NaN frames per second");
+        refused(&|g| g.flags = 8, "flags 0x8");
+        refused(&|g| g.electrons_per_adu = -1.0, "-1 electrons per ADU");
         refused(&|g| g.subapertures = 0, "not a usable SHWFS");
         refused(&|g| g.pixels_per_subaperture = 64, "not a usable SHWFS");
         refused(&|g| g.actuator_positions_m[7][1] = f64::NAN, "actuator 7");
@@ -660,6 +798,23 @@ mod tests {
         refused(&|g| g.stroke_nm = -1.0, "stroke");
         refused(&|g| g.settle_frames = 0, "0 settle frames");
         refused(&|g| g.settle_frames = 1_000_000, "1000000 settle frames");
+        // Lock-step hardware may have no rate; a camera without a tip/tilt
+        // mirror needs no tip/tilt stroke; a frame of another size is taken.
+        let mut other = good.clone();
+        other.camera = CameraDescription {
+            width: 104,
+            height: 210,
+            frame_rate_hz: 0.0,
+            tip_tilt_mirror: false,
+            lock_step: true,
+            ..good.camera
+        };
+        other.tt_stroke_nm_per_m = 0.0;
+        let back = HardwareGeometry::from_geometry(&other, 2)
+            .unwrap()
+            .to_geometry()
+            .unwrap();
+        assert_eq!(back, other);
     }
 
     /// The list's names are the services' names, each once, and a short

@@ -5,10 +5,10 @@
 //! test checks that it does, so the page cannot drift from the code.
 
 use crate::services::{
-    FrameInfo, HardwareControl, HardwareGeometry, MAX_ACTUATORS, MAX_PIXELS_PER_SUBAPERTURE,
-    MAX_SUBAPERTURES, MIRROR_FLAT, NO_MIRROR_REPORT,
+    FrameInfo, HardwareControl, HardwareGeometry, INTERFACE_VERSION, MAX_ACTUATORS,
+    MAX_PIXELS_PER_SUBAPERTURE, MAX_SUBAPERTURES, MIRROR_FLAT, NO_MIRROR_REPORT,
 };
-use crate::{CameraFrame, CommandHeader, TruthMetrics, FRAME_HEIGHT, FRAME_WIDTH};
+use crate::{CameraFrame, CommandHeader, TruthMetrics, MAX_FRAME_PIXELS, MAX_FRAME_SIDE};
 use iceoryx2::prelude::ZeroCopySend;
 use std::mem::{offset_of, size_of};
 
@@ -17,6 +17,7 @@ use std::mem::{offset_of, size_of};
 pub const HANDSHAKE_TIMEOUT_MS: u64 = 5000;
 
 /// One field of a wire type: name, offset, size, type, meaning and unit.
+#[derive(serde::Serialize)]
 pub struct Field {
     pub name: &'static str,
     pub offset: usize,
@@ -26,6 +27,7 @@ pub struct Field {
 }
 
 /// A wire type: its name in iceoryx2, its size and alignment, its fields.
+#[derive(serde::Serialize)]
 pub struct Layout {
     pub rust: &'static str,
     pub type_name: &'static str,
@@ -62,7 +64,9 @@ pub fn layouts() -> Vec<Layout> {
             fields: vec![
                 field!(CameraFrame, frame_counter, u64, "u64", "from 0 at the camera's start, +1 a frame; a gap is a lost frame"),
                 field!(CameraFrame, timestamp_ns, u64, "u64", "CLOCK_MONOTONIC ns when the frame became available (the host's clock, not the camera's)"),
-                field!(CameraFrame, pixels, [u16; crate::FRAME_PIXELS], "[u16; 57600]", "row-major, pixels[y·240 + x], ADU"),
+                field!(CameraFrame, width, u32, "u32", "pixels across: the announced `frame_width` (a frame of another size is refused)"),
+                field!(CameraFrame, height, u32, "u32", "rows: the announced `frame_height`"),
+                field!(CameraFrame, pixels, [u16; crate::MAX_FRAME_PIXELS], "[u16; 65536]", "row-major and packed, pixels[y·width + x], ADU; the first width·height are the frame, the rest unused"),
             ],
         },
         Layout {
@@ -119,6 +123,15 @@ pub fn layouts() -> Vec<Layout> {
             size: size_of::<HardwareGeometry>(),
             align: std::mem::align_of::<HardwareGeometry>(),
             fields: vec![
+                field!(HardwareGeometry, version, u32, "u32", "the interface version the hardware was built for: 2 (another is refused by name)"),
+                field!(HardwareGeometry, flags, u32, "u32", "1: a separate tip/tilt mirror takes `tip_tilt_nm_per_m` (else the DM corrects tip/tilt); 2: lock-step (a frame only after the command for the one before)"),
+                field!(HardwareGeometry, frame_width, u32, "u32", "pixels across a frame (1 to the most a side, below)"),
+                field!(HardwareGeometry, frame_height, u32, "u32", "rows of a frame; width × height at most the most pixels, below"),
+                field!(HardwareGeometry, bits_per_pixel, u32, "u32", "bits the camera delivers, 1 to 16"),
+                field!(HardwareGeometry, saturation_adu, u32, "u32", "the value at and above which a pixel is saturated, ADU (1 to 2^bits − 1)"),
+                field!(HardwareGeometry, frame_rate_hz, f64, "f64", "frames per second the camera runs at; 0 only with lock-step (no rate of its own)"),
+                field!(HardwareGeometry, electrons_per_adu, f32, "f32", "photo-electrons per ADU, EM gain included; 0: not known"),
+                field!(HardwareGeometry, _reserved_c, u32, "u32", "0"),
                 field!(HardwareGeometry, pixels_per_subaperture, u32, "u32", "pixels on a side of one subaperture (1 to the most, below)"),
                 field!(HardwareGeometry, subapertures, u32, "u32", "valid subapertures: the first this many `origins` are used"),
                 field!(HardwareGeometry, origins, [[u16; 2]; MAX_SUBAPERTURES], "[[u16; 2]; 3600]", "top-left pixel (x, y) of each valid subaperture, inside the frame, not overlapping"),
@@ -126,13 +139,62 @@ pub fn layouts() -> Vec<Layout> {
                 field!(HardwareGeometry, _reserved_a, u32, "u32", "0"),
                 field!(HardwareGeometry, actuator_positions_m, [[f64; 2]; MAX_ACTUATORS], "[[f64; 2]; 3721]", "actuator positions (x, y) on the primary, m, in command order"),
                 field!(HardwareGeometry, stroke_nm, f32, "f32", "largest DM command, nm of wavefront (> 0)"),
-                field!(HardwareGeometry, tt_stroke_nm_per_m, f32, "f32", "largest tip/tilt command, nm per m (> 0)"),
+                field!(HardwareGeometry, tt_stroke_nm_per_m, f32, "f32", "largest tip/tilt command, nm per m (> 0 with a tip/tilt mirror; ignored without)"),
                 field!(HardwareGeometry, settle_frames, u32, "u32", "frames between a command and its full effect on a frame (1 to the most, below)"),
                 field!(HardwareGeometry, _reserved, u32, "u32", "0"),
             ],
         },
     ]
 }
+
+/// The interface in a form a program reads (`pwfcd hardware --describe
+/// --json`): the version, every layout, the limits and codes. The Python
+/// SDK's test checks its ctypes structures against it.
+#[derive(serde::Serialize)]
+pub struct Interface {
+    pub version: u32,
+    pub layouts: Vec<Layout>,
+    pub max_frame_pixels: usize,
+    pub max_frame_side: usize,
+    pub max_subapertures: usize,
+    pub max_pixels_per_subaperture: usize,
+    pub max_actuators: usize,
+    pub max_settle_frames: u32,
+    pub no_mirror_report: u64,
+    pub mirror_flat: u64,
+    pub flag_tip_tilt_mirror: u32,
+    pub flag_lock_step: u32,
+    pub handshake_timeout_ms: u64,
+    pub slice_len_attribute: &'static str,
+}
+
+/// The interface as [`Interface`].
+pub fn interface() -> Interface {
+    Interface {
+        version: INTERFACE_VERSION,
+        layouts: layouts(),
+        max_frame_pixels: MAX_FRAME_PIXELS,
+        max_frame_side: MAX_FRAME_SIDE,
+        max_subapertures: MAX_SUBAPERTURES,
+        max_pixels_per_subaperture: MAX_PIXELS_PER_SUBAPERTURE,
+        max_actuators: MAX_ACTUATORS,
+        max_settle_frames: HardwareGeometry::MAX_SETTLE_FRAMES,
+        no_mirror_report: NO_MIRROR_REPORT,
+        mirror_flat: MIRROR_FLAT,
+        flag_tip_tilt_mirror: crate::services::FLAG_TIP_TILT_MIRROR,
+        flag_lock_step: crate::services::FLAG_LOCK_STEP,
+        handshake_timeout_ms: HANDSHAKE_TIMEOUT_MS,
+        slice_len_attribute: SLICE_LEN_ATTRIBUTE,
+    }
+}
+
+/// [`interface`] as pretty JSON.
+pub fn interface_json() -> String {
+    serde_json::to_string_pretty(&interface()).expect("the interface serialises")
+}
+
+/// The attribute of a slice service that gives its slice length, decimal.
+pub const SLICE_LEN_ATTRIBUTE: &str = "pwfc.slice_len";
 
 /// One service a camera and DM driver meet.
 pub struct ServiceSpec {
@@ -211,7 +273,7 @@ pub fn hardware_markdown() -> String {
         }
     }
     t += &format!(
-        "\n### Constants\n\n| name | value |\n|---|---|\n| frame | {FRAME_WIDTH} × {FRAME_HEIGHT} pixels, u16 |\n| most subapertures | {MAX_SUBAPERTURES} |\n| most pixels per subaperture | {MAX_PIXELS_PER_SUBAPERTURE} |\n| most settle frames | {} |\n| most actuators | {MAX_ACTUATORS} |\n| `mirror_command_frame`: not known | {NO_MIRROR_REPORT} (2^64 − 1) |\n| `mirror_command_frame`: flat mirror | {MIRROR_FLAT} (2^64 − 2) |\n| light sources | 0 dark, 1 flat, 2 science |\n| handshake timeout | {HANDSHAKE_TIMEOUT_MS} ms |\n",
+        "\n### Constants\n\n| name | value |\n|---|---|\n| interface version | {INTERFACE_VERSION} |\n| most pixels a side of a frame | {MAX_FRAME_SIDE} |\n| most pixels in a frame | {MAX_FRAME_PIXELS} (256 × 256, 320 × 204, …), u16 |\n| most subapertures | {MAX_SUBAPERTURES} |\n| most pixels per subaperture | {MAX_PIXELS_PER_SUBAPERTURE} |\n| most settle frames | {} |\n| most actuators | {MAX_ACTUATORS} |\n| `mirror_command_frame`: not known | {NO_MIRROR_REPORT} (2^64 − 1) |\n| `mirror_command_frame`: flat mirror | {MIRROR_FLAT} (2^64 − 2) |\n| light sources | 0 dark, 1 flat, 2 science |\n| handshake timeout | {HANDSHAKE_TIMEOUT_MS} ms |\n",
         HardwareGeometry::MAX_SETTLE_FRAMES
     );
     t

@@ -5,11 +5,14 @@
 use crate::centroid::Centroider;
 use config::{Config, Pokes};
 use faer::Mat;
-use protocol::hardware::{AoHardware, HardwareError, LightSource};
+use protocol::hardware::{AoHardware, CameraDescription, HardwareError, LightSource};
 use protocol::{CameraFrame, MirrorCommand};
 
 #[derive(Clone)]
 pub struct Calibration {
+    /// The camera calibrated through (its size, saturation, rate, whether a
+    /// tip/tilt mirror exists, lock-step), as the hardware described it.
+    pub camera: CameraDescription,
     pub centroider: Centroider,
     pub reference_slopes_px: Vec<f32>,
     /// ∂slopes/∂command, pixels per nm (2N × M).
@@ -33,10 +36,12 @@ pub struct Calibration {
     pub interaction_noise_px_per_nm: f64,
 }
 
-/// Projector that removes piston and tip/tilt from actuator vectors.
-pub fn piston_tilt_projector(positions: &[(f64, f64)]) -> Mat<f64> {
+/// Projector that removes piston and tip/tilt from actuator vectors (with
+/// a tip/tilt mirror, which takes the tilt), or piston alone (without one:
+/// the DM corrects tip/tilt too).
+pub fn piston_tilt_projector(positions: &[(f64, f64)], tip_tilt_mirror: bool) -> Mat<f64> {
     let m = positions.len();
-    let z = Mat::<f64>::from_fn(m, 3, |i, k| match k {
+    let z = Mat::<f64>::from_fn(m, if tip_tilt_mirror { 3 } else { 1 }, |i, k| match k {
         0 => 1.0,
         1 => positions[i].0,
         _ => positions[i].1,
@@ -57,13 +62,15 @@ impl Calibration {
         if m == 0 {
             return Err(HardwareError("the hardware announced no actuators".into()));
         }
+        let camera = geometry.camera;
         let mut centroider = Centroider::new(
             &geometry.subaperture_origins,
             geometry.pixels_per_subaperture,
             cfg.r#loop.centroid_threshold_adu as f32,
+            camera.width,
         );
         let n = centroider.subapertures();
-        let mut frame = CameraFrame::new_boxed();
+        let mut frame = CameraFrame::new_boxed_sized(camera.width, camera.height);
         let rc = &cfg.reconstructor;
         let mut command = MirrorCommand::flat(m);
         // Commands carry the counter of the frame they follow, as the pipeline's do,
@@ -164,10 +171,11 @@ impl Calibration {
         }
         command.actuators_nm.fill(0.0);
 
-        // Tip/tilt mirror: response of the mean slopes.
+        // Tip/tilt mirror: response of the mean slopes (without one, the
+        // DM's pokes above measured tip/tilt too).
         let tt_poke = poke / actuator_pitch(&geometry.actuator_positions_m);
         let mut tt_im = [[0.0f64; 2]; 2];
-        for axis in 0..2 {
+        for axis in (0..2).filter(|_| camera.tip_tilt_mirror) {
             command.tip_tilt_nm_per_m = [0.0; 2];
             command.tip_tilt_nm_per_m[axis] = tt_poke as f32;
             settle_and_average(hw, &mut command, &mut frame, &mut plus)?;
@@ -183,14 +191,18 @@ impl Calibration {
         hw.set_light_source(LightSource::Science);
 
         let det = tt_im[0][0] * tt_im[1][1] - tt_im[0][1] * tt_im[1][0];
-        if det.is_nan() || det.abs() <= 1e-30 {
-            return Err(HardwareError("the tip/tilt mirror does not move the spots: check the tip/tilt mirror and the light source".into()));
+        if camera.tip_tilt_mirror && (det.is_nan() || det.abs() <= 1e-30) {
+            return Err(HardwareError("the tip/tilt mirror does not move the spots: check the tip/tilt mirror and the light source (or announce none: HardwareGeometry.flags without 1, and the DM corrects tip/tilt)".into()));
         }
-        // residual = −(TT IM)⁻¹ · mean slopes
-        let tt_reconstructor = [
-            [(-tt_im[1][1] / det) as f32, (tt_im[0][1] / det) as f32],
-            [(tt_im[1][0] / det) as f32, (-tt_im[0][0] / det) as f32],
-        ];
+        // residual = −(TT IM)⁻¹ · mean slopes; without a mirror, none.
+        let tt_reconstructor = if camera.tip_tilt_mirror {
+            [
+                [(-tt_im[1][1] / det) as f32, (tt_im[0][1] / det) as f32],
+                [(tt_im[1][0] / det) as f32, (-tt_im[0][0] / det) as f32],
+            ]
+        } else {
+            [[0.0; 2]; 2]
+        };
         // A response (push − pull)/2 has a third of the sum residual's
         // variance; an entry is one response over the poke (single pokes) or
         // the mean of P of them (Hadamard).
@@ -206,6 +218,7 @@ impl Calibration {
             interaction,
             tt_reconstructor,
             &geometry.actuator_positions_m,
+            camera,
             rc.svd_cutoff,
             rc.slave_threshold,
             geometry.stroke_nm,
@@ -242,10 +255,11 @@ impl Calibration {
 
     /// Build the control matrix R = −Π_act · S · pinv_k(Π_s · IM · Π_act · S) · Π_s,
     /// where Π_s removes the mean slope per axis (tip/tilt goes to its own
-    /// mirror), S maps the controlled actuators onto all 349 (a slaved
-    /// actuator follows the mean of its controlled neighbours), Π_act removes
-    /// piston and tip/tilt from the command, and pinv_k drops singular values
-    /// below `cutoff` × the largest.
+    /// mirror; without the camera's `tip_tilt_mirror` Π_s is the identity), S maps the
+    /// controlled actuators onto all 349 (a slaved actuator follows the mean
+    /// of its controlled neighbours), Π_act removes piston and tip/tilt from
+    /// the command (piston alone without the mirror: the DM takes the tilt),
+    /// and pinv_k drops singular values below `cutoff` × the largest.
     #[allow(clippy::too_many_arguments)]
     pub fn from_interaction(
         centroider: Centroider,
@@ -253,6 +267,7 @@ impl Calibration {
         interaction: Mat<f64>,
         tt_reconstructor: [[f32; 2]; 2],
         positions: &[(f64, f64)],
+        camera: CameraDescription,
         cutoff: f64,
         slave_threshold: f64,
         stroke_nm: f32,
@@ -260,15 +275,16 @@ impl Calibration {
     ) -> Result<Calibration, HardwareError> {
         let (rows, m) = (interaction.nrows(), interaction.ncols());
         let n = rows / 2;
+        let tip_tilt_mirror = camera.tip_tilt_mirror;
         let mut pis = Mat::<f64>::identity(rows, rows);
-        for axis in 0..2 {
+        for axis in (0..2).filter(|_| tip_tilt_mirror) {
             for i in 0..n {
                 for j in 0..n {
                     pis[(axis * n + i, axis * n + j)] -= 1.0 / n as f64;
                 }
             }
         }
-        let pact = piston_tilt_projector(positions);
+        let pact = piston_tilt_projector(positions, tip_tilt_mirror);
         let (slave_map, slaved) = slave_map(&(&pis * &interaction), positions, slave_threshold);
         let actuator_map = &pact * &slave_map;
         let im = &pis * &interaction * &actuator_map;
@@ -306,6 +322,7 @@ impl Calibration {
             "control matrix built"
         );
         Ok(Calibration {
+            camera,
             centroider,
             reference_slopes_px,
             interaction,

@@ -1,12 +1,14 @@
 //! Thresholded centre of gravity: the one centroiding routine, used by the
 //! calibration and by every frame of the pipeline.
 
-use protocol::{CameraFrame, FRAME_WIDTH};
+use protocol::CameraFrame;
 
 /// Where the valid subapertures are and their dark frame.
 #[derive(Clone)]
 pub struct Centroider {
     pub pixels_per_subaperture: usize,
+    /// Pixels from one row of the frame to the next: the camera's width.
+    pub stride: usize,
     /// Frame index of the top-left pixel of each valid subaperture.
     pub origins: Vec<usize>,
     /// Dark (bias + dark current + CIC) per subaperture pixel, ADU.
@@ -15,17 +17,20 @@ pub struct Centroider {
 }
 
 impl Centroider {
+    /// For frames `frame_width` pixels across.
     pub fn new(
         origins_xy: &[(usize, usize)],
         pixels_per_subaperture: usize,
         threshold_adu: f32,
+        frame_width: usize,
     ) -> Centroider {
         let p = pixels_per_subaperture;
         Centroider {
             pixels_per_subaperture: p,
+            stride: frame_width,
             origins: origins_xy
                 .iter()
-                .map(|&(x, y)| y * FRAME_WIDTH + x)
+                .map(|&(x, y)| y * frame_width + x)
                 .collect(),
             dark_adu: vec![0.0; origins_xy.len() * p * p],
             threshold_adu,
@@ -41,11 +46,11 @@ impl Centroider {
     /// subaperture's centre of gravity. Allocation-free; the RT thread
     /// counts them after the command is out.
     pub fn saturated_pixels(&self, frame: &CameraFrame, full_scale_adu: u16) -> u32 {
-        let p = self.pixels_per_subaperture;
+        let (p, w) = (self.pixels_per_subaperture, self.stride);
         let mut n = 0;
         for &origin in &self.origins {
             for y in 0..p {
-                let row = &frame.pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + p];
+                let row = &frame.pixels[origin + y * w..origin + y * w + p];
                 n += row.iter().filter(|&&v| v >= full_scale_adu).count() as u32;
             }
         }
@@ -58,13 +63,14 @@ impl Centroider {
         if self.pixels_per_subaperture == 4 {
             return centroids_4x4(
                 &frame.pixels,
+                self.stride,
                 &self.origins,
                 &self.dark_adu,
                 self.threshold_adu,
                 slopes_px,
             );
         }
-        let p = self.pixels_per_subaperture;
+        let (p, w) = (self.pixels_per_subaperture, self.stride);
         let n = self.origins.len();
         debug_assert_eq!(slopes_px.len(), 2 * n);
         let centre = p as f32 / 2.0;
@@ -73,7 +79,7 @@ impl Centroider {
             let dark = &self.dark_adu[s * p * p..(s + 1) * p * p];
             let (mut sum, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32);
             for y in 0..p {
-                let row = &frame.pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + p];
+                let row = &frame.pixels[origin + y * w..origin + y * w + p];
                 for x in 0..p {
                     let v = (row[x] as f32 - dark[y * p + x] - self.threshold_adu).max(0.0);
                     sum += v;
@@ -95,12 +101,11 @@ impl Centroider {
 
     /// Accumulate a frame into the dark estimate (call `finish_dark` after).
     pub fn add_dark(&mut self, frame: &CameraFrame) {
-        let p = self.pixels_per_subaperture;
+        let (p, w) = (self.pixels_per_subaperture, self.stride);
         for (s, &origin) in self.origins.iter().enumerate() {
             for y in 0..p {
                 for x in 0..p {
-                    self.dark_adu[s * p * p + y * p + x] +=
-                        frame.pixels[origin + y * FRAME_WIDTH + x] as f32;
+                    self.dark_adu[s * p * p + y * p + x] += frame.pixels[origin + y * w + x] as f32;
                 }
             }
         }
@@ -116,6 +121,7 @@ impl Centroider {
 /// code; both give the same bits.
 fn centroids_4x4(
     pixels: &[u16],
+    stride: usize,
     origins: &[usize],
     dark_adu: &[f32],
     threshold_adu: f32,
@@ -128,7 +134,7 @@ fn centroids_4x4(
         16 * n,
         2 * n
     );
-    let last = 3 * FRAME_WIDTH + 4;
+    let last = 3 * stride + 4;
     assert!(
         origins
             .iter()
@@ -140,9 +146,11 @@ fn centroids_4x4(
         // SAFETY: AVX2 checked just above; every subaperture's four rows of
         // four pixels, its dark pixels and its two slopes are inside their
         // slices (asserted above).
-        return unsafe { centroids_4x4_avx2(pixels, origins, dark_adu, threshold_adu, slopes_px) };
+        return unsafe {
+            centroids_4x4_avx2(pixels, stride, origins, dark_adu, threshold_adu, slopes_px)
+        };
     }
-    centroids_4x4_plain(pixels, origins, dark_adu, threshold_adu, slopes_px)
+    centroids_4x4_plain(pixels, stride, origins, dark_adu, threshold_adu, slopes_px)
 }
 
 /// The slope pair from the three sums, or none for a dark subaperture.
@@ -165,6 +173,7 @@ const WY: [f32; 16] = [
 /// (0 + 2) + (1 + 3) — the order the AVX2 path adds in.
 fn centroids_4x4_plain(
     pixels: &[u16],
+    stride: usize,
     origins: &[usize],
     dark_adu: &[f32],
     threshold_adu: f32,
@@ -175,7 +184,7 @@ fn centroids_4x4_plain(
     for (s, (&origin, dark)) in origins.iter().zip(dark_adu.chunks_exact(16)).enumerate() {
         let mut v = [0.0f32; 16];
         for y in 0..4 {
-            let row = &pixels[origin + y * FRAME_WIDTH..origin + y * FRAME_WIDTH + 4];
+            let row = &pixels[origin + y * stride..origin + y * stride + 4];
             for x in 0..4 {
                 v[4 * y + x] = (row[x] as f32 - dark[4 * y + x] - threshold_adu).max(0.0);
             }
@@ -212,6 +221,7 @@ fn centroids_4x4_plain(
 #[target_feature(enable = "avx2,fma")]
 unsafe fn centroids_4x4_avx2(
     pixels: &[u16],
+    stride: usize,
     origins: &[usize],
     dark_adu: &[f32],
     threshold_adu: f32,
@@ -236,8 +246,8 @@ unsafe fn centroids_4x4_avx2(
     let mut dark_subs = 0;
     for (s, &origin) in origins.iter().enumerate() {
         let p = px.add(origin);
-        let top = widen(row(p), row(p.add(FRAME_WIDTH)));
-        let bottom = widen(row(p.add(2 * FRAME_WIDTH)), row(p.add(3 * FRAME_WIDTH)));
+        let top = widen(row(p), row(p.add(stride)));
+        let bottom = widen(row(p.add(2 * stride)), row(p.add(3 * stride)));
         let d = dk.add(16 * s);
         let v0 = _mm256_max_ps(
             _mm256_sub_ps(_mm256_sub_ps(top, _mm256_loadu_ps(d)), thr),
@@ -273,12 +283,13 @@ unsafe fn centroids_4x4_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use protocol::FRAME_WIDTH;
 
     /// Saturated pixels are counted in the valid subapertures only, at and
     /// above full scale.
     #[test]
     fn saturated_pixels_are_counted_inside_the_subapertures() {
-        let c = Centroider::new(&[(10, 10), (14, 10)], 4, 20.0);
+        let c = Centroider::new(&[(10, 10), (14, 10)], 4, 20.0, FRAME_WIDTH);
         let mut frame = CameraFrame::new_boxed();
         frame.pixels.fill(400);
         assert_eq!(c.saturated_pixels(&frame, 16383), 0);
@@ -321,9 +332,11 @@ mod tests {
                 };
             }
             let (mut a, mut b) = (vec![f32::NAN; 114], vec![f32::NAN; 114]);
-            let da = centroids_4x4_plain(&frame.pixels, &origins, &dark, 20.0, &mut a);
+            let da = centroids_4x4_plain(&frame.pixels, FRAME_WIDTH, &origins, &dark, 20.0, &mut a);
             // SAFETY: AVX2 checked above; the origins lie inside the frame.
-            let db = unsafe { centroids_4x4_avx2(&frame.pixels, &origins, &dark, 20.0, &mut b) };
+            let db = unsafe {
+                centroids_4x4_avx2(&frame.pixels, FRAME_WIDTH, &origins, &dark, 20.0, &mut b)
+            };
             assert_eq!(da, db);
             for (x, y) in a.iter().zip(&b) {
                 assert_eq!(x.to_bits(), y.to_bits());
@@ -338,7 +351,12 @@ mod tests {
     fn a_subaperture_outside_the_frame_is_refused() {
         let frame = CameraFrame::new_boxed();
         let origin = frame.pixels.len() - 2 * FRAME_WIDTH;
-        let c = Centroider::new(&[(origin % FRAME_WIDTH, origin / FRAME_WIDTH)], 4, 0.0);
+        let c = Centroider::new(
+            &[(origin % FRAME_WIDTH, origin / FRAME_WIDTH)],
+            4,
+            0.0,
+            FRAME_WIDTH,
+        );
         c.centroids(&frame, &mut [0.0; 2]);
     }
 
@@ -346,14 +364,16 @@ mod tests {
     /// in f64, on spots anywhere in their subapertures and a dark one.
     #[test]
     fn four_by_four_centroids_are_the_centre_of_gravity() {
+        // A camera of another width than the OCAM2k's: rows are `W` apart.
+        const W: usize = 104;
         let origins: Vec<(usize, usize)> = (0..30)
-            .map(|i| (80 + 4 * (i % 10), 80 + 4 * (i / 10)))
+            .map(|i| (8 + 4 * (i % 10), 80 + 4 * (i / 10)))
             .collect();
-        let mut c = Centroider::new(&origins, 4, 20.0);
+        let mut c = Centroider::new(&origins, 4, 20.0, W);
         for (i, d) in c.dark_adu.iter_mut().enumerate() {
             *d = 400.0 + (i % 7) as f32;
         }
-        let mut frame = CameraFrame::new_boxed();
+        let mut frame = CameraFrame::new_boxed_sized(W, 130);
         frame.pixels.fill(400);
         for (s, &(ox, oy)) in origins.iter().enumerate().skip(1) {
             for y in 0..4 {
@@ -363,7 +383,7 @@ mod tests {
                             * (-(((x as f64 - (s % 4) as f64).powi(2) + (y as f64 - 1.3).powi(2))
                                 / 2.0))
                                 .exp();
-                    frame.pixels[(oy + y) * FRAME_WIDTH + ox + x] = v as u16;
+                    frame.pixels[(oy + y) * W + ox + x] = v as u16;
                 }
             }
         }
@@ -373,7 +393,7 @@ mod tests {
             let (mut sum, mut sx, mut sy) = (0.0f64, 0.0, 0.0);
             for y in 0..4 {
                 for x in 0..4 {
-                    let raw = frame.pixels[(oy + y) * FRAME_WIDTH + ox + x] as f64;
+                    let raw = frame.pixels[(oy + y) * W + ox + x] as f64;
                     let v = (raw - c.dark_adu[16 * s + 4 * y + x] as f64 - 20.0).max(0.0);
                     sum += v;
                     sx += v * (x as f64 + 0.5);

@@ -260,6 +260,8 @@ pub struct SimulatedAo {
     source: LightSource,
     /// sim.dm.observing_gain: the DM's response to commands under science light.
     observing_gain: f32,
+    /// The OCAM2k as it describes itself (from sim.camera and the rate).
+    description: protocol::hardware::CameraDescription,
     frame_counter: u64,
     settle_frames: usize,
     /// Phase-grid buffers, nm of OPD.
@@ -328,7 +330,14 @@ impl SimulatedAo {
         let mirrors = DelayedMirrors::new(&s.dm, &s.geometry, latency);
         let actuators = mirrors.actuators();
         let grid_len = influence.across * influence.across;
+        let description = protocol::hardware::CameraDescription::ocam2k(
+            s.camera.bits,
+            s.camera.full_scale_adu(),
+            (s.camera.e_per_adu / s.camera.em_gain) as f32,
+            rate,
+        );
         SimulatedAo {
+            description,
             pupil: PupilStatistics::new(&grid),
             dm_fit: None,
             atmosphere,
@@ -509,6 +518,7 @@ impl SimulatedAo {
 impl AoHardware for SimulatedAo {
     fn geometry(&self) -> WfsGeometry {
         WfsGeometry {
+            camera: self.description,
             pixels_per_subaperture: PIXELS_PER_SUBAPERTURE,
             subaperture_origins: self
                 .shwfs
@@ -575,6 +585,8 @@ impl AoHardware for SimulatedAo {
         }
         frame.frame_counter = self.frame_counter;
         frame.timestamp_ns = monotonic_ns();
+        frame.width = protocol::FRAME_WIDTH as u32;
+        frame.height = protocol::FRAME_HEIGHT as u32;
         self.frame_counter += 1;
         Ok(())
     }

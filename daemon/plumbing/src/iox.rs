@@ -259,7 +259,22 @@ fn open_error(what: &str, e: impl Debug, qos: Qos) -> anyhow::Error {
     if text.contains("AmountOfSubscribers") {
         return disagree("subscriber count", qos.max_subscribers, keys.subscribers);
     }
+    if let Some(e) = incompatible(what, &text) {
+        return e;
+    }
     open_error_generic(what, e)
+}
+
+/// A service whose types differ from this process's (iceoryx2 compares the
+/// type names, sizes and alignments): the two sides were built for different
+/// versions of the pwfc interface.
+fn incompatible(what: &str, text: &str) -> Option<anyhow::Error> {
+    (text.contains("IncompatibleTypes") || text.contains("IncompatiblePayload")).then(|| {
+        anyhow!(
+            "cannot open the iceoryx2 service {what}: it carries other types than this process's (their iceoryx2 type name, size or alignment differ): the process that made it speaks another version of the pwfc hardware and telemetry interface than this pwfc (version {}; docs/hardware.md gives every layout, `pwfcd hardware --describe` prints them): rebuild or update it against this version ({text})",
+            protocol::services::INTERFACE_VERSION
+        )
+    })
 }
 
 fn open_error_generic(what: &str, e: impl Debug) -> anyhow::Error {
@@ -318,7 +333,7 @@ pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend + Default>(
 /// The service attribute that gives the length of every slice a slice
 /// service carries, in decimal: a subscriber knows the width of its rows
 /// before the first sample (`pwfcd record` sizes its files by it).
-pub const SLICE_LEN: &str = "pwfc.slice_len";
+pub const SLICE_LEN: &str = protocol::spec::SLICE_LEN_ATTRIBUTE;
 
 /// Open or create a publish-subscribe service whose samples are a header
 /// `H` and a slice of `len` elements `E` (the geometry's count). The
@@ -384,7 +399,9 @@ fn existing<F>(
     match opened {
         Ok(f) => Ok(Some(f)),
         Err(OpenError::DoesNotExist) => Ok(None),
-        Err(e) => Err(anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")),
+        Err(e) => Err(incompatible(&format!("{name:?}"), &format!("{e:?}")).unwrap_or_else(|| {
+            anyhow!("cannot open the iceoryx2 service {name:?}: {e:?} (was it created by another pwfc version?)")
+        })),
     }
 }
 

@@ -158,7 +158,7 @@ pub fn serve(
         Some(s) => Some(subaperture_rows(&*hw, "hot-pixel", s)?.0[0]),
         None => None,
     };
-    let full_scale = cfg.sim.camera.full_scale_adu();
+    let full_scale = hw.geometry().camera.saturation_adu;
     let dead = match faults.dead_subaperture {
         Some(s) => Some(subaperture_rows(&*hw, "dead-subaperture", s)?),
         None => None,
@@ -412,12 +412,7 @@ fn subaperture_rows(
         )
     })?;
     let p = g.pixels_per_subaperture;
-    Ok((
-        (0..p)
-            .map(|r| (y + r) * protocol::FRAME_WIDTH + x)
-            .collect(),
-        p,
-    ))
+    Ok(((0..p).map(|r| (y + r) * g.camera.width + x).collect(), p))
 }
 
 /// Send a command to the mirrors; `stuck`: an actuator that stays flat
@@ -536,8 +531,16 @@ impl RemoteHardware {
             iox::slice_publisher(&iox::dm_commands(&node, names, actuators)?, actuators)?;
         let control_f =
             iox::pubsub::<HardwareControl, ()>(&node, &names.hardware_control(), Qos::control())?;
+        let c = geometry.camera;
         tracing::info!(
             subapertures = geometry.subaperture_origins.len(),
+            actuators,
+            frame = format!("{}x{}", c.width, c.height),
+            bits = c.bits,
+            saturation_adu = c.saturation_adu,
+            frame_rate_hz = c.frame_rate_hz,
+            tip_tilt_mirror = c.tip_tilt_mirror,
+            lock_step = c.lock_step,
             "external camera and DM found"
         );
         Ok(RemoteHardware {
@@ -581,7 +584,15 @@ impl RemoteHardware {
             }
             match self.frames.receive() {
                 Ok(Some(s)) => {
-                    *frame = s.payload().clone();
+                    let f = s.payload();
+                    let c = &self.geometry.camera;
+                    if (f.width as usize, f.height as usize) != (c.width, c.height) {
+                        return Err(HardwareError(format!(
+                            "camera frame {} is {} × {} pixels (CameraFrame.width, height): the camera announced {} × {} (HardwareGeometry.frame_width, frame_height); every frame must have the announced size",
+                            f.frame_counter, f.width, f.height, c.width, c.height
+                        )));
+                    }
+                    frame.copy_from(f);
                     return Ok(*s.user_header());
                 }
                 Ok(None) => {}

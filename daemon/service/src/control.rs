@@ -535,8 +535,8 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             id,
             serde_json::json!({
                 "geometry": s.sources.geometry,
-                "frame_width": protocol::FRAME_WIDTH,
-                "frame_height": protocol::FRAME_HEIGHT,
+                "frame_width": s.sources.geometry.camera.width,
+                "frame_height": s.sources.geometry.camera.height,
             }),
         ),
         Command::Get { key } => {

@@ -16,7 +16,8 @@
 //! [`status`] (the one builder of `protocol::control::Status`), [`trs`]
 //! (the telemetry thread), [`control`] (the control socket and systemd),
 //! [`startup`] (calibration and the pipeline), [`hardware`] (`pwfcd
-//! hardware`); this file starts the threads and waits for a stop.
+//! hardware`), [`conformance`] (`pwfcd hardware-check`); this file starts
+//! the threads and waits for a stop.
 //!
 //! What it must never do: put work on the real-time thread that is not the
 //! step, the frame wait and the command; allocate, lock, log or touch disk
@@ -25,6 +26,7 @@
 
 pub mod camera;
 pub mod clock;
+pub mod conformance;
 pub mod control;
 pub mod gains;
 pub mod hardware;
@@ -207,6 +209,9 @@ pub fn run_with(
         }
     };
     let embedded_camera = camera.is_some();
+    // External hardware's own rate and pacing from here on.
+    let adopted = startup::adopt_camera(cfg, &geometry.camera);
+    let cfg = &adopted;
     let first_filter_id = pipeline.filter().map_or(0, |f| f.meta.id) + 1;
 
     // The rings between the threads, preallocated here.

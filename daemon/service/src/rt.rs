@@ -418,11 +418,21 @@ fn run_loop(
 ) -> anyhow::Result<()> {
     let period = cfg.frame_period_ns();
     let measure_cpu = cfg.realtime.measure_cpu_time;
-    let stale_ns = u64::from(cfg.realtime.stale_after_frames) * period;
-    // The oldest a frame can be and still be in the camera buffer.
-    let oldest_ns = (u64::from(cfg.service.camera_buffer_frames) + 2) * period;
+    let camera = ctx.pipeline.calibration().camera;
+    // Lock-step hardware exposes a frame only after the command for the one
+    // before: a frame is never stale and never late, however slow.
+    let (stale_ns, oldest_ns) = if camera.lock_step {
+        (u64::MAX, u64::MAX)
+    } else {
+        (
+            u64::from(cfg.realtime.stale_after_frames) * period,
+            // The oldest a frame can be and still be in the camera buffer.
+            (u64::from(cfg.service.camera_buffer_frames) + 2) * period,
+        )
+    };
     let mut paused = false;
-    let full_scale = cfg.sim.camera.full_scale_adu();
+    let full_scale = camera.saturation_adu;
+    let size = (camera.width as u32, camera.height as u32);
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
     // The subscriber connects to the camera's publisher on its first
@@ -518,7 +528,14 @@ fn run_loop(
                 continue;
             }
             behind = true;
-            let Some(admitted) = admit(&sample, &mut last_counter, &counters, period, oldest_ns)
+            let Some(admitted) = admit(
+                &sample,
+                &mut last_counter,
+                &counters,
+                period,
+                oldest_ns,
+                size,
+            )?
             else {
                 sample = newer;
                 continue;
@@ -535,12 +552,23 @@ fn run_loop(
             sample = newer;
             let done = monotonic_ns();
             counters.frames_overtaken.fetch_add(1, Ordering::Relaxed);
-            counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
+            if !camera.lock_step {
+                counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
+            }
             step.compute_ns = (done - admitted.available) as u32;
             // No command for this frame: command_published_ns = 0, and the
             // command recorded for it is the one in force (its timestamp the
             // time that one was sent).
-            let metrics = frame_metrics(ctx, &counters, &admitted, &info, step, 0, true, 0);
+            let metrics = frame_metrics(
+                ctx,
+                &counters,
+                &admitted,
+                &info,
+                step,
+                0,
+                !camera.lock_step,
+                0,
+            );
             let in_force = CommandHeader {
                 frame_counter: admitted.k,
                 ..command.header()
@@ -558,7 +586,15 @@ fn run_loop(
             }
         }
         let cpu_start = if measure_cpu { thread_cpu_ns() } else { 0 };
-        let Some(admitted) = admit(&sample, &mut last_counter, &counters, period, oldest_ns) else {
+        let Some(admitted) = admit(
+            &sample,
+            &mut last_counter,
+            &counters,
+            period,
+            oldest_ns,
+            size,
+        )?
+        else {
             // The camera sent this frame again: it was stepped once.
             continue;
         };
@@ -597,7 +633,7 @@ fn run_loop(
         counters
             .one_matrix_frames
             .store(ctx.pipeline.one_matrix_steps(), Ordering::Relaxed);
-        let missed = behind || published > admitted.camera_ns + period;
+        let missed = !camera.lock_step && (behind || published > admitted.camera_ns + period);
         if missed {
             counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
         }
@@ -669,26 +705,37 @@ struct Admitted {
 /// Account for the frame in `sample`: None for a copy of the frame before
 /// (a camera that sent it twice: it was stepped once); otherwise its
 /// counter, a timestamp this clock can use, and the frames lost before it,
-/// all counted.
+/// all counted. A frame of another size than the camera announced
+/// (`size`, width × height) ends the loop: the hardware broke the interface.
 fn admit(
     sample: &FrameSample,
     last_counter: &mut Option<u64>,
     counters: &RtCounters,
     period: u64,
     oldest_ns: u64,
-) -> Option<Admitted> {
+    size: (u32, u32),
+) -> anyhow::Result<Option<Admitted>> {
     let available = monotonic_ns();
     let frame: &CameraFrame = sample.payload();
     let k = frame.frame_counter;
+    if (frame.width, frame.height) != size {
+        anyhow::bail!(
+            "camera frame {k} is {} × {} pixels (CameraFrame.width, height): the camera announced {} × {} (HardwareGeometry.frame_width, frame_height); every frame must have the announced size",
+            frame.width,
+            frame.height,
+            size.0,
+            size.1
+        );
+    }
     if *last_counter == Some(k) {
         counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
-        return None;
+        return Ok(None);
     }
     // A timestamp that cannot be right (ahead of this clock, or older
     // than the camera buffer reaches) is replaced by the receive time,
     // so deadlines and the telemetry stay on this machine's clock.
     let camera_ns = match frame.timestamp_ns {
-        t if t > available + period || available.saturating_sub(t) > oldest_ns => {
+        t if t > available.saturating_add(period) || available.saturating_sub(t) > oldest_ns => {
             counters.timestamp_faults.fetch_add(1, Ordering::Relaxed);
             available
         }
@@ -704,12 +751,12 @@ fn admit(
     if lost > 0 {
         counters.frames_lost.fetch_add(lost, Ordering::Relaxed);
     }
-    Some(Admitted {
+    Ok(Some(Admitted {
         k,
         camera_ns,
         lost,
         available,
-    })
+    }))
 }
 
 /// The frame's pixels at full scale in the valid subapertures (after its

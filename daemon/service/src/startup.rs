@@ -38,6 +38,31 @@ pub fn build_until(
     Ok((hw, pipeline))
 }
 
+/// The configuration the loop runs with on external hardware that described
+/// itself: the camera's announced rate is the loop's (`loop.frame_rate_hz`
+/// is the simulated camera's rate; a camera of its own rate overrides it,
+/// and the log says so when they differ). Lock-step hardware with no rate
+/// keeps `loop.frame_rate_hz` as the nominal rate status compares with.
+pub fn adopt_camera(cfg: &Config, camera: &protocol::hardware::CameraDescription) -> Config {
+    let mut out = cfg.clone();
+    let set = cfg.r#loop.frame_rate_hz;
+    if camera.frame_rate_hz > 0.0 && (camera.frame_rate_hz - set).abs() > 1e-6 * set {
+        tracing::info!(
+            announced_hz = camera.frame_rate_hz,
+            loop_frame_rate_hz = set,
+            "the camera announced {} Hz (HardwareGeometry.frame_rate_hz): the loop's deadlines, windows and status follow it, not loop.frame_rate_hz = {set}",
+            camera.frame_rate_hz
+        );
+        out.r#loop.frame_rate_hz = camera.frame_rate_hz;
+    }
+    if camera.lock_step {
+        tracing::info!(
+            "lock-step hardware (HardwareGeometry.flags has 2): the loop waits for each frame; deadlines and stale frames are not counted"
+        );
+    }
+    out
+}
+
 /// Calibrate against any hardware and build the pipeline, with the
 /// configured filter file loaded.
 pub fn calibrated_pipeline(

@@ -104,6 +104,7 @@ impl Sources {
             law: law_status,
             rt_silent_s: self.rt_silent_s(),
             nominal_rate_hz: cfg.r#loop.frame_rate_hz,
+            lock_step: self.geometry.camera.lock_step,
             window,
             deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
             frames_lost: c.frames_lost.load(Ordering::Relaxed),

@@ -1151,11 +1151,7 @@ fn open_channel(
                 counter: p.frame_counter,
                 timestamp_ns: p.timestamp_ns,
                 filter: None,
-                row: CameraRow {
-                    frame_counter: p.frame_counter,
-                    timestamp_ns: p.timestamp_ns,
-                    pixels_adu: p.pixels,
-                },
+                row: CameraRow::of(p),
             })?
         }
         Source::Trs(Trs::Metrics) => {

@@ -218,11 +218,33 @@ telemetry_row! {
 }
 
 telemetry_row! {
-    /// One raw camera frame, row-major 240 × 240 (`pixels_adu.reshape(240, 240)`).
+    /// One raw camera frame, row-major and packed: the first width × height
+    /// of `pixels_adu` (`pixels_adu[:h*w].reshape(h, w)`; 240 × 240, all of
+    /// them, for the OCAM2k). A camera of more than 57 600 pixels has its
+    /// first 57 600 recorded (the rows' size is fixed).
     struct CameraRow {
         frame_counter: u64,
         timestamp_ns: u64,
+        width: u32,
+        height: u32,
         pixels_adu: [u16; FRAME_PIXELS],
+    }
+}
+
+impl CameraRow {
+    /// The row of a frame: its own pixels, packed, the rest zero.
+    pub fn of(f: &protocol::CameraFrame) -> CameraRow {
+        let mut pixels_adu = [0; FRAME_PIXELS];
+        let image = f.image();
+        let n = image.len().min(FRAME_PIXELS);
+        pixels_adu[..n].copy_from_slice(&image[..n]);
+        CameraRow {
+            frame_counter: f.frame_counter,
+            timestamp_ns: f.timestamp_ns,
+            width: f.width,
+            height: f.height,
+            pixels_adu,
+        }
     }
 }
 

@@ -1059,19 +1059,26 @@ fn follow_maps(cfg: &Config, shared: &Shared, stop: &AtomicBool) -> anyhow::Resu
             if let Some(f) = last {
                 let frame = f.payload();
                 // The subapertures' part of the frame, once the geometry is known.
-                let frame_size = (protocol::FRAME_WIDTH, protocol::FRAME_HEIGHT);
+                let frame_size = (frame.width as usize, frame.height as usize);
                 let region = shared
                     .camera_region
                     .lock()
                     .unwrap()
                     .unwrap_or(Region::whole(frame_size));
-                maps.frames.camera = Some(frame.frame_counter);
-                maps.camera = Some(bin_frame(
-                    &frame.pixels,
-                    protocol::FRAME_WIDTH,
-                    region,
-                    region.bin_for(CAMERA_MAX_ACROSS),
-                ));
+                // A frame its region does not fit (another size than the
+                // camera announced: the loop refuses it too) is not drawn.
+                let fits = frame_size.0 * frame_size.1 <= protocol::MAX_FRAME_PIXELS
+                    && region.x + region.width <= frame_size.0
+                    && region.y + region.height <= frame_size.1;
+                if fits {
+                    maps.frames.camera = Some(frame.frame_counter);
+                    maps.camera = Some(bin_frame(
+                        frame.image(),
+                        frame_size.0,
+                        region,
+                        region.bin_for(CAMERA_MAX_ACROSS),
+                    ));
+                }
             }
         }
         if maps.frames.pol.is_some() {
@@ -1101,7 +1108,7 @@ fn follow_status(shared: &Shared, stop: &AtomicBool) {
                     *shared.camera_region.lock().unwrap() = Some(Region::of_subapertures(
                         &w.subaperture_origins,
                         w.pixels_per_subaperture,
-                        (protocol::FRAME_WIDTH, protocol::FRAME_HEIGHT),
+                        (w.camera.width, w.camera.height),
                     ));
                 }
                 *shared.geometry.lock().unwrap() = Some(g);
