@@ -122,7 +122,8 @@ fn a_python_camera_of_another_size_without_a_tip_tilt_mirror_closes_the_loop() {
     let out = toy.wait_with_output().expect("the toy ends");
     let (code, log) = daemon.stop();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
+    let last = stdout.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("");
+    let summary: serde_json::Value = serde_json::from_str(last).unwrap_or_else(|e| {
         panic!(
             "{e}: {stdout}\n{}\n{log}",
             String::from_utf8_lossy(&out.stderr)
@@ -248,4 +249,104 @@ fn the_conformance_check_passes_good_hardware_and_names_each_broken_rule() {
             assert!(report.contains(s), "{name}: no {s:?} in\n{report}");
         }
     }
+}
+
+/// Wait until `path` (a process's stderr) holds `text`.
+fn wait_for_file(path: &std::path::Path, text: &str, timeout: Duration) -> String {
+    let t0 = std::time::Instant::now();
+    loop {
+        let s = std::fs::read_to_string(path).unwrap_or_default();
+        if s.contains(text) {
+            return s;
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "no {text:?} within {timeout:?}:\n{s}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// OOPAO (pinned at 1.0.0 by tests/python/requirements.txt) as the hardware
+/// through examples/python/oopao_bridge.py: the Keck-II-like system (20 × 20
+/// SH of 8 × 8 pixels, the 349-actuator DM, no tip/tilt mirror, KAON 303 in
+/// three layers, V = 6.5, r0 = 16 cm), lock-step at 1 kHz of OOPAO's time —
+/// in wall time as fast as OOPAO computes (≈ 30 frames a second here,
+/// 2026-12-25). pwfc calibrates through it (single pokes, 2 frames each, to
+/// keep the test to a few minutes) and closes the loop; OOPAO's own true
+/// residual is then below a third of its open loop.
+#[test]
+fn oopao_as_the_hardware_calibrates_and_closes_the_loop() {
+    let have = Command::new("python3")
+        .args(["-c", "import OOPAO"])
+        .output();
+    assert!(
+        have.is_ok_and(|o| o.status.success()),
+        "OOPAO is not importable by this python3: run the suite with bash scripts/test.sh, which installs tests/python/requirements.txt into target/test-venv"
+    );
+    let prefix = unique_prefix("oopao");
+    let dir = tempfile::tempdir().unwrap();
+    let err_path = dir.path().join("bridge.err");
+    let bridge = Command::new("python3")
+        .arg(examples().join("oopao_bridge.py"))
+        .args(["--prefix", &prefix, "--last", "600"])
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&err_path).unwrap())
+        .spawn()
+        .expect("python3 runs");
+    let built = wait_for_file(
+        &err_path,
+        "OOPAO bridge publishing",
+        Duration::from_secs(180),
+    );
+    assert!(
+        built.contains("160 × 160 frame") && built.contains("349 actuators"),
+        "{built}"
+    );
+    let mut daemon = Process::start(&[
+        "--set",
+        &format!("service.prefix={prefix}"),
+        "--set",
+        "service.hardware=external",
+        "--set",
+        "loop.latency_frames=1",
+        "--set",
+        "reconstructor.frames_per_poke=2",
+        "--set",
+        "reconstructor.dark_frames=50",
+        "--set",
+        "realtime.status_interval_s=1",
+        "run",
+    ]);
+    daemon.wait_for_log("loop closed", Duration::from_secs(900));
+    // About 600 frames of closed loop for the summary (and 200 to settle).
+    std::thread::sleep(Duration::from_secs(30));
+    unsafe { libc::kill(bridge.id() as i32, libc::SIGTERM) };
+    let out = bridge.wait_with_output().expect("the bridge ends");
+    let (code, log) = daemon.stop();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("");
+    let summary: serde_json::Value = serde_json::from_str(last).unwrap_or_else(|e| {
+        panic!(
+            "{e}: {stdout}\n{}\n{log}",
+            std::fs::read_to_string(&err_path).unwrap_or_default()
+        )
+    });
+    println!("OOPAO through pwfc: {summary}");
+    assert!(code == Some(0) || log.contains("stopped"), "{log}");
+    let calibrated = log
+        .lines()
+        .find(|l| l.contains("control matrix built"))
+        .unwrap_or_else(|| panic!("{log}"));
+    println!("{calibrated}");
+    let true_nm = summary["true_residual_median_nm"].as_f64().unwrap();
+    let open_nm = summary["open_loop_median_nm"].as_f64().unwrap();
+    assert!(
+        summary["science_frames"].as_f64().unwrap() >= 300.0,
+        "too few closed-loop frames for a median: {summary}"
+    );
+    assert!(
+        true_nm < open_nm / 3.0,
+        "OOPAO's true residual {true_nm:.0} nm is not below a third of its open loop {open_nm:.0} nm\n{log}"
+    );
 }

@@ -60,6 +60,17 @@ pub fn adopt_camera(cfg: &Config, camera: &protocol::hardware::CameraDescription
             "lock-step hardware (HardwareGeometry.flags has 2): the loop waits for each frame; deadlines and stale frames are not counted"
         );
     }
+    // The filter worker's window is counted in frames (the EOF's samples):
+    // on a slow camera say early how long the first filter takes.
+    let window =
+        f64::from(cfg.predictor.training_frames) + f64::from(cfg.predictor.validation_frames);
+    let rate = out.r#loop.frame_rate_hz;
+    if !camera.lock_step && window / rate > 300.0 {
+        tracing::warn!(
+            "the first filter needs {window} POL frames (predictor.training_frames + predictor.validation_frames): ≈ {:.0} min at this camera's {rate} Hz; lower them for a faster first filter (pwfcctl status says when it is due)",
+            window / rate / 60.0
+        );
+    }
     out
 }
 
