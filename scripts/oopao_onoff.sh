@@ -11,7 +11,8 @@
 # per-frame data), the daemon's and the bridge's logs, and bridge.json (OOPAO's
 # own truth over the last frames). The windows (training 12 000 frames,
 # validation 2 000) and the blocks (4 × 90 s) suit ≈ 30 frames a second; extra
-# --set arguments go to pwfcd. Needs the tests' Python environment
+# --set arguments go to pwfcd, and $BRIDGE_ARGS to the bridge (e.g.
+# BRIDGE_ARGS="--rate-hz 250" for OOPAO's time at 250 Hz). Needs the tests' Python environment
 # (bash scripts/test.sh makes target/test-venv) and a release build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,7 +23,10 @@ VENV="${PWFC_TEST_VENV:-$PWD/target/test-venv}"
 [ -x target/release/pwfcd ] || cargo build --release --bins
 mkdir -p "$OUT"
 PREFIX="oopao-$$"
-"$VENV/bin/python3" examples/python/oopao_bridge.py --prefix "$PREFIX" --last 3000 \
+# OOPAO on one core (its FFTs and numba would take both), the loop and the
+# filter worker on the other.
+OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+"$VENV/bin/python3" examples/python/oopao_bridge.py --prefix "$PREFIX" --last 3000 ${BRIDGE_ARGS:-} \
     > "$OUT/bridge.json" 2> "$OUT/bridge.log" &
 BRIDGE=$!
 DAEMON=""

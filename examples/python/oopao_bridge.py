@@ -51,7 +51,7 @@ def keck_actuators(pitch):
 
 
 class OopaoSystem:
-    def __init__(self, rate_hz, r0_m, magnitude, seed, photon_noise=True):
+    def __init__(self, rate_hz, r0_m, magnitude, seed, photon_noise=True, threads=1):
         from OOPAO.Atmosphere import Atmosphere
         from OOPAO.DeformableMirror import DeformableMirror
         from OOPAO.ShackHartmann import ShackHartmann
@@ -78,6 +78,9 @@ class OopaoSystem:
         np.random.seed(seed)
         self.atm.initializeAtmosphere(self.tel)
         self.wfs.cam.photonNoise = photon_noise
+        # OOPAO's FFTs take every core unless told: leave pwfc its own.
+        self.wfs.fft_workers = threads
+        self.atm.fft_workers = threads
         valid = np.array(self.wfs.valid_subapertures, dtype=bool)
         # valid[row, column]: the frame's blocks, row = y.
         self.origins = [(c * self.n_pix, r * self.n_pix)
@@ -144,6 +147,8 @@ def main():
     ap.add_argument("--magnitude", type=float, default=6.5, help="the star's V magnitude")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-photon-noise", action="store_true")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="CPU threads for OOPAO's FFTs (default 1: the loop and the filter worker keep a core)")
     ap.add_argument("--last", type=int, default=1000, help="frames the summary's medians cover")
     ap.add_argument("--truth-out", help="write every science frame's truth here (.npy, N × 4: "
                                         "frame, residual nm, residual without tip/tilt nm, open loop nm)")
@@ -152,7 +157,7 @@ def main():
     # OOPAO reports what it builds on stdout: to stderr with it, so that
     # stdout holds the summary alone.
     with contextlib.redirect_stdout(sys.stderr):
-        system = OopaoSystem(a.rate_hz, a.r0_m, a.magnitude, a.seed, not a.no_photon_noise)
+        system = OopaoSystem(a.rate_hz, a.r0_m, a.magnitude, a.seed, not a.no_photon_noise, a.threads)
     description = hw.Description(
         width=system.n_sub * system.n_pix, height=system.n_sub * system.n_pix,
         pixels_per_subaperture=system.n_pix, origins=system.origins,

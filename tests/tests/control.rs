@@ -907,12 +907,14 @@ fn the_systemd_unit_verifies() {
 /// (Table 1 as Markdown and JSON, every frame as CSV, the figures) from
 /// blocks switched through the socket, each frame filed under the
 /// controller its telemetry says ran it; the daemon's mode and its
-/// automatic rebuilds are given back afterwards.
+/// automatic rebuilds are given back afterwards. Blocks longer than the
+/// daemon's idle timeout (1 s here, 3 s blocks) find the connection closed
+/// and connect again (plumbing::client::Client::call).
 #[test]
 fn the_live_onoff_experiment_writes_the_papers_report() {
     let _one = serial();
     let site = Site::new("ctl-onoff");
-    let mut daemon = site.start(&[], &[]);
+    let mut daemon = site.start(&["control.idle_timeout_s=1"], &[]);
     daemon.wait_for_log("control socket ready", Duration::from_secs(60));
     let out = site.dir.path().join("onoff");
     let run = std::process::Command::new(pwfcctl_path())

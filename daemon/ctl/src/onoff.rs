@@ -156,6 +156,8 @@ pub fn onoff_live(client: &mut Client, prefix: &str, a: &LiveOnOffArgs) -> anyho
                 switches.last().unwrap().1.name(),
                 a.block_seconds
             );
+            // A block longer than the daemon's control.idle_timeout_s finds
+            // the connection closed: the client connects again (Client::call).
             let t = Instant::now();
             while t.elapsed().as_secs_f64() < a.block_seconds {
                 if signals.stopping() {

@@ -7,6 +7,9 @@ use std::os::unix::net::UnixStream;
 use std::path::Path;
 use std::time::Duration;
 
+const CLOSED: &str = "the daemon closed the connection";
+const NOT_SENT: &str = "cannot send the request";
+
 /// Why a call did not succeed.
 #[derive(Debug)]
 pub enum Failure {
@@ -23,6 +26,9 @@ pub struct Client {
     reader: BufReader<UnixStream>,
     writer: UnixStream,
     next_id: u64,
+    /// Where it connected, for [`Client::call`]'s one reconnection.
+    path: std::path::PathBuf,
+    timeout_s: f64,
 }
 
 impl std::fmt::Display for Failure {
@@ -50,18 +56,8 @@ impl Client {
         };
         let mut tried = Vec::new();
         for path in &candidates {
-            match UnixStream::connect(path) {
-                Ok(s) => {
-                    let t = Some(Duration::from_secs_f64(timeout_s.max(0.1)));
-                    s.set_read_timeout(t).ok();
-                    s.set_write_timeout(t).ok();
-                    let writer = s.try_clone().map_err(|e| Failure::Io(e.to_string()))?;
-                    return Ok(Client {
-                        reader: BufReader::new(s),
-                        writer,
-                        next_id: 1,
-                    });
-                }
+            match Self::open(path, timeout_s) {
+                Ok(c) => return Ok(c),
                 Err(e) => tried.push(format!("{}: {e}", path.display())),
             }
         }
@@ -72,13 +68,28 @@ impl Client {
         )))
     }
 
+    fn open(path: &Path, timeout_s: f64) -> Result<Client, String> {
+        let s = UnixStream::connect(path).map_err(|e| e.to_string())?;
+        let t = Some(Duration::from_secs_f64(timeout_s.max(0.1)));
+        s.set_read_timeout(t).ok();
+        s.set_write_timeout(t).ok();
+        let writer = s.try_clone().map_err(|e| e.to_string())?;
+        Ok(Client {
+            reader: BufReader::new(s),
+            writer,
+            next_id: 1,
+            path: path.to_path_buf(),
+            timeout_s,
+        })
+    }
+
     /// Send a request; returns its id.
     pub fn send(&mut self, c: &Command) -> Result<u64, Failure> {
         let id = self.next_id;
         self.next_id += 1;
         self.writer
             .write_all(control::request_line(id, c).as_bytes())
-            .map_err(|e| Failure::Io(format!("cannot send the request: {e}")))?;
+            .map_err(|e| Failure::Io(format!("{NOT_SENT}: {e}")))?;
         Ok(id)
     }
 
@@ -86,15 +97,38 @@ impl Client {
     pub fn receive(&mut self) -> Result<Reply, Failure> {
         let mut line = String::new();
         match self.reader.read_line(&mut line) {
-            Ok(0) => Err(Failure::Io("the daemon closed the connection".into())),
+            Ok(0) => Err(Failure::Io(CLOSED.into())),
             Ok(_) => serde_json::from_str(&line)
                 .map_err(|e| Failure::Io(format!("unreadable reply {line:?}: {e}"))),
             Err(e) => Err(Failure::Io(format!("no reply: {e}"))),
         }
     }
 
-    /// Send a request and wait for its reply's result.
+    /// Send a request and wait for its reply's result. The daemon closes a
+    /// connection idle for `control.idle_timeout_s` without reading from it
+    /// again: a request that finds it closed (refused on sending, or the
+    /// connection ended before any reply) was never seen, and is sent once
+    /// more on a new connection to the same socket.
     pub fn call(&mut self, c: &Command) -> Result<serde_json::Value, Failure> {
+        match self.call_once(c) {
+            Err(Failure::Io(why)) if why.starts_with(CLOSED) || why.starts_with(NOT_SENT) => {
+                let fresh = Self::open(&self.path, self.timeout_s).map_err(|e| {
+                    Failure::Io(format!(
+                        "{why}; connecting again to {}: {e}",
+                        self.path.display()
+                    ))
+                })?;
+                *self = Client {
+                    next_id: self.next_id,
+                    ..fresh
+                };
+                self.call_once(c)
+            }
+            other => other,
+        }
+    }
+
+    fn call_once(&mut self, c: &Command) -> Result<serde_json::Value, Failure> {
         let id = self.send(c)?;
         loop {
             let r = self.receive()?;
