@@ -55,6 +55,19 @@ pub struct CameraDescription {
 }
 
 impl CameraDescription {
+    /// Whether `frame` has the announced size: the one rule the loop,
+    /// calibration and `pwfcd hardware-check` apply (no allocation unless
+    /// it fails).
+    pub fn check_frame(&self, frame: &crate::CameraFrame) -> Result<(), String> {
+        if (frame.width as usize, frame.height as usize) == (self.width, self.height) {
+            return Ok(());
+        }
+        Err(format!(
+            "camera frame {} is {} × {} pixels (CameraFrame.width, height): the camera announced {} × {} (HardwareGeometry.frame_width, frame_height); every frame must have the announced size",
+            frame.frame_counter, frame.width, frame.height, self.width, self.height
+        ))
+    }
+
     /// The OCAM2k behind the simulator: 240 × 240 at `bits` and the rate.
     pub fn ocam2k(bits: u32, saturation_adu: u16, electrons_per_adu: f32, rate_hz: f64) -> Self {
         CameraDescription {

@@ -9,6 +9,20 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
+/// pwfcd on external lock-step hardware on `prefix`, with `extra` --set pairs.
+fn external_daemon(prefix: &str, extra: &[&str]) -> Process {
+    let mut args = vec![
+        format!("service.prefix={prefix}"),
+        "service.hardware=external".into(),
+        "loop.latency_frames=1".into(),
+        "realtime.status_interval_s=1".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let mut a: Vec<String> = args.into_iter().flat_map(|s| ["--set".into(), s]).collect();
+    a.push("run".into());
+    Process::start(&a)
+}
+
 fn examples() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../examples/python")
 }
@@ -87,17 +101,7 @@ fn a_python_camera_of_another_size_without_a_tip_tilt_mirror_closes_the_loop() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("python3 runs");
-    let mut daemon = Process::start(&[
-        "--set",
-        &format!("service.prefix={prefix}"),
-        "--set",
-        "service.hardware=external",
-        "--set",
-        "loop.latency_frames=1",
-        "--set",
-        "realtime.status_interval_s=1",
-        "run",
-    ]);
+    let mut daemon = external_daemon(&prefix, &[]);
     daemon.wait_for_log("external camera and DM found", Duration::from_secs(60));
     let log = daemon.log_so_far();
     assert!(
@@ -303,21 +307,13 @@ fn oopao_as_the_hardware_calibrates_and_closes_the_loop() {
         built.contains("160 × 160 frame") && built.contains("349 actuators"),
         "{built}"
     );
-    let mut daemon = Process::start(&[
-        "--set",
-        &format!("service.prefix={prefix}"),
-        "--set",
-        "service.hardware=external",
-        "--set",
-        "loop.latency_frames=1",
-        "--set",
-        "reconstructor.frames_per_poke=2",
-        "--set",
-        "reconstructor.dark_frames=50",
-        "--set",
-        "realtime.status_interval_s=1",
-        "run",
-    ]);
+    let mut daemon = external_daemon(
+        &prefix,
+        &[
+            "reconstructor.frames_per_poke=2",
+            "reconstructor.dark_frames=50",
+        ],
+    );
     daemon.wait_for_log("loop closed", Duration::from_secs(900));
     // About 600 frames of closed loop for the summary (and 200 to settle).
     std::thread::sleep(Duration::from_secs(30));

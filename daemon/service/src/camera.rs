@@ -585,13 +585,7 @@ impl RemoteHardware {
             match self.frames.receive() {
                 Ok(Some(s)) => {
                     let f = s.payload();
-                    let c = &self.geometry.camera;
-                    if (f.width as usize, f.height as usize) != (c.width, c.height) {
-                        return Err(HardwareError(format!(
-                            "camera frame {} is {} × {} pixels (CameraFrame.width, height): the camera announced {} × {} (HardwareGeometry.frame_width, frame_height); every frame must have the announced size",
-                            f.frame_counter, f.width, f.height, c.width, c.height
-                        )));
-                    }
+                    self.geometry.camera.check_frame(f).map_err(HardwareError)?;
                     frame.copy_from(f);
                     return Ok(*s.user_header());
                 }

@@ -200,9 +200,7 @@ pub fn check(cfg: &Config, seconds: f64) -> anyhow::Result<Vec<Finding>> {
             let f = s.payload();
             let info = *s.user_header();
             received += 1;
-            if (f.width as usize, f.height as usize)
-                != (geometry.camera.width, geometry.camera.height)
-            {
+            if geometry.camera.check_frame(f).is_err() {
                 wrong_size += 1;
             }
             let off = now_ns as i128 - f.timestamp_ns as i128;
@@ -245,9 +243,6 @@ pub fn check(cfg: &Config, seconds: f64) -> anyhow::Result<Vec<Finding>> {
             if echoed.is_none() && at.elapsed() > HANDSHAKE_TIMEOUT {
                 echo_failed = true;
             }
-        }
-        if echo_failed && received > 0 && Instant::now() > end {
-            break;
         }
     }
     // The handshake may still be waited for past `seconds`, up to its timeout.
@@ -350,8 +345,7 @@ pub fn check(cfg: &Config, seconds: f64) -> anyhow::Result<Vec<Finding>> {
             "after applying a HardwareControl sample, copy its `sequence` into FrameInfo.control_sequence of every frame from then on",
         ),
     });
-    if let (Some(dm), Ok(f)) = (&dm, &dm_f) {
-        let _ = dm;
+    if let (Some(_), Ok(f)) = (&dm, &dm_f) {
         let listening = f.dynamic_config().number_of_subscribers();
         out.push(if listening >= 1 {
             pass(

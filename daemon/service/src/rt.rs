@@ -11,6 +11,7 @@ use config::Config;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use plumbing::iox::{self, Pub, Qos, Sub, Widths};
+use protocol::hardware::CameraDescription;
 use protocol::services::{
     ControllerMode, FrameInfo, FrameMetrics, ServiceNames, TelemetryHeader, Trs,
 };
@@ -432,7 +433,6 @@ fn run_loop(
     };
     let mut paused = false;
     let full_scale = camera.saturation_adu;
-    let size = (camera.width as u32, camera.height as u32);
     let mut last_counter: Option<u64> = None;
     let counters = ctx.counters.clone();
     // The subscriber connects to the camera's publisher on its first
@@ -534,7 +534,7 @@ fn run_loop(
                 &counters,
                 period,
                 oldest_ns,
-                size,
+                &camera,
             )?
             else {
                 sample = newer;
@@ -592,7 +592,7 @@ fn run_loop(
             &counters,
             period,
             oldest_ns,
-            size,
+            &camera,
         )?
         else {
             // The camera sent this frame again: it was stepped once.
@@ -705,28 +705,20 @@ struct Admitted {
 /// Account for the frame in `sample`: None for a copy of the frame before
 /// (a camera that sent it twice: it was stepped once); otherwise its
 /// counter, a timestamp this clock can use, and the frames lost before it,
-/// all counted. A frame of another size than the camera announced
-/// (`size`, width × height) ends the loop: the hardware broke the interface.
+/// all counted. A frame of another size than the `camera` announced ends
+/// the loop: the hardware broke the interface.
 fn admit(
     sample: &FrameSample,
     last_counter: &mut Option<u64>,
     counters: &RtCounters,
     period: u64,
     oldest_ns: u64,
-    size: (u32, u32),
+    camera: &CameraDescription,
 ) -> anyhow::Result<Option<Admitted>> {
     let available = monotonic_ns();
     let frame: &CameraFrame = sample.payload();
     let k = frame.frame_counter;
-    if (frame.width, frame.height) != size {
-        anyhow::bail!(
-            "camera frame {k} is {} × {} pixels (CameraFrame.width, height): the camera announced {} × {} (HardwareGeometry.frame_width, frame_height); every frame must have the announced size",
-            frame.width,
-            frame.height,
-            size.0,
-            size.1
-        );
-    }
+    camera.check_frame(frame).map_err(anyhow::Error::msg)?;
     if *last_counter == Some(k) {
         counters.frames_repeated.fetch_add(1, Ordering::Relaxed);
         return Ok(None);
