@@ -18,6 +18,7 @@ mod cpus;
 mod cross;
 mod error;
 mod hardware;
+mod link;
 mod logging;
 mod r#loop;
 mod predictor;
@@ -34,8 +35,9 @@ pub use control::ControlConfig;
 pub use cpus::{online_cpus, parse_cpu_list};
 pub use error::{ConfigError, Problem};
 pub use hardware::{Backend, HardwareConfig};
+pub use link::{Endpoint, LinkConfig};
 pub use logging::{LogFormat, LoggingConfig};
-pub use predictor::{PredictorConfig, Regularisation};
+pub use predictor::{PredictorConfig, Regularisation, Trainer};
 pub use r#loop::LoopConfig;
 pub use realtime::{GainPrecision, RealtimeConfig};
 pub use reconstructor::{Pokes, ReconstructorConfig};
@@ -148,6 +150,8 @@ pub struct Config {
     pub supervisor: SupervisorConfig,
     /// `[web]`: the browser view (`pwfcd web`).
     pub web: WebConfig,
+    /// `[link]`: other hosts, over Zenoh (`pwfcd link`, `pwfcd trainer`).
+    pub link: LinkConfig,
     pub sim: SimConfig,
 }
 
@@ -329,6 +333,7 @@ impl Config {
         self.control.validate(&mut v);
         self.logging.validate(&mut v);
         self.web.validate(&mut v);
+        self.link.validate(&mut v);
         self.sim.validate(&mut v);
         self.validate_grabber_ring(&mut v);
         v.problems

@@ -14,6 +14,35 @@ pub enum Regularisation {
     Zero,
 }
 
+/// Who builds the filters the daemon uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trainer {
+    /// The daemon's own worker; filters offered by a remote trainer are refused.
+    Local,
+    /// Only a remote trainer (`pwfcd trainer`, through `pwfcd link serve`):
+    /// the worker builds nothing by itself (a `rebuild` still builds).
+    Remote,
+    /// A remote trainer, and the worker when the remote one is silent for
+    /// `remote_silence_s`.
+    RemoteOrLocal,
+}
+
+impl Trainer {
+    pub fn name(self) -> &'static str {
+        match self {
+            Trainer::Local => "local",
+            Trainer::Remote => "remote",
+            Trainer::RemoteOrLocal => "remote-or-local",
+        }
+    }
+
+    /// Whether filters from a remote trainer are taken.
+    pub fn takes_remote(self) -> bool {
+        self != Trainer::Local
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
@@ -53,6 +82,11 @@ pub struct PredictorConfig {
     pub modes: u32,
     /// With `modes`: modes per block predicted from their own history (0: all at once).
     pub block_modes: u32,
+    /// Who builds the filters (docs/link.md).
+    pub trainer: Trainer,
+    /// With `trainer = "remote-or-local"`: the worker builds when no remote
+    /// filter was accepted for this long (and from the start until the first).
+    pub remote_silence_s: f64,
 }
 
 impl Default for PredictorConfig {
@@ -77,6 +111,8 @@ impl Default for PredictorConfig {
             allow_worse_than_delay: false,
             modes: 0,
             block_modes: 0,
+            trainer: Trainer::Local,
+            remote_silence_s: 360.0,
         }
     }
 }
@@ -176,6 +212,13 @@ impl PredictorConfig {
                 "above 1 a filter that predicts worse than holding the last wavefront goes live, for new and loaded filters alike",
             );
         }
+        v.range(
+            "predictor.remote_silence_s",
+            p.remote_silence_s,
+            1.0,
+            86400.0,
+            "seconds without an accepted remote filter before the local worker builds again (trainer = \"remote-or-local\")",
+        );
         if p.rebuild_interval_s != 0.0 {
             v.range(
                 "predictor.rebuild_interval_s",

@@ -45,23 +45,27 @@ impl Default for ServiceConfig {
     }
 }
 
+/// A service prefix: 1 to 64 letters, digits, '-', '_' or '.'.
+pub(crate) fn check_prefix(v: &mut Validator, key: &str, prefix: &str) {
+    if prefix.is_empty()
+        || prefix.len() > 64
+        || !prefix
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
+    {
+        v.push_str(
+            key,
+            &format!("{prefix:?}"),
+            "1 to 64 letters, digits, '-', '_' or '.'",
+            "iceoryx2 service names become file names under /dev/shm (and Zenoh keys on the link)",
+        );
+    }
+}
+
 impl ServiceConfig {
     pub(crate) fn validate(&self, v: &mut Validator) {
         let s = self;
-        if s.prefix.is_empty()
-            || s.prefix.len() > 64
-            || !s
-                .prefix
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
-        {
-            v.push_str(
-                "service.prefix",
-                &format!("{:?}", s.prefix),
-                "1 to 64 letters, digits, '-', '_' or '.'",
-                "iceoryx2 service names become file names under /dev/shm",
-            );
-        }
+        check_prefix(v, "service.prefix", &s.prefix);
         let root = &s.iceoryx2_root;
         if !root.starts_with('/')
             || !root.ends_with('/')

@@ -81,6 +81,25 @@ enum Command {
         #[arg(long, default_value_t = 256)]
         replay_frames: usize,
     },
+    /// Beyond one host, over Zenoh ([link]; docs/link.md): `serve` beside
+    /// the daemon, `mirror` on another host.
+    Link {
+        #[command(subcommand)]
+        action: LinkAction,
+    },
+    /// On another host: build the filter from the loop's POL (through the
+    /// loop's `pwfcd link serve`, link.connect) with the loop's running
+    /// settings, and offer it back; the daemon takes it with
+    /// predictor.trainer = "remote" or "remote-or-local".
+    Trainer {
+        /// Threads a build uses (0: every core of this host).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Damage every offer on purpose (checksum or geometry), to see the
+        /// loop's link refuse it.
+        #[arg(long, hide = true)]
+        fault: Option<link::trainer::Fault>,
+    },
     /// A browser view of a running daemon (its own process): live traces,
     /// status and the mode switch, on web.bind (loopback by default).
     Web {
@@ -268,6 +287,22 @@ enum ExperimentKind {
         #[command(flatten)]
         integrator: experiment::IntegratorArgs,
     },
+}
+
+#[derive(Subcommand)]
+enum LinkAction {
+    /// On the loop's host, beside the daemon: the TRS services of
+    /// link.services out to other hosts, filters from a remote trainer in
+    /// (handed to the daemon, which validates them), on link.listen.
+    Serve {
+        /// The daemon's control socket (default: the prefix's).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
+    /// On another host: the loop's TRS services (service.prefix, from
+    /// link.connect) as local services under link.mirror_prefix, for
+    /// `pwfcd record` and other subscribers there.
+    Mirror,
 }
 
 #[derive(Subcommand)]
@@ -570,6 +605,24 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
             init_logging(&cfg);
             service::run_hardware(&cfg)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Link { action }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            let watch = plumbing::signals::Watch::start()?;
+            let stop = watch.flag();
+            match action {
+                LinkAction::Serve { socket } => link::serve::serve(&cfg, socket.as_deref(), &stop)?,
+                LinkAction::Mirror => link::mirror::mirror(&cfg, &stop)?,
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Trainer { threads, fault }) => {
+            let cfg = load(&cli).map_err(|e| anyhow::anyhow!("{e}"))?;
+            init_logging(&cfg);
+            let watch = plumbing::signals::Watch::start()?;
+            link::trainer::trainer(&cfg, *threads, *fault, &watch.flag())?;
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Web {

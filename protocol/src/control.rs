@@ -72,6 +72,13 @@ pub enum Command {
     SaveFilter { path: String },
     /// Validate a filter file on live POL and put it in service if it passes.
     LoadFilter { path: String },
+    /// A filter a remote trainer built (`pwfcd link serve` hands it over
+    /// as a file of its own): validated like `load-filter`, refused unless
+    /// predictor.trainer takes remote filters; `from` names the trainer.
+    OfferFilter { path: String, from: String },
+    /// The link's status (`pwfcd link serve`, each half second): status
+    /// shows the last.
+    LinkReport { link: Box<crate::link::LinkStatus> },
     /// Hold the mirrors flat and stop integrating.
     OpenLoop,
     /// Integrate again, from the flat mirror.
@@ -107,6 +114,8 @@ impl Command {
             Command::Thaw => "thaw",
             Command::SaveFilter { .. } => "save-filter",
             Command::LoadFilter { .. } => "load-filter",
+            Command::OfferFilter { .. } => "offer-filter",
+            Command::LinkReport { .. } => "link-report",
             Command::OpenLoop => "open-loop",
             Command::CloseLoop => "close-loop",
             Command::Flatten => "flatten",
@@ -514,6 +523,10 @@ pub struct Status {
     pub supervisor: Option<SupervisorStatus>,
     /// The running settings, key → value.
     pub settings: serde_json::Map<String, serde_json::Value>,
+    /// The link to other hosts (`pwfcd link serve`), as it last reported;
+    /// None when none ever reported.
+    #[serde(default)]
+    pub link: Option<crate::link::LinkStatus>,
 }
 
 /// What the simulated camera did after stalls of its own thread
@@ -669,6 +682,21 @@ pub struct WorkerStatus {
     /// first filter is due on a slow system.
     #[serde(default)]
     pub window_full_in_s: Option<f64>,
+    /// Who trains (predictor.trainer): "local", "remote" or "remote-or-local".
+    #[serde(default)]
+    pub trainer: String,
+    /// Seconds since a remote trainer's filter was last accepted (None: never).
+    #[serde(default)]
+    pub remote_filter_age_s: Option<f64>,
+    /// Remote filters accepted and refused.
+    #[serde(default)]
+    pub remote_accepted: u64,
+    #[serde(default)]
+    pub remote_refused: u64,
+    /// With "remote-or-local": the remote trainer is silent (no filter
+    /// accepted for predictor.remote_silence_s) and the local worker builds.
+    #[serde(default)]
+    pub local_fallback: bool,
 }
 
 /// What the loop-health supervisor sees (rtc::supervisor).

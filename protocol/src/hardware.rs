@@ -102,6 +102,28 @@ pub struct WfsGeometry {
     pub tt_stroke_nm_per_m: f32,
 }
 
+impl WfsGeometry {
+    /// A short name of this geometry for comparing two hosts' (a filter
+    /// carries the one it was trained for): [`crate::fnv1a64`] of the
+    /// subapertures' size and origins and the actuators' positions, in hex.
+    pub fn fingerprint(&self) -> String {
+        let mut bytes = Vec::with_capacity(
+            16 + 16 * self.subaperture_origins.len() + 16 * self.actuator_positions_m.len(),
+        );
+        bytes.extend((self.pixels_per_subaperture as u64).to_le_bytes());
+        for &(x, y) in &self.subaperture_origins {
+            bytes.extend((x as u64).to_le_bytes());
+            bytes.extend((y as u64).to_le_bytes());
+        }
+        bytes.extend((self.actuator_positions_m.len() as u64).to_le_bytes());
+        for &(x, y) in &self.actuator_positions_m {
+            bytes.extend(x.to_bits().to_le_bytes());
+            bytes.extend(y.to_bits().to_le_bytes());
+        }
+        format!("geometry:{:016x}", crate::fnv1a64(&bytes))
+    }
+}
+
 /// A wavefront-sensor camera, a high-order DM and a tip/tilt mirror.
 ///
 /// The real-time contract: `read_frame` and `apply_command` must not allocate.

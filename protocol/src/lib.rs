@@ -14,12 +14,40 @@
 
 pub mod control;
 pub mod hardware;
+pub mod link;
 pub mod render;
 pub mod services;
 pub mod spec;
 pub mod stat;
 
 use iceoryx2::prelude::ZeroCopySend;
+
+/// FNV-1a, 64 bits: the checksum of filter files and packages and the
+/// geometry's fingerprint (integrity against corruption and mix-ups; the
+/// link's TLS is what authenticates).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h = Fnv1a64::default();
+    h.update(bytes);
+    h.0
+}
+
+/// [`fnv1a64`] over bytes given piece by piece.
+#[derive(Clone, Copy, Debug)]
+pub struct Fnv1a64(pub u64);
+
+impl Default for Fnv1a64 {
+    fn default() -> Self {
+        Fnv1a64(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl Fnv1a64 {
+    pub fn update(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0 ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+}
 
 /// OCAM2k full frame width in pixels (the simulated camera's).
 pub const FRAME_WIDTH: usize = 240;

@@ -336,11 +336,112 @@ pub fn table(s: &Status) -> String {
             if w.building { " | building" } else { "" }
         ),
     );
+    if w.trainer != "local" && !w.trainer.is_empty() {
+        row("trainer", trainer_line(w));
+    }
+    if let Some(l) = &s.link {
+        row("link", link_line(l));
+        for p in &l.peers {
+            row("  peer", peer_line(p));
+        }
+    }
     row("supervisor", supervisor_line(s.supervisor.as_ref()));
     for (k, v) in &s.settings {
         row(k, v.to_string());
     }
     t
+}
+
+/// Who trains, when not only the local worker: the remote trainer's last
+/// accepted filter and whether the worker stands in.
+pub fn trainer_line(w: &crate::control::WorkerStatus) -> String {
+    format!(
+        "{} | remote filters accepted {} refused {} | last accepted {}{}",
+        w.trainer,
+        w.remote_accepted,
+        w.remote_refused,
+        w.remote_filter_age_s
+            .map_or("never".into(), |a| format!("{a:.0} s ago")),
+        if w.local_fallback {
+            " | the remote trainer is silent: the local worker builds"
+        } else {
+            ""
+        }
+    )
+}
+
+/// The link to other hosts in one line (`pwfcd link serve`'s report).
+pub fn link_line(l: &crate::link::LinkStatus) -> String {
+    let forwarded: u64 = l.services.iter().map(|s| s.forwarded).sum();
+    let missed: u64 = l.services.iter().map(|s| s.missed).sum();
+    let rate: f64 = l.services.iter().map(|s| s.mbytes_per_s).sum();
+    let mut line = format!(
+        "{} on {} | {} peers ({} lost so far) | {} samples forwarded, {} missed | {:.2} MB/s",
+        if l.tls {
+            if l.mtls {
+                "mutual TLS"
+            } else {
+                "TLS"
+            }
+        } else {
+            "plain TCP"
+        },
+        l.listen.join(", "),
+        l.peers.len(),
+        l.peers_lost,
+        forwarded,
+        missed,
+        rate
+    );
+    if let Some(f) = &l.last_filter {
+        line += &format!(
+            " | last remote filter {} from {}: {}",
+            f.offered_id,
+            f.from,
+            if f.accepted { "accepted" } else { "refused" }
+        );
+    }
+    if l.report_age_s > 3.0 * crate::link::ANNOUNCE_INTERVAL_S.max(1.0) {
+        line += &format!(
+            " | no report for {:.0} s: is pwfcd link serve running?",
+            l.report_age_s
+        );
+    }
+    line
+}
+
+/// A far side as it reported to the link.
+pub fn peer_line(p: &crate::link::PeerReport) -> String {
+    let received: u64 = p.services.iter().map(|s| s.received).sum();
+    let lost: u64 = p.services.iter().map(|s| s.lost).sum();
+    let worst =
+        p.services
+            .iter()
+            .map(|s| s.latency_us)
+            .fold(crate::link::LatencyUs::default(), |a, b| {
+                crate::link::LatencyUs {
+                    p50: a.p50.max(b.p50),
+                    p99: a.p99.max(b.p99),
+                    max: a.max.max(b.max),
+                }
+            });
+    format!(
+        "{} {} on {}{} | {} received, {} lost | latency p50 {:.0} µs p99 {:.0} µs{}",
+        p.role,
+        p.zid,
+        p.host,
+        if p.local_prefix.is_empty() {
+            String::new()
+        } else {
+            format!(" as {}", p.local_prefix)
+        },
+        received,
+        lost,
+        worst.p50,
+        worst.p99,
+        p.last_offer
+            .map_or(String::new(), |(id, _)| format!(" | offered filter {id}"))
+    )
 }
 
 /// The loop-health supervisor in one line.

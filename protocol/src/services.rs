@@ -92,6 +92,9 @@ pub struct FrameMetrics {
     /// 1 if the command was published later than one frame period after the
     /// camera published the frame.
     pub deadline_missed: u32,
+    /// Zero: the four bytes the u64 below is aligned after, named so that
+    /// every byte of a sample is a field (the link copies samples as bytes).
+    pub reserved_a: u32,
     /// CLOCK_MONOTONIC ns when the pipeline had the frame in hand.
     pub frame_available_ns: u64,
     /// CLOCK_MONOTONIC ns when the command was published; 0 for a frame a

@@ -19,6 +19,18 @@
 
 use faer::{Mat, MatRef};
 
+/// A factored filter's factors as they travel ([`Factored::parts`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FactoredParts {
+    pub modes: usize,
+    pub history: usize,
+    pub block: usize,
+    /// B, M × K row-major.
+    pub basis: Vec<f32>,
+    /// Each block's F_y, in order.
+    pub blocks: Vec<f32>,
+}
+
 /// A block of modes predicted from their own history.
 #[derive(Clone, Debug)]
 struct Block {
@@ -87,12 +99,33 @@ impl Factored {
                 }
             })
             .collect();
+        Factored::assemble(
+            m,
+            k,
+            n,
+            block,
+            (0..k * m).map(|i| modes[(i % m, i / m)] as f32).collect(),
+            (0..m * k).map(|i| modes[(i / k, i % k)] as f32).collect(),
+            blocks,
+        )
+    }
+
+    /// The form with its scratch, from Bᵀ (K × M), B (M × K) and the blocks.
+    fn assemble(
+        m: usize,
+        k: usize,
+        n: usize,
+        block: usize,
+        project: Vec<f32>,
+        expand: Vec<f32>,
+        blocks: Vec<Block>,
+    ) -> Factored {
         Factored {
             actuators: m,
             modes: k,
             history: n,
-            project: (0..k * m).map(|i| modes[(i % m, i / m)] as f32).collect(),
-            expand: (0..m * k).map(|i| modes[(i / k, i % k)] as f32).collect(),
+            project,
+            expand,
             blocks,
             perp: Vec::new(),
             perp_t: Vec::new(),
@@ -103,6 +136,100 @@ impl Factored {
             w: Vec::new(),
             outside: vec![0.0; m],
         }
+    }
+
+    /// The factors as they travel (a remote trainer's filter, before the
+    /// daemon restricts the outputs): K, n, the block size, B (M × K
+    /// row-major) and each block's F_y (size × n·size, row-major), blocks
+    /// in order. None once restricted ([`Factored::restrict_outputs`]
+    /// changed B' and the receiving daemon restricts for its own modes).
+    pub fn parts(&self) -> Option<FactoredParts> {
+        if !self.perp.is_empty() {
+            return None;
+        }
+        Some(FactoredParts {
+            modes: self.modes,
+            history: self.history,
+            block: self.blocks.first().map_or(self.modes, |b| b.size),
+            basis: self.expand.clone(),
+            blocks: self
+                .blocks
+                .iter()
+                .flat_map(|b| b.f.iter().copied())
+                .collect(),
+        })
+    }
+
+    /// The inverse of [`Factored::parts`], checked: the sizes must agree.
+    pub fn from_parts(actuators: usize, p: &FactoredParts) -> Result<Factored, String> {
+        let (m, k, n) = (actuators, p.modes, p.history);
+        if k == 0 || k > m || n == 0 || p.block == 0 || p.block > k {
+            return Err(format!(
+                "factored filter of {k} modes, history {n}, blocks of {}: not a filter for {m} actuators",
+                p.block
+            ));
+        }
+        if p.basis.len() != m * k {
+            return Err(format!(
+                "the modes hold {} values, not {m} × {k}",
+                p.basis.len()
+            ));
+        }
+        let sizes: Vec<usize> = (0..k)
+            .step_by(p.block)
+            .map(|a| p.block.min(k - a))
+            .collect();
+        let want: usize = sizes.iter().map(|b| b * n * b).sum();
+        if p.blocks.len() != want {
+            return Err(format!(
+                "the blocks hold {} values, not the {want} of {} blocks of {} modes at history {n}",
+                p.blocks.len(),
+                sizes.len(),
+                p.block
+            ));
+        }
+        let mut at = 0;
+        let blocks = sizes
+            .iter()
+            .enumerate()
+            .map(|(bi, &b)| {
+                let f = p.blocks[at..at + b * n * b].to_vec();
+                at += b * n * b;
+                Block {
+                    first: bi * p.block,
+                    size: b,
+                    f,
+                }
+            })
+            .collect();
+        let project = (0..k * m).map(|i| p.basis[(i % m) * k + i / m]).collect();
+        Ok(Factored::assemble(
+            m,
+            k,
+            n,
+            p.block,
+            project,
+            p.basis.clone(),
+            blocks,
+        ))
+    }
+
+    /// B (M × K) and F_y (K × nK) as matrices, for the dense form.
+    pub fn factors(&self) -> (Mat<f64>, Mat<f64>) {
+        let (m, k, n) = (self.actuators, self.modes, self.history);
+        let modes = Mat::<f64>::from_fn(m, k, |i, j| self.expand[i * k + j] as f64);
+        let mut f_y = Mat::<f64>::zeros(k, n * k);
+        for blk in &self.blocks {
+            let (a, b) = (blk.first, blk.size);
+            for r in 0..b {
+                for j in 0..n {
+                    for c in 0..b {
+                        f_y[(a + r, j * k + a + c)] = blk.f[r * n * b + j * b + c] as f64;
+                    }
+                }
+            }
+        }
+        (modes, f_y)
     }
 
     /// Write the outputs only in the span of `q` (M × c, orthonormal

@@ -345,6 +345,29 @@ impl Filter {
         self.meta.fits(law)
     }
 
+    /// A filter trained in modes from its real-time factors alone (a
+    /// remote trainer's, as it travels): the dense matrix is expanded
+    /// from them, F = B·F_y·(I_n ⊗ Bᵀ) + (I − B·Bᵀ)·E₀, as the training
+    /// does, on this thread. The outputs are not restricted yet.
+    pub fn from_factored(meta: FilterMeta, factored: Factored, bias: Vec<f32>) -> Filter {
+        let (modes, f_y) = factored.factors();
+        let k = modes.ncols();
+        let basis = crate::modal::ModalBasis {
+            modes,
+            variance: vec![0.0; k],
+            total_variance: 0.0,
+        };
+        let f = basis.expand_with_persistence(f_y.as_ref(), Par::Seq);
+        let (m, mn) = (f.nrows(), f.ncols());
+        Filter {
+            meta,
+            matrix: (0..m * mn).map(|i| f[(i / mn, i % mn)] as f32).collect(),
+            bias,
+            head_reconstructor: Vec::new(),
+            factored: Some(factored),
+        }
+    }
+
     /// Persistence ŷ_k = x_k (F0 = [I 0 … 0]), for tests and as a safe start.
     pub fn persistence(actuators: usize, history: usize) -> Filter {
         let mn = actuators * history;
@@ -1754,6 +1777,53 @@ mod factored_form {
             .zip(b)
             .fold(0.0f32, |s, (x, y)| s.max((x - y).abs()))
             / scale
+    }
+
+    /// The factors as they travel come back as the same real-time form,
+    /// and as the same dense filter through [`Factored::factors`]; a part
+    /// of the wrong size is refused, and a restricted form has no parts.
+    #[test]
+    fn the_factors_travel_and_come_back_whole() {
+        let (m, k, n) = (40, 12, 3);
+        for block in [0, 5] {
+            let f = modal_filter(m, k, n, block, 21);
+            let fac = f.factored.as_ref().unwrap();
+            let parts = fac.parts().unwrap();
+            let mut back = Factored::from_parts(m, &parts).unwrap();
+            assert_eq!(back.parts().unwrap(), parts);
+            let (modes, f_y) = back.factors();
+            let basis = ModalBasis {
+                modes,
+                variance: vec![1.0; k],
+                total_variance: k as f64,
+            };
+            let dense = basis.expand_with_persistence(f_y.as_ref(), Par::Seq);
+            for r in 0..m {
+                for c in 0..n * m {
+                    assert!((dense[(r, c)] as f32 - f.matrix[r * n * m + c]).abs() < 1e-5);
+                }
+            }
+            let x: Vec<f32> = (0..m).map(|i| (i as f32 * 0.3).cos()).collect();
+            let (mut a, mut b) = (vec![0.0f32; m], vec![0.0f32; m]);
+            fac.clone().lag0(&x, &mut a);
+            back.lag0(&x, &mut b);
+            assert_eq!(a, b);
+            let mut short = parts.clone();
+            short.blocks.pop();
+            assert!(Factored::from_parts(m, &short)
+                .unwrap_err()
+                .contains("blocks hold"));
+            short = parts.clone();
+            short.basis.pop();
+            assert!(Factored::from_parts(m, &short)
+                .unwrap_err()
+                .contains("modes hold"));
+            assert!(Factored::from_parts(m + 1, &parts).is_err());
+        }
+        let mut f = modal_filter(m, k, n, 0, 5);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(2);
+        f.restrict_outputs(gaussian(m, 30, &mut rng).as_ref());
+        assert!(f.factored.as_ref().unwrap().parts().is_none());
     }
 
     /// Each per-frame method of the factored form gives the dense

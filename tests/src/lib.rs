@@ -145,6 +145,21 @@ impl Process {
         Self::spawn(pwfcd().args(args).current_dir(dir))
     }
 
+    /// Start `pwfcd ARGS` in the network namespace `netns` (through `ip
+    /// netns exec`, which becomes pwfcd: the pid and the signals are its),
+    /// or here when None.
+    pub fn start_in_netns<S: AsRef<std::ffi::OsStr>>(netns: Option<&str>, args: &[S]) -> Process {
+        match netns {
+            None => Self::start(args),
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(pwfcd_path()).args(args);
+                c.env_remove("RUST_LOG");
+                Self::spawn(&mut c)
+            }
+        }
+    }
+
     fn spawn(command: &mut Command) -> Process {
         let mut child = command
             .stderr(std::process::Stdio::piped())

@@ -644,6 +644,7 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             *s.sources.worker.load.lock().unwrap() = Some(LoadJob {
                 filter: Box::new(f),
                 reply: tx,
+                origin: "loaded filter".into(),
             });
             tracing::info!(
                 uid,
@@ -659,6 +660,11 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
                         .into(),
                 ),
             }
+        }
+        Command::OfferFilter { path, from } => offer_filter(s, id, &path, &from, uid),
+        Command::LinkReport { link } => {
+            *s.sources.link.lock().unwrap() = Some((Instant::now(), *link));
+            Reply::ok(id, serde_json::json!({ "noted": true }))
         }
         Command::OpenLoop | Command::CloseLoop | Command::Flatten => {
             let (request, what) = match command {
@@ -682,6 +688,63 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
         Command::Subscribe { .. } => refuse(
             ErrorCode::BadRequest,
             "subscribe is served by the connection".into(),
+        ),
+    }
+}
+
+/// A remote trainer's filter, as `pwfcd link serve` hands it over: taken
+/// only when predictor.trainer says so, checked as a package (size,
+/// checksum, geometry, actuators), then validated on live POL like any
+/// loaded filter. Every refusal is logged with its reason.
+fn offer_filter(s: &Shared, id: u64, path: &str, from: &str, uid: u32) -> Reply {
+    let cfg = s.sources.cfg.lock().unwrap().clone();
+    let refused = |code: ErrorCode, why: String| {
+        tracing::warn!(uid, from, path, reason = %why, "filter from a remote trainer refused");
+        s.sources.worker.remote.lock().unwrap().refused += 1;
+        Reply::error(id, code, why)
+    };
+    if !cfg.predictor.trainer.takes_remote() {
+        return refused(
+            ErrorCode::Refused,
+            "predictor.trainer = \"local\": this daemon takes no filters from a remote trainer (set it to \"remote\" or \"remote-or-local\" in the config and restart)".into(),
+        );
+    }
+    let expect = telemetry::package::Expect {
+        actuators: s.actuators,
+        geometry: s.sources.geometry.fingerprint(),
+        max_bytes: cfg.link.max_filter_mib as usize * (1 << 20),
+    };
+    let f = match telemetry::package::read(Path::new(path), &expect) {
+        Ok(f) => f,
+        Err(e) => return refused(ErrorCode::Refused, format!("{e:#}")),
+    };
+    let offered = f.meta.id;
+    let (tx, rx) = std::sync::mpsc::sync_channel(1);
+    *s.sources.worker.load.lock().unwrap() = Some(LoadJob {
+        filter: Box::new(f),
+        reply: tx,
+        origin: format!("filter {offered} from the remote trainer {from}"),
+    });
+    tracing::info!(
+        uid,
+        from,
+        offered,
+        "a remote trainer's filter arrived; validating it on live POL"
+    );
+    match rx.recv_timeout(Duration::from_secs(120)) {
+        Ok(Ok(message)) => {
+            let mut r = s.sources.worker.remote.lock().unwrap();
+            r.accepted += 1;
+            r.last_accepted = Some(Instant::now());
+            Reply::ok(id, serde_json::json!({ "message": message }))
+        }
+        Ok(Err(e)) => {
+            s.sources.worker.remote.lock().unwrap().refused += 1;
+            Reply::error(id, ErrorCode::Refused, e)
+        }
+        Err(_) => refused(
+            ErrorCode::Failed,
+            "no validation within 120 s: the worker holds too few POL frames or is busy".into(),
         ),
     }
 }
@@ -776,7 +839,8 @@ fn set(s: &Shared, id: u64, key: &str, value: serde_json::Value, uid: u32) -> Re
     )
 }
 
-fn json_to_toml(v: &serde_json::Value) -> Option<toml::Value> {
+/// A JSON scalar as the TOML value of a setting (None for arrays, objects, null).
+pub fn json_to_toml(v: &serde_json::Value) -> Option<toml::Value> {
     match v {
         serde_json::Value::Bool(b) => Some(toml::Value::Boolean(*b)),
         serde_json::Value::Number(n) => n

@@ -270,6 +270,7 @@ pub fn run_with(
         camera: embedded_camera.then(|| camera_counters.clone()),
         started: std::time::Instant::now(),
         geometry,
+        link: Mutex::new(None),
     });
     let trs = {
         let (cfg, names, sources, stop) =

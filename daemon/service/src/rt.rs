@@ -801,6 +801,7 @@ fn frame_metrics(
         truth: info.truth,
         has_truth: info.has_truth,
         deadline_missed: missed as u32,
+        reserved_a: 0,
         frame_available_ns: admitted.available,
         command_published_ns: published,
         frames_lost_before: admitted.lost,

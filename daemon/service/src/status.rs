@@ -31,6 +31,8 @@ pub struct Sources {
     pub started: Instant,
     /// The hardware's geometry as calibrated (the socket's `geometry`).
     pub geometry: protocol::hardware::WfsGeometry,
+    /// The link's last report (`pwfcd link serve`) and when it came.
+    pub link: Mutex<Option<(Instant, protocol::link::LinkStatus)>>,
 }
 
 impl Sources {
@@ -124,6 +126,11 @@ impl Sources {
             worker,
             supervisor: self.supervisor.as_ref().map(|v| v.lock().unwrap().clone()),
             settings: settings(&cfg),
+            link: self.link.lock().unwrap().as_ref().map(|(at, l)| {
+                let mut l = l.clone();
+                l.report_age_s = at.elapsed().as_secs_f64();
+                l
+            }),
         }
     }
 
@@ -150,6 +157,13 @@ impl Sources {
             frozen: self.worker.frozen.load(Ordering::Relaxed),
             ..self.worker.status.lock().unwrap().clone()
         };
+        w.trainer = self.worker.settings.lock().unwrap().trainer.name().into();
+        {
+            let r = self.worker.remote.lock().unwrap();
+            w.remote_filter_age_s = r.last_accepted.map(|t| t.elapsed().as_secs_f64());
+            w.remote_accepted = r.accepted;
+            w.remote_refused = r.refused;
+        }
         w.window_full_in_s = (w.frames_held < w.frames_needed && rate_hz > 0.0)
             .then(|| (w.frames_needed - w.frames_held) as f64 / rate_hz);
         w

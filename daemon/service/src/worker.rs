@@ -35,6 +35,10 @@ pub struct WorkerSettings {
     /// Increases with every change that needs a new filter; a build for an
     /// older generation is discarded (the change queued its own build).
     pub generation: u64,
+    /// Who trains (predictor.trainer) and, with "remote-or-local", how long
+    /// the remote trainer may be silent before the worker builds.
+    pub trainer: config::Trainer,
+    pub remote_silence: Duration,
 }
 
 impl WorkerSettings {
@@ -48,6 +52,8 @@ impl WorkerSettings {
             interval: (p.rebuild_interval_s > 0.0)
                 .then(|| Duration::from_secs_f64(p.rebuild_interval_s)),
             generation,
+            trainer: p.trainer,
+            remote_silence: Duration::from_secs_f64(p.remote_silence_s),
         }
     }
 
@@ -60,6 +66,17 @@ impl WorkerSettings {
 pub struct LoadJob {
     pub filter: Box<Filter>,
     pub reply: mpsc::SyncSender<Result<String, String>>,
+    /// Where it came from, for the log: "loaded filter", "filter from the
+    /// remote trainer …".
+    pub origin: String,
+}
+
+/// What the worker knows of remote trainers' filters.
+#[derive(Debug, Default)]
+pub struct RemoteFilters {
+    pub last_accepted: Option<Instant>,
+    pub accepted: u64,
+    pub refused: u64,
 }
 
 /// The worker as the rest of the daemon steers it.
@@ -76,6 +93,8 @@ pub struct WorkerControl {
     /// A copy of the last filter handed to the pipeline (for save-filter,
     /// and its metadata for status).
     pub in_service: Mutex<Option<Filter>>,
+    pub remote: Mutex<RemoteFilters>,
+    pub started: Instant,
 }
 
 impl WorkerControl {
@@ -91,6 +110,28 @@ impl WorkerControl {
             frozen: AtomicBool::new(false),
             load: Mutex::new(None),
             in_service: Mutex::new(None),
+            remote: Mutex::new(RemoteFilters::default()),
+            started: Instant::now(),
+        }
+    }
+
+    /// Whether the worker builds on its own schedule now: always with
+    /// predictor.trainer = "local", never with "remote", and with
+    /// "remote-or-local" while no remote filter was accepted for
+    /// remote_silence_s (counted from the start until the first).
+    pub fn builds_locally(&self, s: &WorkerSettings) -> bool {
+        match s.trainer {
+            config::Trainer::Local => true,
+            config::Trainer::Remote => false,
+            config::Trainer::RemoteOrLocal => {
+                let since = self
+                    .remote
+                    .lock()
+                    .unwrap()
+                    .last_accepted
+                    .unwrap_or(self.started);
+                since.elapsed() >= s.remote_silence
+            }
         }
     }
 
@@ -110,7 +151,7 @@ impl WorkerControl {
 /// The last `capacity` frames of POL, in arrival order, without
 /// reallocating, with their frame counters: a gap (lost frames) splits it
 /// into contiguous segments, and training adds over them.
-struct PolWindow {
+pub struct PolWindow {
     /// Values a frame (the actuators).
     m: usize,
     data: Vec<f32>,
@@ -126,7 +167,7 @@ struct PolWindow {
 }
 
 impl PolWindow {
-    fn new(capacity: usize, m: usize) -> PolWindow {
+    pub fn new(capacity: usize, m: usize) -> PolWindow {
         PolWindow {
             m,
             data: vec![0.0; capacity * m],
@@ -143,7 +184,7 @@ impl PolWindow {
     /// segment starts). A counter that goes backwards (a restarted camera)
     /// starts the window again: the older frames cannot be ordered with it.
     /// `values` has the window's width (the collector checks it).
-    fn push(&mut self, counter: u64, values: &[f32]) -> bool {
+    pub fn push(&mut self, counter: u64, values: &[f32]) -> bool {
         let gap = self.newest.is_some_and(|n| counter != n + 1);
         if self.newest.is_some_and(|n| counter <= n) {
             self.len = 0;
@@ -163,12 +204,21 @@ impl PolWindow {
         gap
     }
 
-    fn full(&self) -> bool {
+    pub fn full(&self) -> bool {
         self.len == self.capacity
     }
 
+    /// Frames held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
     /// A new capacity, keeping the newest frames that fit.
-    fn resize(&mut self, capacity: usize) {
+    pub fn resize(&mut self, capacity: usize) {
         if capacity == self.capacity {
             return;
         }
@@ -196,7 +246,7 @@ impl PolWindow {
 
     /// The newest `frames` frames (or all there are), in time order, as
     /// contiguous segments (oldest first).
-    fn segments(&self, frames: usize) -> Vec<PolRecord> {
+    pub fn segments(&self, frames: usize) -> Vec<PolRecord> {
         let m = self.m;
         let mut out: Vec<PolRecord> = Vec::new();
         let mut previous: Option<u64> = None;
@@ -214,7 +264,7 @@ impl PolWindow {
     }
 
     /// The whole window, as contiguous segments.
-    fn snapshot(&self) -> Vec<PolRecord> {
+    pub fn snapshot(&self) -> Vec<PolRecord> {
         self.segments(self.len)
     }
 }
@@ -327,6 +377,7 @@ fn collect(
     let mut unreported_gaps = 0u64;
     let pol_gap = crate::rt::Faults::from_env().pol_gap;
     let mut last_gap_warning: Option<Instant> = None;
+    let mut local_fallback = false;
     while !stop.load(Ordering::Relaxed) {
         let settings = control.settings.lock().unwrap().clone();
         window.resize(settings.capacity());
@@ -351,8 +402,23 @@ fn collect(
         }
         let frozen = control.frozen.load(Ordering::Relaxed);
         let asked = control.rebuild.load(Ordering::Relaxed);
+        let fallback_was = local_fallback;
+        local_fallback =
+            settings.trainer == config::Trainer::RemoteOrLocal && control.builds_locally(&settings);
+        if local_fallback != fallback_was {
+            if local_fallback {
+                tracing::warn!(
+                    silence_s = settings.remote_silence.as_secs_f64(),
+                    "no filter from a remote trainer accepted for predictor.remote_silence_s: the local worker builds until one is"
+                );
+                last_build = None;
+            } else {
+                tracing::info!("a remote trainer's filter was accepted: the local worker stops building on its own");
+            }
+        }
         let due = asked
             || !frozen
+                && control.builds_locally(&settings)
                 && match (last_build, settings.interval) {
                     (None, _) => true,
                     (Some(t), Some(i)) => t.elapsed() >= i,
@@ -363,6 +429,7 @@ fn collect(
             st.frames_held = window.len;
             st.frames_contiguous = window.contiguous;
             st.pol_gaps += gaps;
+            st.local_fallback = local_fallback;
         }
         // One warning per 10 s at most, with the count since the last.
         unreported_gaps += gaps;
@@ -475,8 +542,8 @@ fn train_loop(
                 segments,
                 settings,
             } => match validate_loaded(job.filter, id, &segments, &settings, seen_modes) {
-                Ok(f) => Ok((f, settings.generation, Some(job.reply))),
-                Err(e) => Err((e, Some(job.reply))),
+                Ok(f) => Ok((f, settings.generation, Some((job.reply, job.origin)))),
+                Err(e) => Err((e, Some((job.reply, job.origin)))),
             },
         };
         control.status.lock().unwrap().building = false;
@@ -484,17 +551,17 @@ fn train_loop(
             Ok((f, generation, reply)) if !current(generation) => {
                 let why = "the settings changed during the build; a build for the new ones follows";
                 tracing::info!(id, "filter discarded: {why}");
-                if let Some(r) = reply {
+                if let Some((r, _)) = reply {
                     let _ = r.try_send(Err(format!("filter discarded: {why}")));
                 }
                 drop(f);
             }
             Ok((mut f, _, reply)) => {
-                let what = if reply.is_some() {
-                    "loaded filter"
-                } else {
-                    "new filter"
+                let what = match &reply {
+                    Some((_, origin)) => origin.clone(),
+                    None => "new filter".to_string(),
                 };
+                let reply = reply.map(|r| r.0);
                 let trained = if reply.is_some() {
                     String::new()
                 } else {
@@ -542,7 +609,9 @@ fn train_loop(
                 }
             }
             Err((e, reply)) => {
-                tracing::warn!(id, reason = %e, "filter rejected; the filter in service stays");
+                let what = reply.as_ref().map_or("new filter", |r| r.1.as_str());
+                tracing::warn!(id, reason = %e, "{what} rejected; the filter in service stays");
+                let reply = reply.map(|r| r.0);
                 let mut st = control.status.lock().unwrap();
                 st.rejected += 1;
                 st.last_rejection = Some(e.clone());

@@ -44,13 +44,11 @@ struct FileMeta {
 }
 
 fn checksum(matrix: &[f32], bias: &[f32]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = protocol::Fnv1a64::default();
     for v in matrix.iter().chain(bias) {
-        for b in v.to_bits().to_le_bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
-        }
+        h.update(&v.to_bits().to_le_bytes());
     }
-    format!("fnv1a64:{h:016x}")
+    format!("fnv1a64:{:016x}", h.0)
 }
 
 /// Write PREFIX.npy, PREFIX.bias.npy and PREFIX.json. Each is written to a

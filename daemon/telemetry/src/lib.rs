@@ -20,6 +20,7 @@ pub mod filter_file;
 pub mod fits;
 pub mod inputs;
 pub mod npy;
+pub mod package;
 pub mod pol;
 pub mod record;
 pub mod rows;
