@@ -5,7 +5,8 @@
 # Python packages the recording tests open files with, the Python examples
 # (subscriber, hardware SDK) and the browser test use
 # (tests/python/requirements.txt) into target/test-venv, and Debian's
-# chromium and chromium-driver for the browser test (apt, as root or by sudo).
+# chromium and chromium-driver for the browser test, iproute2 and openssl
+# for the link's (apt, as root or by sudo).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 1; }
@@ -16,6 +17,14 @@ if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then
     SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium chromium-driver >/dev/null
+fi
+# The link's tests (tests/tests/link.rs) make two hosts of network
+# namespaces with iproute2's ip and their certificates with openssl.
+if ! command -v ip >/dev/null || ! command -v openssl >/dev/null; then
+    echo "installing Debian's iproute2 and openssl (the link's tests, tests/tests/link.rs)" >&2
+    SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq iproute2 openssl >/dev/null
 fi
 # The tests' Python packages live in a virtual environment of their own
 # (target/test-venv), not in the system's: OOPAO and the recording checks
