@@ -298,6 +298,18 @@ enum LinkAction {
         /// The daemon's control socket (default: the prefix's).
         #[arg(long)]
         socket: Option<PathBuf>,
+        /// No daemon: send a load of this many actuators' width (slopes
+        /// 616/349 as many) on every service of link.services, to measure
+        /// the link alone (docs/link.md).
+        #[arg(long, value_name = "ACTUATORS")]
+        synthetic: Option<usize>,
+        /// With --synthetic: frames a second.
+        #[arg(long, default_value_t = 1000.0, requires = "synthetic")]
+        rate: f64,
+        /// With --synthetic: the slopes' width (default 616/349 of the
+        /// actuators: Keck's ratio; HAKA's is 4 300 for 2 724).
+        #[arg(long, requires = "synthetic")]
+        slopes: Option<usize>,
     },
     /// On another host: the loop's TRS services (service.prefix, from
     /// link.connect) as local services under link.mirror_prefix, for
@@ -613,7 +625,31 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let watch = plumbing::signals::Watch::start()?;
             let stop = watch.flag();
             match action {
-                LinkAction::Serve { socket } => link::serve::serve(&cfg, socket.as_deref(), &stop)?,
+                LinkAction::Serve {
+                    socket,
+                    synthetic,
+                    rate,
+                    slopes,
+                } => {
+                    let synthetic = match synthetic {
+                        Some(a) if !(1..=protocol::services::MAX_ACTUATORS).contains(a) => {
+                            anyhow::bail!(
+                                "--synthetic {a}: give 1 to {} actuators",
+                                protocol::services::MAX_ACTUATORS
+                            )
+                        }
+                        Some(_) if !(rate.is_finite() && *rate > 0.0 && *rate <= 100_000.0) => {
+                            anyhow::bail!("--rate {rate}: give 0 < frames a second ≤ 100 000")
+                        }
+                        Some(a) => Some(link::serve::Synthetic {
+                            actuators: *a,
+                            slopes: slopes.unwrap_or((*a * 616).div_ceil(349)).max(1),
+                            rate_hz: *rate,
+                        }),
+                        None => None,
+                    };
+                    link::serve::serve(&cfg, socket.as_deref(), synthetic, &stop)?
+                }
                 LinkAction::Mirror => link::mirror::mirror(&cfg, &stop)?,
             }
             Ok(ExitCode::SUCCESS)

@@ -178,9 +178,14 @@ pub struct PeerReport {
 pub struct ForwardedService {
     pub service: String,
     pub forwarded: u64,
-    /// Samples the link missed from the loop's iceoryx2 service (the link
-    /// fell behind: its subscriber buffer overflowed, oldest first).
+    /// Frames missing between the samples the link read from the loop's
+    /// iceoryx2 service: the link fell behind (its buffer of
+    /// link.buffer_frames overflowed, oldest first), or the loop itself
+    /// lost frames (status's frames_lost says which).
     pub missed: u64,
+    /// Samples Zenoh would not send (its session closing).
+    #[serde(default)]
+    pub failed: u64,
     pub bytes: u64,
     pub samples_per_s: f64,
     pub mbytes_per_s: f64,

@@ -70,6 +70,20 @@ pub fn zenoh_config(link: &LinkConfig, side: Side) -> anyhow::Result<zenoh::Conf
             set(&mut c, "connect/exit_on_failure", "true".into())?;
         }
     }
+    // Room for 16 batches (1 MiB) in the send queue; a sample waits for
+    // room (the serving link publishes with CongestionControl::Block: its
+    // own thread waits, never the loop, whose samples meanwhile queue in the
+    // link's iceoryx2 buffer, link.buffer_frames, and past it are lost
+    // oldest first, counted as missed). A link that stays full for 2 s is
+    // closed (a dead network), and the link goes on without that peer.
+    // With Zenoh's defaults (2 batches, drop after 1 ms) a 60 s run at 1 kHz
+    // lost 17 samples of each service on the way here, 2026-12-25.
+    set(&mut c, "transport/link/tx/queue/size/data", "16".into())?;
+    set(
+        &mut c,
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        "2000000".into(),
+    )?;
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
     set(&mut c, "scouting/gossip/enabled", "false".into())?;
     // Zenoh's admin space answers queries about this process; pwfc asks it

@@ -15,7 +15,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-type Ring = zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>;
+/// A FIFO, not a ring: when this side falls behind, Zenoh's receiving
+/// thread waits, the network backs up, and the serving link's own buffer
+/// takes the overflow, counted there as missed; nothing is lost here
+/// without a count.
+type Queue = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 /// Where a service's samples go on this host.
 enum Output {
@@ -29,7 +33,7 @@ enum Output {
 pub struct Lane {
     pub service: Trs,
     pub slice_len: usize,
-    subscriber: Ring,
+    subscriber: Queue,
     pub received: u64,
     pub lost: u64,
     pub refused: u64,
@@ -49,7 +53,7 @@ impl Lane {
     ) -> anyhow::Result<Lane> {
         let subscriber = session
             .declare_subscriber(link::key(prefix, service.tail()))
-            .with(zenoh::handlers::RingChannel::new(buffer.max(1)))
+            .with(zenoh::handlers::FifoChannel::new(buffer.max(1)))
             .wait()
             .map_err(|e| anyhow!("cannot subscribe to {}: {e}", service.key()))?;
         Ok(Lane {
@@ -211,6 +215,7 @@ pub fn mirror(cfg: &Config, stop: &AtomicBool) -> anyhow::Result<()> {
     let host = crate::host_name();
     let mut values = Vec::new();
     let mut last_report = Instant::now();
+    let started = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let mut idle = true;
         for (lane, out) in lanes.iter_mut() {
@@ -258,9 +263,21 @@ pub fn mirror(cfg: &Config, stop: &AtomicBool) -> anyhow::Result<()> {
             std::thread::sleep(Duration::from_micros(500));
         }
     }
+    let secs = started.elapsed().as_secs_f64();
     for (l, _) in lanes.iter_mut() {
         let r = l.report(1.0);
-        tracing::info!(service = %r.service, received = r.received, lost = r.lost, refused = r.refused, p50_us = r.latency_us.p50, p99_us = r.latency_us.p99, "mirrored");
+        tracing::info!(
+            service = %r.service,
+            received = r.received,
+            lost = r.lost,
+            refused = r.refused,
+            samples_per_s = format!("{:.1}", r.received as f64 / secs),
+            mbytes_per_s = format!("{:.2}", r.bytes as f64 / secs / 1e6),
+            p50_us = format!("{:.0}", r.latency_us.p50),
+            p99_us = format!("{:.0}", r.latency_us.p99),
+            max_us = format!("{:.0}", r.latency_us.max),
+            "mirrored over the run"
+        );
     }
     Ok(())
 }

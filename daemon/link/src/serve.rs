@@ -25,13 +25,83 @@ enum Input {
     Values(Sub<[f32], TelemetryHeader>),
     Command(Sub<[f32], CommandHeader>),
     Metrics(Sub<FrameMetrics>),
+    /// A load of its own, for measuring the link without a loop
+    /// (`pwfcd link serve --synthetic`): frame after frame at `rate_hz`.
+    Synthetic {
+        service: Trs,
+        len: usize,
+        rate_hz: f64,
+        t0: Instant,
+        next: u64,
+        values: Vec<f32>,
+    },
+}
+
+/// What `pwfcd link serve --synthetic` sends instead of a loop's TRS.
+#[derive(Clone, Copy, Debug)]
+pub struct Synthetic {
+    /// The POL's, residual's and commands' width (349 at Keck, 2 724 at HAKA).
+    pub actuators: usize,
+    /// The slopes' (616 at Keck, 4 300 at HAKA).
+    pub slopes: usize,
+    pub rate_hz: f64,
 }
 
 impl Input {
     /// Every sample waiting, as bytes, to `send`.
-    fn drain(&self, buf: &mut Vec<u8>, mut send: impl FnMut(&[u8])) -> anyhow::Result<()> {
+    fn drain(&mut self, buf: &mut Vec<u8>, mut send: impl FnMut(&[u8])) -> anyhow::Result<()> {
         let err = |e: &dyn std::fmt::Debug| anyhow!("cannot receive: {e:?}");
         match self {
+            Input::Synthetic {
+                service,
+                len,
+                rate_hz,
+                t0,
+                next,
+                values,
+            } => {
+                let due = (t0.elapsed().as_secs_f64() * *rate_hz) as u64;
+                while *next < due {
+                    let frame_counter = *next;
+                    let timestamp_ns = protocol::monotonic_ns();
+                    values.clear();
+                    values.extend((0..*len).map(|i| (frame_counter as f32) + i as f32 * 1e-3));
+                    match service.payload() {
+                        Payload::Values => encode_values(
+                            &TelemetryHeader {
+                                frame_counter,
+                                timestamp_ns,
+                                ..TelemetryHeader::default()
+                            },
+                            values,
+                            buf,
+                        ),
+                        Payload::Command => encode_values(
+                            &CommandHeader {
+                                frame_counter,
+                                timestamp_ns,
+                                tip_tilt_nm_per_m: [0.0; 2],
+                            },
+                            values,
+                            buf,
+                        ),
+                        Payload::Metrics => encode_values(
+                            &FrameMetrics {
+                                header: TelemetryHeader {
+                                    frame_counter,
+                                    timestamp_ns,
+                                    ..TelemetryHeader::default()
+                                },
+                                ..FrameMetrics::default()
+                            },
+                            &[],
+                            buf,
+                        ),
+                    }
+                    send(buf);
+                    *next += 1;
+                }
+            }
             Input::Values(s) => {
                 while let Some(x) = s.receive().map_err(|e| err(&e))? {
                     encode_values(x.user_header(), x.payload(), buf);
@@ -63,6 +133,8 @@ struct Lane {
     slice_len: usize,
     sent: u64,
     missed: u64,
+    /// Samples Zenoh refused to send (its session closing).
+    failed: u64,
     bytes: u64,
     last_counter: Option<u64>,
     /// At the last report: (samples, bytes).
@@ -156,41 +228,78 @@ struct Shared {
     expect: Option<telemetry::package::Expect>,
 }
 
-/// Run until `stop`: forward the TRS, take offers, report.
-pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::Result<()> {
-    iox::init(&cfg.service, iox::Role::Reader)?;
+/// Run until `stop`: forward the TRS, take offers, report. With
+/// `synthetic`, no daemon: a load of that width at that rate, for
+/// measuring the link alone (no filter is taken then).
+pub fn serve(
+    cfg: &Config,
+    socket: Option<&Path>,
+    synthetic: Option<Synthetic>,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
     let prefix = cfg.service.prefix.clone();
     let names = ServiceNames::new(&prefix);
-    let mut client = connect(socket, &prefix, stop)?;
-    let geometry: protocol::hardware::WfsGeometry = serde_json::from_value(
-        client
-            .call(&Command::Geometry)
-            .map_err(|e| anyhow!("the daemon's geometry: {e}"))?["geometry"]
-            .clone(),
-    )
-    .context("the daemon's geometry is not one this pwfc reads")?;
-    let fingerprint = geometry.fingerprint();
-    let actuators = geometry.actuator_positions_m.len();
-    let node = iox::node(&format!("pwfc-link:{prefix}:{}", std::process::id()))?;
-    let buffer = cfg.link.buffer_frames as usize;
+    let mut client = None;
+    let mut node_kept = None;
     let mut inputs = Vec::new();
-    for t in chosen(&cfg.link) {
-        let mut said = false;
-        loop {
-            if stop.load(Ordering::Relaxed) {
-                return Ok(());
+    let (fingerprint, actuators) = match synthetic {
+        Some(sy) => {
+            for t in chosen(&cfg.link) {
+                let len = match t.width() {
+                    protocol::services::Width::Actuators => sy.actuators,
+                    protocol::services::Width::Slopes => sy.slopes,
+                    protocol::services::Width::Fixed => 0,
+                };
+                let input = Input::Synthetic {
+                    service: t,
+                    len,
+                    rate_hz: sy.rate_hz,
+                    t0: Instant::now(),
+                    next: 0,
+                    values: Vec::with_capacity(len),
+                };
+                inputs.push((t, (input, len)));
             }
-            if let Some(i) = open_input(&node, &names, t, buffer)? {
-                inputs.push((t, i));
-                break;
-            }
-            if !said {
-                tracing::info!(service = %names.trs(t), "waiting for the daemon's TRS service");
-                said = true;
-            }
-            std::thread::sleep(Duration::from_millis(200));
+            ("synthetic".to_string(), sy.actuators)
         }
-    }
+        None => {
+            iox::init(&cfg.service, iox::Role::Reader)?;
+            let mut c = connect(socket, &prefix, stop)?;
+            let reply = c
+                .call(&Command::Geometry)
+                .map_err(|e| anyhow!("the daemon's geometry: {e}"))?;
+            let geometry: protocol::hardware::WfsGeometry =
+                serde_json::from_value(reply["geometry"].clone())
+                    .context("the daemon's geometry is not one this pwfc reads")?;
+            let fingerprint = reply["fingerprint"]
+                .as_str()
+                .ok_or_else(|| anyhow!("the daemon gives no geometry fingerprint: it is another pwfc version than this link; run the same on both"))?
+                .to_string();
+            client = Some(c);
+            let node = iox::node(&format!("pwfc-link:{prefix}:{}", std::process::id()))?;
+            let buffer = cfg.link.buffer_frames as usize;
+            for t in chosen(&cfg.link) {
+                let mut said = false;
+                loop {
+                    if stop.load(Ordering::Relaxed) {
+                        return Ok(());
+                    }
+                    if let Some(i) = open_input(&node, &names, t, buffer)? {
+                        inputs.push((t, i));
+                        break;
+                    }
+                    if !said {
+                        tracing::info!(service = %names.trs(t), "waiting for the daemon's TRS service");
+                        said = true;
+                    }
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+            // The node outlives the subscribers (to the function's end).
+            node_kept = Some(node);
+            (fingerprint, geometry.actuator_positions_m.len())
+        }
+    };
     let Some(session) = crate::open(&cfg.link, Side::Serve, stop)? else {
         return Ok(());
     };
@@ -198,7 +307,7 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
     for (t, (input, slice_len)) in inputs {
         let publisher = session
             .declare_publisher(link::key(&prefix, t.tail()))
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(|e| anyhow!("cannot declare the publisher of {}: {e}", t.key()))?;
         lanes.push(Lane {
@@ -208,6 +317,7 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
             slice_len,
             sent: 0,
             missed: 0,
+            failed: 0,
             bytes: 0,
             last_counter: None,
             reported: (0, 0),
@@ -283,6 +393,7 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                 publisher,
                 sent,
                 missed,
+                failed,
                 bytes,
                 last_counter,
                 ..
@@ -296,12 +407,18 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                     sent_unix_ns: link::unix_ns(),
                     sequence: *sent,
                 };
-                // Drop, never block: a slow network costs samples, counted
-                // by the far side from the sequence.
-                let _ = publisher
+                // This thread may wait for the network (zenoh_config: at
+                // most 2 s); the loop never does: its samples queue in this
+                // link's iceoryx2 buffer, and past it are counted as missed.
+                if publisher
                     .put(b.to_vec())
                     .attachment(stamp.to_bytes().to_vec())
-                    .wait();
+                    .wait()
+                    .is_err()
+                {
+                    // A closed session: the far side counts it from the sequence.
+                    *failed += 1;
+                }
                 *sent += 1;
                 *bytes += b.len() as u64;
             })?;
@@ -330,8 +447,9 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                 }
                 alive
             });
-            match client.status() {
-                Ok(st) => {
+            match client.as_mut().map(Client::status) {
+                None => {}
+                Some(Ok(st)) => {
                     if daemon_lost {
                         tracing::info!("the daemon answers again");
                         daemon_lost = false;
@@ -340,13 +458,13 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                     announce.takes_filters = st.worker.trainer != "local";
                     announce.frame_rate_hz = st.window.frame_rate_hz;
                 }
-                Err(e) => {
+                Some(Err(e)) => {
                     if !daemon_lost {
                         tracing::warn!(error = %e, "the daemon does not answer; the link goes on");
                         daemon_lost = true;
                     }
                     if let Ok(c) = Client::connect(socket, &prefix, 2.0) {
-                        client = c;
+                        client = Some(c);
                     }
                 }
             }
@@ -367,6 +485,7 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                             service: l.service.key().into(),
                             forwarded: l.sent,
                             missed: l.missed,
+                            failed: l.failed,
                             bytes: l.bytes,
                             samples_per_s: (l.sent - s0) as f64 / secs,
                             mbytes_per_s: (l.bytes - b0) as f64 / secs / 1e6,
@@ -377,7 +496,7 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
                 peers_lost,
                 report_age_s: 0.0,
             };
-            if !daemon_lost {
+            if let (false, Some(client)) = (daemon_lost, client.as_mut()) {
                 if let Err(e) = client.call(&Command::LinkReport {
                     link: Box::new(status),
                 }) {
@@ -395,6 +514,8 @@ pub fn serve(cfg: &Config, socket: Option<&Path>, stop: &AtomicBool) -> anyhow::
         forwarded = lanes.iter().map(|l| l.sent).sum::<u64>(),
         "the link stops"
     );
+    drop(lanes);
+    drop(node_kept);
     Ok(())
 }
 

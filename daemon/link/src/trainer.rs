@@ -201,8 +201,11 @@ pub fn trainer(
                         validation = %f.meta.validation.describe(),
                         "filter built: offered to the loop"
                     );
+                    // Block, not drop: a filter of megabytes in fragments
+                    // must arrive whole (this is the trainer's thread).
                     session
                         .put(link::offer_key(&prefix), bytes)
+                        .congestion_control(zenoh::qos::CongestionControl::Block)
                         .attachment(zid.clone().into_bytes())
                         .wait()
                         .map_err(|e| anyhow!("cannot offer the filter: {e}"))?;

@@ -535,6 +535,10 @@ pub fn execute(s: &Shared, id: u64, command: Command, uid: u32) -> Reply {
             id,
             serde_json::json!({
                 "geometry": s.sources.geometry,
+                // What a filter trained elsewhere must name (the link
+                // takes it from here: JSON's floats need not come back
+                // to the last bit, so it is not computed again there).
+                "fingerprint": s.sources.geometry.fingerprint(),
                 "frame_width": s.sources.geometry.camera.width,
                 "frame_height": s.sources.geometry.camera.height,
             }),
