@@ -155,17 +155,31 @@ impl LinkConfig {
             }
         }
         if self.uses_tls() {
-            for (key, path) in [
-                ("link.tls_root_ca", &self.tls_root_ca),
-                ("link.tls_certificate", &self.tls_certificate),
-                ("link.tls_private_key", &self.tls_private_key),
+            // The certificate authority always; this side's certificate and
+            // key to serve (a tls/ listen endpoint) or to be admitted (mtls).
+            let serves = self
+                .listen
+                .iter()
+                .any(|e| Endpoint::parse(e).is_ok_and(|e| e.tls));
+            for (key, path, needed) in [
+                ("link.tls_root_ca", &self.tls_root_ca, true),
+                (
+                    "link.tls_certificate",
+                    &self.tls_certificate,
+                    serves || self.mtls,
+                ),
+                (
+                    "link.tls_private_key",
+                    &self.tls_private_key,
+                    serves || self.mtls,
+                ),
             ] {
-                if path.is_empty() {
+                if needed && path.is_empty() {
                     v.push_str(
                         key,
                         "\"\"",
                         "a PEM file",
-                        "a tls/ endpoint needs the certificate authority, this side's certificate and its private key",
+                        "a tls/ endpoint needs the certificate authority, and this side's certificate and private key where it listens or with mtls",
                     );
                 }
             }
@@ -216,6 +230,19 @@ mod tests {
         assert!(refused("link.listen=[\"tcp/0.0.0.0:7447\"]").contains("link.listen"));
         assert!(refused("link.listen=[\"tls/0.0.0.0:7447\"]").contains("link.tls_root_ca"));
         assert!(refused("link.services=[\"camera\"]").contains("link.services"));
+        // A connecting side without mutual TLS needs the authority only.
+        let far = |extra: &[&str]| {
+            let mut sets = vec!["link.connect=[\"tls/10.0.0.1:7447\"]".to_string()];
+            sets.extend(extra.iter().map(|s| s.to_string()));
+            crate::Config::embedded(&sets).map_err(|e| e.to_string())
+        };
+        assert!(far(&[]).unwrap_err().contains("link.tls_root_ca"));
+        far(&["link.tls_root_ca=\"/etc/pwfc/ca.pem\""]).unwrap();
+        assert!(
+            far(&["link.tls_root_ca=\"/etc/pwfc/ca.pem\"", "link.mtls=true"])
+                .unwrap_err()
+                .contains("link.tls_certificate")
+        );
         crate::Config::embedded(&[
             "link.listen=[\"tcp/0.0.0.0:7447\"]".into(),
             "link.insecure_network=true".into(),
