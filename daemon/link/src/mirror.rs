@@ -114,6 +114,17 @@ impl Lane {
     }
 }
 
+/// A far side's report to the serving link (`prefix`: the loop's).
+/// Best effort: a lost report only ages the peer in the link's status.
+pub fn send_report(session: &zenoh::Session, prefix: &str, report: &PeerReport) {
+    let _ = session
+        .put(
+            link::report_key(prefix, &report.zid),
+            serde_json::to_vec(report).expect("a report serialises"),
+        )
+        .wait();
+}
+
 /// Wait for the serving link's announcement (until `stop`), checking its
 /// interface version.
 pub fn await_announce(
@@ -252,12 +263,7 @@ pub fn mirror(cfg: &Config, stop: &AtomicBool) -> anyhow::Result<()> {
                 services: lanes.iter_mut().map(|(l, _)| l.report(secs)).collect(),
                 last_offer: None,
             };
-            let _ = session
-                .put(
-                    link::report_key(&remote, &zid),
-                    serde_json::to_vec(&report).expect("a report serialises"),
-                )
-                .wait();
+            send_report(&session, &remote, &report);
         }
         if idle {
             std::thread::sleep(Duration::from_micros(500));

@@ -4,7 +4,7 @@
 //! gets on its own newest POL by the rule every filter meets; the trainer's
 //! own validation only decides whether it is worth sending.
 
-use crate::mirror::{await_announce, Lane};
+use crate::mirror::{await_announce, send_report, Lane};
 use crate::{decode_values, Side};
 use anyhow::{anyhow, Context};
 use config::Config;
@@ -227,12 +227,7 @@ pub fn trainer(
                 services: vec![pol.report(secs)],
                 last_offer,
             };
-            let _ = session
-                .put(
-                    link::report_key(&prefix, &zid),
-                    serde_json::to_vec(&report).expect("a report serialises"),
-                )
-                .wait();
+            send_report(&session, &prefix, &report);
         }
         if idle {
             std::thread::sleep(Duration::from_millis(1));
